@@ -1,0 +1,56 @@
+# tsc-twin: `make up` runs the whole service set, `make test` runs the tests.
+# Both build .venv themselves on a fresh clone.
+SHELL := /bin/bash
+PY := .venv/bin/python
+VENV_STAMP := .venv/.installed
+export PYTHONPATH := $(CURDIR)
+export MUJOCO_GL ?= egl
+
+# Hardware is a variable away; empty means emulated.
+SHELF_PORT ?=
+CAN ?=
+BUDGET ?=
+
+.PHONY: venv up mirror test bench schemas replay view exp1 exp2 sweep clean
+
+venv: $(VENV_STAMP)
+$(VENV_STAMP): pyproject.toml
+	python3.11 -m venv .venv || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	# torch first, exactly 2.13.0: the CPU wheel (any other spec pulls a CUDA build).
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(VENV_STAMP)
+
+schemas: venv
+	$(PY) -m schemas.build
+
+up: venv
+	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" $(PY) -m services.launch up
+
+mirror: venv
+	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" $(PY) -m services.launch mirror
+
+test: venv
+	$(PY) -m pytest -q tests
+
+bench: venv
+	$(PY) -m bench
+
+replay: venv
+	$(PY) -m services.replay $(FILE) $(ARGS)
+
+view: venv
+	$(PY) -m services.viewer --mcap $(FILE) --save $(basename $(FILE)).rrd $(ARGS)
+
+exp1: venv
+	$(PY) -m services.learner.experiments exp1 $(ARGS)
+
+exp2: venv
+	$(PY) -m services.learner.experiments exp2 $(ARGS)
+
+sweep: venv
+	$(PY) -m services.learner.experiments sweep $(ARGS)
+
+clean:
+	rm -rf .venv .pytest_cache

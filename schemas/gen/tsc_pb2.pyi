@@ -1,0 +1,414 @@
+import datetime
+
+from google.protobuf import timestamp_pb2 as _timestamp_pb2
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class ShelfRaw(_message.Message):
+    __slots__ = ("shelf_id", "device_seq", "device_time_us", "counts", "host_time")
+    SHELF_ID_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_SEQ_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_TIME_US_FIELD_NUMBER: _ClassVar[int]
+    COUNTS_FIELD_NUMBER: _ClassVar[int]
+    HOST_TIME_FIELD_NUMBER: _ClassVar[int]
+    shelf_id: str
+    device_seq: int
+    device_time_us: int
+    counts: _containers.RepeatedScalarFieldContainer[int]
+    host_time: _timestamp_pb2.Timestamp
+    def __init__(self, shelf_id: _Optional[str] = ..., device_seq: _Optional[int] = ..., device_time_us: _Optional[int] = ..., counts: _Optional[_Iterable[int]] = ..., host_time: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...) -> None: ...
+
+class ShelfStatus(_message.Message):
+    __slots__ = ("shelf_id", "port", "connected", "frames_good", "frames_bad_crc", "frames_malformed", "bytes_skipped", "gaps", "reconnects", "rate_hz", "outage_s", "last_error", "take_active", "take_name", "rejected_samples")
+    SHELF_ID_FIELD_NUMBER: _ClassVar[int]
+    PORT_FIELD_NUMBER: _ClassVar[int]
+    CONNECTED_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_GOOD_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_BAD_CRC_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_MALFORMED_FIELD_NUMBER: _ClassVar[int]
+    BYTES_SKIPPED_FIELD_NUMBER: _ClassVar[int]
+    GAPS_FIELD_NUMBER: _ClassVar[int]
+    RECONNECTS_FIELD_NUMBER: _ClassVar[int]
+    RATE_HZ_FIELD_NUMBER: _ClassVar[int]
+    OUTAGE_S_FIELD_NUMBER: _ClassVar[int]
+    LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
+    TAKE_ACTIVE_FIELD_NUMBER: _ClassVar[int]
+    TAKE_NAME_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    shelf_id: str
+    port: str
+    connected: bool
+    frames_good: int
+    frames_bad_crc: int
+    frames_malformed: int
+    bytes_skipped: int
+    gaps: int
+    reconnects: int
+    rate_hz: float
+    outage_s: float
+    last_error: str
+    take_active: bool
+    take_name: str
+    rejected_samples: int
+    def __init__(self, shelf_id: _Optional[str] = ..., port: _Optional[str] = ..., connected: _Optional[bool] = ..., frames_good: _Optional[int] = ..., frames_bad_crc: _Optional[int] = ..., frames_malformed: _Optional[int] = ..., bytes_skipped: _Optional[int] = ..., gaps: _Optional[int] = ..., reconnects: _Optional[int] = ..., rate_hz: _Optional[float] = ..., outage_s: _Optional[float] = ..., last_error: _Optional[str] = ..., take_active: _Optional[bool] = ..., take_name: _Optional[str] = ..., rejected_samples: _Optional[int] = ...) -> None: ...
+
+class DemoSample(_message.Message):
+    __slots__ = ("t_s", "positions_rad", "velocities_rad_s")
+    T_S_FIELD_NUMBER: _ClassVar[int]
+    POSITIONS_RAD_FIELD_NUMBER: _ClassVar[int]
+    VELOCITIES_RAD_S_FIELD_NUMBER: _ClassVar[int]
+    t_s: float
+    positions_rad: _containers.RepeatedScalarFieldContainer[float]
+    velocities_rad_s: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, t_s: _Optional[float] = ..., positions_rad: _Optional[_Iterable[float]] = ..., velocities_rad_s: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Demonstration(_message.Message):
+    __slots__ = ("name", "source", "joint_names", "samples", "calibration_json", "filter_json", "metadata", "created", "path")
+    class MetadataEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    CALIBRATION_JSON_FIELD_NUMBER: _ClassVar[int]
+    FILTER_JSON_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
+    CREATED_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    source: str
+    joint_names: _containers.RepeatedScalarFieldContainer[str]
+    samples: _containers.RepeatedCompositeFieldContainer[DemoSample]
+    calibration_json: str
+    filter_json: str
+    metadata: _containers.ScalarMap[str, str]
+    created: _timestamp_pb2.Timestamp
+    path: str
+    def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., samples: _Optional[_Iterable[_Union[DemoSample, _Mapping]]] = ..., calibration_json: _Optional[str] = ..., filter_json: _Optional[str] = ..., metadata: _Optional[_Mapping[str, str]] = ..., created: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., path: _Optional[str] = ...) -> None: ...
+
+class TakeRequest(_message.Message):
+    __slots__ = ("command", "name")
+    class Command(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        STATUS: _ClassVar[TakeRequest.Command]
+        START: _ClassVar[TakeRequest.Command]
+        STOP: _ClassVar[TakeRequest.Command]
+    STATUS: TakeRequest.Command
+    START: TakeRequest.Command
+    STOP: TakeRequest.Command
+    COMMAND_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    command: TakeRequest.Command
+    name: str
+    def __init__(self, command: _Optional[_Union[TakeRequest.Command, str]] = ..., name: _Optional[str] = ...) -> None: ...
+
+class TakeReply(_message.Message):
+    __slots__ = ("ok", "message", "path", "samples")
+    OK_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    ok: bool
+    message: str
+    path: str
+    samples: int
+    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., path: _Optional[str] = ..., samples: _Optional[int] = ...) -> None: ...
+
+class SimResetRequest(_message.Message):
+    __slots__ = ("env_id", "seed", "task", "options_json")
+    ENV_ID_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    OPTIONS_JSON_FIELD_NUMBER: _ClassVar[int]
+    env_id: str
+    seed: int
+    task: str
+    options_json: str
+    def __init__(self, env_id: _Optional[str] = ..., seed: _Optional[int] = ..., task: _Optional[str] = ..., options_json: _Optional[str] = ...) -> None: ...
+
+class SimResetReply(_message.Message):
+    __slots__ = ("observation", "info_json", "error")
+    OBSERVATION_FIELD_NUMBER: _ClassVar[int]
+    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    observation: _containers.RepeatedScalarFieldContainer[float]
+    info_json: str
+    error: str
+    def __init__(self, observation: _Optional[_Iterable[float]] = ..., info_json: _Optional[str] = ..., error: _Optional[str] = ...) -> None: ...
+
+class SimStepRequest(_message.Message):
+    __slots__ = ("action",)
+    ACTION_FIELD_NUMBER: _ClassVar[int]
+    action: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, action: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class SimStepReply(_message.Message):
+    __slots__ = ("observation", "reward", "terminated", "truncated", "info_json", "reward_terms", "error")
+    class RewardTermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    OBSERVATION_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    TERMINATED_FIELD_NUMBER: _ClassVar[int]
+    TRUNCATED_FIELD_NUMBER: _ClassVar[int]
+    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
+    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    observation: _containers.RepeatedScalarFieldContainer[float]
+    reward: float
+    terminated: bool
+    truncated: bool
+    info_json: str
+    reward_terms: _containers.ScalarMap[str, float]
+    error: str
+    def __init__(self, observation: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., info_json: _Optional[str] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., error: _Optional[str] = ...) -> None: ...
+
+class TwinTask(_message.Message):
+    __slots__ = ("task", "sim_time_s", "episode", "step", "wheel_rad", "wheel_target_rad", "palm_dist_left_m", "palm_dist_right_m", "fingertip_x", "fingertip_y", "target_x", "target_y", "track_point", "reward_terms", "mode")
+    class RewardTermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_RAD_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_TARGET_RAD_FIELD_NUMBER: _ClassVar[int]
+    PALM_DIST_LEFT_M_FIELD_NUMBER: _ClassVar[int]
+    PALM_DIST_RIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    FINGERTIP_X_FIELD_NUMBER: _ClassVar[int]
+    FINGERTIP_Y_FIELD_NUMBER: _ClassVar[int]
+    TARGET_X_FIELD_NUMBER: _ClassVar[int]
+    TARGET_Y_FIELD_NUMBER: _ClassVar[int]
+    TRACK_POINT_FIELD_NUMBER: _ClassVar[int]
+    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    task: str
+    sim_time_s: float
+    episode: int
+    step: int
+    wheel_rad: float
+    wheel_target_rad: float
+    palm_dist_left_m: float
+    palm_dist_right_m: float
+    fingertip_x: float
+    fingertip_y: float
+    target_x: float
+    target_y: float
+    track_point: int
+    reward_terms: _containers.ScalarMap[str, float]
+    mode: str
+    def __init__(self, task: _Optional[str] = ..., sim_time_s: _Optional[float] = ..., episode: _Optional[int] = ..., step: _Optional[int] = ..., wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., palm_dist_left_m: _Optional[float] = ..., palm_dist_right_m: _Optional[float] = ..., fingertip_x: _Optional[float] = ..., fingertip_y: _Optional[float] = ..., target_x: _Optional[float] = ..., target_y: _Optional[float] = ..., track_point: _Optional[int] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., mode: _Optional[str] = ...) -> None: ...
+
+class LearnerStep(_message.Message):
+    __slots__ = ("run", "agent", "global_step", "episode", "reward", "reward_terms", "critic_loss", "actor_loss", "steps_per_s")
+    class RewardTermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    AGENT_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_STEP_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
+    CRITIC_LOSS_FIELD_NUMBER: _ClassVar[int]
+    ACTOR_LOSS_FIELD_NUMBER: _ClassVar[int]
+    STEPS_PER_S_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    agent: int
+    global_step: int
+    episode: int
+    reward: float
+    reward_terms: _containers.ScalarMap[str, float]
+    critic_loss: float
+    actor_loss: float
+    steps_per_s: float
+    def __init__(self, run: _Optional[str] = ..., agent: _Optional[int] = ..., global_step: _Optional[int] = ..., episode: _Optional[int] = ..., reward: _Optional[float] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., steps_per_s: _Optional[float] = ...) -> None: ...
+
+class LearnerEpisode(_message.Message):
+    __slots__ = ("run", "agent", "episode", "episode_return", "steps", "wall_s", "reward_terms", "final_wheel_deg", "final_palm_dist_m")
+    class RewardTermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    AGENT_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_RETURN_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    WALL_S_FIELD_NUMBER: _ClassVar[int]
+    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
+    FINAL_WHEEL_DEG_FIELD_NUMBER: _ClassVar[int]
+    FINAL_PALM_DIST_M_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    agent: int
+    episode: int
+    episode_return: float
+    steps: int
+    wall_s: float
+    reward_terms: _containers.ScalarMap[str, float]
+    final_wheel_deg: float
+    final_palm_dist_m: float
+    def __init__(self, run: _Optional[str] = ..., agent: _Optional[int] = ..., episode: _Optional[int] = ..., episode_return: _Optional[float] = ..., steps: _Optional[int] = ..., wall_s: _Optional[float] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., final_wheel_deg: _Optional[float] = ..., final_palm_dist_m: _Optional[float] = ...) -> None: ...
+
+class TrajectoryPoint(_message.Message):
+    __slots__ = ("t_s", "positions_rad")
+    T_S_FIELD_NUMBER: _ClassVar[int]
+    POSITIONS_RAD_FIELD_NUMBER: _ClassVar[int]
+    t_s: float
+    positions_rad: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, t_s: _Optional[float] = ..., positions_rad: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Trajectory(_message.Message):
+    __slots__ = ("name", "source", "joint_names", "points", "period_s", "path")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    PERIOD_S_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    source: str
+    joint_names: _containers.RepeatedScalarFieldContainer[str]
+    points: _containers.RepeatedCompositeFieldContainer[TrajectoryPoint]
+    period_s: float
+    path: str
+    def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., points: _Optional[_Iterable[_Union[TrajectoryPoint, _Mapping]]] = ..., period_s: _Optional[float] = ..., path: _Optional[str] = ...) -> None: ...
+
+class DriveStatus(_message.Message):
+    __slots__ = ("node_id", "joint", "state", "statusword", "fault", "error_code", "position_rad", "following_error_rad")
+    NODE_ID_FIELD_NUMBER: _ClassVar[int]
+    JOINT_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    STATUSWORD_FIELD_NUMBER: _ClassVar[int]
+    FAULT_FIELD_NUMBER: _ClassVar[int]
+    ERROR_CODE_FIELD_NUMBER: _ClassVar[int]
+    POSITION_RAD_FIELD_NUMBER: _ClassVar[int]
+    FOLLOWING_ERROR_RAD_FIELD_NUMBER: _ClassVar[int]
+    node_id: int
+    joint: str
+    state: str
+    statusword: int
+    fault: bool
+    error_code: int
+    position_rad: float
+    following_error_rad: float
+    def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ...) -> None: ...
+
+class ActuatorStatus(_message.Message):
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad")
+    INTERFACE_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    DRIVES_FIELD_NUMBER: _ClassVar[int]
+    CYCLES_FIELD_NUMBER: _ClassVar[int]
+    LATE_CYCLES_FIELD_NUMBER: _ClassVar[int]
+    DEADLINE_MISSES_FIELD_NUMBER: _ClassVar[int]
+    LATENESS_MEDIAN_US_FIELD_NUMBER: _ClassVar[int]
+    LATENESS_P99_US_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    PLANS_REJECTED_FIELD_NUMBER: _ClassVar[int]
+    LAST_REJECTION_FIELD_NUMBER: _ClassVar[int]
+    SETPOINTS_CLAMPED_FIELD_NUMBER: _ClassVar[int]
+    TRACKING_ERROR_MAX_RAD_FIELD_NUMBER: _ClassVar[int]
+    interface: str
+    mode: str
+    drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
+    cycles: int
+    late_cycles: int
+    deadline_misses: int
+    lateness_median_us: float
+    lateness_p99_us: float
+    reason: str
+    plans_rejected: int
+    last_rejection: str
+    setpoints_clamped: int
+    tracking_error_max_rad: float
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ...) -> None: ...
+
+class EStop(_message.Message):
+    __slots__ = ("engage", "reason")
+    ENGAGE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    engage: bool
+    reason: str
+    def __init__(self, engage: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class CanFrame(_message.Message):
+    __slots__ = ("arbitration_id", "is_extended_id", "data", "is_rx", "timestamp_s")
+    ARBITRATION_ID_FIELD_NUMBER: _ClassVar[int]
+    IS_EXTENDED_ID_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    IS_RX_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_S_FIELD_NUMBER: _ClassVar[int]
+    arbitration_id: int
+    is_extended_id: bool
+    data: bytes
+    is_rx: bool
+    timestamp_s: float
+    def __init__(self, arbitration_id: _Optional[int] = ..., is_extended_id: _Optional[bool] = ..., data: _Optional[bytes] = ..., is_rx: _Optional[bool] = ..., timestamp_s: _Optional[float] = ...) -> None: ...
+
+class CanFrames(_message.Message):
+    __slots__ = ("channel", "frames")
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    channel: str
+    frames: _containers.RepeatedCompositeFieldContainer[CanFrame]
+    def __init__(self, channel: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[CanFrame, _Mapping]]] = ...) -> None: ...
+
+class ServiceStatus(_message.Message):
+    __slots__ = ("service", "state", "counters", "message")
+    class CountersEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    SERVICE_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    COUNTERS_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    service: str
+    state: str
+    counters: _containers.ScalarMap[str, int]
+    message: str
+    def __init__(self, service: _Optional[str] = ..., state: _Optional[str] = ..., counters: _Optional[_Mapping[str, int]] = ..., message: _Optional[str] = ...) -> None: ...
+
+class RunSummary(_message.Message):
+    __slots__ = ("fields",)
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.ScalarMap[str, str]
+    def __init__(self, fields: _Optional[_Mapping[str, str]] = ...) -> None: ...

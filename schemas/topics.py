@@ -1,0 +1,154 @@
+"""The topic registry: every key expression of tsc-twin, its message type, rate and QoS.
+
+This table is the single source of truth. The bus helper, recorder, replay and viewer ask it;
+no other module hard-codes a key. Add a stream here first, then publish it.
+
+`reliable=True` streams are published with Reliability.RELIABLE and CongestionControl.BLOCK:
+under a flood Zenoh's default DROP silently loses most small messages, which is fine for a
+camera but not for a demonstration, a plan or an e-stop. High-rate telemetry stays on DROP so
+a slow consumer can never stall a 1 kHz producer; the recorder counts any gap it causes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import zenoh
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import Message
+
+from schemas.gen import tsc_pb2 as tsc
+
+ROOT = "tsc"
+ALIVE = f"{ROOT}/@alive"  # liveliness tokens tsc/@alive/<service>; not data, never recorded
+
+
+@dataclass(frozen=True)
+class Topic:
+    key: str                   # key expression; `*` marks a family (tsc/demo/<take>)
+    msg: type[Message]         # protobuf type of the payload
+    rate_hz: float | None      # expected rate; None for event-driven streams
+    reliable: bool             # True: RELIABLE + CongestionControl.BLOCK
+    producer: str              # the service that publishes it
+    doc: str
+
+    @property
+    def schema_name(self) -> str:
+        return self.msg.DESCRIPTOR.full_name
+
+
+@dataclass(frozen=True)
+class Service:
+    """A queryable: request/reply on one key (lock-step sim, take control)."""
+    key: str
+    request: type[Message]
+    reply: type[Message]
+    server: str
+    doc: str
+
+
+TOPICS: tuple[Topic, ...] = (
+    # shelf: the potentiometer demonstration shelf
+    Topic("tsc/shelf/raw", tsc.ShelfRaw, 200.0, False, "shelf", "raw 12-bit A/D counts per STM32 frame"),
+    Topic("tsc/shelf/joints", JointStates, 200.0, False, "shelf",
+          "calibrated, Kalman-filtered robot joint angles (rad) and velocities (rad/s)"),
+    Topic("tsc/shelf/status", tsc.ShelfStatus, 1.0, True, "shelf", "link state, frame counters, gaps, rate"),
+    Topic("tsc/demo/*", tsc.Demonstration, None, True, "shelf",
+          "a finished demonstration take, announced once under its name"),
+    # sim: the MuJoCo twin
+    Topic("tsc/twin/joints", JointStates, 8.0, True, "sim", "twin joint positions (rad)"),
+    Topic("tsc/twin/tf", FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
+    Topic("tsc/twin/scene", SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
+    Topic("tsc/twin/task", tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
+    # learner
+    Topic("tsc/learner/step", tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
+    Topic("tsc/learner/episode", tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time"),
+    Topic("tsc/plan/trajectory", tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)"),
+    # actuator: CANopen CiA 402 drives
+    Topic("tsc/actuator/command", JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)"),
+    Topic("tsc/actuator/feedback", JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)"),
+    Topic("tsc/actuator/status", tsc.ActuatorStatus, 2.0, True, "actuator",
+          "CiA 402 state per drive, faults, cycle lateness, deadline misses"),
+    Topic("tsc/actuator/estop", tsc.EStop, None, True, "any", "emergency stop: all drives stop at once"),
+    Topic("tsc/can/frames", tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle"),
+    # everyone
+    Topic("tsc/log/*", Log, None, True, "any", "service log lines (foxglove.Log)"),
+    Topic("tsc/run/summary", tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
+)
+
+SERVICES: tuple[Service, ...] = (
+    Service("tsc/sim/reset", tsc.SimResetRequest, tsc.SimResetReply, "sim", "lock-step: reset the twin"),
+    Service("tsc/sim/step", tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step"),
+    Service("tsc/shelf/take", tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take"),
+)
+
+
+class UnknownTopic(KeyError):
+    pass
+
+
+def strip_prefix(key: str) -> str:
+    """`replay/tsc/shelf/raw` -> `tsc/shelf/raw`: replay may put streams under another root."""
+    parts = key.split("/")
+    if ROOT in parts:
+        return "/".join(parts[parts.index(ROOT):])
+    return key
+
+
+def _matches(pattern: str, key: str) -> bool:
+    return zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key))
+
+
+def topic(key: str) -> Topic:
+    """The registered topic a concrete key belongs to (prefix from replay tolerated)."""
+    bare = strip_prefix(str(key))
+    for t in TOPICS:
+        if t.key == bare or ("*" in t.key and _matches(t.key, bare)):
+            return t
+    raise UnknownTopic(f"key {key!r} is not in the topic registry (schemas/topics.py)")
+
+
+def service(key: str) -> Service:
+    bare = strip_prefix(str(key))
+    for s in SERVICES:
+        if s.key == bare:
+            return s
+    raise UnknownTopic(f"key {key!r} is not a registered queryable (schemas/topics.py)")
+
+
+def topics_matching(pattern: str) -> Iterable[Topic]:
+    """Registered topics whose key intersects a pattern such as `tsc/shelf/**`."""
+    for t in TOPICS:
+        if zenoh.KeyExpr(pattern).intersects(zenoh.KeyExpr(t.key)):
+            yield t
+
+
+def message_types() -> dict[str, type[Message]]:
+    """Full protobuf name -> class, for decoding recordings by their schema name."""
+    out: dict[str, type[Message]] = {}
+    for t in TOPICS:
+        out[t.schema_name] = t.msg
+    for s in SERVICES:
+        out[s.request.DESCRIPTOR.full_name] = s.request
+        out[s.reply.DESCRIPTOR.full_name] = s.reply
+    return out
+
+
+def markdown_table() -> str:
+    """The README's topic table is generated from here (tests check it is up to date)."""
+    rows = ["| key | type | rate | QoS | producer | what |", "|---|---|---|---|---|---|"]
+    for t in TOPICS:
+        rate = f"{t.rate_hz:g} Hz" if t.rate_hz else "event"
+        qos = "reliable, block" if t.reliable else "reliable, drop"
+        rows.append(f"| `{t.key}` | `{t.schema_name}` | {rate} | {qos} | {t.producer} | {t.doc} |")
+    for s in SERVICES:
+        rows.append(f"| `{s.key}` (query) | `{s.request.DESCRIPTOR.full_name}` -> "
+                    f"`{s.reply.DESCRIPTOR.full_name}` | per call | reliable | {s.server} | {s.doc} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

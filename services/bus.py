@@ -1,0 +1,337 @@
+"""The one shared helper: a typed Zenoh bus over the topic registry.
+
+    with Bus.open("shelf", config_from_args(args)) as bus:
+        pub = bus.publisher("tsc/shelf/joints")
+        pub.put(msg)                                   # seq + stamp travel in the attachment
+        bus.subscribe("tsc/demo/*", on_demo)           # on_demo(msg, meta), already decoded
+        bus.wait_for_shutdown()                        # SIGINT/SIGTERM
+
+Every publication carries a 16-byte attachment: sequence number (u64, per publisher, from 0)
+and stamp (i64 ns, wall clock unless the caller gives one). Subscribers get both in `Meta`
+and can count gaps. A payload that does not decode as its registered type is logged, counted
+in `bus.rejected[key]`, and dropped; the subscriber keeps running.
+
+Default session: peer mode, TCP on 127.0.0.1, multicast scouting off. Every process listens on
+the well-known port (the first one to bind it wins, the others carry on) plus an ephemeral port,
+and connects to the well-known port; gossip then meshes the peers, so no router is needed.
+`--zenoh-port` (or TSC_ZENOH_PORT) picks the port, so tests can each use a fresh one;
+`--connect`/`--listen` or a JSON5 file (`--zenoh-config`) reach other hosts.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import struct
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+import zenoh
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from google.protobuf.message import DecodeError, Message
+
+from schemas import topics
+
+log = logging.getLogger("tsc.bus")
+
+DEFAULT_PORT = 7447
+_ATTACHMENT = struct.Struct("<Qq")  # seq, stamp_ns
+
+
+# ---- configuration ---------------------------------------------------------------------
+
+def add_bus_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus (Zenoh)")
+    g.add_argument("--zenoh-config", metavar="FILE.json5",
+                   help="full Zenoh config file; overrides the defaults below")
+    g.add_argument("--zenoh-port", type=int, default=int(os.environ.get("TSC_ZENOH_PORT", DEFAULT_PORT)),
+                   help="well-known loopback port the peers meet on (env TSC_ZENOH_PORT, default %(default)s)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="extra endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="extra endpoint to listen on (repeatable)")
+
+
+def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
+                listen: list[str] | None = None, config_file: str | None = None) -> zenoh.Config:
+    if config_file:
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        # Losing the race for the well-known port is normal: someone else is the meeting point.
+        conf.insert_json5("listen/exit_on_failure", "false")
+        hub = f"tcp/127.0.0.1:{port}"
+        conf.insert_json5("listen/endpoints", json.dumps([hub, "tcp/127.0.0.1:0", *(listen or [])]))
+        conf.insert_json5("connect/endpoints", json.dumps([hub, *(connect or [])]))
+        return conf
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return conf
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return make_config(args.zenoh_port, args.connect, args.listen, args.zenoh_config)
+
+
+# ---- messages with metadata ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Meta:
+    key: str
+    seq: int          # publisher's sequence number, -1 when the sender used no attachment
+    stamp_ns: int     # publisher's stamp, 0 when unknown
+    recv_ns: int      # local receive time (wall clock)
+
+
+def pack_attachment(seq: int, stamp_ns: int) -> bytes:
+    return _ATTACHMENT.pack(seq, stamp_ns)
+
+
+def unpack_attachment(att: zenoh.ZBytes | bytes | None) -> tuple[int, int]:
+    if att is None:
+        return -1, 0
+    raw = att if isinstance(att, (bytes, bytearray)) else att.to_bytes()
+    if len(raw) != _ATTACHMENT.size:
+        return -1, 0
+    return _ATTACHMENT.unpack(raw)
+
+
+class GapCounter:
+    """Counts missing sequence numbers per key (used by subscribers and the recorder)."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, int] = {}
+        self.gaps: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+
+    def see(self, key: str, seq: int) -> int:
+        self.received[key] += 1
+        if seq < 0:
+            return 0
+        prev = self.last.get(key)
+        self.last[key] = seq
+        if prev is None or seq <= prev:  # first message, or the publisher restarted
+            return 0
+        missing = seq - prev - 1
+        self.gaps[key] += missing
+        return missing
+
+
+# ---- the bus ---------------------------------------------------------------------------
+
+class TypedPublisher:
+    def __init__(self, bus: "Bus", key: str, topic: topics.Topic):
+        self.key, self.topic, self.seq = key, topic, 0
+        qos = dict(reliability=zenoh.Reliability.RELIABLE)
+        if topic.reliable:
+            qos["congestion_control"] = zenoh.CongestionControl.BLOCK
+        self._pub = bus.session.declare_publisher(key, **qos)
+        self._lock = threading.Lock()
+
+    def put(self, msg: Message, stamp_ns: int | None = None) -> int:
+        if not isinstance(msg, self.topic.msg):
+            raise TypeError(f"{self.key} carries {self.topic.schema_name}, not {type(msg).__name__}")
+        return self.put_bytes(msg.SerializeToString(), stamp_ns)
+
+    def put_bytes(self, payload: bytes, stamp_ns: int | None = None) -> int:
+        """Publish an already-serialised payload (replay uses this; no type check)."""
+        with self._lock:
+            seq = self.seq
+            self.seq += 1
+        self._pub.put(payload, attachment=pack_attachment(seq, stamp_ns or time.time_ns()))
+        return seq
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Bus:
+    """One Zenoh session of one service, typed through schemas.topics."""
+
+    def __init__(self, service: str, session: zenoh.Session):
+        self.service = service
+        self.session = session
+        self.rejected: Counter[str] = Counter()   # payloads that failed to decode, per key
+        self.shutdown = threading.Event()
+        self._publishers: dict[str, TypedPublisher] = {}
+        self._entities: list = []
+        self._token = session.liveliness().declare_token(f"{topics.ALIVE}/{service}")
+        self._log_pub: TypedPublisher | None = None
+        self._reject_log_at: dict[str, float] = {}
+
+    @classmethod
+    def open(cls, service: str, config: zenoh.Config | None = None) -> "Bus":
+        return cls(service, zenoh.open(config or make_config()))
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.session.is_closed():
+            return
+        try:
+            self._token.undeclare()
+        except Exception:  # session may already be tearing down
+            pass
+        self.session.close()
+
+    # publishing
+    def publisher(self, key: str) -> TypedPublisher:
+        if key not in self._publishers:
+            self._publishers[key] = TypedPublisher(self, key, topics.topic(key))
+        return self._publishers[key]
+
+    def publish(self, key: str, msg: Message, stamp_ns: int | None = None) -> int:
+        return self.publisher(key).put(msg, stamp_ns)
+
+    # subscribing
+    def subscribe(self, keyexpr: str, callback: Callable[[Message, Meta], None]) -> zenoh.Subscriber:
+        """Typed subscription: callback(msg, meta); undecodable payloads are counted and dropped."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            recv_ns = time.time_ns()
+            try:
+                msg = topics.topic(key).msg.FromString(sample.payload.to_bytes())
+            except (DecodeError, topics.UnknownTopic, RuntimeError) as e:
+                self.reject(key, e)
+                return
+            seq, stamp = unpack_attachment(sample.attachment)
+            try:
+                callback(msg, Meta(key, seq, stamp, recv_ns))
+            except Exception:  # a bug in one handler must not kill the zenoh thread
+                log.exception("%s: handler for %s failed", self.service, key)
+
+        sub = self.session.declare_subscriber(keyexpr, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def subscribe_raw(self, keyexpr: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+        sub = self.session.declare_subscriber(keyexpr, callback)
+        self._entities.append(sub)
+        return sub
+
+    def reject(self, key: str, why: Exception | str) -> None:
+        """Count and log (at most once a second per key) a payload that failed to decode."""
+        self.rejected[key] += 1
+        now = time.monotonic()
+        if now - self._reject_log_at.get(key, 0.0) >= 1.0:
+            self._reject_log_at[key] = now
+            log.warning("%s: rejected payload on %s (%s); %d rejected so far on this key",
+                        self.service, key, why, self.rejected[key])
+
+    # request/reply
+    def serve(self, key: str, handler: Callable[[Message], Message]) -> zenoh.Queryable:
+        """Queryable: handler(request) -> reply, both typed by the registry's Service entry."""
+        spec = topics.service(key)
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                request = spec.request.FromString(payload)
+            except DecodeError as e:
+                self.reject(key, e)
+                query.reply_err(f"request does not decode as {spec.request.DESCRIPTOR.full_name}: {e}")
+                return
+            try:
+                reply = handler(request)
+            except Exception as e:
+                log.exception("%s: handler for %s failed", self.service, key)
+                query.reply_err(f"{type(e).__name__}: {e}")
+                return
+            query.reply(query.key_expr, reply.SerializeToString())
+
+        q = self.session.declare_queryable(key, on_query)
+        self._entities.append(q)
+        return q
+
+    def call(self, key: str, request: Message, timeout: float = 5.0) -> Message:
+        """Send one request and return the first reply; raises on error or silence."""
+        spec = topics.service(key)
+        replies = self.session.get(key, payload=request.SerializeToString(), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return spec.reply.FromString(reply.ok.payload.to_bytes())
+            raise RuntimeError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+        raise TimeoutError(f"{key}: no reply within {timeout} s (is the {spec.server} service running?)")
+
+    def querier(self, key: str, timeout: float = 5.0) -> "Querier":
+        return Querier(self, key, timeout)
+
+    # liveliness
+    def watch_alive(self, service: str, callback: Callable[[str, bool], None]) -> zenoh.Subscriber:
+        """callback(service, alive) when `service`'s token (a name or `*`) appears or goes."""
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            callback(name, sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(f"{topics.ALIVE}/{service}", on_token, history=True)
+        self._entities.append(sub)
+        return sub
+
+    def alive(self, service: str = "*", timeout: float = 1.0) -> set[str]:
+        got = self.session.liveliness().get(f"{topics.ALIVE}/{service}", timeout=timeout)
+        return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in got if r.ok is not None}
+
+    # logging onto the bus
+    def log(self, level: int, text: str) -> None:
+        log.log(level, "%s: %s", self.service, text)
+        if self._log_pub is None:
+            self._log_pub = self.publisher(f"{topics.ROOT}/log/{self.service}")
+        msg = Log(level=_FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name=self.service)
+        msg.timestamp.FromNanoseconds(time.time_ns())
+        self._log_pub.put(msg)
+
+    # shutdown
+    def install_signal_handlers(self) -> threading.Event:
+        """SIGINT/SIGTERM set `bus.shutdown`; the service's loop then returns and closes."""
+
+        def handler(signum, _frame):
+            log.info("%s: %s, shutting down", self.service, signal.Signals(signum).name)
+            self.shutdown.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+        return self.shutdown
+
+    def wait_for_shutdown(self, timeout: float | None = None) -> bool:
+        return self.shutdown.wait(timeout)
+
+
+class Querier:
+    """A declared querier for a hot request/reply loop (lock-step sim): skips per-call setup."""
+
+    def __init__(self, bus: Bus, key: str, timeout: float):
+        self.spec = topics.service(key)
+        self.key = key
+        self.timeout = timeout
+        self._q = bus.session.declare_querier(key, timeout=timeout)
+
+    def call(self, request: Message) -> Message:
+        for reply in self._q.get(payload=request.SerializeToString()):
+            if reply.ok is not None:
+                return self.spec.reply.FromString(reply.ok.payload.to_bytes())
+            raise RuntimeError(f"{self.key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+        raise TimeoutError(f"{self.key}: no reply within {self.timeout} s (is the {self.spec.server} service running?)")
+
+
+_FOXGLOVE_LEVEL = {logging.DEBUG: Log.DEBUG, logging.INFO: Log.INFO, logging.WARNING: Log.WARNING,
+                   logging.ERROR: Log.ERROR, logging.CRITICAL: Log.FATAL}
+
+
+def setup_logging(service: str, verbose: bool = False) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S")
