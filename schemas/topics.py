@@ -76,6 +76,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("tsc/can/frames", tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle"),
     # everyone
     Topic("tsc/log/*", Log, None, True, "any", "service log lines (foxglove.Log)"),
+    Topic("tsc/recorder/status", tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file"),
     Topic("tsc/run/summary", tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
 )
 

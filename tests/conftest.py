@@ -1,0 +1,91 @@
+"""Shared fixtures: a fresh Zenoh port per test, a bus on it, and real service processes."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from services.bus import Bus, make_config  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def bus(zenoh_port):
+    b = Bus.open("test", make_config(port=zenoh_port))
+    yield b
+    b.close()
+
+
+class ServiceProcess:
+    """A service started as a real process (`python -m services.X ...`) on the test's port."""
+
+    def __init__(self, module: str, args: list[str], port: int, log_path: Path, env: dict | None = None):
+        self.module, self.log_path = module, log_path
+        full_env = dict(os.environ, TSC_ZENOH_PORT=str(port), PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1",
+                        MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        full_env.update(env or {})
+        self._log = open(log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=full_env,
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for_output(self, text: str, timeout: float = 20.0) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            out = self.output()
+            if text in out:
+                return out
+            if self.proc.poll() is not None:
+                raise AssertionError(f"{self.module} exited with {self.proc.returncode} before printing "
+                                     f"{text!r}:\n{out[-3000:]}")
+            time.sleep(0.05)
+        raise AssertionError(f"{self.module} did not print {text!r} within {timeout} s:\n{self.output()[-3000:]}")
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture
+def start_service(zenoh_port, tmp_path):
+    """start_service("services.recorder", "--out", str(path)) -> ServiceProcess; all stopped at teardown."""
+    started: list[ServiceProcess] = []
+
+    def start(module: str, *args: str, env: dict | None = None) -> ServiceProcess:
+        log = tmp_path / f"{module.replace('.', '_')}-{len(started)}.log"
+        p = ServiceProcess(module, list(args), zenoh_port, log, env)
+        started.append(p)
+        return p
+
+    yield start
+    for p in reversed(started):
+        p.stop()
