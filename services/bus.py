@@ -142,11 +142,12 @@ class TypedPublisher:
             raise TypeError(f"{self.key} carries {self.topic.schema_name}, not {type(msg).__name__}")
         return self.put_bytes(msg.SerializeToString(), stamp_ns)
 
-    def put_bytes(self, payload: bytes, stamp_ns: int | None = None) -> int:
-        """Publish an already-serialised payload (replay uses this; no type check)."""
+    def put_bytes(self, payload: bytes, stamp_ns: int | None = None, seq: int | None = None) -> int:
+        """Publish an already-serialised payload (replay uses this, keeping the recorded seq)."""
         with self._lock:
-            seq = self.seq
-            self.seq += 1
+            if seq is None:
+                seq = self.seq
+            self.seq = seq + 1
         self._pub.put(payload, attachment=pack_attachment(seq, stamp_ns or time.time_ns()))
         return seq
 
