@@ -20,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from services.bus import Bus, TypedPublisher, add_bus_args, config_from_args, setup_logging
-from services.replay.recording import ReadStats, RecordedMessage, read_messages, scan
+from services.replay.recording import ReadStats, read_messages, scan
 from schemas import topics
 
 log = logging.getLogger("tsc.replay")
@@ -115,27 +115,32 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
         passes = 0
         while not stop.is_set():
             pacer.restart()
-            for path in paths:
-                stats = ReadStats(str(path))
-                msgs = (m for m in read_messages(path, stats) if selected(m.key, include, exclude))
-                for m in window(msgs, args.start, args.duration):
-                    if stop.is_set():
-                        break
-                    lateness.append(pacer.wait(m.log_time))
-                    out_key = f"{args.prefix.rstrip('/')}/{m.key}" if args.prefix else m.key
-                    pub = publishers.get(out_key)
-                    if pub is None:
-                        try:
-                            topic = topics.topic(m.key)
-                        except topics.UnknownTopic:
-                            log.warning("skipping %s: not in the topic registry", m.key)
-                            publishers[out_key] = pub = None
-                        else:
-                            pub = publishers[out_key] = TypedPublisher(bus, out_key, topic)
-                    if pub is None:
-                        continue
+            all_stats: list[ReadStats] = []
+
+            def recorded():
+                for path in paths:
+                    all_stats.append(ReadStats(str(path)))
+                    yield from read_messages(path, all_stats[-1])
+
+            # --start/--duration count from the recording's first message, whatever is selected.
+            for m in window(recorded(), args.start, args.duration):
+                if stop.is_set():
+                    break
+                if not selected(m.key, include, exclude):
+                    continue
+                lateness.append(pacer.wait(m.log_time))
+                out_key = f"{args.prefix.rstrip('/')}/{m.key}" if args.prefix else m.key
+                if out_key not in publishers:
+                    try:
+                        publishers[out_key] = TypedPublisher(bus, out_key, topics.topic(m.key))
+                    except topics.UnknownTopic:
+                        log.warning("skipping %s: not in the topic registry", m.key)
+                        publishers[out_key] = None
+                pub = publishers[out_key]
+                if pub is not None:
                     pub.put_bytes(m.data, stamp_ns=m.publish_time, seq=m.sequence)
                     sent += 1
+            for stats in all_stats:
                 print(f"replay: {stats.describe()}", flush=True)
             passes += 1
             if not args.loop:

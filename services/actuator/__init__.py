@@ -1,0 +1,6 @@
+"""CAN actuator: a CANopen CiA 402 master streaming cyclic synchronous position set-points.
+
+robot config (robots/*.json) -> DriveMaster (master.py) over python-can; every set-point goes
+through SetpointGuard (safety.py); the cycle loop and modes live in streaming.py; the
+emulated drives (emulator.py) stand in for a robot on the `virtual` bus.
+"""

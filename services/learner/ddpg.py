@@ -1,0 +1,288 @@
+"""DDPG for N independent agents at once (paper section 3.3, Algorithm 1).
+
+Every tensor carries a leading agent axis: weights are (N, in, out) and the layers run as one
+batched matmul (torch.baddbmm), so ten small agents cost about one kernel launch each instead
+of ten. Agents share nothing: each has its own seed (network init, OU noise, replay sampling),
+learning rate, discount, soft-update rate and batch size, and its losses are summed only so one
+backward pass serves all (the gradient of a sum of per-agent losses w.r.t. agent i's weights
+is agent i's own gradient). Agent i therefore computes what it would alone with the same seed,
+up to floating-point summation order (tests/test_learner_ddpg.py checks it).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+def agent_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
+    """Independent random streams of one agent: (OU noise, replay sampling, torch init seed)."""
+    noise_ss, replay_ss, torch_ss = np.random.SeedSequence(seed).spawn(3)
+    return (np.random.default_rng(noise_ss), np.random.default_rng(replay_ss),
+            int(torch_ss.generate_state(1, dtype=np.uint64)[0] & 0x7FFF_FFFF_FFFF_FFFF))
+
+
+# ---- exploration: eq. 5 ----------------------------------------------------------------
+
+class OUNoise:
+    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, one process per agent.
+
+    Euler-Maruyama per control step; x is in units of the action bound (the caller scales).
+    """
+
+    def __init__(self, rngs: list[np.random.Generator], act_dim: int, theta: float = 0.15,
+                 sigma: float | np.ndarray = 0.2, dt: float = 1.0, mu: float = 0.0):
+        self.rngs, self.act_dim = rngs, act_dim
+        self.theta, self.dt, self.mu = theta, dt, mu
+        self.sigma = np.broadcast_to(np.asarray(sigma, dtype=float), (len(rngs),)).copy()
+        self.x = np.full((len(rngs), act_dim), mu, dtype=float)
+
+    def reset(self, agent: int | None = None) -> None:
+        if agent is None:
+            self.x[:] = self.mu
+        else:
+            self.x[agent] = self.mu
+
+    def sample(self, agents: np.ndarray | None = None) -> np.ndarray:
+        """Advance the processes of `agents` (default all) one step; returns all N states."""
+        idx = range(len(self.rngs)) if agents is None else np.flatnonzero(agents)
+        for i in idx:
+            dw = self.rngs[i].standard_normal(self.act_dim) * math.sqrt(self.dt)
+            self.x[i] += self.theta * (self.mu - self.x[i]) * self.dt + self.sigma[i] * dw
+        return self.x.copy()
+
+    def stationary_std(self) -> np.ndarray:
+        """Std of x once the discretised process has forgotten its start (AR(1) formula)."""
+        a = 1.0 - self.theta * self.dt
+        return self.sigma * math.sqrt(self.dt / (1.0 - a * a))
+
+
+# ---- replay memory, one per agent --------------------------------------------------------
+
+class Replay:
+    """Per-agent ring buffers in one (N, capacity, ...) tensor set; each agent samples with its rng."""
+
+    def __init__(self, rngs: list[np.random.Generator], capacity: int, obs_dim: int, act_dim: int):
+        n = len(rngs)
+        self.rngs, self.capacity = rngs, capacity
+        self.obs = torch.zeros(n, capacity, obs_dim)
+        self.act = torch.zeros(n, capacity, act_dim)
+        self.rew = torch.zeros(n, capacity, 1)
+        self.next_obs = torch.zeros(n, capacity, obs_dim)
+        self.done = torch.zeros(n, capacity, 1)
+        self.ptr = np.zeros(n, dtype=np.int64)
+        self.size = np.zeros(n, dtype=np.int64)
+
+    def add(self, agents: np.ndarray, obs, act, rew, next_obs, done) -> None:
+        """Store one transition for each agent in the boolean mask `agents` (arrays are (N, ...))."""
+        idx = np.flatnonzero(agents)
+        if len(idx) == 0:
+            return
+        ti, tp = torch.from_numpy(idx), torch.from_numpy(self.ptr[idx])
+        self.obs[ti, tp] = torch.as_tensor(np.asarray(obs)[idx], dtype=torch.float32)
+        self.act[ti, tp] = torch.as_tensor(np.asarray(act)[idx], dtype=torch.float32)
+        self.rew[ti, tp, 0] = torch.as_tensor(np.asarray(rew)[idx], dtype=torch.float32)
+        self.next_obs[ti, tp] = torch.as_tensor(np.asarray(next_obs)[idx], dtype=torch.float32)
+        self.done[ti, tp, 0] = torch.as_tensor(np.asarray(done)[idx], dtype=torch.float32)
+        self.ptr[idx] = (self.ptr[idx] + 1) % self.capacity
+        self.size[idx] = np.minimum(self.size[idx] + 1, self.capacity)
+
+    def sample(self, batch_sizes: np.ndarray, agents: np.ndarray) -> "Batch":
+        """Uniform mini-batches: agent i draws batch_sizes[i] indices from its own memory.
+
+        Smaller batches are padded to the largest with weight 0, so agents with different
+        batch sizes still share one matmul; agents outside the mask draw nothing (their rng
+        does not advance) and get all-zero weights.
+        """
+        n, bmax = len(self.rngs), int(np.max(batch_sizes))
+        index = np.zeros((n, bmax), dtype=np.int64)
+        weight = np.zeros((n, bmax, 1), dtype=np.float32)
+        for i in np.flatnonzero(agents):
+            b = int(batch_sizes[i])
+            index[i, :b] = self.rngs[i].integers(0, self.size[i], size=b)
+            weight[i, :b] = 1.0 / b
+        ti = torch.arange(n)[:, None]
+        tx = torch.from_numpy(index)
+        return Batch(self.obs[ti, tx], self.act[ti, tx], self.rew[ti, tx], self.next_obs[ti, tx],
+                     self.done[ti, tx], torch.from_numpy(weight))
+
+    def state_dict(self) -> dict:
+        return {"obs": self.obs, "act": self.act, "rew": self.rew, "next_obs": self.next_obs,
+                "done": self.done, "ptr": self.ptr, "size": self.size,
+                "rngs": [r.bit_generator.state for r in self.rngs]}
+
+    def load_state_dict(self, s: dict) -> None:
+        for k in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, k).copy_(s[k])
+        self.ptr[:], self.size[:] = s["ptr"], s["size"]
+        for r, st in zip(self.rngs, s["rngs"]):
+            r.bit_generator.state = st
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor       # (N, B, obs_dim)
+    act: torch.Tensor       # (N, B, act_dim)
+    rew: torch.Tensor       # (N, B, 1)
+    next_obs: torch.Tensor  # (N, B, obs_dim)
+    done: torch.Tensor      # (N, B, 1) 1 where the episode terminated (no bootstrap)
+    weight: torch.Tensor    # (N, B, 1) 1/batch_size, 0 for padding
+
+
+# ---- the batched networks ----------------------------------------------------------------
+
+def _linear_init(gens: list[torch.Generator], fan_in: int, fan_out: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stacked (N, in, out) weights and (N, 1, out) biases, nn.Linear's default init per agent."""
+    bound = 1.0 / math.sqrt(fan_in)
+    w = torch.stack([torch.empty(fan_in, fan_out).uniform_(-bound, bound, generator=g) for g in gens])
+    b = torch.stack([torch.empty(1, fan_out).uniform_(-bound, bound, generator=g) for g in gens])
+    return w, b
+
+
+def mlp(params: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """One hidden ReLU layer, batched over agents: x (N, B, in) -> (N, B, out)."""
+    w1, b1, w2, b2 = params
+    return torch.baddbmm(b2, torch.relu(torch.baddbmm(b1, x, w1)), w2)
+
+
+class StackedAdam:
+    """Adam over agent-stacked tensors with a per-agent learning rate and an update mask.
+
+    torch.optim.Adam takes one scalar rate per parameter group and would advance the moments of
+    a masked agent; this is the same arithmetic (torch's non-fused formula) with lr of shape
+    (N, 1, 1), and agents outside the mask keep their weights, moments and step count.
+    """
+
+    def __init__(self, params: list[torch.Tensor], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr = params, lr.view(-1, 1, 1)
+        self.b1, self.b2, self.eps = betas[0], betas[1], eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.step_count = torch.zeros(len(lr), 1, 1)
+
+    @torch.no_grad()
+    def step(self, grads: list[torch.Tensor], mask: torch.Tensor) -> None:
+        mask = mask.view(-1, 1, 1).to(torch.float32)
+        self.step_count += mask
+        t = self.step_count.clamp(min=1.0)
+        bc1 = 1.0 - self.b1 ** t
+        bc2_sqrt = (1.0 - self.b2 ** t).sqrt()
+        step_size = self.lr * mask / bc1
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            m.lerp_(g, (1.0 - self.b1) * mask)
+            v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(g * mask, g, value=1.0 - self.b2)
+            p.sub_(step_size * m / (v.sqrt() / bc2_sqrt + self.eps))
+
+    def state_dict(self) -> dict:
+        return {"m": self.m, "v": self.v, "step": self.step_count, "lr": self.lr}
+
+    def load_state_dict(self, s: dict) -> None:
+        for dst, src in zip(self.m + self.v, s["m"] + s["v"]):
+            dst.copy_(src)
+        self.step_count.copy_(s["step"])
+        self.lr.copy_(s["lr"])
+
+
+@dataclass
+class AgentParams:
+    """Per-agent hyperparameters (arrays of length N)."""
+    seeds: list[int]
+    actor_lr: np.ndarray
+    critic_lr: np.ndarray
+    gamma: np.ndarray
+    tau: np.ndarray
+    batch_size: np.ndarray
+
+    @classmethod
+    def uniform(cls, seeds: list[int], actor_lr=1e-3, critic_lr=1e-3, gamma=0.9, tau=0.01, batch_size=32):
+        n = len(seeds)
+        full = lambda v, dt=float: np.broadcast_to(np.asarray(v, dtype=dt), (n,)).copy()  # noqa: E731
+        return cls(list(seeds), full(actor_lr), full(critic_lr), full(gamma), full(tau), full(batch_size, np.int64))
+
+
+class BatchedDDPG:
+    """N actor/critic pairs with targets, updated together, one hidden layer each (section 4.1)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, act_low: np.ndarray, act_high: np.ndarray,
+                 hidden: int, hp: AgentParams):
+        self.n, self.obs_dim, self.act_dim, self.hp = len(hp.seeds), obs_dim, act_dim, hp
+        low, high = np.asarray(act_low, dtype=np.float32), np.asarray(act_high, dtype=np.float32)
+        # tanh output scaled to the bound; asymmetric bounds get a centre offset too.
+        self.act_scale = torch.as_tensor((high - low) / 2).view(1, 1, -1)
+        self.act_offset = torch.as_tensor((high + low) / 2).view(1, 1, -1)
+        gens = [torch.Generator().manual_seed(agent_streams(s)[2]) for s in hp.seeds]
+        self.actor = [*_linear_init(gens, obs_dim, hidden), *_linear_init(gens, hidden, act_dim)]
+        self.critic = [*_linear_init(gens, obs_dim + act_dim, hidden), *_linear_init(gens, hidden, 1)]
+        for p in self.actor + self.critic:
+            p.requires_grad_(True)
+        self.actor_target = [p.detach().clone() for p in self.actor]
+        self.critic_target = [p.detach().clone() for p in self.critic]
+        self.actor_opt = StackedAdam(self.actor, torch.as_tensor(hp.actor_lr, dtype=torch.float32))
+        self.critic_opt = StackedAdam(self.critic, torch.as_tensor(hp.critic_lr, dtype=torch.float32))
+        self.gamma = torch.as_tensor(hp.gamma, dtype=torch.float32).view(-1, 1, 1)
+        self.tau = torch.as_tensor(hp.tau, dtype=torch.float32).view(-1, 1, 1)
+
+    # policy and value
+    def pi(self, params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(mlp(params, obs)) * self.act_scale + self.act_offset
+
+    def q(self, params: list[torch.Tensor], obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return mlp(params, torch.cat([obs, act], dim=-1))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions mu(s) for all agents: obs (N, obs_dim) -> (N, act_dim)."""
+        x = torch.as_tensor(np.asarray(obs), dtype=torch.float32).view(self.n, 1, -1)
+        return self.pi(self.actor, x)[:, 0].numpy().astype(np.float64)
+
+    # learning
+    def critic_target_value(self, batch: Batch) -> torch.Tensor:
+        """Eq. 3: y = r + gamma Q'(s', mu'(s')), no bootstrap past a terminal state."""
+        with torch.no_grad():
+            next_q = self.q(self.critic_target, batch.next_obs, self.pi(self.actor_target, batch.next_obs))
+            return batch.rew + self.gamma * (1.0 - batch.done) * next_q
+
+    def update(self, batch: Batch, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One DDPG update of the agents in `mask`: critic (eq. 2), actor (eq. 1), soft targets.
+
+        Returns per-agent (critic loss, actor loss); agents outside the mask are untouched.
+        """
+        m = torch.as_tensor(np.asarray(mask, dtype=np.float32))
+        y = self.critic_target_value(batch)
+        td = self.q(self.critic, batch.obs, batch.act) - y
+        critic_loss = (batch.weight * td.square()).sum(dim=(1, 2))            # (N,) weighted mean
+        grads = torch.autograd.grad(critic_loss.sum(), self.critic)
+        self.critic_opt.step(grads, m)
+
+        q_pi = self.q(self.critic, batch.obs, self.pi(self.actor, batch.obs))
+        actor_loss = -(batch.weight * q_pi).sum(dim=(1, 2))
+        grads = torch.autograd.grad(actor_loss.sum(), self.actor)
+        self.actor_opt.step(grads, m)
+        self.soft_update(m)
+        return critic_loss.detach().numpy(), actor_loss.detach().numpy()
+
+    @torch.no_grad()
+    def soft_update(self, mask: torch.Tensor) -> None:
+        """theta' <- tau theta + (1 - tau) theta' for the agents in the mask."""
+        w = self.tau * mask.view(-1, 1, 1)
+        for t, p in zip(self.actor_target + self.critic_target, self.actor + self.critic):
+            t.lerp_(p.detach(), w)
+
+    # one agent out of the stack (plans, checks)
+    def agent_actor(self, i: int) -> list[torch.Tensor]:
+        return [p[i:i + 1].detach().clone() for p in self.actor]
+
+    def state_dict(self) -> dict:
+        return {"actor": [p.detach() for p in self.actor], "critic": [p.detach() for p in self.critic],
+                "actor_target": self.actor_target, "critic_target": self.critic_target,
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+
+    @torch.no_grad()
+    def load_state_dict(self, s: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            for dst, src in zip(getattr(self, name), s[name]):
+                dst.copy_(src)
+        self.actor_opt.load_state_dict(s["actor_opt"])
+        self.critic_opt.load_state_dict(s["critic_opt"])

@@ -1,0 +1,317 @@
+"""The training loop: N batched DDPG agents, each on its own env (in-process or remote sim).
+
+    specs = agent_specs(cfg, variants=("tsc", "vanilla"))     # one agent per (variant, seed)
+    envs = [make_env(cfg, s.tsc) for s in specs]              # or make_env(..., bus=bus): lock-step sim
+    trainer = Trainer(cfg, specs, envs, on_episode=print)
+    records = trainer.run()
+    plans = trainer.evaluate()                                # deterministic rollouts of the actors
+
+The loop never asks which kind of env it has: anything with gymnasium's reset/step works.
+All agents step once per loop turn and each updates once per own step after `learning_starts`,
+so an agent's history does not depend on which others share the batch.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from services.learner.config import LearnerConfig
+from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
+
+log = logging.getLogger("tsc.learner")
+
+
+@dataclass
+class AgentSpec:
+    """One independent agent of a batch: its seed, reward variant and hyperparameters."""
+    seed: int
+    tsc: bool
+    label: str                 # "tsc" / "vanilla" (or a sweep group name)
+    actor_lr: float
+    critic_lr: float
+    gamma: float
+    tau: float
+    batch_size: int
+    group: int = 0             # Table 5 group (sweep), 0 otherwise
+
+
+def agent_specs(cfg: LearnerConfig, variants: tuple[str, ...] = ("tsc",), groups: list[dict] | None = None
+                ) -> list[AgentSpec]:
+    """Cartesian product variants x groups x seeds; a group overrides lr/gamma/batch_size."""
+    out = []
+    for variant in variants:
+        for gi, g in enumerate(groups or [{}]):
+            for seed in cfg.seeds:
+                out.append(AgentSpec(seed=seed, tsc=(variant == "tsc"), label=variant,
+                                     actor_lr=g.get("lr", cfg.actor_lr), critic_lr=g.get("lr", cfg.critic_lr),
+                                     gamma=g.get("gamma", cfg.gamma), tau=g.get("tau", cfg.tau),
+                                     batch_size=int(g.get("batch_size", cfg.batch_size)),
+                                     group=gi + 1 if groups else 0))
+    return out
+
+
+def env_kwargs(cfg: LearnerConfig, tsc: bool) -> dict:
+    """Keyword arguments of the twin envs (gymnasium's own envs take none of these)."""
+    if not cfg.env_id.startswith("tsc/"):
+        return {}
+    kw: dict = {"tsc": tsc}
+    if cfg.task:
+        kw["task"] = cfg.task
+    if cfg.demo:
+        kw["demo"] = cfg.demo
+    return kw
+
+
+def make_env(cfg: LearnerConfig, tsc: bool, bus=None) -> gym.Env:
+    """The env of one agent: gymnasium.make in-process, or RemoteEnv over the bus (lock-step sim)."""
+    kw = env_kwargs(cfg, tsc)
+    if bus is not None:
+        from services.sim.client import RemoteEnv  # the sim engineer's lock-step client
+        env: gym.Env = RemoteEnv(bus, cfg.env_id, **kw)
+    else:
+        if cfg.env_id.startswith("tsc/"):
+            import twin.envs  # noqa: F401  registers tsc/PlanarTrack-v0 and tsc/BHRSteer-v0
+        env = gym.make(cfg.env_id, **kw)
+    if cfg.max_episode_steps:
+        env = gym.wrappers.TimeLimit(env, cfg.max_episode_steps)
+    return env
+
+
+@dataclass
+class EpisodeRecord:
+    agent: int
+    label: str
+    seed: int
+    group: int
+    episode: int               # 0-based
+    episode_return: float
+    steps: int
+    wall_s: float              # wall time of this episode (the whole batch shares the clock)
+    total_steps: int           # agent's env steps so far
+    reward_terms: dict = field(default_factory=dict)   # per-episode sums of info["reward_terms"]
+    final_info: dict = field(default_factory=dict)     # scalar task figures at the last step
+
+    @property
+    def mean_reward(self) -> float:
+        return self.episode_return / max(self.steps, 1)
+
+
+def scalar_info(info: dict) -> dict:
+    """The task figures worth keeping from an env's info (exp2: wheel angle, palm distances)."""
+    out = {}
+    for k in ("wheel_deg", "palm_dist_left_m", "palm_dist_right_m", "track_point", "points_reached"):
+        if k in info and np.isscalar(info[k]):
+            out[k] = float(info[k])
+    if "palm_dist_left_m" in out and "palm_dist_right_m" in out:
+        out["palm_dist_m"] = out["palm_dist_left_m"] + out["palm_dist_right_m"]
+    return out
+
+
+class Trainer:
+    def __init__(self, cfg: LearnerConfig, specs: list[AgentSpec], envs: list[gym.Env],
+                 on_step: Callable[[int, int, float, dict, float, float], None] | None = None,
+                 on_episode: Callable[[EpisodeRecord], None] | None = None,
+                 step_every: int = 20):
+        if len(specs) != len(envs):
+            raise ValueError(f"{len(specs)} agents but {len(envs)} envs")
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg, self.specs, self.envs = cfg, specs, envs
+        self.on_step, self.on_episode, self.step_every = on_step, on_episode, step_every
+        space = envs[0].action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(f"{cfg.env_id}: DDPG needs a continuous (Box) action space, not {space}")
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.scale = (self.high - self.low) / 2
+        obs_dim = int(np.prod(envs[0].observation_space.shape))
+        act_dim = int(np.prod(space.shape))
+        n = len(specs)
+        streams = [agent_streams(s.seed) for s in specs]
+        hp = AgentParams([s.seed for s in specs],
+                         np.array([s.actor_lr for s in specs]), np.array([s.critic_lr for s in specs]),
+                         np.array([s.gamma for s in specs]), np.array([s.tau for s in specs]),
+                         np.array([s.batch_size for s in specs], dtype=np.int64))
+        self.agent = BatchedDDPG(obs_dim, act_dim, self.low, self.high, cfg.hidden, hp)
+        self.noise = OUNoise([s[0] for s in streams], act_dim, cfg.ou_theta, cfg.ou_sigma, cfg.ou_dt)
+        self.replay = Replay([s[1] for s in streams], cfg.memory_capacity, obs_dim, act_dim)
+        self.batch_sizes = hp.batch_size
+        self.episode = np.zeros(n, dtype=np.int64)
+        self.total_steps = np.zeros(n, dtype=np.int64)
+        self.updates = np.zeros(n, dtype=np.int64)
+        self.records: list[EpisodeRecord] = []
+        self.global_step = 0
+        self.wall_s = 0.0
+        self.finished_wall_s = np.zeros(n)
+
+    # ---- checkpoints ---------------------------------------------------------------------
+    def save(self, path: Path | str) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {"cfg": self.cfg.to_dict(), "specs": [asdict(s) for s in self.specs],
+                 "agent": self.agent.state_dict(), "replay": self.replay.state_dict(),
+                 "noise": {"x": self.noise.x, "sigma": self.noise.sigma,
+                           "rngs": [r.bit_generator.state for r in self.noise.rngs]},
+                 "episode": self.episode, "total_steps": self.total_steps, "updates": self.updates,
+                 "records": [asdict(r) for r in self.records], "global_step": self.global_step,
+                 "wall_s": self.wall_s, "finished_wall_s": self.finished_wall_s}
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+    def load(self, path: Path | str) -> None:
+        """Resume: weights, optimisers, memories, noise and counters; unfinished episodes restart."""
+        s = torch.load(Path(path), weights_only=False)
+        if [AgentSpec(**d) for d in s["specs"]] != self.specs:
+            raise ValueError(f"{path}: checkpoint was made for other agents ({len(s['specs'])} specs)")
+        self.agent.load_state_dict(s["agent"])
+        self.replay.load_state_dict(s["replay"])
+        self.noise.x[:], self.noise.sigma[:] = s["noise"]["x"], s["noise"]["sigma"]
+        for r, st in zip(self.noise.rngs, s["noise"]["rngs"]):
+            r.bit_generator.state = st
+        self.episode[:], self.total_steps[:], self.updates[:] = s["episode"], s["total_steps"], s["updates"]
+        self.records = [EpisodeRecord(**d) for d in s["records"]]
+        self.global_step, self.wall_s = s["global_step"], s["wall_s"]
+        self.finished_wall_s[:] = s["finished_wall_s"]
+
+    # ---- training ------------------------------------------------------------------------
+    def run(self, progress: bool = False, checkpoint: Path | str | None = None,
+            checkpoint_every_s: float = 60.0, should_stop: Callable[[], bool] | None = None,
+            max_steps: int = 0) -> list[EpisodeRecord]:
+        """Train until every agent has done cfg.episodes episodes (or max_steps env steps each)."""
+        cfg, n = self.cfg, len(self.specs)
+        active = self.episode < cfg.episodes
+        obs = np.zeros((n, self.replay.obs.shape[2]))
+        ep_start = np.zeros(n)
+        ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=np.int64)
+        ep_terms: list[dict] = [{} for _ in range(n)]
+        last_info: list[dict] = [{} for _ in range(n)]
+        t_run = time.perf_counter() - self.wall_s
+        for i in np.flatnonzero(active):
+            # Episode e of an agent is seeded seed*100003+e, so a resumed run resets alike.
+            obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
+            ep_start[i] = time.perf_counter()
+        bar = self._progress_bar(progress)
+        last_ckpt = time.perf_counter()
+        closs = aloss = np.zeros(n)
+        steps_window = (time.perf_counter(), int(self.total_steps.sum()))
+        sps = 0.0
+        while active.any():
+            if should_stop is not None and should_stop():
+                break
+            if max_steps and (self.total_steps[active] >= max_steps).all():
+                break
+            mu = self.agent.act(obs)
+            x = self.noise.sample(active)
+            action = np.clip(mu + x * self.scale, self.low, self.high)
+            next_obs, rew, term = obs.copy(), np.zeros(n), np.zeros(n, dtype=bool)
+            ended = np.zeros(n, dtype=bool)
+            for i in np.flatnonzero(active):
+                o, r, te, tr, info = self.envs[i].step(action[i].astype(np.float32))
+                next_obs[i], rew[i], term[i], ended[i] = np.ravel(o), r, te, te or tr
+                for k, v in (info.get("reward_terms") or {}).items():
+                    ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
+                last_info[i] = info
+            self.replay.add(active, obs, action, rew, next_obs, term)
+            ep_ret[active] += rew[active]
+            ep_len[active] += 1
+            self.total_steps[active] += 1
+            self.global_step += 1
+            ready = active & (self.total_steps >= cfg.learning_starts) & (self.replay.size >= 1)
+            if ready.any():
+                closs, aloss = self.agent.update(self.replay.sample(self.batch_sizes, ready), ready)
+                self.updates[ready] += 1
+            obs = next_obs
+            if self.on_step is not None and self.global_step % self.step_every == 0:
+                for i in np.flatnonzero(active):
+                    self.on_step(i, int(self.total_steps[i]), float(rew[i]),
+                                 dict(last_info[i].get("reward_terms") or {}), float(closs[i]), float(aloss[i]))
+            for i in np.flatnonzero(ended):
+                now = time.perf_counter()
+                rec = EpisodeRecord(agent=int(i), label=self.specs[i].label, seed=self.specs[i].seed,
+                                    group=self.specs[i].group, episode=int(self.episode[i]),
+                                    episode_return=float(ep_ret[i]), steps=int(ep_len[i]),
+                                    wall_s=now - ep_start[i], total_steps=int(self.total_steps[i]),
+                                    reward_terms=ep_terms[i], final_info=scalar_info(last_info[i]))
+                self.records.append(rec)
+                if self.on_episode is not None:
+                    self.on_episode(rec)
+                self.episode[i] += 1
+                self.noise.sigma[i] = max(cfg.noise_min, self.noise.sigma[i] * cfg.noise_decay)
+                self.noise.reset(i)
+                ep_ret[i], ep_len[i], ep_terms[i] = 0.0, 0, {}
+                if self.episode[i] >= cfg.episodes:
+                    active[i] = False
+                    self.finished_wall_s[i] = now - t_run
+                else:
+                    obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
+                    ep_start[i] = now
+                if bar is not None:
+                    t, s = time.perf_counter(), int(self.total_steps.sum())
+                    if t - steps_window[0] > 1.0:
+                        sps = (s - steps_window[1]) / (t - steps_window[0])
+                        steps_window = (t, s)
+                    bar.update(1)
+                    bar.set_postfix(agent=int(i), ep=int(self.episode[i]), ret=f"{rec.episode_return:.1f}",
+                                    steps_s=f"{sps:.0f}")
+            self.wall_s = time.perf_counter() - t_run
+            if checkpoint and time.perf_counter() - last_ckpt > checkpoint_every_s:
+                self.save(checkpoint)
+                last_ckpt = time.perf_counter()
+        self.wall_s = time.perf_counter() - t_run
+        if bar is not None:
+            bar.close()
+        if checkpoint:
+            self.save(checkpoint)
+        return self.records
+
+    def _episode_seed(self, i: int) -> int:
+        return int(self.specs[i].seed * 100003 + self.episode[i])
+
+    def _progress_bar(self, progress: bool):
+        if not progress:
+            return None
+        from tqdm import tqdm
+        total = self.cfg.episodes * len(self.specs)
+        return tqdm(total=total, initial=int(self.episode.sum()), unit="ep", dynamic_ncols=True,
+                    desc=f"{self.cfg.env_id} x{len(self.specs)}")
+
+    # ---- the plan: deterministic rollouts ----------------------------------------------------
+    def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:
+        """One noise-free episode of every agent's actor; per step joints, task figures, rewards."""
+        n = len(self.specs)
+        obs = np.stack([np.ravel(e.reset(seed=self.specs[i].seed + seed_offset)[0])
+                        for i, e in enumerate(self.envs)])
+        out = [{"rewards": [], "actions": [], "joints_rad": [], "info": []} for _ in range(n)]
+        running = np.ones(n, dtype=bool)
+        while running.any():
+            action = self.agent.act(obs)
+            for i in np.flatnonzero(running):
+                o, r, te, tr, info = self.envs[i].step(action[i].astype(np.float32))
+                obs[i] = np.ravel(o)
+                out[i]["rewards"].append(float(r))
+                out[i]["actions"].append(action[i].tolist())
+                if "joints_rad" in info:
+                    out[i]["joints_rad"].append(np.asarray(info["joints_rad"], dtype=float).tolist())
+                out[i]["info"].append(scalar_info(info))
+                if te or tr:
+                    running[i] = False
+        for o in out:
+            o["return"] = float(np.sum(o["rewards"]))
+            o["steps"] = len(o["rewards"])
+            o["final"] = o["info"][-1] if o["info"] else {}
+        return out
+
+
+def summarize_steps_per_s(trainer: Trainer) -> float:
+    return float(trainer.total_steps.sum() / max(trainer.wall_s, 1e-9))
+
+
+def finite(x: float) -> float:
+    return x if math.isfinite(x) else float("nan")

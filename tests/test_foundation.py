@@ -1,0 +1,321 @@
+"""Foundation: schemas, typed bus, recorder, replay (issue: skeleton, bus, MCAP, make up)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from mcap_protobuf.decoder import DecoderFactory
+
+from schemas import topics
+from schemas.build import generate
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, make_config
+from services.replay.recording import ReadStats, read_messages, scan
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# ---- schemas & registry -------------------------------------------------------------------
+
+def test_generated_code_is_fresh(tmp_path):
+    """`make schemas` output must equal what is committed; fails when a .proto was edited alone."""
+    for fresh in generate(tmp_path):
+        committed = ROOT / "schemas" / "gen" / fresh.name
+        assert committed.exists(), f"{committed} missing: run `make schemas`"
+        assert committed.read_bytes() == fresh.read_bytes(), f"{committed.name} is stale: run `make schemas`"
+
+
+def test_registry_lookup_and_prefix():
+    assert topics.topic("tsc/shelf/joints").msg is JointStates
+    assert topics.topic("tsc/demo/take_7").msg is tsc.Demonstration
+    assert topics.topic("replay/tsc/twin/tf").msg is FrameTransforms
+    with pytest.raises(topics.UnknownTopic):
+        topics.topic("tsc/nope")
+    assert topics.service("tsc/sim/step").reply is tsc.SimStepReply
+    keys = [t.key for t in topics.TOPICS]
+    assert len(keys) == len(set(keys)), "duplicate key in the registry"
+
+
+def test_readme_topic_table_matches_registry():
+    readme = (ROOT / "README.md").read_text()
+    assert topics.markdown_table() in readme, "README topic table is stale: paste `python -m schemas.topics`"
+
+
+# ---- bus ------------------------------------------------------------------------------------
+
+def test_typed_bus_seq_stamp_and_rejects(bus, zenoh_port):
+    got = []
+    bus.subscribe("tsc/shelf/status", lambda m, meta: got.append((m, meta)))
+    with Bus.open("pub", make_config(port=zenoh_port)) as other:
+        time.sleep(0.5)
+        pub = other.publisher("tsc/shelf/status")
+        with pytest.raises(TypeError):
+            pub.put(JointStates())
+        pub.put(tsc.ShelfStatus(frames_good=1), stamp_ns=123)
+        other.session.put("tsc/shelf/status", b"\xff\xff\xff\xff not protobuf")
+        pub.put(tsc.ShelfStatus(frames_good=2))
+        assert {"pub", "test"} <= other.alive()
+        deadline = time.time() + 5
+        while len(got) < 2 and time.time() < deadline:
+            time.sleep(0.02)
+    assert [m.frames_good for m, _ in got] == [1, 2]
+    assert [meta.seq for _, meta in got] == [0, 1]
+    assert got[0][1].stamp_ns == 123
+    assert bus.rejected["tsc/shelf/status"] == 1
+
+
+def test_queryable_roundtrip_and_errors(bus, zenoh_port):
+    def step(req):
+        if not req.action:
+            raise ValueError("empty action")
+        return tsc.SimStepReply(reward=sum(req.action))
+
+    bus.serve("tsc/sim/step", step)
+    with Bus.open("client", make_config(port=zenoh_port)) as client:
+        time.sleep(0.5)
+        assert client.call("tsc/sim/step", tsc.SimStepRequest(action=[1, 2])).reward == 3
+        with pytest.raises(RuntimeError, match="empty action"):
+            client.querier("tsc/sim/step").call(tsc.SimStepRequest())
+
+
+# ---- recorder -------------------------------------------------------------------------------
+
+PUBLISHER = textwrap.dedent("""
+    import sys, time
+    from services.bus import Bus, make_config
+    from schemas.gen import tsc_pb2 as tsc
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    port, n, period = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+    with Bus.open("testpub", make_config(port=port)) as bus:
+        time.sleep(1.0)
+        print("publishing", flush=True)
+        for i in range(n):
+            bus.publish("tsc/shelf/status", tsc.ShelfStatus(frames_good=i, port=f"p{i}"))
+            js = JointStates(); j = js.joints.add(name="j", position=i * 0.5)
+            bus.publish("tsc/twin/joints", js)
+            bus.publish("tsc/learner/episode", tsc.LearnerEpisode(episode=i, episode_return=-i / 3))
+            if i % 50 == 0:
+                bus.session.put("tsc/twin/task", b"\\xff\\xff garbage \\x00")
+            time.sleep(period)
+        time.sleep(0.5)
+        print("done", flush=True)
+""")
+
+
+def run_publisher(port: int, n: int, period: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", PUBLISHER, str(port), str(n), str(period)], cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
+
+
+def test_record_three_keys_from_another_process(start_service, zenoh_port, tmp_path):
+    out = tmp_path / "rec.mcap"
+    rec = start_service("services.recorder", "--out", str(out))
+    rec.wait_for_output("recorder: recording")
+    pub = run_publisher(zenoh_port, 200, 0.002)
+    assert pub.wait(60) == 0
+    assert rec.stop() == 0
+    assert "rejected" in rec.output()
+
+    stats = ReadStats(str(out))
+    msgs = list(read_messages(out, stats))
+    assert stats.complete and not stats.error
+    by_key: dict[str, list] = {}
+    decoders = DecoderFactory()
+    from mcap.reader import make_reader
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[decoders])
+        schemas = {ch.topic: reader.get_summary().schemas[ch.schema_id].name
+                   for ch in reader.get_summary().channels.values()}
+        decoded = {}
+        for schema, channel, message, proto in reader.iter_decoded_messages():
+            decoded.setdefault(channel.topic, []).append(proto)
+    for m in msgs:
+        by_key.setdefault(m.key, []).append(m)
+    assert schemas["tsc/shelf/status"] == "tsc.ShelfStatus"
+    assert schemas["tsc/twin/joints"] == "foxglove.JointStates"
+    assert schemas["tsc/learner/episode"] == "tsc.LearnerEpisode"
+    assert "tsc/twin/task" not in by_key  # only garbage was sent there
+    for key in ("tsc/shelf/status", "tsc/twin/joints", "tsc/learner/episode"):
+        assert [m.sequence for m in by_key[key]] == list(range(200)), key
+        assert all(a.log_time <= b.log_time for a, b in zip(by_key[key], by_key[key][1:]))
+    assert [p.frames_good for p in decoded["tsc/shelf/status"]] == list(range(200))
+    assert [p.port for p in decoded["tsc/shelf/status"]] == [f"p{i}" for i in range(200)]
+    assert [p.joints[0].position for p in decoded["tsc/twin/joints"]] == [i * 0.5 for i in range(200)]
+    assert [p.episode_return for p in decoded["tsc/learner/episode"]] == [-i / 3 for i in range(200)]
+    assert stats.metadata["tsc.gaps"]["tsc/shelf/status"] == "0"
+    assert stats.metadata["tsc.counts"]["rejected:tsc/twin/task"] == "4"
+    assert stats.metadata["tsc.recording"]["git_revision"]
+
+
+def test_sigkill_loses_at_most_the_last_second(start_service, zenoh_port, tmp_path):
+    out = tmp_path / "killed.mcap"
+    rec = start_service("services.recorder", "--out", str(out))
+    rec.wait_for_output("recorder: recording")
+    pub = run_publisher(zenoh_port, 3000, 0.001)
+    assert pub.stdout.readline().strip() == "publishing"
+    time.sleep(2.5)
+    kill_ns = time.time_ns()
+    rec.proc.send_signal(signal.SIGKILL)
+    rec.proc.wait()
+    pub.kill()
+    pub.wait()
+    stats = scan(out)
+    assert not stats.complete  # no footer: the recorder never finished
+    msgs = list(read_messages(out))
+    status = [m for m in msgs if m.key == "tsc/shelf/status"]
+    assert status, stats.describe()
+    # Every message published more than one second before the kill is in the file, none missing.
+    old = [m for m in status if m.publish_time < kill_ns - 1_000_000_000]
+    assert len(old) > 500
+    assert [m.sequence for m in old] == list(range(len(old)))
+    # ...and replay reads the file.
+    r = subprocess.run([sys.executable, "-m", "services.replay", str(out), "--info"], cwd=ROOT,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "INCOMPLETE" in r.stdout and f"read {stats.messages} messages" in r.stdout
+
+
+def test_split_by_size_and_duration(start_service, zenoh_port, tmp_path):
+    out = tmp_path / "split.mcap"
+    rec = start_service("services.recorder", "--out", str(out), "--split-duration", "1", "--flush-interval", "0.2")
+    rec.wait_for_output("recorder: recording")
+    pub = run_publisher(zenoh_port, 1500, 0.002)
+    assert pub.wait(60) == 0
+    assert rec.stop() == 0
+    files = sorted(tmp_path.glob("split_*.mcap"))
+    assert len(files) >= 3
+    seqs = [m.sequence for f in files for m in read_messages(f) if m.key == "tsc/shelf/status"]
+    assert seqs == list(range(1500))
+    assert all(scan(f).complete for f in files)
+
+    out2 = tmp_path / "size.mcap"
+    rec2 = start_service("services.recorder", "--out", str(out2), "--split-size", "0.02", "--flush-interval", "0.2")
+    rec2.wait_for_output("recorder: recording")
+    pub = run_publisher(zenoh_port, 1500, 0.001)
+    assert pub.wait(60) == 0
+    assert rec2.stop() == 0
+    files2 = sorted(tmp_path.glob("size_*.mcap"))
+    assert len(files2) >= 2
+    assert [m.sequence for f in files2 for m in read_messages(f) if m.key == "tsc/twin/joints"] == list(range(1500))
+
+
+# ---- replay ---------------------------------------------------------------------------------
+
+def write_recording(path: Path, n: int = 300) -> list[float]:
+    """A recording with irregular timing, written through the recorder's own sink."""
+    from services.recorder.__main__ import McapSink, RecorderConfig
+    from services.bus import pack_attachment
+    import random
+    rnd = random.Random(4)
+    sink = McapSink(RecorderConfig(out=str(path)), {"test": "1"})
+    t = 1_700_000_000_000_000_000
+    offsets = []
+    for i in range(n):
+        t += int(rnd.uniform(2e6, 12e6))
+        offsets.append(t)
+        key = ("tsc/shelf/status", "tsc/twin/task", "tsc/learner/episode")[i % 3]
+        msg = {"tsc/shelf/status": tsc.ShelfStatus(frames_good=i), "tsc/twin/task": tsc.TwinTask(step=i),
+               "tsc/learner/episode": tsc.LearnerEpisode(episode=i)}[key]
+        sink.write(key, msg.SerializeToString(), pack_attachment(i // 3, t), t)
+    sink.finish()
+    return offsets
+
+
+def replay_and_listen(bus, zenoh_port, path, *flags, listen="tsc/**", expect=None, timeout=60):
+    got = []
+    bus.subscribe(listen, lambda m, meta: got.append((meta.key, meta.recv_ns, meta.stamp_ns, meta.seq)))
+    r = subprocess.run([sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(zenoh_port),
+                        "--delay", "1.0", *flags], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr
+    deadline = time.time() + 3
+    while expect is not None and len(got) < expect and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)
+    return [g for g in got if not g[0].endswith("recorder/status")], r.stdout
+
+
+def test_replay_timing_at_rate_1(bus, zenoh_port, tmp_path):
+    path = tmp_path / "timing.mcap"
+    offsets = write_recording(path)
+    got, out = replay_and_listen(bus, zenoh_port, path, expect=len(offsets))
+    assert len(got) == len(offsets), out
+    assert [g[2] for g in got] == offsets  # stamps kept
+    want = [(b - a) / 1e6 for a, b in zip(offsets, offsets[1:])]
+    have = [(b[1] - a[1]) / 1e6 for a, b in zip(got, got[1:])]
+    errors = sorted(abs(w - h) for w, h in zip(want, have))
+    assert errors[len(errors) // 2] < 2.0, f"median inter-message error {errors[len(errors) // 2]:.3f} ms"
+
+
+def test_replay_flags(bus, zenoh_port, tmp_path):
+    path = tmp_path / "flags.mcap"
+    offsets = write_recording(path, 90)
+    span = (offsets[-1] - offsets[0]) / 1e9
+    t0 = time.time()
+    got, _ = replay_and_listen(bus, zenoh_port, path, "--rate", "4", "--topics", "tsc/shelf/**", "--prefix", "rp",
+                               listen="rp/**", expect=30)
+    assert {g[0] for g in got} == {"rp/tsc/shelf/status"} and len(got) == 30
+    wall = (got[-1][1] - got[0][1]) / 1e9
+    assert wall == pytest.approx(span / 4, rel=0.25, abs=0.03)
+
+    got, _ = replay_and_listen(bus, zenoh_port, path, "--exclude", "tsc/shelf/**", "tsc/twin/**",
+                               "--start", str(span / 2), "--prefix", "ex", listen="ex/**")
+    assert {g[0] for g in got} == {"ex/tsc/learner/episode"}
+    first = next(i for i, t in enumerate(offsets) if (t - offsets[0]) / 1e9 >= span / 2)
+    assert got[0][3] == [i // 3 for i in range(90) if i % 3 == 2 and i >= first][0]
+
+    got, _ = replay_and_listen(bus, zenoh_port, path, "--duration", str(span / 3), "--prefix", "du", listen="du/**")
+    assert 20 <= len(got) <= 40
+
+    proc = subprocess.Popen([sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(zenoh_port),
+                             "--loop", "--rate", "20", "--prefix", "lp", "--delay", "0.5"], cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
+    looped = []
+    bus.subscribe("lp/**", lambda m, meta: looped.append(meta.seq))
+    deadline = time.time() + 20
+    while len(looped) < 3 * 90 and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert len(looped) >= 3 * 90, out
+    assert time.time() - t0 < 60
+
+
+def test_rerun_converts_frame_transforms(tmp_path):
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from services.recorder.__main__ import McapSink, RecorderConfig
+    from services.bus import pack_attachment
+    path = tmp_path / "tf.mcap"
+    sink = McapSink(RecorderConfig(out=str(path)), {})
+    t = time.time_ns()
+    for i in range(20):
+        msg = FrameTransforms()
+        tr = msg.transforms.add(parent_frame_id="world", child_frame_id="upper_arm")
+        tr.timestamp.FromNanoseconds(t + i * 10_000_000)
+        tr.translation.x = 0.01 * i
+        tr.rotation.w = 1.0
+        sink.write("tsc/twin/tf", msg.SerializeToString(), pack_attachment(i, t + i * 10_000_000),
+                   t + i * 10_000_000)
+    sink.finish()
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "cfg"), XDG_DATA_HOME=str(tmp_path / "data"))
+    rerun = str(Path(sys.executable).parent / "rerun")
+    subprocess.run([rerun, "analytics", "disable"], env=env, capture_output=True, timeout=60)
+    check = subprocess.run([rerun, "mcap", "check", str(path)], env=env, capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0, check.stdout + check.stderr
+    rrd = tmp_path / "tf.rrd"
+    conv = subprocess.run([rerun, "mcap", "convert", str(path), "-o", str(rrd)], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert conv.returncode == 0, conv.stderr
+    printed = subprocess.run([rerun, "rrd", "print", "-vv", str(rrd)], env=env, capture_output=True, text=True,
+                             timeout=120)
+    assert printed.returncode == 0, printed.stderr
+    assert "Transform3D" in printed.stdout
