@@ -7,7 +7,8 @@ is positive *away from the trunk* on both (the paper's Joint 2 quirk).
 
 Zero pose (all joints 0): upper arms lifted 30° forward from hanging straight down, forearms
 raised a further 70°, palms on the rim of the wheel. The wheel sits about 15 cm in front of the
-chest, its plane tilted 30° from the vertical (top towards the robot), on a hinge limited to ±90°
+chest, its plane tilted 30° from the vertical (top away from the robot, as in a car: the
+column rises towards the driver), on a hinge limited to ±90°
 whose positive direction is a left turn (counter-clockwise as the robot sees it).
 
 The palms are not bolted to the wheel. As in the paper's V-REP IK group, the wheel turns so that
@@ -31,13 +32,14 @@ from twin.robot import BHR_JOINTS, TABLE3_LIMITS_DEG, WHEEL_LIMIT_DEG
 @dataclass
 class BHRConfig:
     """BHR upper-body and wheel geometry (metres, degrees)."""
-    shoulder_half_width_m: float = 0.18     # shoulder joint |y|; also the wheel radius (palms meet the rim)
-    upper_arm_m: float = 0.20               # shoulder to elbow
-    forearm_m: float = 0.16                 # elbow to palm point
+    shoulder_half_width_m: float = 0.15     # shoulder joint |y|; also the wheel radius (palms meet the rim)
+    upper_arm_m: float = 0.32               # shoulder to elbow
+    forearm_m: float = 0.22                 # elbow to palm point
     upper_arm_lift_deg: float = 30.0        # zero pose: upper arm lifted forward from hanging (paper 3.1)
     forearm_raise_deg: float = 70.0         # zero pose: forearm raised further, relative to the upper arm
-    chest_half_depth_m: float = 0.10        # chest front at x = +this; wheel centre ~15 cm ahead of it
-    wheel_tilt_deg: float = 30.0            # wheel plane from the vertical, top towards the robot
+    wheel_gap_m: float = 0.15               # chest front to wheel centre, along x ("about 15 cm", paper 3.1)
+    chest_half_depth_m: float = 0.10        # chest box half depth (x)
+    wheel_tilt_deg: float = 30.0            # wheel plane from the vertical, top away from the robot
     grip_reach_m: float = 0.05              # a palm closer than this to its grip turns the wheel
     timestep_s: float = 0.005               # physics step; the control period is a whole number of these
     kp: float = 300.0                       # position servo stiffness (N m / rad)
@@ -58,7 +60,7 @@ def wheel_frame(cfg: BHRConfig) -> tuple[np.ndarray, np.ndarray, float]:
     up, fo = _zero_pose_palm_rel(cfg)
     centre = up + fo                      # midway between the two palms (shoulders at ±y)
     t = math.radians(cfg.wheel_tilt_deg)
-    normal_forward = np.array([math.cos(t), 0.0, math.sin(t)])
+    normal_forward = np.array([math.cos(t), 0.0, -math.sin(t)])
     return centre, -normal_forward, cfg.shoulder_half_width_m
 
 
@@ -101,7 +103,7 @@ def mjcf(cfg: BHRConfig) -> str:
   <default><geom contype="0" conaffinity="0" density="1000"/><joint limited="true" armature="0.01" damping="0.5"/></default>
   <worldbody>
     <light pos="0.5 0 1.5" dir="-0.3 0 -1"/>
-    <geom name="chest" type="box" pos="0 0 -0.2" size="{cfg.chest_half_depth_m} {s - 0.05} 0.22" rgba="0.25 0.25 0.3 1"/>
+    <geom name="chest" type="box" pos="{centre[0] - cfg.wheel_gap_m - cfg.chest_half_depth_m} 0 -0.2" size="{cfg.chest_half_depth_m} {s - 0.05} 0.25" rgba="0.25 0.25 0.3 1"/>
     <geom name="head" type="sphere" pos="0 0 0.16" size="0.1" rgba="0.3 0.3 0.35 1"/>
     {arm("l", 1)}
     {arm("r", -1)}

@@ -9,7 +9,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from twin.robot import BHR_JOINTS, TABLE3_LIMITS_DEG
+from twin.robot import TABLE3_LIMITS_DEG
 
 ROBOTS_DIR = Path(__file__).parent / "robots"
 DEFAULT_ROBOT = ROBOTS_DIR / "bhr.json"
@@ -85,5 +85,3 @@ def load(path: str | Path = DEFAULT_ROBOT) -> RobotConfig:
         joints=tuple(joints))
 
 
-def bhr_joint_order_ok(cfg: RobotConfig) -> bool:
-    return cfg.joint_names == BHR_JOINTS

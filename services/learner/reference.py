@@ -43,7 +43,7 @@ class PlainDDPG:
             for net, tgt in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
                 for p, t in zip(net.parameters(), tgt.parameters()):
                     t.lerp_(p, self.tau)
-        return float(critic_loss), float(actor_loss)
+        return critic_loss.item(), actor_loss.item()
 
     def load_from_stack(self, stacked_actor: list[torch.Tensor], stacked_critic: list[torch.Tensor], i: int) -> None:
         """Copy agent i's (in, out)-layout weights from a BatchedDDPG into the nn.Linear layout."""

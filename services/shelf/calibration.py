@@ -202,18 +202,21 @@ def capture_zero(config: ShelfConfig, base: Calibration, counts: np.ndarray, t_s
                        method="zero-pose capture", still_spread_deg=spread)
 
 
-def robot_to_counts(config: ShelfConfig, cal: Calibration, joint_deg: dict[str, float]) -> np.ndarray:
-    """Inverse mapping (the emulator uses it): robot joint degrees -> ideal counts per channel.
+def robot_to_shelf_deg(config: ShelfConfig, joint_names: list[str], robot_deg: np.ndarray) -> np.ndarray:
+    """Inverse mapping (the emulator plays robot-convention trajectories through it).
 
-    Channels without a robot joint stay at their zero pose.
+    robot_deg: (T, len(joint_names)) degrees -> (T, channels) shelf degrees; channels that drive
+    no listed joint stay at the zero pose.
     """
-    shelf = np.zeros(config.n_channels)
+    robot_deg = np.atleast_2d(np.asarray(robot_deg, dtype=float))
+    shelf = np.zeros((len(robot_deg), config.n_channels))
     for c in config.mapped:
-        if c.joint in joint_deg:
-            shelf[c.channel] = (joint_deg[c.joint] - c.offset_deg) / c.sign
+        if c.joint in joint_names:
+            shelf[:, c.channel] = (robot_deg[:, joint_names.index(c.joint)] - c.offset_deg) / c.sign
+    return shelf
+
+
+def shelf_deg_to_counts(cal: Calibration, shelf_deg: np.ndarray) -> np.ndarray:
+    """Ideal (noise-free, unquantised) counts a potentiometer with this calibration would read."""
     k = np.array(cal.direction, dtype=float) * np.array(cal.gain_deg_per_count)
-    return np.array(cal.zero_count) + shelf / k
-
-
-def deg(x: float) -> float:
-    return math.degrees(x)
+    return np.array(cal.zero_count) + np.asarray(shelf_deg) / k

@@ -17,7 +17,7 @@ import rerun as rr
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from scipy.spatial.transform import Rotation
 
-from twin.robot import BHR_JOINTS
+from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 
 
 @dataclass
@@ -215,6 +215,26 @@ class Kinematics:
     def load(cls, path: str | Path) -> "Kinematics":
         import mujoco
         return cls(mujoco.MjModel.from_xml_path(str(path)), str(path))
+
+    def arm_bodies(self) -> set[str]:
+        """Bodies moved by a robot joint (BHR or planar arm): what the ghost and drive copies draw.
+
+        The trunk, the table and the wheel stay out, so a copy of the arm never hides the twin's.
+        """
+        robot = set(BHR_JOINTS) | set(PLANAR_JOINTS)
+        named = {n for n in self.qposadr if n in robot} or set(self.qposadr)
+        moved: set[int] = set()
+        for b in range(1, self.model.nbody):
+            chain, k = [], b
+            while k > 0:
+                chain.append(k)
+                k = int(self.model.body_parentid[k])
+            for c in chain:
+                first, num = int(self.model.body_jntadr[c]), int(self.model.body_jntnum[c])
+                if any(self.model.joint(j).name in named for j in range(first, first + num)):
+                    moved.add(b)
+                    break
+        return {self.model.body(b).name for b in moved}
 
     def knows(self, names) -> bool:
         return any(n in self.qposadr for n in names)

@@ -1,0 +1,274 @@
+"""Emulated CiA 402 drives: CANopen slaves (canopen LocalNode) with the real object dictionary.
+
+Each drive: NMT slave, SDO server, RPDO/TPDO mapping taken from whatever the master wrote by
+SDO (read back when NMT starts it), the CiA 402 state machine driven by the controlword, CSP
+(mode 8): the target 0x607A received before a SYNC is latched at that SYNC, a first-order motor
+(time constant 0x2000) moves toward it, the sync TPDOs are sent. Faults (EMCY sent, statusword
+FAULT): following error beyond 0x6065 for longer than 0x6066, a target outside 0x607D, or a
+fault drill (an EMCY code written to 0x2001). Quick stop decelerates at 0x6085.
+
+    python -m services.actuator.emulator --can socketcan:vcan0      # drives for another process
+The actuator service starts these in-process itself on the `virtual` bus (python-can's
+virtual bus only connects buses of one process).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import struct
+import threading
+import time
+
+import can
+import canopen
+
+from services.actuator import config as robot_config
+from services.actuator.config import RobotConfig
+
+log = logging.getLogger("tsc.actuator.emulator")
+
+# statusword per state: (bits). Bit 4 voltage enabled, bit 9 remote.
+STATUSWORD = {
+    "NOT READY TO SWITCH ON": 0x0000,
+    "SWITCH ON DISABLED": 0x0240,
+    "READY TO SWITCH ON": 0x0231,
+    "SWITCHED ON": 0x0233,
+    "OPERATION ENABLED": 0x0237,
+    "QUICK STOP ACTIVE": 0x0217,
+    "FAULT REACTION ACTIVE": 0x021F,
+    "FAULT": 0x0218,
+}
+SW_TARGET_FOLLOWED = 0x1000   # CSP: drive follows the command value
+SW_FOLLOWING_ERROR = 0x2000
+
+EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_POSITION_LIMIT = 0x8612   # "reference limit"
+EMCY_DESCRIPTIONS = {EMCY_FOLLOWING_ERROR: "following error", EMCY_POSITION_LIMIT: "target outside position limits",
+                     0x2310: "continuous over-current", 0x4310: "drive over-temperature",
+                     0x5441: "safe torque off", 0x8130: "heartbeat/lifeguard error"}
+CSP = 8
+
+
+def emcy_text(code: int) -> str:
+    return EMCY_DESCRIPTIONS.get(code) or canopen.emcy.EmcyError(code, 0, b"", 0).get_desc() or "error"
+
+
+class EmulatedDrive:
+    def __init__(self, node_id: int, eds: str, start_counts: int = 0):
+        self.node = canopen.LocalNode(node_id, eds)
+        self.id = node_id
+        self.state = "SWITCH ON DISABLED"   # after the automatic transitions 0 and 1
+        self.position = float(start_counts)
+        self.velocity = 0.0
+        self.latched_target = float(start_counts)
+        self.over_window_s = 0.0
+        self.syncs = 0
+        self._last_cw = 0
+        self._tpdos: list = []
+        self._lock = threading.RLock()
+        self.node.add_write_callback(self._on_write)
+        self._store(0x6064, 0, "<i", start_counts)
+        self._store(0x607A, 0, "<i", start_counts)
+        self._publish_statusword()
+
+    # object dictionary helpers
+    def _store(self, index: int, sub: int, fmt: str, value) -> None:
+        self.node.data_store.setdefault(index, {})[sub] = struct.pack(fmt, value)
+
+    def _get(self, index: int, sub: int = 0):
+        od = self.node.object_dictionary[index]
+        if not isinstance(od, canopen.objectdictionary.ODVariable):
+            od = od[sub]
+        return od.decode_raw(self.node.get_data(index, sub))
+
+    def _publish_statusword(self) -> None:
+        sw = STATUSWORD[self.state]
+        if self.state == "OPERATION ENABLED" and self._get(0x6061) == CSP:
+            sw |= SW_TARGET_FOLLOWED
+        if self.over_window_s > 0:
+            sw |= SW_FOLLOWING_ERROR
+        self._store(0x6041, 0, "<H", sw)
+
+    # NMT start: take the PDO mapping the master configured by SDO
+    def on_nmt(self, can_id, data, timestamp) -> None:
+        if self.node.nmt.state == "OPERATIONAL" and not self._tpdos:
+            self.node.rpdo.read()
+            self.node.tpdo.read()
+            for rpdo in self.node.rpdo.map.values():
+                if rpdo.enabled:
+                    rpdo.add_callback(self._on_rpdo)
+            self._tpdos = [t for t in self.node.tpdo.map.values() if t.enabled and 1 <= (t.trans_type or 0) <= 240]
+        elif self.node.nmt.state != "OPERATIONAL" and self._tpdos:
+            for rpdo in self.node.rpdo.map.values():
+                if rpdo.enabled:
+                    self.node.network.unsubscribe(rpdo.cob_id, rpdo.on_message)
+            self._tpdos = []
+
+    def _on_rpdo(self, pdo_map) -> None:
+        for var in pdo_map:
+            if var.length:
+                self.node.set_data(var.index, var.subindex, bytes(var.get_data()))
+
+    # controlword and friends
+    def _on_write(self, index, subindex, od, data) -> None:
+        with self._lock:
+            if index == 0x6040:
+                self._controlword(struct.unpack("<H", bytes(data))[0])
+            elif index == 0x6060:
+                mode = struct.unpack("<b", bytes(data))[0]
+                self._store(0x6061, 0, "<b", mode)
+                self._publish_statusword()
+            elif index == 0x2001:
+                code = struct.unpack("<H", bytes(data))[0]
+                if code:
+                    self.fault(code)
+
+    def _controlword(self, cw: int) -> None:
+        rising_reset = (cw & 0x80) and not (self._last_cw & 0x80)
+        self._last_cw = cw
+        s = self.state
+        if s == "FAULT":
+            if rising_reset:
+                self.state = "SWITCH ON DISABLED"
+                self._store(0x603F, 0, "<H", 0)
+                self._store(0x1001, 0, "<B", 0)
+                self.over_window_s = 0.0
+                self.node.emcy.reset()
+        elif cw & 0x02 == 0:                                   # disable voltage
+            self.state = "SWITCH ON DISABLED"
+        elif cw & 0x06 == 0x02:                                # quick stop
+            self.state = "QUICK STOP ACTIVE" if s in ("OPERATION ENABLED", "QUICK STOP ACTIVE") else "SWITCH ON DISABLED"
+        elif cw & 0x87 == 0x06:                                # shutdown
+            if s in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED"):
+                self.state = "READY TO SWITCH ON"
+        elif cw & 0x8F == 0x07:                                # switch on
+            if s in ("READY TO SWITCH ON", "OPERATION ENABLED"):
+                self.state = "SWITCHED ON"
+        elif cw & 0x8F == 0x0F:                                # enable operation
+            if s in ("SWITCHED ON", "QUICK STOP ACTIVE"):
+                # CSP takes the target as is: start from where the motor is, not from a stale target
+                self.latched_target = self.position
+                self.state = "OPERATION ENABLED"
+        self._publish_statusword()
+
+    def fault(self, code: int) -> None:
+        with self._lock:
+            if self.state == "FAULT":
+                return
+            self.state = "FAULT"
+            self.velocity = 0.0
+            self._store(0x603F, 0, "<H", code)
+            self._store(0x1001, 0, "<B", 0x01)
+            self._publish_statusword()
+        log.warning("drive %d: fault 0x%04X (%s)", self.id, code, emcy_text(code))
+        self.node.emcy.send(code, 0x01)
+
+    # one SYNC: latch, move, report
+    def on_sync(self, dt: float) -> None:
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        with self._lock:
+            self.syncs += 1
+            prev = self.position
+            if self.state == "OPERATION ENABLED" and self._get(0x6061) == CSP:
+                target = self._get(0x607A)
+                lo, hi = self._get(0x607D, 1), self._get(0x607D, 2)
+                if not lo <= target <= hi:
+                    self.fault(EMCY_POSITION_LIMIT)
+                else:
+                    self.latched_target = float(target)
+                    tau = max(self._get(0x2000), 1) / 1000.0
+                    self.position += (self.latched_target - self.position) * (1.0 - math.exp(-dt / tau))
+                    ferr = self.latched_target - self.position
+                    self.over_window_s = self.over_window_s + dt if abs(ferr) > self._get(0x6065) else 0.0
+                    if self.over_window_s * 1000.0 > self._get(0x6066):
+                        self.fault(EMCY_FOLLOWING_ERROR)
+                    self._store(0x60F4, 0, "<i", int(round(ferr)))
+            elif self.state == "QUICK STOP ACTIVE":
+                decel = float(self._get(0x6085))
+                v = self.velocity
+                v = math.copysign(max(abs(v) - decel * dt, 0.0), v)
+                self.position += v * dt
+            self.velocity = (self.position - prev) / dt
+            self._store(0x6064, 0, "<i", int(round(self.position)))
+            self._publish_statusword()
+            for tpdo in self._tpdos:
+                if self.syncs % tpdo.trans_type == 0:
+                    for var in tpdo:
+                        if var.length:
+                            var.set_data(self.node.get_data(var.index, var.subindex))
+                    tpdo.transmit()
+
+
+class DriveEmulator:
+    """The drives of one robot config on one CAN bus (its own canopen Network)."""
+
+    def __init__(self, cfg: RobotConfig, bus: can.BusABC, start_rad: dict[str, float] | None = None):
+        self.cfg = cfg
+        self.network = canopen.Network(bus)
+        self.drives: dict[int, EmulatedDrive] = {}
+        start_rad = start_rad or {}
+        for j in cfg.joints:
+            d = EmulatedDrive(j.node_id, str(cfg.eds), cfg.to_counts(start_rad.get(j.name, 0.0)))
+            d._store(0x2000, 0, "<H", int(round(cfg.motor_time_constant_s * 1000)))
+            self.network.add_node(d.node)
+            self.network.subscribe(0, d.on_nmt)   # after the node's own NMT handler
+            self.drives[j.node_id] = d
+        self._last_sync: float | None = None
+        self.network.subscribe(0x80, self._on_sync)
+        self.network.connect()
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        # The motor model advances one configured period per SYNC, not by wall time: the
+        # emulated drive is a discrete plant, so a late SYNC can't make it jump.
+        for d in self.drives.values():
+            d.on_sync(self.cfg.cycle_s)
+
+    def drive(self, joint: str) -> EmulatedDrive:
+        return self.drives[next(j.node_id for j in self.cfg.joints if j.name == joint)]
+
+    def close(self) -> None:
+        self.network.disconnect()
+
+
+def parse_can(spec: str) -> tuple[str, str]:
+    """`virtual`, `virtual:chan`, `socketcan:can0`, `<python-can interface>:<channel>`."""
+    interface, _, channel = spec.partition(":")
+    if not interface:
+        raise ValueError(f"--can {spec!r}: expected INTERFACE[:CHANNEL]")
+    return interface, channel or ("tsc" if interface == "virtual" else "")
+
+
+def main(args: argparse.Namespace) -> int:
+    from services.bus import Bus, config_from_args, setup_logging
+    setup_logging("actuator-emulator", args.verbose)
+    cfg = robot_config.load(args.robot)
+    interface, channel = parse_can(args.can)
+    bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
+    can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
+    with Bus.open("actuator-emulator", config_from_args(args)) as bus:
+        bus.install_signal_handlers()
+        emu = DriveEmulator(cfg, can_bus)
+        print(f"actuator-emulator: {len(emu.drives)} CiA 402 drives (nodes "
+              f"{', '.join(str(i) for i in emu.drives)}) on {interface}:{channel}", flush=True)
+        try:
+            while not bus.wait_for_shutdown(1.0):
+                pass
+        finally:
+            emu.close()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.bus import add_bus_args
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
+                    help="robot config JSON: node ids, EDS file, limits (default %(default)s)")
+    ap.add_argument("--can", default="virtual:tsc",
+                    help="python-can INTERFACE[:CHANNEL], e.g. socketcan:vcan0 (default %(default)s; "
+                         "note `virtual` only reaches buses inside this same process)")
+    ap.add_argument("--bitrate", type=int, default=0, help="CAN bitrate in bit/s where the interface needs one")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_bus_args(ap)
+    raise SystemExit(main(ap.parse_args()))

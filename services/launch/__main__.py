@@ -1,0 +1,126 @@
+"""Launcher: start the service set, prefix each process's log lines, stop them all together.
+
+    python -m services.launch up        # the whole run, emulated hardware unless told otherwise
+    python -m services.launch mirror    # live synchro-control: shelf -> twin -> drives, until Ctrl-C
+    python -m services.launch record    # just the recorder
+
+Process supervision is honcho's (a Python Foreman): every process gets a coloured name prefix;
+when one exits, the others get SIGTERM, then SIGKILL after KILL_WAIT seconds. In `up`, the
+conductor is the process that exits when the run is done, so its clean exit ends the set.
+A process that dies on its own with a non-zero code makes the launcher exit non-zero and say which.
+
+Hardware is a variable away: SHELF_PORT=/dev/ttyUSB0 (else the shelf emulator on a pty),
+CAN=socketcan:can0 (else emulated CiA 402 drives on python-can's virtual bus).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import honcho.manager
+from honcho.manager import Manager
+
+ROOT = Path(__file__).resolve().parents[2]
+# Ctrl-C must stop everything within 5 s (issue acceptance): SIGTERM, then SIGKILL after 4 s.
+honcho.manager.KILL_WAIT = 4
+
+
+@dataclass
+class Proc:
+    name: str
+    module: str
+    args: list[str]
+
+    def exists(self) -> bool:
+        return importlib.util.find_spec(self.module) is not None
+
+    def command(self) -> str:
+        # exec: honcho runs commands through /bin/sh; without it, signals would hit the shell only.
+        return "exec " + shlex.join([sys.executable, "-u", "-m", self.module, *self.args])
+
+
+def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
+    rec_dir = Path(args.out_dir)
+    mcap = rec_dir / f"{stamp}.mcap"
+    procs = [Proc("recorder", "services.recorder", ["--out", str(mcap)])]
+    if mode == "record":
+        return procs
+    shelf_port = args.shelf_port or f"/tmp/tsc-shelf-{args.zenoh_port}"
+    if not args.shelf_port:
+        procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed)]))
+    procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port]))
+    sim_args = [] if mode == "mirror" else []
+    procs.append(Proc("sim", "services.sim", sim_args))
+    act_args = ["--can", args.can or "virtual"]
+    if mode == "mirror":
+        act_args.append("--mirror")
+    if mode == "up":
+        procs.append(Proc("learner", "services.learner", ["--once", *(["--budget-steps", str(args.budget)]
+                                                                     if args.budget else [])]))
+    procs.append(Proc("actuator", "services.actuator", act_args))
+    if not args.no_viewer:
+        procs.append(Proc("viewer", "services.viewer", ["--save", str(rec_dir / f"{stamp}.rrd")]))
+    if mode == "up":
+        procs.append(Proc("conductor", "services.launch.conductor",
+                          ["--mcap", str(mcap), "--rrd", "" if args.no_viewer else str(rec_dir / f"{stamp}.rrd"),
+                           "--take-duration", str(args.take_duration)]))
+    return procs
+
+
+def main(args: argparse.Namespace) -> int:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    procs = service_set(args.mode, args, stamp)
+    missing = [p for p in procs if not p.exists()]
+    procs = [p for p in procs if p.exists()]
+    for p in missing:
+        print(f"launch: {p.name} ({p.module}) is not built yet; starting without it", flush=True)
+    env = dict(os.environ, TSC_ZENOH_PORT=str(args.zenoh_port), PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1",
+               MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+    manager = Manager()
+    for p in procs:
+        manager.add_process(p.name, p.command(), env=env, cwd=str(ROOT))
+    manager.loop()
+    # honcho keeps the first exit code only; look at every process to say who failed.
+    # (Manager has no public accessor for per-process return codes.)
+    codes = {name: info.get("returncode") for name, info in manager._processes.items()}
+    clean = {0, -15, 143, -2, 130}   # exited, or stopped by our SIGTERM / the user's Ctrl-C
+    failed = {n: c for n, c in codes.items() if c not in clean}
+    if failed:
+        print("launch: FAILED: " + ", ".join(f"{n} exited with code {c}" for n, c in failed.items()), file=sys.stderr)
+        return 1
+    if args.mode == "up" and "conductor" in codes and codes["conductor"] != 0:
+        print("launch: the run was interrupted before it finished", file=sys.stderr)
+        return 130 if manager.returncode == 130 else 1
+    print("launch: all processes stopped cleanly", flush=True)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m services.launch", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("mode", choices=["up", "mirror", "record"], help="which service set to run")
+    ap.add_argument("--shelf-port", default=os.environ.get("SHELF_PORT", ""),
+                    help="serial port of a real shelf (env SHELF_PORT); empty: start the emulator")
+    ap.add_argument("--can", default=os.environ.get("CAN", ""),
+                    help="CAN interface, e.g. socketcan:can0 (env CAN); empty: emulated drives on virtual")
+    ap.add_argument("--budget", type=int, default=int(os.environ.get("BUDGET") or 0),
+                    help="learner training budget in env steps (env BUDGET); 0: the learner's default")
+    ap.add_argument("--take-duration", type=float, default=float(os.environ.get("TAKE_DURATION") or 7.0),
+                    help="seconds of demonstration to capture (default 7)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the emulated demonstrator")
+    ap.add_argument("--no-viewer", action="store_true", help="don't start the Rerun viewer")
+    ap.add_argument("--out-dir", default=str(ROOT / "recordings"), help="where the MCAP and .rrd go")
+    ap.add_argument("--zenoh-port", type=int, default=int(os.environ.get("TSC_ZENOH_PORT", 7447)),
+                    help="loopback port the services meet on (env TSC_ZENOH_PORT)")
+    return ap
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))

@@ -1,0 +1,210 @@
+"""Conductor of `make up`: walks the demonstration-to-robot run through its stages, then prints
+the summary and exits, which ends the service set.
+
+    take (shelf) -> demo announced -> learner trains DDPG+TSC -> plan published
+    -> plan checked in the twin (sim) -> plan streamed to the drives (actuator) -> summary
+
+It only talks over the bus, like any other service, so it works the same with real hardware.
+Each stage has a timeout and a clear message naming the service that did not answer.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+
+
+class StageFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class Seen:
+    """Everything the conductor learns from the bus, filled by subscriber callbacks."""
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    shelf: tsc.ShelfStatus | None = None
+    demo: tsc.Demonstration | None = None
+    demo_at: float = 0.0
+    episodes: int = 0
+    last_episode: tsc.LearnerEpisode | None = None
+    plan: tsc.Trajectory | None = None
+    plan_at: float = 0.0
+    plan_checked: tsc.TwinTask | None = None
+    first_command_at: float = 0.0
+    actuator: tsc.ActuatorStatus | None = None
+    actuator_done: tsc.ActuatorStatus | None = None
+    recorder: tsc.ServiceStatus | None = None
+    can_frames: int = 0
+
+    def update(self, **kw) -> None:
+        with self.cond:
+            for k, v in kw.items():
+                setattr(self, k, v)
+            self.cond.notify_all()
+
+    def wait(self, pred, timeout: float, what: str, stop: threading.Event) -> None:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not pred(self):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise StageFailed(f"timed out after {timeout:.0f} s waiting for {what}")
+                if stop.is_set():
+                    raise StageFailed(f"interrupted while waiting for {what}")
+                self.cond.wait(min(left, 0.2))
+
+
+def subscribe_all(bus: Bus, seen: Seen) -> None:
+    bus.subscribe("tsc/shelf/status", lambda m, _: seen.update(shelf=m))
+    bus.subscribe("tsc/demo/*", lambda m, _: seen.update(demo=m, demo_at=time.monotonic()))
+
+    def on_episode(m, _):
+        seen.update(episodes=seen.episodes + 1, last_episode=m)
+
+    bus.subscribe("tsc/learner/episode", on_episode)
+    bus.subscribe("tsc/plan/trajectory", lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
+
+    def on_task(m, _):
+        if m.mode == "plan_done":
+            seen.update(plan_checked=m)
+
+    bus.subscribe("tsc/twin/task", on_task)
+
+    def on_command(m, _):
+        if seen.plan is not None and not seen.first_command_at:
+            seen.update(first_command_at=time.monotonic())
+
+    bus.subscribe("tsc/actuator/command", on_command)
+
+    def on_actuator(m, _):
+        seen.update(actuator=m)
+        if m.mode == "done" and seen.plan is not None:
+            seen.update(actuator_done=m)
+
+    bus.subscribe("tsc/actuator/status", on_actuator)
+    bus.subscribe("tsc/recorder/status", lambda m, _: seen.update(recorder=m))
+
+    def on_frames(m, _):
+        seen.can_frames += len(m.frames)
+
+    bus.subscribe("tsc/can/frames", on_frames)
+
+
+def wait_alive(bus: Bus, services: list[str], timeout: float, stop: threading.Event) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        missing = sorted(set(services) - bus.alive())
+        if not missing:
+            return
+        if time.monotonic() > deadline or stop.is_set():
+            raise StageFailed(f"services not up after {timeout:.0f} s: {', '.join(missing)}")
+        time.sleep(0.3)
+
+
+def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
+    seen = Seen()
+    summary: dict[str, str] = {}
+    t_start = time.monotonic()
+    with Bus.open("conductor", zconf) as bus:
+        stop = bus.install_signal_handlers()
+        subscribe_all(bus, seen)
+
+        def stage(text: str) -> None:
+            print(f"conductor: [{time.monotonic() - t_start:6.1f} s] {text}", flush=True)
+
+        try:
+            stage("waiting for shelf, sim, learner, actuator, recorder")
+            wait_alive(bus, ["shelf", "sim", "learner", "actuator", "recorder"], args.up_timeout, stop)
+            seen.wait(lambda s: s.shelf is not None and s.shelf.connected, args.up_timeout,
+                      "the shelf to connect to its device", stop)
+            name = time.strftime("steer_left_%Y%m%dT%H%M%SZ", time.gmtime())
+            stage(f"demonstration take {name!r}: recording {args.take_duration:.1f} s")
+            reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name=name))
+            if not reply.ok:
+                raise StageFailed(f"shelf refused to start the take: {reply.message}")
+            stop.wait(args.take_duration)
+            reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP, name=name))
+            take_end = time.monotonic()
+            if not reply.ok:
+                raise StageFailed(f"shelf could not save the take: {reply.message}")
+            stage(f"take saved: {reply.path} ({reply.samples} samples)")
+            seen.wait(lambda s: s.demo is not None, 10, f"the announcement on tsc/demo/{name}", stop)
+            demo = seen.demo
+            span = demo.samples[-1].t_s - demo.samples[0].t_s if demo.samples else 0.0
+            summary["demo"] = f"{demo.name}: {len(demo.samples)} samples, {span:.2f} s ({reply.path})"
+
+            stage("learner training DDPG+TSC on the twin")
+            seen.wait(lambda s: s.plan is not None, args.train_timeout, "the learner's plan on tsc/plan/trajectory",
+                      stop)
+            plan = seen.plan
+            summary["training_time_s"] = f"{seen.plan_at - seen.demo_at:.1f}"
+            summary["episodes"] = str(seen.episodes)
+            if seen.last_episode is not None:
+                summary["last_episode_return"] = f"{seen.last_episode.episode_return:.2f}"
+            summary["plan"] = f"{plan.name}: {len(plan.points)} points ({plan.path})"
+            stage(f"plan {plan.name!r} published: {len(plan.points)} points; checking it in the twin")
+
+            seen.wait(lambda s: s.plan_checked is not None, 60, "the sim's plan check (tsc/twin/task plan_done)", stop)
+            chk = seen.plan_checked
+            summary["final_wheel_deg"] = f"{math.degrees(chk.wheel_rad):.2f} (target {math.degrees(chk.wheel_target_rad):.1f})"
+            summary["palm_dist_m"] = (f"l_l {chk.palm_dist_left_m:.4f}, l_r {chk.palm_dist_right_m:.4f}, "
+                                      f"sum {chk.palm_dist_left_m + chk.palm_dist_right_m:.4f}")
+
+            stage("streaming the plan to the drives at 4 ms")
+            seen.wait(lambda s: s.actuator_done is not None, args.stream_timeout,
+                      "the actuator to finish the plan (tsc/actuator/status mode done)", stop)
+            done = seen.actuator_done
+            summary["drive_tracking_error_max_deg"] = f"{math.degrees(done.tracking_error_max_rad):.3f}"
+            summary["drive_deadline_misses"] = f"{done.deadline_misses} of {done.cycles} cycles"
+            if seen.first_command_at:
+                summary["take_end_to_first_setpoint_s"] = f"{seen.first_command_at - take_end:.2f}"
+            summary["can_frames_seen"] = str(seen.can_frames)
+        except StageFailed as e:
+            stage(f"FAILED: {e}")
+            return 1 if not stop.is_set() else 130
+        except (TimeoutError, RuntimeError) as e:
+            stage(f"FAILED: {e}")
+            return 1
+        time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
+        if seen.recorder is not None:
+            summary["frames_recorded"] = str(seen.recorder.counters.get("written", 0))
+            summary["recording_gaps"] = str(seen.recorder.counters.get("gaps", 0))
+        summary["mcap"] = args.mcap
+        if args.rrd:
+            summary["rrd"] = args.rrd
+        summary["wall_time_s"] = f"{time.monotonic() - t_start:.1f}"
+        bus.publish("tsc/run/summary", tsc.RunSummary(fields=summary))
+        print("\n================ tsc-twin run summary ================", flush=True)
+        for k, v in summary.items():
+            print(f"  {k:32s} {v}", flush=True)
+        print("======================================================", flush=True)
+        time.sleep(0.5)  # let the recorder receive the summary before everyone is stopped
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m services.launch.conductor", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--take-duration", type=float, default=7.0, help="seconds of demonstration to capture")
+    ap.add_argument("--up-timeout", type=float, default=90.0, help="seconds for all services to come up")
+    ap.add_argument("--train-timeout", type=float, default=1800.0, help="seconds the learner may train")
+    ap.add_argument("--stream-timeout", type=float, default=120.0, help="seconds the drives may take")
+    ap.add_argument("--mcap", default="", help="the recording's path, for the summary")
+    ap.add_argument("--rrd", default="", help="the viewer's .rrd path, for the summary")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    add_bus_args(ap)
+    return ap
+
+
+if __name__ == "__main__":
+    args = build_parser().parse_args()
+    setup_logging("conductor", args.verbose)
+    sys.exit(main(args, config_from_args(args)))

@@ -1,0 +1,602 @@
+"""STM32 shelf emulator: a demonstrator on the 20-DOF shelf, behind a pseudo-terminal.
+
+    python -m services.shelf.emulator --link /tmp/tsc-shelf-7447 --seed 0
+    python -m services.shelf.emulator --trajectory twin/demos/exp1_arc.csv --shelf planar
+
+It behaves like the firmware (services/shelf/PROTOCOL.md): idle until the host sends START,
+then SAMPLES frames at the set rate (default 200 Hz, up to 1 kHz). What it plays is a joint
+trajectory in robot convention (CSV `t_s,<joint>...` in degrees; default: the steering-wheel
+turn, 30 deg left), optionally preceded by the shelf's zero pose (arms drooping, still) so a
+calibration can be captured. On top it adds what the paper blames for measurement error
+(sensor noise, frame vibration, a calibration offset, worn potentiometer tracks that read the
+rail) and link faults (corrupted bytes, malformed headers, line garbage, dropped frames, the
+device vanishing and coming back). Everything is seeded. `--truth` writes the demonstrator's
+true angles per frame, `--manifest` the exact number of each fault injected, so tests can
+score the acquisition service against them.
+
+A vanish models a bus-powered board being unplugged: the pty (and `--link`) disappears, and
+the board that comes back has rebooted (sequence and clock from 0, idle until START).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import os
+import select
+import signal
+import sys
+import termios
+import threading
+import time
+import tty
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import serial
+from scipy.interpolate import make_interp_spline
+
+from services.bus import setup_logging
+from services.shelf import protocol
+from services.shelf.calibration import (Calibration, ShelfConfig, robot_to_shelf_deg,
+                                        shelf_deg_to_counts)
+from twin.robot import BHR_JOINTS
+
+log = logging.getLogger("tsc.shelf.emulator")
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMOS = {"steer-left": ROOT / "twin" / "demos" / "steer_left_30.csv",
+         "exp1-arc": ROOT / "twin" / "demos" / "exp1_arc.csv"}
+
+
+@dataclass
+class EmulatorConfig:
+    """What the emulated demonstrator does and what goes wrong on the way (all seeded)."""
+    seed: int = 0
+    rate_hz: float = protocol.DEFAULT_RATE_HZ  # power-up sample rate; the host may change it
+    hold_zero_s: float = 0.0          # still zero pose (arms drooping) before the movement
+    ramp_s: float = 1.0               # smooth move from the zero pose to the trajectory's start
+    at_end: str = "loop"              # "loop": replay after rest_s; "hold": keep the last pose
+    rest_s: float = 1.0               # pause on the first pose between loops
+    noise_deg: float = 0.5            # white sensor noise, std, per sample and channel
+    vibration_deg: float = 0.3        # amplitude of the frame's mechanical vibration
+    vibration_hz: tuple[float, float] = (8.0, 14.0)  # its frequency range (one per channel)
+    zero_offset_counts: float = 40.0  # max |true zero - nominal zero|: uncalibrated error
+    dead_spots: int = 0               # worn spots per mapped channel, inside the played range
+    dead_spot_width_deg: float = 0.5  # angular width of each worn spot (reads the rail)
+    corrupt_rate: float = 0.0         # P(frame has one byte flipped after the sync)
+    malformed_rate: float = 0.0       # P(frame header damaged: version or channel count)
+    garbage_rate: float = 0.0         # P(a burst of line noise precedes the frame)
+    garbage_max: int = 24             # longest noise burst, bytes
+    drop_rate: float = 0.0            # P(frame silently lost)
+    vanish_every_s: float = 0.0       # unplug the board this often (0: never)
+    vanish_for_s: float = 0.5         # how long it stays away
+    vanish_count: int = 0             # unplug after every vanish_frames frames, this many times
+    vanish_frames: int = 1000
+    autostart: bool = False           # stream without waiting for START (not what firmware does)
+    burst: bool = False               # no pacing: frames as fast as the link takes them
+    frames: int = 0                   # stop after this many generated frames (0: run forever)
+
+
+@dataclass
+class Manifest:
+    """Exactly what was injected; a correct receiver's counters must equal these."""
+    frames_generated: int = 0
+    frames_intact: int = 0            # written undamaged: the receiver must accept each
+    frames_corrupted: int = 0         # one byte flipped after the sync: CRC must fail
+    frames_malformed: int = 0         # header damaged
+    frames_dropped: int = 0           # never written
+    frames_unsent: int = 0            # link not writable (nobody reading), not a fault
+    garbage_bursts: int = 0
+    garbage_bytes: int = 0
+    expected_bytes_skipped: int = 0   # garbage + tails of frames whose channel count was damaged
+    dead_spot_samples: int = 0        # rail readings of mapped channels in intact frames
+    vanishes: int = 0
+    commands: dict = field(default_factory=dict)
+
+    @property
+    def expected_gaps(self) -> int:
+        return self.frames_dropped + self.frames_corrupted + self.frames_malformed
+
+
+# ---- the demonstrator ------------------------------------------------------------------
+
+def read_trajectory(path: Path | str) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """CSV `t_s,<joint>...` (degrees, robot convention) -> (joint names, t (T,), deg (T, n))."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(r for r in f if r.strip() and not r.startswith("#")))
+    header, body = rows[0], rows[1:]
+    if header[0].strip() != "t_s" or len(header) < 2:
+        raise ValueError(f"{path}: header must be t_s,<joint names>, got {header}")
+    data = np.array(body, dtype=float)
+    if len(data) < 2 or np.any(np.diff(data[:, 0]) <= 0):
+        raise ValueError(f"{path}: needs at least two rows with increasing t_s")
+    return [h.strip() for h in header[1:]], data[:, 0] - data[0, 0], data[:, 1:]
+
+
+def placeholder_steer_left(n: int = 61, duration_s: float = 3.0) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Smooth stand-in for twin/demos/steer_left_30.csv until the twin ships it (robot degrees).
+
+    Turning the wheel left: the left hand goes down and out, the right hand up and in.
+    """
+    t = np.linspace(0.0, duration_s, n)
+    s = t / duration_s
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5  # minimum-jerk 0 -> 1
+    end = np.array([12.0, 6.0, 20.0, -12.0, 2.0, 35.0])
+    return list(BHR_JOINTS), t, mj[:, None] * end[None, :]
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+class Demonstrator:
+    """True shelf angles (degrees, per channel) at any time since the board started streaming."""
+
+    def __init__(self, shelf: ShelfConfig, joints: list[str], t: np.ndarray, robot_deg: np.ndarray,
+                 cfg: EmulatorConfig):
+        self.shelf, self.cfg, self.joints = shelf, cfg, joints
+        self.duration = float(t[-1])
+        k = min(3, len(t) - 1)
+        self.spline = make_interp_spline(t, robot_deg, k=k)  # scipy B-spline through the samples
+        self.start = robot_deg[0]
+        self.last = robot_deg[-1]
+        self.zero_robot = np.array([self._zero_pose_robot(j) for j in joints])
+
+    def _zero_pose_robot(self, joint: str) -> float:
+        for c in self.shelf.mapped:
+            if c.joint == joint:
+                return c.offset_deg  # shelf 0 (arms drooping) in robot convention
+        return 0.0
+
+    def robot_deg(self, t: np.ndarray) -> np.ndarray:
+        """(T, joints) robot-convention degrees at times t (s) of the timeline."""
+        cfg = self.cfg
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.empty((len(t), len(self.joints)))
+        hold = t < cfg.hold_zero_s
+        ramp = ~hold & (t < cfg.hold_zero_s + cfg.ramp_s) if cfg.hold_zero_s > 0 else np.zeros_like(hold)
+        play = ~hold & ~ramp
+        out[hold] = self.zero_robot
+        if ramp.any():
+            a = min_jerk((t[ramp] - cfg.hold_zero_s) / cfg.ramp_s)[:, None]
+            out[ramp] = (1 - a) * self.zero_robot + a * self.start
+        tp = t[play] - (cfg.hold_zero_s + cfg.ramp_s if cfg.hold_zero_s > 0 else 0.0)
+        if cfg.at_end == "loop":
+            period = self.duration + cfg.rest_s
+            tp = np.mod(tp, period)
+            resting = tp > self.duration
+            vals = self.spline(np.minimum(tp, self.duration))
+            vals[resting] = self.start
+        else:
+            vals = self.spline(np.minimum(tp, self.duration))
+        out[play] = vals
+        return out
+
+    def shelf_deg(self, t) -> np.ndarray:
+        return robot_to_shelf_deg(self.shelf, self.joints, self.robot_deg(t))
+
+    def played_range_shelf(self) -> tuple[np.ndarray, np.ndarray]:
+        grid = self.shelf_deg(np.linspace(0, self.cfg.hold_zero_s + self.cfg.ramp_s + self.duration, 2000))
+        return grid.min(axis=0), grid.max(axis=0)
+
+
+class Sensor:
+    """The potentiometers and the A/D: true angles -> 12-bit counts with the paper's errors."""
+
+    def __init__(self, shelf: ShelfConfig, cfg: EmulatorConfig, rng: np.random.Generator,
+                 played: tuple[np.ndarray, np.ndarray]):
+        self.shelf, self.cfg, self.rng = shelf, cfg, rng
+        n = shelf.n_channels
+        nominal = Calibration.nominal(shelf)
+        # The board's true zero differs from the factory value: what `calibrate` must find.
+        self.true_cal = Calibration(shelf.shelf_id,
+                                    list(np.array(nominal.zero_count) +
+                                         rng.uniform(-cfg.zero_offset_counts, cfg.zero_offset_counts, n)),
+                                    nominal.gain_deg_per_count, nominal.direction, method="emulator truth")
+        self.vib_hz = rng.uniform(*cfg.vibration_hz, n)
+        self.vib_phase = rng.uniform(0, 2 * np.pi, n)
+        self.spots: list[tuple[int, float, float]] = []  # (channel, lo_deg, hi_deg)
+        lo, hi = played
+        for c in shelf.mapped:
+            for _ in range(cfg.dead_spots):
+                # Worn where the joint works: inside the played range, clear of the zero pose so a
+                # still calibration capture is not on a worn spot.
+                a, b = lo[c.channel], hi[c.channel]
+                if b - a < 4 * cfg.dead_spot_width_deg:
+                    continue
+                centre = rng.uniform(a + (b - a) * 0.2, b - (b - a) * 0.2)
+                self.spots.append((c.channel, centre - cfg.dead_spot_width_deg / 2,
+                                   centre + cfg.dead_spot_width_deg / 2))
+        self.mapped = np.array([c.channel for c in shelf.mapped], dtype=int)
+
+    def counts(self, t_s: float, shelf_deg: np.ndarray) -> tuple[np.ndarray, int]:
+        """(counts per channel, how many mapped channels read the rail)."""
+        cfg = self.cfg
+        measured = (shelf_deg + self.rng.normal(0.0, cfg.noise_deg, len(shelf_deg))
+                    + cfg.vibration_deg * np.sin(2 * np.pi * self.vib_hz * t_s + self.vib_phase))
+        c = np.clip(np.rint(shelf_deg_to_counts(self.true_cal, measured)), 0, protocol.COUNT_MAX)
+        rail = 0
+        for ch, lo, hi in self.spots:
+            if lo <= shelf_deg[ch] <= hi:
+                c[ch] = protocol.COUNT_MAX  # the wiper lifts off the worn track: open, pulled up
+                rail += 1
+        return c.astype(int), rail
+
+
+# ---- the link --------------------------------------------------------------------------
+
+class PtyLink:
+    """A pseudo-terminal whose slave the host opens; `link` is a stable symlink to it."""
+
+    def __init__(self, link: str | None):
+        self.link = link
+        self.master = self.slave = -1
+        self.path = ""
+
+    def open(self) -> str:
+        self.master, self.slave = os.openpty()
+        # Raw at once: a cooked pty would echo the host's commands back and mangle 0x0A/0x0D.
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+        if self.link:
+            tmp = f"{self.link}.tmp{os.getpid()}"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(self.path, tmp)
+            os.replace(tmp, self.link)  # atomic: the host never sees a half-made link
+        return self.path
+
+    def unread(self) -> int:
+        """Bytes written that the host has not read yet."""
+        import fcntl
+        buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
+        return int.from_bytes(buf, sys.byteorder)
+
+    def write(self, data: bytes, block: bool) -> bool:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+                view = view[n:]
+            except BlockingIOError:
+                if not block:
+                    if len(view) == len(data):
+                        return False  # nothing went out: the frame is simply not sent
+                select.select([], [self.master], [], 0.05)  # never leave half a frame behind
+        return True
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.master, 4096)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def fileno(self) -> int:
+        return self.master
+
+    def close(self) -> None:
+        if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.path:
+            os.unlink(self.link)
+        for fd in (self.master, self.slave):
+            if fd >= 0:
+                os.close(fd)
+        self.master = self.slave = -1
+
+
+class SerialPortLink:
+    """A real serial port (e.g. one end of a USB-serial loopback) instead of a pty."""
+
+    def __init__(self, port: str, baud: int):
+        self.port, self.baud, self.ser = port, baud, None
+
+    def open(self) -> str:
+        self.ser = serial.Serial(self.port, self.baud, timeout=0, write_timeout=1.0)
+        return self.port
+
+    def unread(self) -> int:
+        return self.ser.out_waiting
+
+    def write(self, data: bytes, block: bool) -> bool:
+        try:
+            self.ser.write(data)
+            return True
+        except serial.SerialTimeoutException:
+            return False
+
+    def read(self) -> bytes:
+        return self.ser.read(self.ser.in_waiting or 1)
+
+    def fileno(self) -> int:
+        return self.ser.fileno()
+
+    def close(self) -> None:
+        if self.ser:
+            self.ser.close()
+
+
+# ---- the board -------------------------------------------------------------------------
+
+class Board:
+    """Firmware state machine + fault injection, writing frames into a link."""
+
+    def __init__(self, shelf: ShelfConfig, demo: Demonstrator, sensor: Sensor, cfg: EmulatorConfig,
+                 rng: np.random.Generator, link, truth_path: str | None):
+        self.shelf, self.demo, self.sensor, self.cfg, self.rng, self.link = shelf, demo, sensor, cfg, rng, link
+        self.m = Manifest()
+        self.rate_hz = float(cfg.rate_hz)
+        self.streaming = cfg.autostart
+        self.parser = protocol.FrameParser()
+        self.boot = 0
+        self.seq = 0
+        self.clock_us = 0
+        self.timeline_s = 0.0  # demonstrator time: runs while streaming, across reboots
+        self.truth = open(truth_path, "w", newline="") if truth_path else None
+        if self.truth:
+            self.truth_csv = csv.writer(self.truth)
+            self.truth_csv.writerow(["boot", "seq", "device_time_us", "timeline_s", "fate", *demo.joints])
+
+    # host -> device
+    def poll_commands(self) -> None:
+        data = self.link.read()
+        if not data:
+            return
+        for f in self.parser.feed(data):
+            name = protocol.TYPES.get(f.type, hex(f.type))
+            self.m.commands[name] = self.m.commands.get(name, 0) + 1
+            result = 0
+            if f.type == protocol.START:
+                self.streaming = True
+            elif f.type == protocol.STOP:
+                self.streaming = False
+            elif f.type == protocol.SET_RATE:
+                hz = f.values[0] if f.values else 0
+                if 1 <= hz <= protocol.MAX_RATE_HZ:
+                    self.rate_hz = float(hz)
+                else:
+                    result = 1  # refused: out of range
+            else:
+                continue
+            self.link.write(protocol.encode(protocol.ACK, self.seq, self.clock_us, (f.type, result)), block=True)
+            log.info("command %s%s -> %s", name, f" {f.values[0]}" if f.values else "",
+                     "ok" if result == 0 else "refused")
+
+    # device -> host
+    def emit(self) -> None:
+        cfg, rng, m = self.cfg, self.rng, self.m
+        t = self.timeline_s
+        true_shelf = self.demo.shelf_deg(t)[0]
+        counts, rail = self.sensor.counts(t, true_shelf)
+        frame = bytearray(protocol.samples(self.seq, self.clock_us, counts))
+        m.frames_generated += 1
+        u = rng.random(4)
+        fate = "intact"
+        if u[0] < cfg.drop_rate:
+            fate = "dropped"
+        elif u[1] < cfg.corrupt_rate:
+            fate = "corrupted"
+            i = int(rng.integers(2, len(frame)))  # anywhere after the sync
+            frame[i] ^= int(rng.integers(1, 256))
+        elif u[2] < cfg.malformed_rate:
+            fate = "malformed"
+            if rng.random() < 0.5:
+                frame[2] = protocol.VERSION + int(rng.integers(1, 200))  # unknown version
+            else:
+                frame[10] = int(rng.integers(protocol.MAX_CHANNELS + 1, 256))  # impossible count
+                m.expected_bytes_skipped += len(frame) - protocol.HEADER_LEN
+        out = bytes(frame) if fate != "dropped" else b""
+        if u[3] < cfg.garbage_rate:
+            # Line noise without the sync's first byte: noise that happens to contain a sync and a
+            # plausible header is indistinguishable from a damaged frame and would blur the counts.
+            g = rng.integers(0, 255, int(rng.integers(1, cfg.garbage_max + 1)))
+            g[g >= protocol.SYNC[0]] += 1
+            out = g.astype(np.uint8).tobytes() + out
+            m.garbage_bursts += 1
+            m.garbage_bytes += len(g)
+            m.expected_bytes_skipped += len(g)
+        if out and not self.link.write(out, block=cfg.burst):
+            fate = "unsent"
+        if fate == "intact":
+            m.frames_intact += 1
+            m.dead_spot_samples += rail
+        elif fate == "unsent":
+            m.frames_unsent += 1
+        else:
+            setattr(m, f"frames_{fate}", getattr(m, f"frames_{fate}") + 1)
+        if self.truth:
+            robot = self.demo.robot_deg(t)[0]
+            self.truth_csv.writerow([self.boot, self.seq, self.clock_us, f"{t:.6f}", fate,
+                                     *(f"{x:.5f}" for x in robot)])
+        period_us = int(round(1e6 / self.rate_hz))
+        self.seq = (self.seq + 1) & 0xFFFF
+        self.clock_us += period_us
+        self.timeline_s += period_us / 1e6
+
+    def reboot(self) -> None:
+        self.boot += 1
+        self.seq = 0
+        self.clock_us = 0
+        self.streaming = self.cfg.autostart
+        self.rate_hz = float(self.cfg.rate_hz)
+        self.parser = protocol.FrameParser()
+
+    def close(self) -> None:
+        if self.truth:
+            self.truth.close()
+
+
+def drain(link, timeout: float = 5.0) -> None:
+    """Wait until the host has read everything (so an unplug loses nothing already counted)."""
+    deadline = time.monotonic() + timeout
+    while link.unread() > 0 and time.monotonic() < deadline:
+        time.sleep(0.002)
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging("shelf-emulator", args.verbose)
+    cfg = EmulatorConfig(
+        seed=args.seed, rate_hz=args.rate, hold_zero_s=args.hold_zero, ramp_s=args.ramp, at_end=args.at_end,
+        rest_s=args.rest, noise_deg=args.noise_deg, vibration_deg=args.vibration_deg,
+        zero_offset_counts=args.zero_offset_counts, dead_spots=args.dead_spots,
+        dead_spot_width_deg=args.dead_spot_width_deg, corrupt_rate=args.corrupt_rate,
+        malformed_rate=args.malformed_rate, garbage_rate=args.garbage_rate, drop_rate=args.drop_rate,
+        vanish_every_s=args.vanish_every, vanish_for_s=args.vanish_for, vanish_count=args.vanish_count,
+        vanish_frames=args.vanish_frames, autostart=args.autostart, burst=args.burst, frames=args.frames)
+    if not 1 <= cfg.rate_hz <= protocol.MAX_RATE_HZ:
+        raise SystemExit(f"--rate must be 1..{protocol.MAX_RATE_HZ} Hz")
+    shelf = ShelfConfig.load(args.shelf)
+    if args.trajectory:
+        joints, t, robot_deg = read_trajectory(args.trajectory)
+    elif DEMOS.get(args.demo) and DEMOS[args.demo].exists():
+        joints, t, robot_deg = read_trajectory(DEMOS[args.demo])
+    elif args.demo == "steer-left":
+        log.warning("%s not there yet; playing the built-in placeholder steering turn", DEMOS["steer-left"])
+        joints, t, robot_deg = placeholder_steer_left()
+    else:
+        raise SystemExit(f"--demo {args.demo}: {DEMOS.get(args.demo)} does not exist")
+    unknown = [j for j in joints if j not in shelf.joint_names]
+    if unknown:
+        raise SystemExit(f"trajectory joints {unknown} are not driven by shelf {shelf.shelf_id!r} "
+                         f"({shelf.joint_names}); pick another --shelf")
+    rng = np.random.default_rng(cfg.seed)
+    demo = Demonstrator(shelf, joints, t, robot_deg, cfg)
+    sensor = Sensor(shelf, cfg, rng, demo.played_range_shelf())
+    link = SerialPortLink(args.port, args.baud) if args.port else PtyLink(args.link)
+    board = Board(shelf, demo, sensor, cfg, rng, link, args.truth)
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def announce(path: str) -> None:
+        where = f"{path} (link {args.link})" if args.link else path
+        print(f"shelf emulator: serving on {where}", flush=True)
+
+    def write_manifest() -> None:
+        if args.manifest:
+            d = asdict(board.m) | {"expected_gaps": board.m.expected_gaps, "true_calibration": sensor.true_cal.to_dict(),
+                                   "dead_spots": sensor.spots, "config": asdict(cfg)}
+            tmp = args.manifest + ".tmp"
+            Path(tmp).write_text(json.dumps(d, indent=1))
+            os.replace(tmp, args.manifest)
+
+    announce(link.open())
+    next_t = time.monotonic()
+    next_vanish = time.monotonic() + cfg.vanish_every_s if cfg.vanish_every_s > 0 else float("inf")
+    since_vanish = 0
+    try:
+        while not stop.is_set():
+            board.poll_commands()
+            if cfg.frames and board.m.frames_generated >= cfg.frames:
+                drain(link)
+                break
+            vanish_now = (time.monotonic() >= next_vanish or
+                          (cfg.vanish_count and board.m.vanishes < cfg.vanish_count
+                           and since_vanish >= cfg.vanish_frames))
+            if vanish_now:
+                if cfg.burst:
+                    drain(link)
+                link.close()
+                board.m.vanishes += 1
+                since_vanish = 0
+                print(f"shelf emulator: unplugged ({board.m.vanishes})", flush=True)
+                write_manifest()
+                if stop.wait(cfg.vanish_for_s):
+                    break
+                board.reboot()
+                announce(link.open())
+                next_vanish = time.monotonic() + cfg.vanish_every_s if cfg.vanish_every_s > 0 else float("inf")
+                next_t = time.monotonic()
+                continue
+            if not board.streaming:
+                select.select([link.fileno()], [], [], 0.02)
+                next_t = time.monotonic()
+                continue
+            if cfg.burst:
+                board.emit()
+                since_vanish += 1
+                continue
+            now = time.monotonic()
+            if now < next_t:
+                r, _, _ = select.select([link.fileno()], [], [], next_t - now)
+                if r:
+                    continue  # a command first; the frame is still due at next_t
+                continue
+            board.emit()
+            since_vanish += 1
+            next_t += 1.0 / board.rate_hz
+            if time.monotonic() - next_t > 0.5:
+                next_t = time.monotonic()  # suspended for a while: don't fire a burst to catch up
+            if board.m.frames_generated % 1000 == 0:
+                write_manifest()
+    finally:
+        write_manifest()
+        board.close()
+        link.close()
+    print(f"shelf emulator: stopped after {board.m.frames_generated} frames "
+          f"({board.m.frames_intact} intact)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(prog="python -m services.shelf.emulator",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_argument_group("link")
+    g.add_argument("--link", metavar="PATH",
+                   help="keep a symlink at PATH pointing at the current pty (replaced atomically, removed on exit "
+                        "and while unplugged); give the service --port PATH")
+    g.add_argument("--port", metavar="DEVICE",
+                   help="write to this real serial port instead of opening a pty")
+    g.add_argument("--baud", type=int, default=921600, help="baud rate with --port (default %(default)s)")
+    g.add_argument("--rate", type=float, default=protocol.DEFAULT_RATE_HZ,
+                   help="power-up sample rate, Hz (1..1000; the host can SET_RATE; default %(default)s)")
+    g.add_argument("--autostart", action="store_true", help="stream at once instead of waiting for START")
+    g.add_argument("--burst", action="store_true",
+                   help="no pacing: write frames as fast as the host reads (fault tests); device time still "
+                        "advances 1/rate per frame")
+    g.add_argument("--frames", type=int, default=0, help="exit after this many frames (0: run until SIGINT)")
+    g = ap.add_argument_group("demonstrator")
+    g.add_argument("--shelf", default="default",
+                   help="shelf config id or JSON path (services/shelf/shelves/; default %(default)s)")
+    g.add_argument("--demo", default="steer-left", choices=sorted(DEMOS),
+                   help="built-in demonstration to play (default %(default)s: twin/demos/steer_left_30.csv, "
+                        "or a placeholder while that file does not exist)")
+    g.add_argument("--trajectory", metavar="CSV",
+                   help="play this trajectory instead: header t_s,<robot joint names>, degrees, robot convention")
+    g.add_argument("--hold-zero", type=float, default=0.0, metavar="S",
+                   help="first hold the shelf's zero pose (arms drooping) still for S seconds, e.g. to calibrate")
+    g.add_argument("--ramp", type=float, default=1.0, metavar="S",
+                   help="after --hold-zero, move smoothly to the trajectory's start in S seconds")
+    g.add_argument("--at-end", choices=["loop", "hold"], default="loop",
+                   help="when the trajectory ends: replay it after --rest, or hold the last pose (default %(default)s)")
+    g.add_argument("--rest", type=float, default=1.0, metavar="S", help="pause between loops (default %(default)s)")
+    g = ap.add_argument_group("measurement errors (paper, section 3.2)")
+    g.add_argument("--noise-deg", type=float, default=0.5, help="sensor noise std, degrees (default %(default)s)")
+    g.add_argument("--vibration-deg", type=float, default=0.3,
+                   help="mechanical vibration amplitude, degrees, 8-14 Hz (default %(default)s)")
+    g.add_argument("--zero-offset-counts", type=float, default=40.0,
+                   help="max calibration offset of the true zero against the nominal, counts (default %(default)s)")
+    g.add_argument("--dead-spots", type=int, default=0,
+                   help="worn spots per mapped potentiometer, in the played range; they read the rail")
+    g.add_argument("--dead-spot-width-deg", type=float, default=0.5, help="width of each worn spot (default %(default)s)")
+    g = ap.add_argument_group("link faults (probabilities per frame)")
+    g.add_argument("--corrupt-rate", type=float, default=0.0, help="one byte flipped after the sync")
+    g.add_argument("--malformed-rate", type=float, default=0.0, help="header damaged (version or channel count)")
+    g.add_argument("--garbage-rate", type=float, default=0.0, help="burst of line noise before the frame")
+    g.add_argument("--drop-rate", type=float, default=0.0, help="frame lost")
+    g.add_argument("--vanish-every", type=float, default=0.0, metavar="S",
+                   help="unplug the board every S seconds (0: never); it reboots when it comes back")
+    g.add_argument("--vanish-for", type=float, default=0.5, metavar="S", help="how long it stays unplugged")
+    g.add_argument("--vanish-count", type=int, default=0,
+                   help="unplug this many times, every --vanish-frames frames (for --burst runs)")
+    g.add_argument("--vanish-frames", type=int, default=1000, help="frames between unplugs with --vanish-count")
+    g = ap.add_argument_group("scoring")
+    g.add_argument("--seed", type=int, default=0, help="seed of every random choice (default %(default)s)")
+    g.add_argument("--truth", metavar="CSV", help="write the true robot-convention angles (deg) of every frame here")
+    g.add_argument("--manifest", metavar="JSON", help="write the exact injected fault counts here (and at exit)")
+    g.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sys.exit(main(ap.parse_args()))

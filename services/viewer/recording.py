@@ -1,0 +1,481 @@
+"""Bus messages -> Rerun. The same code serves the live bus and an MCAP file.
+
+`TwinRecording.ingest(key, payload, meta)` decodes one payload by its registered key, draws it, and
+counts it. High-rate numbers (shelf 200 Hz, drives 250 Hz) are buffered per entity and sent as
+columns (`rr.send_columns`) at each `flush()`: one Arrow batch instead of hundreds of `rr.log`
+calls, which is what keeps the viewer ahead of every stream of `make up` on 2 cores. 3D poses are
+decimated to `pose_hz` per copy of the robot (on message time, so a file and a live run give the
+same frames); the last pose is always drawn.
+
+Timelines: `wall_time` (the publisher's stamp, or the receive time when there is none) on
+everything, `sim_time` (TwinTask.sim_time_s) on the twin's streams, `learner_step` / `episode`
+on the learner's, `plan_time` / `demo_time` inside a plan or demonstration.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import rerun as rr
+from google.protobuf.message import DecodeError, Message
+
+from schemas import topics
+from services.bus import GapCounter, Meta
+from services.viewer import blueprint as bp
+from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
+
+log = logging.getLogger("tsc.viewer")
+
+GHOST_STYLE = Style(alpha=70, tint=(80, 160, 255))
+COMMAND_STYLE = Style(alpha=110, tint=(255, 170, 40))
+ACTUAL_STYLE = Style(alpha=200, tint=(60, 200, 90))
+_LOG_LEVEL = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
+
+
+class Rejected(ValueError):
+    pass
+
+
+def decode(key: str, payload: bytes, schema_name: str | None = None) -> tuple[topics.Topic | None, Message]:
+    """Payload -> message by the registry (or, for an unregistered key, by the recording's schema)."""
+    try:
+        spec = topics.topic(key)
+        msg_type = spec.msg
+    except topics.UnknownTopic:
+        spec, msg_type = None, topics.message_types().get(schema_name or "")
+        if msg_type is None:
+            raise Rejected(f"{key!r} is not a registered topic and its schema {schema_name!r} is unknown")
+    try:
+        return spec, msg_type.FromString(payload)
+    except (DecodeError, RuntimeError) as e:
+        raise Rejected(f"{key}: payload does not decode as {msg_type.DESCRIPTOR.full_name}: {e}") from e
+
+
+@dataclass
+class _Series:
+    names: tuple[str, ...]
+    sim: bool
+    wall_ns: list[int] = field(default_factory=list)
+    sim_s: list[float] = field(default_factory=list)
+    values: list[list[float]] = field(default_factory=list)
+
+
+class SeriesBuffer:
+    """Rows of scalars per entity, sent as columns on flush."""
+
+    def __init__(self) -> None:
+        self._series: dict[str, _Series] = {}
+        self._named: set[str] = set()
+        self.rows_sent = 0
+
+    def add(self, entity: str, names: tuple[str, ...], wall_ns: int, values, sim_s: float | None = None) -> None:
+        s = self._series.get(entity)
+        if s is not None and (s.names != names or s.sim != (sim_s is not None)):
+            self.flush_one(entity)  # the layout changed (another joint set): send what we have first
+            s = None
+        if s is None:
+            s = self._series[entity] = _Series(names, sim_s is not None)
+        if entity not in self._named:
+            self._named.add(entity)
+            rr.log(entity, rr.SeriesLines(names=list(names)), static=True)
+        s.wall_ns.append(wall_ns)
+        if sim_s is not None:
+            s.sim_s.append(sim_s)
+        s.values.append(values)
+
+    def flush_one(self, entity: str) -> None:
+        s = self._series.pop(entity, None)
+        if s is None or not s.values:
+            return
+        indexes = [rr.TimeColumn("wall_time", timestamp=np.asarray(s.wall_ns, dtype="datetime64[ns]"))]
+        if s.sim:
+            indexes.append(rr.TimeColumn("sim_time", duration=np.asarray(s.sim_s, dtype=float)))
+        values = np.asarray(s.values, dtype=float).reshape(len(s.values), -1)
+        rr.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=values))
+        self.rows_sent += len(s.values)
+
+    def flush(self) -> None:
+        for entity in list(self._series):
+            self.flush_one(entity)
+
+    def pending(self) -> int:
+        return sum(len(s.values) for s in self._series.values())
+
+
+@dataclass
+class _PoseLayer:
+    root: str
+    style: Style
+    last_drawn_ns: int = -(1 << 62)
+    pending: tuple | None = None     # (wall_ns, names, positions) not yet drawn
+    drawn_geometry: bool = False
+
+
+def _deg(values) -> list[float]:
+    return [math.degrees(v) for v in values]
+
+
+def _wall(meta: Meta) -> int:
+    return meta.stamp_ns if meta.stamp_ns > 0 else meta.recv_ns
+
+
+class TwinRecording:
+    """Draws tsc-twin's streams into the current Rerun recording."""
+
+    def __init__(self, kinematics: Kinematics | None = None, pose_hz: float = 30.0) -> None:
+        self.kin = kinematics
+        self.pose_period_ns = int(1e9 / pose_hz) if pose_hz > 0 else 0
+        self.series = SeriesBuffer()
+        self.received: Counter[str] = Counter()
+        self.rejected: Counter[str] = Counter()
+        self.failed: Counter[str] = Counter()
+        self.gaps = GapCounter()
+        self.last_error = ""
+        self.sim_time_s: float | None = None
+        self.first_wall_ns: int | None = None
+        self.last_wall_ns = 0
+        self.joints_seen: list[str] = []
+        self._scene_digest: bytes | None = None
+        self._scene_bodies: set[str] = set()
+        self._arm_geoms: dict[str, list[Geom]] = {}
+        self._layers = {
+            "ghost": _PoseLayer(bp.GHOST, GHOST_STYLE),
+            "command": _PoseLayer(bp.DRIVES_COMMAND, COMMAND_STYLE),
+            "actual": _PoseLayer(bp.DRIVES_ACTUAL, ACTUAL_STYLE),
+        }
+        self._tf_layer = _PoseLayer(bp.TWIN, Style())
+        self._reject_log_at: dict[str, float] = {}
+        self._blueprint_joints: tuple[str, ...] = ()
+        self.handlers = {
+            "tsc/shelf/raw": self._shelf_raw, "tsc/shelf/joints": self._shelf_joints,
+            "tsc/shelf/status": self._shelf_status, "tsc/demo/*": self._demo,
+            "tsc/twin/joints": self._twin_joints, "tsc/twin/tf": self._twin_tf,
+            "tsc/twin/scene": self._twin_scene, "tsc/twin/task": self._twin_task,
+            "tsc/learner/step": self._learner_step, "tsc/learner/episode": self._learner_episode,
+            "tsc/plan/trajectory": self._plan, "tsc/actuator/command": self._actuator_command,
+            "tsc/actuator/feedback": self._actuator_feedback, "tsc/actuator/status": self._actuator_status,
+            "tsc/actuator/estop": self._estop, "tsc/can/frames": self._can_frames, "tsc/log/*": self._log,
+            "tsc/recorder/status": self._recorder_status, "tsc/run/summary": self._run_summary,
+            "tsc/viewer/status": lambda msg, meta: None,  # our own heartbeat: drawn locally already
+        }
+        if self.kin is not None:
+            all_geoms = from_mujoco(self.kin.model)
+            arm = self.kin.arm_bodies()
+            self._arm_geoms = {b: g for b, g in all_geoms.items() if b in arm}
+            # Until the sim's SceneUpdate arrives, draw the twin from the same model.
+            log_geoms(bp.TWIN, {b: g for b, g in all_geoms.items() if b != "world"})
+
+    # ---- entry points -------------------------------------------------------------------
+    def ingest(self, key: str, payload: bytes, meta: Meta, schema_name: str | None = None) -> bool:
+        """Decode and draw one payload; False (counted, logged, nothing lost) when it is rejected."""
+        bare = topics.strip_prefix(key)
+        try:
+            spec, msg = decode(bare, payload, schema_name)
+        except Rejected as e:
+            self._reject(bare, str(e))
+            return False
+        return self.draw(bare, spec, msg, meta)
+
+    def draw(self, key: str, spec: topics.Topic | None, msg: Message, meta: Meta) -> bool:
+        self.received[key] += 1
+        self.gaps.see(key, meta.seq)
+        wall = _wall(meta)
+        self.first_wall_ns = wall if self.first_wall_ns is None else min(self.first_wall_ns, wall)
+        self.last_wall_ns = max(self.last_wall_ns, wall)
+        handler = self.handlers.get(spec.key) if spec is not None else None
+        if handler is None:
+            return True  # registered but not drawn (none today), or decodable by schema only
+        try:
+            handler(msg, Meta(key, meta.seq, wall, meta.recv_ns))
+        except Exception as e:  # a malformed message must not stop the viewer
+            self.failed[key] += 1
+            self._reject(key, f"could not draw: {type(e).__name__}: {e}", count=False)
+            log.debug("draw failed for %s", key, exc_info=True)
+            return False
+        return True
+
+    def flush(self) -> None:
+        for layer in self._layers.values():
+            self._draw_pending(layer)
+        self._draw_pending_tf()
+        self.series.flush()
+
+    def _reject(self, key: str, why: str, count: bool = True) -> None:
+        if count:
+            self.rejected[key] += 1
+        self.last_error = why
+        now = time.monotonic()
+        if now - self._reject_log_at.get(key, 0.0) >= 1.0:
+            self._reject_log_at[key] = now
+            log.warning("viewer: rejected %s (%s); %d rejected, %d undrawable so far on this key",
+                        key, why, self.rejected[key], self.failed[key])
+
+    # ---- helpers ------------------------------------------------------------------------
+    def _at(self, wall_ns: int, sim: bool = False) -> None:
+        rr.reset_time()
+        rr.set_time("wall_time", timestamp=np.datetime64(wall_ns, "ns"))
+        if sim and self.sim_time_s is not None:
+            rr.set_time("sim_time", duration=self.sim_time_s)
+
+    def _joints(self, msg, source: str, wall: int, sim: bool = False) -> tuple[list[str], list[float]]:
+        names = [j.name for j in msg.joints]
+        positions = [j.position for j in msg.joints]
+        for name, q in zip(names, positions):
+            if not math.isfinite(q):
+                raise ValueError(f"joint {name!r} position is {q}")
+        for name, q in zip(names, positions):
+            self.series.add(bp.joint_series(name, source), (source,), wall, [math.degrees(q)],
+                            self.sim_time_s if sim else None)
+        self._note_joints(names)
+        return names, positions
+
+    def _note_joints(self, names) -> None:
+        new = [n for n in names if n not in self.joints_seen]
+        if new:
+            self.joints_seen.extend(new)
+            if not set(self.joints_seen) <= set(self._blueprint_joints):
+                self._blueprint_joints = tuple(self.joints_seen)
+                rr.send_blueprint(bp.make_blueprint(self._blueprint_joints), make_active=True, make_default=True)
+
+    def _pose_layer(self, name: str, wall: int, names, positions) -> None:
+        if self.kin is None or not self.kin.knows(names):
+            return
+        layer = self._layers[name]
+        layer.pending = (wall, list(names), list(positions))
+        if wall - layer.last_drawn_ns >= self.pose_period_ns:
+            self._draw_pending(layer)
+
+    def _draw_pending(self, layer: _PoseLayer) -> None:
+        if layer.pending is None or self.kin is None:
+            return
+        wall, names, positions = layer.pending
+        layer.pending = None
+        layer.last_drawn_ns = wall
+        if not layer.drawn_geometry:
+            log_geoms(layer.root, self._arm_geoms, layer.style)
+            layer.drawn_geometry = True
+        self._at(wall)
+        for body, (pos, quat) in self.kin.poses(names, positions).items():
+            if body in self._arm_geoms:
+                rr.log(f"{layer.root}/{bp.part(body)}", body_pose(pos, quat))
+
+    def _draw_pending_tf(self) -> None:
+        layer = self._tf_layer
+        if layer.pending is None:
+            return
+        wall, sim_s, poses = layer.pending
+        layer.pending = None
+        layer.last_drawn_ns = wall
+        rr.reset_time()
+        rr.set_time("wall_time", timestamp=np.datetime64(wall, "ns"))
+        if sim_s is not None:
+            rr.set_time("sim_time", duration=sim_s)
+        for body, (pos, quat) in poses.items():
+            rr.log(f"{bp.TWIN}/{bp.part(body)}", body_pose(pos, quat))
+
+    def _text(self, panel: str, wall: int, markdown: str) -> None:
+        self._at(wall)
+        rr.log(bp.status(panel), rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
+
+    def _event(self, wall: int, text: str, level: str = "INFO") -> None:
+        self._at(wall)
+        rr.log(bp.EVENTS, rr.TextLog(text, level=level))
+
+    # ---- shelf --------------------------------------------------------------------------
+    def _shelf_raw(self, msg, meta: Meta) -> None:
+        counts = list(msg.counts)
+        if counts:
+            self.series.add(bp.SHELF_RAW, tuple(f"ch{i}" for i in range(len(counts))), meta.stamp_ns, counts)
+
+    def _shelf_joints(self, msg, meta: Meta) -> None:
+        names, positions = self._joints(msg, "shelf", meta.stamp_ns)
+        self._pose_layer("ghost", meta.stamp_ns, names, positions)
+
+    def _shelf_status(self, msg, meta: Meta) -> None:
+        self.series.add(bp.SHELF_HEALTH, ("rate_hz", "gaps"), meta.stamp_ns, [msg.rate_hz, float(msg.gaps)])
+        link = "connected" if msg.connected else "**DISCONNECTED**"
+        take = f"recording take `{msg.take_name}`" if msg.take_active else "no take running"
+        self._text("shelf", meta.stamp_ns, "\n".join([
+            f"### shelf `{msg.shelf_id}` on `{msg.port}`: {link}", "",
+            f"- {msg.rate_hz:.1f} frames/s, {msg.frames_good} good, {msg.gaps} gaps, {msg.reconnects} reconnects",
+            f"- rejected: {msg.frames_bad_crc} bad CRC, {msg.frames_malformed} malformed, "
+            f"{msg.bytes_skipped} bytes skipped, {msg.rejected_samples} samples",
+            f"- outage {msg.outage_s:.2f} s; {take}",
+            f"- last error: {msg.last_error or '-'}"]))
+
+    def _demo(self, msg, meta: Meta) -> None:
+        names = list(msg.joint_names)
+        self._note_joints(names)
+        if msg.samples:
+            t = np.array([s.t_s for s in msg.samples], dtype=float)
+            q = np.degrees(np.array([list(s.positions_rad) for s in msg.samples], dtype=float))
+            for j, name in enumerate(names):
+                entity = f"/plots/demo/{bp.part(msg.name or 'take')}/{bp.part(name)}"
+                rr.log(entity, rr.SeriesLines(names=[name]), static=True)
+                rr.send_columns(entity, indexes=[rr.TimeColumn("demo_time", duration=t)],
+                                columns=rr.Scalars.columns(scalars=q[:, j]))
+        duration = msg.samples[-1].t_s - msg.samples[0].t_s if msg.samples else 0.0
+        self._event(meta.stamp_ns, f"demonstration take {msg.name!r} captured: {len(msg.samples)} samples, "
+                                   f"{duration:.2f} s, from {msg.source or '?'}, saved to {msg.path or '-'}")
+
+    # ---- twin ---------------------------------------------------------------------------
+    def _twin_joints(self, msg, meta: Meta) -> None:
+        self._joints(msg, "twin", meta.stamp_ns, sim=True)
+
+    def _twin_tf(self, msg, meta: Meta) -> None:
+        poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for tf in msg.transforms:
+            pos = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+            quat = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))) or np.linalg.norm(quat) == 0:
+                raise ValueError(f"transform of {tf.child_frame_id!r} is not finite")
+            quat = quat / np.linalg.norm(quat)
+            parent = tf.parent_frame_id
+            if parent and parent != "world" and parent in poses:
+                # Chained frames: compose into the world frame, the viewer draws every body flat.
+                from scipy.spatial.transform import Rotation
+                ppos, pquat = poses[parent]
+                r = Rotation.from_quat(pquat)
+                pos, quat = ppos + r.apply(pos), (r * Rotation.from_quat(quat)).as_quat()
+            poses[tf.child_frame_id] = (pos, quat)
+        self._tf_layer.pending = (meta.stamp_ns, self.sim_time_s, poses)
+        if meta.stamp_ns - self._tf_layer.last_drawn_ns >= self.pose_period_ns:
+            self._draw_pending_tf()
+
+    def _twin_scene(self, msg, meta: Meta) -> None:
+        digest = msg.SerializeToString(deterministic=True)
+        if digest == self._scene_digest:
+            return  # the sim repeats its scene every few seconds for late joiners; draw it once
+        self._scene_digest = digest
+        bodies = from_scene_update(msg)
+        if self.kin is not None and not self._scene_bodies:
+            rr.log(bp.TWIN, rr.Clear(recursive=True), static=True)  # replace the model's own drawing
+        for gone in self._scene_bodies - set(bodies):
+            rr.log(f"{bp.TWIN}/{bp.part(gone)}/geom", rr.Clear(recursive=True), static=True)
+        self._scene_bodies = set(bodies)
+        log_geoms(bp.TWIN, bodies)
+
+    def _twin_task(self, msg, meta: Meta) -> None:
+        self.sim_time_s = msg.sim_time_s
+        wall, sim = meta.stamp_ns, msg.sim_time_s
+        self.series.add(bp.WHEEL, ("wheel", "target"), wall,
+                        [math.degrees(msg.wheel_rad), math.degrees(msg.wheel_target_rad)], sim)
+        self.series.add(bp.PALMS, ("l_l", "l_r"), wall, [msg.palm_dist_left_m, msg.palm_dist_right_m], sim)
+        if msg.fingertip_x or msg.fingertip_y or msg.target_x or msg.target_y:
+            self.series.add(bp.FINGERTIP, ("x", "y", "target x", "target y"), wall,
+                            [msg.fingertip_x, msg.fingertip_y, msg.target_x, msg.target_y], sim)
+        for term, value in sorted(msg.reward_terms.items()):
+            self.series.add(bp.reward_series("twin", term), (term,), wall, [value], sim)
+
+    # ---- learner ------------------------------------------------------------------------
+    def _learner_step(self, msg, meta: Meta) -> None:
+        origin = f"learner/a{msg.agent}"
+        wall = meta.stamp_ns
+        self.series.add(bp.reward_series(origin, "R"), ("R",), wall, [msg.reward])
+        for term, value in sorted(msg.reward_terms.items()):
+            self.series.add(bp.reward_series(origin, term), (term,), wall, [value])
+        self.series.add(f"{bp.LEARNER_LOSS}/a{msg.agent}", ("critic", "actor"), wall, [msg.critic_loss, msg.actor_loss])
+
+    def _learner_episode(self, msg, meta: Meta) -> None:
+        wall = meta.stamp_ns
+        self._at(wall)
+        rr.set_time("episode", sequence=int(msg.episode))
+        entity = f"{bp.EPISODE_RETURN}/a{msg.agent}"
+        rr.log(entity, rr.Scalars([msg.episode_return]))
+        self._event(wall, f"{msg.run or 'run'} agent {msg.agent} episode {msg.episode}: return "
+                          f"{msg.episode_return:.3f}, {msg.steps} steps, final wheel {msg.final_wheel_deg:.1f} deg, "
+                          f"palm distance {msg.final_palm_dist_m:.4f} m")
+
+    def _plan(self, msg, meta: Meta) -> None:
+        names = list(msg.joint_names)
+        if msg.points:
+            t = np.array([p.t_s for p in msg.points], dtype=float)
+            q = np.degrees(np.array([list(p.positions_rad) for p in msg.points], dtype=float))
+            if q.shape[1] != len(names):
+                raise ValueError(f"plan {msg.name!r}: {q.shape[1]} positions for {len(names)} joints")
+            for j, name in enumerate(names):
+                entity = f"/plots/plan/{bp.part(name)}"
+                rr.log(entity, rr.SeriesLines(names=[name]), static=True)
+                rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
+                                columns=rr.Scalars.columns(scalars=q[:, j]))
+        self._event(meta.stamp_ns, f"plan {msg.name!r} from {msg.source or '?'}: {len(msg.points)} points over "
+                                   f"{(msg.points[-1].t_s if msg.points else 0):.2f} s for {', '.join(names)}")
+
+    # ---- actuator -----------------------------------------------------------------------
+    def _actuator_command(self, msg, meta: Meta) -> None:
+        names, positions = self._joints(msg, "command", meta.stamp_ns)
+        self._pose_layer("command", meta.stamp_ns, names, positions)
+
+    def _actuator_feedback(self, msg, meta: Meta) -> None:
+        names, positions = self._joints(msg, "actual", meta.stamp_ns)
+        self._pose_layer("actual", meta.stamp_ns, names, positions)
+
+    def _actuator_status(self, msg, meta: Meta) -> None:
+        wall = meta.stamp_ns
+        self.series.add(bp.ACTUATOR_LATENESS, ("median", "p99"), wall, [msg.lateness_median_us, msg.lateness_p99_us])
+        self.series.add(bp.ACTUATOR_MISSES, ("late cycles", "deadline misses"), wall,
+                        [float(msg.late_cycles), float(msg.deadline_misses)])
+        self.series.add(bp.TRACKING_ERROR, ("max",), wall, [math.degrees(msg.tracking_error_max_rad)])
+        rows = ["| node | joint | state | fault | position (deg) | following error (deg) |",
+                "|---|---|---|---|---|---|"]
+        for d in msg.drives:
+            rows.append(f"| {d.node_id} | {d.joint} | {d.state} | {'**0x%04X**' % d.error_code if d.fault else '-'} "
+                        f"| {math.degrees(d.position_rad):.2f} | {math.degrees(d.following_error_rad):.3f} |")
+        self._text("actuator", wall, "\n".join([
+            f"### drives on `{msg.interface}`: mode **{msg.mode}**" + (f" ({msg.reason})" if msg.reason else ""), "",
+            f"- {msg.cycles} cycles, {msg.late_cycles} late (>1 ms), **{msg.deadline_misses} deadline misses**, "
+            f"lateness median {msg.lateness_median_us:.0f} us, p99 {msg.lateness_p99_us:.0f} us",
+            f"- plans rejected {msg.plans_rejected} ({msg.last_rejection or '-'}), set-points clamped "
+            f"{msg.setpoints_clamped}, max tracking error {math.degrees(msg.tracking_error_max_rad):.3f} deg", "",
+            *rows]))
+
+    def _estop(self, msg, meta: Meta) -> None:
+        self._event(meta.stamp_ns, f"E-STOP {'ENGAGED' if msg.engage else 'released'}: {msg.reason}",
+                    "ERROR" if msg.engage else "WARN")
+
+    def _can_frames(self, msg, meta: Meta) -> None:
+        rx = sum(1 for f in msg.frames if f.is_rx)
+        self.series.add(bp.CAN_FRAMES, ("tx", "rx"), meta.stamp_ns, [len(msg.frames) - rx, rx])
+
+    # ---- everyone -----------------------------------------------------------------------
+    def _log(self, msg, meta: Meta) -> None:
+        wall = msg.timestamp.ToNanoseconds() if msg.HasField("timestamp") else meta.stamp_ns
+        self._at(wall or meta.stamp_ns)
+        rr.log(f"/logs/{bp.part(msg.name or meta.key.rsplit('/', 1)[-1])}",
+               rr.TextLog(msg.message, level=_LOG_LEVEL.get(int(msg.level), "INFO")))
+
+    def _recorder_status(self, msg, meta: Meta) -> None:
+        counters = "\n".join(f"- {k}: {v}" for k, v in sorted(msg.counters.items()))
+        self._text("recorder", meta.stamp_ns, f"### {msg.service or 'recorder'}: {msg.state}\n\n{msg.message}\n\n{counters}")
+
+    def _run_summary(self, msg, meta: Meta) -> None:
+        rows = "\n".join(f"| {k} | {v} |" for k, v in sorted(msg.fields.items()))
+        self._text("run", meta.stamp_ns, f"### run summary\n\n| field | value |\n|---|---|\n{rows}")
+        self._event(meta.stamp_ns, "run finished: " + ", ".join(f"{k}={v}" for k, v in sorted(msg.fields.items())))
+
+    # ---- the viewer's own status --------------------------------------------------------
+    def counters(self) -> dict[str, int]:
+        return {"received": sum(self.received.values()), "rejected": sum(self.rejected.values()),
+                "undrawable": sum(self.failed.values()), "gaps": sum(self.gaps.gaps.values()),
+                "rows_sent": self.series.rows_sent}
+
+    def status_markdown(self, extra: dict[str, object] | None = None) -> str:
+        c = self.counters()
+        lines = [f"### viewer: {c['received']} messages, {c['rejected']} rejected, {c['undrawable']} undrawable, "
+                 f"{c['gaps']} gaps", ""]
+        lines += [f"- {k}: {v}" for k, v in (extra or {}).items()]
+        lines += ["", "| key | received | gaps | rejected |", "|---|---|---|---|"]
+        for key in sorted(set(self.received) | set(self.rejected)):
+            lines.append(f"| `{key}` | {self.received[key]} | {self.gaps.gaps[key]} | {self.rejected[key]} |")
+        if self.kin is None:
+            lines.append("\nghost and drive poses off: no MJCF model (give `--model twin.xml`)")
+        if self.last_error:
+            lines.append(f"\nlast rejection: {self.last_error}")
+        return "\n".join(lines)
+
+    def draw_status(self, wall_ns: int, extra: dict[str, object] | None = None) -> None:
+        self._text("viewer", wall_ns, self.status_markdown(extra))
