@@ -11,6 +11,7 @@ a slow consumer can never stall a 1 kHz producer; the recorder counts any gap it
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Iterable
 
 import zenoh
@@ -63,6 +64,8 @@ TOPICS: tuple[Topic, ...] = (
     Topic("tsc/twin/tf", FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
     Topic("tsc/twin/scene", SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
     Topic("tsc/twin/task", tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
+    Topic("tsc/sim/status", tsc.ServiceStatus, 1.0, True, "sim",
+          "sim service counters: resets, steps, errors, mirrored/rejected samples, plans checked/rejected"),
     # learner
     Topic("tsc/learner/step", tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
     Topic("tsc/learner/episode", tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time"),
@@ -77,6 +80,8 @@ TOPICS: tuple[Topic, ...] = (
     # everyone
     Topic("tsc/log/*", Log, None, True, "any", "service log lines (foxglove.Log)"),
     Topic("tsc/recorder/status", tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file"),
+    Topic("tsc/viewer/status", tsc.ServiceStatus, 1.0, True, "viewer",
+          "live viewer: messages drawn, rejected, gaps, backlog, dropped, lag"),
     Topic("tsc/run/summary", tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
 )
 
@@ -103,6 +108,7 @@ def _matches(pattern: str, key: str) -> bool:
     return zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key))
 
 
+@lru_cache(maxsize=4096)  # called for every message received: keep it a dict lookup
 def topic(key: str) -> Topic:
     """The registered topic a concrete key belongs to (prefix from replay tolerated)."""
     bare = strip_prefix(str(key))

@@ -28,8 +28,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import zenoh
 from foxglove_schemas_protobuf.Log_pb2 import Log
@@ -84,8 +83,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
 
 # ---- messages with metadata ------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Meta:
+class Meta(NamedTuple):  # a tuple, not a dataclass: built for every message received
     key: str
     seq: int          # publisher's sequence number, -1 when the sender used no attachment
     stamp_ns: int     # publisher's stamp, 0 when unknown
@@ -102,7 +100,10 @@ def unpack_attachment(att: zenoh.ZBytes | bytes | None) -> tuple[int, int]:
     raw = att if isinstance(att, (bytes, bytearray)) else att.to_bytes()
     if len(raw) != _ATTACHMENT.size:
         return -1, 0
-    return _ATTACHMENT.unpack(raw)
+    return _unpack(raw)
+
+
+_pack, _unpack = _ATTACHMENT.pack, _ATTACHMENT.unpack
 
 
 class GapCounter:
@@ -131,6 +132,7 @@ class GapCounter:
 class TypedPublisher:
     def __init__(self, bus: "Bus", key: str, topic: topics.Topic):
         self.key, self.topic, self.seq = key, topic, 0
+        self._type = topic.msg
         qos = dict(reliability=zenoh.Reliability.RELIABLE)
         if topic.reliable:
             qos["congestion_control"] = zenoh.CongestionControl.BLOCK
@@ -138,9 +140,13 @@ class TypedPublisher:
         self._lock = threading.Lock()
 
     def put(self, msg: Message, stamp_ns: int | None = None) -> int:
-        if not isinstance(msg, self.topic.msg):
+        if type(msg) is not self._type:
             raise TypeError(f"{self.key} carries {self.topic.schema_name}, not {type(msg).__name__}")
-        return self.put_bytes(msg.SerializeToString(), stamp_ns)
+        with self._lock:  # publishers are shared between threads (a control loop and a status timer)
+            seq = self.seq
+            self.seq = seq + 1
+        self._pub.put(msg.SerializeToString(), attachment=_pack(seq, stamp_ns or time.time_ns()))
+        return seq
 
     def put_bytes(self, payload: bytes, stamp_ns: int | None = None, seq: int | None = None) -> int:
         """Publish an already-serialised payload (replay uses this, keeping the recorded seq)."""
@@ -148,7 +154,7 @@ class TypedPublisher:
             if seq is None:
                 seq = self.seq
             self.seq = seq + 1
-        self._pub.put(payload, attachment=pack_attachment(seq, stamp_ns or time.time_ns()))
+        self._pub.put(payload, attachment=_pack(seq, stamp_ns or time.time_ns()))
         return seq
 
     def undeclare(self) -> None:
@@ -201,15 +207,18 @@ class Bus:
     def subscribe(self, keyexpr: str, callback: Callable[[Message, Meta], None]) -> zenoh.Subscriber:
         """Typed subscription: callback(msg, meta); undecodable payloads are counted and dropped."""
 
+        lookup = topics.topic
+
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             recv_ns = time.time_ns()
             try:
-                msg = topics.topic(key).msg.FromString(sample.payload.to_bytes())
+                msg = lookup(key).msg.FromString(sample.payload.to_bytes())
             except (DecodeError, topics.UnknownTopic, RuntimeError) as e:
                 self.reject(key, e)
                 return
-            seq, stamp = unpack_attachment(sample.attachment)
+            att = sample.attachment
+            seq, stamp = _unpack(att.to_bytes()) if att is not None and len(att) == 16 else (-1, 0)
             try:
                 callback(msg, Meta(key, seq, stamp, recv_ns))
             except Exception:  # a bug in one handler must not kill the zenoh thread

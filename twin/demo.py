@@ -109,3 +109,32 @@ def load(path: Path | str) -> Demo:
     except Exception as e:
         raise ValueError(f"{path}: not a tsc.Demonstration file ({e})") from e
     return Demo.from_proto(msg)
+
+
+# CSV (human-editable; the shelf emulator plays these): header `t_s,<joint names...>`, angles in DEGREES.
+
+def load_csv(path: Path | str, name: str | None = None) -> Demo:
+    path = Path(path)
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    if not lines:
+        raise ValueError(f"{path}: empty demo CSV")
+    header = [h.strip() for h in lines[0].split(",")]
+    if header[0] != "t_s" or len(header) < 2:
+        raise ValueError(f"{path}: header must be 't_s,<joint names...>', got {lines[0]!r}")
+    try:
+        rows = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+    if rows.ndim != 2 or rows.shape[1] != len(header):
+        raise ValueError(f"{path}: every row needs {len(header)} values")
+    return Demo(name or path.stem, header[1:], rows[:, 0], np.radians(rows[:, 1:]), source=f"file:{path}")
+
+
+def save_csv(demo: Demo, path: Path | str, decimals: int = 4) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    deg = np.degrees(demo.positions_rad)
+    out = [",".join(["t_s", *demo.joint_names])]
+    out += [",".join([f"{t:.4f}", *(f"{v:.{decimals}f}" for v in row)]) for t, row in zip(demo.t_s, deg)]
+    path.write_text("\n".join(out) + "\n")
+    return path

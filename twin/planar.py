@@ -89,6 +89,9 @@ class Track:
 def make_track(cfg: PlanarConfig) -> Track:
     lengths, origin = cfg.link_lengths_m, cfg.origin_m
     K = cfg.n_points
+    idx = [int(v[0]) for v in cfg.via_points]
+    if idx != sorted(set(idx)) or (idx and (idx[0] <= 1 or idx[-1] >= K - 1)):
+        raise ValueError(f"via point track indices {idx} must increase strictly inside (1, {K - 1})")
     rows = [(0, TABLE1_T1), (1, TABLE1_T2)]
     knots_u, poses = [], []
     for u, row in rows:

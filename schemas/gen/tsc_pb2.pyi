@@ -126,16 +126,18 @@ class TakeReply(_message.Message):
     def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., path: _Optional[str] = ..., samples: _Optional[int] = ...) -> None: ...
 
 class SimResetRequest(_message.Message):
-    __slots__ = ("env_id", "seed", "task", "options_json")
+    __slots__ = ("env_id", "seed", "task", "options_json", "session")
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_JSON_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
     env_id: str
     seed: int
     task: str
     options_json: str
-    def __init__(self, env_id: _Optional[str] = ..., seed: _Optional[int] = ..., task: _Optional[str] = ..., options_json: _Optional[str] = ...) -> None: ...
+    session: str
+    def __init__(self, env_id: _Optional[str] = ..., seed: _Optional[int] = ..., task: _Optional[str] = ..., options_json: _Optional[str] = ..., session: _Optional[str] = ...) -> None: ...
 
 class SimResetReply(_message.Message):
     __slots__ = ("observation", "info_json", "error")
@@ -148,10 +150,12 @@ class SimResetReply(_message.Message):
     def __init__(self, observation: _Optional[_Iterable[float]] = ..., info_json: _Optional[str] = ..., error: _Optional[str] = ...) -> None: ...
 
 class SimStepRequest(_message.Message):
-    __slots__ = ("action",)
+    __slots__ = ("action", "session")
     ACTION_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
     action: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, action: _Optional[_Iterable[float]] = ...) -> None: ...
+    session: str
+    def __init__(self, action: _Optional[_Iterable[float]] = ..., session: _Optional[str] = ...) -> None: ...
 
 class SimStepReply(_message.Message):
     __slots__ = ("observation", "reward", "terminated", "truncated", "info_json", "reward_terms", "error")
@@ -179,7 +183,7 @@ class SimStepReply(_message.Message):
     def __init__(self, observation: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., info_json: _Optional[str] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., error: _Optional[str] = ...) -> None: ...
 
 class TwinTask(_message.Message):
-    __slots__ = ("task", "sim_time_s", "episode", "step", "wheel_rad", "wheel_target_rad", "palm_dist_left_m", "palm_dist_right_m", "fingertip_x", "fingertip_y", "target_x", "target_y", "track_point", "reward_terms", "mode")
+    __slots__ = ("task", "sim_time_s", "episode", "step", "wheel_rad", "wheel_target_rad", "palm_dist_left_m", "palm_dist_right_m", "fingertip_x", "fingertip_y", "target_x", "target_y", "track_point", "reward_terms", "mode", "plan_name", "plan_points", "max_palm_dist_m", "clamped_points", "joints_rad", "wheel_final_error_rad")
     class RewardTermsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -202,6 +206,12 @@ class TwinTask(_message.Message):
     TRACK_POINT_FIELD_NUMBER: _ClassVar[int]
     REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
+    PLAN_NAME_FIELD_NUMBER: _ClassVar[int]
+    PLAN_POINTS_FIELD_NUMBER: _ClassVar[int]
+    MAX_PALM_DIST_M_FIELD_NUMBER: _ClassVar[int]
+    CLAMPED_POINTS_FIELD_NUMBER: _ClassVar[int]
+    JOINTS_RAD_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_FINAL_ERROR_RAD_FIELD_NUMBER: _ClassVar[int]
     task: str
     sim_time_s: float
     episode: int
@@ -217,7 +227,13 @@ class TwinTask(_message.Message):
     track_point: int
     reward_terms: _containers.ScalarMap[str, float]
     mode: str
-    def __init__(self, task: _Optional[str] = ..., sim_time_s: _Optional[float] = ..., episode: _Optional[int] = ..., step: _Optional[int] = ..., wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., palm_dist_left_m: _Optional[float] = ..., palm_dist_right_m: _Optional[float] = ..., fingertip_x: _Optional[float] = ..., fingertip_y: _Optional[float] = ..., target_x: _Optional[float] = ..., target_y: _Optional[float] = ..., track_point: _Optional[int] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., mode: _Optional[str] = ...) -> None: ...
+    plan_name: str
+    plan_points: int
+    max_palm_dist_m: float
+    clamped_points: int
+    joints_rad: _containers.RepeatedScalarFieldContainer[float]
+    wheel_final_error_rad: float
+    def __init__(self, task: _Optional[str] = ..., sim_time_s: _Optional[float] = ..., episode: _Optional[int] = ..., step: _Optional[int] = ..., wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., palm_dist_left_m: _Optional[float] = ..., palm_dist_right_m: _Optional[float] = ..., fingertip_x: _Optional[float] = ..., fingertip_y: _Optional[float] = ..., target_x: _Optional[float] = ..., target_y: _Optional[float] = ..., track_point: _Optional[int] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., mode: _Optional[str] = ..., plan_name: _Optional[str] = ..., plan_points: _Optional[int] = ..., max_palm_dist_m: _Optional[float] = ..., clamped_points: _Optional[int] = ..., joints_rad: _Optional[_Iterable[float]] = ..., wheel_final_error_rad: _Optional[float] = ...) -> None: ...
 
 class LearnerStep(_message.Message):
     __slots__ = ("run", "agent", "global_step", "episode", "reward", "reward_terms", "critic_loss", "actor_loss", "steps_per_s")
@@ -302,7 +318,7 @@ class Trajectory(_message.Message):
     def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., points: _Optional[_Iterable[_Union[TrajectoryPoint, _Mapping]]] = ..., period_s: _Optional[float] = ..., path: _Optional[str] = ...) -> None: ...
 
 class DriveStatus(_message.Message):
-    __slots__ = ("node_id", "joint", "state", "statusword", "fault", "error_code", "position_rad", "following_error_rad")
+    __slots__ = ("node_id", "joint", "state", "statusword", "fault", "error_code", "position_rad", "following_error_rad", "error_text", "following_error_max_rad")
     NODE_ID_FIELD_NUMBER: _ClassVar[int]
     JOINT_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
@@ -311,6 +327,8 @@ class DriveStatus(_message.Message):
     ERROR_CODE_FIELD_NUMBER: _ClassVar[int]
     POSITION_RAD_FIELD_NUMBER: _ClassVar[int]
     FOLLOWING_ERROR_RAD_FIELD_NUMBER: _ClassVar[int]
+    ERROR_TEXT_FIELD_NUMBER: _ClassVar[int]
+    FOLLOWING_ERROR_MAX_RAD_FIELD_NUMBER: _ClassVar[int]
     node_id: int
     joint: str
     state: str
@@ -319,10 +337,12 @@ class DriveStatus(_message.Message):
     error_code: int
     position_rad: float
     following_error_rad: float
-    def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ...) -> None: ...
+    error_text: str
+    following_error_max_rad: float
+    def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ..., error_text: _Optional[str] = ..., following_error_max_rad: _Optional[float] = ...) -> None: ...
 
 class ActuatorStatus(_message.Message):
-    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad")
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "cycle_s", "plans_done")
     INTERFACE_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DRIVES_FIELD_NUMBER: _ClassVar[int]
@@ -336,6 +356,16 @@ class ActuatorStatus(_message.Message):
     LAST_REJECTION_FIELD_NUMBER: _ClassVar[int]
     SETPOINTS_CLAMPED_FIELD_NUMBER: _ClassVar[int]
     TRACKING_ERROR_MAX_RAD_FIELD_NUMBER: _ClassVar[int]
+    PLAN_FIELD_NUMBER: _ClassVar[int]
+    PLAN_TO_FIRST_SETPOINT_MS_FIELD_NUMBER: _ClassVar[int]
+    WATCHDOG_HOLDS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_REJECTED_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_SENT_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    LATENESS_MAX_US_FIELD_NUMBER: _ClassVar[int]
+    ESTOP_FIELD_NUMBER: _ClassVar[int]
+    CYCLE_S_FIELD_NUMBER: _ClassVar[int]
+    PLANS_DONE_FIELD_NUMBER: _ClassVar[int]
     interface: str
     mode: str
     drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
@@ -349,7 +379,17 @@ class ActuatorStatus(_message.Message):
     last_rejection: str
     setpoints_clamped: int
     tracking_error_max_rad: float
-    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ...) -> None: ...
+    plan: str
+    plan_to_first_setpoint_ms: float
+    watchdog_holds: int
+    samples_rejected: int
+    frames_sent: int
+    frames_received: int
+    lateness_max_us: float
+    estop: bool
+    cycle_s: float
+    plans_done: int
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., cycle_s: _Optional[float] = ..., plans_done: _Optional[int] = ...) -> None: ...
 
 class EStop(_message.Message):
     __slots__ = ("engage", "reason")

@@ -38,6 +38,8 @@ class LearnerConfig:
     batch_size: int = _f(32, "transitions per update")
     memory_capacity: int = _f(15000, "replay memory size (oldest transitions are overwritten)")
     learning_starts: int = _f(1000, "env steps collected before the first update; then one update per step")
+    reward_scale: float = _f(1.0, "rewards are multiplied by this before they enter the replay memory "
+                                  "(keeps Q near 1; metrics stay unscaled)")
     ou_theta: float = _f(0.15, "Ornstein-Uhlenbeck mean reversion theta (eq. 5)")
     ou_sigma: float = _f(0.3, "OU noise scale sigma, as a fraction of the action bound")
     ou_dt: float = _f(1.0, "OU time step dt (eq. 5 discretised per control step)")

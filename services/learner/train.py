@@ -213,12 +213,12 @@ class Trainer:
             next_obs, rew, term = obs.copy(), np.zeros(n), np.zeros(n, dtype=bool)
             ended = np.zeros(n, dtype=bool)
             for i in np.flatnonzero(active):
-                o, r, te, tr, info = self.envs[i].step(action[i].astype(np.float32))
+                o, r, te, tr, info = self.envs[i].step(action[i])
                 next_obs[i], rew[i], term[i], ended[i] = np.ravel(o), r, te, te or tr
                 for k, v in (info.get("reward_terms") or {}).items():
                     ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
                 last_info[i] = info
-            self.replay.add(active, obs, action, rew, next_obs, term)
+            self.replay.add(active, obs, action, rew * cfg.reward_scale, next_obs, term)
             ep_ret[active] += rew[active]
             ep_len[active] += 1
             self.total_steps[active] += 1
@@ -293,7 +293,7 @@ class Trainer:
         while running.any():
             action = self.agent.act(obs)
             for i in np.flatnonzero(running):
-                o, r, te, tr, info = self.envs[i].step(action[i].astype(np.float32))
+                o, r, te, tr, info = self.envs[i].step(action[i])
                 obs[i] = np.ravel(o)
                 out[i]["rewards"].append(float(r))
                 out[i]["actions"].append(action[i].tolist())

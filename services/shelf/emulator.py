@@ -57,9 +57,10 @@ class EmulatorConfig:
     seed: int = 0
     rate_hz: float = protocol.DEFAULT_RATE_HZ  # power-up sample rate; the host may change it
     hold_zero_s: float = 0.0          # still zero pose (arms drooping) before the movement
-    ramp_s: float = 1.0               # smooth move from the zero pose to the trajectory's start
+    ramp_s: float = 1.0               # smooth move from the zero pose to the start (and back, looping)
     at_end: str = "loop"              # "loop": replay after rest_s; "hold": keep the last pose
     rest_s: float = 1.0               # pause on the first pose between loops
+    return_s: float = 0.0             # looping: time to move back to the first pose (0: as long as the take)
     noise_deg: float = 0.5            # white sensor noise, std, per sample and channel
     vibration_deg: float = 0.3        # amplitude of the frame's mechanical vibration
     vibration_hz: tuple[float, float] = (8.0, 14.0)  # its frequency range (one per channel)
@@ -166,11 +167,14 @@ class Demonstrator:
             out[ramp] = (1 - a) * self.zero_robot + a * self.start
         tp = t[play] - (cfg.hold_zero_s + cfg.ramp_s if cfg.hold_zero_s > 0 else 0.0)
         if cfg.at_end == "loop":
-            period = self.duration + cfg.rest_s
+            # play, move back to the first pose as smoothly as the ramp, rest there, again
+            back = cfg.return_s if cfg.return_s > 0 else self.duration
+            period = self.duration + back + cfg.rest_s
             tp = np.mod(tp, period)
-            resting = tp > self.duration
             vals = self.spline(np.minimum(tp, self.duration))
-            vals[resting] = self.start
+            returning = tp > self.duration
+            a = min_jerk((tp[returning] - self.duration) / back)[:, None]
+            vals[returning] = (1 - a) * self.last + a * self.start
         else:
             vals = self.spline(np.minimum(tp, self.duration))
         out[play] = vals
@@ -219,12 +223,12 @@ class Sensor:
         measured = (shelf_deg + self.rng.normal(0.0, cfg.noise_deg, len(shelf_deg))
                     + cfg.vibration_deg * np.sin(2 * np.pi * self.vib_hz * t_s + self.vib_phase))
         c = np.clip(np.rint(shelf_deg_to_counts(self.true_cal, measured)), 0, protocol.COUNT_MAX)
-        rail = 0
+        on_rail = set()
         for ch, lo, hi in self.spots:
             if lo <= shelf_deg[ch] <= hi:
                 c[ch] = protocol.COUNT_MAX  # the wiper lifts off the worn track: open, pulled up
-                rail += 1
-        return c.astype(int), rail
+                on_rail.add(ch)  # spots may overlap: one reading is one reading
+        return c.astype(int), len(on_rail)
 
 
 # ---- the link --------------------------------------------------------------------------
@@ -257,16 +261,16 @@ class PtyLink:
         buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
         return int.from_bytes(buf, sys.byteorder)
 
-    def write(self, data: bytes, block: bool) -> bool:
+    def write(self, data: bytes, block: bool, give_up_s: float = 5.0) -> bool:
         view = memoryview(data)
+        deadline = time.monotonic() + give_up_s
         while view:
             try:
                 n = os.write(self.master, view)
                 view = view[n:]
             except BlockingIOError:
-                if not block:
-                    if len(view) == len(data):
-                        return False  # nothing went out: the frame is simply not sent
+                if (not block and len(view) == len(data)) or time.monotonic() > deadline:
+                    return False  # nothing (more) went out: nobody is reading
                 select.select([], [self.master], [], 0.05)  # never leave half a frame behind
         return True
 
@@ -365,11 +369,16 @@ class Board:
             log.info("command %s%s -> %s", name, f" {f.values[0]}" if f.values else "",
                      "ok" if result == 0 else "refused")
 
+    @staticmethod
+    def _body_bytes(flen: int) -> np.ndarray:
+        return np.r_[4:10, protocol.HEADER_LEN:flen]
+
     # device -> host
     def emit(self) -> None:
         cfg, rng, m = self.cfg, self.rng, self.m
         t = self.timeline_s
-        true_shelf = self.demo.shelf_deg(t)[0]
+        robot = self.demo.robot_deg(t)
+        true_shelf = robot_to_shelf_deg(self.shelf, self.demo.joints, robot)[0]
         counts, rail = self.sensor.counts(t, true_shelf)
         frame = bytearray(protocol.samples(self.seq, self.clock_us, counts))
         m.frames_generated += 1
@@ -379,7 +388,9 @@ class Board:
             fate = "dropped"
         elif u[1] < cfg.corrupt_rate:
             fate = "corrupted"
-            i = int(rng.integers(2, len(frame)))  # anywhere after the sync
+            # Anywhere in seq, time, counts or CRC: the CRC must catch it. (Version and channel
+            # count damage is the "malformed" kind below.)
+            i = int(rng.choice(self._body_bytes(len(frame))))
             frame[i] ^= int(rng.integers(1, 256))
         elif u[2] < cfg.malformed_rate:
             fate = "malformed"
@@ -408,9 +419,8 @@ class Board:
         else:
             setattr(m, f"frames_{fate}", getattr(m, f"frames_{fate}") + 1)
         if self.truth:
-            robot = self.demo.robot_deg(t)[0]
             self.truth_csv.writerow([self.boot, self.seq, self.clock_us, f"{t:.6f}", fate,
-                                     *(f"{x:.5f}" for x in robot)])
+                                     *(f"{x:.5f}" for x in robot[0])])
         period_us = int(round(1e6 / self.rate_hz))
         self.seq = (self.seq + 1) & 0xFFFF
         self.clock_us += period_us
@@ -429,18 +439,30 @@ class Board:
             self.truth.close()
 
 
-def drain(link, timeout: float = 5.0) -> None:
-    """Wait until the host has read everything (so an unplug loses nothing already counted)."""
+def drain(link, timeout: float = 10.0, settle_s: float = 0.1) -> None:
+    """Wait until the host has read everything (so an unplug loses nothing already counted).
+
+    The pty's input queue can read empty while the kernel still holds written bytes in its flip
+    buffer, so the queue must stay empty for settle_s.
+    """
     deadline = time.monotonic() + timeout
-    while link.unread() > 0 and time.monotonic() < deadline:
+    empty_since = None
+    while time.monotonic() < deadline:
+        if link.unread() > 0:
+            empty_since = None
+        elif empty_since is None:
+            empty_since = time.monotonic()
+        elif time.monotonic() - empty_since >= settle_s:
+            return
         time.sleep(0.002)
+    log.warning("host did not read everything within %.0f s; %d bytes left", timeout, link.unread())
 
 
 def main(args: argparse.Namespace) -> int:
     setup_logging("shelf-emulator", args.verbose)
     cfg = EmulatorConfig(
         seed=args.seed, rate_hz=args.rate, hold_zero_s=args.hold_zero, ramp_s=args.ramp, at_end=args.at_end,
-        rest_s=args.rest, noise_deg=args.noise_deg, vibration_deg=args.vibration_deg,
+        rest_s=args.rest, return_s=args.return_s, noise_deg=args.noise_deg, vibration_deg=args.vibration_deg,
         zero_offset_counts=args.zero_offset_counts, dead_spots=args.dead_spots,
         dead_spot_width_deg=args.dead_spot_width_deg, corrupt_rate=args.corrupt_rate,
         malformed_rate=args.malformed_rate, garbage_rate=args.garbage_rate, drop_rate=args.drop_rate,
@@ -522,9 +544,8 @@ def main(args: argparse.Namespace) -> int:
                 continue
             now = time.monotonic()
             if now < next_t:
-                r, _, _ = select.select([link.fileno()], [], [], next_t - now)
-                if r:
-                    continue  # a command first; the frame is still due at next_t
+                # Sleep until the frame is due, waking early for a command.
+                select.select([link.fileno()], [], [], next_t - now)
                 continue
             board.emit()
             since_vanish += 1
@@ -574,6 +595,8 @@ if __name__ == "__main__":
     g.add_argument("--at-end", choices=["loop", "hold"], default="loop",
                    help="when the trajectory ends: replay it after --rest, or hold the last pose (default %(default)s)")
     g.add_argument("--rest", type=float, default=1.0, metavar="S", help="pause between loops (default %(default)s)")
+    g.add_argument("--return-s", type=float, default=0.0, metavar="S",
+                   help="looping: seconds to move back to the first pose (default 0: as long as the trajectory)")
     g = ap.add_argument_group("measurement errors (paper, section 3.2)")
     g.add_argument("--noise-deg", type=float, default=0.5, help="sensor noise std, degrees (default %(default)s)")
     g.add_argument("--vibration-deg", type=float, default=0.3,

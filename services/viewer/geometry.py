@@ -145,20 +145,23 @@ def _color(g: Geom, style: Style) -> list[int]:
     return [r, gg, b, style.alpha if style.alpha is not None else a]
 
 
-def log_geoms(root: str, bodies: dict[str, list[Geom]], style: Style = Style(), static: bool = True) -> None:
-    """Draw every body's geoms under `<root>/<body>/...`, one batch per primitive kind.
+def log_geoms(root: str, bodies: dict[str, list[Geom]], style: Style = Style(), static: bool = True,
+              replaces: set[str] = frozenset()) -> set[str]:
+    """Draw every body's geoms under `<root>/<body>/geom/<kind>`, one batch per primitive kind.
 
     The body's pose is a Transform3D on `<root>/<body>` logged separately, so a moving arm only
-    costs one transform per body per frame; the geometry itself is logged once.
+    costs one transform per body per frame; the geometry itself is logged once. Returns the entity
+    paths drawn; paths of an earlier drawing (`replaces`) that this one lacks are cleared.
     """
+    drawn: set[str] = set()
     for body, geoms in bodies.items():
         base = f"{root}/{rr.escape_entity_path_part(body)}"
-        rr.log(f"{base}/geom", rr.Clear(recursive=True), static=static)
         by_kind: dict[str, list[Geom]] = {}
         for g in geoms:
             by_kind.setdefault(g.kind, []).append(g)
         for kind, gs in by_kind.items():
             path = f"{base}/geom/{kind}"
+            drawn.add(path)
             colors = [_color(g, style) for g in gs]
             quats = [rr.Quaternion(xyzw=g.quat_xyzw) for g in gs]
             if kind == "box":
@@ -182,6 +185,9 @@ def log_geoms(root: str, bodies: dict[str, list[Geom]], style: Style = Style(), 
                     verts = Rotation.from_quat(g.quat_xyzw).apply(g.vertices) + g.pos
                     rr.log(f"{path}/{i}", rr.Mesh3D(vertex_positions=verts, triangle_indices=g.faces,
                                                     albedo_factor=colors[i]), static=static)
+    for gone in sorted(set(replaces) - drawn):
+        rr.log(gone, rr.Clear(recursive=True), static=static)
+    return drawn
 
 
 def body_pose(translation, quat_xyzw) -> rr.Transform3D:
@@ -249,6 +255,36 @@ class Kinematics:
         mujoco.mj_kinematics(self.model, self.data)
         return {name: (self.data.xpos[b + 1].copy(), _wxyz_to_xyzw(self.data.xquat[b + 1]))
                 for b, name in enumerate(self.bodies)}
+
+
+def load_models(spec: str, search_root: Path) -> list[Kinematics]:
+    """`--model`: "auto" (the twin's BHR and planar models from twin/, else an MJCF file under
+    twin/ naming every BHR joint), "bhr", "planar", "none", or a path to an MJCF file."""
+    if spec == "none":
+        return []
+    if spec not in ("auto", "bhr", "planar"):
+        return [Kinematics.load(spec)]
+    import mujoco
+    out = []
+    if spec in ("auto", "bhr"):
+        try:
+            from twin.bhr import BHRConfig, mjcf as bhr_mjcf
+            out.append(Kinematics(mujoco.MjModel.from_xml_string(bhr_mjcf(BHRConfig())), "twin.bhr"))
+        except ImportError:
+            if spec == "bhr":
+                raise
+    if spec in ("auto", "planar"):
+        try:
+            from twin.planar import PlanarConfig, mjcf as planar_mjcf
+            out.append(Kinematics(mujoco.MjModel.from_xml_string(planar_mjcf(PlanarConfig())), "twin.planar"))
+        except ImportError:
+            if spec == "planar":
+                raise
+    if not out:
+        path = find_model(search_root)
+        if path is not None:
+            out.append(Kinematics.load(path))
+    return out
 
 
 def find_model(search_root: Path) -> Path | None:

@@ -26,6 +26,7 @@ from google.protobuf.message import DecodeError, Message
 from schemas import topics
 from services.bus import GapCounter, Meta
 from services.viewer import blueprint as bp
+from twin.robot import BHR_JOINTS
 from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
 
 log = logging.getLogger("tsc.viewer")
@@ -113,6 +114,8 @@ class _PoseLayer:
     last_drawn_ns: int = -(1 << 62)
     pending: tuple | None = None     # (wall_ns, names, positions) not yet drawn
     drawn_geometry: bool = False
+    kin: Kinematics | None = None    # the model this copy is posed with
+    geom_paths: set[str] = field(default_factory=set)
 
 
 def _deg(values) -> list[float]:
@@ -126,8 +129,12 @@ def _wall(meta: Meta) -> int:
 class TwinRecording:
     """Draws tsc-twin's streams into the current Rerun recording."""
 
-    def __init__(self, kinematics: Kinematics | None = None, pose_hz: float = 30.0) -> None:
-        self.kin = kinematics
+    def __init__(self, kinematics: list[Kinematics] | None = None, pose_hz: float = 30.0,
+                 draw_model: bool = False) -> None:
+        """kinematics: models for the ghost and drive copies; each copy uses the first that knows its
+        joints (the BHR model for exp2, the planar arm for exp1). draw_model: draw the twin from the
+        first model until the sim's SceneUpdate arrives (for recordings without a scene)."""
+        self.kins = list(kinematics or [])
         self.pose_period_ns = int(1e9 / pose_hz) if pose_hz > 0 else 0
         self.series = SeriesBuffer()
         self.received: Counter[str] = Counter()
@@ -140,8 +147,8 @@ class TwinRecording:
         self.last_wall_ns = 0
         self.joints_seen: list[str] = []
         self._scene_digest: bytes | None = None
-        self._scene_bodies: set[str] = set()
-        self._arm_geoms: dict[str, list[Geom]] = {}
+        self._twin_geom_paths: set[str] = set()
+        self._arm_geoms: dict[int, dict[str, list[Geom]]] = {}
         self._layers = {
             "ghost": _PoseLayer(bp.GHOST, GHOST_STYLE),
             "command": _PoseLayer(bp.DRIVES_COMMAND, COMMAND_STYLE),
@@ -149,7 +156,7 @@ class TwinRecording:
         }
         self._tf_layer = _PoseLayer(bp.TWIN, Style())
         self._reject_log_at: dict[str, float] = {}
-        self._blueprint_joints: tuple[str, ...] = ()
+        self._blueprint_joints: tuple[str, ...] = BHR_JOINTS  # what open_output's blueprint shows
         self.handlers = {
             "tsc/shelf/raw": self._shelf_raw, "tsc/shelf/joints": self._shelf_joints,
             "tsc/shelf/status": self._shelf_status, "tsc/demo/*": self._demo,
@@ -162,12 +169,8 @@ class TwinRecording:
             "tsc/recorder/status": self._recorder_status, "tsc/run/summary": self._run_summary,
             "tsc/viewer/status": lambda msg, meta: None,  # our own heartbeat: drawn locally already
         }
-        if self.kin is not None:
-            all_geoms = from_mujoco(self.kin.model)
-            arm = self.kin.arm_bodies()
-            self._arm_geoms = {b: g for b, g in all_geoms.items() if b in arm}
-            # Until the sim's SceneUpdate arrives, draw the twin from the same model.
-            log_geoms(bp.TWIN, {b: g for b, g in all_geoms.items() if b != "world"})
+        if draw_model and self.kins:
+            self._twin_geom_paths = log_geoms(bp.TWIN, from_mujoco(self.kins[0].model))
 
     # ---- entry points -------------------------------------------------------------------
     def ingest(self, key: str, payload: bytes, meta: Meta, schema_name: str | None = None) -> bool:
@@ -241,26 +244,36 @@ class TwinRecording:
                 self._blueprint_joints = tuple(self.joints_seen)
                 rr.send_blueprint(bp.make_blueprint(self._blueprint_joints), make_active=True, make_default=True)
 
+    def _arm(self, kin: Kinematics) -> dict[str, list[Geom]]:
+        if id(kin) not in self._arm_geoms:
+            arm = kin.arm_bodies()
+            self._arm_geoms[id(kin)] = {b: g for b, g in from_mujoco(kin.model).items() if b in arm}
+        return self._arm_geoms[id(kin)]
+
     def _pose_layer(self, name: str, wall: int, names, positions) -> None:
-        if self.kin is None or not self.kin.knows(names):
-            return
         layer = self._layers[name]
+        if layer.kin is None or not layer.kin.knows(names):
+            layer.kin = next((k for k in self.kins if k.knows(names)), None)
+            if layer.kin is None:
+                return
+            layer.drawn_geometry = False
         layer.pending = (wall, list(names), list(positions))
         if wall - layer.last_drawn_ns >= self.pose_period_ns:
             self._draw_pending(layer)
 
     def _draw_pending(self, layer: _PoseLayer) -> None:
-        if layer.pending is None or self.kin is None:
+        if layer.pending is None or layer.kin is None:
             return
         wall, names, positions = layer.pending
         layer.pending = None
         layer.last_drawn_ns = wall
+        arm = self._arm(layer.kin)
         if not layer.drawn_geometry:
-            log_geoms(layer.root, self._arm_geoms, layer.style)
+            layer.geom_paths = log_geoms(layer.root, arm, layer.style, replaces=layer.geom_paths)
             layer.drawn_geometry = True
         self._at(wall)
-        for body, (pos, quat) in self.kin.poses(names, positions).items():
-            if body in self._arm_geoms:
+        for body, (pos, quat) in layer.kin.poses(names, positions).items():
+            if body in arm:
                 rr.log(f"{layer.root}/{bp.part(body)}", body_pose(pos, quat))
 
     def _draw_pending_tf(self) -> None:
@@ -351,13 +364,8 @@ class TwinRecording:
         if digest == self._scene_digest:
             return  # the sim repeats its scene every few seconds for late joiners; draw it once
         self._scene_digest = digest
-        bodies = from_scene_update(msg)
-        if self.kin is not None and not self._scene_bodies:
-            rr.log(bp.TWIN, rr.Clear(recursive=True), static=True)  # replace the model's own drawing
-        for gone in self._scene_bodies - set(bodies):
-            rr.log(f"{bp.TWIN}/{bp.part(gone)}/geom", rr.Clear(recursive=True), static=True)
-        self._scene_bodies = set(bodies)
-        log_geoms(bp.TWIN, bodies)
+        # Replaces the previous scene, or the drawing from --model made before the first scene.
+        self._twin_geom_paths = log_geoms(bp.TWIN, from_scene_update(msg), replaces=self._twin_geom_paths)
 
     def _twin_task(self, msg, meta: Meta) -> None:
         self.sim_time_s = msg.sim_time_s
@@ -471,8 +479,10 @@ class TwinRecording:
         lines += ["", "| key | received | gaps | rejected |", "|---|---|---|---|"]
         for key in sorted(set(self.received) | set(self.rejected)):
             lines.append(f"| `{key}` | {self.received[key]} | {self.gaps.gaps[key]} | {self.rejected[key]} |")
-        if self.kin is None:
-            lines.append("\nghost and drive poses off: no MJCF model (give `--model twin.xml`)")
+        if not self.kins:
+            lines.append("\nghost and drive poses off: no MJCF model (see `--model`)")
+        else:
+            lines.append("\nghost / drive poses from: " + ", ".join(k.path for k in self.kins))
         if self.last_error:
             lines.append(f"\nlast rejection: {self.last_error}")
         return "\n".join(lines)

@@ -1,0 +1,161 @@
+"""Bus figures: round trip and throughput through the typed layer vs raw zenoh-python.
+
+All variants run in this process, back to back, over two sessions on loopback TCP:
+- RTT: ping on one key, the other session echoes on another, median over N round trips.
+- Throughput: one session floods small messages (reliable + BLOCK) for a fixed time, the
+  other counts what arrives; messages/s received.
+
+Variants: `raw` = zenoh-python carrying the protobuf message, encoded before put and decoded in
+the subscriber by hand (what a program moving the same messages without our layer does);
+`bytes` = zenoh-python moving pre-encoded bytes that nobody decodes (the floor); `typed` =
+Bus.publisher().put(msg) / Bus.subscribe() (registry lookup, type check, seq + stamp
+attachment, decode, Meta). The target ratios (RTT <= 1.2x, throughput >= 0.8x) are typed/raw.
+"""
+from __future__ import annotations
+
+import socket
+import statistics
+import sys
+import threading
+import time
+
+import zenoh
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, make_config
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rtt_raw(a: zenoh.Session, b: zenoh.Session, n: int, decode: bool) -> float:
+    msg = tsc.RunSummary(fields={"x": "ping"})
+    payload = msg.SerializeToString()
+    got = threading.Event()
+    pong_pub = b.declare_publisher("tsc/bench/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def echo(s):
+        if decode:
+            m = tsc.RunSummary.FromString(s.payload.to_bytes())
+            pong_pub.put(tsc.EStop(reason=m.fields["x"]).SerializeToString())
+        else:
+            pong_pub.put(s.payload)
+
+    def back(s):
+        if decode:
+            tsc.EStop.FromString(s.payload.to_bytes())
+        got.set()
+
+    s1 = b.declare_subscriber("tsc/bench/ping", echo)
+    s2 = a.declare_subscriber("tsc/bench/pong", back)
+    ping = a.declare_publisher("tsc/bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.5)
+    times = []
+    for _ in range(n):
+        got.clear()
+        t0 = time.perf_counter()
+        ping.put(msg.SerializeToString() if decode else payload)
+        got.wait(2)
+        times.append(time.perf_counter() - t0)
+    for e in (s1, s2, ping, pong_pub):
+        e.undeclare()
+    return statistics.median(times)
+
+
+def rtt_typed(a: Bus, b: Bus, n: int) -> float:
+    # Two registered reliable keys stand in for ping/pong.
+    got = threading.Event()
+    pong = b.publisher("tsc/actuator/estop")
+    b.subscribe("tsc/run/summary", lambda m, meta: pong.put(tsc.EStop(reason=m.fields["x"])))
+    a.subscribe("tsc/actuator/estop", lambda m, meta: got.set())
+    ping = a.publisher("tsc/run/summary")
+    msg = tsc.RunSummary(fields={"x": "ping"})
+    time.sleep(0.5)
+    times = []
+    for _ in range(n):
+        got.clear()
+        t0 = time.perf_counter()
+        ping.put(msg)
+        got.wait(2)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def throughput_raw(a: zenoh.Session, b: zenoh.Session, seconds: float, decode: bool) -> float:
+    count = [0]
+
+    def on(s):
+        if decode:
+            tsc.ShelfStatus.FromString(s.payload.to_bytes())
+        count[0] += 1
+
+    sub = b.declare_subscriber("tsc/bench/flood", on)
+    pub = a.declare_publisher("tsc/bench/flood", congestion_control=zenoh.CongestionControl.BLOCK,
+                              reliability=zenoh.Reliability.RELIABLE)
+    msg = tsc.ShelfStatus(frames_good=123456, port="/dev/ttyUSB0")
+    payload = msg.SerializeToString()
+    time.sleep(0.5)
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        for _ in range(200):
+            pub.put(msg.SerializeToString() if decode else payload)
+    time.sleep(0.3)
+    n = count[0]
+    sub.undeclare()
+    pub.undeclare()
+    return n / seconds
+
+
+def throughput_typed(a: Bus, b: Bus, seconds: float) -> float:
+    count = [0]
+    b.subscribe("tsc/shelf/status", lambda m, meta: count.__setitem__(0, count[0] + 1))
+    pub = a.publisher("tsc/shelf/status")
+    msg = tsc.ShelfStatus(frames_good=123456, port="/dev/ttyUSB0")
+    time.sleep(0.5)
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        for _ in range(200):
+            pub.put(msg)
+    time.sleep(0.3)
+    return count[0] / seconds
+
+
+def main(quick: bool = False) -> dict:
+    n = 500 if quick else 3000
+    seconds = 2.0 if quick else 8.0
+    port = free_port()
+    res = {}
+    ra, rb = zenoh.open(make_config(port=port)), zenoh.open(make_config(port=port))
+    time.sleep(0.5)
+    res["rtt_bytes_us"] = rtt_raw(ra, rb, n, decode=False) * 1e6
+    res["rtt_raw_us"] = rtt_raw(ra, rb, n, decode=True) * 1e6
+    res["throughput_bytes_msgs_s"] = throughput_raw(ra, rb, seconds, decode=False)
+    res["throughput_raw_msgs_s"] = throughput_raw(ra, rb, seconds, decode=True)
+    ra.close(); rb.close()
+    port = free_port()
+    ta, tb = Bus.open("bench-a", make_config(port=port)), Bus.open("bench-b", make_config(port=port))
+    time.sleep(0.5)
+    res["rtt_typed_us"] = rtt_typed(ta, tb, n) * 1e6
+    res["throughput_typed_msgs_s"] = throughput_typed(ta, tb, seconds)
+    ta.close(); tb.close()
+    res["rtt_ratio_typed_over_raw"] = res["rtt_typed_us"] / res["rtt_raw_us"]
+    res["throughput_ratio_typed_over_raw"] = res["throughput_typed_msgs_s"] / res["throughput_raw_msgs_s"]
+    res["rtt_ratio_typed_over_bytes"] = res["rtt_typed_us"] / res["rtt_bytes_us"]
+    res["throughput_ratio_typed_over_bytes"] = res["throughput_typed_msgs_s"] / res["throughput_bytes_msgs_s"]
+    print(f"bus, two sessions on loopback TCP, {n} round trips, {seconds:.0f} s floods:")
+    print(f"  RTT median   bytes {res['rtt_bytes_us']:8.1f} us  raw {res['rtt_raw_us']:8.1f} us  "
+          f"typed {res['rtt_typed_us']:8.1f} us  typed/raw {res['rtt_ratio_typed_over_raw']:.2f} (target <= 1.2), "
+          f"typed/bytes {res['rtt_ratio_typed_over_bytes']:.2f}")
+    print(f"  throughput   bytes {res['throughput_bytes_msgs_s']:8.0f} /s  raw {res['throughput_raw_msgs_s']:8.0f} /s  "
+          f"typed {res['throughput_typed_msgs_s']:8.0f} /s  typed/raw {res['throughput_ratio_typed_over_raw']:.2f} "
+          f"(target >= 0.8), typed/bytes {res['throughput_ratio_typed_over_bytes']:.2f}")
+    return {k: round(v, 3) for k, v in res.items()}
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)

@@ -1,0 +1,117 @@
+"""Learner speed: per-update cost against bare torch DDPG, batched-agent throughput, exp2 run time.
+
+    python -m bench learner [--quick]
+
+Baselines are measured in the same process: the update cost is a ratio to a textbook
+nn.Linear + torch.optim.Adam DDPG update of the same size (services/learner/reference.py); the
+batched throughput is a ratio to one agent in the same loop. Whole `make exp1` / `make exp2`
+times are read from the newest full runs' summary.json under recordings/runs/ (not rerun here).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.learner.config import load_config
+from services.learner.ddpg import AgentParams, BatchedDDPG, Replay
+from services.learner.reference import PlainDDPG
+from services.learner.train import Trainer, agent_specs, make_env
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def time_updates(fn, n: int) -> float:
+    for _ in range(20):
+        fn()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t) / n
+
+
+def update_cost(cfg, n_updates: int) -> dict:
+    """Seconds per update: ours (sampling from the replay included) vs bare torch on a fixed batch."""
+    obs_dim, act_dim = 10, 6                      # exp2 sizes
+    hp = AgentParams.uniform([0], cfg.actor_lr, cfg.critic_lr, cfg.gamma, cfg.tau, cfg.batch_size)
+    agent = BatchedDDPG(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), cfg.hidden, hp)
+    replay = Replay([np.random.default_rng(0)], cfg.memory_capacity, obs_dim, act_dim)
+    rng = np.random.default_rng(1)
+    for _ in range(2000):
+        replay.add(np.array([True]), rng.normal(size=(1, obs_dim)), rng.uniform(-1, 1, (1, act_dim)),
+                   rng.normal(size=1), rng.normal(size=(1, obs_dim)), np.zeros(1))
+    mask, bs = np.array([True]), np.array([cfg.batch_size])
+    ours = time_updates(lambda: agent.update(replay.sample(bs, mask), mask), n_updates)
+    plain = PlainDDPG(obs_dim, act_dim, cfg.hidden, 1.0, 0.0, cfg.actor_lr, cfg.critic_lr, cfg.gamma, cfg.tau)
+    b = cfg.batch_size
+    s, a, r = torch.randn(b, obs_dim), torch.rand(b, act_dim), torch.randn(b, 1)
+    s2, d = torch.randn(b, obs_dim), torch.zeros(b, 1)
+    bare = time_updates(lambda: plain.update(s, a, r, s2, d), n_updates)
+    return {"ours_s": ours, "bare_torch_s": bare, "ratio": ours / bare}
+
+
+def throughput(cfg, n_agents: int, steps: int) -> float:
+    """Agent-steps per second of the full loop (env step + act + store + update) on exp2."""
+    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=50, episodes=10_000)
+    specs = agent_specs(c, ("tsc",))
+    tr = Trainer(c, specs, [make_env(c, True) for _ in specs])
+    tr.run(max_steps=60)                          # warm-up: past learning_starts, updates running
+    t = time.perf_counter()
+    tr.run(max_steps=60 + steps)
+    return n_agents * steps / (time.perf_counter() - t)
+
+
+def newest_full_run(name: str) -> dict | None:
+    runs = sorted((ROOT / "recordings" / "runs").glob(f"{name}-2*/summary.json"))
+    return json.loads(runs[-1].read_text()) if runs else None
+
+
+def main(quick: bool = False) -> dict:
+    torch.set_num_threads(1)
+    cfg = load_config("exp2")
+    res: dict = {}
+    upd = update_cost(cfg, 200 if quick else 2000)
+    res["update"] = upd
+    steps = 300 if quick else 2000
+    sps = {n: throughput(cfg, n, steps) for n in (1, 4, 10)}
+    res["agent_steps_per_s"] = sps
+    res["batched_speedup"] = {n: sps[n] / sps[1] for n in sps}
+    # One exp2 run: 500 episodes x 200 steps, an update each step, one agent.
+    total = cfg.episodes * 200
+    if quick:
+        res["exp2_run_s"] = total / sps[1]
+        res["exp2_run_measured"] = False
+    else:
+        c = cfg.replace(seeds=[0])
+        tr = Trainer(c, agent_specs(c, ("tsc",)), [make_env(c, True)])
+        t = time.perf_counter()
+        tr.run()
+        res["exp2_run_s"] = time.perf_counter() - t
+        res["exp2_run_measured"] = True
+    for name in ("exp1", "exp2"):
+        s = newest_full_run(name)
+        res[f"make_{name}_s"] = None if s is None else s["wall_s"]
+
+    print(f"{'figure':58s} {'value':>12s} {'baseline':>12s} {'ratio':>7s}  target")
+    print(f"{'DDPG update, exp2 size (hidden %d, batch %d), ms' % (cfg.hidden, cfg.batch_size):58s} "
+          f"{upd['ours_s'] * 1e3:12.3f} {upd['bare_torch_s'] * 1e3:12.3f} {upd['ratio']:7.2f}  <= 1.3 x bare torch")
+    for n in (1, 4, 10):
+        print(f"{'agent-steps/s, %2d batched agent(s) on BHRSteer (full loop)' % n:58s} {sps[n]:12.0f} "
+              f"{sps[1]:12.0f} {sps[n] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if n == 10 else ""))
+    paper = 6.7 * 3600
+    tag = "measured" if res["exp2_run_measured"] else "extrapolated from 1-agent rate"
+    print(f"{'one exp2 run, 100k steps + updates, s (' + tag + ')':58s} {res['exp2_run_s']:12.0f} "
+          f"{paper:12.0f} {res['exp2_run_s'] / paper:7.4f}  < 300 s (paper 6.7 h)")
+    for name, target in (("exp1", 3600), ("exp2", 900)):
+        v = res[f"make_{name}_s"]
+        print(f"{'make ' + name + ' wall time, s (newest full run)':58s} "
+              f"{(f'{v:12.0f}' if v is not None else '    not run')} {target:12d} "
+              f"{(f'{v / target:7.2f}' if v is not None else '      -')}  < {target // 60} min")
+    return res
+
+
+if __name__ == "__main__":
+    main(quick=True)

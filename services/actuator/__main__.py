@@ -1,0 +1,170 @@
+"""Actuator: streams planned or mirrored joint angles to CiA 402 servo drives over CANopen.
+
+Every 4 ms (the robot config's cycle) it sends a SYNC and one RPDO per drive carrying the
+controlword and a target position (0x607A, cyclic synchronous position mode), and reads
+statusword and actual position back from the drives' TPDOs. Every set-point goes through one
+safety guard (joint limits, velocity and acceleration limits); plans with NaN/inf, times that
+don't increase or unknown joints are rejected before anything moves.
+
+  in:  tsc/plan/trajectory (plan mode), tsc/twin/joints (mirror mode), tsc/actuator/estop
+  out: tsc/actuator/command, tsc/actuator/feedback, tsc/actuator/status, tsc/can/frames
+
+With --can virtual (the default) the drives are emulated in this same process (python-can's
+virtual bus only connects buses of one process); any other interface talks to real drives,
+or to `python -m services.actuator.emulator --can <same interface>` in another process.
+
+    python -m services.actuator                               # emulated drives, plan mode
+    python -m services.actuator --mode mirror                 # follow the twin live
+    python -m services.actuator --can socketcan:can0          # the real robot
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+import can
+import numpy as np
+from foxglove_schemas_protobuf.JointState_pb2 import JointState
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+
+from schemas.gen import tsc_pb2 as tsc
+from services.actuator import config as robot_config
+from services.actuator.emulator import DriveEmulator, parse_can
+from services.actuator.master import BringUpError, DriveMaster, FrameTap
+from services.actuator.safety import PlanRejected
+from services.actuator.streaming import ActuatorCore, StreamConfig
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+
+log = logging.getLogger("tsc.actuator")
+
+
+class BusSink:
+    """ActuatorCore outputs -> the Zenoh bus."""
+
+    def __init__(self, bus: Bus, names: tuple[str, ...], channel: str):
+        self.bus, self.names, self.channel = bus, names, channel
+        self.command = bus.publisher("tsc/actuator/command")
+        self.feedback = bus.publisher("tsc/actuator/feedback")
+        self.frames = bus.publisher("tsc/can/frames")
+        self.status_pub = bus.publisher("tsc/actuator/status")
+
+    def _joints(self, stamp_ns: int, values: np.ndarray) -> JointStates:
+        msg = JointStates(joints=[JointState(name=n, position=float(v)) for n, v in zip(self.names, values)])
+        msg.timestamp.FromNanoseconds(stamp_ns)
+        return msg
+
+    def cycle(self, stamp_ns, command, actual, frames) -> None:
+        self.command.put(self._joints(stamp_ns, command), stamp_ns)
+        self.feedback.put(self._joints(stamp_ns, actual), stamp_ns)
+        if frames:
+            batch = tsc.CanFrames(channel=self.channel)
+            for f in frames:
+                batch.frames.add(arbitration_id=f.arbitration_id, is_extended_id=f.is_extended_id,
+                                 data=bytes(f.data), is_rx=f.is_rx, timestamp_s=f.timestamp)
+            self.frames.put(batch, stamp_ns)
+
+    def status(self, msg) -> None:
+        self.status_pub.put(msg)
+
+    def say(self, level: int, text: str) -> None:
+        print(text, flush=True)
+        self.bus.log(level, text)
+
+
+def parse_fault_drill(spec: str) -> tuple[int, float, int]:
+    """NODE@SECONDS[:CODE] -> (node id, seconds after enable, EMCY code)."""
+    node, _, rest = spec.partition("@")
+    at, _, code = rest.partition(":")
+    return int(node), float(at), int(code, 0) if code else 0x2310
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging("actuator", args.verbose)
+    logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)  # we set 0x6060 by SDO on purpose
+    cfg = robot_config.load(args.robot)
+    interface, channel = parse_can(args.can)
+    bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
+    iface_name = f"{interface}:{channel}"
+    emulator = None
+    if interface == "virtual":
+        emulator = DriveEmulator(cfg, can.Bus(interface="virtual", channel=channel))
+    can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
+    tap = FrameTap(args.can_log)
+    master = DriveMaster(cfg, can_bus, tap, kernel_sync=interface == "socketcan" and not args.no_kernel_sync)
+    scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz)
+
+    with Bus.open("actuator", config_from_args(args)) as bus:
+        shutdown = bus.install_signal_handlers()
+        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name)
+
+        def on_plan(msg, meta):
+            try:
+                core.submit_plan(msg, meta.recv_ns)
+            except PlanRejected:
+                pass  # counted and reported by the core
+
+        def on_joints(msg, meta):
+            try:
+                core.mirror_sample(msg, meta.stamp_ns)
+            except PlanRejected as e:
+                bus.reject("tsc/twin/joints", e)
+
+        def on_estop(msg, meta):
+            core.estop(msg.engage, msg.reason)
+
+        bus.subscribe("tsc/actuator/estop", on_estop)
+        try:
+            core.start()
+        except BringUpError as e:
+            print(f"actuator: bring-up failed: {e}", file=sys.stderr, flush=True)
+            master.close()
+            return 2
+        if args.mode == "plan":
+            bus.subscribe("tsc/plan/trajectory", on_plan)
+        else:
+            bus.subscribe("tsc/twin/joints", on_joints)
+            bus.watch_alive(args.mirror_source, lambda name, alive: core.set_source_alive(alive))
+        drill = parse_fault_drill(args.fault_drill) if args.fault_drill else None
+        t_enabled = time.monotonic()
+        try:
+            while not shutdown.wait(0.05):
+                if drill and emulator and time.monotonic() - t_enabled >= drill[1]:
+                    emulator.drives[drill[0]].fault(drill[2])
+                    drill = None
+        finally:
+            core.stop()
+            if emulator:
+                emulator.close()
+    return 0
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
+                    help="robot config JSON: node id, EDS file and limits per joint (default %(default)s)")
+    ap.add_argument("--can", default="virtual:tsc",
+                    help="python-can INTERFACE[:CHANNEL]: virtual (emulated drives started in this process), "
+                         "socketcan:can0 (real drives; SYNC from the kernel's broadcast manager), or any "
+                         "python-can interface, e.g. pcan:PCAN_USBBUS1 (default %(default)s)")
+    ap.add_argument("--bitrate", type=int, default=0,
+                    help="CAN bitrate in bit/s for interfaces that set it (SocketCAN: set with `ip link`)")
+    ap.add_argument("--mode", choices=("plan", "mirror"), default="plan",
+                    help="plan: play each tsc/plan/trajectory; mirror: follow tsc/twin/joints live (default %(default)s)")
+    ap.add_argument("--watchdog-ms", type=float, default=50.0,
+                    help="mirror mode: hold the drives when no valid sample came for this long (default %(default)s)")
+    ap.add_argument("--mirror-source", default="sim",
+                    help="mirror mode: service whose liveliness token tsc/@alive/<name> must stay (default %(default)s)")
+    ap.add_argument("--status-hz", type=float, default=2.0, help="tsc/actuator/status rate (default %(default)s)")
+    ap.add_argument("--can-log", metavar="FILE",
+                    help="also write every CAN frame to a python-can log (.log, .asc, .blf), replayable "
+                         "with `python -m can.player FILE`")
+    ap.add_argument("--no-kernel-sync", action="store_true",
+                    help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
+    ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
+                    help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
+                         "(default 0x2310 over-current), to exercise the fault path")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_bus_args(ap)
+    sys.exit(main(ap.parse_args()))

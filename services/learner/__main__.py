@@ -1,0 +1,197 @@
+"""Learner service: a demonstration arrives on tsc/demo/*, DDPG+TSC trains on it, a plan goes out.
+
+    python -m services.learner                          # wait for demos, one plan per demo
+    python -m services.learner --once --budget-steps 4000 --remote-sim
+
+For each demonstration it trains (exp2 config, task steer_left_30 unless --task), publishing
+tsc/learner/step (decimated) and tsc/learner/episode, then rolls out the trained actor without
+noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/trajectory, saved to
+recordings/plans/<name>.plan.pb. A demonstration that does not load is counted, logged and
+skipped; the service keeps waiting.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import queue
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from services.learner.config import LearnerConfig, add_config_args, config_from_args as learner_config
+from services.learner.train import EpisodeRecord, Trainer, agent_specs, make_env
+from twin.demo import Demo, load as load_demo
+from twin.robot import BHR_JOINTS
+
+ROOT = Path(__file__).resolve().parents[2]
+PLAN_DIR = ROOT / "recordings" / "plans"
+RUN_DIR = ROOT / "recordings" / "runs" / "learner"
+PLAN_SUFFIX = ".plan.pb"
+
+
+def demo_from_message(msg: tsc.Demonstration) -> Demo:
+    """The demo itself, or the file it was saved to when the message only carries the path."""
+    if not msg.samples and msg.path:
+        return load_demo(msg.path)
+    return Demo.from_proto(msg)
+
+
+def safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "demo"
+
+
+def plan_message(rollout: dict, name: str, source: str, period_s: float,
+                 start_rad: np.ndarray | None = None) -> tsc.Trajectory:
+    """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step."""
+    traj = tsc.Trajectory(name=name, source=source, joint_names=list(BHR_JOINTS), period_s=period_s)
+    joints = list(rollout["joints_rad"])
+    if start_rad is not None:
+        joints = [list(map(float, start_rad))] + joints
+    offset = 0 if start_rad is not None else 1
+    for k, q in enumerate(joints):
+        traj.points.add(t_s=(k + offset) * period_s, positions_rad=[float(v) for v in q])
+    return traj
+
+
+def save_plan(traj: tsc.Trajectory, plan_dir: Path) -> Path:
+    plan_dir.mkdir(parents=True, exist_ok=True)
+    path = plan_dir / f"{safe_name(traj.name)}{PLAN_SUFFIX}"
+    traj.path = str(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_bytes(traj.SerializeToString())
+    tmp.replace(path)
+    return path
+
+
+def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, args) -> tsc.Trajectory | None:
+    run = f"learner-{safe_name(demo.name)}"
+    run_dir = Path(args.run_dir) / safe_name(demo.name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg = cfg.replace(demo=str(demo_path))
+    if args.budget_steps:
+        steps_per_episode = cfg.max_episode_steps or 200
+        cfg = cfg.replace(episodes=max(1, math.ceil(args.budget_steps / steps_per_episode)))
+    specs = agent_specs(cfg, variants=("tsc",))
+    envs = [make_env(cfg, True, bus if args.remote_sim else None) for _ in specs]
+    step_pub, ep_pub = bus.publisher("tsc/learner/step"), bus.publisher("tsc/learner/episode")
+    t0 = [time.perf_counter(), 0]
+
+    def on_step(agent: int, step: int, reward: float, terms: dict, closs: float, aloss: float) -> None:
+        now = time.perf_counter()
+        sps = (step - t0[1]) / max(now - t0[0], 1e-9)
+        t0[:] = [now, step]
+        msg = tsc.LearnerStep(run=run, agent=agent, global_step=step, episode=int(trainer.episode[agent]),
+                              reward=reward, critic_loss=closs, actor_loss=aloss, steps_per_s=sps)
+        msg.reward_terms.update({k: float(v) for k, v in terms.items()})
+        step_pub.put(msg)
+
+    def on_episode(rec: EpisodeRecord) -> None:
+        msg = tsc.LearnerEpisode(run=run, agent=rec.agent, episode=rec.episode, episode_return=rec.episode_return,
+                                 steps=rec.steps, wall_s=rec.wall_s,
+                                 final_wheel_deg=rec.final_info.get("wheel_deg", 0.0),
+                                 final_palm_dist_m=rec.final_info.get("palm_dist_m", 0.0))
+        msg.reward_terms.update(rec.reward_terms)
+        ep_pub.put(msg)
+
+    trainer = Trainer(cfg, specs, envs, on_step=on_step, on_episode=on_episode, step_every=args.step_every)
+    ckpt = run_dir / "checkpoint.pt"
+    if args.resume and ckpt.exists():
+        trainer.load(ckpt)
+        print(f"learner: resumed {ckpt} at episode {trainer.episode.tolist()}", flush=True)
+    print(f"learner: training on demo {demo.name!r}: {len(specs)} agent(s), {cfg.episodes} episodes, "
+          f"env {cfg.env_id} task {cfg.task or '-'}", flush=True)
+    trainer.run(progress=args.progress, checkpoint=ckpt, checkpoint_every_s=args.checkpoint_every_s,
+                should_stop=bus.shutdown.is_set, max_steps=args.budget_steps)
+    if bus.shutdown.is_set():
+        print(f"learner: interrupted; checkpoint in {ckpt} (--resume continues)", flush=True)
+        return None
+    rollouts = trainer.evaluate()
+    best = int(np.argmax([r["return"] for r in rollouts]))
+    env = envs[best].unwrapped
+    period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
+    start = getattr(env, "start_joints_rad", None)
+    traj = plan_message(rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
+                        None if start is None else np.asarray(start))
+    if len(traj.points) == 0:
+        bus.log(logging.ERROR, f"env {cfg.env_id} reported no info['joints_rad']; no plan for {demo.name}")
+        return None
+    path = save_plan(traj, Path(args.plan_dir))
+    bus.publisher("tsc/plan/trajectory").put(traj)
+    final = rollouts[best]["final"]
+    print(f"learner: plan published {traj.name} ({len(traj.points)} points, {period:g} s apart, return "
+          f"{rollouts[best]['return']:.2f}, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "
+          f"palms {final.get('palm_dist_m', float('nan')):.3f} m) -> {path}", flush=True)
+    return traj
+
+
+def main(args: argparse.Namespace) -> None:
+    setup_logging("learner", args.verbose)
+    cfg = learner_config(args, seeds=args.seeds or [0])
+    demos: queue.Queue[tsc.Demonstration] = queue.Queue()
+    with Bus.open("learner", config_from_args(args)) as bus:
+        bus.install_signal_handlers()
+        rejected = 0
+
+        def on_demo(msg: tsc.Demonstration, meta) -> None:
+            demos.put(msg)
+
+        bus.subscribe("tsc/demo/*", on_demo)
+        if args.demo_file:
+            demos.put(load_demo(args.demo_file).to_proto(str(args.demo_file)))
+        print("learner: waiting for demonstrations", flush=True)
+        while not bus.shutdown.is_set():
+            try:
+                msg = demos.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                demo = demo_from_message(msg)
+            except (ValueError, OSError) as e:
+                rejected += 1
+                bus.log(logging.WARNING, f"rejected demonstration {msg.name!r}: {e} ({rejected} rejected so far)")
+                continue
+            demo_path = Path(msg.path) if msg.path and Path(msg.path).exists() else None
+            if demo_path is None:
+                demo_path = demo.save(Path(args.run_dir) / safe_name(demo.name) / f"{safe_name(demo.name)}.demo.pb")
+            try:
+                traj = train_on_demo(bus, cfg, demo, demo_path, args)
+            except Exception as e:  # a demo the env refuses must not end the service
+                rejected += 1
+                logging.getLogger("tsc.learner").exception("training on %s failed", demo.name)
+                bus.log(logging.ERROR, f"training on demonstration {demo.name!r} failed: {type(e).__name__}: {e} "
+                                       f"({rejected} rejected so far)")
+                continue
+            if traj is not None and args.once:
+                break
+            if not bus.shutdown.is_set():
+                print("learner: waiting for demonstrations", flush=True)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(prog="python -m services.learner", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget-steps", type=int, default=int(os.environ.get("BUDGET") or 20000),
+                    help="env steps per agent for each demonstration (env BUDGET; default %(default)s, a few "
+                         "minutes on 2 cores); episodes = budget / steps per episode")
+    ap.add_argument("--remote-sim", action="store_true",
+                    help="step the sim service over the bus (tsc/sim/reset, tsc/sim/step) instead of an in-process env")
+    ap.add_argument("--once", action="store_true", help="exit after the first plan is published")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from the run's checkpoint.pt when the same demo arrives again")
+    ap.add_argument("--demo-file", metavar="PATH", help="also train on this .demo.pb at start-up")
+    ap.add_argument("--plan-dir", default=str(PLAN_DIR), help="where plans are saved (default %(default)s)")
+    ap.add_argument("--run-dir", default=str(RUN_DIR), help="checkpoints and demo copies (default %(default)s)")
+    ap.add_argument("--step-every", type=int, default=20, help="publish tsc/learner/step every N env steps")
+    ap.add_argument("--checkpoint-every-s", type=float, default=30.0, help="seconds between checkpoints")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                    help="progress bar with episode, return and steps/s (default on)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_config_args(ap, default_config="exp2")
+    add_bus_args(ap)
+    main(ap.parse_args())

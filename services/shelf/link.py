@@ -1,0 +1,83 @@
+"""The host end of the shelf's serial link: open with backoff, read frames, send commands."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Iterator
+
+import serial
+
+from services.shelf import protocol
+
+log = logging.getLogger("tsc.shelf.link")
+
+
+class Backoff:
+    """Exponential retry delay, reset by a success."""
+
+    def __init__(self, first_s: float, max_s: float):
+        self.first, self.max, self.delay = first_s, max_s, first_s
+
+    def next(self) -> float:
+        d = self.delay
+        self.delay = min(self.max, self.delay * 2)
+        return d
+
+    def reset(self) -> None:
+        self.delay = self.first
+
+
+class SerialLink:
+    """pyserial port of the STM32 board. `frames()` yields decoded frames until the port fails."""
+
+    def __init__(self, port: str, baud: int = 921600):
+        self.port, self.baud = port, baud
+        self.ser: serial.Serial | None = None
+        self.parser = protocol.FrameParser()
+
+    def open(self) -> None:
+        # A pty or USB CDC ignores the baud rate; a real UART bridge needs the firmware's.
+        self.ser = serial.Serial(self.port, self.baud, timeout=0.1, write_timeout=1.0)
+        self.ser.reset_input_buffer()  # stale frames from before we came are not news
+        self.parser.reset()
+
+    def close(self) -> None:
+        if self.ser is not None:
+            try:
+                self.ser.close()
+            except (OSError, serial.SerialException):
+                pass
+            self.ser = None
+
+    def send(self, ftype: int, arg: int | None = None) -> None:
+        self.ser.write(protocol.command(ftype, arg))
+
+    def read_frames(self) -> list[protocol.Frame]:
+        """Whatever frames have arrived (waits up to the port timeout for the first byte).
+
+        Raises serial.SerialException / OSError when the port went away.
+        """
+        ser = self.ser
+        data = ser.read(ser.in_waiting or 1)
+        if len(data) == 1 and ser.in_waiting:
+            data += ser.read(ser.in_waiting)  # the rest of a frame that was already there
+        return self.parser.feed(data) if data else []
+
+
+def capture(port: str, duration_s: float, rate_hz: int, baud: int = 921600,
+            stop: threading.Event | None = None) -> Iterator[protocol.Frame]:
+    """Open the port, start streaming, yield SAMPLES frames for duration_s, stop streaming."""
+    link = SerialLink(port, baud)
+    link.open()
+    try:
+        link.send(protocol.SET_RATE, rate_hz)
+        link.send(protocol.START)
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end and not (stop and stop.is_set()):
+            for f in link.read_frames():
+                if f.type == protocol.SAMPLES:
+                    yield f
+        link.send(protocol.STOP)
+    finally:
+        link.close()

@@ -1,0 +1,1 @@
+"""The MuJoCo twin service (python -m services.sim) and its lock-step client (client.RemoteEnv)."""

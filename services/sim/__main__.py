@@ -1,0 +1,90 @@
+"""The MuJoCo twin as a bus service: lock-step envs, shelf mirror and plan check in one process.
+
+    python -m services.sim                          # all three jobs, twin published at 8 Hz
+    python -m services.sim --no-mirror --plan-speed 0
+
+Lock-step (like V-REP's synchronous mode): queryables tsc/sim/reset (tsc.SimResetRequest ->
+SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per client session;
+services/sim/client.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows
+tsc/shelf/joints. Plan check: every tsc/plan/trajectory is played through a position-servoed
+twin, ending with a tsc/twin/task of mode "plan_done". All publish tsc/twin/joints,
+tsc/twin/tf, tsc/twin/task, and tsc/twin/scene (re-sent every --scene-period s), and the
+service's counters on tsc/sim/status once a second.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections import Counter
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from services.sim.server import LockStep, Mirror, PlanCheck, TwinPublisher
+from twin.task import available, load_task
+
+
+def main(args: argparse.Namespace) -> None:
+    setup_logging("sim", args.verbose)
+    task = load_task(args.task)
+    if task.world != "bhr":
+        raise SystemExit(f"--task {args.task!r}: mirror and plan check need a BHR task")
+    counters: Counter = Counter()
+    with Bus.open("sim", config_from_args(args)) as bus:
+        bus.install_signal_handlers()
+        out = TwinPublisher(bus, args.publish_hz)
+        lockstep = LockStep(bus, out, counters)
+        bus.serve("tsc/sim/reset", lockstep.reset)
+        bus.serve("tsc/sim/step", lockstep.step)
+        mirror = None
+        if not args.no_mirror:
+            mirror = Mirror(bus, out, task, counters)
+            bus.subscribe("tsc/shelf/joints", mirror.on_joints)
+        plans = None
+        if not args.no_plan:
+            plans = PlanCheck(bus, out, task, counters, args.plan_speed)
+            bus.subscribe("tsc/plan/trajectory", plans.on_plan)
+        status = bus.publisher("tsc/sim/status")
+        if mirror is not None:
+            mirror.publish_if_dirty()   # the zero pose at once, so a viewer has a twin to draw
+        print(f"sim: ready (lock-step tsc/sim/{{reset,step}}, mirror {'off' if mirror is None else 'on'}, "
+              f"plan check {'off' if plans is None else 'on'}, task {task.name}, zenoh port {args.zenoh_port})",
+              flush=True)
+        next_scene = next_status = time.monotonic()
+        tick = 1.0 / args.publish_hz
+        while not bus.wait_for_shutdown(tick):
+            if mirror is not None:
+                mirror.publish_if_dirty()
+            now = time.monotonic()
+            if now >= next_scene:
+                out.republish_scene()
+                next_scene = now + args.scene_period
+            if now >= next_status:
+                msg = tsc.ServiceStatus(service="sim", state="running",
+                                        message=f"{len(lockstep.sessions)} lock-step session(s)")
+                msg.counters.update({k: int(v) for k, v in counters.items()})
+                msg.counters.update({f"rejected:{k}": int(v) for k, v in bus.rejected.items()})
+                status.put(msg)
+                next_status = now + 1.0
+        if plans is not None:
+            plans.stop()
+        print(f"sim: stopped; counters {dict(counters)}", flush=True)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="steer_left_30",
+                    help=f"BHR task whose target and reward terms mirror/plan check report "
+                         f"(one of {', '.join(available())}, or a path; default %(default)s)")
+    ap.add_argument("--publish-hz", type=float, default=8.0,
+                    help="most twin states published per second in every mode (default %(default)s = the 0.125 s "
+                         "control period of Table 4)")
+    ap.add_argument("--scene-period", type=float, default=5.0,
+                    help="seconds between re-sends of tsc/twin/scene for late joiners (default %(default)s)")
+    ap.add_argument("--plan-speed", type=float, default=1.0,
+                    help="plan check playback speed: 1 = real time, 0 = as fast as possible (default %(default)s)")
+    ap.add_argument("--no-mirror", action="store_true", help="do not follow tsc/shelf/joints")
+    ap.add_argument("--no-plan", action="store_true", help="do not play tsc/plan/trajectory")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_bus_args(ap)
+    main(ap.parse_args())

@@ -1,0 +1,77 @@
+"""RemoteEnv: a Gymnasium env whose twin runs in the sim service (lock-step over the bus).
+
+    with Bus.open("learner", config) as bus:
+        env = RemoteEnv(bus, "tsc/BHRSteer-v0", task="steer_left_30", tsc=True)
+        obs, info = env.reset(seed=0)
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+Every make kwarg travels as JSON (options_json), so a `demo` must be a path the sim host can
+read. Observations and rewards are float64 on both sides: a remote rollout is bit-identical to
+an in-process one with the same seed and actions. Each RemoteEnv has its own session on the
+service (its own env there), so several agents can share one sim service.
+
+The spaces come from the service: the constructor sends one reset (no seed) to learn them.
+`reset(options=...)` is passed to the env's reset.
+"""
+from __future__ import annotations
+
+import json
+import uuid
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus
+
+
+class RemoteEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, bus: Bus, env_id: str, timeout: float = 10.0, session: str | None = None, **make_kwargs):
+        self.env_id = env_id
+        self.task = str(make_kwargs.pop("task", "") or "")
+        self.make_kwargs = make_kwargs
+        self.session = session or f"{bus.service}-{uuid.uuid4().hex[:12]}"
+        self._reset_q = bus.querier("tsc/sim/reset", timeout)
+        self._step_q = bus.querier("tsc/sim/step", timeout)
+        self._step_req = tsc.SimStepRequest(session=self.session)
+        self.control_period_s = None
+        self.start_joints_rad = None
+        self._spaces_known = False
+        self.reset()  # learn the spaces from the service
+
+    def _call_reset(self, seed, options) -> tuple[np.ndarray, dict]:
+        kw = dict(self.make_kwargs)
+        if options:
+            kw["reset_options"] = options
+        req = tsc.SimResetRequest(env_id=self.env_id, seed=-1 if seed is None else int(seed), task=self.task,
+                                  options_json=json.dumps(kw), session=self.session)
+        reply = self._reset_q.call(req)
+        if reply.error:
+            raise RuntimeError(f"sim reset of {self.env_id}: {reply.error}")
+        info = json.loads(reply.info_json)
+        sim = info.pop("_sim", {})
+        if not self._spaces_known:
+            self.observation_space = spaces.Box(np.array(sim["obs_low"]), np.array(sim["obs_high"]), dtype=np.float64)
+            self.action_space = spaces.Box(np.array(sim["act_low"]), np.array(sim["act_high"]), dtype=np.float64)
+            self._spaces_known = True
+        self.control_period_s = sim.get("control_period_s")
+        start = sim.get("start_joints_rad")
+        self.start_joints_rad = np.array(start) if start else None
+        return np.array(reply.observation, dtype=np.float64), info
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self._call_reset(seed, options)
+
+    def step(self, action):
+        req = self._step_req
+        del req.action[:]
+        req.action.extend(np.asarray(action, dtype=np.float64).ravel().tolist())
+        reply = self._step_q.call(req)
+        if reply.error:
+            raise RuntimeError(f"sim step of {self.env_id}: {reply.error}")
+        info = json.loads(reply.info_json)
+        return (np.array(reply.observation, dtype=np.float64), reply.reward, reply.terminated, reply.truncated, info)

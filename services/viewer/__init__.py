@@ -1,0 +1,1 @@
+"""The Rerun viewer of the synchronised twin (`python -m services.viewer --help`)."""

@@ -1,0 +1,211 @@
+"""The Rerun viewer of the synchronised twin: live from the bus, or offline from an MCAP recording.
+
+    python -m services.viewer --save run.rrd                  # live: every tsc/** stream -> run.rrd
+    python -m services.viewer --mcap run.mcap --save run.rrd  # offline (make view FILE=run.mcap)
+    python -m services.viewer --serve                         # live, web viewer on localhost
+    python -m services.viewer                                 # native viewer if there is a display, else --save
+
+Draws the twin from the sim's SceneUpdate and FrameTransforms, the demonstrator's ghost and the
+drives' commanded / actual arm poses (forward kinematics of the twin's MJCF, `--model`), time
+series of every joint, the task, every reward term and episode returns, and status panels, all on
+the `wall_time` timeline (the twin also on `sim_time`), with a blueprint laid out for this system.
+Rejected payloads are counted and logged, never fatal.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import sys
+import time
+from pathlib import Path
+
+import rerun as rr
+
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, Meta, add_bus_args, config_from_args, setup_logging, unpack_attachment
+from services.viewer.blueprint import make_blueprint
+from services.viewer.geometry import Kinematics, load_models
+from services.viewer.mcap_source import McapSource
+from services.viewer.recording import TwinRecording
+
+log = logging.getLogger("tsc.viewer")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def open_output(args: argparse.Namespace) -> str:
+    """Start the Rerun recording and its sink; returns where it goes, in words."""
+    rr.init("tsc_twin", recording_id=args.recording_id, spawn=False)
+    # Only our own timelines: live and replayed runs of one recording must line up and compare equal.
+    rr.set_log_time_enabled(False)
+    rr.set_log_tick_enabled(False)
+    blueprint = make_blueprint()
+    if args.serve:
+        url = rr.serve_grpc(grpc_port=args.grpc_port, default_blueprint=blueprint)
+        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
+        return f"web viewer on http://localhost:{args.web_port} (data at {url})"
+    save = args.save
+    if save is None and not args.spawn and not has_display():
+        save = str(ROOT / "recordings" / f"viewer-{time.strftime('%Y%m%dT%H%M%S')}.rrd")
+    if save is not None:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)
+        rr.save(save, default_blueprint=blueprint)
+        return save
+    rr.spawn(executable_path=str(Path(sys.executable).with_name("rerun")), default_blueprint=blueprint)
+    return "native viewer"
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def load_kinematics(args: argparse.Namespace) -> list[Kinematics]:
+    kins = load_models(args.model, ROOT / "twin")
+    if not kins:
+        log.warning("viewer: no MJCF model (--model %s): ghost and drive poses off", args.model)
+    for k in kins:
+        log.info("viewer: forward kinematics for ghost and drive poses from %s", k.path)
+    return kins
+
+
+def run_offline(args: argparse.Namespace, rec: TwinRecording) -> None:
+    source = McapSource(Path(args.mcap))
+    t0 = time.perf_counter()
+    for i, (key, schema, payload, meta) in enumerate(source):
+        rec.ingest(key, payload, meta, schema)
+        if i % args.batch == args.batch - 1:
+            rec.flush()
+    rec.flush()
+    elapsed = time.perf_counter() - t0
+    extra = {"source": args.mcap, "messages read": source.messages, "ingest rate": f"{source.messages / max(elapsed, 1e-9):.0f} msg/s"}
+    if source.truncated:
+        extra["file"] = f"truncated, read up to the tear ({source.truncated})"
+        log.warning("viewer: %s ends in a torn record (%s); drew the %d complete messages before it",
+                    args.mcap, source.truncated, source.messages)
+    rec.draw_status(rec.last_wall_ns or time.time_ns(), extra)
+    rec.flush()
+
+
+def main(args: argparse.Namespace) -> None:
+    setup_logging("viewer", args.verbose)
+    where = open_output(args)
+    rec = TwinRecording(load_kinematics(args), pose_hz=args.pose_hz,
+                        draw_model=args.model not in ("auto", "none"))
+    if args.mcap:
+        run_offline(args, rec)
+        c = rec.counters()
+        print(f"viewer: drew {c['received']} messages from {args.mcap} ({c['rejected']} rejected, "
+              f"{c['undrawable']} undrawable) -> {where}", flush=True)
+        rr.disconnect()
+        return
+
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    keyexpr = f"{args.prefix.rstrip('/')}/tsc/**" if args.prefix else "tsc/**"
+    dropped = 0
+
+    def on_sample(sample) -> None:
+        # Zenoh's thread only copies bytes; decoding and drawing happen in the main loop.
+        seq, stamp = unpack_attachment(sample.attachment)
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), seq, stamp, time.time_ns()))
+
+    with Bus.open("viewer", config_from_args(args)) as bus:
+        shutdown = bus.install_signal_handlers()
+        bus.subscribe_raw(keyexpr, on_sample)
+        status_pub = bus.publisher("tsc/viewer/status")
+        print(f"viewer: listening on {keyexpr} -> {where}", flush=True)
+        started = time.monotonic()
+        next_status = started
+        lag_ms = 0.0
+        while not shutdown.is_set():
+            deadline = time.monotonic() + args.flush_s
+            handled = 0
+            while time.monotonic() < deadline:
+                try:
+                    key, payload, seq, stamp, recv = inbox.get(timeout=max(deadline - time.monotonic(), 0.001))
+                except queue.Empty:
+                    break
+                rec.ingest(key, payload, Meta(key, seq, stamp, recv))
+                lag_ms = (time.time_ns() - recv) / 1e6
+                handled += 1
+                if handled >= args.max_batch:
+                    break
+            backlog = inbox.qsize()
+            if backlog > args.max_backlog:
+                # Falling behind for good: shed the oldest rather than grow without bound, and say so.
+                for _ in range(backlog - args.max_backlog):
+                    inbox.get_nowait()
+                    dropped += 1
+                log.warning("viewer: fell behind, dropped %d queued messages so far", dropped)
+            rec.flush()
+            now = time.monotonic()
+            if now >= next_status:
+                next_status = now + 1.0
+                extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "dropped (behind)": dropped,
+                         "lag ms": f"{lag_ms:.1f}", "bus rejects": sum(bus.rejected.values())}
+                rec.draw_status(time.time_ns(), extra)
+                counters = {k: int(v) for k, v in rec.counters().items()} | {"dropped": dropped, "backlog": backlog}
+                status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
+                                                 message=f"-> {where}; lag {lag_ms:.1f} ms"))
+            if args.duration and now - started >= args.duration:
+                break
+            if args.exit_on_summary and rec.received["tsc/run/summary"]:
+                break
+        while True:  # draw what already arrived before stopping
+            try:
+                key, payload, seq, stamp, recv = inbox.get_nowait()
+            except queue.Empty:
+                break
+            rec.ingest(key, payload, Meta(key, seq, stamp, recv))
+        rec.draw_status(time.time_ns(), {"listening on": keyexpr, "output": where, "dropped (behind)": dropped})
+        rec.flush()
+    c = rec.counters()
+    print(f"viewer: drew {c['received']} messages ({c['rejected']} rejected, {c['undrawable']} undrawable, "
+          f"{dropped} dropped) -> {where}", flush=True)
+    rr.disconnect()
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m services.viewer", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = parser.add_argument_group("input")
+    src.add_argument("--mcap", metavar="FILE.mcap",
+                     help="draw this recording offline instead of listening to the bus (a crashed, "
+                          "summary-less recording is read up to its last complete message)")
+    src.add_argument("--prefix", default="",
+                     help="listen under this root, e.g. `replay` for `make replay ARGS=--prefix replay` "
+                          "(keys replay/tsc/...); default: the live tsc/**")
+    src.add_argument("--model", default="auto", metavar="auto|bhr|planar|none|MJCF.xml",
+                     help="the twin's model, for the ghost and the drive poses (forward kinematics): `auto` loads "
+                          "the BHR and planar models of twin/ and poses each copy with the one that knows its "
+                          "joints; an explicit model is also drawn as the twin until the sim's scene arrives "
+                          "(default %(default)s)")
+    out = parser.add_argument_group("output (default: --spawn where a display exists, else --save recordings/viewer-<time>.rrd)")
+    out_mode = out.add_mutually_exclusive_group()
+    out_mode.add_argument("--save", metavar="FILE.rrd", help="write a Rerun recording (with the blueprint) to this file")
+    out_mode.add_argument("--serve", action="store_true",
+                          help="serve the web viewer on localhost (--web-port) fed by a gRPC server (--grpc-port)")
+    out_mode.add_argument("--spawn", action="store_true", help="spawn the native Rerun viewer (needs a display)")
+    out.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve (default %(default)s)")
+    out.add_argument("--grpc-port", type=int, default=9876, help="Rerun gRPC port for --serve (default %(default)s)")
+    out.add_argument("--recording-id", default=None,
+                     help="Rerun recording id (default: random); give the same id to overlay two runs")
+    tune = parser.add_argument_group("tuning")
+    tune.add_argument("--pose-hz", type=float, default=30.0,
+                      help="most 3D poses per second per robot copy (twin, ghost, command, actual); the last pose "
+                           "is always drawn; 0: every message (default %(default)s)")
+    tune.add_argument("--flush-s", type=float, default=0.1,
+                      help="live: seconds between column flushes to Rerun (default %(default)s)")
+    tune.add_argument("--batch", type=int, default=5000,
+                      help="offline: messages between column flushes (default %(default)s)")
+    tune.add_argument("--max-batch", type=int, default=20000,
+                      help="live: most messages drawn between two flushes (default %(default)s)")
+    tune.add_argument("--max-backlog", type=int, default=200000,
+                      help="live: queued messages beyond which the oldest are dropped and counted (default %(default)s)")
+    tune.add_argument("--duration", type=float, default=0.0,
+                      help="live: stop after this many seconds (default 0: until Ctrl-C / SIGTERM)")
+    tune.add_argument("--exit-on-summary", action="store_true",
+                      help="live: stop once tsc/run/summary has been drawn (the end of `make up`)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_bus_args(parser)
+    main(parser.parse_args())

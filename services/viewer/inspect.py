@@ -1,0 +1,140 @@
+"""What a viewer `.rrd` holds: entities, rows and components, and whether the system's views are fed.
+
+    python -m services.viewer.inspect run.rrd             # table of entities; exit 1 if a required one is missing
+    python -m services.viewer.inspect run.rrd --no-drives # for a run without the actuator
+
+Reads the file with the `rerun` CLI next to this Python (`rerun rrd verify`, `rerun rrd print`), so
+it checks exactly what the Rerun viewer would load. The end-to-end test of `make up` uses
+`check()`; the viewer's own tests use it too.
+"""
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import os
+import re
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+RERUN = str(Path(sys.executable).with_name("rerun"))
+_BLUEPRINT_PATHS = ("/view/", "/container/", "/viewport", "/time_panel", "/blueprint_panel", "/selection_panel",
+                    "/top_panel")
+_CHUNK = re.compile(r"^Chunk\(\S+\) with (\d+) rows \([^)]*\) - (\S+) - data columns: \[(.*)\]\s*$")
+
+
+@dataclass
+class Entity:
+    rows: int = 0
+    components: set[str] = field(default_factory=set)
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env.setdefault("RERUN_ANALYTICS", "0")  # hint only; tests also run `rerun analytics disable` in a temp home
+    return subprocess.run([RERUN, *args], capture_output=True, text=True, env=env, timeout=120)
+
+
+def verify(path: str | Path) -> tuple[bool, str]:
+    """`rerun rrd verify`: can this Rerun load the file, footers included?"""
+    p = _run("rrd", "verify", str(path))
+    return p.returncode == 0, (p.stdout + p.stderr).strip()
+
+
+def entities(path: str | Path) -> dict[str, Entity]:
+    """Entity path -> rows and components, for the data (not the blueprint) of an .rrd."""
+    p = _run("rrd", "print", str(path))
+    if p.returncode != 0:
+        raise RuntimeError(f"rerun rrd print {path} failed: {p.stderr.strip()[-2000:]}")
+    out: dict[str, Entity] = {}
+    for line in p.stdout.splitlines():
+        m = _CHUNK.match(line)
+        # Chunks of the blueprint store interleave with the data's; their paths are Rerun's own.
+        if m and not m.group(2).startswith(_BLUEPRINT_PATHS):
+            rows, entity, cols = int(m.group(1)), m.group(2), m.group(3)
+            e = out.setdefault(entity, Entity())
+            e.rows += rows
+            e.components.update(c.rsplit("@", 1)[-1] for c in cols.split())
+    return out
+
+
+# (entity pattern, component prefix, what it shows); every pattern needs one matching entity with rows.
+TWIN = [
+    ("/world/twin/*", "Transform3D:", "twin body poses (tsc/twin/tf)"),
+    ("/world/twin/*/geom/*", "", "twin geometry (tsc/twin/scene or the MJCF)"),
+    ("/plots/joint/*/twin", "Scalars:", "twin joints"),
+    ("/plots/task/wheel_deg", "Scalars:", "wheel angle vs target"),
+    ("/plots/task/palm_dist_m", "Scalars:", "palm distances l_l, l_r"),
+    ("/plots/reward/twin/*", "Scalars:", "reward terms of the twin"),
+]
+SHELF = [
+    ("/plots/shelf/raw_counts", "Scalars:", "shelf raw counts"),
+    ("/plots/joint/*/shelf", "Scalars:", "shelf filtered angles"),
+    ("/status/shelf", "TextDocument:", "shelf status"),
+]
+GHOST = [("/world/ghost/*", "Transform3D:", "demonstrator's ghost poses"),
+         ("/world/ghost/*/geom/*", "", "ghost geometry")]
+LEARNER = [
+    ("/plots/reward/learner/*/*", "Scalars:", "learner reward terms"),
+    ("/plots/episode/return/*", "Scalars:", "episode returns"),
+]
+DRIVES = [
+    ("/plots/joint/*/command", "Scalars:", "actuator command"),
+    ("/plots/joint/*/actual", "Scalars:", "actuator actual"),
+    ("/world/drives/command/*", "Transform3D:", "commanded drive pose"),
+    ("/world/drives/actual/*", "Transform3D:", "actual drive pose"),
+    ("/status/actuator", "TextDocument:", "actuator status"),
+]
+VIEWER = [("/status/viewer", "TextDocument:", "viewer status")]
+
+
+def check(path: str | Path, shelf: bool = True, ghost: bool = True, learner: bool = True,
+          drives: bool = True, reward_terms: tuple[str, ...] = ()) -> list[str]:
+    """What is missing from a viewer recording (empty list: all there)."""
+    ok, text = verify(path)
+    if not ok:
+        return [f"rerun rrd verify failed: {text[-1000:]}"]
+    ents = entities(path)
+    wanted = TWIN + VIEWER + (SHELF if shelf else []) + (GHOST if ghost else []) + \
+        (LEARNER if learner else []) + (DRIVES if drives else [])
+    wanted += [(f"/plots/reward/*/{t}", "Scalars:", f"reward term {t}") for t in reward_terms]
+    wanted += [(f"/plots/reward/*/*/{t}", "Scalars:", f"reward term {t}") for t in reward_terms]
+    missing = []
+    by_term: dict[str, bool] = {}
+    for pattern, component, what in wanted:
+        found = any(fnmatch.fnmatchcase(name, pattern) and e.rows > 0 and
+                    any(c.startswith(component) for c in e.components) for name, e in ents.items())
+        term = what.removeprefix("reward term ") if what.startswith("reward term ") else None
+        if term is not None:
+            by_term[term] = by_term.get(term, False) or found
+            continue
+        if not found:
+            missing.append(f"{what}: no entity {pattern} with {component or 'data'}")
+    missing += [f"reward term {t}: no entity /plots/reward/**/{t}" for t, found in by_term.items() if not found]
+    return missing
+
+
+def main(args: argparse.Namespace) -> int:
+    ents = entities(args.rrd)
+    for name in sorted(ents):
+        print(f"{ents[name].rows:8d}  {name}  [{' '.join(sorted(ents[name].components))}]")
+    missing = check(args.rrd, shelf=not args.no_shelf, ghost=not args.no_ghost, learner=not args.no_learner,
+                    drives=not args.no_drives, reward_terms=tuple(args.reward_term))
+    for m in missing:
+        print(f"MISSING {m}")
+    print(f"{len(ents)} entities; {'all required views fed' if not missing else f'{len(missing)} missing'}")
+    return 1 if missing else 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m services.viewer.inspect", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("rrd", help="the viewer's .rrd file")
+    parser.add_argument("--no-shelf", action="store_true", help="do not require the shelf's streams")
+    parser.add_argument("--no-ghost", action="store_true", help="do not require the ghost (no MJCF given)")
+    parser.add_argument("--no-learner", action="store_true", help="do not require the learner's streams")
+    parser.add_argument("--no-drives", action="store_true", help="do not require the actuator's streams")
+    parser.add_argument("--reward-term", action="append", default=[], metavar="NAME",
+                        help="require this reward term (r_o, r_d, r_p, r1, r2, r3), repeatable")
+    sys.exit(main(parser.parse_args()))

@@ -1,0 +1,262 @@
+"""A realistic `make up` stream for the viewer's tests and benchmark, from a real MuJoCo model.
+
+Until the sim, shelf, learner and actuator exist, this is what the viewer is tested against: every
+registered stream at its registered rate, with the messages those services are specified to send
+(SceneUpdate built from the MJCF's geoms, FrameTransforms from mj_kinematics, JointStates in rad,
+TwinTask with reward terms, ...). The demonstrator turns the wheel by 30 degrees.
+
+    python -m services.viewer.synthetic out.mcap --seconds 5     # write a recording in the recorder's layout
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import mujoco
+import numpy as np
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import Message
+
+from schemas import topics
+from schemas.gen import tsc_pb2 as tsc
+from services.viewer.geometry import Geom, from_mujoco
+from twin.robot import BHR_JOINTS
+
+# A small BHR-like upper body: trunk, two 3-joint arms with capsule links and palms, a head mesh,
+# and a steering wheel. Joint names are the project's (twin/robot.py).
+MJCF = """
+<mujoco model="bhr_viewer_test">
+  <asset>
+    <mesh name="head" vertex="0 0 0.12  0.08 0 0  -0.04 0.07 0  -0.04 -0.07 0"/>
+  </asset>
+  <worldbody>
+    <body name="trunk" pos="0 0 1.0">
+      <geom name="trunk" type="box" size="0.08 0.15 0.25" pos="0 0 0.1" rgba="0.6 0.6 0.7 1"/>
+      <geom name="head" type="mesh" mesh="head" pos="0 0 0.4" rgba="0.8 0.7 0.6 1"/>
+      <body name="l_upper_arm" pos="0 0.2 0.3">
+        <joint name="l_shoulder_pitch" type="hinge" axis="0 1 0"/>
+        <joint name="l_shoulder_roll" type="hinge" axis="-1 0 0"/>
+        <geom type="capsule" fromto="0 0 0 0.2 0 -0.1" size="0.035" rgba="0.9 0.5 0.3 1"/>
+        <body name="l_forearm" pos="0.2 0 -0.1">
+          <joint name="l_elbow_pitch" type="hinge" axis="0 1 0"/>
+          <geom type="capsule" fromto="0 0 0 0.22 0 0.08" size="0.03" rgba="0.9 0.6 0.3 1"/>
+          <body name="l_palm" pos="0.22 0 0.08"><geom type="sphere" size="0.04" rgba="0.9 0.8 0.6 1"/></body>
+        </body>
+      </body>
+      <body name="r_upper_arm" pos="0 -0.2 0.3">
+        <joint name="r_shoulder_pitch" type="hinge" axis="0 1 0"/>
+        <joint name="r_shoulder_roll" type="hinge" axis="1 0 0"/>
+        <geom type="capsule" fromto="0 0 0 0.2 0 -0.1" size="0.035" rgba="0.3 0.5 0.9 1"/>
+        <body name="r_forearm" pos="0.2 0 -0.1">
+          <joint name="r_elbow_pitch" type="hinge" axis="0 1 0"/>
+          <geom type="capsule" fromto="0 0 0 0.22 0 0.08" size="0.03" rgba="0.3 0.6 0.9 1"/>
+          <body name="r_palm" pos="0.22 0 0.08"><geom type="sphere" size="0.04" rgba="0.6 0.8 0.9 1"/></body>
+        </body>
+      </body>
+    </body>
+    <body name="wheel" pos="0.5 0 1.25" euler="0 -60 0">
+      <joint name="wheel" type="hinge" axis="0 0 1"/>
+      <geom type="cylinder" size="0.17 0.01" rgba="0.2 0.2 0.2 1"/>
+      <geom type="ellipsoid" size="0.03 0.03 0.015" pos="0 0 0.02" rgba="0.4 0.4 0.4 1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+WHEEL_TARGET_RAD = math.radians(30.0)
+
+
+def write_model(path: Path) -> Path:
+    path.write_text(MJCF)
+    return path
+
+
+def scene_update(bodies: dict[str, list[Geom]], stamp_ns: int) -> SceneUpdate:
+    """The sim's scene message: one entity per body, primitives in the body frame.
+
+    Foxglove has no capsule primitive: a capsule becomes a cylinder and two end spheres.
+    """
+    from scipy.spatial.transform import Rotation
+
+    msg = SceneUpdate()
+    for body, geoms in bodies.items():
+        ent = msg.entities.add(frame_id=body, id=body, frame_locked=True)
+        ent.timestamp.FromNanoseconds(stamp_ns)
+        for g in geoms:
+            def pose(p, pos, quat=g.quat_xyzw):
+                p.pose.position.x, p.pose.position.y, p.pose.position.z = map(float, pos)
+                p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w = map(float, quat)
+                p.color.r, p.color.g, p.color.b, p.color.a = (c / 255 for c in g.rgba)
+                return p
+            if g.kind == "box":
+                c = pose(ent.cubes.add(), g.pos)
+                c.size.x, c.size.y, c.size.z = map(float, 2 * g.size)
+            elif g.kind in ("sphere", "ellipsoid"):
+                s = pose(ent.spheres.add(), g.pos)
+                half = np.repeat(g.size[0], 3) if g.kind == "sphere" else g.size
+                s.size.x, s.size.y, s.size.z = map(float, 2 * half)
+            elif g.kind in ("capsule", "cylinder"):
+                c = pose(ent.cylinders.add(), g.pos)
+                c.size.x = c.size.y = float(2 * g.size[0])
+                c.size.z = float(2 * g.size[1])
+                c.bottom_scale = c.top_scale = 1.0
+                if g.kind == "capsule":
+                    axis = Rotation.from_quat(g.quat_xyzw).apply([0.0, 0.0, g.size[1]])
+                    for end in (g.pos + axis, g.pos - axis):
+                        s = pose(ent.spheres.add(), end)
+                        s.size.x = s.size.y = s.size.z = float(2 * g.size[0])
+            elif g.kind == "mesh":
+                t = pose(ent.triangles.add(), g.pos)
+                for v in g.vertices:
+                    t.points.add(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+                t.indices.extend(int(i) for i in g.faces.reshape(-1))
+    return msg
+
+
+@dataclass
+class Run:
+    """A synthetic run: `seconds` of every stream, stamped from `start_ns`."""
+    seconds: float = 5.0
+    start_ns: int = 1_800_000_000_000_000_000
+    joints: tuple[str, ...] = BHR_JOINTS
+
+    def __post_init__(self) -> None:
+        self.model = mujoco.MjModel.from_xml_string(MJCF)
+        self.data = mujoco.MjData(self.model)
+        self.bodies = {b: g for b, g in from_mujoco(self.model).items() if b != "world"}
+
+    def pose(self, t: float) -> np.ndarray:
+        """Demonstrated joint angles (rad) at t: both arms push the wheel round by 30 degrees."""
+        s = 0.5 - 0.5 * math.cos(math.pi * min(t / max(self.seconds, 1e-9), 1.0))
+        return np.radians(np.array([10 * s, 5 * s, 30 * s, -10 * s, 5 * s, 20 * s]))
+
+    def _joint_states(self, stamp: int, q) -> JointStates:
+        msg = JointStates()
+        msg.timestamp.FromNanoseconds(stamp)
+        for name, v in zip(self.joints, q):
+            msg.joints.add(name=name, position=float(v))
+        return msg
+
+    def _tf(self, stamp: int, q, wheel: float) -> FrameTransforms:
+        for name, v in zip(self.joints, q):
+            self.data.qpos[self.model.joint(name).qposadr[0]] = v
+        self.data.qpos[self.model.joint("wheel").qposadr[0]] = wheel
+        mujoco.mj_kinematics(self.model, self.data)
+        msg = FrameTransforms()
+        for b in range(1, self.model.nbody):
+            tf = msg.transforms.add(parent_frame_id="world", child_frame_id=self.model.body(b).name)
+            tf.timestamp.FromNanoseconds(stamp)
+            tf.translation.x, tf.translation.y, tf.translation.z = map(float, self.data.xpos[b])
+            w, x, y, z = map(float, self.data.xquat[b])
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = x, y, z, w
+        return msg
+
+    def messages(self) -> Iterator[tuple[str, Message, int]]:
+        """(key, message, stamp ns) in stamp order, every registered stream at its rate."""
+        events: list[tuple[int, int, str, Message]] = []  # (stamp, order, key, msg)
+        order = 0
+
+        def at(t: float, key: str, msg: Message) -> None:
+            nonlocal order
+            topics.topic(key)  # only registered keys
+            events.append((self.start_ns + int(round(t * 1e9)), order, key, msg))
+            order += 1
+
+        def every(hz: float):
+            n = int(self.seconds * hz)
+            return [(i / hz) for i in range(n)]
+
+        at(0.0, "tsc/twin/scene", scene_update(self.bodies, self.start_ns))
+        at(0.0, "tsc/log/sim", Log(level=Log.INFO, message="twin up: bhr_viewer_test", name="sim"))
+        for t in every(200.0):
+            q = self.pose(t)
+            raw = tsc.ShelfRaw(shelf_id="emu", device_seq=int(t * 200) & 0xFFFF, device_time_us=int(t * 1e6),
+                               counts=[int(2048 + 600 * v) for v in q])
+            at(t, "tsc/shelf/raw", raw)
+            at(t, "tsc/shelf/joints", self._joint_states(self.start_ns + int(t * 1e9), q + 0.002 * math.sin(40 * t)))
+        for t in every(8.0):
+            q, stamp = self.pose(t) * 0.97, self.start_ns + int(t * 1e9)
+            wheel = WHEEL_TARGET_RAD * min(t / max(self.seconds, 1e-9), 1.0)
+            at(t, "tsc/twin/task", tsc.TwinTask(
+                task="steer", sim_time_s=t, episode=0, step=int(t * 8), wheel_rad=wheel,
+                wheel_target_rad=WHEEL_TARGET_RAD, palm_dist_left_m=0.01 * (1 - t / self.seconds),
+                palm_dist_right_m=0.012 * (1 - t / self.seconds), mode="plan",
+                reward_terms={"r1": -abs(WHEEL_TARGET_RAD - wheel), "r2": -0.1 * t, "r3": 0.5}))
+            at(t, "tsc/twin/joints", self._joint_states(stamp, q))
+            at(t, "tsc/twin/tf", self._tf(stamp, q, wheel))
+        for t in every(50.0):
+            at(t, "tsc/learner/step", tsc.LearnerStep(
+                run="viewer-test", agent=0, global_step=int(t * 50), episode=int(t), reward=-1 + t / self.seconds,
+                reward_terms={"r1": -0.5, "r2": -0.3, "r3": 0.1 * t, "r_o": -0.2, "r_d": 0.1, "r_p": 0.3},
+                critic_loss=1 / (1 + t), actor_loss=-t, steps_per_s=900.0))
+        for t in every(1.0):
+            at(t, "tsc/learner/episode", tsc.LearnerEpisode(run="viewer-test", agent=0, episode=int(t),
+                                                            episode_return=-10 + 2 * t, steps=25, wall_s=0.5,
+                                                            final_wheel_deg=20 + t, final_palm_dist_m=0.01))
+            at(t, "tsc/shelf/status", tsc.ShelfStatus(shelf_id="emu", port="/dev/pts/9", connected=True,
+                                                      frames_good=int(200 * t), rate_hz=200.0))
+            at(t, "tsc/recorder/status", tsc.ServiceStatus(service="recorder", state="recording",
+                                                           counters={"messages": int(1200 * t)}))
+        plan = tsc.Trajectory(name="steer-plan", source="viewer-test", joint_names=list(self.joints), period_s=0.125)
+        for k in range(17):
+            plan.points.add(t_s=k * 0.125, positions_rad=self.pose(k / 16 * self.seconds).tolist())
+        at(0.05, "tsc/plan/trajectory", plan)
+        demo = tsc.Demonstration(name="take-1", source="shelf:emu", joint_names=list(self.joints))
+        for k in range(50):
+            demo.samples.add(t_s=k * 0.02, positions_rad=self.pose(k / 49 * self.seconds).tolist())
+        at(0.02, "tsc/demo/take-1", demo)
+        for t in every(250.0):
+            q, stamp = self.pose(t), self.start_ns + int(t * 1e9)
+            at(t, "tsc/actuator/command", self._joint_states(stamp, q))
+            at(t, "tsc/actuator/feedback", self._joint_states(stamp, q - 0.001))
+            frames = tsc.CanFrames(channel="virtual:tsc")
+            for node in range(1, 7):
+                frames.frames.add(arbitration_id=0x200 + node, data=b"\x0f\x00\x00\x10\x00\x00", timestamp_s=t)
+            frames.frames.add(arbitration_id=0x80, data=b"", timestamp_s=t)
+            at(t, "tsc/can/frames", frames)
+        for t in every(2.0):
+            status = tsc.ActuatorStatus(interface="virtual:tsc", mode="plan", cycles=int(t * 250), late_cycles=1,
+                                        lateness_median_us=80, lateness_p99_us=400, tracking_error_max_rad=0.001)
+            for i, name in enumerate(self.joints):
+                status.drives.add(node_id=i + 1, joint=name, state="OPERATION ENABLED",
+                                  position_rad=float(self.pose(t)[i]))
+            at(t, "tsc/actuator/status", status)
+        at(self.seconds, "tsc/run/summary", tsc.RunSummary(fields={"final_wheel_deg": "30.0", "frames": "n/a"}))
+        events.sort(key=lambda e: (e[0], e[1]))
+        for stamp, _, key, msg in events:
+            yield key, msg, stamp
+
+
+def write_mcap(path: Path, messages, log_delay_ns: int = 200_000) -> int:
+    """Write (key, msg, stamp) in the recorder's layout; returns the number of messages."""
+    from mcap_protobuf.writer import Writer
+
+    seq: dict[str, int] = {}
+    n = 0
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        for key, msg, stamp in messages:
+            s = seq.get(key, 0)
+            seq[key] = s + 1
+            writer.write_message(key, msg, log_time=stamp + log_delay_ns, publish_time=stamp, sequence=s)
+            n += 1
+        writer.finish()
+    return n
+
+
+def main(args: argparse.Namespace) -> None:
+    n = write_mcap(Path(args.out), Run(seconds=args.seconds).messages())
+    print(f"wrote {n} messages ({args.seconds} s of every stream) to {args.out}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out", help="MCAP file to write")
+    parser.add_argument("--seconds", type=float, default=5.0, help="length of the synthetic run (default %(default)s)")
+    main(parser.parse_args())

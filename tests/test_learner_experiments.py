@@ -1,0 +1,97 @@
+"""Smoke tests of the experiments through the `make`-level entry point (tiny budgets), and the
+report statistics."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.learner import experiments
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_make_level(experiment: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """What `make <experiment> ARGS=...` runs: python -m services.learner.experiments <experiment> ..."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "services.learner.experiments", experiment, "--quick",
+                           "--no-progress", "--out", str(out), *extra],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("experiment,extra", [
+    ("exp1", ("--episodes", "1", "--max-episode-steps", "120")),
+    ("exp2", ("--episodes", "2", "--max-episode-steps", "40", "--learning-starts", "30")),
+])
+def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
+    out = tmp_path / experiment
+    p = run_make_level(experiment, out, *extra)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["variants"]) == {"tsc", "vanilla"}
+    for v in ("tsc", "vanilla"):
+        seeds = summary["variants"][v]["seeds"]
+        assert [s["seed"] for s in seeds] == [0, 1]
+        for s in seeds:
+            assert np.isfinite(s["final_episode_return"]) and s["steps"] > 0 and s["wall_s"] > 0
+            if experiment == "exp2":
+                assert -90.5 <= s["final_wheel_deg"] <= 90.5 and s["final_palm_dist_m"] >= 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["experiment"] == experiment and len(cfg["agents"]) == 4
+    rows = experiments.read_episodes_csv(out / "episodes.csv")
+    n_ep = int(extra[1])
+    assert len(rows) == 4 * n_ep
+    assert {r["label"] for r in rows} == {"tsc", "vanilla"}
+    # the TSC agents were paid the r_p term, the vanilla ones were not
+    assert any(float(r["r_p"]) != 0.0 for r in rows if r["label"] == "tsc")
+    assert all(float(r["r_p"]) == 0.0 for r in rows if r["label"] == "vanilla")
+    report = (out / "report.md").read_text()
+    assert "paper" in report and "IQM" in report and "P(TSC better)" in report
+    figs = {"exp1": ["fig21_accumulated_reward.png", "fig24_steps.png", "fig26_var_average_reward.png",
+                     "fig27_var_steps.png"],
+            "exp2": ["fig28_average_reward.png", "fig29_accumulated_reward.png", "fig32_policy.png"]}[experiment]
+    for f in figs:
+        assert (out / f).stat().st_size > 5000, f
+        assert f in report
+    if experiment == "exp2":
+        assert "acceptance" in summary and summary["acceptance"]["seeds"] == 2
+        rollouts = json.loads((out / "rollouts.json").read_text())
+        assert len(rollouts[0]["joints_rad"]) == 40 and len(rollouts[0]["joints_rad"][0]) == 6
+
+
+@pytest.mark.timeout(300)
+def test_sweep_smoke_runs_table5_groups(tmp_path):
+    out = tmp_path / "sweep"
+    p = run_make_level("sweep", out, "--episodes", "2", "--max-episode-steps", "20", "--learning-starts", "10")
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["variants"]["tsc"]["seeds"]) == 17 and len(summary["variants"]["vanilla"]["seeds"]) == 17
+    groups = summary["variants"]["tsc"]["seeds"]
+    assert (groups[0]["lr"], groups[0]["gamma"], groups[0]["batch_size"]) == (0.001, 0.6, 32)
+    assert (groups[16]["lr"], groups[16]["gamma"], groups[16]["batch_size"]) == (0.005, 0.9, 256)
+    sens = summary["sensitivity"]
+    assert len(sens["tsc"]["std_mean_reward_per_episode"]) == 2
+    assert (out / "fig33_std_average_reward.png").exists() and (out / "fig34_std_steps.png").exists()
+
+
+def test_statistics_follow_rliable_definitions():
+    scores = np.array([1.0, 2.0, 3.0, 4.0, 100.0, 5.0, 6.0, 7.0])
+    iqm, lo, hi = experiments.iqm_ci(scores)
+    assert iqm == pytest.approx(np.mean(np.sort(scores)[2:6]))       # middle half, outlier ignored
+    assert lo <= iqm <= hi
+    p, plo, phi = experiments.prob_improvement(np.array([5.0, 6, 7, 8]), np.array([1.0, 2, 3, 4]))
+    assert p == 1.0 and phi == 1.0
+    p, _, _ = experiments.prob_improvement(np.array([1.0, 2, 3, 4]), np.array([1.0, 2, 3, 4]))
+    assert p == 0.5
+    assert experiments.pct_change(-80.0, -100.0) == pytest.approx(20.0)   # less negative is better
+    acc = experiments.exp2_acceptance([{"final_wheel_deg": 29.0, "final_palm_dist_m": 0.02},
+                                       {"final_wheel_deg": 31.9, "final_palm_dist_m": 0.01},
+                                       {"final_wheel_deg": 33.0, "final_palm_dist_m": 0.01},
+                                       {"final_wheel_deg": 30.0, "final_palm_dist_m": 0.029}])
+    assert acc["passed_seeds"] == 3 and acc["met"]

@@ -1,0 +1,248 @@
+"""The Rerun viewer: offline from MCAP, live from the bus, replayed under a prefix, bad input.
+
+Every test runs the viewer as a real process and checks its .rrd with the real `rerun` CLI
+(`rrd verify`, `rrd print`) through services.viewer.inspect.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from schemas.gen import tsc_pb2 as tsc
+from services.viewer import inspect as rrd
+from services.viewer.geometry import Kinematics, from_mujoco, from_scene_update, load_models
+from services.viewer.recording import Rejected, decode
+from services.viewer.synthetic import MJCF, Run, scene_update, write_mcap, write_model
+
+REWARD_TERMS = ("r_o", "r_d", "r_p", "r1", "r2", "r3")
+RERUN = str(Path(sys.executable).with_name("rerun"))
+
+
+@pytest.fixture(scope="module")
+def rerun_home(tmp_path_factory):
+    """A private Rerun config/data home with analytics off, for the CLI and the SDK alike."""
+    home = tmp_path_factory.mktemp("rerun-home")
+    env = {"XDG_CONFIG_HOME": str(home / "config"), "XDG_DATA_HOME": str(home / "data")}
+    subprocess.run([RERUN, "analytics", "disable"], env=dict(os.environ, **env), capture_output=True, check=True)
+    return env
+
+
+@pytest.fixture(autouse=True)
+def _rerun_env(rerun_home, monkeypatch):
+    for k, v in rerun_home.items():
+        monkeypatch.setenv(k, v)
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    return write_model(tmp_path_factory.mktemp("model") / "bhr_test.xml")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> tuple[Path, int]:
+    path = tmp_path_factory.mktemp("mcap") / "run.mcap"
+    return path, write_mcap(path, Run(seconds=2.0).messages())
+
+
+def wait_exit(proc, timeout=60.0) -> int:
+    proc.proc.wait(timeout)
+    return proc.proc.returncode
+
+
+def data_entities(path: Path) -> set[str]:
+    return set(rrd.entities(path))
+
+
+# ---- pieces ----------------------------------------------------------------------------
+
+def test_scene_update_geoms_match_the_mujoco_model():
+    model = mujoco.MjModel.from_xml_string(MJCF)
+    direct = from_mujoco(model)
+    via_scene = from_scene_update(scene_update(direct, 0))
+    assert set(via_scene) == set(direct)
+    trunk = {g.kind: g for g in via_scene["trunk"]}
+    assert set(trunk) == {"box", "mesh"}
+    np.testing.assert_allclose(trunk["box"].size, [0.08, 0.15, 0.25])  # half sizes survive the round trip
+    assert trunk["mesh"].faces.shape == (4, 3)  # the inline tetrahedron's 4 faces (MuJoCo's convex hull)
+    # A capsule crosses foxglove as a cylinder plus two end spheres of its radius.
+    arm = via_scene["l_upper_arm"]
+    assert sorted(g.kind for g in arm) == ["cylinder", "sphere", "sphere"]
+    cyl = next(g for g in arm if g.kind == "cylinder")
+    np.testing.assert_allclose(cyl.size, [0.035, math.hypot(0.2, 0.1) / 2], rtol=1e-6)
+    wheel = {g.kind for g in via_scene["wheel"]}
+    assert wheel == {"cylinder", "ellipsoid"}
+
+
+def test_ghost_kinematics_reproduce_the_twin_transforms(model_path):
+    """The ghost is posed by FK of the MJCF: at the twin's angles it must sit exactly on the twin."""
+    run = Run(seconds=1.0)
+    kin = Kinematics.load(model_path)
+    q = np.radians([12, 4, 35, -8, 6, 20])
+    tf = run._tf(0, q, 0.0)
+    poses = kin.poses(run.joints, q)
+    for t in tf.transforms:
+        pos, quat = poses[t.child_frame_id]
+        np.testing.assert_allclose(pos, [t.translation.x, t.translation.y, t.translation.z], atol=1e-9)
+        assert abs(abs(np.dot(quat, [t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w])) - 1) < 1e-9
+    assert kin.arm_bodies() == {"l_upper_arm", "l_forearm", "l_palm", "r_upper_arm", "r_forearm", "r_palm"}
+
+
+def test_twin_models_load_for_the_ghost():
+    kins = load_models("auto", Path(__file__).resolve().parent.parent / "twin")
+    if not kins:
+        pytest.skip("twin/ has no model yet")
+    bhr = next((k for k in kins if k.knows(["l_shoulder_pitch"])), None)
+    assert bhr is not None, [k.path for k in kins]
+    moved = bhr.poses(["l_elbow_pitch"], [0.5])
+    still = bhr.poses(["l_elbow_pitch"], [0.0])
+    # The elbow turns the forearm about its own origin: its orientation changes, the upper arm's does not.
+    assert not np.allclose(moved["l_forearm"][1], still["l_forearm"][1])
+    np.testing.assert_allclose(moved["l_upper_arm"][1], still["l_upper_arm"][1])
+
+
+def test_decode_rejects_garbage_and_unknown_keys():
+    with pytest.raises(Rejected, match="does not decode"):
+        decode("tsc/twin/task", b"\xff\xff\xff\xff")
+    with pytest.raises(Rejected, match="not a registered topic"):
+        decode("tsc/nope/x", b"")
+    spec, msg = decode("replay/tsc/twin/task".split("/", 1)[1], tsc.TwinTask(wheel_rad=0.5).SerializeToString())
+    assert spec.key == "tsc/twin/task" and msg.wheel_rad == 0.5
+
+
+def test_help_explains_every_flag():
+    out = subprocess.run([sys.executable, "-m", "services.viewer", "--help"], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parent.parent, timeout=60).stdout
+    for flag in ("--mcap", "--prefix", "--model", "--save", "--serve", "--spawn", "--web-port", "--grpc-port",
+                 "--pose-hz", "--flush-s", "--duration", "--exit-on-summary", "--zenoh-port", "--recording-id"):
+        assert flag in out, flag
+
+
+# ---- offline ---------------------------------------------------------------------------
+
+def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path, tmp_path):
+    mcap, n = recording
+    out = tmp_path / "run.rrd"
+    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(out), "--model", str(model_path))
+    assert wait_exit(p) == 0, p.output()
+    assert f"drew {n} messages" in p.output() and "0 rejected" in p.output()
+    assert rrd.check(out, reward_terms=REWARD_TERMS) == []
+    ents = rrd.entities(out)
+    # The 200 Hz shelf and 250 Hz drive streams arrive whole (+1: the static series name row).
+    assert ents["/plots/joint/l_elbow_pitch/shelf"].rows == 400 + 1
+    assert ents["/plots/joint/l_elbow_pitch/actual"].rows == 500 + 1
+    # 3D poses are decimated to --pose-hz (30) on message time: about 60 per copy over 2 s.
+    assert 55 <= ents["/world/ghost/l_forearm"].rows <= 70
+    assert ents["/world/twin/l_forearm"].rows == 16   # 8 Hz tf, all of them
+    assert any(c.startswith("Mesh3D") for c in ents["/world/twin/trunk/geom/mesh/0"].components)
+
+
+def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, recording, model_path, tmp_path):
+    mcap, n = recording
+    torn = tmp_path / "crashed.mcap"
+    from services.viewer.synthetic import write_mcap as write
+    # Small chunks so a tear leaves most of the file readable, as a recorder's periodic flushes do.
+    from mcap_protobuf.writer import Writer
+    with open(torn, "wb") as f:
+        w = Writer(f, chunk_size=16_384)
+        for i, (key, msg, stamp) in enumerate(Run(seconds=2.0).messages()):
+            w.write_message(key, msg, log_time=stamp, publish_time=stamp, sequence=i)
+        w.finish()
+    data = torn.read_bytes()
+    torn.write_bytes(data[: int(len(data) * 0.6)])  # no summary, no footer, half a chunk at the end
+    out = tmp_path / "crashed.rrd"
+    p = start_service("services.viewer", "--mcap", str(torn), "--save", str(out), "--model", str(model_path))
+    assert wait_exit(p) == 0, p.output()
+    assert "torn record" in p.output()
+    drew = int(p.output().split("viewer: drew ")[1].split(" ")[0])
+    assert 0.3 * n < drew < n
+    ok, text = rrd.verify(out)
+    assert ok, text
+    assert "/world/twin/l_forearm" in data_entities(out)
+
+
+# ---- live ------------------------------------------------------------------------------
+
+def publish_run(bus, run: Run, prefix: str = "", speed: float = 4.0, extra=()) -> int:
+    """Publish a synthetic run on the bus, paced at `speed` x real time, keeping its stamps."""
+    pubs = {}
+    t0_wall, t0_stamp, n = time.perf_counter(), None, 0
+    for key, msg, stamp in run.messages():
+        t0_stamp = stamp if t0_stamp is None else t0_stamp
+        due = (stamp - t0_stamp) / 1e9 / speed
+        delay = due - (time.perf_counter() - t0_wall)
+        if delay > 0:
+            time.sleep(delay)
+        out_key = f"{prefix}/{key}" if prefix else key
+        if out_key not in pubs:
+            pubs[out_key] = bus.publisher(out_key)
+        pubs[out_key].put(msg, stamp_ns=stamp)
+        n += 1
+    for key, payload in extra:
+        bus.session.put(key, payload)
+    return n
+
+
+def test_live_viewer_draws_the_bus_and_counts_bad_input(start_service, bus, model_path, tmp_path):
+    out = tmp_path / "live.rrd"
+    statuses = []
+    bus.subscribe("tsc/viewer/status", lambda msg, meta: statuses.append(msg))
+    p = start_service("services.viewer", "--save", str(out), "--model", str(model_path))
+    p.wait_for_output("viewer: listening on tsc/**", timeout=30)
+    time.sleep(0.5)  # let the peers mesh before the take starts
+    garbage = [("tsc/twin/task", b"\xff\xff\xff\xff\xff"), ("tsc/unregistered/stream", b"\x08\x01")]
+    publish_run(bus, Run(seconds=2.0), extra=garbage)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not (statuses and statuses[-1].counters["rejected"] >= 2):
+        time.sleep(0.1)
+    assert statuses, "the viewer published no tsc/viewer/status"
+    last = statuses[-1]
+    assert last.counters["rejected"] == 2, last
+    assert last.counters["received"] > 2000 and last.counters["dropped"] == 0, last
+    assert p.proc.poll() is None, "bad input must not stop the viewer"
+    assert p.stop() == 0, p.output()
+    assert "rejected tsc/twin/task" in p.output()
+    assert rrd.check(out, reward_terms=REWARD_TERMS) == []
+
+
+def test_replayed_run_gives_the_same_entities_as_offline(start_service, bus, recording, model_path, tmp_path):
+    """A recording put back on the bus under a prefix (make replay) draws what the file draws."""
+    mcap, _ = recording
+    offline = tmp_path / "offline.rrd"
+    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
+    assert wait_exit(p) == 0, p.output()
+    live = tmp_path / "replayed.rrd"
+    q = start_service("services.viewer", "--prefix", "replay", "--save", str(live), "--model", str(model_path),
+                      "--exit-on-summary")
+    q.wait_for_output("viewer: listening on replay/tsc/**", timeout=30)
+    time.sleep(0.5)
+    publish_run(bus, Run(seconds=2.0), prefix="replay")
+    assert wait_exit(q, 30) == 0, q.output()
+    assert data_entities(live) == data_entities(offline)
+
+
+def test_live_and_recorded_run_give_the_same_entities(start_service, bus, model_path, tmp_path):
+    """The live viewer and the viewer on the recorder's MCAP of that same run draw the same things."""
+    mcap, live, offline = tmp_path / "rec.mcap", tmp_path / "live.rrd", tmp_path / "from-mcap.rrd"
+    recorder = start_service("services.recorder", "--out", str(mcap))
+    viewer = start_service("services.viewer", "--save", str(live), "--model", str(model_path))
+    recorder.wait_for_output("recorder: recording", timeout=30)
+    viewer.wait_for_output("viewer: listening", timeout=30)
+    time.sleep(0.5)
+    publish_run(bus, Run(seconds=2.0))
+    time.sleep(1.5)  # the recorder flushes every 0.5 s; the viewer every 0.1 s
+    assert viewer.stop() == 0, viewer.output()
+    assert recorder.stop() == 0, recorder.output()
+    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
+    assert wait_exit(p) == 0, p.output()
+    assert "0 rejected" in p.output()
+    assert rrd.check(offline, reward_terms=REWARD_TERMS) == []
+    assert data_entities(live) == data_entities(offline)

@@ -1,0 +1,295 @@
+"""Gymnasium envs of both experiments; importing this module registers them.
+
+    import gymnasium as gym, twin.envs
+    env = gym.make("tsc/BHRSteer-v0", task="steer_left_30", tsc=True, demo=None)   # exp2
+    env = gym.make("tsc/PlanarTrack-v0", task="exp1_arc", tsc=False)              # exp1
+
+Common make kwargs: task (name in twin/tasks/ or a path), tsc (add the TSC reward r_p),
+demo (a twin.demo.Demo, a .demo.pb or a .csv path; None: the task's default demonstration),
+tsc_lambda / tsc_eta (override the task's λ and η), render_mode (None or "rgb_array").
+
+Actions are joint-angle increments in RADIANS per step (eq. 7), bounded by the task's
+`episode.max_step_deg` (2° by default: Box(-0.0349, 0.0349)); the commanded angle θ = Σ a is
+clipped to the joint limits. Observations are float64 (so a remote twin is bit-identical).
+
+BHRSteer-v0 (exp2). obs (10): six joint angles (rad, measured), wheel angle (rad), l_l, l_r (m),
+step / steps. Arms are position-servoed in MuJoCo for one control period (0.125 s) per step; the
+wheel follows the palms (twin.bhr). reward = r1 + r2 (+ r3 with tsc):
+    r1 = -α |θs - θt| (degrees),  r2 = -β ln(100 max(l_l + l_r, dist_floor_m)).
+The episode is truncated after `episode.steps` steps (200); it never terminates early.
+
+PlanarTrack-v0 (exp1). obs (13, the paper's state): A, B, C (m), T-A, T-B, T-C (m), I (1 when C
+is on the target). reward = r_o + r_d (+ r_p with tsc): r_o = -distance_coef |C - T| / reach,
+r_d = dwell_reward while C is within on_target_radius_m of T. A track point is done after
+dwell_steps consecutive steps on it or max_steps_per_point steps; the episode terminates after
+the last point. The arm is kinematic (as the paper's own Python script); MuJoCo gives the poses.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from twin import bhr, planar
+from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.task import Task, load_task
+from twin.tsc import TSCReward, resolve_demo
+
+PLANAR_ID = "tsc/PlanarTrack-v0"
+BHR_ID = "tsc/BHRSteer-v0"
+
+
+def _config(cls, overrides: dict):
+    names = {f.name for f in fields(cls)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}")
+    return cls(**{k: tuple(map(tuple, v)) if k == "via_points" else (tuple(v) if isinstance(v, list) else v)
+                  for k, v in overrides.items()})
+
+
+class _Renderable:
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+
+    def _init_render(self, render_mode):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
+        self.render_mode = render_mode
+        self._renderer = None
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, 240, 320)
+        self._renderer.update_scene(self.data)
+        return self._renderer.render()
+
+    def close(self):
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class BHRSteerEnv(_Renderable, gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+
+    def __init__(self, task: str | Task = "steer_left_30", render_mode: str | None = None):
+        self.task = load_task(task)
+        if self.task.world != "bhr":
+            raise ValueError(f"task {self.task.name!r} is a {self.task.world!r} task, not a BHR one")
+        self._init_render(render_mode)
+        self.world = bhr.BHRWorld(_config(bhr.BHRConfig, self.task.world_config))
+        self.model, self.data = self.world.model, self.world.data
+        ep = self.task.episode
+        self.steps = int(ep.get("steps", 200))
+        self.period_s = float(ep.get("control_period_s", 0.125))
+        self.control_period_s = self.period_s          # read by the learner for its plan's spacing
+        self.n_substeps = max(1, round(self.period_s / self.model.opt.timestep))
+        self.max_step = math.radians(float(ep.get("max_step_deg", 2.0)))
+        self.target_rad = math.radians(float(self.task.target["wheel_deg"]))
+        rw = self.task.reward
+        self.alpha, self.beta = float(rw.get("alpha", 0.5)), float(rw.get("beta", 0.5))
+        self.dist_floor = float(rw.get("dist_floor_m", 1e-3))
+        self.joint_names = list(BHR_JOINTS)
+        self.action_space = spaces.Box(-self.max_step, self.max_step, (6,), np.float64)
+        w = self.world
+        lo = np.concatenate([w.lo, [w.wheel_lim[0], 0.0, 0.0, 0.0]])
+        hi = np.concatenate([w.hi, [w.wheel_lim[1], 10.0, 10.0, 1.0]])
+        self.observation_space = spaces.Box(lo, hi, dtype=np.float64)
+        self.theta_cmd = np.zeros(6)
+        self.start_joints_rad = np.zeros(6)
+        self.t = 0
+
+    def _obs(self) -> np.ndarray:
+        d = self.world.palm_distances()
+        q = np.clip(self.world.joints, self.world.lo, self.world.hi)
+        return np.concatenate([q, [self.world.wheel, d[0], d[1], self.t / self.steps]])
+
+    def _info(self, terms: dict) -> dict:
+        d = self.world.palm_distances()
+        return {"wheel_deg": math.degrees(self.world.wheel), "palm_dist_left_m": float(d[0]),
+                "palm_dist_right_m": float(d[1]), "joints_rad": self.world.joints.tolist(),
+                "theta_cmd_rad": self.theta_cmd.tolist(), "step": self.t,
+                "demo_index": max(0, self.t - 1), "sim_time_s": self.t * self.period_s,
+                "target_wheel_deg": math.degrees(self.target_rad), "reward_terms": terms}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.theta_cmd = np.zeros(6)
+        noise = float((options or {}).get("init_noise_deg", self.task.episode.get("init_noise_deg", 0.0)))
+        if noise > 0:
+            self.theta_cmd = np.clip(np.radians(self.np_random.normal(0, noise, 6)), self.world.lo, self.world.hi)
+        self.start_joints_rad = self.theta_cmd.copy()   # a plan starts here (learner reads it)
+        self.world.reset(self.theta_cmd)
+        self.world.follow_palms()
+        mujoco.mj_kinematics(self.model, self.data)
+        self.t = 0
+        return self._obs(), self._info({"r1": 0.0, "r2": 0.0, "r3": 0.0, "r_p": 0.0})
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(6), -self.max_step, self.max_step)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {action}")
+        self.theta_cmd = np.clip(self.theta_cmd + a, self.world.lo, self.world.hi)
+        self.world.step_servo(self.theta_cmd, self.n_substeps)
+        self.t += 1
+        d = self.world.palm_distances()
+        r1 = -self.alpha * abs(math.degrees(self.world.wheel - self.target_rad))
+        r2 = -self.beta * math.log(100.0 * max(float(d.sum()), self.dist_floor))
+        terms = {"r1": r1, "r2": r2, "r3": 0.0, "r_p": 0.0}
+        return self._obs(), r1 + r2, False, self.t >= self.steps, self._info(terms)
+
+
+class PlanarTrackEnv(_Renderable, gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, task: str | Task = "exp1_arc", render_mode: str | None = None):
+        self.task = load_task(task)
+        if self.task.world != "planar":
+            raise ValueError(f"task {self.task.name!r} is a {self.task.world!r} task, not a planar one")
+        self._init_render(render_mode)
+        tg, ep, rw = self.task.target, self.task.episode, self.task.reward
+        overrides = dict(self.task.world_config)
+        overrides.setdefault("n_points", int(tg.get("n_points", 50)))
+        self.cfg = _config(planar.PlanarConfig, overrides)
+        self.track = planar.make_track(self.cfg)
+        self.radius = float(tg.get("on_target_radius_m", 0.02))
+        self.dwell_steps = int(tg.get("dwell_steps", 20))
+        self.max_steps_per_point = int(ep.get("max_steps_per_point", 400))
+        self.max_step = math.radians(float(ep.get("max_step_deg", 2.0)))
+        self.distance_coef = float(rw.get("distance_coef", 1.0))
+        self.dwell_reward = float(rw.get("dwell_reward", 1.0))
+        self.lengths = np.asarray(self.cfg.link_lengths_m, dtype=float)
+        self.reach = float(self.lengths.sum())
+        self.model = mujoco.MjModel.from_xml_string(planar.mjcf(self.cfg, self.radius))
+        self.data = mujoco.MjData(self.model)
+        self.tip_site = self.model.site("fingertip").id
+        self.body_ids = [self.model.body(n).id for n in ("upper_arm", "forearm", "hand")]
+        self.joint_names = list(PLANAR_JOINTS)
+        lo, hi = np.radians(self.cfg.joint_range_deg)
+        self.lo, self.hi = np.full(3, lo), np.full(3, hi)
+        self.action_space = spaces.Box(-self.max_step, self.max_step, (3,), np.float64)
+        big = 3.0 * self.reach + 1.0
+        self.observation_space = spaces.Box(np.r_[np.full(12, -big), 0.0], np.r_[np.full(12, big), 1.0],
+                                            dtype=np.float64)
+        self.K = len(self.track.points)
+        self.theta = np.zeros(3)
+        self.k = self.t_point = self.dwell = self.t = self.reached = 0
+
+    @property
+    def n_points(self) -> int:
+        return self.K
+
+    def _pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """A, B, C from MuJoCo (x, y) and the current target."""
+        self.data.qpos[:3] = self.theta
+        mujoco.mj_kinematics(self.model, self.data)
+        a = self.data.xpos[self.body_ids[1], :2]
+        b = self.data.xpos[self.body_ids[2], :2]
+        c = self.data.site_xpos[self.tip_site, :2]
+        return np.stack([a, b, c]), self.track.points[min(self.k, self.K - 1)]
+
+    def _obs(self, abc: np.ndarray, target: np.ndarray, on: bool) -> np.ndarray:
+        return np.concatenate([abc.ravel(), (target - abc).ravel(), [1.0 if on else 0.0]])
+
+    def _info(self, abc, target, terms, point) -> dict:
+        return {"fingertip": abc[2].tolist(), "target": target.tolist(), "track_point": point,
+                "joints_rad": self.theta.tolist(), "theta_cmd_rad": self.theta.tolist(), "demo_index": point,
+                "step": self.t, "points_reached": self.reached, "reward_terms": terms}
+
+    def _place_target(self) -> None:
+        tgt = self.track.points[min(self.k, self.K - 1)]
+        self.data.mocap_pos[0] = [tgt[0], tgt[1], 0.0]
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.theta = self.track.demo_rad[0].copy()
+        noise = float((options or {}).get("init_noise_deg", self.task.episode.get("init_noise_deg", 0.0)))
+        if noise > 0:
+            self.theta = np.clip(self.theta + np.radians(self.np_random.normal(0, noise, 3)), self.lo, self.hi)
+        self.k = self.t_point = self.dwell = self.t = self.reached = 0
+        self._place_target()
+        abc, target = self._pose()
+        on = bool(np.linalg.norm(abc[2] - target) < self.radius)
+        return self._obs(abc, target, on), self._info(abc, target, {"r_o": 0.0, "r_d": 0.0, "r_p": 0.0}, 0)
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(3), -self.max_step, self.max_step)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {action}")
+        self.theta = np.clip(self.theta + a, self.lo, self.hi)
+        abc, target = self._pose()
+        dist = float(np.linalg.norm(abc[2] - target))
+        on = dist < self.radius
+        self.dwell = self.dwell + 1 if on else 0
+        r_o = -self.distance_coef * dist / self.reach
+        r_d = self.dwell_reward if on else 0.0
+        point = self.k
+        self.t += 1
+        self.t_point += 1
+        if self.dwell >= self.dwell_steps or self.t_point >= self.max_steps_per_point:
+            self.reached += int(self.dwell >= self.dwell_steps)
+            self.k += 1
+            self.t_point = self.dwell = 0
+            self._place_target()
+            on = False
+        terminated = self.k >= self.K
+        target_next = self.track.points[min(self.k, self.K - 1)]
+        obs = self._obs(abc, target_next, on)
+        return obs, r_o + r_d, terminated, False, self._info(abc, target, {"r_o": r_o, "r_d": r_d, "r_p": 0.0}, point)
+
+
+# ---- factories behind the registered ids --------------------------------------------------
+
+def _tsc_wrap(env, task: Task, demo, n_samples, joint_names, tsc_lambda, tsc_eta, alias, default_demo):
+    d = resolve_demo(demo if demo is not None else default_demo(), joint_names)
+    cfg = task.tsc
+    return TSCReward(env, d, n_samples, tsc_lambda if tsc_lambda is not None else cfg["lambda"],
+                     tsc_eta if tsc_eta is not None else cfg.get("eta", [1.0] * len(joint_names)),
+                     cfg["error"], float(cfg.get("eps", 0.1)), alias)
+
+
+def default_demo(task: Task):
+    """The task's own demonstration: a CSV/pb file, or (exp1) the seeded noisy B-spline."""
+    spec = task.demo
+    if "csv" in spec:
+        return task.demo_path("csv")
+    if "path" in spec:
+        return task.demo_path("path")
+    if spec.get("bspline"):
+        env_cfg = dict(task.world_config)
+        env_cfg.setdefault("n_points", int(task.target.get("n_points", 50)))
+        track = planar.make_track(_config(planar.PlanarConfig, env_cfg))
+        return planar.track_demo(track, float(spec.get("noise_var_deg2", 2.0)), int(spec.get("seed", 0)), task.name)
+    raise ValueError(f"task {task.name!r}: demo section needs csv, path or bspline")
+
+
+def make_bhr(task="steer_left_30", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, render_mode=None):
+    env = BHRSteerEnv(task, render_mode)
+    if not tsc:
+        return env
+    return _tsc_wrap(env, env.task, demo, env.steps, env.joint_names, tsc_lambda, tsc_eta, "r3",
+                     lambda: default_demo(env.task))
+
+
+def make_planar(task="exp1_arc", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, render_mode=None):
+    env = PlanarTrackEnv(task, render_mode)
+    if not tsc:
+        return env
+    return _tsc_wrap(env, env.task, demo, env.K, env.joint_names, tsc_lambda, tsc_eta, None,
+                     lambda: default_demo(env.task))
+
+
+def register() -> None:
+    if PLANAR_ID not in gym.registry:
+        gym.register(PLANAR_ID, entry_point="twin.envs:make_planar", disable_env_checker=False)
+    if BHR_ID not in gym.registry:
+        gym.register(BHR_ID, entry_point="twin.envs:make_bhr", disable_env_checker=False)
+
+
+register()

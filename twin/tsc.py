@@ -1,0 +1,72 @@
+"""The Twin Synchro-Control reward as a Gymnasium wrapper: vanilla and TSC differ by one flag.
+
+    r_p = -λ ln( max(ε, (1/n) Σ η_i (θ_i - θ̂_i)²) )    eq. 6a / 12   (exp1, error "square")
+    r_p = -λ ln( max(ε, (1/n) Σ η_i |θ_i - θ̂_i|) )     eq. 6b / 16   (exp2, error "abs")
+
+θ_i is the accumulated action of joint i (eq. 7: the commanded angle, `info["theta_cmd_rad"]`),
+θ̂_i the demonstration resampled to the env's steps (exp2) or track points (exp1), indexed by
+`info["demo_index"]`. Errors are in DEGREES, as in the paper: r_p = 0 exactly when the mean
+(weighted) error is 1° (or 1 deg²) and rises sharply below that. ε (task `tsc.eps`, default 0.1,
+in deg or deg²) bounds the reward when the error is zero: r_p ≤ -λ ln ε (= 2.3 λ for ε = 0.1).
+
+The wrapper adds r_p to the reward and reports it in `info["reward_terms"]` as "r_p" (and as
+"r3" for the BHR env, the paper's name there).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from twin import demo as demo_format
+from twin.demo import Demo
+
+
+def tsc_reward(theta_rad: np.ndarray, demo_rad: np.ndarray, eta: np.ndarray, lam: float,
+               error: str = "abs", eps: float = 0.1) -> float:
+    """r_p for one step (angles in radians in, errors taken in degrees)."""
+    diff = np.degrees(np.asarray(theta_rad, dtype=float) - np.asarray(demo_rad, dtype=float))
+    e = diff * diff if error == "square" else np.abs(diff)
+    mean = float(np.dot(np.asarray(eta, dtype=float), e)) / len(e)
+    return -lam * math.log(max(eps, mean))
+
+
+def resolve_demo(spec, joint_names: list[str]) -> Demo:
+    """A Demo from a Demo, a .demo.pb path or a .csv path (degrees), restricted to joint_names."""
+    if isinstance(spec, Demo):
+        d = spec
+    else:
+        p = Path(spec)
+        d = demo_format.load_csv(p) if p.suffix == ".csv" else demo_format.load(p)
+    try:
+        return d.select(list(joint_names))
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"demo {d.name!r} has joints {d.joint_names}, this env needs {list(joint_names)}") from e
+
+
+class TSCReward(gym.Wrapper):
+    """Adds the TSC term r_p to a twin env's reward (see module doc)."""
+
+    def __init__(self, env: gym.Env, demo: Demo, n_samples: int, lam: float, eta, error: str = "abs",
+                 eps: float = 0.1, alias: str | None = None):
+        super().__init__(env)
+        if error not in ("abs", "square"):
+            raise ValueError("error must be 'abs' (eq. 6b) or 'square' (eq. 6a)")
+        self.demo = demo
+        self.reference = demo.resample(n_samples)          # (n_samples, joints) radians
+        self.lam, self.error, self.eps, self.alias = float(lam), error, float(eps), alias
+        self.eta = np.asarray(eta, dtype=float)
+        if self.eta.shape != (self.reference.shape[1],):
+            raise ValueError(f"eta needs {self.reference.shape[1]} values, got {self.eta.shape}")
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        k = min(int(info["demo_index"]), len(self.reference) - 1)
+        r_p = tsc_reward(info["theta_cmd_rad"], self.reference[k], self.eta, self.lam, self.error, self.eps)
+        terms = info["reward_terms"]
+        terms["r_p"] = r_p
+        if self.alias:
+            terms[self.alias] = r_p
+        return obs, float(reward) + r_p, terminated, truncated, info
