@@ -114,15 +114,22 @@ def live(seconds: float, tmp: Path) -> dict:
             busy = (c1.user + c1.system - c0.user - c0.system) / (t1 - t0)
             offered = n / seconds
     finally:
+        t_stop = time.perf_counter()
         proc.send_signal(signal.SIGINT)
-        proc.wait(30)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise RuntimeError("viewer did not stop on SIGINT:\n" + (tmp / "viewer.log").read_text(errors="replace")[-4000:])
+        stop_s = time.perf_counter() - t_stop
         log.close()
     last = statuses[-1] if statuses else None
     lag = float(last.message.rsplit("lag ", 1)[1].split(" ")[0]) if last else float("nan")
     return {"published": n, "offered_msg_s": offered, "cpu_core_share": busy, "cpu_idle_core_share": idle,
             "received": int(last.counters["received"]) if last else 0,
             "dropped": int(last.counters["dropped"]) if last else -1,
-            "backlog": int(last.counters["backlog"]) if last else -1, "lag_ms": lag}
+            "backlog": int(last.counters["backlog"]) if last else -1, "lag_ms": lag, "stop_s": stop_s,
+            "exit_code": proc.returncode}
 
 
 def main(quick: bool) -> dict:
@@ -148,6 +155,7 @@ def main(quick: bool) -> dict:
         ("live: offered / received", f"{on['offered_msg_s']:,.0f} msg/s, {on['received']}/{on['published']} msgs",
          f"{on['received'] / max(on['published'], 1):.3f}"),
         ("live: dropped (behind), backlog, lag", f"{on['dropped']}, {on['backlog']}, {on['lag_ms']:.1f} ms", ""),
+        ("live: SIGINT to exit (code)", f"{on['stop_s']:.2f} s ({on['exit_code']})", ""),
     ]
     w = max(len(r[0]) for r in rows)
     print(f"viewer ingest ({seconds:g} s synthetic make-up stream, {off['messages']} messages)")

@@ -157,5 +157,19 @@ def markdown_table() -> str:
     return "\n".join(rows)
 
 
+def update_readme(path: str) -> None:
+    """Rewrite the table between the README's topics markers (`python -m schemas.topics --readme`)."""
+    import re
+    text = open(path).read()
+    begin = "<!-- SECTION:topics (generated: python -m schemas.topics --readme README.md) -->"
+    pattern = re.compile(r"<!-- SECTION:topics[^>]*-->.*?<!-- /SECTION:topics -->", re.S)
+    new = f"{begin}\n{markdown_table()}\n<!-- /SECTION:topics -->"
+    open(path, "w").write(pattern.sub(lambda _: new, text, count=1))
+
+
 if __name__ == "__main__":
-    print(markdown_table())
+    import sys
+    if len(sys.argv) == 3 and sys.argv[1] == "--readme":
+        update_readme(sys.argv[2])
+    else:
+        print(markdown_table())

@@ -112,7 +112,7 @@ def sine_plan(name="sine", seconds=3.0, amp_deg=8.0):
         t = k * 0.125
         # amplitude within 40 % of each joint's range: a plan the guard passes through unchanged
         tr.points.add(t_s=t, positions_rad=[min(math.radians(amp_deg), 0.4 * (CFG.joints[i].max_rad - CFG.joints[i].min_rad))
-                                            * math.sin(2 * math.pi * t / seconds + i)
+                                            * (1 - math.cos(2 * math.pi * t / seconds)) * (0.5 if i % 2 else -0.5)
                                             + (CFG.joints[i].min_rad + CFG.joints[i].max_rad) / 2
                                             for i in range(6)])
     return tr

@@ -47,7 +47,7 @@ def test_registry_lookup_and_prefix():
 
 def test_readme_topic_table_matches_registry():
     readme = (ROOT / "README.md").read_text()
-    assert topics.markdown_table() in readme, "README topic table is stale: paste `python -m schemas.topics`"
+    assert topics.markdown_table() in readme, "README topic table is stale: run `python -m schemas.topics --readme README.md`"
 
 
 # ---- bus ------------------------------------------------------------------------------------

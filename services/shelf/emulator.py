@@ -97,9 +97,8 @@ class Manifest:
     vanishes: int = 0
     commands: dict = field(default_factory=dict)
 
-    @property
-    def expected_gaps(self) -> int:
-        return self.frames_dropped + self.frames_corrupted + self.frames_malformed
+    expected_gaps: int = 0            # lost frames between two intact ones of the same boot
+    undetectable_losses: int = 0      # lost before a boot's first / after its last intact frame
 
 
 # ---- the demonstrator ------------------------------------------------------------------
@@ -339,6 +338,8 @@ class Board:
         self.seq = 0
         self.clock_us = 0
         self.timeline_s = 0.0  # demonstrator time: runs while streaming, across reboots
+        self._lost_since_intact = 0
+        self._intact_this_boot = False
         self.truth = open(truth_path, "w", newline="") if truth_path else None
         if self.truth:
             self.truth_csv = csv.writer(self.truth)
@@ -414,10 +415,18 @@ class Board:
         if fate == "intact":
             m.frames_intact += 1
             m.dead_spot_samples += rail
+            # What a receiver can tell from sequence numbers: the losses since the last intact frame.
+            m.expected_gaps += self._lost_since_intact
+            self._lost_since_intact = 0
+            self._intact_this_boot = True
         elif fate == "unsent":
             m.frames_unsent += 1
         else:
             setattr(m, f"frames_{fate}", getattr(m, f"frames_{fate}") + 1)
+            if self._intact_this_boot:
+                self._lost_since_intact += 1
+            else:
+                m.undetectable_losses += 1
         if self.truth:
             self.truth_csv.writerow([self.boot, self.seq, self.clock_us, f"{t:.6f}", fate,
                                      *(f"{x:.5f}" for x in robot[0])])
@@ -427,6 +436,9 @@ class Board:
         self.timeline_s += period_us / 1e6
 
     def reboot(self) -> None:
+        self.m.undetectable_losses += self._lost_since_intact
+        self._lost_since_intact = 0
+        self._intact_this_boot = False
         self.boot += 1
         self.seq = 0
         self.clock_us = 0
@@ -500,7 +512,7 @@ def main(args: argparse.Namespace) -> int:
 
     def write_manifest() -> None:
         if args.manifest:
-            d = asdict(board.m) | {"expected_gaps": board.m.expected_gaps, "true_calibration": sensor.true_cal.to_dict(),
+            d = asdict(board.m) | {"true_calibration": sensor.true_cal.to_dict(),
                                    "dead_spots": sensor.spots, "config": asdict(cfg)}
             tmp = args.manifest + ".tmp"
             Path(tmp).write_text(json.dumps(d, indent=1))

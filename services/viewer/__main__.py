@@ -14,6 +14,7 @@ Rejected payloads are counted and logged, never fatal.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import queue
@@ -151,7 +152,11 @@ def main(args: argparse.Namespace) -> None:
                 break
             if args.exit_on_summary and rec.received["tsc/run/summary"]:
                 break
-        while True:  # draw what already arrived before stopping
+        # Stopping must take seconds, not minutes (make up's Ctrl-C budget is 5 s): should the drain,
+        # the final flush or the session close ever hang, dump every thread's stack and exit.
+        faulthandler.dump_traceback_later(args.stop_timeout_s, exit=True)
+        stop_by = time.monotonic() + args.stop_timeout_s / 2
+        while time.monotonic() < stop_by:  # draw what already arrived before stopping
             try:
                 key, payload, seq, stamp, recv = inbox.get_nowait()
             except queue.Empty:
@@ -204,6 +209,9 @@ if __name__ == "__main__":
                       help="live: queued messages beyond which the oldest are dropped and counted (default %(default)s)")
     tune.add_argument("--duration", type=float, default=0.0,
                       help="live: stop after this many seconds (default 0: until Ctrl-C / SIGTERM)")
+    tune.add_argument("--stop-timeout-s", type=float, default=4.0,
+                      help="live: after Ctrl-C / SIGTERM, the longest the viewer may take to drain, flush and close "
+                           "before it dumps its threads' stacks and exits (default %(default)s)")
     tune.add_argument("--exit-on-summary", action="store_true",
                       help="live: stop once tsc/run/summary has been drawn (the end of `make up`)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
