@@ -57,6 +57,7 @@ def offline(seconds: float, tmp: Path) -> dict:
     rr.set_log_tick_enabled(False)
     rr.save(str(tmp / "bench.rrd"))
     rec = TwinRecording([Kinematics.load(write_model(tmp / "model.xml"))])
+    import pandas  # noqa: F401  rerun imports it lazily at the first box drawn: a one-time start-up cost, not ingest
     t0 = time.perf_counter()
     for i, (key, payload, meta) in enumerate(msgs):
         rec.ingest(key, payload, meta)
@@ -148,10 +149,11 @@ def main(quick: bool) -> dict:
         ("offline: viewer decode + draw + .rrd", f"{off['viewer_msg_s']:,.0f} msg/s",
          f"{off['viewer_msg_s'] / off['decode_msg_s']:.3f} of decode"),
         ("make up's streams at full rate", f"{need:,.0f} msg/s", f"viewer capacity = {off['viewer_msg_s'] / need:.1f}x"),
-        ("live: idle viewer CPU (baseline)", f"{100 * on['cpu_idle_core_share']:.1f} % of a core", "1.00"),
+        ("live: idle viewer CPU", f"{100 * on['cpu_idle_core_share']:.1f} % of a core", ""),
         ("live: viewer CPU at 1x make-up rate", f"{100 * on['cpu_core_share']:.1f} % of a core "
-         f"({100 * on['cpu_core_share'] / cores:.1f} % of {cores} cores)",
-         f"{on['cpu_core_share'] / max(on['cpu_idle_core_share'], 1e-6):.1f}x idle"),
+         f"({100 * on['cpu_core_share'] / cores:.1f} % of {cores} cores)", ""),
+        ("live: CPU per message (offline = 1.00)", f"{1e6 * on['cpu_core_share'] / on['offered_msg_s']:.0f} us",
+         f"{on['cpu_core_share'] / on['offered_msg_s'] * off['viewer_msg_s']:.2f}"),
         ("live: offered / received", f"{on['offered_msg_s']:,.0f} msg/s, {on['received']}/{on['published']} msgs",
          f"{on['received'] / max(on['published'], 1):.3f}"),
         ("live: dropped (behind), backlog, lag", f"{on['dropped']}, {on['backlog']}, {on['lag_ms']:.1f} ms", ""),

@@ -241,7 +241,7 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
         r.close()
 
     m = Rig(mode="mirror")
-    holds = []
+    holds, resumes = [], []
     try:
         pos = np.zeros(6)
         last_valid = 0.0
@@ -263,6 +263,8 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
             try:
                 m.core.mirror_sample(msg, stamp)
                 last_valid = time.monotonic()
+                if len(resumes) < len(holds):
+                    resumes.append(last_valid)
             except PlanRejected:
                 pass
             events += 1
@@ -287,14 +289,22 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
         lat = [min((h - t for h in hold_times if h >= t), default=1.0) for t in holds]
         late_max = m.sink.statuses[-1].lateness_max_us / 1e6
         assert max(lat) <= 0.050 + DT + late_max + 0.002, f"hold latencies {lat}"
-        # ... and, from the wire: once braked (v/a = 0.12 s), set-points stop moving.
+        # ... and, from the wire: once braked (v/a = 0.12 s = 30 cycles), set-points stay put
+        # until the stream resumes.
         targets = m.sniffer.targets()
-        brake = max(j.max_vel / j.max_acc for j in CFG.joints)
-        for t_last in holds:
-            t_wall0 = time.time() - (time.monotonic() - t_last)
+        wall_minus_mono = time.time() - time.monotonic()
+        brake_cycles = int(math.ceil(max(j.max_vel / j.max_acc for j in CFG.joints) / DT)) + 2
+        checked = 0
+        for t_last, t_resume in zip(holds, resumes):
+            h = min(h for h in hold_times if h >= t_last) + wall_minus_mono
             for n in IDS:
-                seg = [x[2] for x in targets[n] if t_wall0 + 0.054 + brake + 0.03 < x[0] < t_wall0 + 0.24]
+                stamps = [x[0] for x in targets[n]]
+                i0 = next(i for i, t in enumerate(stamps) if t >= h)
+                i1 = next((i for i, t in enumerate(stamps) if t >= t_resume + wall_minus_mono), len(stamps))
+                seg = [x[2] for x in targets[n][i0 + brake_cycles:i1]]
                 assert len(set(seg)) <= 1, f"node {n} still moving while held: {seg[:5]}..."
+                checked += len(seg)
+        assert checked > 300
         assert m.core.watchdog_holds >= len(holds)
     finally:
         m.close()

@@ -91,12 +91,13 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     c = Collector(bus)
     # Calibration is its own test: here the board's zero is the nominal one, so what is scored is
     # noise, vibration and the filter.
-    start_service("services.shelf.emulator",
-                  *emulator_args(tmp_path, "--trajectory", str(traj), "--zero-offset-counts", "0", "--seed", "3"))
+    emu = start_service("services.shelf.emulator",
+                        *emulator_args(tmp_path, "--trajectory", str(traj), "--zero-offset-counts", "0", "--seed", "3"))
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to")
     c.wait(lambda c: len(c.joints) >= 1000, 20, "1000 joint messages (5 s at 200 Hz)")
     svc.stop()
+    emu.stop()  # flushes the truth file
     truth = read_truth(tmp_path / "truth.csv")
     conv = Converter(SHELF, Calibration.nominal(SHELF))
     with c.lock:
@@ -232,6 +233,7 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     svc.wait_for_output("shelf: connected to")
     c.wait(lambda c: len(c.joints) >= 50, 10, "joints flowing")
     env_port = ["--zenoh-port", str(zenoh_port)]
+    t_start = time.monotonic()
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "start", "steer_test", *env_port],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert cli.returncode == 0 and "ok" in cli.stdout, cli.stdout + cli.stderr
@@ -244,6 +246,7 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "stop", *env_port],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert cli.returncode == 0, cli.stdout + cli.stderr
+    wall_s = time.monotonic() - t_start
     c.wait(lambda c: len(c.demos) == 1, 10, "the take announced on tsc/demo/steer_test")
     announced = c.demos[0]
     path = Path(announced.path)
@@ -258,7 +261,8 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     assert loaded.metadata == from_bus.metadata and loaded.metadata["shelf_id"] == "default"
     assert loaded.filter["accel_std_deg_s2"] == 35.0
     assert loaded.calibration["method"] == "nominal" and len(loaded.calibration["zero_count"]) == 20
-    assert 1.4 < loaded.duration_s < 3.0 and len(loaded.t_s) > 250
+    assert 1.4 < loaded.duration_s < wall_s and len(loaded.t_s) > 250
+    np.testing.assert_allclose(np.diff(loaded.t_s), 0.005, atol=1e-9)  # device clock, 200 Hz
     # what was saved is exactly what was published while the take ran
     with c.lock:
         published = {tuple(np.round([j.position for j in m.joints], 12)) for m in c.joints}

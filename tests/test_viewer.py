@@ -73,11 +73,14 @@ def test_scene_update_geoms_match_the_mujoco_model():
     assert set(trunk) == {"box", "mesh"}
     np.testing.assert_allclose(trunk["box"].size, [0.08, 0.15, 0.25])  # half sizes survive the round trip
     assert trunk["mesh"].faces.shape == (4, 3)  # the inline tetrahedron's 4 faces (MuJoCo's convex hull)
-    # A capsule crosses foxglove as a cylinder plus two end spheres of its radius.
+    # A capsule crosses foxglove as a cylinder plus two end spheres of its radius, and is merged back.
+    raw = scene_update(direct, 0).entities
+    arm_entity = next(e for e in raw if e.frame_id == "l_upper_arm")
+    assert (len(arm_entity.cylinders), len(arm_entity.spheres)) == (1, 2)
     arm = via_scene["l_upper_arm"]
-    assert sorted(g.kind for g in arm) == ["cylinder", "sphere", "sphere"]
-    cyl = next(g for g in arm if g.kind == "cylinder")
-    np.testing.assert_allclose(cyl.size, [0.035, math.hypot(0.2, 0.1) / 2], rtol=1e-6)
+    assert [g.kind for g in arm] == ["capsule"]
+    np.testing.assert_allclose(arm[0].size, [0.035, math.hypot(0.2, 0.1) / 2], rtol=1e-6)
+    np.testing.assert_allclose(arm[0].pos, direct["l_upper_arm"][0].pos, atol=1e-9)
     wheel = {g.kind for g in via_scene["wheel"]}
     assert wheel == {"cylinder", "ellipsoid"}
 
@@ -107,6 +110,23 @@ def test_twin_models_load_for_the_ghost():
     # The elbow turns the forearm about its own origin: its orientation changes, the upper arm's does not.
     assert not np.allclose(moved["l_forearm"][1], still["l_forearm"][1])
     np.testing.assert_allclose(moved["l_upper_arm"][1], still["l_upper_arm"][1])
+
+
+def test_offline_with_the_sims_own_scene_and_the_real_twin(start_service, tmp_path):
+    """The sim's twin/foxglove.py messages of the real BHR model, drawn with the ghost from twin.bhr."""
+    bhr = pytest.importorskip("twin.bhr")
+    pytest.importorskip("twin.foxglove")
+    mcap, out = tmp_path / "bhr.mcap", tmp_path / "bhr.rrd"
+    write_mcap(mcap, Run(seconds=1.0, mjcf=bhr.mjcf(bhr.BHRConfig()), sim_messages=True).messages())
+    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(out))
+    assert wait_exit(p) == 0, p.output()
+    assert "0 rejected, 0 undrawable" in p.output()
+    assert rrd.check(out) == []
+    ents = rrd.entities(out)
+    assert "/world/twin/l_upper_arm/geom/capsule" in ents      # capsules merged back from cylinder + spheres
+    assert "/world/twin/world/geom/box" in ents                # the chest: a static body, in the world frame
+    assert "/world/ghost/l_forearm/geom/capsule" in ents       # ghost from twin.bhr's MJCF
+    assert "/world/ghost/wheel" not in ents                    # the wheel is not part of the arm copies
 
 
 def test_decode_rejects_garbage_and_unknown_keys():
@@ -143,6 +163,9 @@ def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path
     assert 55 <= ents["/world/ghost/l_forearm"].rows <= 70
     assert ents["/world/twin/l_forearm"].rows == 16   # 8 Hz tf, all of them
     assert any(c.startswith("Mesh3D") for c in ents["/world/twin/trunk/geom/mesh/0"].components)
+    lines = rrd.timelines(out)
+    for timeline in ("wall_time", "sim_time", "episode", "plan_time", "demo_time"):
+        assert lines.get(timeline, 0) > 0, lines
 
 
 def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, recording, model_path, tmp_path):
@@ -246,3 +269,19 @@ def test_live_and_recorded_run_give_the_same_entities(start_service, bus, model_
     assert "0 rejected" in p.output()
     assert rrd.check(offline, reward_terms=REWARD_TERMS) == []
     assert data_entities(live) == data_entities(offline)
+
+
+def test_serve_gives_a_web_viewer_on_localhost(start_service, tmp_path):
+    import socket
+    import urllib.request
+
+    from tests.conftest import free_port
+    web, grpc = free_port(), free_port()
+    p = start_service("services.viewer", "--serve", "--web-port", str(web), "--grpc-port", str(grpc), "--model", "none")
+    p.wait_for_output("viewer: listening", timeout=30)
+    assert f"http://localhost:{web}" in p.output()
+    with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
+        assert r.status == 200 and b"<html" in r.read().lower()
+    with socket.create_connection(("127.0.0.1", grpc), timeout=5):
+        pass  # the gRPC server the web viewer reads from
+    assert p.stop() == 0, p.output()

@@ -101,8 +101,11 @@ def mjcf(cfg: BHRConfig) -> str:
   <compiler angle="degree"/>
   <option timestep="{cfg.timestep_s}" integrator="implicitfast"/>
   <default><geom contype="0" conaffinity="0" density="1000"/><joint limited="true" armature="0.01" damping="0.5"/></default>
+  <visual><headlight ambient="0.35 0.35 0.35" diffuse="0.6 0.6 0.6"/></visual>
   <worldbody>
     <light pos="0.5 0 1.5" dir="-0.3 0 -1"/>
+    <light pos="1.5 -1 1" dir="-1 0.7 -0.6"/>
+    <camera name="view" pos="1.1 -0.75 0.45" mode="targetbody" target="wheel"/>
     <geom name="chest" type="box" pos="{centre[0] - cfg.wheel_gap_m - cfg.chest_half_depth_m} 0 -0.2" size="{cfg.chest_half_depth_m} {s - 0.05} 0.25" rgba="0.25 0.25 0.3 1"/>
     <geom name="head" type="sphere" pos="0 0 0.16" size="0.1" rgba="0.3 0.3 0.35 1"/>
     {arm("l", 1)}

@@ -66,7 +66,8 @@ class _Renderable:
             return None
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, 240, 320)
-        self._renderer.update_scene(self.data)
+        mujoco.mj_camlight(self.model, self.data)   # poses come from mj_kinematics, which skips cameras
+        self._renderer.update_scene(self.data, camera="view")
         return self._renderer.render()
 
     def close(self):

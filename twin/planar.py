@@ -135,8 +135,10 @@ def mjcf(cfg: PlanarConfig, target_radius_m: float = 0.02) -> str:
   <compiler angle="degree"/>
   <option timestep="0.01" gravity="0 0 0"/>
   <default><geom contype="0" conaffinity="0"/><joint limited="true" range="{lo} {hi}" damping="1"/></default>
+  <visual><headlight ambient="0.35 0.35 0.35" diffuse="0.6 0.6 0.6"/></visual>
   <worldbody>
     <light pos="0 0 2" dir="0 0 -1"/>
+    <camera name="view" pos="0 0.1 1.4" quat="1 0 0 0" fovy="50"/>
     <geom name="floor" type="plane" size="1 1 0.01" pos="0 0 -0.05" rgba="0.9 0.9 0.9 1"/>
     <body name="upper_arm" pos="{ox} {oy} 0">
       <joint name="theta_o" type="hinge" axis="0 0 -1"/>

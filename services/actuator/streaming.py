@@ -142,6 +142,10 @@ class ActuatorCore:
         while not self._out.empty():         # what the last cycle queued after the publisher left
             item = self._out.get()
             self.sink.cycle(*item[1:]) if item[0] == "cycle" else self.sink.status(item[1])
+        time.sleep(3 * self.cfg.cycle_s)     # the drives' answers to the last SYNC
+        late = self.master.tap.drain()
+        if late and self.guard is not None:
+            self.sink.cycle(time.time_ns(), self.guard.pos.copy(), self.actual, late)
 
     def stop(self) -> None:
         self.halt()

@@ -54,15 +54,17 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     shelf_port = args.shelf_port or f"/tmp/tsc-shelf-{args.zenoh_port}"
     if not args.shelf_port:
         procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed)]))
-    procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port]))
-    sim_args = [] if mode == "mirror" else []
-    procs.append(Proc("sim", "services.sim", sim_args))
+    procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
+    procs.append(Proc("sim", "services.sim", []))
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
-        act_args.append("--mirror")
+        act_args += ["--mode", "mirror"]
     if mode == "up":
-        procs.append(Proc("learner", "services.learner", ["--once", *(["--budget-steps", str(args.budget)]
-                                                                     if args.budget else [])]))
+        # Not --once: a service that exits ends the whole set; the conductor decides when we're done.
+        learner_args = ["--plan-dir", str(rec_dir / "plans"), "--run-dir", str(rec_dir / "runs" / f"up-{stamp}")]
+        if args.budget:
+            learner_args += ["--budget-steps", str(args.budget)]
+        procs.append(Proc("learner", "services.learner", learner_args))
     procs.append(Proc("actuator", "services.actuator", act_args))
     if not args.no_viewer:
         procs.append(Proc("viewer", "services.viewer", ["--save", str(rec_dir / f"{stamp}.rrd")]))

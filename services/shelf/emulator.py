@@ -419,8 +419,6 @@ class Board:
             m.expected_gaps += self._lost_since_intact
             self._lost_since_intact = 0
             self._intact_this_boot = True
-        elif fate == "unsent":
-            m.frames_unsent += 1
         else:
             setattr(m, f"frames_{fate}", getattr(m, f"frames_{fate}") + 1)
             if self._intact_this_boot:
@@ -445,6 +443,10 @@ class Board:
         self.streaming = self.cfg.autostart
         self.rate_hz = float(self.cfg.rate_hz)
         self.parser = protocol.FrameParser()
+
+    def flush(self) -> None:
+        if self.truth:
+            self.truth.flush()
 
     def close(self) -> None:
         if self.truth:
@@ -511,6 +513,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"shelf emulator: serving on {where}", flush=True)
 
     def write_manifest() -> None:
+        board.flush()
         if args.manifest:
             d = asdict(board.m) | {"true_calibration": sensor.true_cal.to_dict(),
                                    "dead_spots": sensor.spots, "config": asdict(cfg)}
@@ -518,6 +521,7 @@ def main(args: argparse.Namespace) -> int:
             Path(tmp).write_text(json.dumps(d, indent=1))
             os.replace(tmp, args.manifest)
 
+    write_manifest()  # at once: the true calibration is known before the first frame
     announce(link.open())
     next_t = time.monotonic()
     next_vanish = time.monotonic() + cfg.vanish_every_s if cfg.vanish_every_s > 0 else float("inf")
@@ -564,7 +568,7 @@ def main(args: argparse.Namespace) -> int:
             next_t += 1.0 / board.rate_hz
             if time.monotonic() - next_t > 0.5:
                 next_t = time.monotonic()  # suspended for a while: don't fire a burst to catch up
-            if board.m.frames_generated % 1000 == 0:
+            if board.m.frames_generated % 200 == 0:
                 write_manifest()
     finally:
         write_manifest()

@@ -7,9 +7,10 @@ Lock-step (like V-REP's synchronous mode): queryables tsc/sim/reset (tsc.SimRese
 SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per client session;
 services/sim/client.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows
 tsc/shelf/joints. Plan check: every tsc/plan/trajectory is played through a position-servoed
-twin, ending with a tsc/twin/task of mode "plan_done". All publish tsc/twin/joints,
-tsc/twin/tf, tsc/twin/task, and tsc/twin/scene (re-sent every --scene-period s), and the
-service's counters on tsc/sim/status once a second.
+twin, ending with a tsc/twin/task of mode "plan_done". All publish tsc/twin/tf, tsc/twin/task
+and tsc/twin/scene (re-sent every --scene-period s); mirror and plan check also publish
+tsc/twin/joints (lock-step only with --lockstep-joints). The service's counters go out on
+tsc/sim/status once a second.
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def main(args: argparse.Namespace) -> None:
     with Bus.open("sim", config_from_args(args)) as bus:
         bus.install_signal_handlers()
         out = TwinPublisher(bus, args.publish_hz)
-        lockstep = LockStep(bus, out, counters)
+        lockstep = LockStep(bus, out, counters, publish_joints=args.lockstep_joints)
         bus.serve("tsc/sim/reset", lockstep.reset)
         bus.serve("tsc/sim/step", lockstep.step)
         mirror = None
@@ -84,6 +85,10 @@ if __name__ == "__main__":
     ap.add_argument("--plan-speed", type=float, default=1.0,
                     help="plan check playback speed: 1 = real time, 0 = as fast as possible (default %(default)s)")
     ap.add_argument("--no-mirror", action="store_true", help="do not follow tsc/shelf/joints")
+    ap.add_argument("--lockstep-joints", action="store_true",
+                    help="also publish tsc/twin/joints while lock-step envs train (off by default: a mirroring "
+                         "actuator follows that topic, and training moves are exploration noise); tf and task "
+                         "are always published")
     ap.add_argument("--no-plan", action="store_true", help="do not play tsc/plan/trajectory")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)

@@ -59,7 +59,7 @@ class TwinPublisher:
     def due(self) -> bool:
         return time.monotonic() - self._last >= self.period
 
-    def publish(self, model, data, joint_names, joints_rad, task: tsc.TwinTask) -> None:
+    def publish(self, model, data, joint_names, joints_rad, task: tsc.TwinTask, joints: bool = True) -> None:
         with self._lock:
             self._last = time.monotonic()
             if model is not self._model:
@@ -68,7 +68,8 @@ class TwinPublisher:
                 self._scene_msg = fx.scene_update(model)
                 self.scene.put(self._scene_msg)
             now = time.time_ns()
-            self.joints.put(fx.joint_states(joint_names, joints_rad, now), now)
+            if joints:
+                self.joints.put(fx.joint_states(joint_names, joints_rad, now), now)
             self.tf.put(fx.frame_transforms(model, data, now, self._bodies), now)
             self.task.put(task, now)
 
@@ -107,8 +108,11 @@ class Session:
 class LockStep:
     """tsc/sim/reset and tsc/sim/step: one env per client session, stepped one request at a time."""
 
-    def __init__(self, bus: Bus, out: TwinPublisher, counters: Counter, max_sessions: int = 64):
+    def __init__(self, bus: Bus, out: TwinPublisher, counters: Counter, max_sessions: int = 64,
+                 publish_joints: bool = False):
         self.bus, self.out, self.counters = bus, out, counters
+        # tsc/twin/joints is what a mirroring actuator follows: exploration noise must not reach drives
+        self.publish_joints = publish_joints
         self.sessions: dict[str, Session] = {}
         self.max_sessions = max_sessions
         self._lock = threading.Lock()
@@ -185,14 +189,14 @@ class LockStep:
                                sim_time_s=s.step * u.period_s)
             msg.reward_terms.clear()
             msg.reward_terms.update(terms)
-            self.out.publish(u.model, u.data, u.joint_names, u.world.joints, msg)
+            self.out.publish(u.model, u.data, u.joint_names, u.world.joints, msg, self.publish_joints)
         elif isinstance(u, PlanarTrackEnv):
             tip, target = info["fingertip"], info["target"]
             msg = tsc.TwinTask(task=u.task.name, episode=s.episode, step=s.step, fingertip_x=tip[0],
                                fingertip_y=tip[1], target_x=target[0], target_y=target[1],
                                track_point=int(info["track_point"]), mode="lockstep", joints_rad=list(u.theta))
             msg.reward_terms.update(terms)
-            self.out.publish(u.model, u.data, u.joint_names, u.theta, msg)
+            self.out.publish(u.model, u.data, u.joint_names, u.theta, msg, self.publish_joints)
 
 
 # ---- mirror -----------------------------------------------------------------------------

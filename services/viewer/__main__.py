@@ -94,7 +94,11 @@ def main(args: argparse.Namespace) -> None:
     rec = TwinRecording(load_kinematics(args), pose_hz=args.pose_hz,
                         draw_model=args.model not in ("auto", "none"))
     if args.mcap:
-        run_offline(args, rec)
+        try:
+            run_offline(args, rec)
+        except KeyboardInterrupt:  # keep what was drawn: a readable .rrd with a footer
+            log.warning("viewer: interrupted; saving what was drawn so far")
+            rec.flush()
         c = rec.counters()
         print(f"viewer: drew {c['received']} messages from {args.mcap} ({c['rejected']} rejected, "
               f"{c['undrawable']} undrawable) -> {where}", flush=True)

@@ -42,12 +42,14 @@ def _rgba(c) -> tuple[int, int, int, int]:
 def from_scene_update(msg: SceneUpdate) -> dict[str, list[Geom]]:
     """Body name -> its geoms, from the sim's SceneUpdate. Deleted entities are dropped.
 
-    Foxglove has no capsule primitive, so a capsule arrives as a cylinder plus two spheres (or a
-    triangle list); each primitive is drawn as what it is, which looks the same.
+    Foxglove has no capsule primitive, so a capsule arrives as a cylinder plus two spheres (merged
+    back into a capsule here) or as a triangle list (drawn as a mesh).
     """
     out: dict[str, list[Geom]] = {}
+    frame_of: dict[str, str] = {}
     for ent in msg.entities:
         body = ent.frame_id or ent.id
+        frame_of[ent.id] = body
         geoms = out.setdefault(body, [])
         for cube in ent.cubes:
             geoms.append(Geom(body, "box", _pos(cube.pose), _quat(cube.pose),
@@ -71,8 +73,34 @@ def from_scene_update(msg: SceneUpdate) -> dict[str, list[Geom]]:
             geoms.append(Geom(body, "mesh", _pos(tri.pose), _quat(tri.pose), np.zeros(0),
                               _rgba_msg(color) if color is not None else (180, 180, 180, 255), pts, faces))
     for deletion in msg.deletions:
-        out.pop(deletion.id, None)
-    return out
+        out.pop(frame_of.get(deletion.id, deletion.id), None)
+    return {body: merge_capsules(geoms) for body, geoms in out.items()}
+
+
+def merge_capsules(geoms: list[Geom]) -> list[Geom]:
+    """A cylinder capped by two spheres of its radius at its ends is a capsule: draw it as one.
+
+    Foxglove has no capsule primitive, so the sim sends MuJoCo's capsules this way; merging them
+    back makes the twin look like the ghost, which is drawn from the MJCF's own capsules.
+    """
+    spheres = [i for i, g in enumerate(geoms) if g.kind == "sphere"]
+    used: set[int] = set()   # indices of the cylinders and spheres that became capsules
+    merged: list[Geom] = []
+    for c, g in enumerate(geoms):
+        if g.kind != "cylinder":
+            continue
+        r, h = g.size
+        axis = Rotation.from_quat(g.quat_xyzw).apply([0.0, 0.0, h])
+        tol = 1e-6 * max(r, h, 1e-3)
+        caps: list[int | None] = []
+        for end in (g.pos + axis, g.pos - axis):
+            caps.append(next((i for i in spheres if i not in used and i not in caps
+                              and abs(geoms[i].size[0] - r) <= tol and np.linalg.norm(geoms[i].pos - end) <= tol),
+                             None))
+        if None not in caps:
+            used.update([c, *caps])
+            merged.append(Geom(g.body, "capsule", g.pos, g.quat_xyzw, g.size, g.rgba))
+    return [g for i, g in enumerate(geoms) if i not in used] + merged
 
 
 def _pos(pose) -> np.ndarray:

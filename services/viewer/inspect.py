@@ -59,6 +59,24 @@ def entities(path: str | Path) -> dict[str, Entity]:
     return out
 
 
+def timelines(path: str | Path) -> dict[str, int]:
+    """Timeline name -> number of chunks indexed by it (`rerun rrd stats`), blueprint's excluded."""
+    p = _run("rrd", "stats", str(path))
+    if p.returncode != 0:
+        raise RuntimeError(f"rerun rrd stats {path} failed: {p.stderr.strip()[-2000:]}")
+    out: dict[str, int] = {}
+    lines = p.stdout.splitlines()
+    if "Num chunks per index" not in lines:
+        return out
+    for line in lines[lines.index("Num chunks per index") + 2:]:
+        name, sep, count = line.partition(": ")
+        if not sep or not count.strip().replace(" ", "").isdigit():
+            break
+        if name != "blueprint":
+            out[name] = int(count.replace(" ", ""))
+    return out
+
+
 # (entity pattern, component prefix, what it shows); every pattern needs one matching entity with rows.
 TWIN = [
     ("/world/twin/*", "Transform3D:", "twin body poses (tsc/twin/tf)"),

@@ -125,9 +125,11 @@ class Run:
     seconds: float = 5.0
     start_ns: int = 1_800_000_000_000_000_000
     joints: tuple[str, ...] = BHR_JOINTS
+    mjcf: str = MJCF            # the arm; twin.bhr.mjcf(...) for the real twin
+    sim_messages: bool = False  # scene and transforms from the sim's own twin/foxglove.py instead of ours
 
     def __post_init__(self) -> None:
-        self.model = mujoco.MjModel.from_xml_string(MJCF)
+        self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.data = mujoco.MjData(self.model)
         self.bodies = {b: g for b, g in from_mujoco(self.model).items() if b != "world"}
 
@@ -148,6 +150,9 @@ class Run:
             self.data.qpos[self.model.joint(name).qposadr[0]] = v
         self.data.qpos[self.model.joint("wheel").qposadr[0]] = wheel
         mujoco.mj_kinematics(self.model, self.data)
+        if self.sim_messages:
+            from twin.foxglove import frame_transforms
+            return frame_transforms(self.model, self.data, stamp)
         msg = FrameTransforms()
         for b in range(1, self.model.nbody):
             tf = msg.transforms.add(parent_frame_id="world", child_frame_id=self.model.body(b).name)
@@ -172,7 +177,11 @@ class Run:
             n = int(self.seconds * hz)
             return [(i / hz) for i in range(n)]
 
-        at(0.0, "tsc/twin/scene", scene_update(self.bodies, self.start_ns))
+        if self.sim_messages:
+            from twin.foxglove import scene_update as sim_scene_update
+            at(0.0, "tsc/twin/scene", sim_scene_update(self.model, self.start_ns))
+        else:
+            at(0.0, "tsc/twin/scene", scene_update(self.bodies, self.start_ns))
         at(0.0, "tsc/log/sim", Log(level=Log.INFO, message="twin up: bhr_viewer_test", name="sim"))
         for t in every(200.0):
             q = self.pose(t)

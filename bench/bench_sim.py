@@ -1,0 +1,198 @@
+"""Sim figures: env steps/s against bare mj_step, lock-step steps/s against a raw zenoh get loop.
+
+    python -m bench sim [--quick]
+
+1. In-process env steps/s of tsc/BHRSteer-v0 and tsc/PlanarTrack-v0 (TSC on), each as a ratio to
+   bare `mujoco.mj_step` on the same model in the same run. A BHR env step is one 0.125 s control
+   period = 25 physics steps, so its ratio is at most 1/25; the planar arm is kinematic (as the
+   paper's own script) and its env step is one mj_kinematics.
+2. Lock-step steps/s over the bus (RemoteEnv -> sim service process -> reply), as a ratio to a
+   raw zenoh-python `session.get` loop against a process that answers at once with a reply of the
+   same size, on the same loopback in the same run (target >= 0.6).
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# A raw zenoh queryable that answers every query with a canned SimStepReply (the baseline server).
+RAW_SERVER = r"""
+import sys, zenoh, json, threading
+port, size = int(sys.argv[1]), int(sys.argv[2])
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("listen/exit_on_failure", "false")
+conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}", "tcp/127.0.0.1:0"]))
+conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+payload = b"x" * size
+s = zenoh.open(conf)
+q = s.declare_queryable("tsc/sim/step", lambda query: query.reply(query.key_expr, payload))
+print("raw: ready", flush=True)
+threading.Event().wait()
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rate(fn, seconds: float, min_n: int = 50) -> float:
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        dt = time.perf_counter() - t0
+        if dt >= seconds and n >= min_n:
+            return n / dt
+
+
+def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if text in line:
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited before {text!r}")
+    raise RuntimeError(f"no {text!r} within {timeout} s")
+
+
+def _spawn(args: list[str], port: int) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def in_process(seconds: float) -> dict:
+    import twin.envs  # noqa: F401
+
+    out = {}
+    for env_id, label in (("tsc/BHRSteer-v0", "bhr"), ("tsc/PlanarTrack-v0", "planar")):
+        env = gym.make(env_id, tsc=True)
+        u = env.unwrapped
+        m, d = u.model, mujoco.MjData(u.model)
+        bare = _rate(lambda: mujoco.mj_step(m, d), seconds, 1000)
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(env.action_space.low, env.action_space.high, (4096,) + env.action_space.shape)
+        env.reset(seed=0)
+        i = [0]
+
+        def step():
+            _, _, te, tr, _ = env.step(actions[i[0] & 4095])
+            i[0] += 1
+            if te or tr:
+                env.reset()
+
+        steps = _rate(step, seconds, 200)
+        out[label] = {"mj_step_per_s": bare, "env_step_per_s": steps, "ratio": steps / bare,
+                      "substeps": getattr(u, "n_substeps", 1)}
+    return out
+
+
+def lockstep(seconds: float) -> dict:
+    from schemas.gen import tsc_pb2 as tsc
+    from services.bus import Bus, make_config
+    from services.sim.client import RemoteEnv
+
+    out = {}
+    port = _free_port()
+    # baseline: raw zenoh get against a raw queryable answering a realistic-size reply
+    with Bus.open("bench", make_config(port)) as bus:
+        import twin.envs  # noqa: F401
+
+        probe = gym.make("tsc/BHRSteer-v0", tsc=True)
+        probe.reset(seed=0)
+        o, r, te, tr, info = probe.step(np.zeros(6))
+        import json
+        sample = tsc.SimStepReply(observation=o.tolist(), reward=r, info_json=json.dumps(info))
+        size = len(sample.SerializeToString())
+        raw = _spawn(["-c", RAW_SERVER, str(port), str(size)], port)
+        try:
+            _wait_line(raw, "raw: ready")
+            request = tsc.SimStepRequest(action=[0.01] * 6, session="bench").SerializeToString()
+            session = bus.session
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:   # wait for the route to the queryable
+                if any(rep.ok is not None for rep in session.get("tsc/sim/step", payload=request, timeout=1.0)):
+                    break
+
+            def raw_get():
+                for rep in session.get("tsc/sim/step", payload=request, timeout=5.0):
+                    rep.ok.payload.to_bytes()
+
+            out["raw_get_per_s"] = _rate(raw_get, seconds)
+            querier = session.declare_querier("tsc/sim/step", timeout=5.0)
+
+            def raw_querier():
+                for rep in querier.get(payload=request):
+                    rep.ok.payload.to_bytes()
+
+            out["raw_querier_per_s"] = _rate(raw_querier, seconds)
+            querier.undeclare()
+        finally:
+            _stop(raw)
+        out["reply_bytes"] = size
+        sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], port)
+        try:
+            _wait_line(sim, "sim: ready")
+            for env_id, label in (("tsc/BHRSteer-v0", "bhr"), ("tsc/PlanarTrack-v0", "planar")):
+                env = RemoteEnv(bus, env_id, tsc=True)
+                env.reset(seed=0)
+                a = np.zeros(env.action_space.shape)
+
+                def step():
+                    _, _, te, tr, _ = env.step(a)
+                    if te or tr:
+                        env.reset()
+
+                rate = _rate(step, seconds)
+                out[label] = {"lockstep_per_s": rate, "ratio_to_raw_get": rate / out["raw_get_per_s"]}
+        finally:
+            _stop(sim)
+    return out
+
+
+def main(quick: bool = False) -> dict:
+    seconds = 0.5 if quick else 3.0
+    res = {"in_process": in_process(seconds), "lockstep": lockstep(seconds)}
+    ip, ls = res["in_process"], res["lockstep"]
+    print(f"{'figure':<46}{'value':>14}{'baseline':>14}{'ratio':>9}")
+    for label in ("bhr", "planar"):
+        r = ip[label]
+        print(f"{label + ' env steps/s in-process (TSC on)':<46}{r['env_step_per_s']:>14,.0f}"
+              f"{r['mj_step_per_s']:>14,.0f}{r['ratio']:>9.3f}   vs bare mj_step, same model"
+              + (f" ({r['substeps']} substeps per env step)" if r["substeps"] > 1 else ""))
+    for label in ("bhr", "planar"):
+        r = ls[label]
+        print(f"{label + ' lock-step steps/s over the bus':<46}{r['lockstep_per_s']:>14,.0f}"
+              f"{ls['raw_get_per_s']:>14,.0f}{r['ratio_to_raw_get']:>9.3f}   vs raw zenoh get loop")
+    print(f"{'raw zenoh querier loop (for reference)':<46}{ls['raw_querier_per_s']:>14,.0f}"
+          f"{ls['raw_get_per_s']:>14,.0f}{ls['raw_querier_per_s'] / ls['raw_get_per_s']:>9.3f}"
+          f"   reply {ls['reply_bytes']} bytes")
+    return res
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)
