@@ -8,7 +8,10 @@
    paper's own script) and its env step is one mj_kinematics.
 2. Lock-step steps/s over the bus (RemoteEnv -> sim service process -> reply), as a ratio to a
    raw zenoh-python `session.get` loop against a process that answers at once with a reply of the
-   same size, on the same loopback in the same run (target >= 0.6).
+   same size, on the same loopback in the same run (target >= 0.6). A BHR step costs 25 physics
+   steps of compute on top of the round trip, so its ratio is bound by the twin, not the bus.
+
+Baseline and subject are measured in alternating 0.1 s bursts (2 shared cores: the load moves).
 """
 from __future__ import annotations
 
@@ -49,14 +52,22 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rate(fn, seconds: float, min_n: int = 50) -> float:
-    n, t0 = 0, time.perf_counter()
-    while True:
-        fn()
-        n += 1
-        dt = time.perf_counter() - t0
-        if dt >= seconds and n >= min_n:
-            return n / dt
+def _interleaved(fns: dict, seconds: float, burst: float = 0.1) -> dict:
+    """Rates of several loops measured in alternating short bursts, so that a machine whose load
+    changes (2 shared cores) slows baseline and subject alike and their ratio stays meaningful."""
+    n = dict.fromkeys(fns, 0)
+    t = dict.fromkeys(fns, 0.0)
+    end = time.perf_counter() + seconds * len(fns)
+    while time.perf_counter() < end or min(n.values()) < 20:
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            while True:
+                fn()
+                n[name] += 1
+                if time.perf_counter() - t0 >= burst:
+                    break
+            t[name] += time.perf_counter() - t0
+    return {name: n[name] / t[name] for name in fns}
 
 
 def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> None:
@@ -93,7 +104,6 @@ def in_process(seconds: float) -> dict:
         env = gym.make(env_id, tsc=True)
         u = env.unwrapped
         m, d = u.model, mujoco.MjData(u.model)
-        bare = _rate(lambda: mujoco.mj_step(m, d), seconds, 1000)
         rng = np.random.default_rng(0)
         actions = rng.uniform(env.action_space.low, env.action_space.high, (4096,) + env.action_space.shape)
         env.reset(seed=0)
@@ -105,34 +115,35 @@ def in_process(seconds: float) -> dict:
             if te or tr:
                 env.reset()
 
-        steps = _rate(step, seconds, 200)
-        out[label] = {"mj_step_per_s": bare, "env_step_per_s": steps, "ratio": steps / bare,
-                      "substeps": getattr(u, "n_substeps", 1)}
+        rates = _interleaved({"mj_step": lambda: mujoco.mj_step(m, d), "env": step}, seconds)
+        out[label] = {"mj_step_per_s": rates["mj_step"], "env_step_per_s": rates["env"],
+                      "ratio": rates["env"] / rates["mj_step"], "substeps": getattr(u, "n_substeps", 1)}
     return out
 
 
 def lockstep(seconds: float) -> dict:
+    """The raw echo server and the sim service run at once on two separate zenoh networks
+    (ports), so both answer on the registered key and the loops can be interleaved."""
+    import json
+
     from schemas.gen import tsc_pb2 as tsc
     from services.bus import Bus, make_config
     from services.sim.client import RemoteEnv
+    import twin.envs  # noqa: F401
 
-    out = {}
-    port = _free_port()
-    # baseline: raw zenoh get against a raw queryable answering a realistic-size reply
-    with Bus.open("bench", make_config(port)) as bus:
-        import twin.envs  # noqa: F401
-
-        probe = gym.make("tsc/BHRSteer-v0", tsc=True)
-        probe.reset(seed=0)
-        o, r, te, tr, info = probe.step(np.zeros(6))
-        import json
-        sample = tsc.SimStepReply(observation=o.tolist(), reward=r, info_json=json.dumps(info))
-        size = len(sample.SerializeToString())
-        raw = _spawn(["-c", RAW_SERVER, str(port), str(size)], port)
-        try:
-            _wait_line(raw, "raw: ready")
+    probe = gym.make("tsc/BHRSteer-v0", tsc=True)
+    probe.reset(seed=0)
+    o, r, te, tr, info = probe.step(np.zeros(6))
+    size = len(tsc.SimStepReply(observation=o.tolist(), reward=r, info_json=json.dumps(info)).SerializeToString())
+    raw_port, sim_port = _free_port(), _free_port()
+    raw = _spawn(["-c", RAW_SERVER, str(raw_port), str(size)], raw_port)
+    sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], sim_port)
+    try:
+        _wait_line(raw, "raw: ready")
+        _wait_line(sim, "sim: ready")
+        with Bus.open("bench", make_config(raw_port)) as raw_bus, Bus.open("bench", make_config(sim_port)) as bus:
             request = tsc.SimStepRequest(action=[0.01] * 6, session="bench").SerializeToString()
-            session = bus.session
+            session = raw_bus.session
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:   # wait for the route to the queryable
                 if any(rep.ok is not None for rep in session.get("tsc/sim/step", payload=request, timeout=1.0)):
@@ -142,35 +153,31 @@ def lockstep(seconds: float) -> dict:
                 for rep in session.get("tsc/sim/step", payload=request, timeout=5.0):
                     rep.ok.payload.to_bytes()
 
-            out["raw_get_per_s"] = _rate(raw_get, seconds)
             querier = session.declare_querier("tsc/sim/step", timeout=5.0)
 
             def raw_querier():
                 for rep in querier.get(payload=request):
                     rep.ok.payload.to_bytes()
 
-            out["raw_querier_per_s"] = _rate(raw_querier, seconds)
-            querier.undeclare()
-        finally:
-            _stop(raw)
-        out["reply_bytes"] = size
-        sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], port)
-        try:
-            _wait_line(sim, "sim: ready")
+            loops = {"raw_get": raw_get, "raw_querier": raw_querier}
             for env_id, label in (("tsc/BHRSteer-v0", "bhr"), ("tsc/PlanarTrack-v0", "planar")):
                 env = RemoteEnv(bus, env_id, tsc=True)
                 env.reset(seed=0)
                 a = np.zeros(env.action_space.shape)
 
-                def step():
+                def step(env=env, a=a):
                     _, _, te, tr, _ = env.step(a)
                     if te or tr:
                         env.reset()
 
-                rate = _rate(step, seconds)
-                out[label] = {"lockstep_per_s": rate, "ratio_to_raw_get": rate / out["raw_get_per_s"]}
-        finally:
-            _stop(sim)
+                loops[label] = step
+            rates = _interleaved(loops, seconds)
+    finally:
+        _stop(raw)
+        _stop(sim)
+    out = {"raw_get_per_s": rates["raw_get"], "raw_querier_per_s": rates["raw_querier"], "reply_bytes": size}
+    for label in ("bhr", "planar"):
+        out[label] = {"lockstep_per_s": rates[label], "ratio_to_raw_get": rates[label] / rates["raw_get"]}
     return out
 
 

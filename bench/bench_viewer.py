@@ -71,7 +71,7 @@ def offline(seconds: float, tmp: Path) -> dict:
             "rejected": sum(rec.rejected.values()), "rrd_mb": (tmp / "bench.rrd").stat().st_size / 1e6}
 
 
-def live(seconds: float, tmp: Path) -> dict:
+def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
     from services.bus import Bus, make_config
     from services.viewer.synthetic import Run, write_model
 
@@ -81,7 +81,7 @@ def live(seconds: float, tmp: Path) -> dict:
     model = write_model(tmp / "model.xml")
     log = open(tmp / "viewer.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "services.viewer", "--save", str(tmp / "live.rrd"),
-                             "--model", str(model)], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+                             "--model", str(model), *extra_args], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     ps = psutil.Process(proc.pid)
     statuses = []
     try:

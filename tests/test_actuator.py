@@ -356,3 +356,30 @@ def test_every_can_frame_is_published(bus):
         assert any(f.arbitration_id == 0x603 for b in got for f in b.frames)   # bring-up SDO too
     finally:
         r.close()
+
+
+def sdo_write(bus: can.BusABC, node: int, index: int, sub: int, value: int, size: int) -> None:
+    """Expedited SDO download from outside the master (as a service tool on the bus would)."""
+    cmd = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+    data = struct.pack("<BHB", cmd, index, sub) + value.to_bytes(size, "little", signed=value < 0).ljust(4, b"\0")
+    bus.send(can.Message(arbitration_id=0x600 + node, data=data, is_extended_id=False))
+
+
+def test_drive_limit_and_following_error_faults_come_as_emcy(rig):
+    # The drive's own limit (0x607D) narrowed under the master: the next target is outside it.
+    sdo_write(rig.sniffer.bus, 2, 0x607D, 2, -1000, 4)
+    st = rig.sink.wait(lambda s: s.mode == "fault")
+    assert "drive 2 (l_shoulder_roll) fault 0x8612" in st.reason
+    assert any(f.arbitration_id == 0x82 and f.data[:2] == b"\x12\x86" for f in rig.sniffer.frames)
+    sdo_write(rig.sniffer.bus, 2, 0x607D, 2, 2**31 - 1, 4)
+    rig.core.estop(False, "limit restored")
+    rig.sink.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+    # A following-error window of 1 count with no time-out: the first motion trips it.
+    sdo_write(rig.sniffer.bus, 6, 0x6066, 0, 0, 2)
+    sdo_write(rig.sniffer.bus, 6, 0x6065, 0, 1, 4)
+    time.sleep(0.05)
+    rig.core.submit_plan(sine_plan(seconds=1.0))
+    st = rig.sink.wait(lambda s: s.mode == "fault")
+    assert "drive 6 (r_elbow_pitch) fault 0x8611 following error" in st.reason
+    assert sum(d.state == "QUICK STOP ACTIVE" for d in st.drives) + sum(d.fault for d in st.drives) == 6 or \
+        rig.sink.wait(lambda s: sum(d.state == "QUICK STOP ACTIVE" for d in s.drives) == 5)

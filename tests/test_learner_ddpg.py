@@ -183,26 +183,60 @@ def test_agent_streams_are_independent_and_repeatable():
 # ---- many agents at once ---------------------------------------------------------------------
 
 def test_batched_agents_match_single_agents_over_300_updates():
-    """Agents with different seeds, lr, gamma and batch sizes, trained together on Pendulum, end
-    where each ends alone: same weights within float tolerance after ~300 updates each."""
-    cfg = load_config("pendulum", learning_starts=100, hidden=32)
+    """Agents with different seeds, lr, gamma, tau and batch sizes, updated together on their own
+    replay memories, end where each ends alone: same weights within float tolerance after 300."""
+    seeds, lrs, gammas, taus, batches = [3, 11, 4], [1e-3, 5e-3, 1e-3], [0.9, 0.6, 0.8], [0.01, 0.001, 0.05], [32, 16, 64]
+    obs_dim, act_dim, hidden = 5, 2, 32
+
+    def setup(idx):
+        hp = AgentParams([seeds[i] for i in idx], np.array([lrs[i] for i in idx]), np.array([lrs[i] for i in idx]),
+                         np.array([gammas[i] for i in idx]), np.array([taus[i] for i in idx]),
+                         np.array([batches[i] for i in idx]))
+        agent = BatchedDDPG(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), hidden, hp)
+        replay = Replay([agent_streams(seeds[i])[1] for i in idx], 500, obs_dim, act_dim)
+        data = [np.random.default_rng(100 + i) for i in idx]          # each agent's own transitions
+        return agent, replay, data, hp.batch_size
+
+    def feed(replay, data, n):
+        mask = np.ones(n, dtype=bool)
+        rows = [(g.normal(size=obs_dim), g.uniform(-1, 1, act_dim), g.normal(), g.normal(size=obs_dim),
+                 float(g.random() < 0.05)) for g in data]
+        replay.add(mask, *(np.array([r[k] for r in rows]) for k in range(5)))
+
+    together, rp, data, bs = setup([0, 1, 2])
+    solo = [setup([i]) for i in range(3)]
+    for step in range(340):
+        feed(rp, data, 3)
+        for a, r, d, b in solo:
+            feed(r, d, 1)
+        if step >= 40:
+            together.update(rp.sample(bs, np.ones(3, dtype=bool)), np.ones(3, dtype=bool))
+            for a, r, d, b in solo:
+                a.update(r.sample(b, np.ones(1, dtype=bool)), np.ones(1, dtype=bool))
+    for i, (a, _, _, _) in enumerate(solo):
+        for p_b, p_a in zip(together.actor + together.critic + together.actor_target,
+                            a.actor + a.critic + a.actor_target):
+            assert torch.allclose(p_b[i], p_a[0], atol=1e-5), f"agent {i} drifted from its solo run"
+    assert not torch.allclose(together.actor[0][0], together.actor[0][2])
+
+
+def test_batched_trainer_matches_solo_trainer_on_pendulum():
+    """The same in the closed loop (env -> act -> replay -> update) on Pendulum, ~150 updates each.
+    Float differences of the batched matmul are amplified by the loop over time, hence the looser
+    tolerance and the shorter horizon than the open-loop test above."""
+    cfg = load_config("pendulum", learning_starts=100, hidden=32).replace(seeds=[3])
     groups = [{"lr": 1e-3, "gamma": 0.9, "batch_size": 32}, {"lr": 5e-3, "gamma": 0.6, "batch_size": 16},
               {"lr": 1e-3, "gamma": 0.8, "batch_size": 64}]
-    cfg = cfg.replace(seeds=[3])
     specs = agent_specs(cfg, variants=("tsc",), groups=groups)
     specs[1].seed = 11
     together = Trainer(cfg, specs, [make_env(cfg, True) for _ in specs])
-    together.run(max_steps=400)
-    assert together.updates.tolist() == [301, 301, 301]
+    together.run(max_steps=250)
+    assert together.updates.tolist() == [151, 151, 151]
     for i, spec in enumerate(specs):
         alone = Trainer(cfg, [spec], [make_env(cfg, True)])
-        alone.run(max_steps=400)
+        alone.run(max_steps=250)
         for p_b, p_a in zip(together.agent.actor + together.agent.critic, alone.agent.actor + alone.agent.critic):
-            # float summation order differs with the batch; the closed loop (action -> env ->
-            # replay) amplifies it slowly, to ~1e-4 after 300 updates at lr 5e-3
             assert torch.allclose(p_b[i], p_a[0], atol=1e-3), f"agent {i} drifted from its solo run"
-    # and different agents really are different
-    assert not torch.allclose(together.agent.actor[0][0], together.agent.actor[0][2])
 
 
 def test_learns_pendulum_a_little():

@@ -128,7 +128,7 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
     emu = start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--burst", "--rate", "1000", "--frames", "22000", "--seed", "11",
         "--corrupt-rate", "0.06", "--malformed-rate", "0.06", "--garbage-rate", "0.06", "--drop-rate", "0.06",
-        "--dead-spots", "4", "--dead-spot-width-deg", "2.0", "--vanish-count", "5", "--vanish-frames", "4000",
+        "--dead-spots", "4", "--dead-spot-width-deg", "2.0", "--vanish-count", "12", "--vanish-frames", "1700",
         "--vanish-for", "0.2", "--noise-deg", "0.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000"))
     svc.wait_for_output("shelf: connected to")
@@ -137,7 +137,7 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
     print({k: v for k, v in m.items() if isinstance(v, int)})
     for kind in ("frames_corrupted", "frames_malformed", "frames_dropped", "garbage_bursts", "dead_spot_samples"):
         assert m[kind] >= 1000, kind
-    assert m["vanishes"] == 5 and m["frames_unsent"] == 0
+    assert m["vanishes"] == 12 and m["frames_unsent"] == 0
     c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
            f"frames_good == {m['frames_intact']}")
     time.sleep(1.2)  # one more status period: nothing late may change the counts
@@ -154,7 +154,9 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
     assert st.reconnects == m["vanishes"]
     # nothing the service published is NaN or outside what the joints can do
     lo, hi = Converter(SHELF, Calibration.nominal(SHELF)).robot_limits_rad()
-    assert len(joints) > 0.8 * m["frames_intact"]  # DROP QoS may lose a few on a loaded box; not the point
+    # tsc/shelf/joints is best-effort (DROP): in burst mode the service outruns this subscriber's
+    # Python callback, so only a share arrives; every one that does is checked.
+    assert len(joints) > 0.3 * m["frames_intact"]
     pos = np.array([[j.position for j in js.joints] for js in joints])
     vel = np.array([[j.velocity for j in js.joints] for js in joints])
     assert np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))
@@ -166,7 +168,9 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--vanish-every", "1.5", "--vanish-for", "0.8"))
-    svc = start_service("services.shelf", *service_args(tmp_path))
+    # an unattended take that spans the unplug
+    svc = start_service("services.shelf", *service_args(tmp_path, "--take", "across", "--take-after", "0.5",
+                                                        "--take-duration", "3.0"))
     svc.wait_for_output("shelf: connected to")
     c.wait(lambda c: any(not s.connected for s in c.status[1:]), 10, "a status showing the outage")
     c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, 10, "reconnected")
@@ -178,6 +182,11 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
+    c.wait(lambda c: len(c.demos) == 1, 10, "the unattended take")
+    take = demo_format.Demo.from_proto(c.demos[0])
+    assert float(take.metadata["outage_s"]) > 0.5
+    assert np.all(np.diff(take.t_s) > 0)
+    assert np.diff(take.t_s).max() > 0.5  # the take's clock runs on across the outage, no splice
 
 
 def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):

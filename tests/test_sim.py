@@ -90,8 +90,8 @@ def test_lockstep_full_episode_over_the_bus_matches_in_process(bus, start_servic
 
 
 def test_lockstep_bad_requests_get_errors_and_the_service_keeps_going(bus, start_service):
-    _start_sim(start_service, "--no-mirror", "--no-plan")
-    status = Inbox(bus, "tsc/sim/status")
+    _start_sim(start_service, "--no-mirror", "--no-plan", "--publish-hz", "50")
+    status, task_in, joints_in = Inbox(bus, "tsc/sim/status"), Inbox(bus, "tsc/twin/task"), Inbox(bus, "tsc/twin/joints")
     reply = bus.call("tsc/sim/reset", tsc.SimResetRequest(env_id="CartPole-v1", seed=0))
     assert "not a twin env" in reply.error
     reply = bus.call("tsc/sim/reset", tsc.SimResetRequest(env_id="tsc/BHRSteer-v0", task="no_such_task", seed=0))
@@ -108,8 +108,12 @@ def test_lockstep_bad_requests_get_errors_and_the_service_keeps_going(bus, start
     assert "NaN" in reply.error
     good = bus.call("tsc/sim/step", tsc.SimStepRequest(action=[0.01] * 6, session="s"))
     assert not good.error and set(good.reward_terms) >= {"r1", "r2", "r3"}
-    s = status.wait_for(lambda m: m.counters.get("step_errors", 0) >= 3 and m.counters.get("reset_errors", 0) >= 3)
-    assert s.counters["steps"] >= 1
+    s = status.wait_for(lambda m: m.counters.get("steps", 0) >= 1)
+    assert s.counters["step_errors"] == 3 and s.counters["reset_errors"] == 3
+    # lock-step shows the training twin (task, tf) but keeps exploration off tsc/twin/joints
+    m = task_in.wait_for(lambda m: m.mode == "lockstep")
+    assert m.task == "steer_left_30" and set(m.reward_terms) >= {"r1", "r2", "r3"}
+    assert joints_in.msgs == []
 
 
 def _shelf_poke(pub, q):
@@ -143,8 +147,8 @@ def test_mirror_follows_shelf_joints_and_publishes_the_twin(bus, start_service):
     bad = fx.joint_states(BHR_JOINTS, [float("nan")] * 6)
     pub.put(bad)
     pub.put(fx.joint_states(["elbow_of_someone_else"], [0.1]))
-    s = status.wait_for(lambda m: m.counters.get("mirror_rejected", 0) >= 2, poke=lambda: None)
-    assert s.counters["mirror_samples"] >= 1
+    s = status.wait_for(lambda m: m.counters.get("mirror_rejected", 0) >= 2)
+    assert s.counters["mirror_rejected"] == 2 and s.counters["mirror_samples"] >= 1
 
 
 def test_plan_check_plays_a_trajectory_and_reports_plan_done(bus, start_service):
@@ -205,3 +209,23 @@ def test_mirror_recording_converts_to_rerun_transforms(bus, start_service, tmp_p
     w = BHRWorld()
     assert frames == {fx.body_name(w.model, b) for b in fx.moving_bodies(w.model)}
     assert parents == {"world"}
+
+
+def test_lockstep_sessions_are_independent_and_the_oldest_is_evicted(bus):
+    from collections import Counter
+
+    from services.sim.server import LockStep, TwinPublisher
+
+    counters: Counter = Counter()
+    ls = LockStep(bus, TwinPublisher(bus, 8.0), counters, max_sessions=2)
+    for name in ("a", "b"):
+        assert not ls.reset(tsc.SimResetRequest(env_id="tsc/PlanarTrack-v0", seed=0, session=name)).error
+    ls.step(tsc.SimStepRequest(action=[0.02, 0.0, 0.0], session="a"))
+    ra = ls.step(tsc.SimStepRequest(action=[0.0] * 3, session="a"))
+    rb = ls.step(tsc.SimStepRequest(action=[0.0] * 3, session="b"))
+    assert ra.observation != rb.observation            # a moved, b did not
+    missing = ls.reset(tsc.SimResetRequest(env_id="tsc/PlanarTrack-v0", session="c", options_json='{"demo": "/nope.csv", "tsc": true}'))
+    assert missing.error and set(ls.sessions) == {"a", "b"}     # a failed reset evicts nobody
+    assert not ls.reset(tsc.SimResetRequest(env_id="tsc/PlanarTrack-v0", seed=0, session="c")).error
+    assert set(ls.sessions) == {"b", "c"} and counters["sessions_evicted"] == 1
+    assert "send tsc/sim/reset first" in ls.step(tsc.SimStepRequest(action=[0.0] * 3, session="a")).error

@@ -341,3 +341,16 @@ def test_demo_csv_roundtrip(tmp_path):
     (tmp_path / "bad.csv").write_text("time,a\n0,1\n")
     with pytest.raises(ValueError, match="header"):
         load_csv(tmp_path / "bad.csv")
+
+
+def test_shipped_steer_csvs_are_what_make_demos_writes():
+    from twin.make_demos import steer_demo
+
+    for deg, name in ((30.0, "steer_left_30"), (-30.0, "steer_right_30")):
+        fresh, worst = steer_demo(deg, name, dt=0.1)
+        shipped = load_csv(DEMO_CSV_DIR / f"{name}.csv")
+        np.testing.assert_allclose(shipped.resample(len(fresh.t_s)), fresh.positions_rad, atol=math.radians(0.05))
+        assert worst < 1e-4
+    # the right turn mirrors the left one: the arms swap
+    left, right = (load_csv(DEMO_CSV_DIR / f"{n}.csv").positions_rad for n in ("steer_left_30", "steer_right_30"))
+    np.testing.assert_allclose(right, left[:, [3, 4, 5, 0, 1, 2]], atol=math.radians(1e-3))

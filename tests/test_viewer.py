@@ -9,7 +9,6 @@ import math
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -221,14 +220,19 @@ def test_live_viewer_draws_the_bus_and_counts_bad_input(start_service, bus, mode
     p = start_service("services.viewer", "--save", str(out), "--model", str(model_path))
     p.wait_for_output("viewer: listening on tsc/**", timeout=30)
     time.sleep(0.5)  # let the peers mesh before the take starts
-    garbage = [("tsc/twin/task", b"\xff\xff\xff\xff\xff"), ("tsc/unregistered/stream", b"\x08\x01")]
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    nan_joint = JointStates()
+    nan_joint.joints.add(name="l_elbow_pitch", position=float("nan"))
+    garbage = [("tsc/twin/task", b"\xff\xff\xff\xff\xff"), ("tsc/unregistered/stream", b"\x08\x01"),
+               ("tsc/shelf/joints", nan_joint.SerializeToString())]
     publish_run(bus, Run(seconds=2.0), extra=garbage)
     deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not (statuses and statuses[-1].counters["rejected"] >= 2):
+    while time.monotonic() < deadline and not (statuses and statuses[-1].counters["rejected"] >= 2
+                                               and statuses[-1].counters["undrawable"] >= 1):
         time.sleep(0.1)
     assert statuses, "the viewer published no tsc/viewer/status"
     last = statuses[-1]
-    assert last.counters["rejected"] == 2, last
+    assert last.counters["rejected"] == 2 and last.counters["undrawable"] == 1, last
     assert last.counters["received"] > 2000 and last.counters["dropped"] == 0, last
     assert p.proc.poll() is None, "bad input must not stop the viewer"
     assert p.stop() == 0, p.output()
@@ -236,8 +240,8 @@ def test_live_viewer_draws_the_bus_and_counts_bad_input(start_service, bus, mode
     assert rrd.check(out, reward_terms=REWARD_TERMS) == []
 
 
-def test_replayed_run_gives_the_same_entities_as_offline(start_service, bus, recording, model_path, tmp_path):
-    """A recording put back on the bus under a prefix (make replay) draws what the file draws."""
+def test_replayed_run_gives_the_same_entities_as_offline(start_service, recording, model_path, tmp_path):
+    """A recording put back on the bus by services.replay under a prefix draws what the file draws."""
     mcap, _ = recording
     offline = tmp_path / "offline.rrd"
     p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
@@ -246,9 +250,10 @@ def test_replayed_run_gives_the_same_entities_as_offline(start_service, bus, rec
     q = start_service("services.viewer", "--prefix", "replay", "--save", str(live), "--model", str(model_path),
                       "--exit-on-summary")
     q.wait_for_output("viewer: listening on replay/tsc/**", timeout=30)
-    time.sleep(0.5)
-    publish_run(bus, Run(seconds=2.0), prefix="replay")
-    assert wait_exit(q, 30) == 0, q.output()
+    replay = start_service("services.replay", str(mcap), "--prefix", "replay", "--rate", "2")
+    assert wait_exit(replay, 60) == 0, replay.output()
+    assert wait_exit(q, 30) == 0, q.output()   # --exit-on-summary: the run's last message ends it
+    assert "0 rejected" in q.output()
     assert data_entities(live) == data_entities(offline)
 
 
@@ -285,3 +290,32 @@ def test_serve_gives_a_web_viewer_on_localhost(start_service, tmp_path):
     with socket.create_connection(("127.0.0.1", grpc), timeout=5):
         pass  # the gRPC server the web viewer reads from
     assert p.stop() == 0, p.output()
+
+
+def _camel_conflicts() -> list[str]:
+    """Fields whose JSON camel-case names collide (protoc's rule); Rerun's MCAP importer refuses them."""
+    out = []
+    for name, d in tsc.DESCRIPTOR.message_types_by_name.items():
+        seen: dict[str, str] = {}
+        for f in d.fields:
+            k = f.name.replace("_", "").lower()
+            if k in seen:
+                out.append(f"tsc.{name}: {seen[k]} / {f.name}")
+            seen[k] = f.name
+    return out
+
+
+@pytest.mark.xfail(bool(_camel_conflicts()), strict=False,
+                   reason=f"schemas/proto/tsc.proto has camel-case name conflicts {_camel_conflicts()}: "
+                          "Rerun's MCAP importer then refuses the whole recording")
+def test_plain_rerun_imports_a_recording_in_our_layout(recording, tmp_path):
+    """`rerun FILE.mcap` (no viewer of ours) shows the twin's transforms from the recorder's layout."""
+    mcap, _ = recording
+    out = tmp_path / "plain.rrd"
+    p = subprocess.run([RERUN, "mcap", "convert", str(mcap), "-o", str(out)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "Failed to load MCAP" not in p.stderr, p.stderr[-2000:]
+    ents = rrd.entities(out)
+    assert any(c.startswith("Transform3D:") for c in ents["/tsc/twin/tf"].components), ents.get("/tsc/twin/tf")
+    assert "/tsc/twin/scene" in ents

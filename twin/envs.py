@@ -23,6 +23,9 @@ is on the target). reward = r_o + r_d (+ r_p with tsc): r_o = -distance_coef |C 
 r_d = dwell_reward while C is within on_target_radius_m of T. A track point is done after
 dwell_steps consecutive steps on it or max_steps_per_point steps; the episode terminates after
 the last point. The arm is kinematic (as the paper's own Python script); MuJoCo gives the poses.
+An episode starts in Table 1's T1 pose (the demo's first sample), so θ = θ(T1) + Σ a there; BHR
+episodes start in the zero pose, θ = Σ a exactly. `reset(options={"init_noise_deg": s})` adds
+seeded Gaussian noise to the start pose (both envs).
 """
 from __future__ import annotations
 
@@ -133,9 +136,10 @@ class BHRSteerEnv(_Renderable, gym.Env):
         return self._obs(), self._info({"r1": 0.0, "r2": 0.0, "r3": 0.0, "r_p": 0.0})
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(6), -self.max_step, self.max_step)
-        if not np.all(np.isfinite(a)):
+        a = np.asarray(action, dtype=np.float64).reshape(6)
+        if not math.isfinite(float(a.sum())):   # any NaN or inf makes the sum non-finite
             raise ValueError(f"action contains NaN or inf: {action}")
+        a = np.clip(a, -self.max_step, self.max_step)
         self.theta_cmd = np.clip(self.theta_cmd + a, self.world.lo, self.world.hi)
         self.world.step_servo(self.theta_cmd, self.n_substeps)
         self.t += 1
@@ -171,6 +175,7 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         self.data = mujoco.MjData(self.model)
         self.tip_site = self.model.site("fingertip").id
         self.body_ids = [self.model.body(n).id for n in ("upper_arm", "forearm", "hand")]
+        self._ab_ids = np.array(self.body_ids[1:])   # bodies whose origins are A and B
         self.joint_names = list(PLANAR_JOINTS)
         lo, hi = np.radians(self.cfg.joint_range_deg)
         self.lo, self.hi = np.full(3, lo), np.full(3, hi)
@@ -190,13 +195,17 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         """A, B, C from MuJoCo (x, y) and the current target."""
         self.data.qpos[:3] = self.theta
         mujoco.mj_kinematics(self.model, self.data)
-        a = self.data.xpos[self.body_ids[1], :2]
-        b = self.data.xpos[self.body_ids[2], :2]
-        c = self.data.site_xpos[self.tip_site, :2]
-        return np.stack([a, b, c]), self.track.points[min(self.k, self.K - 1)]
+        abc = np.empty((3, 2))
+        abc[:2] = self.data.xpos[self._ab_ids, :2]
+        abc[2] = self.data.site_xpos[self.tip_site, :2]
+        return abc, self.track.points[min(self.k, self.K - 1)]
 
     def _obs(self, abc: np.ndarray, target: np.ndarray, on: bool) -> np.ndarray:
-        return np.concatenate([abc.ravel(), (target - abc).ravel(), [1.0 if on else 0.0]])
+        obs = np.empty(13)
+        obs[:6] = abc.ravel()
+        obs[6:12] = (target - abc).ravel()
+        obs[12] = 1.0 if on else 0.0
+        return obs
 
     def _info(self, abc, target, terms, point) -> dict:
         return {"fingertip": abc[2].tolist(), "target": target.tolist(), "track_point": point,
@@ -216,16 +225,16 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         self.k = self.t_point = self.dwell = self.t = self.reached = 0
         self._place_target()
         abc, target = self._pose()
-        on = bool(np.linalg.norm(abc[2] - target) < self.radius)
+        on = math.hypot(abc[2, 0] - target[0], abc[2, 1] - target[1]) < self.radius
         return self._obs(abc, target, on), self._info(abc, target, {"r_o": 0.0, "r_d": 0.0, "r_p": 0.0}, 0)
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(3), -self.max_step, self.max_step)
-        if not np.all(np.isfinite(a)):
+        a = np.asarray(action, dtype=np.float64).reshape(3)
+        if not math.isfinite(float(a.sum())):   # any NaN or inf makes the sum non-finite
             raise ValueError(f"action contains NaN or inf: {action}")
-        self.theta = np.clip(self.theta + a, self.lo, self.hi)
+        self.theta = np.clip(self.theta + np.clip(a, -self.max_step, self.max_step), self.lo, self.hi)
         abc, target = self._pose()
-        dist = float(np.linalg.norm(abc[2] - target))
+        dist = math.hypot(abc[2, 0] - target[0], abc[2, 1] - target[1])
         on = dist < self.radius
         self.dwell = self.dwell + 1 if on else 0
         r_o = -self.distance_coef * dist / self.reach

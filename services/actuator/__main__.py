@@ -34,7 +34,7 @@ from services.actuator import config as robot_config
 from services.actuator.emulator import DriveEmulator, parse_can
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
-from services.actuator.streaming import ActuatorCore, StreamConfig
+from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 
 log = logging.getLogger("tsc.actuator")
@@ -83,6 +83,7 @@ def parse_fault_drill(spec: str) -> tuple[int, float, int]:
 def main(args: argparse.Namespace) -> int:
     setup_logging("actuator", args.verbose)
     logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)  # we set 0x6060 by SDO on purpose
+    set_realtime_hints()
     cfg = robot_config.load(args.robot)
     interface, channel = parse_can(args.can)
     bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
@@ -93,7 +94,8 @@ def main(args: argparse.Namespace) -> int:
     can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
     tap = FrameTap(args.can_log)
     master = DriveMaster(cfg, can_bus, tap, kernel_sync=interface == "socketcan" and not args.no_kernel_sync)
-    scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz)
+    scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz,
+                        rt_priority=args.rt_priority)
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
@@ -141,7 +143,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m services.actuator", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
                     help="robot config JSON: node id, EDS file and limits per joint (default %(default)s)")
     ap.add_argument("--can", default="virtual:tsc",
@@ -162,6 +165,9 @@ if __name__ == "__main__":
                          "with `python -m can.player FILE`")
     ap.add_argument("--no-kernel-sync", action="store_true",
                     help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
+                         "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
     ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
                     help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
                          "(default 0x2310 over-current), to exercise the fault path")

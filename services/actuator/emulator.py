@@ -67,6 +67,7 @@ class EmulatedDrive:
         self._last_cw = 0
         self._tpdos: list = []
         self._lock = threading.RLock()
+        self._cache: dict[tuple[int, int], object] = {}
         self.node.add_write_callback(self._on_write)
         self._store(0x6064, 0, "<i", start_counts)
         self._store(0x607A, 0, "<i", start_counts)
@@ -75,8 +76,16 @@ class EmulatedDrive:
     # object dictionary helpers
     def _store(self, index: int, sub: int, fmt: str, value) -> None:
         self.node.data_store.setdefault(index, {})[sub] = struct.pack(fmt, value)
+        self._cache.pop((index, sub), None)
 
     def _get(self, index: int, sub: int = 0):
+        """Decoded object value, cached until something writes that object."""
+        key = (index, sub)
+        if key not in self._cache:
+            self._cache[key] = self._decode(index, sub)
+        return self._cache[key]
+
+    def _decode(self, index: int, sub: int):
         od = self.node.object_dictionary[index]
         if not isinstance(od, canopen.objectdictionary.ODVariable):
             od = od[sub]
@@ -113,6 +122,8 @@ class EmulatedDrive:
     # controlword and friends
     def _on_write(self, index, subindex, od, data) -> None:
         with self._lock:
+            # LocalNode stores the bytes after its callbacks run: decode from `data` meanwhile
+            self._cache[(index, subindex)] = od.decode_raw(bytes(data))
             if index == 0x6040:
                 self._controlword(struct.unpack("<H", bytes(data))[0])
             elif index == 0x6060:
@@ -262,7 +273,8 @@ def main(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":
     from services.bus import add_bus_args
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m services.actuator.emulator", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
                     help="robot config JSON: node ids, EDS file, limits (default %(default)s)")
     ap.add_argument("--can", default="virtual:tsc",

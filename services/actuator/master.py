@@ -14,6 +14,7 @@ optionally written to a python-can log file).
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -126,6 +127,12 @@ class DriveMaster:
         self._fb: list[tuple[int, int, int]] = [(0, 0, 0)] * len(self.nodes)
         for i, t in enumerate(self._tpdo):
             t.add_callback(lambda m, i=i: self._on_tpdo(i, m))
+        # With a kernel-timed SYNC the cycle loop runs off the SYNC's loopback copy.
+        self.sync_count = 0
+        self._sync_stamp = 0.0
+        self._sync_seen = threading.Event()
+        if kernel_sync:
+            self.network.subscribe(0x80, self._on_sync)
 
     # ---- bring-up ------------------------------------------------------------------------
     def configure(self) -> list[int]:
@@ -204,13 +211,27 @@ class DriveMaster:
             node.rpdo_pointers[0x6040].raw = controlword
         node.rpdo_pointers[0x607A].raw = target
 
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        self.sync_count += 1
+        self._sync_stamp = timestamp
+        self._sync_seen.set()
+
+    def wait_sync(self, timeout: float) -> float | None:
+        """Kernel SYNC mode: block until the next SYNC; its bus timestamp, None on timeout."""
+        if not self._sync_seen.wait(timeout):
+            return None
+        self._sync_seen.clear()
+        return self._sync_stamp
+
     def send_sync(self) -> None:
         if not self.kernel_sync:
             self.network.send_message(0x80, b"")
 
     def send_targets(self, targets: list[int]) -> None:
-        for node, rpdo, c in zip(self.nodes, self._rpdo, targets):
-            node.rpdo_pointers[0x607A].raw = c
+        # RPDO1 is [controlword u16][target i32] (mapped that way in configure); packing the
+        # target straight into the map's buffer keeps the controlword the state machine set.
+        for rpdo, c in zip(self._rpdo, targets):
+            _TARGET.pack_into(rpdo.data, 2, c)
             rpdo.transmit()
 
     def _on_tpdo(self, i: int, m) -> None:
@@ -256,4 +277,5 @@ class DriveMaster:
 
 
 CW_SHUTDOWN_OFF = 0x0000
-_TPDO1 = __import__("struct").Struct("<Hib")   # statusword, position actual, mode display
+_TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display
+_TARGET = struct.Struct("<i")

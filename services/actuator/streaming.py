@@ -20,7 +20,9 @@ the end even if their publisher goes away. E-stop and drive faults use CiA 402 q
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -60,7 +62,20 @@ class StreamConfig:
     drive_silence_cycles: int = 25  # a drive with no TPDO for this many of our cycles is treated as lost
                                     # (counted in cycles, not seconds: a stalled host must not fault the robot)
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
+    rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
     late_s: float = 0.001           # a cycle later than this counts as late
+
+
+def set_realtime_hints() -> None:
+    """What a Python process can do for a 4 ms loop without privileges: hand the GIL over
+    every 0.25 ms instead of every 5 ms, so the cycle thread waking from its sleep waits for
+    the other threads (drive emulator, publisher, Zenoh) at most that long."""
+    sys.setswitchinterval(0.00025)
+
+
+def set_fifo_priority(priority: int) -> None:
+    """SCHED_FIFO for the calling thread (the cycle thread); needs CAP_SYS_NICE or root."""
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 class Sink(Protocol):
@@ -94,7 +109,7 @@ class ActuatorCore:
         self.late_cycles = 0
         self.deadline_misses = 0
         self._lateness = np.zeros(self.scfg.lateness_window)
-        self.cycle_starts: list[float] | None = None   # the bench sets a list to get every start
+        self.trace: list[tuple[float, float]] | None = None   # the bench sets a list: (start, lateness) per cycle
         self.plans_rejected = 0
         self.plans_done = 0
         self.last_rejection = ""
@@ -128,8 +143,11 @@ class ActuatorCore:
             self._threads.append(t)
         self.master.enable(enable_timeout)
         with self._lock:
-            self.mode, self.reason = "idle", "drives operation enabled"
-            self._status_now = True
+            if self.mode == "enabling":
+                self.mode, self.reason = "idle", "drives operation enabled"
+                self._status_now = True
+            else:   # an e-stop or fault came in during bring-up: it wins over the enabling
+                self.master.quick_stop_all()
         self.enabled.set()
         self.sink.say(logging.INFO, "actuator: drives operation enabled")
 
@@ -162,8 +180,6 @@ class ActuatorCore:
             with self._lock:
                 if self.mode in ("estop", "fault"):
                     raise PlanRejected(f"plan {valid.name}: drives stopped ({self.reason}); release the e-stop first")
-                if self.mode == "enabling":
-                    raise PlanRejected(f"plan {valid.name}: drives not enabled yet")
                 base = self.guard.pos.copy()
             points = plan_mod.resample(valid, base, self.cfg.cycle_s)
         except PlanRejected as e:
@@ -205,7 +221,43 @@ class ActuatorCore:
             self._estop_request = (engage, reason or ("e-stop" if engage else "e-stop released"))
 
     # ---- the loop ------------------------------------------------------------------------
+    def _account(self, k: int, start: float, late: float) -> None:
+        if self.trace is not None:
+            self.trace.append((start, late))
+        self._lateness[k % len(self._lateness)] = late
+        self.cycles += 1
+        if late > self.scfg.late_s:
+            self.late_cycles += 1
+        if late > self.cfg.cycle_s:
+            self.deadline_misses += 1
+
+    def _run_on_kernel_sync(self) -> None:
+        """SocketCAN: the broadcast manager sends SYNC; each cycle runs when its loopback copy
+        arrives and must get its RPDOs out before the next one. Lateness = SYNC -> cycle start."""
+        period, k, warned = self.cfg.cycle_s, 0, False
+        while not self._stop.is_set():
+            stamp = self.master.wait_sync(20 * period)
+            if stamp is None:
+                if not warned:
+                    self.sink.say(logging.ERROR, "actuator: no SYNC seen from the kernel broadcast manager")
+                    warned = True
+                continue
+            self._account(k, time.perf_counter(), max(0.0, time.time() - stamp))
+            k += 1
+            try:
+                self._cycle()
+            except Exception:
+                log.exception("actuator: cycle failed")
+
     def _run(self) -> None:
+        if self.scfg.rt_priority > 0:
+            try:
+                set_fifo_priority(self.scfg.rt_priority)
+            except OSError as e:
+                self.sink.say(logging.WARNING, f"actuator: SCHED_FIFO {self.scfg.rt_priority} refused ({e}); "
+                                               "running at normal priority")
+        if self.master.kernel_sync:
+            return self._run_on_kernel_sync()
         period = self.cfg.cycle_s
         next_t = time.perf_counter()
         k = 0
@@ -215,15 +267,9 @@ class ActuatorCore:
                 time.sleep(delay)
             now = time.perf_counter()
             late = now - next_t
-            if self.cycle_starts is not None:
-                self.cycle_starts.append(now)
-            self._lateness[k % len(self._lateness)] = late
+            self._account(k, now, late)
             k += 1
-            self.cycles += 1
-            if late > self.scfg.late_s:
-                self.late_cycles += 1
             if late > period:
-                self.deadline_misses += 1
                 next_t += int(late // period) * period
             try:
                 self._cycle()
@@ -242,7 +288,7 @@ class ActuatorCore:
         now = time.monotonic()
         pos, sw, stamps = self.master.feedback()
         self.actual = np.array([cfg.to_rad(c) for c in pos])
-        self._cycle_no += 1
+        self._cycle_no = self.master.sync_count if self.master.kernel_sync else self._cycle_no + 1
         if sw != self.statuswords:
             self._status_now = True    # a drive changed state: say so at once
         self.statuswords = sw
@@ -318,8 +364,10 @@ class ActuatorCore:
                         self._fault(f"drive {j.node_id} ({j.name}) silent: no TPDO for "
                                     f"{self.scfg.drive_silence_cycles} cycles")
                         break
-        if self.mode in ("estop", "fault", "enabling"):
+        if self.mode in ("estop", "fault"):
             self._pending_plan = None
+            return
+        if self.mode == "enabling":   # a plan that came early plays once the drives are up
             return
         if self._pending_plan is not None:
             valid, points, arrival = self._pending_plan
@@ -364,7 +412,10 @@ class ActuatorCore:
             self._tpdo_age = [0] * self.n
             self.guard.reset(self.actual)
             self.error_codes = [0] * self.n
-            self._enter("idle", "drives operation enabled")
+            if self.mode == "enabling":
+                self._enter("idle", "drives operation enabled")
+            else:
+                self.master.quick_stop_all()
 
     def _desired(self, now: float) -> np.ndarray | None:
         """Under the lock: this cycle's desired pose; None means brake and hold."""

@@ -209,7 +209,8 @@ class Trainer:
                 break
             mu = self.agent.act(obs)
             x = self.noise.sample(active)
-            action = np.clip(mu + x * self.scale, self.low, self.high)
+            # Executed at the float32 precision the replay stores it in (and the actor computes in).
+            action = np.clip(mu + x * self.scale, self.low, self.high).astype(np.float32).astype(np.float64)
             next_obs, rew, term = obs.copy(), np.zeros(n), np.zeros(n, dtype=bool)
             ended = np.zeros(n, dtype=bool)
             for i in np.flatnonzero(active):

@@ -276,7 +276,7 @@ def main(args: argparse.Namespace) -> int:
             def unattended() -> None:
                 if shutdown.wait(args.take_after):
                     return
-                print(f"shelf: take {svc.start_take(args.take).message}", flush=True)
+                print(f"shelf: {svc.start_take(args.take).message}", flush=True)
                 if not shutdown.wait(args.take_duration):
                     print(f"shelf: {svc.stop_take(args.take).message}", flush=True)
             threading.Thread(target=unattended, name="shelf-take", daemon=True).start()

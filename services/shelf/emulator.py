@@ -40,7 +40,7 @@ from scipy.interpolate import make_interp_spline
 
 from services.bus import setup_logging
 from services.shelf import protocol
-from services.shelf.calibration import (Calibration, ShelfConfig, robot_to_shelf_deg,
+from services.shelf.calibration import (SHELVES_DIR, Calibration, ShelfConfig, robot_to_shelf_deg,
                                         shelf_deg_to_counts)
 from twin.robot import BHR_JOINTS
 
@@ -453,7 +453,7 @@ class Board:
             self.truth.close()
 
 
-def drain(link, timeout: float = 10.0, settle_s: float = 0.1) -> None:
+def drain(link, timeout: float = 10.0, settle_s: float = 0.2) -> None:
     """Wait until the host has read everything (so an unplug loses nothing already counted).
 
     The pty's input queue can read empty while the kernel still holds written bytes in its flip
@@ -494,6 +494,16 @@ def main(args: argparse.Namespace) -> int:
         joints, t, robot_deg = placeholder_steer_left()
     else:
         raise SystemExit(f"--demo {args.demo}: {DEMOS.get(args.demo)} does not exist")
+    if not set(joints) <= set(shelf.joint_names) and args.shelf == "default":
+        # e.g. the exp1 arc (theta_o, theta_a, theta_b): the shelf built for those joints
+        for path in sorted(SHELVES_DIR.glob("*.json")):
+            other = ShelfConfig.load(path)
+            if set(joints) <= set(other.joint_names):
+                log.warning("trajectory joints %s: playing them on shelf %r (start the service with --shelf %s)",
+                            joints, other.shelf_id, other.shelf_id)
+                print(f"shelf emulator: shelf {other.shelf_id} (service needs --shelf {other.shelf_id})", flush=True)
+                shelf = other
+                break
     unknown = [j for j in joints if j not in shelf.joint_names]
     if unknown:
         raise SystemExit(f"trajectory joints {unknown} are not driven by shelf {shelf.shelf_id!r} "

@@ -15,7 +15,6 @@ tsc/sim/status once a second.
 from __future__ import annotations
 
 import argparse
-import logging
 import time
 from collections import Counter
 
@@ -73,7 +72,8 @@ def main(args: argparse.Namespace) -> None:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="steer_left_30",
                     help=f"BHR task whose target and reward terms mirror/plan check report "
                          f"(one of {', '.join(available())}, or a path; default %(default)s)")

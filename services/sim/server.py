@@ -12,7 +12,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -38,6 +38,10 @@ def _jsonable(o):
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         return o.item()
     return str(o)
+
+
+# info dicts are fresh trees of lists and floats: no cycles to look for on the hot path
+_INFO_JSON = json.JSONEncoder(default=_jsonable, check_circular=False)
 
 
 class TwinPublisher:
@@ -103,6 +107,7 @@ class Session:
     key: str
     episode: int = 0
     step: int = 0
+    action_size: int = 0
 
 
 class LockStep:
@@ -113,7 +118,7 @@ class LockStep:
         self.bus, self.out, self.counters = bus, out, counters
         # tsc/twin/joints is what a mirroring actuator follows: exploration noise must not reach drives
         self.publish_joints = publish_joints
-        self.sessions: dict[str, Session] = {}
+        self.sessions: OrderedDict[str, Session] = OrderedDict()   # least recently reset first
         self.max_sessions = max_sessions
         self._lock = threading.Lock()
         self._empty_terms: dict = {}
@@ -132,12 +137,17 @@ class LockStep:
             with self._lock:
                 s = self.sessions.get(req.session)
                 if s is None or s.key != key:
+                    env = gym.make(req.env_id, **kwargs)   # raises on a bad id/task: nothing lost yet
                     if s is not None:
                         s.env.close()
-                    if req.session not in self.sessions and len(self.sessions) >= self.max_sessions:
-                        raise ValueError(f"too many sessions ({self.max_sessions}); reuse a session id")
-                    s = Session(gym.make(req.env_id, **kwargs), key)
+                    elif len(self.sessions) >= self.max_sessions:
+                        # clients that went away never say so: the least recently reset session goes
+                        _, old = self.sessions.popitem(last=False)
+                        old.env.close()
+                        self.counters["sessions_evicted"] += 1
+                    s = Session(env, key, action_size=int(np.prod(env.action_space.shape)))
                     self.sessions[req.session] = s
+                self.sessions.move_to_end(req.session)
                 obs, info = s.env.reset(seed=None if req.seed < 0 else int(req.seed), options=reset_options)
                 s.episode += 1
                 s.step = 0
@@ -151,7 +161,7 @@ class LockStep:
                 self._publish(s, info, force=True)
             return tsc.SimResetReply(observation=np.asarray(obs, dtype=np.float64).tolist(),
                                      info_json=json.dumps(info, default=_jsonable))
-        except (ValueError, KeyError, TypeError, TaskError, gym.error.Error) as e:
+        except (ValueError, KeyError, TypeError, OSError, TaskError, gym.error.Error) as e:
             self.counters["reset_errors"] += 1
             self.bus.log(logging.WARNING, f"sim/reset rejected ({req.env_id!r}, task {req.task!r}): {e}")
             return tsc.SimResetReply(error=f"{type(e).__name__}: {e}")
@@ -163,7 +173,7 @@ class LockStep:
                 self.counters["step_errors"] += 1
                 return tsc.SimStepReply(error=f"no env for session {req.session!r}: send tsc/sim/reset first")
             shape = s.env.action_space.shape
-            if len(req.action) != int(np.prod(shape)):
+            if len(req.action) != s.action_size:
                 self.counters["step_errors"] += 1
                 return tsc.SimStepReply(error=f"action has {len(req.action)} values, the env needs {shape}")
             action = np.asarray(req.action, dtype=np.float64).reshape(shape)
@@ -177,7 +187,7 @@ class LockStep:
             if self.out.due():
                 self._publish(s, info)
         reply = tsc.SimStepReply(observation=obs.tolist(), reward=float(reward), terminated=bool(terminated),
-                                 truncated=bool(truncated), info_json=json.dumps(info, default=_jsonable))
+                                 truncated=bool(truncated), info_json=_INFO_JSON.encode(info))
         reply.reward_terms.update(info.get("reward_terms", self._empty_terms))
         return reply
 
@@ -233,6 +243,8 @@ class Mirror:
         with self._lock:
             for i, v in known:
                 self.q[i] = v
+            if np.any(self.q < self.world.lo) or np.any(self.q > self.world.hi):
+                self.counters["mirror_clamped"] += 1     # the twin stops at Table 3; the shelf may not
             self.world.set_joints_kinematic(self.q)
             self._dirty = True
             self.counters["mirror_samples"] += 1

@@ -20,6 +20,7 @@ import os
 import queue
 import sys
 import time
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import rerun as rr
@@ -35,19 +36,46 @@ log = logging.getLogger("tsc.viewer")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def open_output(args: argparse.Namespace) -> str:
+@dataclass
+class ViewerConfig:
+    """What `--help` sets; each field is the flag of the same name."""
+    mcap: str | None = None           # offline source; None: listen to the bus
+    prefix: str = ""                  # listen on <prefix>/tsc/** (a replay's --prefix)
+    model: str = "auto"               # MJCF for ghost/drive poses: auto | bhr | planar | none | FILE.xml
+    save: str | None = None           # .rrd output
+    serve: bool = False               # web viewer on localhost instead
+    spawn: bool = False               # native viewer instead
+    web_port: int = 9090              # --serve: web viewer port
+    grpc_port: int = 9876             # --serve: Rerun gRPC port the web viewer reads
+    recording_id: str | None = None   # Rerun recording id (None: random)
+    pose_hz: float = 30.0             # most 3D poses per second per robot copy; 0: all
+    flush_s: float = 0.25             # live: seconds between column flushes (latency vs CPU)
+    batch: int = 5000                 # offline: messages between column flushes
+    max_batch: int = 20000            # live: most messages drawn between two flushes
+    max_backlog: int = 200000         # live: queue length past which the oldest are dropped, counted
+    duration: float = 0.0             # live: stop after this many seconds; 0: until a signal
+    stop_timeout_s: float = 4.0       # live: longest drain + flush + close after a signal
+    exit_on_summary: bool = False     # live: stop once tsc/run/summary is drawn
+    verbose: bool = False             # debug logging
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "ViewerConfig":
+        return cls(**{f.name: getattr(args, f.name) for f in fields(cls)})
+
+
+def open_output(cfg: ViewerConfig) -> str:
     """Start the Rerun recording and its sink; returns where it goes, in words."""
-    rr.init("tsc_twin", recording_id=args.recording_id, spawn=False)
+    rr.init("tsc_twin", recording_id=cfg.recording_id, spawn=False)
     # Only our own timelines: live and replayed runs of one recording must line up and compare equal.
     rr.set_log_time_enabled(False)
     rr.set_log_tick_enabled(False)
     blueprint = make_blueprint()
-    if args.serve:
-        url = rr.serve_grpc(grpc_port=args.grpc_port, default_blueprint=blueprint)
-        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
-        return f"web viewer on http://localhost:{args.web_port} (data at {url})"
-    save = args.save
-    if save is None and not args.spawn and not has_display():
+    if cfg.serve:
+        url = rr.serve_grpc(grpc_port=cfg.grpc_port, default_blueprint=blueprint)
+        rr.serve_web_viewer(web_port=cfg.web_port, open_browser=False, connect_to=url)
+        return f"web viewer on http://localhost:{cfg.web_port} (data at {url})"
+    save = cfg.save
+    if save is None and not cfg.spawn and not has_display():
         save = str(ROOT / "recordings" / f"viewer-{time.strftime('%Y%m%dT%H%M%S')}.rrd")
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
@@ -61,52 +89,53 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def load_kinematics(args: argparse.Namespace) -> list[Kinematics]:
-    kins = load_models(args.model, ROOT / "twin")
+def load_kinematics(cfg: ViewerConfig) -> list[Kinematics]:
+    kins = load_models(cfg.model, ROOT / "twin")
     if not kins:
-        log.warning("viewer: no MJCF model (--model %s): ghost and drive poses off", args.model)
+        log.warning("viewer: no MJCF model (--model %s): ghost and drive poses off", cfg.model)
     for k in kins:
         log.info("viewer: forward kinematics for ghost and drive poses from %s", k.path)
     return kins
 
 
-def run_offline(args: argparse.Namespace, rec: TwinRecording) -> None:
-    source = McapSource(Path(args.mcap))
+def run_offline(cfg: ViewerConfig, rec: TwinRecording) -> None:
+    source = McapSource(Path(cfg.mcap))
     t0 = time.perf_counter()
     for i, (key, schema, payload, meta) in enumerate(source):
         rec.ingest(key, payload, meta, schema)
-        if i % args.batch == args.batch - 1:
+        if i % cfg.batch == cfg.batch - 1:
             rec.flush()
     rec.flush()
     elapsed = time.perf_counter() - t0
-    extra = {"source": args.mcap, "messages read": source.messages, "ingest rate": f"{source.messages / max(elapsed, 1e-9):.0f} msg/s"}
+    extra = {"source": cfg.mcap, "messages read": source.messages, "ingest rate": f"{source.messages / max(elapsed, 1e-9):.0f} msg/s"}
     if source.truncated:
         extra["file"] = f"truncated, read up to the tear ({source.truncated})"
         log.warning("viewer: %s ends in a torn record (%s); drew the %d complete messages before it",
-                    args.mcap, source.truncated, source.messages)
+                    cfg.mcap, source.truncated, source.messages)
     rec.draw_status(rec.last_wall_ns or time.time_ns(), extra)
     rec.flush()
 
 
 def main(args: argparse.Namespace) -> None:
-    setup_logging("viewer", args.verbose)
-    where = open_output(args)
-    rec = TwinRecording(load_kinematics(args), pose_hz=args.pose_hz,
-                        draw_model=args.model not in ("auto", "none"))
-    if args.mcap:
+    cfg = ViewerConfig.from_args(args)
+    setup_logging("viewer", cfg.verbose)
+    where = open_output(cfg)
+    rec = TwinRecording(load_kinematics(cfg), pose_hz=cfg.pose_hz,
+                        draw_model=cfg.model not in ("auto", "none"))
+    if cfg.mcap:
         try:
-            run_offline(args, rec)
+            run_offline(cfg, rec)
         except KeyboardInterrupt:  # keep what was drawn: a readable .rrd with a footer
             log.warning("viewer: interrupted; saving what was drawn so far")
             rec.flush()
         c = rec.counters()
-        print(f"viewer: drew {c['received']} messages from {args.mcap} ({c['rejected']} rejected, "
+        print(f"viewer: drew {c['received']} messages from {cfg.mcap} ({c['rejected']} rejected, "
               f"{c['undrawable']} undrawable) -> {where}", flush=True)
         rr.disconnect()
         return
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    keyexpr = f"{args.prefix.rstrip('/')}/tsc/**" if args.prefix else "tsc/**"
+    keyexpr = f"{cfg.prefix.rstrip('/')}/tsc/**" if cfg.prefix else "tsc/**"
     dropped = 0
 
     def on_sample(sample) -> None:
@@ -123,7 +152,7 @@ def main(args: argparse.Namespace) -> None:
         next_status = started
         lag_ms = 0.0
         while not shutdown.is_set():
-            deadline = time.monotonic() + args.flush_s
+            deadline = time.monotonic() + cfg.flush_s
             handled = 0
             while time.monotonic() < deadline:
                 try:
@@ -133,12 +162,12 @@ def main(args: argparse.Namespace) -> None:
                 rec.ingest(key, payload, Meta(key, seq, stamp, recv))
                 lag_ms = (time.time_ns() - recv) / 1e6
                 handled += 1
-                if handled >= args.max_batch:
+                if handled >= cfg.max_batch:
                     break
             backlog = inbox.qsize()
-            if backlog > args.max_backlog:
+            if backlog > cfg.max_backlog:
                 # Falling behind for good: shed the oldest rather than grow without bound, and say so.
-                for _ in range(backlog - args.max_backlog):
+                for _ in range(backlog - cfg.max_backlog):
                     inbox.get_nowait()
                     dropped += 1
                 log.warning("viewer: fell behind, dropped %d queued messages so far", dropped)
@@ -152,14 +181,14 @@ def main(args: argparse.Namespace) -> None:
                 counters = {k: int(v) for k, v in rec.counters().items()} | {"dropped": dropped, "backlog": backlog}
                 status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
                                                  message=f"-> {where}; lag {lag_ms:.1f} ms"))
-            if args.duration and now - started >= args.duration:
+            if cfg.duration and now - started >= cfg.duration:
                 break
-            if args.exit_on_summary and rec.received["tsc/run/summary"]:
+            if cfg.exit_on_summary and rec.received["tsc/run/summary"]:
                 break
         # Stopping must take seconds, not minutes (make up's Ctrl-C budget is 5 s): should the drain,
         # the final flush or the session close ever hang, dump every thread's stack and exit.
-        faulthandler.dump_traceback_later(args.stop_timeout_s, exit=True)
-        stop_by = time.monotonic() + args.stop_timeout_s / 2
+        faulthandler.dump_traceback_later(cfg.stop_timeout_s, exit=True)
+        stop_by = time.monotonic() + cfg.stop_timeout_s / 2
         while time.monotonic() < stop_by:  # draw what already arrived before stopping
             try:
                 key, payload, seq, stamp, recv = inbox.get_nowait()
@@ -184,7 +213,7 @@ if __name__ == "__main__":
     src.add_argument("--prefix", default="",
                      help="listen under this root, e.g. `replay` for `make replay ARGS=--prefix replay` "
                           "(keys replay/tsc/...); default: the live tsc/**")
-    src.add_argument("--model", default="auto", metavar="auto|bhr|planar|none|MJCF.xml",
+    src.add_argument("--model", default=ViewerConfig.model, metavar="auto|bhr|planar|none|MJCF.xml",
                      help="the twin's model, for the ghost and the drive poses (forward kinematics): `auto` loads "
                           "the BHR and planar models of twin/ and poses each copy with the one that knows its "
                           "joints; an explicit model is also drawn as the twin until the sim's scene arrives "
@@ -195,29 +224,33 @@ if __name__ == "__main__":
     out_mode.add_argument("--serve", action="store_true",
                           help="serve the web viewer on localhost (--web-port) fed by a gRPC server (--grpc-port)")
     out_mode.add_argument("--spawn", action="store_true", help="spawn the native Rerun viewer (needs a display)")
-    out.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve (default %(default)s)")
-    out.add_argument("--grpc-port", type=int, default=9876, help="Rerun gRPC port for --serve (default %(default)s)")
+    out.add_argument("--web-port", type=int, default=ViewerConfig.web_port, help="web viewer port for --serve (default %(default)s)")
+    out.add_argument("--grpc-port", type=int, default=ViewerConfig.grpc_port, help="Rerun gRPC port for --serve (default %(default)s)")
     out.add_argument("--recording-id", default=None,
                      help="Rerun recording id (default: random); give the same id to overlay two runs")
     tune = parser.add_argument_group("tuning")
-    tune.add_argument("--pose-hz", type=float, default=30.0,
+    tune.add_argument("--pose-hz", type=float, default=ViewerConfig.pose_hz,
                       help="most 3D poses per second per robot copy (twin, ghost, command, actual); the last pose "
                            "is always drawn; 0: every message (default %(default)s)")
-    tune.add_argument("--flush-s", type=float, default=0.1,
+    tune.add_argument("--flush-s", type=float, default=ViewerConfig.flush_s,
                       help="live: seconds between column flushes to Rerun (default %(default)s)")
-    tune.add_argument("--batch", type=int, default=5000,
+    tune.add_argument("--batch", type=int, default=ViewerConfig.batch,
                       help="offline: messages between column flushes (default %(default)s)")
-    tune.add_argument("--max-batch", type=int, default=20000,
+    tune.add_argument("--max-batch", type=int, default=ViewerConfig.max_batch,
                       help="live: most messages drawn between two flushes (default %(default)s)")
-    tune.add_argument("--max-backlog", type=int, default=200000,
+    tune.add_argument("--max-backlog", type=int, default=ViewerConfig.max_backlog,
                       help="live: queued messages beyond which the oldest are dropped and counted (default %(default)s)")
-    tune.add_argument("--duration", type=float, default=0.0,
+    tune.add_argument("--duration", type=float, default=ViewerConfig.duration,
                       help="live: stop after this many seconds (default 0: until Ctrl-C / SIGTERM)")
-    tune.add_argument("--stop-timeout-s", type=float, default=4.0,
+    tune.add_argument("--stop-timeout-s", type=float, default=ViewerConfig.stop_timeout_s,
                       help="live: after Ctrl-C / SIGTERM, the longest the viewer may take to drain, flush and close "
                            "before it dumps its threads' stacks and exits (default %(default)s)")
     tune.add_argument("--exit-on-summary", action="store_true",
                       help="live: stop once tsc/run/summary has been drawn (the end of `make up`)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(parser)
-    main(parser.parse_args())
+    try:
+        main(parser.parse_args())
+    except KeyboardInterrupt:  # Ctrl-C before the signal handlers are in: still close the .rrd cleanly
+        rr.disconnect()
+        sys.exit(130)

@@ -17,7 +17,7 @@ from twin.robot import BHR_JOINTS
 WORLD = "/world"
 TWIN, GHOST, DRIVES_COMMAND, DRIVES_ACTUAL = "/world/twin", "/world/ghost", "/world/drives/command", "/world/drives/actual"
 REWARD_TERMS = ("r_o", "r_d", "r_p", "r1", "r2", "r3")
-STATUS_PANELS = ("shelf", "actuator", "recorder", "run", "viewer")
+STATUS_PANELS = ("twin", "actuator", "shelf", "recorder", "run", "viewer")
 
 
 def part(name: str) -> str:
@@ -25,7 +25,7 @@ def part(name: str) -> str:
 
 
 def joint_series(joint: str, source: str) -> str:
-    """source: shelf | twin | command | actual | plan | demo"""
+    """source: shelf_raw | shelf | twin | command | actual"""
     return f"/plots/joint/{part(joint)}/{source}"
 
 
@@ -67,7 +67,7 @@ def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS) -> rrb.Blue
         rrb.TextLogView(origin="/logs", name="logs"),
     )
     plots = rrb.Tabs(
-        rrb.Grid(*joint_views, name="joints: shelf / twin / command / actual"),
+        rrb.Grid(*joint_views, name="joints: shelf raw / shelf / twin / command / actual"),
         rrb.Vertical(
             rrb.TimeSeriesView(origin=WHEEL, name="wheel angle vs target (deg)"),
             rrb.TimeSeriesView(origin=PALMS, name="palm distances l_l, l_r (m)"),

@@ -89,6 +89,7 @@ TWIN = [
 SHELF = [
     ("/plots/shelf/raw_counts", "Scalars:", "shelf raw counts"),
     ("/plots/joint/*/shelf", "Scalars:", "shelf filtered angles"),
+    ("/plots/joint/*/shelf_raw", "Scalars:", "shelf raw (calibrated, unfiltered) angles"),
     ("/status/shelf", "TextDocument:", "shelf status"),
 ]
 GHOST = [("/world/ghost/*", "Transform3D:", "demonstrator's ghost poses"),

@@ -16,18 +16,19 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
 from google.protobuf.message import DecodeError, Message
+from scipy.spatial.transform import Rotation
 
 from schemas import topics
 from services.bus import GapCounter, Meta
 from services.viewer import blueprint as bp
-from twin.robot import BHR_JOINTS
 from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
+from twin.robot import BHR_JOINTS
 
 log = logging.getLogger("tsc.viewer")
 
@@ -118,10 +119,6 @@ class _PoseLayer:
     geom_paths: set[str] = field(default_factory=set)
 
 
-def _deg(values) -> list[float]:
-    return [math.degrees(v) for v in values]
-
-
 def _wall(meta: Meta) -> int:
     return meta.stamp_ns if meta.stamp_ns > 0 else meta.recv_ns
 
@@ -148,6 +145,8 @@ class TwinRecording:
         self.joints_seen: list[str] = []
         self._scene_digest: bytes | None = None
         self._twin_geom_paths: set[str] = set()
+        self._converters: dict[str, object] = {}
+        self._twin_status_ns = -(1 << 62)
         self._arm_geoms: dict[int, dict[str, list[Geom]]] = {}
         self._layers = {
             "ghost": _PoseLayer(bp.GHOST, GHOST_STYLE),
@@ -301,8 +300,29 @@ class TwinRecording:
     # ---- shelf --------------------------------------------------------------------------
     def _shelf_raw(self, msg, meta: Meta) -> None:
         counts = list(msg.counts)
-        if counts:
-            self.series.add(bp.SHELF_RAW, tuple(f"ch{i}" for i in range(len(counts))), meta.stamp_ns, counts)
+        if not counts:
+            return
+        self.series.add(bp.SHELF_RAW, tuple(f"ch{i}" for i in range(len(counts))), meta.stamp_ns, counts)
+        conv = self._raw_converter(msg.shelf_id)
+        if conv is not None and len(counts) == conv.config.n_channels:
+            # Raw = calibrated but unfiltered: next to the filtered `shelf` series it shows the Kalman filter.
+            rad, valid = conv.robot_rad(counts)
+            for joint, q, ok in zip(conv.config.joint_names, rad, valid):
+                self.series.add(bp.joint_series(joint, "shelf_raw"), ("shelf_raw",), meta.stamp_ns,
+                                [math.degrees(q) if ok else math.nan])
+
+    def _raw_converter(self, shelf_id: str):
+        """The shelf's own counts -> robot angle conversion (its config and calibration files), or None."""
+        if shelf_id not in self._converters:
+            conv = None
+            try:
+                from services.shelf.calibration import Calibration, Converter, ShelfConfig
+                config = ShelfConfig.load(shelf_id or "default")
+                conv = Converter(config, Calibration.load_or_nominal(config))
+            except (ImportError, OSError, ValueError, KeyError, TypeError) as e:
+                log.info("viewer: no calibration for shelf %r (%s): raw counts only", shelf_id, e)
+            self._converters[shelf_id] = conv
+        return self._converters[shelf_id]
 
     def _shelf_joints(self, msg, meta: Meta) -> None:
         names, positions = self._joints(msg, "shelf", meta.stamp_ns)
@@ -350,7 +370,6 @@ class TwinRecording:
             parent = tf.parent_frame_id
             if parent and parent != "world" and parent in poses:
                 # Chained frames: compose into the world frame, the viewer draws every body flat.
-                from scipy.spatial.transform import Rotation
                 ppos, pquat = poses[parent]
                 r = Rotation.from_quat(pquat)
                 pos, quat = ppos + r.apply(pos), (r * Rotation.from_quat(quat)).as_quat()
@@ -378,6 +397,17 @@ class TwinRecording:
                             [msg.fingertip_x, msg.fingertip_y, msg.target_x, msg.target_y], sim)
         for term, value in sorted(msg.reward_terms.items()):
             self.series.add(bp.reward_series("twin", term), (term,), wall, [value], sim)
+        if wall - self._twin_status_ns >= 500_000_000 or msg.mode == "plan_done":
+            self._twin_status_ns = wall
+            plan = (f"- plan `{msg.plan_name}`: {msg.plan_points} points played, {msg.clamped_points} clamped, "
+                    f"worst l_l + l_r {msg.max_palm_dist_m:.4f} m, final wheel error "
+                    f"{math.degrees(msg.wheel_final_error_rad):.2f} deg") if msg.plan_name else "- no plan"
+            self._text("twin", wall, "\n".join([
+                f"### twin `{msg.task}`: mode **{msg.mode or '-'}**, episode {msg.episode} step {msg.step}, "
+                f"sim time {msg.sim_time_s:.3f} s", "",
+                f"- wheel {math.degrees(msg.wheel_rad):.2f} deg (target {math.degrees(msg.wheel_target_rad):.2f}), "
+                f"l_l {msg.palm_dist_left_m:.4f} m, l_r {msg.palm_dist_right_m:.4f} m", plan,
+                "- reward terms: " + (", ".join(f"{k} {v:.4f}" for k, v in sorted(msg.reward_terms.items())) or "-")]))
 
     # ---- learner ------------------------------------------------------------------------
     def _learner_step(self, msg, meta: Meta) -> None:
@@ -431,14 +461,20 @@ class TwinRecording:
         rows = ["| node | joint | state | fault | position (deg) | following error (deg) |",
                 "|---|---|---|---|---|---|"]
         for d in msg.drives:
-            rows.append(f"| {d.node_id} | {d.joint} | {d.state} | {'**0x%04X**' % d.error_code if d.fault else '-'} "
+            fault = f"**0x{d.error_code:04X}** {d.error_text}" if d.fault else "-"
+            rows.append(f"| {d.node_id} | {d.joint} | {d.state} | {fault} "
                         f"| {math.degrees(d.position_rad):.2f} | {math.degrees(d.following_error_rad):.3f} |")
+        estop = " **E-STOP ENGAGED**" if msg.estop else ""
         self._text("actuator", wall, "\n".join([
-            f"### drives on `{msg.interface}`: mode **{msg.mode}**" + (f" ({msg.reason})" if msg.reason else ""), "",
-            f"- {msg.cycles} cycles, {msg.late_cycles} late (>1 ms), **{msg.deadline_misses} deadline misses**, "
-            f"lateness median {msg.lateness_median_us:.0f} us, p99 {msg.lateness_p99_us:.0f} us",
-            f"- plans rejected {msg.plans_rejected} ({msg.last_rejection or '-'}), set-points clamped "
-            f"{msg.setpoints_clamped}, max tracking error {math.degrees(msg.tracking_error_max_rad):.3f} deg", "",
+            f"### drives on `{msg.interface}`: mode **{msg.mode}**{estop}" + (f" ({msg.reason})" if msg.reason else ""), "",
+            f"- {msg.cycles} cycles of {1e3 * msg.cycle_s:g} ms, {msg.late_cycles} late (>1 ms), "
+            f"**{msg.deadline_misses} deadline misses**, lateness median {msg.lateness_median_us:.0f} us, "
+            f"p99 {msg.lateness_p99_us:.0f} us, max {msg.lateness_max_us:.0f} us",
+            f"- plan `{msg.plan or '-'}`: {msg.plans_done} done, {msg.plans_rejected} rejected "
+            f"({msg.last_rejection or '-'}); plan to first set-point {msg.plan_to_first_setpoint_ms:.1f} ms",
+            f"- set-points clamped {msg.setpoints_clamped}, mirror samples rejected {msg.samples_rejected}, "
+            f"watchdog holds {msg.watchdog_holds}; max tracking error {math.degrees(msg.tracking_error_max_rad):.3f} deg",
+            f"- CAN frames sent {msg.frames_sent}, received {msg.frames_received}", "",
             *rows]))
 
     def _estop(self, msg, meta: Meta) -> None:

@@ -162,6 +162,28 @@ class Run:
             tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = x, y, z, w
         return msg
 
+    def _counts_from_robot(self):
+        """Robot angles -> (shelf id, A/D counts) through the shelf's default config (inverse of its
+        calibration), so raw and filtered angles agree; a plain linear map if the shelf is absent."""
+        try:
+            from services.shelf.calibration import Calibration, ShelfConfig
+            config = ShelfConfig.load("default")
+            cal = Calibration.nominal(config)
+        except (ImportError, OSError, ValueError, KeyError):
+            return lambda q: ("emu", [int(2048 + 600 * v) for v in q])
+        by_joint = {c.joint: c for c in config.mapped}
+
+        def to_counts(q):
+            counts = [int(z) for z in cal.zero_count]
+            for name, v in zip(self.joints, q):
+                c = by_joint.get(name)
+                if c is not None:
+                    shelf_deg = (math.degrees(v) - c.offset_deg) / c.sign
+                    counts[c.channel] = int(round(cal.zero_count[c.channel] + shelf_deg /
+                                                  (cal.direction[c.channel] * cal.gain_deg_per_count[c.channel])))
+            return config.shelf_id, counts
+        return to_counts
+
     def messages(self) -> Iterator[tuple[str, Message, int]]:
         """(key, message, stamp ns) in stamp order, every registered stream at its rate."""
         events: list[tuple[int, int, str, Message]] = []  # (stamp, order, key, msg)
@@ -183,10 +205,12 @@ class Run:
         else:
             at(0.0, "tsc/twin/scene", scene_update(self.bodies, self.start_ns))
         at(0.0, "tsc/log/sim", Log(level=Log.INFO, message="twin up: bhr_viewer_test", name="sim"))
+        to_counts = self._counts_from_robot()
         for t in every(200.0):
             q = self.pose(t)
-            raw = tsc.ShelfRaw(shelf_id="emu", device_seq=int(t * 200) & 0xFFFF, device_time_us=int(t * 1e6),
-                               counts=[int(2048 + 600 * v) for v in q])
+            shelf_id, counts = to_counts(q + 0.01 * math.sin(90 * t))  # raw: noisier than the filtered joints
+            raw = tsc.ShelfRaw(shelf_id=shelf_id, device_seq=int(t * 200) & 0xFFFF, device_time_us=int(t * 1e6),
+                               counts=counts)
             at(t, "tsc/shelf/raw", raw)
             at(t, "tsc/shelf/joints", self._joint_states(self.start_ns + int(t * 1e9), q + 0.002 * math.sin(40 * t)))
         for t in every(8.0):
