@@ -4,6 +4,8 @@ Figures (all from one process and one run):
 - offline capacity: msg/s of decode + draw + column flush into a real .rrd file sink, over a
   synthetic `make up` stream (every registered topic at its registered rate), as a ratio to
   protobuf decoding alone (the floor any consumer pays) and to the rate `make up` offers;
+- recorded (full run only): the same on a real `make up` recording, `BENCH_VIEWER_MCAP` or the
+  newest recordings/*.mcap, as a ratio to that recording's own real-time message rate;
 - live: the viewer as its own process listening to the bus while that stream is published at
   1x real time: its CPU share of one core and of the machine's cores, the lag and the drops it
   reports on tsc/viewer/status, against the same viewer idle (baseline).
@@ -69,6 +71,42 @@ def offline(seconds: float, tmp: Path) -> dict:
     n = len(msgs)
     return {"messages": n, "decode_msg_s": n / decode_s, "viewer_msg_s": n / draw_s,
             "rejected": sum(rec.rejected.values()), "rrd_mb": (tmp / "bench.rrd").stat().st_size / 1e6}
+
+
+def recorded(path: Path, tmp: Path) -> dict:
+    """Offline ingest of a real `make up` recording (the recorder's MCAP), in this process."""
+    import rerun as rr
+
+    from services.viewer.geometry import load_models
+    from services.viewer.mcap_source import McapSource
+    from services.viewer.recording import TwinRecording
+
+    rr.init("bench_viewer_recorded", spawn=False)
+    rr.set_log_time_enabled(False)
+    rr.set_log_tick_enabled(False)
+    rr.save(str(tmp / "recorded.rrd"))
+    rec = TwinRecording(load_models("auto", ROOT / "twin"))
+    source = McapSource(path)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i, (key, schema, payload, meta) in enumerate(source):
+        rec.ingest(key, payload, meta, schema)
+        if i % 5000 == 4999:
+            rec.flush()
+    rec.flush()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rr.disconnect()
+    first, last = rec.first_wall_ns or 0, rec.last_wall_ns
+    return {"path": str(path), "messages": source.messages, "duration_s": (last - first) / 1e9,
+            "msg_s_wall": source.messages / wall, "msg_s_cpu": source.messages / max(cpu, 1e-9),
+            "rejected": sum(rec.rejected.values())}
+
+
+def newest_recording() -> Path | None:
+    """BENCH_VIEWER_MCAP, else the newest recordings/*.mcap (what `make up` writes), else None."""
+    if os.environ.get("BENCH_VIEWER_MCAP"):
+        return Path(os.environ["BENCH_VIEWER_MCAP"])
+    found = sorted((ROOT / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    return found[-1] if found else None
 
 
 def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
@@ -141,6 +179,8 @@ def main(quick: bool) -> dict:
         os.environ.update(env_home)
         subprocess.run([str(Path(sys.executable).with_name("rerun")), "analytics", "disable"], capture_output=True)
         off = offline(seconds, tmp)
+        real_path = None if quick else newest_recording()
+        real = recorded(real_path, tmp) if real_path else None
         on = live(seconds, tmp)
     need = offered_rate_hz()
     cores = psutil.cpu_count() or 1
@@ -159,12 +199,18 @@ def main(quick: bool) -> dict:
         ("live: dropped (behind), backlog, lag", f"{on['dropped']}, {on['backlog']}, {on['lag_ms']:.1f} ms", ""),
         ("live: SIGINT to exit (code)", f"{on['stop_s']:.2f} s ({on['exit_code']})", ""),
     ]
+    if real:
+        rate = real["messages"] / max(real["duration_s"], 1e-9)
+        rows.insert(3, ("offline: a real make-up recording", f"{real['msg_s_cpu']:,.0f} msg/s of CPU "
+                        f"({real['messages']} msgs over {real['duration_s']:.0f} s)",
+                        f"{real['msg_s_cpu'] / rate:.1f}x its real-time rate"))
     w = max(len(r[0]) for r in rows)
     print(f"viewer ingest ({seconds:g} s synthetic make-up stream, {off['messages']} messages)")
     for name, value, ratio in rows:
         print(f"  {name:<{w}}  {value:<40}  {ratio}")
     return {"seconds": seconds, "offered_rate_hz": need, **{f"offline_{k}": v for k, v in off.items()},
-            **{f"live_{k}": v for k, v in on.items()}, "cores": cores}
+            **{f"live_{k}": v for k, v in on.items()}, "cores": cores,
+            **({f"recorded_{k}": v for k, v in real.items()} if real else {})}
 
 
 if __name__ == "__main__":

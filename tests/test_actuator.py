@@ -72,10 +72,12 @@ class RecSink:
     def say(self, level, text):
         self.said.append((time.monotonic(), text))
 
-    def wait(self, pred, timeout=10.0):
+    def wait(self, pred, timeout=10.0, since: int | None = None):
+        """A status matching pred among the latest few (or any after index `since`)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for st in reversed(self.statuses[-5:]):
+            recent = self.statuses[since:] if since is not None else self.statuses[-5:]
+            for st in reversed(recent):
                 if pred(st):
                     return st
             time.sleep(0.01)
@@ -172,8 +174,8 @@ def test_six_drives_enable_and_follow_a_plan(rig):
     bound = max(max(r) for r in rates.values()) * (1 - a) / a / CFG.counts_per_rad
     assert 0 < done.tracking_error_max_rad <= 1.5 * bound + 1e-4
     assert all(0 < d.following_error_max_rad <= 1.5 * bound + 1e-4 for d in done.drives)
-    final = [d.position_rad for d in rig.sink.statuses[-1].drives]
-    assert np.allclose(final, plan.points[-1].positions_rad, atol=2e-3)
+    goal = plan.points[-1].positions_rad
+    rig.sink.wait(lambda s: np.allclose([d.position_rad for d in s.drives], goal, atol=2e-3))
     assert_safe(rig.sniffer.targets())
 
 
@@ -378,8 +380,46 @@ def test_drive_limit_and_following_error_faults_come_as_emcy(rig):
     sdo_write(rig.sniffer.bus, 6, 0x6066, 0, 0, 2)
     sdo_write(rig.sniffer.bus, 6, 0x6065, 0, 1, 4)
     time.sleep(0.05)
+    mark = len(rig.sink.statuses)
     rig.core.submit_plan(sine_plan(seconds=1.0))
-    st = rig.sink.wait(lambda s: s.mode == "fault")
+    st = rig.sink.wait(lambda s: s.mode == "fault", since=mark)
     assert "drive 6 (r_elbow_pitch) fault 0x8611 following error" in st.reason
-    assert sum(d.state == "QUICK STOP ACTIVE" for d in st.drives) + sum(d.fault for d in st.drives) == 6 or \
-        rig.sink.wait(lambda s: sum(d.state == "QUICK STOP ACTIVE" for d in s.drives) == 5)
+    st = rig.sink.wait(lambda s: sum(d.state == "QUICK STOP ACTIVE" for d in s.drives) == 5)
+    assert [d.node_id for d in st.drives if d.fault] == [6] and st.drives[5].error_code == 0x8611
+
+
+def test_mirror_of_an_8_hz_twin_moves_smoothly():
+    """The twin publishes at 8 Hz: between samples the set-point keeps moving (interpolated),
+    it doesn't dash to each sample and stop. Watchdog widened to suit the 125 ms spacing."""
+    m = Rig(mode="mirror", watchdog_s=0.3)
+    try:
+        t0 = time.monotonic()
+        for k in range(17):
+            x = math.radians(0.5) * k                    # 4 deg/s on every joint
+            msg = JointStates()
+            for name in CFG.joint_names:
+                msg.joints.append(JointState(name=name, position=x))
+            m.core.mirror_sample(msg, time.time_ns())
+            time.sleep(max(0.0, t0 + (k + 1) * 0.125 - time.monotonic()))
+        targets = m.sniffer.targets()[1]
+        pts = np.array([x[2] for x in targets])
+        steps = np.diff(pts)
+        moving = np.flatnonzero(steps)
+        seg = steps[moving[0] + 40:moving[-1] - 40]      # steady part, past the first interval
+        assert len(seg) > 200
+        assert np.mean(seg == 0) < 0.1, "set-point stalls between samples"
+        expected = math.radians(4.0) * CFG.counts_per_rad * DT
+        assert abs(np.median(seg) - expected) < 0.3 * expected
+        assert m.core.watchdog_holds == 0
+    finally:
+        m.close()
+
+
+def test_bring_up_names_the_drive_that_does_not_answer():
+    from services.actuator.master import BringUpError
+    master = DriveMaster(CFG, can.Bus(interface="virtual", channel=f"empty-{uuid.uuid4().hex[:6]}"), FrameTap())
+    try:
+        with pytest.raises(BringUpError, match=r"drive 1 \(l_shoulder_pitch\) does not answer SDO"):
+            master.configure()
+    finally:
+        master.network.disconnect()

@@ -110,6 +110,21 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     # the python-can log has them all too (plus the SDO quick-stop sent while closing)
     logged = Counter((m.arbitration_id, bytes(m.data), m.is_rx) for m in can.LogReader(str(log_path)))
     assert not in_mcap - logged
+    # ... and python-can's player takes it (sent as fast as it goes, to a virtual bus)
+    played = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "replay",
+                             "--ignore-timestamps", "-g", "0", str(log_path)], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120)
+    assert played.returncode == 0, played.stderr
+
+
+def test_standalone_emulator_runs_as_a_service(start_service, bus):
+    emu = start_service("services.actuator.emulator", "--can", "virtual:standalone")
+    emu.wait_for_output("actuator-emulator: 6 CiA 402 drives (nodes 1, 2, 3, 4, 5, 6) on virtual:standalone")
+    deadline = time.monotonic() + 10
+    while "actuator-emulator" not in bus.alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "actuator-emulator" in bus.alive()
+    assert emu.stop() == 0
 
 
 def test_mirror_watchdog_and_liveliness(start_service, zenoh_port):

@@ -13,6 +13,9 @@ from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, age
 from services.learner.reference import PlainDDPG
 from services.learner.train import Trainer, agent_specs, make_env
 
+# Small MLPs: one thread is fastest, and two threads on a loaded 2-core box spin each other out.
+torch.set_num_threads(1)
+
 
 def make_agent(n=1, obs_dim=3, act_dim=2, hidden=16, **hp) -> BatchedDDPG:
     return BatchedDDPG(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), hidden,

@@ -89,9 +89,29 @@ def test_statistics_follow_rliable_definitions():
     assert p == 1.0 and phi == 1.0
     p, _, _ = experiments.prob_improvement(np.array([1.0, 2, 3, 4]), np.array([1.0, 2, 3, 4]))
     assert p == 0.5
+    # the closed form used for the bootstrap is rliable's statistic
+    from rliable import metrics
+    x, y = np.array([3.0, 1.0, 4.0, 1.0, 5.0]), np.array([2.0, 7.0, 1.0, 8.0])
+    p, _, _ = experiments.prob_improvement(x, y)
+    assert p == pytest.approx(((x[:, None] > y[None]) + 0.5 * (x[:, None] == y[None])).mean())
+    assert p == pytest.approx(metrics.probability_of_improvement(x[:, None], y[:, None]))
     assert experiments.pct_change(-80.0, -100.0) == pytest.approx(20.0)   # less negative is better
     acc = experiments.exp2_acceptance([{"final_wheel_deg": 29.0, "final_palm_dist_m": 0.02},
                                        {"final_wheel_deg": 31.9, "final_palm_dist_m": 0.01},
                                        {"final_wheel_deg": 33.0, "final_palm_dist_m": 0.01},
                                        {"final_wheel_deg": 30.0, "final_palm_dist_m": 0.029}])
     assert acc["passed_seeds"] == 3 and acc["met"]
+
+
+@pytest.mark.timeout(200)
+def test_experiment_resume_continues_from_checkpoint(tmp_path):
+    from services.learner.config import load_config
+    cfg = load_config("exp2", episodes=1, seeds=[0], max_episode_steps=20, learning_starts=10, hidden=16)
+    experiments.run_experiment("exp2", cfg, tmp_path, progress=False)
+    first = experiments.read_episodes_csv(tmp_path / "episodes.csv")
+    assert len(first) == 2
+    s = experiments.run_experiment("exp2", cfg.replace(episodes=2), tmp_path, progress=False, resume=True)
+    rows = experiments.read_episodes_csv(tmp_path / "episodes.csv")
+    assert len(rows) == 4 and sorted(int(r["episode"]) for r in rows) == [0, 0, 1, 1]
+    assert rows[:2] == first                                  # the first episodes were kept, not rerun
+    assert s["variants"]["tsc"]["seeds"][0]["steps"] == 40

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from schemas.gen import tsc_pb2 as tsc
 from services.shelf.calibration import Calibration, Converter, ShelfConfig
@@ -93,9 +92,13 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     # noise, vibration and the filter.
     emu = start_service("services.shelf.emulator",
                         *emulator_args(tmp_path, "--trajectory", str(traj), "--zero-offset-counts", "0", "--seed", "3"))
-    svc = start_service("services.shelf", *service_args(tmp_path))
+    # an unattended take, ended by the --max-take guard before its own 30 s are up
+    svc = start_service("services.shelf", *service_args(tmp_path, "--take", "unattended", "--take-after", "0.2",
+                                                        "--take-duration", "30", "--max-take", "1.0"))
     svc.wait_for_output("shelf: connected to")
     c.wait(lambda c: len(c.joints) >= 1000, 20, "1000 joint messages (5 s at 200 Hz)")
+    c.wait(lambda c: len(c.demos) == 1, 5, "the unattended take on tsc/demo/unattended")
+    assert c.demos[0].name == "unattended" and 150 <= len(c.demos[0].samples) <= 210
     svc.stop()
     emu.stop()  # flushes the truth file
     truth = read_truth(tmp_path / "truth.csv")
@@ -168,10 +171,11 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--vanish-every", "1.5", "--vanish-for", "0.8"))
-    # an unattended take that spans the unplug
-    svc = start_service("services.shelf", *service_args(tmp_path, "--take", "across", "--take-after", "0.5",
-                                                        "--take-duration", "3.0"))
+    svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to")
+    # a take that spans the unplug
+    c.wait(lambda c: len(c.joints) > 20, 10, "joints flowing")
+    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="across")).ok
     c.wait(lambda c: any(not s.connected for s in c.status[1:]), 10, "a status showing the outage")
     c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, 10, "reconnected")
     with c.lock:
@@ -182,7 +186,8 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
-    c.wait(lambda c: len(c.demos) == 1, 10, "the unattended take")
+    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP)).ok
+    c.wait(lambda c: len(c.demos) == 1, 10, "the take")
     take = demo_format.Demo.from_proto(c.demos[0])
     assert float(take.metadata["outage_s"]) > 0.5
     assert np.all(np.diff(take.t_s) > 0)

@@ -109,6 +109,9 @@ def test_twin_models_load_for_the_ghost():
     # The elbow turns the forearm about its own origin: its orientation changes, the upper arm's does not.
     assert not np.allclose(moved["l_forearm"][1], still["l_forearm"][1])
     np.testing.assert_allclose(moved["l_upper_arm"][1], still["l_upper_arm"][1])
+    planar = next((k for k in kins if k.knows(["theta_o"])), None)   # exp1's arm, for its ghost
+    if planar is not None:
+        assert planar.arm_bodies() >= {"upper_arm", "forearm", "hand"}
 
 
 def test_offline_with_the_sims_own_scene_and_the_real_twin(start_service, tmp_path):
@@ -128,6 +131,44 @@ def test_offline_with_the_sims_own_scene_and_the_real_twin(start_service, tmp_pa
     assert "/world/ghost/wheel" not in ents                    # the wheel is not part of the arm copies
 
 
+def test_every_registered_stream_is_drawn_and_synthesised():
+    """A topic added to schemas/topics.py must get a drawing here (and a place in the synthetic run)."""
+    from schemas import topics
+    from services.viewer.recording import TwinRecording
+    import rerun as rr
+    rr.init("test_viewer_handlers", spawn=False)
+    rr.memory_recording()
+    handlers = TwinRecording().handlers
+    synthesised = {topics.topic(k).key for k, _, _ in Run(seconds=1.0).messages()}
+    for t in topics.TOPICS:
+        assert t.key in handlers or t.msg is tsc.ServiceStatus, f"{t.key}: no drawing in services/viewer/recording.py"
+        assert t.key in synthesised or t.key == "tsc/viewer/status", f"{t.key}: not in services/viewer/synthetic.py"
+
+
+def test_each_copy_is_posed_by_the_model_that_knows_its_joints():
+    """exp1's planar arm and exp2's BHR arms: the ghost picks its model from the joint names it gets."""
+    import rerun as rr
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from services.bus import Meta
+    from services.viewer.recording import TwinRecording
+    kins = load_models("auto", Path(__file__).resolve().parent.parent / "twin")
+    if len(kins) < 2:
+        pytest.skip("twin/ lacks the BHR or the planar model")
+    rr.init("test_viewer_models", spawn=False)
+    rr.memory_recording()
+    rec = TwinRecording(kins)
+    for names, model in ((["theta_o", "theta_a", "theta_b"], "twin.planar"), (["l_elbow_pitch"], "twin.bhr")):
+        msg = JointStates()
+        for n in names:
+            msg.joints.add(name=n, position=0.1)
+        assert rec.ingest("tsc/shelf/joints", msg.SerializeToString(), Meta("tsc/shelf/joints", -1, 1, 1))
+        rec.flush()
+        assert rec._layers["ghost"].kin.path == model
+    task = tsc.TwinTask(fingertip_x=0.1, fingertip_y=0.2, target_x=0.1, target_y=0.21, track_point=2)
+    assert rec.ingest("tsc/twin/task", task.SerializeToString(), Meta("tsc/twin/task", -1, 2, 2))
+    assert rec.counters()["undrawable"] == 0
+
+
 def test_decode_rejects_garbage_and_unknown_keys():
     with pytest.raises(Rejected, match="does not decode"):
         decode("tsc/twin/task", b"\xff\xff\xff\xff")
@@ -141,7 +182,8 @@ def test_help_explains_every_flag():
     out = subprocess.run([sys.executable, "-m", "services.viewer", "--help"], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parent.parent, timeout=60).stdout
     for flag in ("--mcap", "--prefix", "--model", "--save", "--serve", "--spawn", "--web-port", "--grpc-port",
-                 "--pose-hz", "--flush-s", "--duration", "--exit-on-summary", "--zenoh-port", "--recording-id"):
+                 "--pose-hz", "--flush-s", "--duration", "--exit-on-summary", "--zenoh-port", "--recording-id",
+                 "--nice", "--stop-timeout-s", "--max-backlog"):
         assert flag in out, flag
 
 
@@ -162,6 +204,8 @@ def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path
     assert 55 <= ents["/world/ghost/l_forearm"].rows <= 70
     assert ents["/world/twin/l_forearm"].rows == 16   # 8 Hz tf, all of them
     assert any(c.startswith("Mesh3D") for c in ents["/world/twin/trunk/geom/mesh/0"].components)
+    for panel in ("twin", "sim", "actuator", "shelf", "recorder", "run", "viewer"):
+        assert f"/status/{panel}" in ents, panel
     lines = rrd.timelines(out)
     for timeline in ("wall_time", "sim_time", "episode", "plan_time", "demo_time"):
         assert lines.get(timeline, 0) > 0, lines
@@ -170,7 +214,6 @@ def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path
 def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, recording, model_path, tmp_path):
     mcap, n = recording
     torn = tmp_path / "crashed.mcap"
-    from services.viewer.synthetic import write_mcap as write
     # Small chunks so a tear leaves most of the file readable, as a recorder's periodic flushes do.
     from mcap_protobuf.writer import Writer
     with open(torn, "wb") as f:

@@ -5,7 +5,9 @@
 
 θ_i is the accumulated action of joint i (eq. 7: the commanded angle, `info["theta_cmd_rad"]`),
 θ̂_i the demonstration resampled to the env's steps (exp2) or track points (exp1), indexed by
-`info["demo_index"]`. Errors are in DEGREES, as in the paper: r_p = 0 exactly when the mean
+`info["demo_index"]`: exp2 step t (1-based) meets sample t-1, so the episode's first step is
+compared with the demo's start and its last with the demo's end however long the take was;
+exp1 every step at track point k meets sample k. Errors are in DEGREES, as in the paper: r_p = 0 exactly when the mean
 (weighted) error is 1° (or 1 deg²) and rises sharply below that. ε (task `tsc.eps`, default 0.1,
 in deg or deg²) bounds the reward when the error is zero: r_p ≤ -λ ln ε (= 2.3 λ for ε = 0.1).
 

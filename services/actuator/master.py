@@ -29,8 +29,10 @@ from services.actuator.emulator import emcy_text
 log = logging.getLogger("tsc.actuator.master")
 
 CW_QUICK_STOP = State402.CW_QUICK_STOP
-CW_ENABLE = State402.CW_OPERATION_ENABLED
+CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
 CSP = 8
+_TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display (as mapped in configure)
+_TARGET = struct.Struct("<i")    # 0x607A at byte 2 of RPDO1, after the controlword
 
 
 class BringUpError(RuntimeError):
@@ -176,7 +178,7 @@ class DriveMaster:
             node.setup_402_state_machine(read_pdos=False)
             node.tpdo_values[0x6064] = pos
             self._fb[len(actual) - 1] = (0, pos, node.sdo[0x6041].raw)
-            self._rpdo_set(node, CW_SHUTDOWN_OFF, pos)
+            self._rpdo_set(node, CW_DISABLE_VOLTAGE, pos)
         self.network.nmt.state = "OPERATIONAL"
         if self.kernel_sync:
             # SocketCAN broadcast manager: the kernel times the SYNC, not this process.
@@ -275,7 +277,3 @@ class DriveMaster:
         self.network.disconnect()
         self.tap.stop()
 
-
-CW_SHUTDOWN_OFF = 0x0000
-_TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display
-_TARGET = struct.Struct("<i")

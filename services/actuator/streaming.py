@@ -86,6 +86,8 @@ class Sink(Protocol):
 
 
 class ActuatorCore:
+    """The actuator minus the bus: feed it plans, samples and e-stops; it drives the master."""
+
     def __init__(self, cfg: RobotConfig, master: DriveMaster, sink: Sink, scfg: StreamConfig | None = None,
                  interface: str = "virtual"):
         self.cfg, self.master, self.sink = cfg, master, sink
@@ -97,9 +99,18 @@ class ActuatorCore:
         self.guard: SetpointGuard | None = None
         self._lock = threading.Lock()          # guards everything other threads hand in
         self._pending_plan = None
+        self._ramp_points: np.ndarray | None = None   # playing: ramp-in, then the resampled plan
+        self._plan_points: np.ndarray | None = None
+        self._plan_k = 0                               # next row of whichever is playing
+        self._first_pending = 0                        # arrival stamp (ns) of a plan not yet on CAN
         self._mirror_target: dict[int, float] = {}
         self._mirror_rx = 0.0                  # monotonic time of the last valid sample
         self._mirror_fresh = False
+        self._mirror_seq = 0                   # valid samples so far
+        self._mirror_used = 0                  # the sample the interpolation runs toward
+        self._mirror_interval = 0.0            # smoothed time between samples
+        self._mir_from = self._mir_to = self._mir_cur = None
+        self._mir_t0 = 0.0
         self.source_alive = True
         self._estop_request: tuple[bool, str] | None = None
         self._stop = threading.Event()
@@ -209,8 +220,13 @@ class ActuatorCore:
             raise
         with self._lock:
             self._mirror_target.update(target)
-            self._mirror_rx = time.monotonic()
+            now = time.monotonic()
+            gap = now - self._mirror_rx
+            if gap < 1.0:
+                self._mirror_interval = gap if not self._mirror_interval else 0.7 * self._mirror_interval + 0.3 * gap
+            self._mirror_rx = now
             self._mirror_fresh = True
+            self._mirror_seq += 1
 
     def set_source_alive(self, alive: bool) -> None:
         with self._lock:
@@ -328,11 +344,6 @@ class ActuatorCore:
             self._status_due = now + self.scfg.status_period_s
             self._out.put(("status", self.status_msg()))
 
-    _first_pending = 0
-    _plan_points = None
-    _plan_k = 0
-    _ramp_points = None
-
     def _apply_requests(self, now: float, sw: list[int], stamps: list) -> None:
         """Under the lock: e-stop, faults, new plans; decides the mode for this cycle."""
         req, self._estop_request = self._estop_request, None
@@ -387,6 +398,7 @@ class ActuatorCore:
                 why = ("source liveliness lost" if not self.source_alive
                        else f"mirror stream silent for more than {self.scfg.watchdog_s * 1000:.0f} ms")
                 self._mirror_fresh = False
+                self._mir_cur = self._mir_from = self._mir_to = None
                 self._enter("hold", why, logging.WARNING)
             elif self.mode in ("idle", "hold") and self._mirror_fresh and not silent and self.source_alive:
                 self._enter("mirror", "following tsc/twin/joints")
@@ -440,10 +452,22 @@ class ActuatorCore:
                                         f"{np.degrees(self.tracking_max):.3f} deg")
             return last
         if self.mode == "mirror":
-            d = g.pos.copy() if g._prev_desired is None else g._prev_desired.copy()
-            for i, x in self._mirror_target.items():
-                d[i] = x
-            return d
+            # The twin publishes at a few Hz (8 by default): go from the last point to the newest
+            # sample linearly over one sample interval, so the drives move smoothly, one sample late.
+            if self._mir_cur is None:
+                self._mir_cur = g.pos.copy()
+            if self._mirror_seq != self._mirror_used:
+                self._mirror_used = self._mirror_seq
+                self._mir_from = self._mir_cur.copy()
+                self._mir_to = self._mir_cur.copy()
+                for i, x in self._mirror_target.items():
+                    self._mir_to[i] = x
+                self._mir_t0 = self._mirror_rx
+            if self._mir_to is not None:
+                span = min(max(self._mirror_interval, self.cfg.cycle_s), 0.5)
+                s = min(max((now - self._mir_t0) / span, 0.0), 1.0)
+                self._mir_cur = self._mir_from + (self._mir_to - self._mir_from) * s
+            return self._mir_cur.copy()
         if self.mode == "hold":
             return None
         return g._prev_desired if g._prev_desired is not None else None

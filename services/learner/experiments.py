@@ -52,7 +52,7 @@ def table5_groups() -> list[dict]:
 # ---- running ---------------------------------------------------------------------------------
 
 def run_experiment(name: str, cfg: LearnerConfig, out: Path, remote_sim: bool = False,
-                   progress: bool = True, bus=None) -> dict:
+                   progress: bool = True, bus=None, resume: bool = False) -> dict:
     groups = table5_groups() if name == "sweep" else None
     specs = agent_specs(cfg, VARIANTS, groups)
     envs = [make_env(cfg, s.tsc, bus if remote_sim else None) for s in specs]
@@ -61,7 +61,10 @@ def run_experiment(name: str, cfg: LearnerConfig, out: Path, remote_sim: bool = 
                                                  "agents": [asdict(s) for s in specs], "argv": sys.argv,
                                                  "remote_sim": remote_sim}, indent=1))
     trainer = Trainer(cfg, specs, envs)
-    t0 = time.perf_counter()
+    if resume and (out / "checkpoint.pt").exists():
+        trainer.load(out / "checkpoint.pt")
+        print(f"{name}: resumed {out / 'checkpoint.pt'} at episodes {trainer.episode.tolist()}", flush=True)
+    t0 = time.perf_counter() - trainer.wall_s
     trainer.run(progress=progress, checkpoint=out / "checkpoint.pt", checkpoint_every_s=120)
     wall = time.perf_counter() - t0
     rollouts = trainer.evaluate()
@@ -143,14 +146,19 @@ def iqm_ci(scores: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
     return point, float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def prob_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """P(X > Y) (rliable.metrics.probability_of_improvement) with a 95% bootstrap interval."""
+def prob_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0, n_boot: int = 2000) -> tuple[float, float, float]:
+    """P(X > Y) (rliable.metrics.probability_of_improvement) with a 95% bootstrap interval.
+
+    The bootstrap uses the same statistic in closed form, U / (n m) with ties counting half
+    (what rliable computes through scipy's Mann-Whitney), vectorised over resamples.
+    """
     from rliable import metrics
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     point = float(metrics.probability_of_improvement(x[:, None], y[:, None]))
     rng = np.random.default_rng(seed)
-    boots = [metrics.probability_of_improvement(rng.choice(x, len(x))[:, None], rng.choice(y, len(y))[:, None])
-             for _ in range(1000)]
+    bx = x[rng.integers(0, len(x), (n_boot, len(x)))][:, :, None]
+    by = y[rng.integers(0, len(y), (n_boot, len(y)))][:, None, :]
+    boots = ((bx > by) + 0.5 * (bx == by)).mean(axis=(1, 2))
     return point, float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
 
@@ -473,7 +481,8 @@ def main(args: argparse.Namespace) -> int:
         from services.bus import Bus, config_from_args as bus_config
         bus = Bus.open("learner-experiments", bus_config(args))
     try:
-        s = run_experiment(args.experiment, cfg, out, remote_sim=args.remote_sim, progress=args.progress, bus=bus)
+        s = run_experiment(args.experiment, cfg, out, remote_sim=args.remote_sim, progress=args.progress, bus=bus,
+                           resume=args.resume)
     finally:
         if bus is not None:
             bus.close()
@@ -491,6 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="tiny budget (about a minute) for smoke tests")
     ap.add_argument("--out", help="run folder (default recordings/runs/<experiment>-<UTC stamp>)")
     ap.add_argument("--remote-sim", action="store_true", help="step the sim service over the bus, not in-process envs")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from <out>/checkpoint.pt (written every 2 min; give the same --out)")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bar")
     add_config_args(ap, default_config="auto")
     add_bus_args(ap)

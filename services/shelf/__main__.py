@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import re
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +36,7 @@ import serial
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
-from services.bus import Bus, add_bus_args, config_from_args, make_config, setup_logging
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.shelf import protocol
 from services.shelf.calibration import (CALIBRATION_DIR, Calibration, Converter, NotStill, ShelfConfig,
                                         capture_zero)
@@ -62,6 +61,7 @@ class ShelfServiceConfig:
     restart_after_s: float = 1.0       # no frames this long while connected: send START again
     demo_dir: str = str(DEMO_DIR)      # where takes are saved
     status_period_s: float = 1.0       # tsc/shelf/status period (also sent on every change)
+    max_take_s: float = 600.0          # a take this long is stopped and saved by itself
 
 
 class ShelfService:
@@ -83,6 +83,9 @@ class ShelfService:
         self.disconnected_at: float | None = time.monotonic()
         self.outage_s = 0.0
         self.connects = 0
+        self.connected_once = threading.Event()
+        self.frame_errors = 0
+        self._frame_error_logged = 0.0
         self.wrong_channel_frames = 0  # intact frames of another shelf's size: malformed for us
         self._rate_mark = (time.monotonic(), 0)
         # per connection
@@ -93,7 +96,6 @@ class ShelfService:
         self.last_frame_mono = 0.0
         # take
         self.take: dict | None = None
-        self.take_log = logging.getLogger("tsc.shelf.take")
 
     # ---- link ----------------------------------------------------------------------
     def on_connect(self) -> None:
@@ -105,17 +107,20 @@ class ShelfService:
                 self.st.reconnects += 1
             self.connects += 1
             self.st.connected = True
+            self.connected_once.set()
             self.last_seq = None
             self.last_time_us = None
         self.publish_status()
 
     def on_disconnect(self, why: str) -> None:
         with self.lock:
+            changed = self.st.connected or self.st.last_error != why
             if self.st.connected:
                 self.disconnected_at = time.monotonic()
             self.st.connected = False
             self.st.last_error = why
-        self.publish_status()
+        if changed:  # retries of a missing port are not news; the 1 Hz status still shows them
+            self.publish_status()
 
     def on_frame(self, f: protocol.Frame, host_ns: int) -> None:
         if f.type != protocol.SAMPLES:
@@ -172,6 +177,18 @@ class ShelfService:
                     take["t_us"].append(self.cont_us)
                     take["pos"].append(pos)
                     take["vel"].append(vel)
+            if self.cont_us - take["t_us"][0] > self.cfg.max_take_s * 1e6 and not take.get("ending"):
+                take["ending"] = True  # a forgotten take must not eat the memory: save it now
+                self.bus.log(logging.WARNING, f"take {take['name']!r} reached {self.cfg.max_take_s:.0f} s; stopping it")
+                threading.Thread(target=self.stop_take, args=(take["name"],), daemon=True).start()
+
+    def frame_error(self, e: Exception) -> None:
+        self.frame_errors += 1
+        self.st.last_error = f"processing a frame: {type(e).__name__}: {e}"
+        now = time.monotonic()
+        if now - self._frame_error_logged >= 1.0:
+            self._frame_error_logged = now
+            log.exception("shelf: frame processing failed (%d so far); carrying on", self.frame_errors)
 
     # ---- status --------------------------------------------------------------------
     def publish_status(self) -> None:
@@ -214,6 +231,9 @@ class ShelfService:
             return tsc.TakeReply(ok=False, message=f"take name {name!r} must match {TAKE_NAME.pattern}")
         with self.lock:
             if self.take is not None:
+                if self.take["name"] == name:  # a retried START (its reply was lost) is not an error
+                    return tsc.TakeReply(ok=True, message=f"take {name!r} is running",
+                                         samples=len(self.take["t_us"]))
                 return tsc.TakeReply(ok=False, message=f"take {self.take['name']!r} is already running")
             self.take = {"name": name, "t_us": [], "pos": [], "vel": [], "started": time.time(),
                          "good0": self.st.frames_good, "gaps0": self.st.gaps,
@@ -256,7 +276,7 @@ class ShelfService:
 def main(args: argparse.Namespace) -> int:
     setup_logging("shelf", args.verbose)
     cfg = ShelfServiceConfig(port=args.port, shelf=args.shelf, calibration_dir=args.calibration_dir,
-                             rate_hz=args.rate, baud=args.baud, demo_dir=args.demo_dir)
+                             rate_hz=args.rate, baud=args.baud, demo_dir=args.demo_dir, max_take_s=args.max_take)
     fcfg = FilterConfig(accel_std_deg_s2=args.accel_std, meas_std_deg=args.meas_std)
     if not 1 <= cfg.rate_hz <= protocol.MAX_RATE_HZ:
         raise SystemExit(f"--rate must be 1..{protocol.MAX_RATE_HZ} Hz")
@@ -274,6 +294,9 @@ def main(args: argparse.Namespace) -> int:
         threading.Thread(target=status_loop, name="shelf-status", daemon=True).start()
         if args.take:
             def unattended() -> None:
+                while not svc.connected_once.wait(0.1):
+                    if shutdown.is_set():
+                        return
                 if shutdown.wait(args.take_after):
                     return
                 print(f"shelf: {svc.start_take(args.take).message}", flush=True)
@@ -306,7 +329,10 @@ def main(args: argparse.Namespace) -> int:
                     frames = link.read_frames()
                     for f in frames:
                         # Per frame, not per read: the stamp is also what joins raw and joints.
-                        svc.on_frame(f, time.time_ns())
+                        try:
+                            svc.on_frame(f, time.time_ns())
+                        except Exception as e:  # a bug on one frame must not end the acquisition
+                            svc.frame_error(e)
                     svc.sync_parser_counters(link.parser, base)
                     if frames:
                         last_data = time.monotonic()
@@ -353,6 +379,7 @@ def take_cli(args: argparse.Namespace) -> int:
                     print(f"take {args.action}: no shelf service answered on tsc/shelf/take "
                           f"within {args.timeout} s", file=sys.stderr)
                     return 2
+                time.sleep(0.1)  # an unanswered get returns at once when nobody serves the key
     print(f"take {args.action}: {'ok' if reply.ok else 'refused'}: {reply.message}"
           + (f" ({reply.samples} samples, {reply.path})" if reply.path else ""))
     return 0 if reply.ok else 1
@@ -438,9 +465,11 @@ if __name__ == "__main__":
                    help="measurement noise std, deg (default %(default)s)")
     g = ap.add_argument_group("takes")
     g.add_argument("--demo-dir", default=str(DEMO_DIR), help="where takes are saved (default %(default)s)")
+    g.add_argument("--max-take", type=float, default=600.0, metavar="S",
+                   help="stop and save any take that reaches S seconds (default %(default)s)")
     g.add_argument("--take", metavar="NAME", help="unattended capture: record a take of this name")
     g.add_argument("--take-after", type=float, default=1.0, metavar="S",
-                   help="start it S seconds after the service starts (default %(default)s)")
+                   help="start it S seconds after the shelf first connects (default %(default)s)")
     g.add_argument("--take-duration", type=float, default=5.0, metavar="S",
                    help="stop and save it after S seconds (default %(default)s)")
     add_bus_args(ap)

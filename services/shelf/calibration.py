@@ -15,7 +15,6 @@ Two files, because they change at different times:
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import json
 import logging
 import os
@@ -256,7 +257,6 @@ class PtyLink:
 
     def unread(self) -> int:
         """Bytes written that the host has not read yet."""
-        import fcntl
         buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
         return int.from_bytes(buf, sys.byteorder)
 

@@ -44,6 +44,11 @@ def _jsonable(o):
 _INFO_JSON = json.JSONEncoder(default=_jsonable, check_circular=False)
 
 
+def _geometry_signature(model: mujoco.MjModel) -> bytes:
+    return b"".join((bytes(model.names), model.geom_size.tobytes(), model.geom_pos.tobytes(),
+                     model.body_pos.tobytes(), model.geom_rgba.tobytes()))
+
+
 class TwinPublisher:
     """Publishes one MuJoCo twin: tsc/twin/{joints,tf,task}, and tsc/twin/scene on change."""
 
@@ -57,6 +62,7 @@ class TwinPublisher:
         self._model: mujoco.MjModel | None = None
         self._bodies: list[int] = []
         self._scene_msg = None
+        self._scene_sig = b""
         self._last = 0.0
         self._lock = threading.Lock()
 
@@ -69,8 +75,12 @@ class TwinPublisher:
             if model is not self._model:
                 self._model = model
                 self._bodies = fx.moving_bodies(model)
-                self._scene_msg = fx.scene_update(model)
-                self.scene.put(self._scene_msg)
+                # two twins of the same world (mirror + lock-step) take turns: resend only on a new world
+                sig = _geometry_signature(model)
+                if sig != self._scene_sig:
+                    self._scene_sig = sig
+                    self._scene_msg = fx.scene_update(model)
+                    self.scene.put(self._scene_msg)
             now = time.time_ns()
             if joints:
                 self.joints.put(fx.joint_states(joint_names, joints_rad, now), now)

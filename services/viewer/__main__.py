@@ -18,6 +18,7 @@ import faulthandler
 import logging
 import os
 import queue
+import signal
 import sys
 import time
 from dataclasses import dataclass, fields
@@ -49,13 +50,14 @@ class ViewerConfig:
     grpc_port: int = 9876             # --serve: Rerun gRPC port the web viewer reads
     recording_id: str | None = None   # Rerun recording id (None: random)
     pose_hz: float = 30.0             # most 3D poses per second per robot copy; 0: all
-    flush_s: float = 0.25             # live: seconds between column flushes (latency vs CPU)
+    flush_s: float | None = None      # live: seconds between column flushes; None: 0.25 watched, 2 saved
     batch: int = 5000                 # offline: messages between column flushes
     max_batch: int = 20000            # live: most messages drawn between two flushes
     max_backlog: int = 200000         # live: queue length past which the oldest are dropped, counted
     duration: float = 0.0             # live: stop after this many seconds; 0: until a signal
     stop_timeout_s: float = 4.0       # live: longest drain + flush + close after a signal
     exit_on_summary: bool = False     # live: stop once tsc/run/summary is drawn
+    nice: int = 5                     # live: lower our CPU priority by this much (os.nice)
     verbose: bool = False             # debug logging
 
     @classmethod
@@ -65,7 +67,13 @@ class ViewerConfig:
 
 def open_output(cfg: ViewerConfig) -> str:
     """Start the Rerun recording and its sink; returns where it goes, in words."""
-    rr.init("tsc_twin", recording_id=cfg.recording_id, spawn=False)
+    save = cfg.save
+    if save is None and not cfg.serve and not cfg.spawn and not has_display():
+        save = str(ROOT / "recordings" / f"viewer-{time.strftime('%Y%m%dT%H%M%S')}.rrd")
+    # Nobody watches a file being written: let Rerun's batcher gather 2 s per chunk (the default
+    # 8 ms makes a live run's .rrd twice as big with chunk headers).
+    batcher = rr.ChunkBatcherConfig(flush_tick=2.0) if save is not None else None
+    rr.RecordingStream("tsc_twin", recording_id=cfg.recording_id, make_default=True, batcher_config=batcher)
     # Only our own timelines: live and replayed runs of one recording must line up and compare equal.
     rr.set_log_time_enabled(False)
     rr.set_log_tick_enabled(False)
@@ -74,9 +82,6 @@ def open_output(cfg: ViewerConfig) -> str:
         url = rr.serve_grpc(grpc_port=cfg.grpc_port, default_blueprint=blueprint)
         rr.serve_web_viewer(web_port=cfg.web_port, open_browser=False, connect_to=url)
         return f"web viewer on http://localhost:{cfg.web_port} (data at {url})"
-    save = cfg.save
-    if save is None and not cfg.spawn and not has_display():
-        save = str(ROOT / "recordings" / f"viewer-{time.strftime('%Y%m%dT%H%M%S')}.rrd")
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         rr.save(save, default_blueprint=blueprint)
@@ -120,18 +125,27 @@ def main(args: argparse.Namespace) -> None:
     cfg = ViewerConfig.from_args(args)
     setup_logging("viewer", cfg.verbose)
     where = open_output(cfg)
+    if cfg.flush_s is None:
+        cfg.flush_s = 0.25 if (cfg.serve or where == "native viewer") else 2.0
     rec = TwinRecording(load_kinematics(cfg), pose_hz=cfg.pose_hz,
                         draw_model=cfg.model not in ("auto", "none"))
     if cfg.mcap:
+        # Explicitly, as the live services do: a parent (a shell's background job) may have ignored them.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
+        interrupted = False
         try:
             run_offline(cfg, rec)
         except KeyboardInterrupt:  # keep what was drawn: a readable .rrd with a footer
+            interrupted = True
             log.warning("viewer: interrupted; saving what was drawn so far")
             rec.flush()
         c = rec.counters()
         print(f"viewer: drew {c['received']} messages from {cfg.mcap} ({c['rejected']} rejected, "
-              f"{c['undrawable']} undrawable) -> {where}", flush=True)
+              f"{c['undrawable']} undrawable{', interrupted' if interrupted else ''}) -> {where}", flush=True)
         rr.disconnect()
+        if interrupted:
+            sys.exit(130)
         return
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -143,27 +157,32 @@ def main(args: argparse.Namespace) -> None:
         seq, stamp = unpack_attachment(sample.attachment)
         inbox.put((str(sample.key_expr), sample.payload.to_bytes(), seq, stamp, time.time_ns()))
 
+    if cfg.nice:
+        # On 2 cores the drives' 4 ms loop and the learner matter more than how fresh the picture is.
+        os.nice(cfg.nice)
     with Bus.open("viewer", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
         bus.subscribe_raw(keyexpr, on_sample)
         status_pub = bus.publisher("tsc/viewer/status")
         print(f"viewer: listening on {keyexpr} -> {where}", flush=True)
         started = time.monotonic()
-        next_status = started
-        lag_ms = 0.0
+        next_status, next_flush = started, started + cfg.flush_s
+        lag_ms, backlog = 0.0, 0
         while not shutdown.is_set():
-            deadline = time.monotonic() + cfg.flush_s
+            # Wake at least every 0.1 s, so a signal, a flush or a heartbeat is never late.
+            until = min(next_flush, next_status, time.monotonic() + 0.1)
             handled = 0
-            while time.monotonic() < deadline:
+            while handled < cfg.max_batch:
+                wait = until - time.monotonic()
+                if wait <= 0:
+                    break
                 try:
-                    key, payload, seq, stamp, recv = inbox.get(timeout=max(deadline - time.monotonic(), 0.001))
+                    key, payload, seq, stamp, recv = inbox.get(timeout=wait)
                 except queue.Empty:
                     break
                 rec.ingest(key, payload, Meta(key, seq, stamp, recv))
                 lag_ms = (time.time_ns() - recv) / 1e6
                 handled += 1
-                if handled >= cfg.max_batch:
-                    break
             backlog = inbox.qsize()
             if backlog > cfg.max_backlog:
                 # Falling behind for good: shed the oldest rather than grow without bound, and say so.
@@ -171,12 +190,14 @@ def main(args: argparse.Namespace) -> None:
                     inbox.get_nowait()
                     dropped += 1
                 log.warning("viewer: fell behind, dropped %d queued messages so far", dropped)
-            rec.flush()
             now = time.monotonic()
+            if now >= next_flush:
+                next_flush = now + cfg.flush_s
+                rec.flush()
             if now >= next_status:
                 next_status = now + 1.0
                 extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "dropped (behind)": dropped,
-                         "lag ms": f"{lag_ms:.1f}", "bus rejects": sum(bus.rejected.values())}
+                         "lag ms": f"{lag_ms:.1f}"}
                 rec.draw_status(time.time_ns(), extra)
                 counters = {k: int(v) for k, v in rec.counters().items()} | {"dropped": dropped, "backlog": backlog}
                 status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
@@ -233,7 +254,9 @@ if __name__ == "__main__":
                       help="most 3D poses per second per robot copy (twin, ghost, command, actual); the last pose "
                            "is always drawn; 0: every message (default %(default)s)")
     tune.add_argument("--flush-s", type=float, default=ViewerConfig.flush_s,
-                      help="live: seconds between column flushes to Rerun (default %(default)s)")
+                      help="live: seconds between column flushes to Rerun: the picture's latency, traded for CPU "
+                           "and file size (every flush starts new chunks); default 0.25 when watched (--serve, "
+                           "--spawn), 2 when only saved")
     tune.add_argument("--batch", type=int, default=ViewerConfig.batch,
                       help="offline: messages between column flushes (default %(default)s)")
     tune.add_argument("--max-batch", type=int, default=ViewerConfig.max_batch,
@@ -247,6 +270,9 @@ if __name__ == "__main__":
                            "before it dumps its threads' stacks and exits (default %(default)s)")
     tune.add_argument("--exit-on-summary", action="store_true",
                       help="live: stop once tsc/run/summary has been drawn (the end of `make up`)")
+    tune.add_argument("--nice", type=int, default=ViewerConfig.nice,
+                      help="live: lower the viewer's CPU priority by this much, so on a busy machine the drives' "
+                           "4 ms loop and the learner come first (0: unchanged; default %(default)s)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(parser)
     try:

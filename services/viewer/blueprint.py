@@ -17,7 +17,7 @@ from twin.robot import BHR_JOINTS
 WORLD = "/world"
 TWIN, GHOST, DRIVES_COMMAND, DRIVES_ACTUAL = "/world/twin", "/world/ghost", "/world/drives/command", "/world/drives/actual"
 REWARD_TERMS = ("r_o", "r_d", "r_p", "r1", "r2", "r3")
-STATUS_PANELS = ("twin", "actuator", "shelf", "recorder", "run", "viewer")
+STATUS_PANELS = ("twin", "sim", "actuator", "shelf", "recorder", "run", "viewer")
 
 
 def part(name: str) -> str:
@@ -34,6 +34,7 @@ def reward_series(origin: str, term: str) -> str:
     return f"/plots/reward/{origin}/{part(term)}"
 
 
+TASK_POINTS = "/world/task/points"      # exp1: fingertip C and target T_i (x, y, 0)
 WHEEL = "/plots/task/wheel_deg"          # [wheel, target]
 PALMS = "/plots/task/palm_dist_m"        # [l_l, l_r]
 FINGERTIP = "/plots/task/fingertip_m"    # [x, y, target x, target y] (exp1)
@@ -56,7 +57,7 @@ def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS) -> rrb.Blue
     joint_views = [rrb.TimeSeriesView(origin=f"/plots/joint/{part(j)}", name=f"{j} (deg)") for j in joints]
     three_d = rrb.Tabs(
         rrb.Spatial3DView(name="twin + demonstrator ghost", origin=WORLD,
-                          contents=[f"{TWIN}/**", f"{GHOST}/**"]),
+                          contents=[f"{TWIN}/**", f"{GHOST}/**", "/world/task/**"]),
         rrb.Spatial3DView(name="drives: command vs actual", origin=WORLD,
                           contents=[f"{DRIVES_COMMAND}/**", f"{DRIVES_ACTUAL}/**"]),
         rrb.Spatial3DView(name="twin vs drives (actual)", origin=WORLD,
@@ -87,7 +88,10 @@ def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS) -> rrb.Blue
             rrb.TimeSeriesView(origin=TRACKING_ERROR, name="tracking error (deg)"),
             rrb.TimeSeriesView(origin=CAN_FRAMES, name="CAN frames per cycle"),
             name="devices"),
-        rrb.TimeSeriesView(origin="/plots/plan", name="plan (plan_time)"),
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/plots/plan", name="plan (deg, on plan_time)"),
+            rrb.TimeSeriesView(origin="/plots/demo", name="demonstrations (deg, on demo_time)"),
+            name="plan & demos"),
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(three_d, status_tabs, row_shares=[3, 2]), plots, column_shares=[2, 3]),

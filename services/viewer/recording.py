@@ -8,8 +8,8 @@ decimated to `pose_hz` per copy of the robot (on message time, so a file and a l
 same frames); the last pose is always drawn.
 
 Timelines: `wall_time` (the publisher's stamp, or the receive time when there is none) on
-everything, `sim_time` (TwinTask.sim_time_s) on the twin's streams, `learner_step` / `episode`
-on the learner's, `plan_time` / `demo_time` inside a plan or demonstration.
+everything, `sim_time` (TwinTask.sim_time_s) on the twin's streams, `episode` on episode returns,
+`plan_time` / `demo_time` inside a plan or demonstration.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from google.protobuf.message import DecodeError, Message
 from scipy.spatial.transform import Rotation
 
 from schemas import topics
+from schemas.gen import tsc_pb2 as tsc
 from services.bus import GapCounter, Meta
 from services.viewer import blueprint as bp
 from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
@@ -165,7 +166,7 @@ class TwinRecording:
             "tsc/plan/trajectory": self._plan, "tsc/actuator/command": self._actuator_command,
             "tsc/actuator/feedback": self._actuator_feedback, "tsc/actuator/status": self._actuator_status,
             "tsc/actuator/estop": self._estop, "tsc/can/frames": self._can_frames, "tsc/log/*": self._log,
-            "tsc/recorder/status": self._recorder_status, "tsc/run/summary": self._run_summary,
+            "tsc/run/summary": self._run_summary,
             "tsc/viewer/status": lambda msg, meta: None,  # our own heartbeat: drawn locally already
         }
         if draw_model and self.kins:
@@ -189,6 +190,8 @@ class TwinRecording:
         self.first_wall_ns = wall if self.first_wall_ns is None else min(self.first_wall_ns, wall)
         self.last_wall_ns = max(self.last_wall_ns, wall)
         handler = self.handlers.get(spec.key) if spec is not None else None
+        if handler is None and spec is not None and spec.msg is tsc.ServiceStatus:
+            handler = self._service_status  # any service's heartbeat (sim, recorder, ...) gets a panel
         if handler is None:
             return True  # registered but not drawn (none today), or decodable by schema only
         try:
@@ -379,9 +382,14 @@ class TwinRecording:
             self._draw_pending_tf()
 
     def _twin_scene(self, msg, meta: Meta) -> None:
-        digest = msg.SerializeToString(deterministic=True)
+        # The sim repeats its scene every few seconds for late joiners, freshly stamped: draw it once.
+        bare = type(msg)()
+        bare.CopyFrom(msg)
+        for ent in bare.entities:
+            ent.ClearField("timestamp")
+        digest = bare.SerializeToString(deterministic=True)
         if digest == self._scene_digest:
-            return  # the sim repeats its scene every few seconds for late joiners; draw it once
+            return
         self._scene_digest = digest
         # Replaces the previous scene, or the drawing from --model made before the first scene.
         self._twin_geom_paths = log_geoms(bp.TWIN, from_scene_update(msg), replaces=self._twin_geom_paths)
@@ -395,6 +403,11 @@ class TwinRecording:
         if msg.fingertip_x or msg.fingertip_y or msg.target_x or msg.target_y:
             self.series.add(bp.FINGERTIP, ("x", "y", "target x", "target y"), wall,
                             [msg.fingertip_x, msg.fingertip_y, msg.target_x, msg.target_y], sim)
+            # exp1's arm moves in the z = 0 plane of the world: show C and T_i in the 3D view too.
+            self._at(wall, sim=True)
+            rr.log(bp.TASK_POINTS, rr.Points3D([[msg.fingertip_x, msg.fingertip_y, 0.0], [msg.target_x, msg.target_y, 0.0]],
+                                               colors=[[255, 80, 80], [40, 200, 40]], radii=[0.008, 0.012],
+                                               labels=["C", f"T{msg.track_point}"]))
         for term, value in sorted(msg.reward_terms.items()):
             self.series.add(bp.reward_series("twin", term), (term,), wall, [value], sim)
         if wall - self._twin_status_ns >= 500_000_000 or msg.mode == "plan_done":
@@ -492,9 +505,10 @@ class TwinRecording:
         rr.log(f"/logs/{bp.part(msg.name or meta.key.rsplit('/', 1)[-1])}",
                rr.TextLog(msg.message, level=_LOG_LEVEL.get(int(msg.level), "INFO")))
 
-    def _recorder_status(self, msg, meta: Meta) -> None:
+    def _service_status(self, msg, meta: Meta) -> None:
+        service = msg.service or meta.key.split("/")[1]
         counters = "\n".join(f"- {k}: {v}" for k, v in sorted(msg.counters.items()))
-        self._text("recorder", meta.stamp_ns, f"### {msg.service or 'recorder'}: {msg.state}\n\n{msg.message}\n\n{counters}")
+        self._text(bp.part(service), meta.stamp_ns, f"### {service}: {msg.state}\n\n{msg.message}\n\n{counters}")
 
     def _run_summary(self, msg, meta: Meta) -> None:
         rows = "\n".join(f"| {k} | {v} |" for k, v in sorted(msg.fields.items()))

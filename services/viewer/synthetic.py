@@ -1,9 +1,11 @@
 """A realistic `make up` stream for the viewer's tests and benchmark, from a real MuJoCo model.
 
-Until the sim, shelf, learner and actuator exist, this is what the viewer is tested against: every
-registered stream at its registered rate, with the messages those services are specified to send
-(SceneUpdate built from the MJCF's geoms, FrameTransforms from mj_kinematics, JointStates in rad,
-TwinTask with reward terms, ...). The demonstrator turns the wheel by 30 degrees.
+Every registered stream at its registered rate (events once), with the messages those services
+send (SceneUpdate built from the MJCF's geoms, FrameTransforms from mj_kinematics, JointStates in
+rad, TwinTask with reward terms, ShelfRaw counts through the shelf's own calibration, ...), without
+starting them: the viewer's tests stay fast and its benchmark repeatable. `Run(mjcf=twin.bhr.mjcf(...),
+sim_messages=True)` builds the scene and transforms with the sim's own twin/foxglove.py instead.
+The demonstrator turns the wheel by 30 degrees.
 
     python -m services.viewer.synthetic out.mcap --seconds 5     # write a recording in the recorder's layout
 """
@@ -234,8 +236,11 @@ class Run:
                                                             final_wheel_deg=20 + t, final_palm_dist_m=0.01))
             at(t, "tsc/shelf/status", tsc.ShelfStatus(shelf_id="emu", port="/dev/pts/9", connected=True,
                                                       frames_good=int(200 * t), rate_hz=200.0))
-            at(t, "tsc/recorder/status", tsc.ServiceStatus(service="recorder", state="recording",
-                                                           counters={"messages": int(1200 * t)}))
+            for status in topics.TOPICS:  # every service heartbeat in the registry (recorder, sim, ...)
+                if status.msg is tsc.ServiceStatus and status.key != "tsc/viewer/status":
+                    service = status.key.split("/")[1]
+                    at(t, status.key, tsc.ServiceStatus(service=service, state="running",
+                                                        counters={"messages": int(1200 * t)}))
         plan = tsc.Trajectory(name="steer-plan", source="viewer-test", joint_names=list(self.joints), period_s=0.125)
         for k in range(17):
             plan.points.add(t_s=k * 0.125, positions_rad=self.pose(k / 16 * self.seconds).tolist())
@@ -244,6 +249,7 @@ class Run:
         for k in range(50):
             demo.samples.add(t_s=k * 0.02, positions_rad=self.pose(k / 49 * self.seconds).tolist())
         at(0.02, "tsc/demo/take-1", demo)
+        at(0.03, "tsc/actuator/estop", tsc.EStop(engage=False, reason="synthetic run: drives released"))
         for t in every(250.0):
             q, stamp = self.pose(t), self.start_ns + int(t * 1e9)
             at(t, "tsc/actuator/command", self._joint_states(stamp, q))
