@@ -319,3 +319,23 @@ def test_rerun_converts_frame_transforms(tmp_path):
                              timeout=120)
     assert printed.returncode == 0, printed.stderr
     assert "Transform3D" in printed.stdout
+
+
+def test_no_field_names_clash_in_camel_case():
+    """protoc's JSON names (camelCase) must be unique per message, or Rerun's MCAP importer
+    refuses the whole recording (it did: ActuatorStatus.cycles vs cycle_s)."""
+    seen_types = set()
+
+    def walk(desc):
+        if desc.full_name in seen_types:
+            return
+        seen_types.add(desc.full_name)
+        names = [f.json_name.lower() for f in desc.fields]
+        dupes = {n for n in names if names.count(n) > 1}
+        assert not dupes, f"{desc.full_name}: fields clash in camelCase: {dupes}"
+        for f in desc.fields:
+            if f.message_type is not None:
+                walk(f.message_type)
+
+    for cls in topics.message_types().values():
+        walk(cls.DESCRIPTOR)

@@ -107,7 +107,10 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
         filt = joint_rows(c)
         raw = list(c.raw)
     assert [m.joints[0].name for m in c.joints[:1]] == ["l_shoulder_pitch"]
-    err_raw, err_kf = [], []
+    with c.lock:
+        filt_vel = {m.timestamp.ToNanoseconds(): np.degrees([j.velocity for j in m.joints]) for m in c.joints}
+    err_raw, err_kf, err_vel, err_vel_raw = [], [], [], []
+    prev_raw = None
     for r in raw[100:]:  # past the filter's first half second
         stamp = r.host_time.ToNanoseconds()
         if stamp not in filt:
@@ -117,6 +120,12 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
         assert valid.all()
         err_raw.append(np.degrees(rad) - true)
         err_kf.append(filt[stamp] - true)
+        if (0, r.device_seq + 1) in truth and (0, r.device_seq - 1) in truth:
+            true_vel = (truth[(0, r.device_seq + 1)] - truth[(0, r.device_seq - 1)]) / 0.010
+            err_vel.append(filt_vel[stamp] - true_vel)
+            if prev_raw is not None and prev_raw[0] == r.device_seq - 1:
+                err_vel_raw.append((np.degrees(rad) - prev_raw[1]) / 0.005 - true_vel)
+        prev_raw = (r.device_seq, np.degrees(rad))
     assert len(err_kf) > 800
     rmse_raw = float(np.sqrt(np.mean(np.square(err_raw))))
     rmse_kf = float(np.sqrt(np.mean(np.square(err_kf))))
@@ -124,6 +133,11 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     assert 0.3 < rmse_raw < 1.5, "the emulator's noise model changed"
     assert rmse_kf <= 0.4 * rmse_raw
     assert np.abs(err_kf).max() < 3.0  # it tracks the movement, it does not just smooth it away
+    # velocities: far better than differencing the raw angles, and in deg/s of the real movement
+    rmse_vel = float(np.sqrt(np.mean(np.square(err_vel))))
+    rmse_vel_raw = float(np.sqrt(np.mean(np.square(err_vel_raw))))
+    print(f"velocity RMSE: Kalman {rmse_vel:.2f} deg/s, raw differences {rmse_vel_raw:.1f} deg/s")
+    assert rmse_vel < 0.1 * rmse_vel_raw and rmse_vel < 10.0
 
 
 def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):

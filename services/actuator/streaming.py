@@ -487,7 +487,7 @@ class ActuatorCore:
             plan_to_first_setpoint_ms=self.first_setpoint_ms, watchdog_holds=self.watchdog_holds,
             samples_rejected=self.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
-            cycle_s=self.cfg.cycle_s, plans_done=self.plans_done)
+            sync_period_s=self.cfg.cycle_s, plans_done=self.plans_done)
         for i, j in enumerate(self.cfg.joints):
             sw = self.statuswords[i]
             code = self.error_codes[i] or self.master.last_emcy.get(j.node_id, 0)

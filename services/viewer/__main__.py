@@ -86,6 +86,9 @@ def open_output(cfg: ViewerConfig) -> str:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         rr.save(save, default_blueprint=blueprint)
         return save
+    if not has_display():
+        log.warning("viewer: --spawn without DISPLAY or WAYLAND_DISPLAY: the native viewer will not open; "
+                    "use --save FILE.rrd or --serve")
     rr.spawn(executable_path=str(Path(sys.executable).with_name("rerun")), default_blueprint=blueprint)
     return "native viewer"
 

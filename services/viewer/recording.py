@@ -480,7 +480,7 @@ class TwinRecording:
         estop = " **E-STOP ENGAGED**" if msg.estop else ""
         self._text("actuator", wall, "\n".join([
             f"### drives on `{msg.interface}`: mode **{msg.mode}**{estop}" + (f" ({msg.reason})" if msg.reason else ""), "",
-            f"- {msg.cycles} cycles of {1e3 * msg.cycle_s:g} ms, {msg.late_cycles} late (>1 ms), "
+            f"- {msg.cycles} cycles of {1e3 * msg.sync_period_s:g} ms, {msg.late_cycles} late (>1 ms), "
             f"**{msg.deadline_misses} deadline misses**, lateness median {msg.lateness_median_us:.0f} us, "
             f"p99 {msg.lateness_p99_us:.0f} us, max {msg.lateness_max_us:.0f} us",
             f"- plan `{msg.plan or '-'}`: {msg.plans_done} done, {msg.plans_rejected} rejected "
