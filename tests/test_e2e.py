@@ -120,39 +120,26 @@ def test_drives_reached_the_plans_final_pose(up_run):
         assert abs(actual[name] - want) < math.radians(1.0), f"{name}: {actual[name]} vs plan {want}"
 
 
-def rrd_entities(rrd: Path, env: dict) -> str:
-    verify = rerun("rrd", "verify", str(rrd), env=env)
-    assert verify.returncode == 0, verify.stdout[-3000:] + verify.stderr[-3000:]
-    printed = rerun("rrd", "print", "-vv", str(rrd), env=env)
-    assert printed.returncode == 0, printed.stderr[-3000:]
-    return printed.stdout
-
-
-def entity_paths(printed: str) -> set[str]:
-    return {tok.strip(",:") for line in printed.splitlines() for tok in line.split() if tok.startswith("/")}
-
-
 def test_viewer_rrd_has_the_twin_and_time_series(up_run):
+    from services.viewer import inspect
     rrd = next(up_run["out"].glob("*.rrd"))
-    env = rerun_env(up_run["out"])
-    printed = rrd_entities(rrd, env)
-    paths = entity_paths(printed)
-    up_run["live_paths"] = paths
-    from services.viewer import blueprint  # the viewer names its entities in one place
-    for required in blueprint.REQUIRED_ENTITIES:
-        assert any(p.startswith(required) for p in paths), f"no entity under {required} in {rrd}"
+    rerun_env(up_run["out"])
+    # r1, r2, r3 from the twin's task stream and the learner's steps (exp2 is what make up trains).
+    missing = inspect.check(rrd, reward_terms=("r1", "r2", "r3"))
+    assert not missing, "\n".join(missing)
 
 
 def test_replaying_the_recording_gives_the_same_entities(up_run, tmp_path):
+    from services.viewer import inspect
     path = recording(up_run)
     env = dict(rerun_env(tmp_path), PYTHONPATH=str(ROOT), MUJOCO_GL="egl")
     rrd = tmp_path / "offline.rrd"
     r = subprocess.run([sys.executable, "-m", "services.viewer", "--mcap", str(path), "--save", str(rrd)], cwd=ROOT,
                        env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    offline = entity_paths(rrd_entities(rrd, env))
-    live = up_run.get("live_paths") or entity_paths(rrd_entities(next(up_run["out"].glob("*.rrd")), env))
-    assert live - offline == set() and offline - live == set(), (sorted(live ^ offline))[:20]
+    live = set(inspect.entities(next(up_run["out"].glob("*.rrd"))))
+    offline = set(inspect.entities(rrd))
+    assert live == offline, sorted(live ^ offline)[:20]
 
 
 def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
