@@ -18,41 +18,16 @@ import logging
 import math
 import struct
 import threading
-import time
 
 import can
 import canopen
 
 from services.actuator import config as robot_config
+from services.actuator.cia402 import (CSP, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT, STATUSWORD,
+                                      SW_FOLLOWING_ERROR, SW_TARGET_FOLLOWED, emcy_text)
 from services.actuator.config import RobotConfig
 
 log = logging.getLogger("tsc.actuator.emulator")
-
-# statusword per state: (bits). Bit 4 voltage enabled, bit 9 remote.
-STATUSWORD = {
-    "NOT READY TO SWITCH ON": 0x0000,
-    "SWITCH ON DISABLED": 0x0240,
-    "READY TO SWITCH ON": 0x0231,
-    "SWITCHED ON": 0x0233,
-    "OPERATION ENABLED": 0x0237,
-    "QUICK STOP ACTIVE": 0x0217,
-    "FAULT REACTION ACTIVE": 0x021F,
-    "FAULT": 0x0218,
-}
-SW_TARGET_FOLLOWED = 0x1000   # CSP: drive follows the command value
-SW_FOLLOWING_ERROR = 0x2000
-
-EMCY_FOLLOWING_ERROR = 0x8611
-EMCY_POSITION_LIMIT = 0x8612   # "reference limit"
-EMCY_DESCRIPTIONS = {EMCY_FOLLOWING_ERROR: "following error", EMCY_POSITION_LIMIT: "target outside position limits",
-                     0x2310: "continuous over-current", 0x4310: "drive over-temperature",
-                     0x5441: "safe torque off", 0x8130: "heartbeat/lifeguard error"}
-CSP = 8
-
-
-def emcy_text(code: int) -> str:
-    return EMCY_DESCRIPTIONS.get(code) or canopen.emcy.EmcyError(code, 0, b"", 0).get_desc() or "error"
-
 
 class EmulatedDrive:
     def __init__(self, node_id: int, eds: str, start_counts: int = 0):
@@ -218,6 +193,7 @@ class DriveEmulator:
     def __init__(self, cfg: RobotConfig, bus: can.BusABC, start_rad: dict[str, float] | None = None):
         self.cfg = cfg
         self.network = canopen.Network(bus)
+        self.network.NOTIFIER_CYCLE = 0.1   # receive thread's poll; bounds how long closing takes
         self.drives: dict[int, EmulatedDrive] = {}
         start_rad = start_rad or {}
         for j in cfg.joints:

@@ -24,13 +24,12 @@ import canopen
 from canopen.profiles.p402 import BaseNode402, State402
 
 from services.actuator.config import RobotConfig
-from services.actuator.emulator import emcy_text
+from services.actuator.cia402 import CSP, emcy_text
 
 log = logging.getLogger("tsc.actuator.master")
 
 CW_QUICK_STOP = State402.CW_QUICK_STOP
 CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
-CSP = 8
 _TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display (as mapped in configure)
 _TARGET = struct.Struct("<i")    # 0x607A at byte 2 of RPDO1, after the controlword
 
@@ -79,6 +78,8 @@ class FrameTap(can.Listener):
 
 class TappedNetwork(canopen.Network):
     """canopen Network that shows each sent frame to the tap (python-can has no tx hook)."""
+
+    NOTIFIER_CYCLE = 0.1   # the receive thread's poll; bounds how long closing takes
 
     def __init__(self, bus: can.BusABC, tap: FrameTap):
         super().__init__(bus)

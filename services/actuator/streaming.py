@@ -34,23 +34,11 @@ import numpy as np
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import plan as plan_mod
 from services.actuator.config import RobotConfig
-from services.actuator.emulator import emcy_text
+from services.actuator.cia402 import emcy_text, state_name
 from services.actuator.master import DriveMaster
 from services.actuator.safety import PlanRejected, SetpointGuard, validate_plan, validate_sample
 
 log = logging.getLogger("tsc.actuator")
-
-STATE_BY_SW = (  # (mask, value, name) as CiA 402 decodes the statusword
-    (0x4F, 0x00, "NOT READY TO SWITCH ON"), (0x4F, 0x40, "SWITCH ON DISABLED"),
-    (0x6F, 0x21, "READY TO SWITCH ON"), (0x6F, 0x23, "SWITCHED ON"), (0x6F, 0x27, "OPERATION ENABLED"),
-    (0x4F, 0x0F, "FAULT REACTION ACTIVE"), (0x4F, 0x08, "FAULT"), (0x6F, 0x07, "QUICK STOP ACTIVE"))
-
-
-def state_name(sw: int) -> str:
-    for mask, value, name in STATE_BY_SW:
-        if sw & mask == value:
-            return name
-    return "UNKNOWN"
 
 
 @dataclass
@@ -126,6 +114,9 @@ class ActuatorCore:
         self.last_rejection = ""
         self.samples_rejected = 0
         self.watchdog_holds = 0
+        # (decided at, last valid sample at, that cycle's lateness, stream silent?) per hold
+        self.hold_events: list[tuple[float, float, float, bool]] = []
+        self._last_late = 0.0
         self.plan_name = ""
         self.first_setpoint_ms = 0.0
         self.tracking_max = 0.0
@@ -241,6 +232,7 @@ class ActuatorCore:
         if self.trace is not None:
             self.trace.append((start, late))
         self._lateness[k % len(self._lateness)] = late
+        self._last_late = late
         self.cycles += 1
         if late > self.scfg.late_s:
             self.late_cycles += 1
@@ -395,6 +387,7 @@ class ActuatorCore:
             silent = now - self._mirror_rx > self.scfg.watchdog_s
             if self.mode == "mirror" and (silent or not self.source_alive):
                 self.watchdog_holds += 1
+                self.hold_events.append((now, self._mirror_rx, self._last_late, silent))
                 why = ("source liveliness lost" if not self.source_alive
                        else f"mirror stream silent for more than {self.scfg.watchdog_s * 1000:.0f} ms")
                 self._mirror_fresh = False

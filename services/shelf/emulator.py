@@ -66,6 +66,7 @@ class EmulatorConfig:
     vibration_deg: float = 0.3        # amplitude of the frame's mechanical vibration
     vibration_hz: tuple[float, float] = (8.0, 14.0)  # its frequency range (one per channel)
     zero_offset_counts: float = 40.0  # max |true zero - nominal zero|: uncalibrated error
+    gain_error: float = 0.0           # max relative error of the true gain against the nominal
     dead_spots: int = 0               # worn spots per mapped channel, inside the played range
     dead_spot_width_deg: float = 0.5  # angular width of each worn spot (reads the rail)
     corrupt_rate: float = 0.0         # P(frame has one byte flipped after the sync)
@@ -197,10 +198,12 @@ class Sensor:
         n = shelf.n_channels
         nominal = Calibration.nominal(shelf)
         # The board's true zero differs from the factory value: what `calibrate` must find.
-        self.true_cal = Calibration(shelf.shelf_id,
-                                    list(np.array(nominal.zero_count) +
-                                         rng.uniform(-cfg.zero_offset_counts, cfg.zero_offset_counts, n)),
-                                    nominal.gain_deg_per_count, nominal.direction, method="emulator truth")
+        zero = np.array(nominal.zero_count) + rng.uniform(-cfg.zero_offset_counts, cfg.zero_offset_counts, n)
+        # A gain error is what a zero-pose calibration cannot fix (the paper's worn resistor discs and
+        # shelf/arm length mismatch); drawn after the zeros so --gain-error leaves them as they were.
+        gain = np.array(nominal.gain_deg_per_count) * (1 + rng.uniform(-cfg.gain_error, cfg.gain_error, n))
+        self.true_cal = Calibration(shelf.shelf_id, list(zero), list(gain), nominal.direction,
+                                    method="emulator truth")
         self.vib_hz = rng.uniform(*cfg.vibration_hz, n)
         self.vib_phase = rng.uniform(0, 2 * np.pi, n)
         self.spots: list[tuple[int, float, float]] = []  # (channel, lo_deg, hi_deg)
@@ -477,7 +480,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = EmulatorConfig(
         seed=args.seed, rate_hz=args.rate, hold_zero_s=args.hold_zero, ramp_s=args.ramp, at_end=args.at_end,
         rest_s=args.rest, return_s=args.return_s, noise_deg=args.noise_deg, vibration_deg=args.vibration_deg,
-        zero_offset_counts=args.zero_offset_counts, dead_spots=args.dead_spots,
+        zero_offset_counts=args.zero_offset_counts, gain_error=args.gain_error, dead_spots=args.dead_spots,
         dead_spot_width_deg=args.dead_spot_width_deg, corrupt_rate=args.corrupt_rate,
         malformed_rate=args.malformed_rate, garbage_rate=args.garbage_rate, drop_rate=args.drop_rate,
         vanish_every_s=args.vanish_every, vanish_for_s=args.vanish_for, vanish_count=args.vanish_count,
@@ -629,6 +632,8 @@ if __name__ == "__main__":
                    help="mechanical vibration amplitude, degrees, 8-14 Hz (default %(default)s)")
     g.add_argument("--zero-offset-counts", type=float, default=40.0,
                    help="max calibration offset of the true zero against the nominal, counts (default %(default)s)")
+    g.add_argument("--gain-error", type=float, default=0.0,
+                   help="max relative gain error per potentiometer, e.g. 0.02 (not fixed by calibrate; default 0)")
     g.add_argument("--dead-spots", type=int, default=0,
                    help="worn spots per mapped potentiometer, in the played range; they read the rail")
     g.add_argument("--dead-spot-width-deg", type=float, default=0.5, help="width of each worn spot (default %(default)s)")

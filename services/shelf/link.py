@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import logging
+import os
+import select
 import threading
 import time
 from typing import Iterator
@@ -58,11 +60,18 @@ class SerialLink:
 
         Raises serial.SerialException / OSError when the port went away.
         """
-        ser = self.ser
-        data = ser.read(ser.in_waiting or 1)
-        if len(data) == 1 and ser.in_waiting:
-            data += ser.read(ser.in_waiting)  # the rest of a frame that was already there
-        return self.parser.feed(data) if data else []
+        # pyserial opened and configured the port (non-blocking fd); reading it directly is one
+        # select + one read per wake-up instead of pyserial's ioctl + select + read per call,
+        # which is most of the per-frame syscall cost at 1 kHz.
+        fd = self.ser.fd
+        ready, _, _ = select.select([fd], [], [], self.ser.timeout)
+        if not ready:
+            return []
+        data = os.read(fd, 4096)  # OSError (EIO) when the device went away
+        if not data:
+            raise serial.SerialException("device reports readiness to read but returned no data "
+                                         "(device disconnected?)")
+        return self.parser.feed(data)
 
 
 def capture(port: str, duration_s: float, rate_hz: int, baud: int = 921600,
