@@ -28,6 +28,7 @@ import can
 import numpy as np
 from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.Log_pb2 import Log
 
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import config as robot_config
@@ -38,6 +39,7 @@ from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 
 log = logging.getLogger("tsc.actuator")
+_LOG_LEVEL = {logging.INFO: Log.INFO, logging.WARNING: Log.WARNING, logging.ERROR: Log.ERROR}
 
 
 class BusSink:
@@ -49,6 +51,7 @@ class BusSink:
         self.feedback = bus.publisher("tsc/actuator/feedback")
         self.frames = bus.publisher("tsc/can/frames")
         self.status_pub = bus.publisher("tsc/actuator/status")
+        self.log = bus.publisher("tsc/log/actuator")
 
     def _joints(self, stamp_ns: int, values: np.ndarray) -> JointStates:
         msg = JointStates(joints=[JointState(name=n, position=float(v)) for n, v in zip(self.names, values)])
@@ -69,8 +72,12 @@ class BusSink:
         self.status_pub.put(msg)
 
     def say(self, level: int, text: str) -> None:
+        # One clean line on stdout (the launcher waits for some of them) and one on tsc/log/actuator;
+        # not bus.log(), which would print it a second time through logging.
         print(text, flush=True)
-        self.bus.log(level, text)
+        msg = Log(level=_LOG_LEVEL.get(level, Log.INFO), message=text, name="actuator")
+        msg.timestamp.FromNanoseconds(time.time_ns())
+        self.log.put(msg)
 
 
 def parse_fault_drill(spec: str) -> tuple[int, float, int]:
@@ -82,6 +89,9 @@ def parse_fault_drill(spec: str) -> tuple[int, float, int]:
 
 def main(args: argparse.Namespace) -> int:
     setup_logging("actuator", args.verbose)
+    if not args.verbose:   # canopen and python-can log every SDO and NMT step at INFO
+        logging.getLogger("canopen").setLevel(logging.WARNING)
+        logging.getLogger("can").setLevel(logging.WARNING)
     logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)  # we set 0x6060 by SDO on purpose
     set_realtime_hints()
     cfg = robot_config.load(args.robot)

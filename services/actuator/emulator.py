@@ -230,6 +230,8 @@ def parse_can(spec: str) -> tuple[str, str]:
 def main(args: argparse.Namespace) -> int:
     from services.bus import Bus, config_from_args, setup_logging
     setup_logging("actuator-emulator", args.verbose)
+    if not args.verbose:
+        logging.getLogger("canopen").setLevel(logging.WARNING)
     cfg = robot_config.load(args.robot)
     interface, channel = parse_can(args.can)
     bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}

@@ -55,7 +55,8 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     if not args.shelf_port:
         procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed)]))
     procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
-    procs.append(Proc("sim", "services.sim", []))
+    # Mirror: the twin republishes the shelf at 50 Hz, so the actuator's 50 ms watchdog sees a live stream.
+    procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else []))
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]

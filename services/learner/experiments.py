@@ -388,6 +388,10 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
              f"{s['agents']} agents trained at once (batched), {cfg.episodes} episodes each, env `{cfg.env_id}` "
              f"task `{cfg.task or '-'}`; {s['env_steps']} env steps (each with an update after "
              f"{cfg.learning_starts}) in {s['wall_s']:.0f} s ({s['steps_per_s']:.0f} agent-steps/s).", ""]
+    full = {"exp1": 300, "exp2": 500, "sweep": 500}[name]
+    if cfg.episodes < full:
+        lines += [f"**Reduced budget: {cfg.episodes} of the paper's {full} episodes.** Read the figures below as a "
+                  f"snapshot of early training, not as a replication of the paper's end-of-training numbers.", ""]
     if name in PAPER:
         lines += ["## The paper's percentage changes beside ours (TSC vs vanilla, last tenth of training)", "",
                   "| figure | paper | ours | TSC | vanilla |", "|---|---|---|---|---|"]
@@ -436,6 +440,10 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         for v in VARIANTS:
             lines.append(f"| {v} | {_f(sens[v]['avg_std_mean_reward'])} | {_f(sens[v]['avg_std_steps'])} | "
                          f"{_f(sens[v]['final_std_mean_reward'])} |")
+        counts = {v: exp2_acceptance(s["variants"][v]["seeds"])["passed_seeds"] for v in VARIANTS}
+        lines += ["", f"Trained policies that turn the wheel to 30 +- 2 deg with l_l + l_r < 3 cm: TSC in "
+                  f"{counts['tsc']} of 17 groups, vanilla in {counts['vanilla']} of 17 (a sensitivity figure "
+                  f"that does not depend on the reward's scale)."]
         lines += ["", f"TSC's spread across groups is the smaller one in "
                   f"{100 * sens['tsc']['episodes_tsc_lower_std']:.0f}% of episodes (the paper: 'most of the time').",
                   ""]
@@ -457,10 +465,40 @@ def shortfalls(name: str, s: dict) -> list[str]:
         out.append(f"- TSC policy reaches the wheel target in only {s['acceptance']['passed_seeds']} of "
                    f"{s['acceptance']['seeds']} seeds.")
     stats = s["comparison"]["stats"].get("task return (final)")
-    if stats and stats["p_improvement"][1] <= 0.5:
-        out.append(f"- P(TSC better task return) = {stats['p_improvement'][0]:.2f}, but its interval reaches "
-                   f"{stats['p_improvement'][1]:.2f}: these seeds do not establish an improvement.")
+    if stats:
+        p, lo, hi = stats["p_improvement"]
+        if hi < 0.5:
+            out.append(f"- Task reward alone ({' + '.join(TASK_TERMS[name])}, without the TSC term): vanilla is "
+                       f"better, P(TSC better) = {p:.2f} [{lo:.2f}, {hi:.2f}]. TSC pays for following the "
+                       f"demonstration's timing; the paper compares only each variant's own reward.")
+        elif lo <= 0.5:
+            out.append(f"- Task reward alone: P(TSC better) = {p:.2f} [{lo:.2f}, {hi:.2f}]; the interval includes "
+                       f"0.5, so these seeds do not establish an improvement.")
+    if name == "exp2":
+        steps = s["comparison"]["pct"].get("steps")
+        if steps and steps["ours_pct"] == 0:
+            out.append("- Steps and training time cannot differ here: our exp2 episodes always run 200 steps "
+                       "(the env never ends one early), and all agents train on one shared clock.")
+    if name == "sweep":
+        sens = s["sensitivity"]
+        frac = sens["tsc"]["episodes_tsc_lower_std"]
+        if frac < 0.5:
+            out.append(f"- Sensitivity: TSC's average reward spreads less across the 17 groups in only {100 * frac:.0f}% "
+                       f"of episodes (mean std {sens['tsc']['avg_std_mean_reward']:.3g} vs vanilla "
+                       f"{sens['vanilla']['avg_std_mean_reward']:.3g}); the paper finds it smaller most of the time. "
+                       f"Part of it is scale: TSC's reward includes r3, whose range (-90..+46 per step) dwarfs "
+                       f"vanilla's, so the same relative spread is a larger absolute one.")
+        if sens["tsc"]["avg_std_steps"] == 0 and sens["vanilla"]["avg_std_steps"] == 0:
+            out.append("- Figure 34 is flat at 0: our exp2 episodes always last 200 steps, so steps cannot vary.")
     return out or ["- nothing measured here contradicts the paper's direction of effect."]
+
+
+def rewrite_report(name: str, out: Path) -> None:
+    """report.md again from a finished run's config.json, summary.json and figures (no training)."""
+    cfg = LearnerConfig(**json.loads((out / "config.json").read_text())["config"])
+    summary = json.loads((out / "summary.json").read_text())
+    figures = sorted(p.name for p in out.glob("fig*.png"))
+    (out / "report.md").write_text(report(name, cfg, summary, figures, out))
 
 
 # ---- entry point -----------------------------------------------------------------------------
@@ -476,6 +514,12 @@ def main(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **given)
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
     out = Path(args.out) if args.out else RUNS_DIR / f"{args.experiment}{'-quick' if args.quick else ''}-{stamp}"
+    if args.report_only:
+        if not args.out:
+            raise SystemExit("--report-only needs --out RUN_DIR")
+        rewrite_report(args.experiment, Path(args.out))
+        print(f"{args.experiment}: rewrote {args.out}/report.md", flush=True)
+        return 0
     bus = None
     if args.remote_sim:
         from services.bus import Bus, config_from_args as bus_config
@@ -500,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="tiny budget (about a minute) for smoke tests")
     ap.add_argument("--out", help="run folder (default recordings/runs/<experiment>-<UTC stamp>)")
     ap.add_argument("--remote-sim", action="store_true", help="step the sim service over the bus, not in-process envs")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite <out>/report.md from its summary.json and figures, without training")
     ap.add_argument("--resume", action="store_true",
                     help="continue from <out>/checkpoint.pt (written every 2 min; give the same --out)")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bar")
