@@ -64,9 +64,17 @@ def throughput(cfg, n_agents: int, steps: int) -> float:
     return n_agents * steps / (time.perf_counter() - t)
 
 
+FULL_SCHEDULE = {"exp1": (300, 10), "exp2": (500, 8)}   # episodes, agents of the default `make` run
+
+
 def newest_full_run(name: str) -> dict | None:
-    runs = sorted((ROOT / "recordings" / "runs").glob(f"{name}-2*/summary.json"))
-    return json.loads(runs[-1].read_text()) if runs else None
+    """Newest run of `make <name>` on its full schedule (reduced-budget runs do not count)."""
+    episodes, agents = FULL_SCHEDULE[name]
+    for path in sorted((ROOT / "recordings" / "runs").glob(f"{name}-2*/summary.json"), reverse=True):
+        s = json.loads(path.read_text())
+        if s.get("episodes", 0) >= episodes and s.get("agents", 0) >= agents:
+            return s
+    return None
 
 
 def main(quick: bool = False) -> dict:

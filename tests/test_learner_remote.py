@@ -34,3 +34,29 @@ def test_remote_sim_training_matches_in_process(bus, start_service):
     for a, b in zip(ro_l, ro_r):
         assert np.allclose(a["joints_rad"], b["joints_rad"], atol=1e-12)
         assert a["return"] == pytest.approx(b["return"], rel=1e-9)
+
+
+@pytest.mark.timeout(120)
+def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
+    from pathlib import Path
+
+    from twin.demo import load_csv
+    root = Path(__file__).resolve().parent.parent
+    sim = start_service("services.sim", "--no-mirror", "--no-plan")
+    sim.wait_for_output("sim: ready", timeout=60)
+    plans = []
+    bus.subscribe("tsc/plan/trajectory", lambda msg, meta: plans.append(msg))
+    svc = start_service("services.learner", "--once", "--remote-sim", "--budget-steps", "60",
+                        "--max-episode-steps", "30", "--learning-starts", "20", "--hidden", "16", "--no-progress",
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
+    svc.wait_for_output("learner: waiting for demonstrations", timeout=60)
+    import time
+    time.sleep(0.5)
+    bus.publisher("tsc/demo/remote_take").put(load_csv(root / "twin" / "demos" / "steer_left_30.csv",
+                                                       name="remote_take").to_proto())
+    svc.wait_for_output("learner: plan published remote_take", timeout=90)
+    assert svc.proc.wait(timeout=30) == 0
+    deadline = time.monotonic() + 5
+    while not plans and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert plans and len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125)

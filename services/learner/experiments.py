@@ -40,9 +40,9 @@ PAPER = {
 # Reward terms that are the task itself (the TSC term r_p / r3 is the guidance on top).
 TASK_TERMS = {"exp1": ("r_o", "r_d"), "exp2": ("r1", "r2"), "sweep": ("r1", "r2")}
 # Budgets of --quick: about a minute each on 2 cores.
-QUICK = {"exp1": dict(episodes=2, seeds=[0, 1], max_episode_steps=300, learning_starts=100),
-         "exp2": dict(episodes=6, seeds=[0, 1], learning_starts=200),
-         "sweep": dict(episodes=3, seeds=[0], max_episode_steps=60, learning_starts=50)}
+QUICK = {"exp1": dict(episodes=2, seeds=[0, 1], max_episode_steps=1500, learning_starts=200),
+         "exp2": dict(episodes=15, seeds=[0, 1], learning_starts=200),
+         "sweep": dict(episodes=4, seeds=[0], max_episode_steps=100, learning_starts=50)}
 
 
 def table5_groups() -> list[dict]:

@@ -13,7 +13,6 @@ so an agent's history does not depend on which others share the batch.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -308,11 +307,3 @@ class Trainer:
             o["steps"] = len(o["rewards"])
             o["final"] = o["info"][-1] if o["info"] else {}
         return out
-
-
-def summarize_steps_per_s(trainer: Trainer) -> float:
-    return float(trainer.total_steps.sum() / max(trainer.wall_s, 1e-9))
-
-
-def finite(x: float) -> float:
-    return x if math.isfinite(x) else float("nan")
