@@ -69,8 +69,8 @@ def rtt_typed(a: Bus, b: Bus, n: int) -> float:
     # Two registered reliable keys stand in for ping/pong.
     got = threading.Event()
     pong = b.publisher("tsc/actuator/estop")
-    b.subscribe("tsc/run/summary", lambda m, meta: pong.put(tsc.EStop(reason=m.fields["x"])))
-    a.subscribe("tsc/actuator/estop", lambda m, meta: got.set())
+    subs = [b.subscribe("tsc/run/summary", lambda m, meta: pong.put(tsc.EStop(reason=m.fields["x"]))),
+            a.subscribe("tsc/actuator/estop", lambda m, meta: got.set())]
     ping = a.publisher("tsc/run/summary")
     msg = tsc.RunSummary(fields={"x": "ping"})
     time.sleep(0.5)
@@ -81,6 +81,8 @@ def rtt_typed(a: Bus, b: Bus, n: int) -> float:
         ping.put(msg)
         got.wait(2)
         times.append(time.perf_counter() - t0)
+    for sub in subs:
+        sub.undeclare()
     return statistics.median(times)
 
 
@@ -112,7 +114,7 @@ def throughput_raw(a: zenoh.Session, b: zenoh.Session, seconds: float, decode: b
 
 def throughput_typed(a: Bus, b: Bus, seconds: float) -> float:
     count = [0]
-    b.subscribe("tsc/shelf/status", lambda m, meta: count.__setitem__(0, count[0] + 1))
+    sub = b.subscribe("tsc/shelf/status", lambda m, meta: count.__setitem__(0, count[0] + 1))
     pub = a.publisher("tsc/shelf/status")
     msg = tsc.ShelfStatus(frames_good=123456, port="/dev/ttyUSB0")
     time.sleep(0.5)
@@ -122,27 +124,30 @@ def throughput_typed(a: Bus, b: Bus, seconds: float) -> float:
         for _ in range(200):
             pub.put(msg)
     time.sleep(0.3)
+    sub.undeclare()
     return count[0] / seconds
 
 
 def main(quick: bool = False) -> dict:
     n = 500 if quick else 3000
     seconds = 2.0 if quick else 8.0
+    rounds = 3 if quick else 5
     port = free_port()
-    res = {}
+    # One pair of sessions for every variant, the typed Bus wrapping the same sessions, and the
+    # variants interleaved round by round: load from other processes hits them all alike.
     ra, rb = zenoh.open(make_config(port=port)), zenoh.open(make_config(port=port))
+    ta, tb = Bus("bench-a", ra), Bus("bench-b", rb)
     time.sleep(0.5)
-    res["rtt_bytes_us"] = rtt_raw(ra, rb, n, decode=False) * 1e6
-    res["rtt_raw_us"] = rtt_raw(ra, rb, n, decode=True) * 1e6
-    res["throughput_bytes_msgs_s"] = throughput_raw(ra, rb, seconds, decode=False)
-    res["throughput_raw_msgs_s"] = throughput_raw(ra, rb, seconds, decode=True)
-    ra.close(); rb.close()
-    port = free_port()
-    ta, tb = Bus.open("bench-a", make_config(port=port)), Bus.open("bench-b", make_config(port=port))
-    time.sleep(0.5)
-    res["rtt_typed_us"] = rtt_typed(ta, tb, n) * 1e6
-    res["throughput_typed_msgs_s"] = throughput_typed(ta, tb, seconds)
+    acc: dict[str, list[float]] = {}
+    for r in range(rounds):
+        acc.setdefault("rtt_bytes_us", []).append(rtt_raw(ra, rb, n // rounds, decode=False) * 1e6)
+        acc.setdefault("rtt_raw_us", []).append(rtt_raw(ra, rb, n // rounds, decode=True) * 1e6)
+        acc.setdefault("rtt_typed_us", []).append(rtt_typed(ta, tb, n // rounds) * 1e6)
+        acc.setdefault("throughput_bytes_msgs_s", []).append(throughput_raw(ra, rb, seconds / rounds, decode=False))
+        acc.setdefault("throughput_raw_msgs_s", []).append(throughput_raw(ra, rb, seconds / rounds, decode=True))
+        acc.setdefault("throughput_typed_msgs_s", []).append(throughput_typed(ta, tb, seconds / rounds))
     ta.close(); tb.close()
+    res = {k: statistics.median(v) for k, v in acc.items()}
     res["rtt_ratio_typed_over_raw"] = res["rtt_typed_us"] / res["rtt_raw_us"]
     res["throughput_ratio_typed_over_raw"] = res["throughput_typed_msgs_s"] / res["throughput_raw_msgs_s"]
     res["rtt_ratio_typed_over_bytes"] = res["rtt_typed_us"] / res["rtt_bytes_us"]

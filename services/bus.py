@@ -20,6 +20,7 @@ and connects to the well-known port; gossip then meshes the peers, so no router 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import os
@@ -131,29 +132,27 @@ class GapCounter:
 
 class TypedPublisher:
     def __init__(self, bus: "Bus", key: str, topic: topics.Topic):
-        self.key, self.topic, self.seq = key, topic, 0
+        self.key, self.topic = key, topic
         self._type = topic.msg
+        self._seq = itertools.count()  # next() is atomic under the GIL: no lock on the hot path
         qos = dict(reliability=zenoh.Reliability.RELIABLE)
         if topic.reliable:
             qos["congestion_control"] = zenoh.CongestionControl.BLOCK
         self._pub = bus.session.declare_publisher(key, **qos)
-        self._lock = threading.Lock()
 
     def put(self, msg: Message, stamp_ns: int | None = None) -> int:
         if type(msg) is not self._type:
             raise TypeError(f"{self.key} carries {self.topic.schema_name}, not {type(msg).__name__}")
-        with self._lock:  # publishers are shared between threads (a control loop and a status timer)
-            seq = self.seq
-            self.seq = seq + 1
+        seq = next(self._seq)
         self._pub.put(msg.SerializeToString(), attachment=_pack(seq, stamp_ns or time.time_ns()))
         return seq
 
     def put_bytes(self, payload: bytes, stamp_ns: int | None = None, seq: int | None = None) -> int:
         """Publish an already-serialised payload (replay uses this, keeping the recorded seq)."""
-        with self._lock:
-            if seq is None:
-                seq = self.seq
-            self.seq = seq + 1
+        if seq is None:
+            seq = next(self._seq)
+        else:
+            self._seq = itertools.count(seq + 1)
         self._pub.put(payload, attachment=_pack(seq, stamp_ns or time.time_ns()))
         return seq
 
@@ -218,7 +217,11 @@ class Bus:
                 self.reject(key, e)
                 return
             att = sample.attachment
-            seq, stamp = _unpack(att.to_bytes()) if att is not None and len(att) == 16 else (-1, 0)
+            seq, stamp = -1, 0
+            if att is not None:
+                raw = att.to_bytes()
+                if len(raw) == 16:
+                    seq, stamp = _unpack(raw)
             try:
                 callback(msg, Meta(key, seq, stamp, recv_ns))
             except Exception:  # a bug in one handler must not kill the zenoh thread
