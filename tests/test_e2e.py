@@ -161,3 +161,5 @@ def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
     mcap = next(tmp_path.glob("*.mcap"))
     stats = scan(mcap)
     assert stats.messages > 0 and not stats.error, stats.describe()
+    check = rerun("mcap", "check", str(mcap), env=rerun_env(tmp_path))
+    assert check.returncode == 0, check.stdout[-3000:] + check.stderr[-3000:]
