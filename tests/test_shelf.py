@@ -301,3 +301,26 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     bad = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="../evil"))
     assert not bad.ok
 
+
+
+def test_a_thousand_unplugs_are_all_survived(tmp_path, start_service, bus):
+    """The vanishing device, 1,000 times: every outage is reconnected by itself and counted, every
+    intact frame still accepted (the storm above covers the other fault kinds >= 1,000 times)."""
+    c = Collector(bus)
+    emu = start_service("services.shelf.emulator", *emulator_args(
+        tmp_path, "--burst", "--rate", "1000", "--frames", "16000", "--seed", "5",
+        "--vanish-count", "1000", "--vanish-frames", "15", "--vanish-for", "0.005", "--noise-deg", "0.5"))
+    svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000"))
+    svc.wait_for_output("shelf: connected to")
+    emu.wait_for_output("shelf emulator: stopped after", timeout=400)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["vanishes"] == 1000 and m["frames_unsent"] == 0
+    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
+           f"frames_good == {m['frames_intact']}")
+    time.sleep(1.2)
+    assert svc.proc.poll() is None, "the service died"
+    with c.lock:
+        st = c.status[-1]
+    assert st.reconnects == 1000
+    assert st.frames_good == m["frames_intact"]
+    assert st.outage_s > 0
