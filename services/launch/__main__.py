@@ -53,7 +53,10 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
         return procs
     shelf_port = args.shelf_port or f"/tmp/tsc-shelf-{args.zenoh_port}"
     if not args.shelf_port:
-        procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed)]))
+        # The demonstrator stands still for 2.5 s, turns the wheel (twin/demos/steer_left_30.csv), then
+        # holds the pose: the conductor's take, begun as soon as the shelf connects, gets all of it.
+        procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed),
+                                                                   "--lead-in", "2.5", "--at-end", "hold"]))
     procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
     # Mirror: the twin republishes the shelf at 50 Hz, so the actuator's 50 ms watchdog sees a live stream.
     procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else []))
@@ -113,10 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="serial port of a real shelf (env SHELF_PORT); empty: start the emulator")
     ap.add_argument("--can", default=os.environ.get("CAN", ""),
                     help="CAN interface, e.g. socketcan:can0 (env CAN); empty: emulated drives on virtual")
-    ap.add_argument("--budget", type=int, default=int(os.environ.get("BUDGET") or 0),
-                    help="learner training budget in env steps (env BUDGET); 0: the learner's default")
-    ap.add_argument("--take-duration", type=float, default=float(os.environ.get("TAKE_DURATION") or 7.0),
-                    help="seconds of demonstration to capture (default 7)")
+    ap.add_argument("--budget", type=int, default=int(os.environ.get("BUDGET") or 40000),
+                    help="learner training budget in env steps per agent (env BUDGET, default %(default)s: "
+                         "200 episodes, about 2 minutes on 2 cores)")
+    ap.add_argument("--take-duration", type=float, default=float(os.environ.get("TAKE_DURATION") or 8.0),
+                    help="seconds of demonstration to capture (env TAKE_DURATION, default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the emulated demonstrator")
     ap.add_argument("--no-viewer", action="store_true", help="don't start the Rerun viewer")
     ap.add_argument("--out-dir", default=str(ROOT / "recordings"), help="where the MCAP and .rrd go")

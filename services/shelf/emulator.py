@@ -60,6 +60,7 @@ class EmulatorConfig:
     hold_zero_s: float = 0.0          # still zero pose (arms drooping) before the movement
     ramp_s: float = 1.0               # smooth move from the zero pose to the start (and back, looping)
     at_end: str = "loop"              # "loop": replay after rest_s; "hold": keep the last pose
+    lead_in_s: float = 0.0            # hold the trajectory's first pose this long before playing it
     rest_s: float = 1.0               # pause on the first pose between loops
     return_s: float = 0.0             # looping: time to move back to the first pose (0: as long as the take)
     noise_deg: float = 0.5            # white sensor noise, std, per sample and channel
@@ -167,6 +168,9 @@ class Demonstrator:
             a = min_jerk((t[ramp] - cfg.hold_zero_s) / cfg.ramp_s)[:, None]
             out[ramp] = (1 - a) * self.zero_robot + a * self.start
         tp = t[play] - (cfg.hold_zero_s + cfg.ramp_s if cfg.hold_zero_s > 0 else 0.0)
+        # A demonstrator stands still at the start pose before moving, so a take begun in that
+        # window captures the whole movement (make up starts its take a second or two after START).
+        tp = np.maximum(tp - cfg.lead_in_s, 0.0)
         if cfg.at_end == "loop":
             # play, move back to the first pose as smoothly as the ramp, rest there, again
             back = cfg.return_s if cfg.return_s > 0 else self.duration
@@ -479,6 +483,7 @@ def main(args: argparse.Namespace) -> int:
     setup_logging("shelf-emulator", args.verbose)
     cfg = EmulatorConfig(
         seed=args.seed, rate_hz=args.rate, hold_zero_s=args.hold_zero, ramp_s=args.ramp, at_end=args.at_end,
+        lead_in_s=args.lead_in,
         rest_s=args.rest, return_s=args.return_s, noise_deg=args.noise_deg, vibration_deg=args.vibration_deg,
         zero_offset_counts=args.zero_offset_counts, gain_error=args.gain_error, dead_spots=args.dead_spots,
         dead_spot_width_deg=args.dead_spot_width_deg, corrupt_rate=args.corrupt_rate,
@@ -624,6 +629,8 @@ if __name__ == "__main__":
     g.add_argument("--at-end", choices=["loop", "hold"], default="loop",
                    help="when the trajectory ends: replay it after --rest, or hold the last pose (default %(default)s)")
     g.add_argument("--rest", type=float, default=1.0, metavar="S", help="pause between loops (default %(default)s)")
+    g.add_argument("--lead-in", type=float, default=0.0, metavar="S",
+                   help="stand still at the trajectory's first pose for S seconds before playing it")
     g.add_argument("--return-s", type=float, default=0.0, metavar="S",
                    help="looping: seconds to move back to the first pose (default 0: as long as the trajectory)")
     g = ap.add_argument_group("measurement errors (paper, section 3.2)")
