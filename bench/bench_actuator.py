@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import socket
 import threading
 import time
 import uuid
@@ -28,7 +27,7 @@ from services.actuator.__main__ import BusSink
 from services.actuator.emulator import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.streaming import ActuatorCore, set_fifo_priority, set_realtime_hints
-from services.bus import Bus, make_config
+from services.bus import Bus, make_config, free_port
 
 
 class _Quiet:
@@ -128,10 +127,7 @@ def main(quick: bool = False) -> dict:
     cfg = robot_config.load()
     period = cfg.cycle_s
     channel = f"bench-{uuid.uuid4().hex[:6]}"
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    bus = Bus.open("bench-actuator", make_config(port=port))
+    bus = Bus.open("bench-actuator", make_config(port=free_port()))
     emu = DriveEmulator(cfg, can.Bus(interface="virtual", channel=channel))
     master = DriveMaster(cfg, can.Bus(interface="virtual", channel=channel), FrameTap())
     core = ActuatorCore(cfg, master, _Quiet(BusSink(bus, cfg.joint_names, f"virtual:{channel}")))

@@ -13,7 +13,6 @@ attachment, decode, Meta). The target ratios (RTT <= 1.2x, throughput >= 0.8x) a
 """
 from __future__ import annotations
 
-import socket
 import statistics
 import sys
 import threading
@@ -23,12 +22,7 @@ import zenoh
 
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, make_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.bus import free_port
 
 
 def rtt_raw(a: zenoh.Session, b: zenoh.Session, n: int, decode: bool) -> float:

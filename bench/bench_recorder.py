@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -65,6 +64,7 @@ n = [0]
 def cb(sample): n[0] += 1
 sub = s.declare_subscriber("tsc/**", cb)
 import signal, threading
+from services.bus import free_port
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *a: stop.set())
 print("ready", flush=True)
@@ -72,12 +72,6 @@ stop.wait()
 print(f"received {n[0]}", flush=True)
 s.close()  # an open session keeps the interpreter from exiting
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(consumer_cmd: list[str], rate: float, duration: float, ready: str) -> dict:

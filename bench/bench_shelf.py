@@ -28,6 +28,7 @@ import serial
 from services.bus import Bus, make_config
 from services.shelf import protocol
 from services.shelf.calibration import Calibration, ShelfConfig
+from services.bus import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RATE_HZ = 1000
@@ -216,13 +217,6 @@ def unplug_soak(tmp: Path, unplugs: int) -> dict:
             "counters_equal": bool(st.reconnects == m["vanishes"] and st.frames_good == m["frames_intact"]
                                    and st.gaps == m["expected_gaps"]
                                    and st.frames_bad_crc == m["frames_corrupted"])}
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(quick: bool = False) -> dict:

@@ -16,7 +16,6 @@ Baseline and subject are measured in alternating 0.1 s bursts (2 shared cores: t
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -31,6 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # A raw zenoh queryable that answers every query with a canned SimStepReply (the baseline server).
 RAW_SERVER = r"""
 import sys, zenoh, json, threading
+from services.bus import free_port as _free_port
 port, size = int(sys.argv[1]), int(sys.argv[2])
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
@@ -44,12 +44,6 @@ q = s.declare_queryable("tsc/sim/step", lambda query: query.reply(query.key_expr
 print("raw: ready", flush=True)
 threading.Event().wait()
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _interleaved(fns: dict, seconds: float, burst: float = 0.1) -> dict:

@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import struct
 import threading
 import time
@@ -80,6 +81,13 @@ def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return make_config(args.zenoh_port, args.connect, args.listen, args.zenoh_config)
+
+
+def free_port() -> int:
+    """A free loopback TCP port: a private meeting point for a test's or benchmark's sessions."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 # ---- messages with metadata ------------------------------------------------------------
