@@ -12,6 +12,8 @@ so an agent's history does not depend on which others share the batch.
 """
 from __future__ import annotations
 
+import sys
+
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -257,9 +259,10 @@ class Trainer:
                     if t - steps_window[0] > 1.0:
                         sps = (s - steps_window[1]) / (t - steps_window[0])
                         steps_window = (t, s)
-                    bar.update(1)
+                    # postfix first without a redraw, so update() redraws at most every mininterval
                     bar.set_postfix(agent=int(i), ep=int(self.episode[i]), ret=f"{rec.episode_return:.1f}",
-                                    steps_s=f"{sps:.0f}")
+                                    steps_s=f"{sps:.0f}", refresh=False)
+                    bar.update(1)
             self.wall_s = time.perf_counter() - t_run
             if checkpoint and time.perf_counter() - last_ckpt > checkpoint_every_s:
                 self.save(checkpoint)
@@ -279,8 +282,10 @@ class Trainer:
             return None
         from tqdm import tqdm
         total = self.cfg.episodes * len(self.specs)
+        # Into a log (make up, CI) a redrawn bar becomes one line per update: redraw every 10 s there.
+        interactive = sys.stderr.isatty()
         return tqdm(total=total, initial=int(self.episode.sum()), unit="ep", dynamic_ncols=True,
-                    desc=f"{self.cfg.env_id} x{len(self.specs)}")
+                    mininterval=0.1 if interactive else 10.0, desc=f"{self.cfg.env_id} x{len(self.specs)}")
 
     # ---- the plan: deterministic rollouts ----------------------------------------------------
     def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:
