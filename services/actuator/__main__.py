@@ -127,15 +127,17 @@ def main(args: argparse.Namespace) -> int:
             core.estop(msg.engage, msg.reason)
 
         bus.subscribe("tsc/actuator/estop", on_estop)
+        if args.mode == "plan":
+            # Before bring-up: once "drives operation enabled" is printed, a plan published at that
+            # moment must find us subscribed (a plan arriving early waits for the drives).
+            bus.subscribe("tsc/plan/trajectory", on_plan)
         try:
             core.start()
         except BringUpError as e:
             print(f"actuator: bring-up failed: {e}", file=sys.stderr, flush=True)
             master.close()
             return 2
-        if args.mode == "plan":
-            bus.subscribe("tsc/plan/trajectory", on_plan)
-        else:
+        if args.mode == "mirror":
             bus.subscribe("tsc/twin/joints", on_joints)
             bus.watch_alive(args.mirror_source, lambda name, alive: core.set_source_alive(alive))
         drill = parse_fault_drill(args.fault_drill) if args.fault_drill else None
