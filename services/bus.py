@@ -41,6 +41,7 @@ from schemas import topics
 log = logging.getLogger("tsc.bus")
 
 DEFAULT_PORT = 7447
+DROP_WAIT_US = 50_000
 _ATTACHMENT = struct.Struct("<Qq")  # seq, stamp_ns
 
 
@@ -71,6 +72,11 @@ def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
         hub = f"tcp/127.0.0.1:{port}"
         conf.insert_json5("listen/endpoints", json.dumps([hub, "tcp/127.0.0.1:0", *(listen or [])]))
         conf.insert_json5("connect/endpoints", json.dumps([hub, *(connect or [])]))
+        # DROP streams wait this long (µs) for room in the tx queue before dropping. Zenoh's 1 ms
+        # default is shorter than this machine's 5-20 ms scheduling hiccups, so a starved network
+        # thread cost 200 Hz shelf streams messages under load; 50 ms still never stalls a
+        # producer for long, and sustained congestion still drops (and the recorder counts it).
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US))
         return conf
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
