@@ -230,12 +230,7 @@ class Bus:
             except (DecodeError, topics.UnknownTopic, RuntimeError) as e:
                 self.reject(key, e)
                 return
-            att = sample.attachment
-            seq, stamp = -1, 0
-            if att is not None:
-                raw = att.to_bytes()
-                if len(raw) == 16:
-                    seq, stamp = _unpack(raw)
+            seq, stamp = unpack_attachment(sample.attachment)
             try:
                 callback(msg, Meta(key, seq, stamp, recv_ns))
             except Exception:  # a bug in one handler must not kill the zenoh thread
