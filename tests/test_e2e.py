@@ -149,7 +149,10 @@ def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.launch", "up", "--out-dir", str(tmp_path),
                              "--zenoh-port", str(port), "--budget", BUDGET], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    time.sleep(random.Random().uniform(8, 25))
+    # E2E_CTRL_C_AT=seconds pins the moment, to reproduce a failure CI found at a random one.
+    at = float(os.environ.get("E2E_CTRL_C_AT") or random.Random().uniform(8, 25))
+    print(f"Ctrl-C at {at:.1f} s")
+    time.sleep(at)
     t0 = time.time()
     os.killpg(proc.pid, signal.SIGINT)
     out, _ = proc.communicate(timeout=30)

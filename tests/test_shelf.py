@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 import subprocess
 import sys
 import threading
@@ -301,6 +302,30 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     bad = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="../evil"))
     assert not bad.ok
 
+
+
+def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
+    """Ctrl-C of the whole set reaches the shelf and the take's STOP at the same moment (CI caught the
+    STOP's announcement failing on the closing session). Whichever wins, the take is on disk."""
+    traj = write_trajectory(tmp_path / "move.csv")
+    c = Collector(bus)
+    start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
+    svc = start_service("services.shelf", *service_args(tmp_path))
+    svc.wait_for_output("shelf: connected to")
+    c.wait(lambda c: len(c.joints) >= 50, 10, "joints flowing")
+    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="cut_short")).ok
+    time.sleep(1.0)
+    svc.proc.send_signal(signal.SIGINT)
+    try:
+        reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP, name="cut_short"),
+                         timeout=2.0)
+        assert reply.ok, reply.message  # if the service answered at all, it saved the take
+    except (TimeoutError, RuntimeError):
+        pass  # the service was already gone; it saved the take itself on the way out
+    assert svc.stop() == 0, svc.output()[-3000:]
+    loaded = demo_format.load(tmp_path / "demos" / "cut_short.demo.pb")
+    assert len(loaded.t_s) > 100
+    assert "Traceback" not in svc.output(), svc.output()[-3000:]
 
 
 def test_a_thousand_unplugs_are_all_survived(tmp_path, start_service, bus):

@@ -130,7 +130,9 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
             reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name=name))
             if not reply.ok:
                 raise StageFailed(f"shelf refused to start the take: {reply.message}")
-            stop.wait(args.take_duration)
+            if stop.wait(args.take_duration):
+                # Ctrl-C during the take: the shelf saves what it has as it stops; we don't race it.
+                raise StageFailed("interrupted during the take")
             reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP, name=name))
             take_end = time.monotonic()
             if not reply.ok:
@@ -171,8 +173,9 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
             stage(f"FAILED: {e}")
             return 1 if not stop.is_set() else 130
         except (TimeoutError, RuntimeError) as e:
+            # A service that is itself stopping on the same Ctrl-C may answer with an error.
             stage(f"FAILED: {e}")
-            return 1
+            return 1 if not stop.is_set() else 130
         time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
         if seen.recorder is not None:
             summary["frames_recorded"] = str(seen.recorder.counters.get("written", 0))

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import serial
+import zenoh
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
@@ -206,7 +207,10 @@ class ShelfService:
             self.st.take_name = self.take["name"] if self.take else ""
             msg = tsc.ShelfStatus()
             msg.CopyFrom(self.st)
-        self.pub_status.put(msg)
+        try:
+            self.pub_status.put(msg)
+        except zenoh.ZError:  # the session is closing under a take's STOP; status is not worth a take
+            pass
 
     def sync_parser_counters(self, parser: protocol.FrameParser, base: dict) -> None:
         """Fold the current connection's parser counters into the status."""
@@ -268,8 +272,14 @@ class ShelfService:
                     calibration=self.cal.to_dict() | {"shelf_config": self.shelf.to_dict()},
                     filter=self.fcfg.to_dict(), metadata=meta)
         path = demo.save(Path(self.cfg.demo_dir) / f"{demo.name}{SUFFIX}")
-        self.bus.publish(f"tsc/demo/{demo.name}", demo.to_proto(path=str(path)))
-        self.bus.log(logging.INFO, f"take {demo.name!r}: {len(t_us)} samples, {demo.duration_s:.2f} s -> {path}")
+        saved = f"take {demo.name!r}: {len(t_us)} samples, {demo.duration_s:.2f} s -> {path}"
+        try:
+            self.bus.publish(f"tsc/demo/{demo.name}", demo.to_proto(path=str(path)))
+            self.bus.log(logging.INFO, saved)
+        except zenoh.ZError as e:  # a STOP that races our own shutdown: the file is safe, say so
+            print(f"shelf: {saved} (not announced: {e})", flush=True)
+            return tsc.TakeReply(ok=True, message=f"take {demo.name!r} saved, not announced ({e})",
+                                 path=str(path), samples=len(t_us))
         return tsc.TakeReply(ok=True, message=f"take {demo.name!r} saved", path=str(path), samples=len(t_us))
 
 
