@@ -42,6 +42,7 @@ log = logging.getLogger("tsc.bus")
 
 DEFAULT_PORT = 7447
 DROP_WAIT_US = 50_000
+SUBSCRIBER_QUEUE = 4096   # samples a typed subscription buffers before zenoh applies back-pressure
 _ATTACHMENT = struct.Struct("<Qq")  # seq, stamp_ns
 
 
@@ -217,28 +218,49 @@ class Bus:
         return self.publisher(key).put(msg, stamp_ns)
 
     # subscribing
-    def subscribe(self, keyexpr: str, callback: Callable[[Message, Meta], None]) -> zenoh.Subscriber:
-        """Typed subscription: callback(msg, meta); undecodable payloads are counted and dropped."""
+    def subscribe(self, keyexpr: str, callback: Callable[[Message, Meta], None],
+                  queue: int = SUBSCRIBER_QUEUE) -> zenoh.Subscriber:
+        """Typed subscription: callback(msg, meta), in order, from the subscription's own thread.
 
-        lookup = topics.topic
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            recv_ns = time.time_ns()
-            try:
-                msg = lookup(key).msg.FromString(sample.payload.to_bytes())
-            except (DecodeError, topics.UnknownTopic, RuntimeError) as e:
-                self.reject(key, e)
-                return
-            seq, stamp = unpack_attachment(sample.attachment)
-            try:
-                callback(msg, Meta(key, seq, stamp, recv_ns))
-            except Exception:  # a bug in one handler must not kill the zenoh thread
-                log.exception("%s: handler for %s failed", self.service, key)
-
-        sub = self.session.declare_subscriber(keyexpr, on_sample)
+        Undecodable payloads are counted and dropped. `undeclare()` on the returned subscriber
+        (or closing the bus) ends the thread.
+        """
+        # A FIFO drained by our own thread, not a zenoh callback: 1.5x the messages/s of a callback
+        # (BENCHMARKS.md, bus). The thread must block on `sub.handler.recv()`: blocking on
+        # `sub.recv()` holds a borrow of the subscriber, and undeclaring it then aborts the process.
+        sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(queue))
+        threading.Thread(target=self._drain, args=(keyexpr, sub.handler, callback),
+                         name=f"{self.service} {keyexpr}", daemon=True).start()
         self._entities.append(sub)
         return sub
+
+    def _drain(self, keyexpr: str, handler, callback: Callable[[Message, Meta], None]) -> None:
+        lookup, recv, now_ns, make_meta = topics.topic, handler.recv, time.time_ns, tuple.__new__
+        # A concrete key (the common case) has one type and one key: skip the per-sample key
+        # expression object and registry lookup (0.45 us of a ~3 us message).
+        fixed = None
+        if "*" not in keyexpr:
+            try:
+                fixed = lookup(keyexpr).msg
+            except topics.UnknownTopic:
+                pass  # every sample is rejected below, with the reason
+        while True:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared, or the session closed
+                return
+            recv_ns = now_ns()
+            key = keyexpr if fixed is not None else str(sample.key_expr)
+            try:
+                msg = (fixed or lookup(key).msg).FromString(sample.payload.to_bytes())
+            except (DecodeError, topics.UnknownTopic, RuntimeError) as e:
+                self.reject(key, e)
+                continue
+            seq, stamp = unpack_attachment(sample.attachment)
+            try:
+                callback(msg, make_meta(Meta, (key, seq, stamp, recv_ns)))
+            except Exception:  # a bug in one handler must not end the subscription
+                log.exception("%s: handler for %s failed", self.service, key)
 
     def subscribe_raw(self, keyexpr: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
         sub = self.session.declare_subscriber(keyexpr, callback)
