@@ -17,8 +17,10 @@ from pathlib import Path
 
 import psutil
 
+from services.bus import free_port
+
 ROOT = Path(__file__).resolve().parent.parent
-KEYS = [f"tsc/shelf/status" if i == 0 else f"tsc/log/bench{i}" for i in range(10)]
+KEYS = ["tsc/shelf/status" if i == 0 else f"tsc/log/bench{i}" for i in range(10)]
 
 PUBLISHER = r"""
 import sys, time, struct, zenoh
@@ -64,7 +66,6 @@ n = [0]
 def cb(sample): n[0] += 1
 sub = s.declare_subscriber("tsc/**", cb)
 import signal, threading
-from services.bus import free_port
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *a: stop.set())
 print("ready", flush=True)

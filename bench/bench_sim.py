@@ -25,12 +25,13 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from services.bus import free_port
+
 ROOT = Path(__file__).resolve().parent.parent
 
 # A raw zenoh queryable that answers every query with a canned SimStepReply (the baseline server).
 RAW_SERVER = r"""
 import sys, zenoh, json, threading
-from services.bus import free_port as _free_port
 port, size = int(sys.argv[1]), int(sys.argv[2])
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
@@ -129,7 +130,7 @@ def lockstep(seconds: float) -> dict:
     probe.reset(seed=0)
     o, r, te, tr, info = probe.step(np.zeros(6))
     size = len(tsc.SimStepReply(observation=o.tolist(), reward=r, info_json=json.dumps(info)).SerializeToString())
-    raw_port, sim_port = _free_port(), _free_port()
+    raw_port, sim_port = free_port(), free_port()
     raw = _spawn(["-c", RAW_SERVER, str(raw_port), str(size)], raw_port)
     sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], sim_port)
     try:

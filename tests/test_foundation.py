@@ -1,7 +1,7 @@
 """Foundation: schemas, typed bus, recorder, replay (issue: skeleton, bus, MCAP, make up)."""
 from __future__ import annotations
 
-import json
+import io
 import os
 import signal
 import subprocess
@@ -339,3 +339,30 @@ def test_no_field_names_clash_in_camel_case():
 
     for cls in topics.message_types().values():
         walk(cls.DESCRIPTOR)
+
+
+def test_pyflakes_finds_nothing():
+    """Undefined names and unused imports, everywhere (a bench once imported `free_port` only
+    inside a subprocess's script string, and died with NameError when run). `# noqa` lines
+    (imports kept for their side effect, such as registering the gym envs) are exempt."""
+    from pyflakes import api, reporter
+
+    class Collect(reporter.Reporter):
+        def __init__(self):
+            super().__init__(io.StringIO(), io.StringIO())
+            self.found: list[str] = []
+
+        def flake(self, message):
+            line = Path(message.filename).read_text().splitlines()[message.lineno - 1]
+            if "# noqa" not in line:
+                self.found.append(str(message))
+
+        def syntaxError(self, filename, msg, lineno, offset, text):
+            self.found.append(f"{filename}:{lineno}: {msg}")
+
+    rep = Collect()
+    for top in ("services", "schemas", "twin", "bench", "tests"):
+        for path in sorted((ROOT / top).rglob("*.py")):
+            if "gen" not in path.relative_to(ROOT).parts:
+                api.checkPath(str(path), rep)
+    assert not rep.found, "\n".join(rep.found)

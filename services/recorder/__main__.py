@@ -18,7 +18,6 @@ import logging
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
