@@ -185,6 +185,7 @@ class Bus:
         self.shutdown = threading.Event()
         self._publishers: dict[str, TypedPublisher] = {}
         self._entities: list = []
+        self._drains: list[threading.Thread] = []   # one per typed subscription
         self._token = session.liveliness().declare_token(f"{topics.ALIVE}/{service}")
         self._log_pub: TypedPublisher | None = None
         self._reject_log_at: dict[str, float] = {}
@@ -207,6 +208,13 @@ class Bus:
         except Exception:  # session may already be tearing down
             pass
         self.session.close()
+        # Closing ends every drain thread's recv(); let them return before the interpreter exits.
+        # A daemon thread still inside zenoh's recv() at exit is killed by a forced unwind that
+        # the Rust frames refuse ("FATAL: exception not rethrown", SIGABRT).
+        me = threading.current_thread()
+        for t in self._drains:
+            if t is not me:
+                t.join(2.0)
 
     # publishing
     def publisher(self, key: str) -> TypedPublisher:
@@ -229,8 +237,10 @@ class Bus:
         # (BENCHMARKS.md, bus). The thread must block on `sub.handler.recv()`: blocking on
         # `sub.recv()` holds a borrow of the subscriber, and undeclaring it then aborts the process.
         sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(queue))
-        threading.Thread(target=self._drain, args=(keyexpr, sub.handler, callback),
-                         name=f"{self.service} {keyexpr}", daemon=True).start()
+        t = threading.Thread(target=self._drain, args=(keyexpr, sub.handler, callback),
+                             name=f"{self.service} {keyexpr}", daemon=True)
+        t.start()
+        self._drains.append(t)
         self._entities.append(sub)
         return sub
 

@@ -11,6 +11,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -149,13 +150,30 @@ def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.launch", "up", "--out-dir", str(tmp_path),
                              "--zenoh-port", str(port), "--budget", BUDGET], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    # E2E_CTRL_C_AT=seconds pins the moment, to reproduce a failure CI found at a random one.
-    at = float(os.environ.get("E2E_CTRL_C_AT") or random.Random().uniform(8, 25))
-    print(f"Ctrl-C at {at:.1f} s")
+    lines: list[str] = []
+    recording_opened = threading.Event()
+
+    def read_output():
+        for line in proc.stdout:
+            lines.append(line)
+            if "recorder INFO recording to " in line:
+                recording_opened.set()
+
+    reader = threading.Thread(target=read_output, daemon=True)
+    reader.start()
+    # The moment is counted from the recorder opening its file (before that there is no MCAP to
+    # leave): the other services are then still importing and opening sessions, and 25 s reach
+    # through the take into training. E2E_CTRL_C_AT=seconds pins it, to reproduce a failure CI
+    # found at a random one.
+    assert recording_opened.wait(30), "".join(lines)[-4000:]
+    at = float(os.environ.get("E2E_CTRL_C_AT") or random.Random().uniform(0.0, 25))
+    print(f"Ctrl-C at {at:.2f} s after the recording was opened")
     time.sleep(at)
     t0 = time.time()
     os.killpg(proc.pid, signal.SIGINT)
-    out, _ = proc.communicate(timeout=30)
+    proc.wait(timeout=30)
+    reader.join(10)
+    out = "".join(lines)
     assert time.time() - t0 < 5.0, out[-4000:]
     assert proc.returncode in (0, 130), out[-4000:]
     # Nothing of that run is left behind (the shelf pair carries the port in its link name).
@@ -163,6 +181,8 @@ def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
     assert not leftovers.strip(), f"processes still running: {leftovers}"
     mcap = next(tmp_path.glob("*.mcap"))
     stats = scan(mcap)
-    assert stats.messages > 0 and not stats.error, stats.describe()
+    assert stats.complete and not stats.error, stats.describe()
+    if at >= 8:  # by then every service is up and streaming (the take starts ~5 s in)
+        assert stats.messages > 0, stats.describe()
     check = rerun("mcap", "check", str(mcap), env=rerun_env(tmp_path))
     assert check.returncode == 0, check.stdout[-3000:] + check.stderr[-3000:]

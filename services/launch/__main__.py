@@ -18,17 +18,59 @@ import argparse
 import importlib.util
 import os
 import shlex
+import signal
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import honcho.manager
-from honcho.manager import Manager
 
 ROOT = Path(__file__).resolve().parents[2]
 # Ctrl-C must stop everything within 5 s (issue acceptance): SIGTERM, then SIGKILL after 4 s.
 honcho.manager.KILL_WAIT = 4
+
+
+class Manager(honcho.manager.Manager):
+    """honcho's Manager, safe against a Ctrl-C at any moment of start-up.
+
+    A terminal's Ctrl-C goes to the whole process group. honcho forks one helper per service
+    that ignores SIGINT only once its service is spawned, and a service still importing or
+    opening its Zenoh session dies of it untidily (a KeyboardInterrupt inside zenoh.open aborts
+    the process). So helpers and services start with SIGINT ignored, and only this process
+    acts on it: it sends each service SIGTERM, which every service handles from its first line
+    on (the default action until its handler is installed). A SIGTERM for a service whose pid
+    honcho has not heard of yet is sent once the pid arrives.
+    """
+
+    def _start(self):
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)   # inherited through fork and exec
+        try:
+            super()._start()
+        finally:
+            signal.signal(signal.SIGINT, handler)
+
+    def _killall(self, force=False):
+        for p in self._processes.values():
+            if "returncode" not in p and p.get("pid") is None:
+                p["kill_on_start"] = "SIGKILL" if force else "SIGTERM"
+        live = {n: p for n, p in self._processes.items() if p.get("pid") is not None or "returncode" in p}
+        pending = {n: p for n, p in self._processes.items() if n not in live}
+        self._processes = live          # honcho's _killall reads p['pid'] of every live entry
+        try:
+            super()._killall(force)
+        finally:
+            self._processes = {**live, **pending}
+
+    def _system_print(self, data):
+        super()._system_print(data)
+        # honcho prints "<name> started (pid=N)" right after it learns a pid: the moment to
+        # deliver a stop that came before it.
+        for name, p in self._processes.items():
+            sig = p.pop("kill_on_start", None) if p.get("pid") is not None else None
+            if sig:
+                super()._system_print(f"sending {sig} to {name} (pid {p['pid']}), stopped during start-up\n")
+                (self._procmgr.kill if sig == "SIGKILL" else self._procmgr.terminate)(p["pid"])
 
 
 @dataclass

@@ -15,10 +15,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+
+# `make up`'s Ctrl-C reaches every process at once, maybe while this one is still importing or
+# opening its session. Until the bus takes over, a signal only sets this flag (set before the
+# heavy imports below), and main() still closes the file it has opened: a valid, short MCAP.
+EARLY_STOP = threading.Event()
+if __name__ == "__main__":
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, lambda *_: EARLY_STOP.set())
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -163,9 +173,25 @@ class McapSink:
 def main(cfg: RecorderConfig, zconf: zenoh.Config) -> int:
     run_info = {"config": json.dumps(asdict(cfg)), "git_revision": git_revision(), "host": socket.gethostname(),
                 "started_unix_ns": str(time.time_ns()), "argv": " ".join(sys.argv)}
+    sink = McapSink(cfg, run_info)   # the file exists (header + run metadata) before the session does
+    try:
+        record(sink, cfg, zconf)
+    finally:
+        sink.finish()
+    total_gaps = sum(sink.gaps.gaps.values())
+    print(f"recorder: wrote {sink.written} messages on {len(sink.gaps.received)} channels to "
+          f"{', '.join(map(str, sink.files))}; gaps {total_gaps}, rejected {sum(sink.rejected.values())}", flush=True)
+    for key, n in sorted(sink.gaps.received.items()):
+        print(f"  {key}: {n} messages, {sink.gaps.gaps.get(key, 0)} gaps, {sink.rejected.get(key, 0)} rejected")
+    return 0
+
+
+def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
+    """Bus -> sink until SIGINT/SIGTERM."""
     with Bus.open("recorder", zconf) as bus:
         stop = bus.install_signal_handlers()
-        sink = McapSink(cfg, run_info)
+        if EARLY_STOP.is_set():
+            stop.set()
         # FIFO handlers: zenoh's threads enqueue without taking the GIL; this thread drains them.
         # When a FIFO is full, reliable BLOCK publishers wait instead of losing data.
         subs = [bus.session.declare_subscriber(k, zenoh.handlers.FifoChannel(cfg.queue_capacity)) for k in cfg.topics]
@@ -203,13 +229,6 @@ def main(cfg: RecorderConfig, zconf: zenoh.Config) -> int:
                 time.sleep(0.002)
         for sub in subs:
             sub.undeclare()
-        sink.finish()
-    total_gaps = sum(sink.gaps.gaps.values())
-    print(f"recorder: wrote {sink.written} messages on {len(sink.gaps.received)} channels to "
-          f"{', '.join(map(str, sink.files))}; gaps {total_gaps}, rejected {sum(sink.rejected.values())}", flush=True)
-    for key, n in sorted(sink.gaps.received.items()):
-        print(f"  {key}: {n} messages, {sink.gaps.gaps.get(key, 0)} gaps, {sink.rejected.get(key, 0)} rejected")
-    return 0
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[RecorderConfig, argparse.Namespace]:
