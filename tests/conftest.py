@@ -13,8 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from services.bus import Bus, make_config  # noqa: E402
-from services.bus import free_port
+from services.bus import Bus, free_port, make_config  # noqa: E402
 
 
 @pytest.fixture

@@ -20,8 +20,8 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services.bus import free_port
 from services.replay.recording import read_messages, scan
-from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 BUDGET = os.environ.get("E2E_BUDGET", "600")

@@ -303,7 +303,6 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     assert not bad.ok
 
 
-
 def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     """Ctrl-C of the whole set reaches the shelf and the take's STOP at the same moment (CI caught the
     STOP's announcement failing on the closing session). Whichever wins, the take is on disk."""

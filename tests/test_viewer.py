@@ -323,7 +323,7 @@ def test_serve_gives_a_web_viewer_on_localhost(start_service, tmp_path):
     import socket
     import urllib.request
 
-    from tests.conftest import free_port
+    from services.bus import free_port
     web, grpc = free_port(), free_port()
     p = start_service("services.viewer", "--serve", "--web-port", str(web), "--grpc-port", str(grpc), "--model", "none")
     p.wait_for_output("viewer: listening", timeout=30)

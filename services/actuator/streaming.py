@@ -48,10 +48,10 @@ class StreamConfig:
     watchdog_s: float = 0.050       # mirror stream silence before the drives are held
     status_period_s: float = 0.5    # tsc/actuator/status rate (and at once on every mode change)
     # A drive with no TPDO for this many of our cycles (0.3 s) is treated as lost: the span of a
-    # CANopen heartbeat consumer. 25 (0.1 s) faulted healthy emulated drives whose thread the
-    # 2-core test machine starved while the learner started up.
+    # CANopen heartbeat consumer. Counted in cycles, not seconds, so a stalled host does not fault
+    # the robot. 25 (0.1 s) faulted healthy emulated drives whose thread the 2-core test machine
+    # starved while the learner started up.
     drive_silence_cycles: int = 75
-                                    # (counted in cycles, not seconds: a stalled host must not fault the robot)
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
     rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
     late_s: float = 0.001           # a cycle later than this counts as late

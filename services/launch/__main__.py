@@ -51,26 +51,27 @@ class Manager(honcho.manager.Manager):
             signal.signal(signal.SIGINT, handler)
 
     def _killall(self, force=False):
-        for p in self._processes.values():
-            if "returncode" not in p and p.get("pid") is None:
-                p["kill_on_start"] = "SIGKILL" if force else "SIGTERM"
-        live = {n: p for n, p in self._processes.items() if p.get("pid") is not None or "returncode" in p}
-        pending = {n: p for n, p in self._processes.items() if n not in live}
-        self._processes = live          # honcho's _killall reads p['pid'] of every live entry
-        try:
-            super()._killall(force)
-        finally:
-            self._processes = {**live, **pending}
+        """honcho's, except that a service whose pid has not arrived yet is stopped once it does."""
+        signame = "SIGKILL" if force else "SIGTERM"
+        for name, p in self._processes.items():
+            if "returncode" in p:
+                continue
+            if p.get("pid") is None:
+                p["stop_on_start"] = signame
+            else:
+                self._send(name, p, signame)
 
     def _system_print(self, data):
         super()._system_print(data)
         # honcho prints "<name> started (pid=N)" right after it learns a pid: the moment to
         # deliver a stop that came before it.
         for name, p in self._processes.items():
-            sig = p.pop("kill_on_start", None) if p.get("pid") is not None else None
-            if sig:
-                super()._system_print(f"sending {sig} to {name} (pid {p['pid']}), stopped during start-up\n")
-                (self._procmgr.kill if sig == "SIGKILL" else self._procmgr.terminate)(p["pid"])
+            if p.get("pid") is not None and "stop_on_start" in p:
+                self._send(name, p, p.pop("stop_on_start"), " (stopped during start-up)")
+
+    def _send(self, name: str, p: dict, signame: str, why: str = "") -> None:
+        super()._system_print(f"sending {signame} to {name} (pid {p['pid']}){why}\n")
+        (self._procmgr.kill if signame == "SIGKILL" else self._procmgr.terminate)(p["pid"])
 
 
 @dataclass

@@ -12,9 +12,8 @@ so an agent's history does not depend on which others share the batch.
 """
 from __future__ import annotations
 
-import sys
-
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path

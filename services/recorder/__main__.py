@@ -21,6 +21,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 # `make up`'s Ctrl-C reaches every process at once, maybe while this one is still importing or
 # opening its session. Until the bus takes over, a signal only sets this flag (set before the
@@ -29,9 +32,6 @@ EARLY_STOP = threading.Event()
 if __name__ == "__main__":
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, lambda *_: EARLY_STOP.set())
-from collections import Counter
-from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import zenoh
 from mcap.writer import CompressionType, Writer
