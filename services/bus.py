@@ -171,6 +171,23 @@ class TypedPublisher:
         self._pub.put(payload, attachment=_pack(seq, stamp_ns or time.time_ns()))
         return seq
 
+    def matched(self) -> bool:
+        """True once at least one subscriber somewhere matches this key."""
+        return self._pub.matching_status.matching
+
+    def wait_matched(self, timeout: float = 10.0) -> bool:
+        """Block until a subscriber matches (zenoh's matching status), up to `timeout` s.
+
+        A message put before any subscriber has met the publisher is simply gone; waiting on
+        matching replaces a guessed "let the peers meet" sleep.
+        """
+        deadline = time.monotonic() + timeout
+        while not self.matched():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 

@@ -16,6 +16,26 @@ sys.path.insert(0, str(ROOT))
 from services.bus import Bus, free_port, make_config  # noqa: E402
 
 
+def wait_until(predicate, timeout: float = 20.0, what: str = "condition", interval: float = 0.02):
+    """Poll `predicate()` until it is truthy and return its value; fail naming `what` after `timeout` s.
+
+    Tests wait on an observable fact (a first sample, a counter, liveliness), never on a guessed sleep.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(interval)
+
+
+def wait_matched(publisher, timeout: float = 20.0) -> None:
+    """Wait until a subscriber matches a TypedPublisher (instead of a 'let the peers meet' sleep)."""
+    assert publisher.wait_matched(timeout), f"no subscriber matched {publisher.key} within {timeout} s"
+
+
 @pytest.fixture
 def zenoh_port() -> int:
     return free_port()
