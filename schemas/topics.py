@@ -25,6 +25,43 @@ from schemas.gen import tsc_pb2 as tsc
 
 ROOT = "tsc"
 ALIVE = f"{ROOT}/@alive"  # liveliness tokens tsc/@alive/<service>; not data, never recorded
+ALL = f"{ROOT}/**"        # every stream (the recorder's default)
+
+# ---- every key, named once -------------------------------------------------------------
+# Services import these names; a `"tsc/` literal anywhere else fails tests/test_house.py.
+SHELF_RAW = "tsc/shelf/raw"
+SHELF_JOINTS = "tsc/shelf/joints"
+SHELF_STATUS = "tsc/shelf/status"
+DEMO = "tsc/demo/*"                  # family: one key per take, see demo_key()
+TWIN_JOINTS = "tsc/twin/joints"
+TWIN_TF = "tsc/twin/tf"
+TWIN_SCENE = "tsc/twin/scene"
+TWIN_TASK = "tsc/twin/task"
+SIM_STATUS = "tsc/sim/status"
+LEARNER_STEP = "tsc/learner/step"
+LEARNER_EPISODE = "tsc/learner/episode"
+PLAN = "tsc/plan/trajectory"
+ACTUATOR_COMMAND = "tsc/actuator/command"
+ACTUATOR_FEEDBACK = "tsc/actuator/feedback"
+ACTUATOR_STATUS = "tsc/actuator/status"
+ESTOP = "tsc/actuator/estop"
+CAN_FRAMES = "tsc/can/frames"
+LOG = "tsc/log/*"                    # family: one key per service, see log_key()
+RECORDER_STATUS = "tsc/recorder/status"
+VIEWER_STATUS = "tsc/viewer/status"
+RUN_SUMMARY = "tsc/run/summary"
+# queryables
+SIM_RESET = "tsc/sim/reset"
+SIM_STEP = "tsc/sim/step"
+SHELF_TAKE = "tsc/shelf/take"
+
+
+def demo_key(take: str) -> str:
+    return DEMO.replace("*", take)
+
+
+def log_key(service: str) -> str:
+    return LOG.replace("*", service)
 
 
 @dataclass(frozen=True)
@@ -35,6 +72,7 @@ class Topic:
     reliable: bool             # True: RELIABLE + CongestionControl.BLOCK
     producer: str              # the service that publishes it
     doc: str
+    consumers: tuple[str, ...] = ()  # services that subscribe (the recorder takes every stream)
 
     @property
     def schema_name(self) -> str:
@@ -49,46 +87,47 @@ class Service:
     reply: type[Message]
     server: str
     doc: str
+    clients: tuple[str, ...] = ()    # services that call it
 
 
 TOPICS: tuple[Topic, ...] = (
     # shelf: the potentiometer demonstration shelf
-    Topic("tsc/shelf/raw", tsc.ShelfRaw, 200.0, False, "shelf", "raw 12-bit A/D counts per STM32 frame"),
-    Topic("tsc/shelf/joints", JointStates, 200.0, False, "shelf",
+    Topic(SHELF_RAW, tsc.ShelfRaw, 200.0, False, "shelf", "raw 12-bit A/D counts per STM32 frame"),
+    Topic(SHELF_JOINTS, JointStates, 200.0, False, "shelf",
           "calibrated, Kalman-filtered robot joint angles (rad) and velocities (rad/s)"),
-    Topic("tsc/shelf/status", tsc.ShelfStatus, 1.0, True, "shelf", "link state, frame counters, gaps, rate"),
-    Topic("tsc/demo/*", tsc.Demonstration, None, True, "shelf",
+    Topic(SHELF_STATUS, tsc.ShelfStatus, 1.0, True, "shelf", "link state, frame counters, gaps, rate"),
+    Topic(DEMO, tsc.Demonstration, None, True, "shelf",
           "a finished demonstration take, announced once under its name"),
     # sim: the MuJoCo twin
-    Topic("tsc/twin/joints", JointStates, 8.0, True, "sim", "twin joint positions (rad)"),
-    Topic("tsc/twin/tf", FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
-    Topic("tsc/twin/scene", SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
-    Topic("tsc/twin/task", tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
-    Topic("tsc/sim/status", tsc.ServiceStatus, 1.0, True, "sim",
+    Topic(TWIN_JOINTS, JointStates, 8.0, True, "sim", "twin joint positions (rad)"),
+    Topic(TWIN_TF, FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
+    Topic(TWIN_SCENE, SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
+    Topic(TWIN_TASK, tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
+    Topic(SIM_STATUS, tsc.ServiceStatus, 1.0, True, "sim",
           "sim service counters: resets, steps, errors, mirrored/rejected samples, plans checked/rejected"),
     # learner
-    Topic("tsc/learner/step", tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
-    Topic("tsc/learner/episode", tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time"),
-    Topic("tsc/plan/trajectory", tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)"),
+    Topic(LEARNER_STEP, tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
+    Topic(LEARNER_EPISODE, tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time"),
+    Topic(PLAN, tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)"),
     # actuator: CANopen CiA 402 drives
-    Topic("tsc/actuator/command", JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)"),
-    Topic("tsc/actuator/feedback", JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)"),
-    Topic("tsc/actuator/status", tsc.ActuatorStatus, 2.0, True, "actuator",
+    Topic(ACTUATOR_COMMAND, JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)"),
+    Topic(ACTUATOR_FEEDBACK, JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)"),
+    Topic(ACTUATOR_STATUS, tsc.ActuatorStatus, 2.0, True, "actuator",
           "CiA 402 state per drive, faults, cycle lateness, deadline misses"),
-    Topic("tsc/actuator/estop", tsc.EStop, None, True, "any", "emergency stop: all drives stop at once"),
-    Topic("tsc/can/frames", tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle"),
+    Topic(ESTOP, tsc.EStop, None, True, "any", "emergency stop: all drives stop at once"),
+    Topic(CAN_FRAMES, tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle"),
     # everyone
-    Topic("tsc/log/*", Log, None, True, "any", "service log lines (foxglove.Log)"),
-    Topic("tsc/recorder/status", tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file"),
-    Topic("tsc/viewer/status", tsc.ServiceStatus, 1.0, True, "viewer",
+    Topic(LOG, Log, None, True, "any", "service log lines (foxglove.Log)"),
+    Topic(RECORDER_STATUS, tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file"),
+    Topic(VIEWER_STATUS, tsc.ServiceStatus, 1.0, True, "viewer",
           "live viewer: messages drawn, rejected, gaps, backlog, dropped, lag"),
-    Topic("tsc/run/summary", tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
+    Topic(RUN_SUMMARY, tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
 )
 
 SERVICES: tuple[Service, ...] = (
-    Service("tsc/sim/reset", tsc.SimResetRequest, tsc.SimResetReply, "sim", "lock-step: reset the twin"),
-    Service("tsc/sim/step", tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step"),
-    Service("tsc/shelf/take", tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take"),
+    Service(SIM_RESET, tsc.SimResetRequest, tsc.SimResetReply, "sim", "lock-step: reset the twin"),
+    Service(SIM_STEP, tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step"),
+    Service(SHELF_TAKE, tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take"),
 )
 
 
