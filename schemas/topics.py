@@ -94,40 +94,66 @@ TOPICS: tuple[Topic, ...] = (
     # shelf: the potentiometer demonstration shelf
     Topic(SHELF_RAW, tsc.ShelfRaw, 200.0, False, "shelf", "raw 12-bit A/D counts per STM32 frame"),
     Topic(SHELF_JOINTS, JointStates, 200.0, False, "shelf",
-          "calibrated, Kalman-filtered robot joint angles (rad) and velocities (rad/s)"),
-    Topic(SHELF_STATUS, tsc.ShelfStatus, 1.0, True, "shelf", "link state, frame counters, gaps, rate"),
+          "calibrated, Kalman-filtered robot joint angles (rad) and velocities (rad/s)",
+          consumers=("sim",)),
+    Topic(SHELF_STATUS, tsc.ShelfStatus, 1.0, True, "shelf", "link state, frame counters, gaps, rate",
+          consumers=("launch",)),
     Topic(DEMO, tsc.Demonstration, None, True, "shelf",
-          "a finished demonstration take, announced once under its name"),
+          "a finished demonstration take, announced once under its name",
+          consumers=("learner", "launch")),
     # sim: the MuJoCo twin
-    Topic(TWIN_JOINTS, JointStates, 8.0, True, "sim", "twin joint positions (rad)"),
+    Topic(TWIN_JOINTS, JointStates, 8.0, True, "sim", "twin joint positions (rad)",
+          consumers=("actuator",)),
     Topic(TWIN_TF, FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
     Topic(TWIN_SCENE, SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
-    Topic(TWIN_TASK, tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
+    Topic(TWIN_TASK, tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms",
+          consumers=("launch",)),
     Topic(SIM_STATUS, tsc.ServiceStatus, 1.0, True, "sim",
           "sim service counters: resets, steps, errors, mirrored/rejected samples, plans checked/rejected"),
     # learner
     Topic(LEARNER_STEP, tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
-    Topic(LEARNER_EPISODE, tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time"),
-    Topic(PLAN, tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)"),
+    Topic(LEARNER_EPISODE, tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time",
+          consumers=("launch",)),
+    Topic(PLAN, tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)",
+          consumers=("sim", "actuator", "launch")),
     # actuator: CANopen CiA 402 drives
-    Topic(ACTUATOR_COMMAND, JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)"),
+    Topic(ACTUATOR_COMMAND, JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)",
+          consumers=("launch",)),
     Topic(ACTUATOR_FEEDBACK, JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)"),
     Topic(ACTUATOR_STATUS, tsc.ActuatorStatus, 2.0, True, "actuator",
-          "CiA 402 state per drive, faults, cycle lateness, deadline misses"),
-    Topic(ESTOP, tsc.EStop, None, True, "any", "emergency stop: all drives stop at once"),
-    Topic(CAN_FRAMES, tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle"),
+          "CiA 402 state per drive, faults, cycle lateness, deadline misses",
+          consumers=("launch",)),
+    Topic(ESTOP, tsc.EStop, None, True, "any", "emergency stop: all drives stop at once",
+          consumers=("actuator",)),
+    Topic(CAN_FRAMES, tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle",
+          consumers=("launch",)),
     # everyone
     Topic(LOG, Log, None, True, "any", "service log lines (foxglove.Log)"),
-    Topic(RECORDER_STATUS, tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file"),
+    Topic(RECORDER_STATUS, tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file",
+          consumers=("launch",)),
     Topic(VIEWER_STATUS, tsc.ServiceStatus, 1.0, True, "viewer",
           "live viewer: messages drawn, rejected, gaps, backlog, dropped, lag"),
     Topic(RUN_SUMMARY, tsc.RunSummary, None, True, "launch", "end-of-run summary of `make up`"),
 )
 
+# The links that leave the bus, for the picture: (from, link, to).
+OFF_BUS = (
+    ("human on shelf", "serial, services/shelf/PROTOCOL.md", "shelf"),
+    ("actuator", "CAN, CiA 402 at 4 ms", "drives"),
+    ("recorder", "MCAP", "recordings/*.mcap"),
+    ("recordings/*.mcap", "replay", "the bus, or the viewer offline"),
+)
+
+# Services that take every stream (`tsc/**`) and so are no one topic's listed consumer.
+TAKES_EVERYTHING = ("recorder", "viewer")
+
 SERVICES: tuple[Service, ...] = (
-    Service(SIM_RESET, tsc.SimResetRequest, tsc.SimResetReply, "sim", "lock-step: reset the twin"),
-    Service(SIM_STEP, tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step"),
-    Service(SHELF_TAKE, tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take"),
+    Service(SIM_RESET, tsc.SimResetRequest, tsc.SimResetReply, "sim", "lock-step: reset the twin",
+            clients=("learner",)),
+    Service(SIM_STEP, tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step",
+            clients=("learner",)),
+    Service(SHELF_TAKE, tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take",
+            clients=("launch", "shelf")),
 )
 
 
@@ -185,25 +211,48 @@ def message_types() -> dict[str, type[Message]]:
 
 def markdown_table() -> str:
     """The README's topic table is generated from here (tests check it is up to date)."""
-    rows = ["| key | type | rate | QoS | producer | what |", "|---|---|---|---|---|---|"]
+    rows = ["| key | type | rate | QoS | producer | consumers | what |", "|---|---|---|---|---|---|---|"]
     for t in TOPICS:
         rate = f"{t.rate_hz:g} Hz" if t.rate_hz else "event"
         qos = "reliable, block" if t.reliable else "reliable, drop"
-        rows.append(f"| `{t.key}` | `{t.schema_name}` | {rate} | {qos} | {t.producer} | {t.doc} |")
+        rows.append(f"| `{t.key}` | `{t.schema_name}` | {rate} | {qos} | {t.producer} | "
+                    f"{', '.join(t.consumers) or '-'} | {t.doc} |")
     for s in SERVICES:
         rows.append(f"| `{s.key}` (query) | `{s.request.DESCRIPTOR.full_name}` -> "
-                    f"`{s.reply.DESCRIPTOR.full_name}` | per call | reliable | {s.server} | {s.doc} |")
+                    f"`{s.reply.DESCRIPTOR.full_name}` | per call | reliable | {s.server} | "
+                    f"{', '.join(s.clients)} | {s.doc} |")
     return "\n".join(rows)
 
 
+def picture() -> str:
+    """Who talks to whom, drawn from the producers, consumers and clients above (the README's picture)."""
+    width = max(len(t.key) for t in TOPICS) + 4
+    left = max(len(t.producer) for t in TOPICS) + 1
+    lines = []
+    for producer in dict.fromkeys(t.producer for t in TOPICS):
+        for k, t in enumerate(t for t in TOPICS if t.producer == producer):
+            head = (producer if k == 0 else "").ljust(left)
+            lines.append(f" {head}──{t.key}──".ljust(left + width + 5, "─") + "▶ " + (", ".join(t.consumers) or "·"))
+    lines.append("")
+    for s in SERVICES:
+        for client in s.clients:
+            lines.append(f" {client.ljust(left)}──{s.key}?──".ljust(left + width + 5, "─") + f"▶ {s.server} (query)")
+    lines.append("")
+    lines.append(f" every key {ALL} ──▶ {' and '.join(TAKES_EVERYTHING)}  (· = recorded and viewed only)")
+    for src, link, dst in OFF_BUS:
+        lines.append(f" {src} ──{link}──▶ {dst}")
+    return "\n".join(lines)
+
+
 def update_readme(path: str) -> None:
-    """Rewrite the table between the README's topics markers (`python -m schemas.topics --readme`)."""
+    """Rewrite the README's generated sections (`python -m schemas.topics --readme README.md`)."""
     import re
     text = open(path).read()
-    begin = "<!-- SECTION:topics (generated: python -m schemas.topics --readme README.md) -->"
-    pattern = re.compile(r"<!-- SECTION:topics[^>]*-->.*?<!-- /SECTION:topics -->", re.S)
-    new = f"{begin}\n{markdown_table()}\n<!-- /SECTION:topics -->"
-    open(path, "w").write(pattern.sub(lambda _: new, text, count=1))
+    for name, body in (("topics", markdown_table()), ("picture", f"```\n{picture()}\n```")):
+        begin = f"<!-- SECTION:{name} (generated: python -m schemas.topics --readme README.md) -->"
+        pattern = re.compile(rf"<!-- SECTION:{name}[^>]*-->.*?<!-- /SECTION:{name} -->", re.S)
+        text = pattern.sub(lambda _: f"{begin}\n{body}\n<!-- /SECTION:{name} -->", text, count=1)
+    open(path, "w").write(text)
 
 
 if __name__ == "__main__":
@@ -211,4 +260,4 @@ if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--readme":
         update_readme(sys.argv[2])
     else:
-        print(markdown_table())
+        print(picture(), markdown_table(), sep="\n\n")

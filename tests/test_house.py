@@ -77,3 +77,18 @@ def test_the_key_literal_check_can_fail(tmp_path):
     finally:
         rel.unlink()
     assert [f.split(": ", 1)[1] for f in found] == ["'tsc/plan/trajectory'", "'tsc/log/{...}'"], found
+
+
+def test_readme_picture_is_generated_from_the_registry():
+    from schemas import topics
+    readme = (ROOT / "README.md").read_text()
+    assert topics.picture() in readme, "README picture is stale: run `python -m schemas.topics --readme README.md`"
+
+
+def test_every_producer_consumer_and_client_is_a_service():
+    from schemas import topics
+    services = {p.name for p in (ROOT / "services").iterdir() if (p / "__main__.py").exists()}
+    named = {t.producer for t in topics.TOPICS} | {c for t in topics.TOPICS for c in t.consumers}
+    named |= {s.server for s in topics.SERVICES} | {c for s in topics.SERVICES for c in s.clients}
+    named |= set(topics.TAKES_EVERYTHING)
+    assert named - {"any"} <= services, sorted(named - {"any"} - services)
