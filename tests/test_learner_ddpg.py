@@ -6,6 +6,7 @@ import argparse
 
 import numpy as np
 import pytest
+import scipy.stats
 import torch
 
 from services.learner.config import add_config_args, config_from_args, load_config
@@ -36,20 +37,31 @@ def random_batch(agent: BatchedDDPG, n: int, b: int, seed: int = 0):
 # ---- OU noise (eq. 5) ------------------------------------------------------------------------
 
 def test_ou_noise_statistics():
-    theta, sigma, steps = 0.15, 0.3, 40000
+    """Mean, std, lag-1 autocorrelation and independence of the discretised OU process (an AR(1)
+    with a = 1 - theta dt), each within 4 standard errors of ITS estimator for this many
+    autocorrelated samples (fixed seeds, so the check is deterministic; 4 SE is what a correct
+    process passes with any seed, and what a wrong theta, sigma or a shared rng fails)."""
+    theta, sigma, steps, burn = 0.15, 0.3, 40000, 1000
     ou = OUNoise([np.random.default_rng(1), np.random.default_rng(2)], 2, theta=theta, sigma=sigma)
-    xs = np.stack([ou.sample() for _ in range(steps)])[1000:]       # (T, agents, dims), burn-in dropped
-    expected_std = sigma / np.sqrt(1 - (1 - theta) ** 2)
-    assert np.allclose(xs.mean(axis=0), 0.0, atol=0.1 * expected_std * 3)
-    assert np.allclose(xs.std(axis=0), expected_std, rtol=0.08)
+    xs = np.stack([ou.sample() for _ in range(steps)])[burn:]       # (T, agents, dims), burn-in dropped
+    n, a = len(xs), 1 - theta
+    expected_std = sigma / np.sqrt(1 - a ** 2)
     assert np.allclose(ou.stationary_std(), expected_std)
-    # mean reversion: lag-1 autocorrelation of the AR(1) is 1 - theta dt
-    a = xs[:, 0, 0]
-    lag1 = np.corrcoef(a[:-1], a[1:])[0, 1]
-    assert lag1 == pytest.approx(1 - theta, abs=0.02)
+    # Standard errors of the estimators over an AR(1) series of n samples (Bartlett's formulas):
+    se_mean = expected_std * np.sqrt((1 + a) / ((1 - a) * n))              # sample mean
+    se_std_rel = np.sqrt((1 + a ** 2) / ((1 - a ** 2) * 2 * n))             # sample std, relative
+    se_lag1 = np.sqrt((1 - a ** 2) / n)                                     # lag-1 autocorrelation
+    se_cross = np.sqrt((1 + a ** 2) / ((1 - a ** 2) * n))                   # corr of two independent AR(1)
+    assert se_mean < 0.02 * expected_std and se_std_rel < 0.01              # the bounds below are tight
+    assert np.abs(xs.mean(axis=0)).max() < 4 * se_mean
+    assert np.abs(xs.std(axis=0) / expected_std - 1).max() < 4 * se_std_rel
+    for i in range(2):
+        for j in range(2):
+            x = xs[:, i, j]
+            assert np.corrcoef(x[:-1], x[1:])[0, 1] == pytest.approx(a, abs=4 * se_lag1)
     # independent agents and dimensions
-    assert abs(np.corrcoef(xs[:, 0, 0], xs[:, 1, 0])[0, 1]) < 0.1
-    assert abs(np.corrcoef(xs[:, 0, 0], xs[:, 0, 1])[0, 1]) < 0.1
+    assert abs(np.corrcoef(xs[:, 0, 0], xs[:, 1, 0])[0, 1]) < 4 * se_cross
+    assert abs(np.corrcoef(xs[:, 0, 0], xs[:, 0, 1])[0, 1]) < 4 * se_cross
 
 
 def test_ou_noise_reverts_to_mean_and_masks_agents():
@@ -78,16 +90,23 @@ def test_replay_ring_buffer_and_uniform_sampling():
     assert stored0 == set(range(30, 80))
     assert set(rp.obs[1, :, 0].int().tolist()) == set(range(1020, 1070))
     counts = np.zeros(80)
-    for _ in range(400):
+    draws = 2000
+    for _ in range(draws):
         b = rp.sample(np.array([32, 8]), both)
-        counts[b.obs[0, :, 0].int().numpy()] += 1
+        np.add.at(counts, b.obs[0, :, 0].int().numpy(), 1)      # repeats within a batch count too
         # transitions stay whole: reward and next state belong to the sampled state
         assert torch.equal(b.rew[0, :, 0], b.obs[0, :, 0])
         assert torch.equal(b.next_obs[0], b.obs[0] + 1)
         assert b.weight[1, :8].sum().item() == pytest.approx(1.0) and b.weight[1, 8:].sum().item() == 0.0
     assert counts[:30].sum() == 0                          # overwritten ones are gone
-    freq = counts[30:] / counts[30:].sum()
-    assert np.abs(freq - 1 / 50).max() < 0.3 / 50 * 3      # uniform within sampling noise
+    # Uniform over the 50 stored: N = 64000 draws, each slot binomial(N, 1/50) with a relative
+    # standard error of sqrt((1 - p) / (N p)) = 2.8 %. Every slot within 4.5 SE (13 %; 50 slots
+    # exceed it by chance with p < 4e-4), and the whole histogram passes a chi-square test.
+    n_draws, p = draws * 32, 1 / 50
+    assert counts[30:].sum() == n_draws
+    rel_se = np.sqrt((1 - p) / (n_draws * p))
+    assert np.abs(counts[30:] / (n_draws * p) - 1).max() < 4.5 * rel_se
+    assert scipy.stats.chisquare(counts[30:]).pvalue > 1e-3
 
 
 def test_replay_masked_agent_draws_nothing():
@@ -254,18 +273,61 @@ def test_learns_pendulum_a_little():
     assert after > before + 300, (before, after)
 
 
-def test_checkpoint_resume_continues(tmp_path):
-    cfg = load_config("pendulum", episodes=2, seeds=[0, 1], learning_starts=50)
-    ckpt = tmp_path / "run.pt"
-    t1 = Trainer(cfg, agent_specs(cfg), [make_env(cfg, True) for _ in range(2)])
-    t1.run(checkpoint=ckpt)
-    t2 = Trainer(cfg.replace(episodes=3), agent_specs(cfg), [make_env(cfg, True) for _ in range(2)])
-    t2.load(ckpt)
-    assert torch.equal(t2.agent.actor[0], t1.agent.actor[0].detach())
-    assert len(t2.records) == 4
-    t2.run()
-    assert t2.episode.tolist() == [3, 3] and len(t2.records) == 6
-    assert t2.total_steps.tolist() == [600, 600]
+def _learning_state(t: Trainer) -> dict:
+    """Everything a resumed run must carry on with: weights, targets, Adam moments and step counts,
+    replay memory (contents, pointers, sampling rng), OU noise (state, sigma, rng), counters."""
+    ag, rp = t.agent.state_dict(), t.replay.state_dict()
+    out = {f"{k}{j}": p for k in ("actor", "critic", "actor_target", "critic_target") for j, p in enumerate(ag[k])}
+    for k in ("actor_opt", "critic_opt"):
+        out.update({f"{k}.m{j}": p for j, p in enumerate(ag[k]["m"])})
+        out.update({f"{k}.v{j}": p for j, p in enumerate(ag[k]["v"])})
+        out[f"{k}.step"] = ag[k]["step"]
+    out.update({f"replay.{k}": rp[k] for k in ("obs", "act", "rew", "next_obs", "done")})
+    out.update({f"replay.{k}": torch.from_numpy(rp[k]) for k in ("ptr", "size")})
+    out.update({"noise.x": torch.from_numpy(t.noise.x), "noise.sigma": torch.from_numpy(t.noise.sigma),
+                "episode": torch.from_numpy(t.episode), "total_steps": torch.from_numpy(t.total_steps),
+                "updates": torch.from_numpy(t.updates)})
+    return out
+
+
+def test_resume_after_two_episodes_equals_three_straight(tmp_path):
+    """2 episodes, checkpoint, a fresh process-like Trainer resumes for 1 more == 3 episodes straight,
+    bit for bit: every tensor of the learning state, both rng streams and every episode's return."""
+    cfg = load_config("exp2", episodes=3, seeds=[0, 1], max_episode_steps=30, learning_starts=20, hidden=16)
+
+    def trainer(c):
+        return Trainer(c, agent_specs(c), [make_env(c, True) for _ in c.seeds])
+
+    straight = trainer(cfg)
+    straight.run()
+    first = trainer(cfg.replace(episodes=2))
+    first.run(checkpoint=tmp_path / "run.pt")
+    resumed = trainer(cfg)
+    resumed.load(tmp_path / "run.pt")
+    assert resumed.episode.tolist() == [2, 2] and len(resumed.records) == 4
+    resumed.run()
+    assert straight.updates.tolist() == [71, 71]          # 90 steps, an update at each of steps 20..90
+    a, b = _learning_state(straight), _learning_state(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"{k} differs after resume"
+    for x, y in zip(straight.noise.rngs + straight.replay.rngs, resumed.noise.rngs + resumed.replay.rngs):
+        assert x.bit_generator.state == y.bit_generator.state
+    assert [(r.agent, r.episode, r.episode_return, r.reward_terms) for r in straight.records] == \
+        [(r.agent, r.episode, r.episode_return, r.reward_terms) for r in resumed.records]
+    # and the checkpoint is not a no-op: a run that did NOT resume differs
+    fresh = trainer(cfg.replace(episodes=1))
+    fresh.run()
+    assert not torch.equal(_learning_state(fresh)["actor0"], a["actor0"])
+
+
+def test_resume_refuses_a_checkpoint_of_other_agents(tmp_path):
+    cfg = load_config("pendulum", episodes=1, seeds=[0], max_episode_steps=10, learning_starts=5, hidden=8)
+    t = Trainer(cfg, agent_specs(cfg), [make_env(cfg, True)])
+    t.run(checkpoint=tmp_path / "run.pt")
+    other = cfg.replace(seeds=[1])
+    with pytest.raises(ValueError, match="other agents"):
+        Trainer(other, agent_specs(other), [make_env(other, True)]).load(tmp_path / "run.pt")
 
 
 def test_config_every_field_overridable_from_cli():

@@ -40,8 +40,23 @@ def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
         assert [s["seed"] for s in seeds] == [0, 1]
         for s in seeds:
             assert np.isfinite(s["final_episode_return"]) and s["steps"] > 0 and s["wall_s"] > 0
-            if experiment == "exp2":
-                assert -90.5 <= s["final_wheel_deg"] <= 90.5 and s["final_palm_dist_m"] >= 0
+    if experiment == "exp2":
+        # The summary's wheel angle and palm distances are the trained policy's, not a default: replay
+        # each agent's rollout actions through a fresh twin env and land on the same figures exactly.
+        import gymnasium as gym
+
+        import twin.envs  # noqa: F401
+        rollouts = json.loads((out / "rollouts.json").read_text())
+        rows = {(v, s["seed"]): s for v in ("tsc", "vanilla") for s in summary["variants"][v]["seeds"]}
+        for ro in rollouts:
+            env = gym.make("tsc/BHRSteer-v0", task="steer_left_30", max_episode_steps=40)
+            env.reset(seed=ro["seed"] + 10_000_000)
+            for a in ro["actions"]:
+                info = env.step(np.array(a))[4]
+            row = rows[(ro["label"], ro["seed"])]
+            assert row["final_wheel_deg"] == info["wheel_deg"] == ro["final"]["wheel_deg"]
+            assert row["final_palm_dist_m"] == info["palm_dist_left_m"] + info["palm_dist_right_m"] > 0
+            assert row["policy_return"] == pytest.approx(ro["return"])
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["experiment"] == experiment and len(cfg["agents"]) == 4
     rows = experiments.read_episodes_csv(out / "episodes.csv")
