@@ -27,7 +27,7 @@ import serial
 
 from services.bus import Bus, make_config
 from services.shelf import protocol
-from services.shelf.calibration import Calibration, ShelfConfig
+from twin.shelf_model import Calibration, ShelfConfig
 from services.bus import free_port
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.gen import tsc_pb2 as tsc
-from services.shelf.calibration import Calibration, Converter, ShelfConfig
+from twin.shelf_model import Calibration, Converter, ShelfConfig
 from twin import demo as demo_format
 from twin.robot import BHR_JOINTS
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from services.shelf import protocol
-from services.shelf.calibration import (Calibration, Converter, NotStill, ShelfConfig, capture_zero,
-                                        robot_to_shelf_deg, shelf_deg_to_counts)
+from twin.shelf_model import (Calibration, Converter, NotStill, ShelfConfig, capture_zero,
+                              robot_to_shelf_deg, shelf_deg_to_counts)
 from services.shelf.kalman import FilterConfig, JointFilter
 
 

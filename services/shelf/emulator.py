@@ -12,10 +12,14 @@ calibration can be captured. On top it adds what the paper blames for measuremen
 rail) and link faults (corrupted bytes, malformed headers, line garbage, dropped frames, the
 device vanishing and coming back). Everything is seeded. `--truth` writes the demonstrator's
 true angles per frame, `--manifest` the exact number of each fault injected, so tests can
-score the acquisition service against them.
+score the acquisition service against them. The counts come from the emulator's own model of
+the built boards (`BOARDS` below), not from the service's shelf configs or calibration code, so
+a sign, offset or gain error there shows up against `--truth` instead of cancelling out.
 
 A vanish models a bus-powered board being unplugged: the pty (and `--link`) disappears, and
 the board that comes back has rebooted (sequence and clock from 0, idle until START).
+`--reboot-after` resets the MCU with the link up (a UART bridge stays enumerated), and
+`--stall-after` stops the frames for a while with the device clock running on.
 """
 from __future__ import annotations
 
@@ -41,9 +45,7 @@ from scipy.interpolate import make_interp_spline
 
 from services.bus import setup_logging
 from services.shelf import protocol
-from services.shelf.calibration import (SHELVES_DIR, Calibration, ShelfConfig, robot_to_shelf_deg,
-                                        shelf_deg_to_counts)
-from twin.robot import BHR_JOINTS
+from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 
 log = logging.getLogger("tsc.shelf.emulator")
 
@@ -79,6 +81,11 @@ class EmulatorConfig:
     vanish_for_s: float = 0.5         # how long it stays away
     vanish_count: int = 0             # unplug after every vanish_frames frames, this many times
     vanish_frames: int = 1000
+    drain_settle_s: float = 0.2       # burst unplugs: the host's queue must read empty this long first
+    stall_after_s: float = 0.0        # streaming this long, the firmware stalls once (0: never) ...
+    stall_for_s: float = 0.8          # ... sending nothing for this long; clock and sequence run on
+    reboot_after_s: float = 0.0       # streaming this long, the MCU resets in place once (0: never):
+                                      # link up, seq and clock from 0, power-up rate, idle until START
     autostart: bool = False           # stream without waiting for START (not what firmware does)
     burst: bool = False               # no pacing: frames as fast as the link takes them
     frames: int = 0                   # stop after this many generated frames (0: run forever)
@@ -98,10 +105,96 @@ class Manifest:
     expected_bytes_skipped: int = 0   # garbage + tails of frames whose channel count was damaged
     dead_spot_samples: int = 0        # rail readings of mapped channels in intact frames
     vanishes: int = 0
+    stalls: int = 0
+    resets: int = 0                   # in-place reboots (the link stayed up)
     commands: dict = field(default_factory=dict)
 
     expected_gaps: int = 0            # lost frames between two intact ones of the same boot
     undetectable_losses: int = 0      # lost before a boot's first / after its last intact frame
+
+
+# ---- the boards as built ----------------------------------------------------------------
+# The emulator's own model of the hardware, written from its description (paper, section 3.2;
+# Table 3 for the robot's conventions) and deliberately NOT from twin/shelves/*.json or
+# twin.shelf_model: those are what the service converts with, and the tests score the service's
+# angles against this model's truth. A sign, offset, gain or wiring error in the configs or the
+# calibration code therefore shows as a wrong angle instead of cancelling out.
+
+POT_TRAVEL_DEG = 300.0               # single-turn potentiometers: 300 deg of electrical travel
+ADC_STEPS = 4096                     # over the 12-bit A/D's full scale
+GAIN_DEG_PER_COUNT = POT_TRAVEL_DEG / ADC_STEPS  # 0.07324 deg per count
+
+
+@dataclass(frozen=True)
+class Pot:
+    """One potentiometer as mounted on the frame."""
+    joint: str                       # anatomical joint it measures (0 at the shelf's zero pose)
+    zero_count: int                  # A/D reading at the zero pose, as mounted (before wear and drift)
+    rising: bool                     # counts rise as the anatomical angle grows (False: mounted mirrored)
+    robot: tuple[str, float, float] | None = None  # (robot joint, robot deg at shelf 0, robot deg per shelf deg)
+
+
+# Table 3: pitch is positive downwards and the robot's 0 pose has the upper arms lifted 30 deg
+# forwards and the forearms raised 70 deg, so arms drooping (shelf 0) is pitch +30 / +70 and a
+# flexion of x deg lowers the pitch by x; Joint 2 (roll) is positive away from the trunk on both
+# arms, as abduction is.
+_SHOULDER_PITCH_AT_ZERO, _ELBOW_PITCH_AT_ZERO = 30.0, 70.0
+BOARDS: dict[str, tuple[Pot, ...]] = {
+    "default": (  # the paper's 20-DOF frame; the right side's pots are mostly mounted mirrored
+        Pot("l_shoulder_flexion", 1000, True, ("l_shoulder_pitch", _SHOULDER_PITCH_AT_ZERO, -1.0)),
+        Pot("l_shoulder_abduction", 2000, False, ("l_shoulder_roll", 0.0, 1.0)),
+        Pot("l_shoulder_rotation", 2048, True),
+        Pot("l_elbow_flexion", 700, True, ("l_elbow_pitch", _ELBOW_PITCH_AT_ZERO, -1.0)),
+        Pot("l_forearm_rotation", 2048, True),
+        Pot("l_wrist_flexion", 2048, True),
+        Pot("r_shoulder_flexion", 3100, False, ("r_shoulder_pitch", _SHOULDER_PITCH_AT_ZERO, -1.0)),
+        Pot("r_shoulder_abduction", 1200, True, ("r_shoulder_roll", 0.0, 1.0)),
+        Pot("r_shoulder_rotation", 2048, False),
+        Pot("r_elbow_flexion", 3400, False, ("r_elbow_pitch", _ELBOW_PITCH_AT_ZERO, -1.0)),
+        Pot("r_forearm_rotation", 2048, False),
+        Pot("r_wrist_flexion", 2048, False),
+        Pot("torso_yaw", 2048, True),
+        Pot("neck_yaw", 2048, True),
+        Pot("l_hip_flexion", 1500, True),
+        Pot("l_knee_flexion", 1000, True),
+        Pot("l_ankle_flexion", 2048, True),
+        Pot("r_hip_flexion", 2600, False),
+        Pot("r_knee_flexion", 3100, False),
+        Pot("r_ankle_flexion", 2048, False),
+    ),
+    # exp1's planar arm: one pot per joint, mid-scale at 0, the joint angle itself
+    "planar": tuple(Pot(f"{j[-1]}_flexion", 2048, True, (j, 0.0, 1.0)) for j in PLANAR_JOINTS),
+}
+
+
+class BoardModel:
+    """robot-convention degrees <-> true shelf degrees <-> ideal counts, for one built board."""
+
+    def __init__(self, shelf_id: str):
+        if shelf_id not in BOARDS:
+            raise ValueError(f"no emulated board {shelf_id!r} (built: {sorted(BOARDS)})")
+        self.shelf_id, self.pots = shelf_id, BOARDS[shelf_id]
+        self.n_channels = len(self.pots)
+        self.by_robot = {p.robot[0]: (ch, p.robot[1], p.robot[2]) for ch, p in enumerate(self.pots) if p.robot}
+        self.mapped = np.array(sorted(ch for ch, _, _ in self.by_robot.values()), dtype=int)
+        self.zero_count = np.array([p.zero_count for p in self.pots], dtype=float)
+        self.direction = np.array([1.0 if p.rising else -1.0 for p in self.pots])
+
+    @property
+    def joint_names(self) -> list[str]:
+        return list(self.by_robot)
+
+    def robot_at_zero_pose(self, joint: str) -> float:
+        return self.by_robot[joint][1] if joint in self.by_robot else 0.0
+
+    def shelf_deg(self, joints: list[str], robot_deg: np.ndarray) -> np.ndarray:
+        """(T, len(joints)) robot degrees -> (T, channels) shelf degrees; others stay at the zero pose."""
+        robot_deg = np.atleast_2d(np.asarray(robot_deg, dtype=float))
+        shelf = np.zeros((len(robot_deg), self.n_channels))
+        for i, j in enumerate(joints):
+            ch, at_zero, per_deg = self.by_robot[j]
+            shelf[:, ch] = (robot_deg[:, i] - at_zero) / per_deg
+        return shelf
 
 
 # ---- the demonstrator ------------------------------------------------------------------
@@ -139,21 +232,16 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
 class Demonstrator:
     """True shelf angles (degrees, per channel) at any time since the board started streaming."""
 
-    def __init__(self, shelf: ShelfConfig, joints: list[str], t: np.ndarray, robot_deg: np.ndarray,
+    def __init__(self, board: BoardModel, joints: list[str], t: np.ndarray, robot_deg: np.ndarray,
                  cfg: EmulatorConfig):
-        self.shelf, self.cfg, self.joints = shelf, cfg, joints
+        self.board, self.cfg, self.joints = board, cfg, joints
         self.duration = float(t[-1])
         k = min(3, len(t) - 1)
         self.spline = make_interp_spline(t, robot_deg, k=k)  # scipy B-spline through the samples
         self.start = robot_deg[0]
         self.last = robot_deg[-1]
-        self.zero_robot = np.array([self._zero_pose_robot(j) for j in joints])
-
-    def _zero_pose_robot(self, joint: str) -> float:
-        for c in self.shelf.mapped:
-            if c.joint == joint:
-                return c.offset_deg  # shelf 0 (arms drooping) in robot convention
-        return 0.0
+        # shelf 0 (arms drooping) in robot convention
+        self.zero_robot = np.array([board.robot_at_zero_pose(j) for j in joints])
 
     def robot_deg(self, t: np.ndarray) -> np.ndarray:
         """(T, joints) robot-convention degrees at times t (s) of the timeline."""
@@ -186,7 +274,7 @@ class Demonstrator:
         return out
 
     def shelf_deg(self, t) -> np.ndarray:
-        return robot_to_shelf_deg(self.shelf, self.joints, self.robot_deg(t))
+        return self.board.shelf_deg(self.joints, self.robot_deg(t))
 
     def played_range_shelf(self) -> tuple[np.ndarray, np.ndarray]:
         grid = self.shelf_deg(np.linspace(0, self.cfg.hold_zero_s + self.cfg.ramp_s + self.duration, 2000))
@@ -196,40 +284,41 @@ class Demonstrator:
 class Sensor:
     """The potentiometers and the A/D: true angles -> 12-bit counts with the paper's errors."""
 
-    def __init__(self, shelf: ShelfConfig, cfg: EmulatorConfig, rng: np.random.Generator,
+    def __init__(self, board: BoardModel, cfg: EmulatorConfig, rng: np.random.Generator,
                  played: tuple[np.ndarray, np.ndarray]):
-        self.shelf, self.cfg, self.rng = shelf, cfg, rng
-        n = shelf.n_channels
-        nominal = Calibration.nominal(shelf)
-        # The board's true zero differs from the factory value: what `calibrate` must find.
-        zero = np.array(nominal.zero_count) + rng.uniform(-cfg.zero_offset_counts, cfg.zero_offset_counts, n)
+        self.board, self.cfg, self.rng = board, cfg, rng
+        n = board.n_channels
+        # The board's true zero differs from where the pot was mounted: what `calibrate` must find.
+        self.zero = board.zero_count + rng.uniform(-cfg.zero_offset_counts, cfg.zero_offset_counts, n)
         # A gain error is what a zero-pose calibration cannot fix (the paper's worn resistor discs and
         # shelf/arm length mismatch); drawn after the zeros so --gain-error leaves them as they were.
-        gain = np.array(nominal.gain_deg_per_count) * (1 + rng.uniform(-cfg.gain_error, cfg.gain_error, n))
-        self.true_cal = Calibration(shelf.shelf_id, list(zero), list(gain), nominal.direction,
-                                    method="emulator truth")
+        self.gain = GAIN_DEG_PER_COUNT * (1 + rng.uniform(-cfg.gain_error, cfg.gain_error, n))
+        # counts = zero + direction * shelf_deg / gain  (the pot's wiper is linear over its travel)
+        self.counts_per_deg = board.direction / self.gain
+        self.true_calibration = {"shelf_id": board.shelf_id, "zero_count": self.zero.tolist(),
+                                 "gain_deg_per_count": self.gain.tolist(),
+                                 "direction": board.direction.astype(int).tolist(), "method": "emulator truth"}
         self.vib_hz = rng.uniform(*cfg.vibration_hz, n)
         self.vib_phase = rng.uniform(0, 2 * np.pi, n)
         self.spots: list[tuple[int, float, float]] = []  # (channel, lo_deg, hi_deg)
         lo, hi = played
-        for c in shelf.mapped:
+        for ch in board.mapped:
             for _ in range(cfg.dead_spots):
                 # Worn where the joint works: inside the played range, clear of the zero pose so a
                 # still calibration capture is not on a worn spot.
-                a, b = lo[c.channel], hi[c.channel]
+                a, b = lo[ch], hi[ch]
                 if b - a < 4 * cfg.dead_spot_width_deg:
                     continue
                 centre = rng.uniform(a + (b - a) * 0.2, b - (b - a) * 0.2)
-                self.spots.append((c.channel, centre - cfg.dead_spot_width_deg / 2,
+                self.spots.append((int(ch), centre - cfg.dead_spot_width_deg / 2,
                                    centre + cfg.dead_spot_width_deg / 2))
-        self.mapped = np.array([c.channel for c in shelf.mapped], dtype=int)
 
     def counts(self, t_s: float, shelf_deg: np.ndarray) -> tuple[np.ndarray, int]:
         """(counts per channel, how many mapped channels read the rail)."""
         cfg = self.cfg
         measured = (shelf_deg + self.rng.normal(0.0, cfg.noise_deg, len(shelf_deg))
                     + cfg.vibration_deg * np.sin(2 * np.pi * self.vib_hz * t_s + self.vib_phase))
-        c = np.clip(np.rint(shelf_deg_to_counts(self.true_cal, measured)), 0, protocol.COUNT_MAX)
+        c = np.clip(np.rint(self.zero + measured * self.counts_per_deg), 0, protocol.COUNT_MAX)
         on_rail = set()
         for ch, lo, hi in self.spots:
             if lo <= shelf_deg[ch] <= hi:
@@ -334,9 +423,9 @@ class SerialPortLink:
 class Board:
     """Firmware state machine + fault injection, writing frames into a link."""
 
-    def __init__(self, shelf: ShelfConfig, demo: Demonstrator, sensor: Sensor, cfg: EmulatorConfig,
+    def __init__(self, demo: Demonstrator, sensor: Sensor, cfg: EmulatorConfig,
                  rng: np.random.Generator, link, truth_path: str | None):
-        self.shelf, self.demo, self.sensor, self.cfg, self.rng, self.link = shelf, demo, sensor, cfg, rng, link
+        self.demo, self.sensor, self.cfg, self.rng, self.link = demo, sensor, cfg, rng, link
         self.m = Manifest()
         self.rate_hz = float(cfg.rate_hz)
         self.streaming = cfg.autostart
@@ -386,7 +475,7 @@ class Board:
         cfg, rng, m = self.cfg, self.rng, self.m
         t = self.timeline_s
         robot = self.demo.robot_deg(t)
-        true_shelf = robot_to_shelf_deg(self.shelf, self.demo.joints, robot)[0]
+        true_shelf = self.demo.board.shelf_deg(self.demo.joints, robot)[0]
         counts, rail = self.sensor.counts(t, true_shelf)
         frame = bytearray(protocol.samples(self.seq, self.clock_us, counts))
         m.frames_generated += 1
@@ -440,6 +529,11 @@ class Board:
         self.clock_us += period_us
         self.timeline_s += period_us / 1e6
 
+    def skip(self, seconds: float) -> None:
+        """A stall: no samples taken, the device clock (and the demonstrator) run on."""
+        self.clock_us += int(round(seconds * 1e6))
+        self.timeline_s += seconds
+
     def reboot(self) -> None:
         self.m.undetectable_losses += self._lost_since_intact
         self._lost_since_intact = 0
@@ -489,10 +583,12 @@ def main(args: argparse.Namespace) -> int:
         dead_spot_width_deg=args.dead_spot_width_deg, corrupt_rate=args.corrupt_rate,
         malformed_rate=args.malformed_rate, garbage_rate=args.garbage_rate, drop_rate=args.drop_rate,
         vanish_every_s=args.vanish_every, vanish_for_s=args.vanish_for, vanish_count=args.vanish_count,
-        vanish_frames=args.vanish_frames, autostart=args.autostart, burst=args.burst, frames=args.frames)
+        vanish_frames=args.vanish_frames, drain_settle_s=args.drain_settle, stall_after_s=args.stall_after,
+        stall_for_s=args.stall_for, reboot_after_s=args.reboot_after, autostart=args.autostart, burst=args.burst,
+        frames=args.frames)
     if not 1 <= cfg.rate_hz <= protocol.MAX_RATE_HZ:
         raise SystemExit(f"--rate must be 1..{protocol.MAX_RATE_HZ} Hz")
-    shelf = ShelfConfig.load(args.shelf)
+    board = BoardModel(args.shelf)
     if args.trajectory:
         joints, t, robot_deg = read_trajectory(args.trajectory)
     elif DEMOS.get(args.demo) and DEMOS[args.demo].exists():
@@ -502,25 +598,25 @@ def main(args: argparse.Namespace) -> int:
         joints, t, robot_deg = placeholder_steer_left()
     else:
         raise SystemExit(f"--demo {args.demo}: {DEMOS.get(args.demo)} does not exist")
-    if not set(joints) <= set(shelf.joint_names) and args.shelf == "default":
+    if not set(joints) <= set(board.joint_names) and args.shelf == "default":
         # e.g. the exp1 arc (theta_o, theta_a, theta_b): the shelf built for those joints
-        for path in sorted(SHELVES_DIR.glob("*.json")):
-            other = ShelfConfig.load(path)
+        for shelf_id in sorted(BOARDS):
+            other = BoardModel(shelf_id)
             if set(joints) <= set(other.joint_names):
                 log.warning("trajectory joints %s: playing them on shelf %r (start the service with --shelf %s)",
-                            joints, other.shelf_id, other.shelf_id)
-                print(f"shelf emulator: shelf {other.shelf_id} (service needs --shelf {other.shelf_id})", flush=True)
-                shelf = other
+                            joints, shelf_id, shelf_id)
+                print(f"shelf emulator: shelf {shelf_id} (service needs --shelf {shelf_id})", flush=True)
+                board = other
                 break
-    unknown = [j for j in joints if j not in shelf.joint_names]
+    unknown = [j for j in joints if j not in board.joint_names]
     if unknown:
-        raise SystemExit(f"trajectory joints {unknown} are not driven by shelf {shelf.shelf_id!r} "
-                         f"({shelf.joint_names}); pick another --shelf")
+        raise SystemExit(f"trajectory joints {unknown} are not driven by shelf {board.shelf_id!r} "
+                         f"({board.joint_names}); pick another --shelf")
     rng = np.random.default_rng(cfg.seed)
-    demo = Demonstrator(shelf, joints, t, robot_deg, cfg)
-    sensor = Sensor(shelf, cfg, rng, demo.played_range_shelf())
+    demo = Demonstrator(board, joints, t, robot_deg, cfg)
+    sensor = Sensor(board, cfg, rng, demo.played_range_shelf())
     link = SerialPortLink(args.port, args.baud) if args.port else PtyLink(args.link)
-    board = Board(shelf, demo, sensor, cfg, rng, link, args.truth)
+    board = Board(demo, sensor, cfg, rng, link, args.truth)
 
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -533,7 +629,7 @@ def main(args: argparse.Namespace) -> int:
     def write_manifest() -> None:
         board.flush()
         if args.manifest:
-            d = asdict(board.m) | {"true_calibration": sensor.true_cal.to_dict(),
+            d = asdict(board.m) | {"true_calibration": sensor.true_calibration,
                                    "dead_spots": sensor.spots, "config": asdict(cfg)}
             tmp = args.manifest + ".tmp"
             Path(tmp).write_text(json.dumps(d, indent=1))
@@ -548,14 +644,30 @@ def main(args: argparse.Namespace) -> int:
         while not stop.is_set():
             board.poll_commands()
             if cfg.frames and board.m.frames_generated >= cfg.frames:
-                drain(link)
+                drain(link, settle_s=cfg.drain_settle_s)
                 break
+            if (cfg.stall_after_s and not board.m.stalls and board.streaming
+                    and board.timeline_s >= cfg.stall_after_s):
+                board.m.stalls += 1
+                print(f"shelf emulator: stalled for {cfg.stall_for_s:g} s", flush=True)
+                if stop.wait(cfg.stall_for_s):
+                    break
+                board.skip(cfg.stall_for_s)
+                next_t = time.monotonic()
+                continue
+            if (cfg.reboot_after_s and not board.m.resets and board.streaming
+                    and board.timeline_s >= cfg.reboot_after_s):
+                board.m.resets += 1
+                board.reboot()  # idle until the host sends START again
+                print("shelf emulator: rebooted in place (link up, idle until START)", flush=True)
+                write_manifest()
+                continue
             vanish_now = (time.monotonic() >= next_vanish or
                           (cfg.vanish_count and board.m.vanishes < cfg.vanish_count
                            and since_vanish >= cfg.vanish_frames))
             if vanish_now:
                 if cfg.burst:
-                    drain(link)
+                    drain(link, settle_s=cfg.drain_settle_s)
                 link.close()
                 board.m.vanishes += 1
                 since_vanish = 0
@@ -615,8 +727,9 @@ if __name__ == "__main__":
                         "advances 1/rate per frame")
     g.add_argument("--frames", type=int, default=0, help="exit after this many frames (0: run until SIGINT)")
     g = ap.add_argument_group("demonstrator")
-    g.add_argument("--shelf", default="default",
-                   help="shelf config id or JSON path (services/shelf/shelves/; default %(default)s)")
+    g.add_argument("--shelf", default="default", choices=sorted(BOARDS),
+                   help="which built board to emulate (the emulator's own model of it, not the service's "
+                        "config; default %(default)s)")
     g.add_argument("--demo", default="steer-left", choices=sorted(DEMOS),
                    help="built-in demonstration to play (default %(default)s: twin/demos/steer_left_30.csv, "
                         "or a placeholder while that file does not exist)")
@@ -655,6 +768,14 @@ if __name__ == "__main__":
     g.add_argument("--vanish-count", type=int, default=0,
                    help="unplug this many times, every --vanish-frames frames (for --burst runs)")
     g.add_argument("--vanish-frames", type=int, default=1000, help="frames between unplugs with --vanish-count")
+    g.add_argument("--drain-settle", type=float, default=0.2, metavar="S",
+                   help="--burst unplugs: first wait until the host's queue has read empty for S s, so no "
+                        "counted frame is lost with the pty (default %(default)s; soaks use less)")
+    g.add_argument("--stall-after", type=float, default=0.0, metavar="S",
+                   help="after S s of streaming the firmware stalls once for --stall-for s (clock runs on)")
+    g.add_argument("--stall-for", type=float, default=0.8, metavar="S", help="length of that stall (default %(default)s)")
+    g.add_argument("--reboot-after", type=float, default=0.0, metavar="S",
+                   help="after S s of streaming the MCU resets in place once: link up, idle until START")
     g = ap.add_argument_group("scoring")
     g.add_argument("--seed", type=int, default=0, help="seed of every random choice (default %(default)s)")
     g.add_argument("--truth", metavar="CSV", help="write the true robot-convention angles (deg) of every frame here")

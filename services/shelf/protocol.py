@@ -21,10 +21,10 @@ import binascii
 import struct
 from dataclasses import dataclass
 
+from twin.shelf_model import COUNT_MAX, MAX_CHANNELS  # the board's A/D full scale and channel count
+
 SYNC = b"\xaa\x55"
 VERSION = 1
-MAX_CHANNELS = 20
-COUNT_MAX = 4095                    # 12-bit A/D
 HEADER = struct.Struct("<2sBBHIB")  # sync, version, type, seq, time_us, n
 HEADER_LEN = HEADER.size            # 11
 CRC_LEN = 2

@@ -319,7 +319,7 @@ class TwinRecording:
         if shelf_id not in self._converters:
             conv = None
             try:
-                from services.shelf.calibration import Calibration, Converter, ShelfConfig
+                from twin.shelf_model import Calibration, Converter, ShelfConfig
                 config = ShelfConfig.load(shelf_id or "default")
                 conv = Converter(config, Calibration.load_or_nominal(config))
             except (ImportError, OSError, ValueError, KeyError, TypeError) as e:

@@ -168,7 +168,7 @@ class Run:
         """Robot angles -> (shelf id, A/D counts) through the shelf's default config (inverse of its
         calibration), so raw and filtered angles agree; a plain linear map if the shelf is absent."""
         try:
-            from services.shelf.calibration import Calibration, ShelfConfig
+            from twin.shelf_model import Calibration, ShelfConfig
             config = ShelfConfig.load("default")
             cal = Calibration.nominal(config)
         except (ImportError, OSError, ValueError, KeyError):

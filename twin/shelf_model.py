@@ -1,8 +1,9 @@
-"""Shelf configuration (channels -> robot joints) and per-shelf calibration (counts -> degrees).
+"""The shelf model: configuration (channels -> robot joints) and calibration (counts -> degrees).
 
-Two files, because they change at different times:
+Library code (no bus, no service): the shelf service converts and calibrates with it, and the
+viewer reads recorded counts through it. Two files, because they change at different times:
 
-- the shelf config (services/shelf/shelves/<id>.json) describes the frame as built: which channel
+- the shelf config (twin/shelves/<id>.json) describes the frame as built: which channel
   is which anatomical joint, its mechanical range, which robot joint it drives and with what sign
   and offset (the shelf's zero pose is "arms drooping naturally", the robot's is not);
 - the calibration (recordings/calibration/<id>.json) is what `calibrate` measures: per channel the
@@ -21,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.shelf import protocol
-
 SHELVES_DIR = Path(__file__).resolve().parent / "shelves"
-CALIBRATION_DIR = Path(__file__).resolve().parents[2] / "recordings" / "calibration"
+CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "recordings" / "calibration"
+ADC_BITS = 12
+COUNT_MAX = (1 << ADC_BITS) - 1  # 4095: the STM32's A/D full scale (the wire protocol checks it too)
+MAX_CHANNELS = 20                # potentiometers the board samples (and one frame carries)
 RAIL_COUNTS = 8  # a reading this close to 0 or 4095 is an open wiper (worn track), not an angle
 
 
@@ -52,6 +54,9 @@ class ShelfConfig:
         path = Path(path_or_id)
         if not path.suffix:
             path = SHELVES_DIR / f"{path_or_id}.json"
+        if not path.exists():
+            known = sorted(p.stem for p in SHELVES_DIR.glob("*.json"))
+            raise FileNotFoundError(f"no shelf config {path_or_id!r}: {path} does not exist (known: {known})")
         raw = json.loads(path.read_text())
         chans = []
         for c in raw["channels"]:
@@ -61,8 +66,8 @@ class ShelfConfig:
         chans.sort(key=lambda c: c.channel)
         if [c.channel for c in chans] != list(range(len(chans))):
             raise ValueError(f"{path}: channels must be numbered 0..{len(chans) - 1}")
-        if len(chans) > protocol.MAX_CHANNELS:
-            raise ValueError(f"{path}: {len(chans)} channels, the protocol carries {protocol.MAX_CHANNELS}")
+        if len(chans) > MAX_CHANNELS:
+            raise ValueError(f"{path}: {len(chans)} channels, the board samples at most {MAX_CHANNELS}")
         joints = [c.joint for c in chans if c.joint]
         if len(set(joints)) != len(joints):
             raise ValueError(f"{path}: a robot joint is driven by two channels")
@@ -144,8 +149,7 @@ class Converter:
         self.hi = np.array([c.limits_deg[1] for c in config.mapped])
         self.sign = np.array([c.sign for c in config.mapped], dtype=float)
         self.offset = np.array([c.offset_deg for c in config.mapped])
-        full = (1 << 12) - 1
-        self.rail_lo, self.rail_hi = RAIL_COUNTS, full - RAIL_COUNTS
+        self.rail_lo, self.rail_hi = RAIL_COUNTS, COUNT_MAX - RAIL_COUNTS
 
     def shelf_deg(self, counts) -> tuple[np.ndarray, np.ndarray]:
         """(shelf angles of the mapped channels in degrees, valid mask)."""
@@ -183,7 +187,7 @@ def capture_zero(config: ShelfConfig, base: Calibration, counts: np.ndarray, t_s
     moved = []
     for ch in range(config.n_channels):
         x = counts[:, ch]
-        ok = (x > RAIL_COUNTS) & (x < 4095 - RAIL_COUNTS)
+        ok = (x > RAIL_COUNTS) & (x < COUNT_MAX - RAIL_COUNTS)
         if ok.sum() < 0.5 * len(x):
             raise NotStill(f"channel {ch} ({config.channels[ch].name}): {len(x) - ok.sum()} of {len(x)} "
                            f"readings at the rail; check the potentiometer before calibrating")
@@ -202,7 +206,7 @@ def capture_zero(config: ShelfConfig, base: Calibration, counts: np.ndarray, t_s
 
 
 def robot_to_shelf_deg(config: ShelfConfig, joint_names: list[str], robot_deg: np.ndarray) -> np.ndarray:
-    """Inverse mapping (the emulator plays robot-convention trajectories through it).
+    """Inverse mapping (synthetic recordings play robot-convention angles through it).
 
     robot_deg: (T, len(joint_names)) degrees -> (T, channels) shelf degrees; channels that drive
     no listed joint stay at the zero pose.
