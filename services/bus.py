@@ -362,7 +362,7 @@ class Bus:
         log.log(level, "%s: %s", self.service, text)
         if self._log_pub is None:
             self._log_pub = self.publisher(f"{topics.ROOT}/log/{self.service}")
-        msg = Log(level=_FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name=self.service)
+        msg = Log(level=FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name=self.service)
         msg.timestamp.FromNanoseconds(time.time_ns())
         self._log_pub.put(msg)
 
@@ -391,6 +391,10 @@ class Querier:
         self.timeout = timeout
         self._q = bus.session.declare_querier(key, timeout=timeout)
 
+    def matched(self) -> bool:
+        """True once a queryable somewhere matches this key (zenoh's matching status)."""
+        return self._q.matching_status.matching
+
     def call(self, request: Message) -> Message:
         for reply in self._q.get(payload=request.SerializeToString()):
             if reply.ok is not None:
@@ -399,8 +403,9 @@ class Querier:
         raise TimeoutError(f"{self.key}: no reply within {self.timeout} s (is the {self.spec.server} service running?)")
 
 
-_FOXGLOVE_LEVEL = {logging.DEBUG: Log.DEBUG, logging.INFO: Log.INFO, logging.WARNING: Log.WARNING,
-                   logging.ERROR: Log.ERROR, logging.CRITICAL: Log.FATAL}
+# logging level -> foxglove.Log level: the one map (the viewer maps foxglove's on to Rerun's)
+FOXGLOVE_LEVEL = {logging.DEBUG: Log.DEBUG, logging.INFO: Log.INFO, logging.WARNING: Log.WARNING,
+                  logging.ERROR: Log.ERROR, logging.CRITICAL: Log.FATAL}
 
 
 def setup_logging(service: str, verbose: bool = False) -> None:
