@@ -123,7 +123,7 @@ def lockstep(seconds: float) -> dict:
 
     from schemas.gen import tsc_pb2 as tsc
     from services.bus import Bus, make_config
-    from services.sim.client import RemoteEnv
+    from twin.remote import RemoteEnv
     import twin.envs  # noqa: F401
 
     probe = gym.make("tsc/BHRSteer-v0", tsc=True)

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import wait_matched, wait_until
+
 from services.learner.config import load_config
 from services.learner.train import Trainer, agent_specs, make_env
 
@@ -50,13 +52,10 @@ def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
                         "--max-episode-steps", "30", "--learning-starts", "20", "--hidden", "16", "--no-progress",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
     svc.wait_for_output("learner: waiting for demonstrations", timeout=60)
-    import time
-    time.sleep(0.5)
-    bus.publisher("tsc/demo/remote_take").put(load_csv(root / "twin" / "demos" / "steer_left_30.csv",
-                                                       name="remote_take").to_proto())
+    pub = bus.publisher("tsc/demo/remote_take")
+    wait_matched(pub, 60)
+    pub.put(load_csv(root / "twin" / "demos" / "steer_left_30.csv", name="remote_take").to_proto())
     svc.wait_for_output("learner: plan published remote_take", timeout=90)
     assert svc.proc.wait(timeout=30) == 0
-    deadline = time.monotonic() + 5
-    while not plans and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert plans and len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125)
+    wait_until(lambda: plans, 10, "the plan on tsc/plan/trajectory")
+    assert len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125)

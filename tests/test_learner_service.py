@@ -1,13 +1,23 @@
-"""The learner as a real process on the bus: demo in, metrics and a plan out; bad demos rejected."""
+"""The learner as a real process on the bus: demo in, metrics and a plan out; bad demos rejected;
+--demo-file, --resume, the best-seed plan, progress lines while it trains."""
 from __future__ import annotations
 
+import json
+import re
+import signal
+import subprocess
+import sys
 import threading
-import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from conftest import wait_matched, wait_until
 from schemas.gen import tsc_pb2 as tsc
+from services.learner.config import LearnerConfig
+from services.learner.train import AgentSpec, Trainer, make_env
 from twin.demo import Demo, load_csv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 
@@ -18,41 +28,51 @@ TINY = ("--budget-steps", "120", "--max-episode-steps", "40", "--learning-starts
 
 class Collector:
     def __init__(self, bus, key):
-        self.items, self.event = [], threading.Event()
+        self.items, self.lock = [], threading.Lock()
         bus.subscribe(key, self._on)
 
     def _on(self, msg, meta):
-        self.items.append(msg)
-        self.event.set()
+        with self.lock:
+            self.items.append(msg)
 
     def wait(self, n=1, timeout=60.0):
-        deadline = time.monotonic() + timeout
-        while len(self.items) < n and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: len(self.items) >= n, timeout, f"{n} message(s)")
         return self.items
 
 
-def steer_demo_message(name: str) -> tsc.Demonstration:
-    demo = load_csv(ROOT / "twin" / "demos" / "steer_left_30.csv", name=name)
-    return demo.to_proto()
+def steer_demo(name: str) -> Demo:
+    return load_csv(ROOT / "twin" / "demos" / "steer_left_30.csv", name=name)
 
 
-@pytest.mark.timeout(120)
+def checkpoint(run_dir: Path) -> dict:
+    return torch.load(run_dir / "checkpoint.pt", weights_only=False)
+
+
+def trainer_from_checkpoint(ck: dict, **cfg_changes) -> Trainer:
+    """A fresh in-process Trainer with the service's own config and agents (the checkpoint holds both)."""
+    cfg = LearnerConfig(**ck["cfg"]).replace(**cfg_changes)
+    specs = [AgentSpec(**d) for d in ck["specs"]]
+    return Trainer(cfg, specs, [make_env(cfg, s.tsc) for s in specs])
+
+
+@pytest.mark.timeout(150)
 def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path):
     plans, episodes = Collector(bus, "tsc/plan/trajectory"), Collector(bus, "tsc/learner/episode")
     steps = Collector(bus, "tsc/learner/step")
-    svc = start_service("services.learner", "--once", *TINY, "--plan-dir", str(tmp_path / "plans"),
-                        "--run-dir", str(tmp_path / "runs"))
+    runs = tmp_path / "runs"
+    svc = start_service("services.learner", "--once", *TINY, "--seeds", "0", "1", "2",
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs))
     svc.wait_for_output("learner: waiting for demonstrations", timeout=60)
-    time.sleep(0.5)  # let the subscription reach us
     # first a demonstration of the wrong robot: counted, logged, skipped
     bad = Demo("wrong_robot", list(PLANAR_JOINTS), [0.0, 1.0], [[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]])
-    bus.publisher("tsc/demo/wrong_robot").put(bad.to_proto())
+    bad_pub = bus.publisher("tsc/demo/wrong_robot")
+    wait_matched(bad_pub, 60)
+    bad_pub.put(bad.to_proto())
     svc.wait_for_output("1 rejected so far", timeout=60)
     # then garbage on the demo key: the bus layer rejects it, the service keeps going
     bus.session.put("tsc/demo/garbage", b"\xff\xfe not a protobuf")
-    bus.publisher("tsc/demo/take_7").put(steer_demo_message("take_7"))
-    out = svc.wait_for_output("learner: plan published", timeout=90)
+    bus.publisher("tsc/demo/take_7").put(steer_demo("take_7").to_proto())
+    out = svc.wait_for_output("learner: plan published", timeout=120)
     assert "take_7" in out
     plan = plans.wait(1)[0]
     assert svc.proc.wait(timeout=30) == 0        # --once
@@ -63,19 +83,108 @@ def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path)
     assert all(len(p.positions_rad) == 6 for p in plan.points)
     saved = tsc.Trajectory.FromString(Path(plan.path).read_bytes())
     assert saved == plan and Path(plan.path).name == "take_7.plan.pb"
-    eps = episodes.wait(3)
-    assert len(eps) == 3 and [e.episode for e in eps] == [0, 1, 2]
+
+    # per agent 3 episodes of 40 steps; an update at every step from 20 on: 21, 61, 101 after each
+    eps = episodes.wait(9)
+    assert len(eps) == 9
+    for agent in range(3):
+        mine = [e for e in eps if e.agent == agent]
+        assert [e.episode for e in mine] == [0, 1, 2] and [e.updates for e in mine] == [21, 61, 101]
     assert all(e.steps == 40 and e.run == "learner-take_7" for e in eps)
-    assert "r3" in eps[0].reward_terms and eps[0].final_palm_dist_m >= 0
+    # the episode figures are the env's last step, not the 0.0 a missing value would read as
+    ck = checkpoint(runs / "take_7")
+    by_key = {(r["agent"], r["episode"]): r for r in ck["records"]}
+    for e in eps:
+        fin = by_key[(e.agent, e.episode)]["final_info"]
+        assert e.final_palm_dist_m == fin["palm_dist_left_m"] + fin["palm_dist_right_m"] > 0
+        assert e.final_wheel_deg == fin["wheel_deg"]
+        assert e.reward_terms["r3"] == by_key[(e.agent, e.episode)]["reward_terms"]["r3"]
     assert steps.items and steps.items[-1].global_step > 0
+
+    # the evidence that it trained and what training bought, for make up's e2e and for people
+    summary = json.loads((runs / "take_7" / "summary.json").read_text())
+    assert summary["updates"] == [101, 101, 101] and summary["env_steps"] == [120, 120, 120]
+    assert len(summary["untrained_return"]) == len(summary["trained_return"]) == 3
+    # the plan is the best seed's noise-free rollout: recompute every actor's from the checkpoint
+    trained = trainer_from_checkpoint(ck)
+    trained.load(runs / "take_7" / "checkpoint.pt")
+    rollouts = trained.evaluate()
+    returns = [r["return"] for r in rollouts]
+    assert summary["trained_return"] == returns
+    best = int(np.argmax(returns))
+    assert best != 0, "seeds 0, 1, 2 were picked so that the best actor is not the first one"
+    assert summary["best_agent"] == best and summary["best_seed"] == best
+    assert plan.source == f"learner-take_7:seed{best}" and f"seed {best}" in out
+    np.testing.assert_array_equal([p.positions_rad for p in plan.points[1:]], rollouts[best]["joints_rad"])
+    # and the untrained figures are the untrained actors' (a fresh Trainer starts from them)
+    assert summary["untrained_return"] == [r["return"] for r in trainer_from_checkpoint(ck).evaluate()]
+    assert summary["untrained_plan_return"] == summary["untrained_return"][best]
+    assert f"(untrained {summary['untrained_plan_return']:.2f}), 101 updates" in out
+
+
+def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_path):
+    """--demo-file trains at start-up without a bus message; a second process with --resume carries on
+    from the first one's checkpoint and ends exactly where one uninterrupted run ends."""
+    demo_file = steer_demo("file_take").save(tmp_path / "file_take.demo.pb")
+    runs, plans = tmp_path / "runs", tmp_path / "plans"
+    common = ("--demo-file", str(demo_file), "--once", "--max-episode-steps", "40", "--learning-starts", "20",
+              "--hidden", "32", "--no-progress", "--plan-dir", str(plans), "--run-dir", str(runs))
+    first = start_service("services.learner", *common, "--budget-steps", "80")
+    first.wait_for_output("learner: plan published file_take", timeout=90)
+    assert first.proc.wait(timeout=30) == 0
+    after_two = checkpoint(runs / "file_take")
+    assert after_two["episode"].tolist() == [2] and after_two["updates"].tolist() == [61]
+
+    second = start_service("services.learner", *common, "--budget-steps", "120", "--resume")
+    out = second.wait_for_output("learner: plan published file_take", timeout=90)
+    assert second.proc.wait(timeout=30) == 0
+    assert f"learner: resumed {runs / 'file_take' / 'checkpoint.pt'} at episode [2]" in out
+    resumed = checkpoint(runs / "file_take")
+    assert resumed["episode"].tolist() == [3] and resumed["updates"].tolist() == [101]
+    assert resumed["records"][:2] == after_two["records"]        # the first two episodes were kept, not rerun
+
+    straight = trainer_from_checkpoint(resumed)
+    straight.run(max_steps=120)
+    mine = straight.agent.state_dict()
+    for k in ("actor", "critic", "actor_target", "critic_target"):
+        for p, q in zip(mine[k], resumed["agent"][k]):
+            assert torch.equal(p, q), f"{k} differs between resumed and straight"
+    for k in ("actor_opt", "critic_opt"):
+        for p, q in zip(mine[k]["m"] + mine[k]["v"], resumed["agent"][k]["m"] + resumed["agent"][k]["v"]):
+            assert torch.equal(p, q), f"{k} moments differ"
+    for k in ("obs", "act", "rew", "next_obs", "done"):
+        assert torch.equal(straight.replay.state_dict()[k], resumed["replay"][k])
+    assert [r.episode_return for r in straight.records] == [r["episode_return"] for r in resumed["records"]]
+    assert [r.bit_generator.state for r in straight.noise.rngs] == resumed["noise"]["rngs"]
+
+
+def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
+    """Into a file (as into make up's pipe) progress comes as whole lines during training, not at its end;
+    Ctrl-C mid-training leaves a checkpoint and exit 0."""
+    demo_file = steer_demo("long_take").save(tmp_path / "long_take.demo.pb")
+    svc = start_service("services.learner", "--demo-file", str(demo_file), "--budget-steps", "1000000",
+                        "--max-episode-steps", "40", "--learning-starts", "20", "--hidden", "16",
+                        "--progress", "--progress-every-s", "0.3", "--checkpoint-every-s", "3600",
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
+    pattern = re.compile(r"^learner: progress (\d+)/\d+ episodes, (\d+) steps, (\d+) updates, .*$", re.M)
+    lines = wait_until(lambda: (m := pattern.findall(svc.output())) and len(m) >= 3 and m, 90,
+                       "three progress lines")
+    assert svc.proc.poll() is None                # training goes on: the lines came as it happened
+    steps = [int(s) for _, s, _ in lines]
+    assert steps == sorted(steps) and steps[-1] > steps[0]
+    assert "\r" not in svc.output()                # whole lines: nothing a line reader holds back
+    svc.proc.send_signal(signal.SIGINT)
+    assert svc.proc.wait(timeout=30) == 0
+    out = svc.output()
+    assert "learner: interrupted; checkpoint in" in out and "plan published" not in out
+    assert checkpoint(tmp_path / "runs" / "long_take")["total_steps"][0] >= steps[-1]
 
 
 @pytest.mark.timeout(60)
 def test_service_help_explains_flags():
-    import subprocess
-    import sys
     p = subprocess.run([sys.executable, "-m", "services.learner", "--help"], cwd=ROOT, capture_output=True,
                        text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=60)
     assert p.returncode == 0
-    for flag in ("--budget-steps", "--remote-sim", "--once", "--resume", "--zenoh-port", "--actor-lr", "--task"):
+    for flag in ("--budget-steps", "--remote-sim", "--once", "--resume", "--zenoh-port", "--actor-lr", "--task",
+                 "--tsc-lambda", "--tsc-eta", "--tsc-eps", "--progress-every-s", "--demo-file"):
         assert flag in p.stdout

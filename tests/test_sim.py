@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import twin.envs  # noqa: F401
+from conftest import wait_matched
 from schemas.gen import tsc_pb2 as tsc
-from services.sim.client import RemoteEnv
+from twin.remote import RemoteEnv
 from twin import foxglove as fx
 from twin.bhr import BHRWorld
 from twin.demo import load_csv
@@ -126,7 +127,8 @@ def test_mirror_follows_shelf_joints_and_publishes_the_twin(bus, start_service):
     joints_in, status = Inbox(bus, "tsc/twin/joints"), Inbox(bus, "tsc/sim/status")
     demo = load_csv(DEMO_CSV_DIR / "steer_left_30.csv")
     pub = bus.publisher("tsc/shelf/joints")
-    for q in demo.positions_rad[::5]:       # the demonstration, as the shelf would stream it
+    wait_matched(pub)                       # the sim's subscription has met us: no sample is lost
+    for q in demo.positions_rad[::5]:       # the demonstration, as the shelf would stream it (200 Hz)
         pub.put(fx.joint_states(BHR_JOINTS, q))
         time.sleep(0.005)
     final = demo.positions_rad[-1]
@@ -162,7 +164,7 @@ def test_plan_check_plays_a_trajectory_and_reports_plan_done(bus, start_service)
     broken = tsc.Trajectory(name="broken", joint_names=list(BHR_JOINTS))
     broken.points.add(t_s=0.0, positions_rad=[0.0] * 5)
     pub = bus.publisher("tsc/plan/trajectory")
-    time.sleep(0.5)     # let the subscription meet the publisher
+    wait_matched(pub)
     pub.put(broken)
     pub.put(plan)
     done = task_in.wait_for(lambda m: m.mode == "plan_done" and m.plan_name == "demo_as_plan", timeout=20)
@@ -181,15 +183,18 @@ def test_mirror_recording_converts_to_rerun_transforms(bus, start_service, tmp_p
     # in it is invalid for it, and the twin's 3D lives in these three anyway
     rec = start_service("services.recorder", "--out", str(out), "--topics", "tsc/twin/tf", "tsc/twin/scene",
                         "tsc/twin/joints")
-    _start_sim(start_service, "--no-plan", "--publish-hz", "20")
-    tf_in = Inbox(bus, "tsc/twin/tf")
+    _start_sim(start_service, "--no-plan", "--publish-hz", "20", "--scene-period", "1")
+    tf_in, rec_status = Inbox(bus, "tsc/twin/tf"), Inbox(bus, "tsc/recorder/status")
     demo = load_csv(DEMO_CSV_DIR / "steer_left_30.csv")
     pub = bus.publisher("tsc/shelf/joints")
-    for q in demo.positions_rad[::4]:
+    wait_matched(pub)
+    for q in demo.positions_rad[::4]:       # a shelf stream at 100 Hz
         pub.put(fx.joint_states(BHR_JOINTS, q))
         time.sleep(0.01)
     tf_in.wait_for(lambda t: len(t.transforms) > 0, poke=_shelf_poke(pub, demo.positions_rad[-1]))
-    time.sleep(1.0)
+    # stop only once the recorder says it has written all three streams (its status, once a second)
+    rec_status.wait_for(lambda m: m.counters.get("channels", 0) >= 3 and m.counters.get("written", 0) >= 10,
+                        timeout=30, poke=_shelf_poke(pub, demo.positions_rad[-1]))
     rec.stop()
     assert out.exists() and out.stat().st_size > 0, rec.output()
     rrd = tmp_path / "mirror.rrd"

@@ -6,7 +6,7 @@
 
 Common make kwargs: task (name in twin/tasks/ or a path), tsc (add the TSC reward r_p),
 demo (a twin.demo.Demo, a .demo.pb or a .csv path; None: the task's default demonstration),
-tsc_lambda / tsc_eta (override the task's λ and η), render_mode (None or "rgb_array").
+tsc_lambda / tsc_eta / tsc_eps (override the task's λ, η and ε), render_mode (None or "rgb_array").
 
 Actions are joint-angle increments in RADIANS per step (eq. 7), bounded by the task's
 `episode.max_step_deg` (2° by default: Box(-0.0349, 0.0349)); the commanded angle θ = Σ a is
@@ -42,8 +42,10 @@ from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 from twin.task import Task, load_task
 from twin.tsc import TSCReward, resolve_demo
 
-PLANAR_ID = "tsc/PlanarTrack-v0"
-BHR_ID = "tsc/BHRSteer-v0"
+# Gymnasium ids (namespace "tsc"), not bus keys.
+TWIN_ENV_PREFIX = "tsc/"
+PLANAR_ID = TWIN_ENV_PREFIX + "PlanarTrack-v0"
+BHR_ID = TWIN_ENV_PREFIX + "BHRSteer-v0"
 
 
 def _config(cls, overrides: dict):
@@ -256,12 +258,16 @@ class PlanarTrackEnv(_Renderable, gym.Env):
 
 # ---- factories behind the registered ids --------------------------------------------------
 
-def _tsc_wrap(env, task: Task, demo, n_samples, joint_names, tsc_lambda, tsc_eta, alias, default_demo):
+def _tsc_wrap(env, task: Task, demo, n_samples, joint_names, tsc_lambda, tsc_eta, tsc_eps, alias, default_demo):
+    """TSCReward around an env; λ, η and ε given here override the task file's tsc section."""
     d = resolve_demo(demo if demo is not None else default_demo(), joint_names)
     cfg = task.tsc
+    eps = float(tsc_eps if tsc_eps is not None else cfg.get("eps", 0.1))
+    if eps <= 0:
+        raise ValueError(f"tsc_eps must be > 0 (it guards ln against a zero error), got {eps}")
     return TSCReward(env, d, n_samples, tsc_lambda if tsc_lambda is not None else cfg["lambda"],
                      tsc_eta if tsc_eta is not None else cfg.get("eta", [1.0] * len(joint_names)),
-                     cfg["error"], float(cfg.get("eps", 0.1)), alias)
+                     cfg["error"], eps, alias)
 
 
 def default_demo(task: Task):
@@ -279,19 +285,21 @@ def default_demo(task: Task):
     raise ValueError(f"task {task.name!r}: demo section needs csv, path or bspline")
 
 
-def make_bhr(task="steer_left_30", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, render_mode=None):
+def make_bhr(task="steer_left_30", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, tsc_eps=None,
+             render_mode=None):
     env = BHRSteerEnv(task, render_mode)
     if not tsc:
         return env
-    return _tsc_wrap(env, env.task, demo, env.steps, env.joint_names, tsc_lambda, tsc_eta, "r3",
+    return _tsc_wrap(env, env.task, demo, env.steps, env.joint_names, tsc_lambda, tsc_eta, tsc_eps, "r3",
                      lambda: default_demo(env.task))
 
 
-def make_planar(task="exp1_arc", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, render_mode=None):
+def make_planar(task="exp1_arc", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, tsc_eps=None,
+                render_mode=None):
     env = PlanarTrackEnv(task, render_mode)
     if not tsc:
         return env
-    return _tsc_wrap(env, env.task, demo, env.K, env.joint_names, tsc_lambda, tsc_eta, None,
+    return _tsc_wrap(env, env.task, demo, env.K, env.joint_names, tsc_lambda, tsc_eta, tsc_eps, None,
                      lambda: default_demo(env.task))
 
 

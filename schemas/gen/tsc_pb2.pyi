@@ -265,7 +265,7 @@ class LearnerStep(_message.Message):
     def __init__(self, run: _Optional[str] = ..., agent: _Optional[int] = ..., global_step: _Optional[int] = ..., episode: _Optional[int] = ..., reward: _Optional[float] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., steps_per_s: _Optional[float] = ...) -> None: ...
 
 class LearnerEpisode(_message.Message):
-    __slots__ = ("run", "agent", "episode", "episode_return", "steps", "wall_s", "reward_terms", "final_wheel_deg", "final_palm_dist_m")
+    __slots__ = ("run", "agent", "episode", "episode_return", "steps", "wall_s", "reward_terms", "final_wheel_deg", "final_palm_dist_m", "updates")
     class RewardTermsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -282,6 +282,7 @@ class LearnerEpisode(_message.Message):
     REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
     FINAL_WHEEL_DEG_FIELD_NUMBER: _ClassVar[int]
     FINAL_PALM_DIST_M_FIELD_NUMBER: _ClassVar[int]
+    UPDATES_FIELD_NUMBER: _ClassVar[int]
     run: str
     agent: int
     episode: int
@@ -291,7 +292,8 @@ class LearnerEpisode(_message.Message):
     reward_terms: _containers.ScalarMap[str, float]
     final_wheel_deg: float
     final_palm_dist_m: float
-    def __init__(self, run: _Optional[str] = ..., agent: _Optional[int] = ..., episode: _Optional[int] = ..., episode_return: _Optional[float] = ..., steps: _Optional[int] = ..., wall_s: _Optional[float] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., final_wheel_deg: _Optional[float] = ..., final_palm_dist_m: _Optional[float] = ...) -> None: ...
+    updates: int
+    def __init__(self, run: _Optional[str] = ..., agent: _Optional[int] = ..., episode: _Optional[int] = ..., episode_return: _Optional[float] = ..., steps: _Optional[int] = ..., wall_s: _Optional[float] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., final_wheel_deg: _Optional[float] = ..., final_palm_dist_m: _Optional[float] = ..., updates: _Optional[int] = ...) -> None: ...
 
 class TrajectoryPoint(_message.Message):
     __slots__ = ("t_s", "positions_rad")

@@ -8,20 +8,28 @@ tsc/learner/step (decimated) and tsc/learner/episode, then rolls out the trained
 noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/trajectory, saved to
 recordings/plans/<name>.plan.pb. A demonstration that does not load is counted, logged and
 skipped; the service keeps waiting.
+
+Before training it rolls out the untrained actors the same way, so every plan comes with the
+evidence that training happened and helped: `<run-dir>/<demo>/summary.json` (DDPG updates per
+agent, untrained and trained returns, the chosen seed), the same figures in the "plan published"
+line, and `updates` on every tsc/learner/episode.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
 import queue
 import re
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.learner.config import LearnerConfig, add_config_args, config_from_args as learner_config
@@ -33,6 +41,9 @@ ROOT = Path(__file__).resolve().parents[2]
 PLAN_DIR = ROOT / "recordings" / "plans"
 RUN_DIR = ROOT / "recordings" / "runs" / "learner"
 PLAN_SUFFIX = ".plan.pb"
+# The one default training budget (env steps per agent per demonstration): a few minutes on 2 cores.
+# `make up` passes BUDGET through the environment; the launcher sets no default of its own.
+DEFAULT_BUDGET_STEPS = 20000
 
 
 def demo_from_message(msg: tsc.Demonstration) -> Demo:
@@ -69,17 +80,24 @@ def save_plan(traj: tsc.Trajectory, plan_dir: Path) -> Path:
     return path
 
 
+def best_agent(rollouts: list[dict]) -> int:
+    """The plan is the actor whose noise-free rollout earned the most (first on ties)."""
+    return int(np.argmax([r["return"] for r in rollouts]))
+
+
 def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, args) -> tsc.Trajectory | None:
     run = f"learner-{safe_name(demo.name)}"
     run_dir = Path(args.run_dir) / safe_name(demo.name)
     run_dir.mkdir(parents=True, exist_ok=True)
+    # In-process envs get the Demo itself; a remote sim gets the copy on disk (its own process reads it).
     cfg = cfg.replace(demo=str(demo_path))
     if args.budget_steps:
         steps_per_episode = cfg.max_episode_steps or 200
         cfg = cfg.replace(episodes=max(1, math.ceil(args.budget_steps / steps_per_episode)))
     specs = agent_specs(cfg, variants=("tsc",))
-    envs = [make_env(cfg, True, bus if args.remote_sim else None) for _ in specs]
-    step_pub, ep_pub = bus.publisher("tsc/learner/step"), bus.publisher("tsc/learner/episode")
+    envs = [make_env(cfg, True, bus if args.remote_sim else None, None if args.remote_sim else demo)
+            for _ in specs]
+    step_pub, ep_pub = bus.publisher(topics.LEARNER_STEP), bus.publisher(topics.LEARNER_EPISODE)
     t0 = [time.perf_counter(), 0]
 
     def on_step(agent: int, step: int, reward: float, terms: dict, closs: float, aloss: float) -> None:
@@ -92,14 +110,20 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, arg
         step_pub.put(msg)
 
     def on_episode(rec: EpisodeRecord) -> None:
+        # NaN, not 0, where the env has no such figure: 0 m would read as palms exactly on the grips
         msg = tsc.LearnerEpisode(run=run, agent=rec.agent, episode=rec.episode, episode_return=rec.episode_return,
                                  steps=rec.steps, wall_s=rec.wall_s,
-                                 final_wheel_deg=rec.final_info.get("wheel_deg", 0.0),
-                                 final_palm_dist_m=rec.final_info.get("palm_dist_m", 0.0))
+                                 final_wheel_deg=rec.final_info.get("wheel_deg", math.nan),
+                                 final_palm_dist_m=rec.final_info.get("palm_dist_m", math.nan),
+                                 updates=int(trainer.updates[rec.agent]))
         msg.reward_terms.update(rec.reward_terms)
         ep_pub.put(msg)
 
     trainer = Trainer(cfg, specs, envs, on_step=on_step, on_episode=on_episode, step_every=args.step_every)
+    # The untrained actors (the weights every seed starts from), rolled out before any checkpoint is
+    # loaded: the baseline the plan must beat. Rollouts reset the envs with their own seeds and touch
+    # no learning state, so training afterwards is what it would be without them.
+    untrained = trainer.evaluate()
     ckpt = run_dir / "checkpoint.pt"
     if args.resume and ckpt.exists():
         trainer.load(ckpt)
@@ -107,30 +131,42 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, arg
     print(f"learner: training on demo {demo.name!r}: {len(specs)} agent(s), {cfg.episodes} episodes, "
           f"env {cfg.env_id} task {cfg.task or '-'}", flush=True)
     trainer.run(progress=args.progress, checkpoint=ckpt, checkpoint_every_s=args.checkpoint_every_s,
-                should_stop=bus.shutdown.is_set, max_steps=args.budget_steps)
+                should_stop=bus.shutdown.is_set, max_steps=args.budget_steps, progress_every_s=args.progress_every_s)
     if bus.shutdown.is_set():
         print(f"learner: interrupted; checkpoint in {ckpt} (--resume continues)", flush=True)
         return None
     rollouts = trainer.evaluate()
-    best = int(np.argmax([r["return"] for r in rollouts]))
+    best = best_agent(rollouts)
     env = envs[best].unwrapped
     period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
     start = getattr(env, "start_joints_rad", None)
     traj = plan_message(rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
                         None if start is None else np.asarray(start))
     if len(traj.points) == 0:
-        bus.log(logging.ERROR, f"env {cfg.env_id} reported no info['joints_rad']; no plan for {demo.name}")
+        bus.log(logging.ERROR, f"env {cfg.env_id} reported no joints_rad; no plan for {demo.name}")
         return None
     path = save_plan(traj, Path(args.plan_dir))
-    bus.publisher("tsc/plan/trajectory").put(traj)
     final = rollouts[best]["final"]
-    print(f"learner: plan published {traj.name} ({len(traj.points)} points, {period:g} s apart, return "
-          f"{rollouts[best]['return']:.2f}, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "
+    summary = {"demo": demo.name, "run": run, "plan": str(path), "plan_points": len(traj.points),
+               "episodes": trainer.episode.tolist(), "env_steps": trainer.total_steps.tolist(),
+               "updates": trainer.updates.tolist(), "seeds": [s.seed for s in specs],
+               "best_agent": best, "best_seed": specs[best].seed,
+               "untrained_return": [r["return"] for r in untrained],
+               "trained_return": [r["return"] for r in rollouts],
+               "plan_return": rollouts[best]["return"], "untrained_plan_return": untrained[best]["return"],
+               "final": final, "untrained_final": untrained[best]["final"], "wall_s": trainer.wall_s}
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.replace(run_dir / "summary.json")
+    bus.publisher(topics.PLAN).put(traj)
+    print(f"learner: plan published {traj.name} ({len(traj.points)} points, {period:g} s apart, seed "
+          f"{specs[best].seed}, return {rollouts[best]['return']:.2f} (untrained {untrained[best]['return']:.2f}), "
+          f"{int(trainer.updates[best])} updates, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "
           f"palms {final.get('palm_dist_m', float('nan')):.3f} m) -> {path}", flush=True)
     return traj
 
 
-def main(args: argparse.Namespace) -> None:
+def main(args: argparse.Namespace) -> int:
     setup_logging("learner", args.verbose)
     cfg = learner_config(args, seeds=args.seeds or [0])
     demos: queue.Queue[tsc.Demonstration] = queue.Queue()
@@ -141,7 +177,7 @@ def main(args: argparse.Namespace) -> None:
         def on_demo(msg: tsc.Demonstration, meta) -> None:
             demos.put(msg)
 
-        bus.subscribe("tsc/demo/*", on_demo)
+        bus.subscribe(topics.DEMO, on_demo)
         if args.demo_file:
             demos.put(load_demo(args.demo_file).to_proto(str(args.demo_file)))
         print("learner: waiting for demonstrations", flush=True)
@@ -171,12 +207,13 @@ def main(args: argparse.Namespace) -> None:
                 break
             if not bus.shutdown.is_set():
                 print("learner: waiting for demonstrations", flush=True)
+    return 0
 
 
-if __name__ == "__main__":
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.learner", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget-steps", type=int, default=int(os.environ.get("BUDGET") or 20000),
+    ap.add_argument("--budget-steps", type=int, default=int(os.environ.get("BUDGET") or DEFAULT_BUDGET_STEPS),
                     help="env steps per agent for each demonstration (env BUDGET; default %(default)s, a few "
                          "minutes on 2 cores); episodes = budget / steps per episode")
     ap.add_argument("--remote-sim", action="store_true",
@@ -190,8 +227,15 @@ if __name__ == "__main__":
     ap.add_argument("--step-every", type=int, default=20, help="publish tsc/learner/step every N env steps")
     ap.add_argument("--checkpoint-every-s", type=float, default=30.0, help="seconds between checkpoints")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
-                    help="progress bar with episode, return and steps/s (default on)")
+                    help="progress bar with episode, return and steps/s (default on); into a pipe or file, "
+                         "a plain line every --progress-every-s")
+    ap.add_argument("--progress-every-s", type=float, default=10.0,
+                    help="seconds between progress lines when not on a terminal (default %(default)s)")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_config_args(ap, default_config="exp2")
     add_bus_args(ap)
-    main(ap.parse_args())
+    return ap
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))

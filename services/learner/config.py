@@ -38,6 +38,10 @@ class LearnerConfig:
     batch_size: int = _f(32, "transitions per update")
     memory_capacity: int = _f(15000, "replay memory size (oldest transitions are overwritten)")
     learning_starts: int = _f(1000, "env steps collected before the first update; then one update per step")
+    tsc_lambda: float | None = _f(None, "TSC reward weight lambda (eq. 6); unset: the task file's tsc.lambda")
+    tsc_eta: list | None = _f(None, "TSC per-joint weights eta (eq. 6, one per joint); unset: the task file's tsc.eta")
+    tsc_eps: float | None = _f(None, "TSC floor epsilon of the mean error inside ln (eq. 6, deg or deg^2); "
+                                     "unset: the task file's tsc.eps")
     reward_scale: float = _f(1.0, "rewards are multiplied by this before they enter the replay memory "
                                   "(keeps Q near 1; metrics stay unscaled)")
     ou_theta: float = _f(0.15, "Ornstein-Uhlenbeck mean reversion theta (eq. 5)")
@@ -90,13 +94,17 @@ def add_config_args(parser: argparse.ArgumentParser, default_config: str = "exp2
                    help="config name in services/learner/configs/ or a .toml path (default %(default)s)")
     for f in dataclasses.fields(LearnerConfig):
         flag = "--" + f.name.replace("_", "-")
+        kind = f.type if isinstance(f.type, str) else f.type.__name__
+        kind = kind.replace(" | None", "")
         if f.name == "seeds":
             g.add_argument(flag, type=int, nargs="+", default=None, help=f.metadata["help"])
+        elif kind == "list":
+            g.add_argument(flag, type=float, nargs="+", default=None, help=f.metadata["help"])
         elif f.type in ("bool", bool):
             g.add_argument(flag, type=_bool, default=None, metavar="true|false", help=f.metadata["help"])
         else:
-            kind = {"int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-            g.add_argument(flag, type=kind, default=None, help=f.metadata["help"])
+            g.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], default=None,
+                           help=f.metadata["help"])
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> LearnerConfig:

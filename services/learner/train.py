@@ -25,6 +25,8 @@ import torch
 
 from services.learner.config import LearnerConfig
 from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
+from twin.envs import TWIN_ENV_PREFIX  # importing twin.envs registers the twin's gymnasium ids
+from twin.remote import RemoteEnv
 
 log = logging.getLogger("tsc.learner")
 
@@ -58,27 +60,33 @@ def agent_specs(cfg: LearnerConfig, variants: tuple[str, ...] = ("tsc",), groups
     return out
 
 
-def env_kwargs(cfg: LearnerConfig, tsc: bool) -> dict:
-    """Keyword arguments of the twin envs (gymnasium's own envs take none of these)."""
-    if not cfg.env_id.startswith("tsc/"):
+def env_kwargs(cfg: LearnerConfig, tsc: bool, demo=None) -> dict:
+    """Keyword arguments of the twin envs (gymnasium's own envs take none of these).
+
+    `demo` (a twin.demo.Demo in hand) wins over cfg.demo (a file); the TSC settings left at None
+    in the config keep the task file's values.
+    """
+    if not cfg.env_id.startswith(TWIN_ENV_PREFIX):
         return {}
     kw: dict = {"tsc": tsc}
     if cfg.task:
         kw["task"] = cfg.task
-    if cfg.demo:
+    if demo is not None:
+        kw["demo"] = demo
+    elif cfg.demo:
         kw["demo"] = cfg.demo
+    if tsc:
+        kw.update({k: v for k, v in (("tsc_lambda", cfg.tsc_lambda), ("tsc_eta", cfg.tsc_eta),
+                                     ("tsc_eps", cfg.tsc_eps)) if v is not None})
     return kw
 
 
-def make_env(cfg: LearnerConfig, tsc: bool, bus=None) -> gym.Env:
+def make_env(cfg: LearnerConfig, tsc: bool, bus=None, demo=None) -> gym.Env:
     """The env of one agent: gymnasium.make in-process, or RemoteEnv over the bus (lock-step sim)."""
-    kw = env_kwargs(cfg, tsc)
+    kw = env_kwargs(cfg, tsc, demo)
     if bus is not None:
-        from services.sim.client import RemoteEnv  # the sim engineer's lock-step client
         env: gym.Env = RemoteEnv(bus, cfg.env_id, **kw)
     else:
-        if cfg.env_id.startswith("tsc/"):
-            import twin.envs  # noqa: F401  registers tsc/PlanarTrack-v0 and tsc/BHRSteer-v0
         env = gym.make(cfg.env_id, **kw)
     if cfg.max_episode_steps:
         env = gym.wrappers.TimeLimit(env, cfg.max_episode_steps)
@@ -113,6 +121,67 @@ def scalar_info(info: dict) -> dict:
     if "palm_dist_left_m" in out and "palm_dist_right_m" in out:
         out["palm_dist_m"] = out["palm_dist_left_m"] + out["palm_dist_right_m"]
     return out
+
+
+class Progress:
+    """Training progress for a person watching: a tqdm bar on a terminal, else plain lines.
+
+    Into a pipe (make up's launcher, CI logs) a tqdm bar is '\\r'-redrawn with no newline, so
+    a line-reading consumer sees nothing until training ends. There it prints a whole, flushed
+    line every `every_s` seconds of training instead, from the step loop (not only at episode
+    ends, which may be minutes apart with many agents or a remote sim).
+    """
+
+    def __init__(self, trainer: "Trainer", every_s: float = 10.0):
+        self.trainer, self.every_s = trainer, every_s
+        # the bar on the terminal's stderr; lines on stdout, in order with the service's other lines
+        self.stream = sys.stderr if sys.stderr.isatty() else sys.stdout
+        self.total = trainer.cfg.episodes * len(trainer.specs)
+        self.last: EpisodeRecord | None = None
+        self.t0 = self.t_line = time.monotonic()
+        self.window = (self.t0, int(trainer.total_steps.sum()))
+        self.sps = 0.0
+        self.bar = None
+        if self.stream.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=self.total, initial=int(trainer.episode.sum()), unit="ep", dynamic_ncols=True,
+                            mininterval=0.1, file=self.stream,
+                            desc=f"{trainer.cfg.env_id} x{len(trainer.specs)}")
+
+    def _rate(self, steps: int) -> None:
+        t = time.monotonic()
+        if t - self.window[0] > 1.0:
+            self.sps = (steps - self.window[1]) / (t - self.window[0])
+            self.window = (t, steps)
+
+    def episode(self, rec: EpisodeRecord) -> None:
+        self.last = rec
+        if self.bar is not None:
+            self._rate(int(self.trainer.total_steps.sum()))
+            # postfix first without a redraw, so update() redraws at most every mininterval
+            self.bar.set_postfix(agent=rec.agent, ep=rec.episode + 1, ret=f"{rec.episode_return:.1f}",
+                                 steps_s=f"{self.sps:.0f}", refresh=False)
+            self.bar.update(1)
+
+    def tick(self) -> None:
+        """Called every loop turn: a line when every_s has passed (pipe mode)."""
+        if self.bar is not None:
+            return
+        now = time.monotonic()
+        if now - self.t_line < self.every_s:
+            return
+        steps, updates = int(self.trainer.total_steps.sum()), int(self.trainer.updates.sum())
+        self._rate(steps)
+        self.t_line = now
+        last = "" if self.last is None else \
+            f", last return {self.last.episode_return:.1f} (agent {self.last.agent} episode {self.last.episode})"
+        print(f"learner: progress {int(self.trainer.episode.sum())}/{self.total} episodes, {steps} steps, "
+              f"{updates} updates, {self.sps:.0f} steps/s, {now - self.t0:.0f} s{last}",
+              file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 class Trainer:
@@ -183,7 +252,7 @@ class Trainer:
     # ---- training ------------------------------------------------------------------------
     def run(self, progress: bool = False, checkpoint: Path | str | None = None,
             checkpoint_every_s: float = 60.0, should_stop: Callable[[], bool] | None = None,
-            max_steps: int = 0) -> list[EpisodeRecord]:
+            max_steps: int = 0, progress_every_s: float = 10.0) -> list[EpisodeRecord]:
         """Train until every agent has done cfg.episodes episodes (or max_steps env steps each)."""
         cfg, n = self.cfg, len(self.specs)
         active = self.episode < cfg.episodes
@@ -197,11 +266,9 @@ class Trainer:
             # Episode e of an agent is seeded seed*100003+e, so a resumed run resets alike.
             obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
             ep_start[i] = time.perf_counter()
-        bar = self._progress_bar(progress)
+        bar = Progress(self, progress_every_s) if progress else None
         last_ckpt = time.perf_counter()
         closs = aloss = np.zeros(n)
-        steps_window = (time.perf_counter(), int(self.total_steps.sum()))
-        sps = 0.0
         while active.any():
             if should_stop is not None and should_stop():
                 break
@@ -254,15 +321,10 @@ class Trainer:
                     obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
                     ep_start[i] = now
                 if bar is not None:
-                    t, s = time.perf_counter(), int(self.total_steps.sum())
-                    if t - steps_window[0] > 1.0:
-                        sps = (s - steps_window[1]) / (t - steps_window[0])
-                        steps_window = (t, s)
-                    # postfix first without a redraw, so update() redraws at most every mininterval
-                    bar.set_postfix(agent=int(i), ep=int(self.episode[i]), ret=f"{rec.episode_return:.1f}",
-                                    steps_s=f"{sps:.0f}", refresh=False)
-                    bar.update(1)
+                    bar.episode(rec)
             self.wall_s = time.perf_counter() - t_run
+            if bar is not None:
+                bar.tick()
             if checkpoint and time.perf_counter() - last_ckpt > checkpoint_every_s:
                 self.save(checkpoint)
                 last_ckpt = time.perf_counter()
@@ -275,16 +337,6 @@ class Trainer:
 
     def _episode_seed(self, i: int) -> int:
         return int(self.specs[i].seed * 100003 + self.episode[i])
-
-    def _progress_bar(self, progress: bool):
-        if not progress:
-            return None
-        from tqdm import tqdm
-        total = self.cfg.episodes * len(self.specs)
-        # Into a log (make up, CI) a redrawn bar becomes one line per update: redraw every 10 s there.
-        interactive = sys.stderr.isatty()
-        return tqdm(total=total, initial=int(self.episode.sum()), unit="ep", dynamic_ncols=True,
-                    mininterval=0.1 if interactive else 10.0, desc=f"{self.cfg.env_id} x{len(self.specs)}")
 
     # ---- the plan: deterministic rollouts ----------------------------------------------------
     def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:

@@ -1,1 +1,1 @@
-"""The MuJoCo twin service (python -m services.sim) and its lock-step client (client.RemoteEnv)."""
+"""The MuJoCo twin service (python -m services.sim); its lock-step client is twin.remote.RemoteEnv."""

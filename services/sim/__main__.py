@@ -5,7 +5,7 @@
 
 Lock-step (like V-REP's synchronous mode): queryables tsc/sim/reset (tsc.SimResetRequest ->
 SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per client session;
-services/sim/client.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows
+twin/remote.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows
 tsc/shelf/joints. Plan check: every tsc/plan/trajectory is played through a position-servoed
 twin, ending with a tsc/twin/task of mode "plan_done". All publish tsc/twin/tf, tsc/twin/task
 and tsc/twin/scene (re-sent every --scene-period s); mirror and plan check also publish

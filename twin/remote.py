@@ -1,5 +1,10 @@
 """RemoteEnv: a Gymnasium env whose twin runs in the sim service (lock-step over the bus).
 
+The library side of the lock-step link, so that any process (the learner, the experiments,
+tests, benches) can step a remote twin without importing the sim service. It opens nothing
+itself: it takes the caller's bus, anything with `querier(key, timeout)` returning an object
+with `call(request) -> reply` (services.bus.Bus is one).
+
     with Bus.open("learner", config) as bus:
         env = RemoteEnv(bus, "tsc/BHRSteer-v0", task="steer_left_30", tsc=True)
         obs, info = env.reset(seed=0)
@@ -22,20 +27,20 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.bus import Bus
 
 
 class RemoteEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, bus: Bus, env_id: str, timeout: float = 10.0, session: str | None = None, **make_kwargs):
+    def __init__(self, bus, env_id: str, timeout: float = 10.0, session: str | None = None, **make_kwargs):
         self.env_id = env_id
         self.task = str(make_kwargs.pop("task", "") or "")
         self.make_kwargs = make_kwargs
         self.session = session or f"{bus.service}-{uuid.uuid4().hex[:12]}"
-        self._reset_q = bus.querier("tsc/sim/reset", timeout)
-        self._step_q = bus.querier("tsc/sim/step", timeout)
+        self._reset_q = bus.querier(topics.SIM_RESET, timeout)
+        self._step_q = bus.querier(topics.SIM_STEP, timeout)
         self._step_req = tsc.SimStepRequest(session=self.session)
         self.control_period_s = None
         self.start_joints_rad = None
