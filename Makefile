@@ -11,7 +11,7 @@ SHELF_PORT ?=
 CAN ?=
 BUDGET ?=
 
-.PHONY: venv up mirror test bench schemas replay view exp1 exp2 sweep clean
+.PHONY: venv up mirror test soak bench schemas replay view exp1 exp2 sweep clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -33,6 +33,10 @@ mirror: venv
 
 test: venv
 	$(PY) -m pytest -q tests
+
+# The long soaks (pytest marker `soak`, which make test leaves out): e.g. 1,000 shelf unplugs.
+soak: venv
+	$(PY) -m pytest -q -m soak tests
 
 bench: venv
 	$(PY) -m bench

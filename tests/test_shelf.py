@@ -12,13 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
+import pytest
+
+from conftest import wait_until
 from schemas.gen import tsc_pb2 as tsc
-from twin.shelf_model import Calibration, Converter, ShelfConfig
 from twin import demo as demo_format
-from twin.robot import BHR_JOINTS
+from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.shelf_model import Calibration, Converter, ShelfConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SHELF = ShelfConfig.load("default")
+TAKE = "tsc/shelf/take"
 
 
 def write_trajectory(path: Path, duration_s: float = 3.0) -> Path:
@@ -35,10 +39,31 @@ def write_trajectory(path: Path, duration_s: float = 3.0) -> Path:
     return path
 
 
-def read_truth(path: Path) -> dict[tuple[int, int], np.ndarray]:
+def read_truth(path: Path, joints=BHR_JOINTS) -> dict[tuple[int, int], np.ndarray]:
+    """The emulator's --truth: (boot, device seq) -> true robot-convention degrees per joint."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    return {(int(r["boot"]), int(r["seq"])): np.array([float(r[j]) for j in BHR_JOINTS]) for r in rows}
+    return {(int(r["boot"]), int(r["seq"])): np.array([float(r[j]) for j in joints]) for r in rows}
+
+
+def errors_against_truth(c: "Collector", truth: dict, skip: int = 100) -> np.ndarray:
+    """(frames, joints) service angle - true angle, degrees: each filtered JointStates joined to its raw
+    frame by the shared host stamp, and through the raw frame's device seq to the emulator's truth.
+    Skips the filter's first `skip` frames (its first half second at 200 Hz)."""
+    with c.lock:
+        filt = joint_rows(c)
+        raw = list(c.raw)
+    err = [filt[r.host_time.ToNanoseconds()] - truth[(0, r.device_seq)]
+           for r in raw[skip:] if r.host_time.ToNanoseconds() in filt]
+    return np.array(err)
+
+
+def take_request(command, name: str = "") -> tsc.TakeRequest:
+    return tsc.TakeRequest(command=command, name=name)
+
+
+def take_samples(bus) -> int:
+    return bus.call(TAKE, take_request(tsc.TakeRequest.STATUS)).samples
 
 
 class Collector:
@@ -103,6 +128,16 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     svc.stop()
     emu.stop()  # flushes the truth file
     truth = read_truth(tmp_path / "truth.csv")
+    # The truth comes from the emulator's own board model (not twin.shelf_model): a sign, offset or
+    # gain error in the service's conversion or the shelf config is a bias here.
+    err = errors_against_truth(c, truth)
+    bias, rmse = err.mean(axis=0), np.sqrt(np.mean(np.square(err), axis=0))
+    print("per joint bias (deg):", np.round(bias, 3), "RMSE (deg):", np.round(rmse, 3))
+    assert len(err) > 800
+    # measured: |bias| <= 0.09 deg (filter lag, the nominal gain's rounding), RMSE <= 0.17 deg; a 1 deg
+    # offset, a 2 % gain error or a flipped sign is far outside
+    assert np.abs(bias).max() < 0.25, dict(zip(SHELF.joint_names, np.round(bias, 3)))
+    assert rmse.max() < 0.35, dict(zip(SHELF.joint_names, np.round(rmse, 3)))
     conv = Converter(SHELF, Calibration.nominal(SHELF))
     with c.lock:
         filt = joint_rows(c)
@@ -158,7 +193,9 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
     assert m["vanishes"] == 12 and m["frames_unsent"] == 0
     c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
            f"frames_good == {m['frames_intact']}")
-    time.sleep(1.2)  # one more status period: nothing late may change the counts
+    with c.lock:
+        n_status = len(c.status)
+    c.wait(lambda c: len(c.status) >= n_status + 2, 10, "two more status periods")  # nothing late may change the counts
     assert svc.proc.poll() is None, "the service died"
     with c.lock:
         st = c.status[-1]
@@ -190,7 +227,7 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     svc.wait_for_output("shelf: connected to")
     # a take that spans the unplug
     c.wait(lambda c: len(c.joints) > 20, 10, "joints flowing")
-    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="across")).ok
+    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "across")).ok
     c.wait(lambda c: any(not s.connected for s in c.status[1:]), 10, "a status showing the outage")
     c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, 10, "reconnected")
     with c.lock:
@@ -201,7 +238,7 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
-    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP)).ok
+    assert bus.call(TAKE, take_request(tsc.TakeRequest.STOP)).ok
     c.wait(lambda c: len(c.demos) == 1, 10, "the take")
     take = demo_format.Demo.from_proto(c.demos[0])
     assert float(take.metadata["outage_s"]) > 0.5
@@ -213,9 +250,7 @@ def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--hold-zero", "30", "--seed", "5"))
     link = tmp_path / "shelf-link"
-    deadline = time.monotonic() + 10
-    while not link.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(link.exists, 10, "the emulator's link")
     cal_dir = tmp_path / "cal"
     run = subprocess.run([sys.executable, "-m", "services.shelf", "calibrate", "--port", str(link),
                           "--calibration-dir", str(cal_dir), "--duration", "2"],
@@ -243,9 +278,7 @@ def test_calibrate_refuses_if_the_arm_moved(tmp_path, start_service):
     traj = write_trajectory(tmp_path / "move.csv", duration_s=2.0)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
     link = tmp_path / "shelf-link"
-    deadline = time.monotonic() + 10
-    while not link.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(link.exists, 10, "the emulator's link")
     run = subprocess.run([sys.executable, "-m", "services.shelf", "calibrate", "--port", str(link),
                           "--calibration-dir", str(tmp_path / "cal"), "--duration", "1.5"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -267,11 +300,9 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert cli.returncode == 0 and "ok" in cli.stdout, cli.stdout + cli.stderr
     # a second START while one runs, and a bad name, are refused and change nothing
-    again = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="other"))
+    again = bus.call(TAKE, take_request(tsc.TakeRequest.START, "other"))
     assert not again.ok and "already running" in again.message
-    time.sleep(1.5)
-    status = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STATUS))
-    assert status.ok and status.samples > 100
+    wait_until(lambda: take_samples(bus) > 300, 15, "300 samples in the take (1.5 s at 200 Hz)")
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "stop", *env_port],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert cli.returncode == 0, cli.stdout + cli.stderr
@@ -297,9 +328,14 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
         published = {tuple(np.round([j.position for j in m.joints], 12)) for m in c.joints}
     saved = [tuple(np.round(p, 12)) for p in loaded.positions_rad]
     assert sum(p in published for p in saved) >= 0.95 * len(saved)
-    stop_again = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP))
-    assert not stop_again.ok
-    bad = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="../evil"))
+    # a STOP of the take just saved (its reply lost, or the service saved it first) gets the same reply
+    retried = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "steer_test"))
+    assert retried.ok and retried.path == str(path) and retried.samples == len(loaded.t_s), retried
+    assert len(list((tmp_path / "demos").iterdir())) == 1
+    # an unnamed STOP, or one naming another take, has nothing to stop
+    assert not bus.call(TAKE, take_request(tsc.TakeRequest.STOP)).ok
+    assert not bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "other")).ok
+    bad = bus.call(TAKE, take_request(tsc.TakeRequest.START, "../evil"))
     assert not bad.ok
 
 
@@ -312,39 +348,152 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to")
     c.wait(lambda c: len(c.joints) >= 50, 10, "joints flowing")
-    assert bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name="cut_short")).ok
-    time.sleep(1.0)
+    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "cut_short")).ok
+    wait_until(lambda: take_samples(bus) > 100, 10, "100 samples in the take")
+    path = tmp_path / "demos" / "cut_short.demo.pb"
     svc.proc.send_signal(signal.SIGINT)
     try:
-        reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP, name="cut_short"),
-                         timeout=2.0)
-        assert reply.ok, reply.message  # if the service answered at all, it saved the take
-    except (TimeoutError, RuntimeError):
-        pass  # the service was already gone; it saved the take itself on the way out
+        reply = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "cut_short"), timeout=2.0)
+    except TimeoutError:
+        reply = None  # the service was already gone; it saved the take itself on the way out
+    # An error reply (RuntimeError) fails the test. A reply, from before, during or after the
+    # service's own save, says the take is saved, and where.
+    if reply is not None:
+        assert reply.ok and reply.path == str(path), reply
     assert svc.stop() == 0, svc.output()[-3000:]
-    loaded = demo_format.load(tmp_path / "demos" / "cut_short.demo.pb")
+    loaded = demo_format.load(path)
     assert len(loaded.t_s) > 100
+    if reply is not None:
+        assert reply.samples == len(loaded.t_s)
     assert "Traceback" not in svc.output(), svc.output()[-3000:]
 
 
-def test_a_thousand_unplugs_are_all_survived(tmp_path, start_service, bus):
-    """The vanishing device, 1,000 times: every outage is reconnected by itself and counted, every
-    intact frame still accepted (the storm above covers the other fault kinds >= 1,000 times)."""
+@pytest.mark.parametrize("unplugs", [300, pytest.param(1000, marks=pytest.mark.soak)])
+def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
+    """The vanishing device, hundreds of times in `make test`, 1,000 in `make soak`: every outage is
+    reconnected by itself and counted, every intact frame still accepted (the storm above covers the
+    other fault kinds >= 1,000 times). The emulator drains for 30 ms before each unplug and the
+    service retries after 10 ms, so a cycle takes ~0.1 s instead of ~0.28 s."""
     c = Collector(bus)
+    per = 15
     emu = start_service("services.shelf.emulator", *emulator_args(
-        tmp_path, "--burst", "--rate", "1000", "--frames", "16000", "--seed", "5",
-        "--vanish-count", "1000", "--vanish-frames", "15", "--vanish-for", "0.005", "--noise-deg", "0.5"))
-    svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000"))
+        tmp_path, "--burst", "--rate", "1000", "--frames", str(per * (unplugs + 1) + 500), "--seed", "5",
+        "--vanish-count", str(unplugs), "--vanish-frames", str(per), "--vanish-for", "0.005",
+        "--drain-settle", "0.03", "--noise-deg", "0.5"))
+    svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000", "--retry-first", "0.01"))
     svc.wait_for_output("shelf: connected to")
-    emu.wait_for_output("shelf emulator: stopped after", timeout=400)
+    t0 = time.monotonic()
+    emu.wait_for_output("shelf emulator: stopped after", timeout=0.5 * unplugs + 30)
+    print(f"{unplugs} unplugs in {time.monotonic() - t0:.1f} s "
+          f"({1e3 * (time.monotonic() - t0) / unplugs:.0f} ms per cycle)")
     m = json.loads((tmp_path / "manifest.json").read_text())
-    assert m["vanishes"] == 1000 and m["frames_unsent"] == 0
+    assert m["vanishes"] == unplugs and m["frames_unsent"] == 0
     c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
            f"frames_good == {m['frames_intact']}")
-    time.sleep(1.2)
+    with c.lock:
+        n_status = len(c.status)
+    c.wait(lambda c: len(c.status) >= n_status + 2, 10, "two more status periods")
     assert svc.proc.poll() is None, "the service died"
     with c.lock:
         st = c.status[-1]
-    assert st.reconnects == 1000
+    assert st.reconnects == unplugs
     assert st.frames_good == m["frames_intact"]
     assert st.outage_s > 0
+
+
+def test_kalman_restarts_after_a_silence(tmp_path, start_service, bus):
+    """The firmware stalls for 0.8 s with the link up and its clock running on (README: after a
+    silence > 0.5 s the filter restarts): the first sample after it is a fresh filter state
+    (velocity exactly 0), not a prediction across the gap, and no START was needed (< 1 s)."""
+    traj = write_trajectory(tmp_path / "move.csv")
+    c = Collector(bus)
+    emu = start_service("services.shelf.emulator", *emulator_args(
+        tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.8"))
+    svc = start_service("services.shelf", *service_args(tmp_path))
+    c.wait(lambda c: len(c.joints) >= 20, 15, "joints flowing")
+    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "stall")).ok
+    emu.wait_for_output("shelf emulator: stalled for", timeout=15)
+    with c.lock:
+        n = len(c.joints)
+    c.wait(lambda c: len(c.joints) > n + 200, 15, "joints flowing again after the stall")
+    reply = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "stall"))
+    assert reply.ok, reply
+    take = demo_format.load(reply.path)
+    gaps = np.flatnonzero(np.diff(take.t_s) > 0.5)
+    assert len(gaps) == 1, np.diff(take.t_s).max()
+    after = gaps[0] + 1
+    assert 0.75 < take.t_s[after] - take.t_s[after - 1] < 0.9  # the device clock's 0.8 s + one period
+    assert np.all(take.velocities_rad_s[after] == 0.0), take.velocities_rad_s[after]
+    # ... which no running filter produces: elsewhere the velocities are never all exactly 0
+    others = np.delete(take.velocities_rad_s, after, axis=0)
+    assert not np.any(np.all(others == 0.0, axis=1))
+    svc.stop()
+    emu.stop()
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["stalls"] == 1 and m["commands"].get("START") == 1, m["commands"]
+    with c.lock:
+        st = c.status[-1]
+    assert st.reconnects == 0 and st.gaps == 0, st
+
+
+def test_start_and_rate_resent_after_a_board_reboot(tmp_path, start_service, bus):
+    """The MCU resets with the link up (a UART bridge stays enumerated): it is idle at its power-up
+    200 Hz until START. After 1 s without frames the service sends SET_RATE and START again, so the
+    board streams at the service's 100 Hz once more, and the restarted sequence is a new sequence,
+    not 65,000 gaps."""
+    traj = write_trajectory(tmp_path / "move.csv")
+    c = Collector(bus)
+    emu = start_service("services.shelf.emulator", *emulator_args(
+        tmp_path, "--trajectory", str(traj), "--reboot-after", "1.5"))
+    svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "100"))
+    emu.wait_for_output("shelf emulator: rebooted in place", timeout=20)
+
+    def reboot_index(raw) -> int | None:
+        """Index of the first raw frame of the new boot (its device seq starts again)."""
+        return next((i for i in range(1, len(raw)) if raw[i].device_seq < raw[i - 1].device_seq), None)
+
+    c.wait(lambda c: (i := reboot_index(c.raw)) is not None and len(c.raw) - i >= 100, 15,
+           "100 frames after the reboot")
+    with c.lock:
+        raw = list(c.raw)
+        st = c.status[-1]
+    cut = reboot_index(raw)
+    silence_s = (raw[cut].host_time.ToNanoseconds() - raw[cut - 1].host_time.ToNanoseconds()) / 1e9
+    assert 1.0 <= silence_s < 3.0, silence_s  # restart_after_s = 1 s, then the board answers
+    assert raw[cut].device_seq < 5
+    # the rate it streams at after the reboot is the service's, not the board's power-up default
+    steps = [b.device_time_us - a.device_time_us for a, b in zip(raw[cut:], raw[cut + 1:])
+             if b.device_seq == a.device_seq + 1]
+    assert len(steps) > 50 and set(steps) == {10_000}, sorted(set(steps))
+    assert st.reconnects == 0 and st.gaps == 0 and st.connected, st
+    svc.stop()
+    emu.stop()
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["resets"] == 1
+    assert m["commands"].get("START", 0) >= 2 and m["commands"].get("SET_RATE", 0) >= 2, m["commands"]
+
+
+def test_planar_shelf_plays_the_exp1_arc(tmp_path, start_service, bus):
+    """The 3-channel planar shelf (exp1's theta_o/a/b): the exp1 arc, played on the emulator's
+    own planar board, comes out of `--shelf planar` as the arc itself."""
+    c = Collector(bus)
+    emu = start_service("services.shelf.emulator", *emulator_args(
+        tmp_path, "--demo", "exp1-arc", "--zero-offset-counts", "0", "--seed", "2"))
+    emu.wait_for_output("service needs --shelf planar")
+    svc = start_service("services.shelf", *service_args(tmp_path, "--shelf", "planar"))
+    svc.wait_for_output("shelf: shelf planar (3 joints from 3 channels)")
+    c.wait(lambda c: len(c.joints) >= 1100, 25, "1100 joint messages (the 4.9 s arc at 200 Hz)")
+    svc.stop()
+    emu.stop()
+    with c.lock:
+        assert [j.name for j in c.joints[-1].joints] == list(PLANAR_JOINTS)
+        assert {len(r.counts) for r in c.raw} == {3}
+    truth = read_truth(tmp_path / "truth.csv", PLANAR_JOINTS)
+    err = errors_against_truth(c, truth)
+    played = np.array([truth[k] for k in sorted(truth)])
+    assert np.ptp(played, axis=0).min() > 30  # the arc moves every joint by tens of degrees
+    bias, rmse = err.mean(axis=0), np.sqrt(np.mean(np.square(err), axis=0))
+    print("planar bias (deg):", np.round(bias, 3), "RMSE (deg):", np.round(rmse, 3))
+    assert len(err) > 800
+    # measured: |bias| <= 0.06 deg, RMSE <= 0.38 deg (the arc is fast: the filter lags a little)
+    assert np.abs(bias).max() < 0.25 and rmse.max() < 0.6
