@@ -103,3 +103,125 @@ def start_service(zenoh_port, tmp_path):
     yield start
     for p in reversed(started):
         p.stop()
+
+
+import threading  # noqa: E402  (for LaunchRun, appended below the original fixtures)
+
+
+class LaunchRun:
+    """`python -m services.launch MODE ...` as a real process tree, its output read as it comes.
+
+    Each line is kept with the monotonic time it arrived, so a test can ask when something was
+    said. honcho starts every service in a session of its own, so killing the launcher's process
+    group alone would leave them running: a watcher thread remembers every descendant it has
+    seen, and `kill()` ends them all (the launch fixture does so after any failure).
+    """
+
+    def __init__(self, mode: str, args: list[str], port: int, cwd: Path = ROOT, env: dict | None = None):
+        import psutil
+        self._psutil = psutil
+        full_env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port),
+                        MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        full_env.update(env or {})
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.launch", mode, "--zenoh-port", str(port), *args],
+                                     cwd=cwd, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, start_new_session=True)
+        self.lines: list[tuple[float, str]] = []
+        self.seen: dict[int, "psutil.Process"] = {}
+        self._cond = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self._watcher = threading.Thread(target=self._watch, daemon=True)
+        self._watcher.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append((time.monotonic(), line))
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _watch(self) -> None:
+        try:
+            root = self._psutil.Process(self.proc.pid)
+        except self._psutil.NoSuchProcess:
+            return
+        while self.proc.poll() is None:
+            try:
+                for child in root.children(recursive=True):
+                    self.seen.setdefault(child.pid, child)
+            except self._psutil.NoSuchProcess:
+                return
+            time.sleep(0.1)
+
+    @property
+    def log(self) -> str:
+        with self._cond:
+            return "".join(line for _, line in self.lines)
+
+    def wait_for(self, text: str, timeout: float) -> float:
+        """Block until a line containing `text` has arrived; return when it did."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for t, line in self.lines:
+                    if text in line:
+                        return t
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
+                    raise AssertionError(f"launcher did not print {text!r} within {timeout} s "
+                                         f"(rc={self.proc.poll()}):\n{self.log[-4000:]}")
+                self._cond.wait(min(left, 0.2))
+
+    def interrupt(self) -> float:
+        """What a terminal's Ctrl-C does: SIGINT to the launcher's whole process group."""
+        os.killpg(self.proc.pid, signal.SIGINT)
+        return time.monotonic()
+
+    def wait(self, timeout: float) -> int:
+        """The launcher's exit code; the output is read to its end."""
+        rc = self.proc.wait(timeout)
+        self._reader.join(10)
+        return rc
+
+    def leftovers(self) -> list[str]:
+        """Descendants of the launcher still running (after it exited, there must be none)."""
+        alive = []
+        for p in self.seen.values():
+            try:
+                if p.is_running() and p.status() != self._psutil.STATUS_ZOMBIE:
+                    alive.append(f"{p.pid} {' '.join(p.cmdline())[:120]}")
+            except self._psutil.NoSuchProcess:
+                pass
+        return alive
+
+    def kill(self) -> None:
+        """SIGKILL the launcher's group and every service it started; wait for them."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        procs = list(self.seen.values())
+        for p in procs:
+            try:
+                p.kill()
+            except self._psutil.NoSuchProcess:
+                pass
+        self._psutil.wait_procs(procs, timeout=10)
+        self.proc.wait(10)
+
+
+@pytest.fixture
+def launch(zenoh_port):
+    """launch("record", "--out-dir", d) -> LaunchRun on the test's port; whatever is left is killed."""
+    runs: list[LaunchRun] = []
+
+    def start(mode: str, *args: str, env: dict | None = None) -> LaunchRun:
+        run = LaunchRun(mode, list(args), zenoh_port, env=env)
+        runs.append(run)
+        return run
+
+    yield start
+    for run in runs:
+        run.kill()

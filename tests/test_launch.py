@@ -1,59 +1,211 @@
-"""The launcher: the service set starts, records, and stops cleanly on Ctrl-C."""
+"""The launcher: service sets start, record, mirror, fail naming who, and stop cleanly on Ctrl-C.
+
+Every test runs the real `python -m services.launch` (through the `launch` fixture of conftest,
+which kills whatever a failed test leaves behind) or the real conductor.
+"""
 from __future__ import annotations
 
+import math
 import os
-import signal
+import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from services.replay.recording import scan
+
+from conftest import wait_until
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from schemas import topics
+from services.launch.__main__ import (Manager, build_parser, fifo_permitted, registry_disagreements, service_set,
+                                      split_lines)
+from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_record_set_stops_cleanly_on_ctrl_c(tmp_path, zenoh_port):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "services.launch", "record", "--out-dir", str(tmp_path),
-                             "--zenoh-port", str(zenoh_port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    lines = []
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if "recorder: recording" in line:
-            break
-    assert any("recorder: recording" in l for l in lines), "".join(lines)
-    assert any(l.split("|")[0].strip().endswith("recorder") for l in lines if "|" in l), "no name prefix"
-    time.sleep(1.5)
-    t0 = time.time()
-    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
-    out, _ = proc.communicate(timeout=15)
-    assert time.time() - t0 < 5.0
-    assert proc.returncode == 0, "".join(lines) + out
+def test_record_set_stops_cleanly_on_ctrl_c(tmp_path, launch, bus):
+    statuses = []
+    bus.subscribe(topics.RECORDER_STATUS, lambda m, _: statuses.append(m))
+    run = launch("record", "--out-dir", str(tmp_path))
+    run.wait_for("recorder: recording", 30)
+    assert any(l.split("|")[0].strip().endswith("recorder") for l in run.log.splitlines() if "|" in l), \
+        "no name prefix"
+    # A status that counts a written message: the recorder has stored (at least) its own first status.
+    wait_until(lambda: any(s.counters.get("written", 0) >= 1 for s in statuses), 30, "a status with written >= 1")
+    t0 = run.interrupt()  # what a terminal's Ctrl-C does: the whole group
+    assert run.wait(15) == 0, run.log
+    assert time.monotonic() - t0 < 5.0
+    assert not run.leftovers()
     files = list(tmp_path.glob("*.mcap"))
     assert len(files) == 1
     stats = scan(files[0])
-    assert stats.complete and stats.channels.get("tsc/recorder/status", 0) >= 1
+    assert stats.complete and stats.channels.get(topics.RECORDER_STATUS, 0) >= 1, stats.describe()
 
 
-def test_launcher_reports_a_dead_service(tmp_path, zenoh_port):
+def test_launcher_reports_a_dead_service(tmp_path, launch):
     """A service that dies on its own makes the launcher exit non-zero and name it."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "services.launch", "record", "--out-dir", str(tmp_path),
-                             "--zenoh-port", str(zenoh_port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    pid = None
-    deadline = time.time() + 30
-    while time.time() < deadline and pid is None:
-        line = proc.stdout.readline()
-        if "recorder started (pid=" in line:
-            pid = int(line.split("pid=")[1].split(")")[0])
-    assert pid
-    time.sleep(1.0)
-    os.kill(pid, signal.SIGKILL)
-    out, _ = proc.communicate(timeout=15)
-    assert proc.returncode != 0
-    assert "recorder exited with code -9" in out
+    run = launch("record", "--out-dir", str(tmp_path))
+    run.wait_for("recorder started (pid=", 30)
+    pid = int(run.log.split("recorder started (pid=")[1].split(")")[0])
+    run.wait_for("recorder: recording", 30)  # up and running, not merely forked
+    os.kill(pid, 9)
+    assert run.wait(15) != 0
+    assert "recorder exited with code -9" in run.log, run.log[-3000:]
+    assert not run.leftovers()
+
+
+def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
+    """`make mirror` as a whole: shelf -> twin -> drives live, viewer and recorder on, Ctrl-C ends it."""
+    latest: dict[str, dict[str, float]] = {}
+    status = []
+
+    def keep(key):
+        return lambda m, _: latest.__setitem__(key, {j.name: j.position for j in m.joints})
+
+    bus.subscribe(topics.SHELF_JOINTS, keep("shelf"))
+    bus.subscribe(topics.TWIN_JOINTS, keep("twin"))
+    bus.subscribe(topics.ACTUATOR_COMMAND, keep("command"))
+    bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: status.append(m))
+    run = launch("mirror", "--out-dir", str(tmp_path))
+
+    def close(a: str, b: str, tol_deg: float) -> bool:
+        x, y = latest.get(a), latest.get(b)
+        return bool(x and y) and set(x) == set(y) and all(abs(x[n] - y[n]) < math.radians(tol_deg) for n in x)
+
+    # The demonstrator stands 2.5 s, then turns the wheel for 5 s, moving the arms about 10 deg
+    # (twin/demos/steer_left_30.csv), and holds that pose.
+    wait_until(lambda: max((abs(q) for q in latest.get("twin", {}).values()), default=0) > math.radians(5), 90,
+               "the twin to follow the demonstrator's arms by more than 5 deg")
+    # Held: the twin shows the shelf's pose and the drives' set-points are the twin's (the samples are
+    # taken at slightly different moments, with the shelf's noise: 0.5 deg).
+    wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
+               "shelf, twin and drive set-points at one pose")
+    assert status and status[-1].mode == "mirror", status[-1] if status else "no actuator status"
+    t0 = run.interrupt()
+    assert run.wait(15) == 0, run.log[-4000:]
+    assert time.monotonic() - t0 < 5.0, run.log[-4000:]
+    assert not run.leftovers()
+    assert "launch: all processes stopped cleanly" in run.log
+    mcap = next(tmp_path.glob("*.mcap"))
+    stats = scan(mcap)
+    assert stats.complete, stats.describe()
+    for key in (topics.SHELF_JOINTS, topics.TWIN_JOINTS, topics.ACTUATOR_COMMAND, topics.ACTUATOR_FEEDBACK):
+        assert stats.channels.get(key, 0) > 0, f"{key} not recorded: {stats.describe()}"
+    assert next(tmp_path.glob("*.rrd")).stat().st_size > 0
+    # The drives' feedback in the file reached the pose the twin held (not only the set-points we saw).
+    last = {}
+    for m in read_messages(mcap):
+        if m.key in (topics.TWIN_JOINTS, topics.ACTUATOR_FEEDBACK):
+            last[m.key] = {j.name: j.position for j in JointStates.FromString(m.data).joints}
+    twin, actual = last[topics.TWIN_JOINTS], last[topics.ACTUATOR_FEEDBACK]
+    for name, q in twin.items():
+        assert abs(actual[name] - q) < math.radians(0.5), f"{name}: {math.degrees(actual[name]):.2f} deg"
+
+
+def test_a_silent_service_is_named_when_the_services_come_up(tmp_path, start_service):
+    """The conductor's first stage names every service whose liveliness token did not appear."""
+    rec = start_service("services.recorder", "--out", str(tmp_path / "r.mcap"))
+    rec.wait_for_output("recording", 30)
+    cond = start_service("services.launch.conductor", "--up-timeout", "2")
+    assert cond.proc.wait(60) == 1, cond.output()
+    out = cond.output()
+    assert "FAILED: services not up after 2 s: actuator, learner, shelf, sim" in out, out[-3000:]
+
+
+def test_a_stage_timeout_names_the_service_and_ends_the_set(tmp_path, launch):
+    """A later stage, through the whole launcher: the plan does not come in time, the learner is named,
+    the launcher exits non-zero naming the conductor, and nothing is left running."""
+    run = launch("up", "--out-dir", str(tmp_path), "--no-viewer", "--take-duration", "1", "--train-timeout", "1")
+    assert run.wait(150) == 1, run.log[-4000:]
+    log = run.log
+    assert f"FAILED: timed out after 1 s waiting for the learner's plan on {topics.PLAN}" in log, log[-4000:]
+    assert "launch: FAILED: conductor exited with code 1" in log, log[-4000:]
+    assert not run.leftovers()
+
+
+def test_service_set_agrees_with_the_registry():
+    args = build_parser().parse_args(["up", "--out-dir", "/tmp/x"])
+    procs = service_set("up", args, "stamp")
+    assert registry_disagreements(procs) == []
+    assert all(p.exists() for p in procs), [p.module for p in procs if not p.exists()]
+    # ...and the check can fail, both ways.
+    without = [p for p in procs if p.name != "learner"]
+    assert registry_disagreements(without) == ["the registry names 'learner', which the launcher does not start"]
+    extra = procs + [type(procs[0])("stray", "services.stray", [])]
+    assert registry_disagreements(extra) == ["the launcher starts 'stray', which the registry does not name"]
+    for mode in ("mirror", "record"):   # the smaller sets start nothing the registry doesn't know
+        assert not [d for d in registry_disagreements(service_set(mode, args, "s")) if "does not name" in d]
+
+
+def test_budget_is_passed_only_when_set(monkeypatch):
+    monkeypatch.setenv("BUDGET", "")     # what make passes when the user set none
+    args = build_parser().parse_args(["up"])
+    learner = next(p for p in service_set("up", args, "s") if p.name == "learner")
+    assert "--budget-steps" not in learner.args
+    monkeypatch.setenv("BUDGET", "1234")
+    args = build_parser().parse_args(["up"])
+    learner = next(p for p in service_set("up", args, "s") if p.name == "learner")
+    assert learner.args[learner.args.index("--budget-steps") + 1] == "1234"
+
+
+def test_batch_work_is_niced_and_the_drives_raised():
+    args = build_parser().parse_args(["up"])
+    by_name = {p.name: p for p in service_set("up", args, "s")}
+    assert by_name["learner"].command().startswith("exec nice -n 10 ")
+    assert by_name["viewer"].command().startswith("exec nice -n 10 ")
+    assert "--rt-priority 40" in by_name["actuator"].command()
+    for name in ("recorder", "shelf", "sim", "actuator", "conductor"):
+        assert " nice " not in by_name[name].command()
+
+
+def test_fifo_probe_says_no_without_privileges():
+    """Without root/CAP_SYS_NICE and with RLIMIT_RTPRIO 0 the probe answers False (the launcher then says so
+    and runs the actuator at normal priority)."""
+    code = ("import os, resource, sys\n"
+            "from services.launch.__main__ import fifo_permitted   # before: nobody can't read root's python\n"
+            "if os.geteuid() == 0: os.setgid(65534); os.setuid(65534)   # drops every capability\n"
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
+            "sys.exit(0 if fifo_permitted() is False else 1)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert isinstance(fifo_permitted(), bool)
+
+
+def test_split_lines_ends_a_line_at_a_carriage_return():
+    assert split_lines(b"a\nb\r\n\rbar 1\rbar 2\r") == ([b"a", b"b", b"bar 1"], b"bar 2\r")
+    assert split_lines(b"bar 2\r" + b"\n") == ([b"bar 2"], b"")   # \r\n split across two reads
+    assert split_lines(b"\n\n") == ([b"", b""], b"")               # blank lines stay
+    assert split_lines(b"half") == ([], b"half")
+
+
+class ListPrinter:
+    """A honcho printer that keeps (arrival time, name, text)."""
+    width = 0
+
+    def __init__(self):
+        self.got: list[tuple[float, str, str]] = []
+
+    def write(self, message):
+        data = message.data.decode() if isinstance(message.data, bytes) else message.data
+        for line in data.splitlines():
+            self.got.append((time.monotonic(), message.name, line))
+
+
+def test_a_progress_bar_redrawn_in_place_reaches_the_log_as_it_is_drawn():
+    """tqdm into a pipe redraws with \\r and no newline; each redraw must come through when drawn,
+    not all at once at the end (as with honcho's readline)."""
+    bar = ("import sys, time\n"
+           "for k in range(4):\n"
+           "    sys.stderr.write(f'\\rprogress {k}'); sys.stderr.flush(); time.sleep(0.4)\n"
+           "sys.stderr.write('\\n')\n")
+    printer = ListPrinter()
+    manager = Manager(printer=printer)
+    manager.add_process("bar", "exec " + shlex.join([sys.executable, "-c", bar]))
+    manager.loop()
+    got = [(t, line) for t, name, line in printer.got if name == "bar"]
+    assert [line for _, line in got] == [f"progress {k}" for k in range(4)], printer.got
+    # The child sleeps 0.4 s between redraws: the lines arrived that far apart, not together.
+    gaps = [b[0] - a[0] for a, b in zip(got, got[1:])]
+    assert min(gaps) > 0.2, gaps

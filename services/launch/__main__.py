@@ -11,12 +11,16 @@ A process that dies on its own with a non-zero code makes the launcher exit non-
 
 Hardware is a variable away: SHELF_PORT=/dev/ttyUSB0 (else the shelf emulator on a pty),
 CAN=socketcan:can0 (else emulated CiA 402 drives on python-can's virtual bus).
+
+The drives' 4 ms cycle comes first on a small machine: the learner and the viewer run niced
+(+NICE_BATCH), and the actuator's cycle thread runs SCHED_FIFO where this user may ask for it.
 """
 from __future__ import annotations
 
 import argparse
 import importlib.util
 import os
+import re
 import shlex
 import signal
 import sys
@@ -25,10 +29,66 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import honcho.manager
+import honcho.process
+
+from schemas import topics
 
 ROOT = Path(__file__).resolve().parents[2]
 # Ctrl-C must stop everything within 5 s (issue acceptance): SIGTERM, then SIGKILL after 4 s.
 honcho.manager.KILL_WAIT = 4
+# Batch work (training, drawing) yields to the drives' cycle: nice +10 gives a nice-0 process about
+# 10x its share of a contended core (CFS weights 1024 vs 110). Raising niceness needs no privilege.
+NICE_BATCH = 10
+# SCHED_FIFO priority of the actuator's cycle thread when permitted: above every normal process,
+# below the kernel's own threaded IRQs (50) so the CAN interface's interrupts still get through.
+RT_PRIORITY = 40
+
+_EOL = re.compile(rb"\r\n|\r|\n")
+
+
+def split_lines(buf: bytes) -> tuple[list[bytes], bytes]:
+    """The complete lines in `buf` and the unfinished rest.
+
+    A line ends at \\n, \\r\\n or a lone \\r: a progress bar redrawn in place (tqdm into a pipe
+    writes "\\r" + bar and no newline) is a line each time it is drawn. The empty piece before a
+    redraw's \\r is no line; a \\r at the very end waits for the next byte (it may be half a \\r\\n).
+    """
+    lines, start = [], 0
+    for m in _EOL.finditer(buf):
+        if m.group() == b"\r" and m.end() == len(buf):
+            break
+        piece = buf[start:m.start()]
+        if piece or m.group() != b"\r":
+            lines.append(piece)
+        start = m.end()
+    return lines, buf[start:]
+
+
+class Process(honcho.process.Process):
+    """honcho's Process, but it passes on each line as it is written, a carriage return ending one.
+
+    honcho reads with readline(), which waits for a newline: the learner's progress bar, redrawn
+    with \\r, reached `make up`'s output only when training ended, all at once.
+    """
+
+    def run(self, events=None, ignore_signals=False):
+        self._events = events
+        self._child = self._child_ctor(self.cmd, env=self.env, cwd=self.cwd)
+        self._send_message({"pid": self._child.pid}, type="start")
+        if ignore_signals:  # as honcho's: this helper ends when its child does
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        fd, rest = self._child.stdout.fileno(), b""
+        while chunk := os.read(fd, 65536):   # returns what is there, without waiting for a newline
+            lines, rest = split_lines(rest + chunk)
+            if not self.quiet:
+                for line in lines:
+                    self._send_message(line + b"\n")
+        if rest.strip(b"\r") and not self.quiet:
+            self._send_message(rest.rstrip(b"\r") + b"\n")
+        self._child.stdout.close()
+        self._child.wait()
+        self._send_message({"returncode": self._child.returncode}, type="stop")
 
 
 class Manager(honcho.manager.Manager):
@@ -42,6 +102,10 @@ class Manager(honcho.manager.Manager):
     on (the default action until its handler is installed). A SIGTERM for a service whose pid
     honcho has not heard of yet is sent once the pid arrives.
     """
+
+    def __init__(self, printer=None):
+        super().__init__(printer)
+        self._process_ctor = Process
 
     def _start(self):
         handler = signal.signal(signal.SIGINT, signal.SIG_IGN)   # inherited through fork and exec
@@ -76,16 +140,43 @@ class Manager(honcho.manager.Manager):
 
 @dataclass
 class Proc:
-    name: str
+    name: str                  # honcho's line prefix
     module: str
     args: list[str]
+    nice: int = 0              # added niceness (batch work: NICE_BATCH)
+
+    @property
+    def service(self) -> str:
+        """The registry's name for it (a producer/consumer in schemas/topics.py): its package."""
+        return self.module.split(".")[1]
 
     def exists(self) -> bool:
         return importlib.util.find_spec(self.module) is not None
 
     def command(self) -> str:
         # exec: honcho runs commands through /bin/sh; without it, signals would hit the shell only.
-        return "exec " + shlex.join([sys.executable, "-u", "-m", self.module, *self.args])
+        # nice(1) sets the niceness and execs python, so the service keeps the pid honcho signals,
+        # and every thread it starts (torch's, zenoh's) inherits the niceness.
+        argv = [sys.executable, "-u", "-m", self.module, *self.args]
+        if self.nice:
+            argv = ["nice", "-n", str(self.nice), *argv]
+        return "exec " + shlex.join(argv)
+
+
+def fifo_permitted() -> bool:
+    """Whether this user may put a thread under SCHED_FIFO (root, CAP_SYS_NICE or RLIMIT_RTPRIO).
+
+    Asked of the kernel itself, in a throwaway child: capabilities in a container and rlimits
+    make anything short of trying a guess.
+    """
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            os._exit(0)
+        except BaseException:
+            os._exit(1)
+    return os.waitpid(pid, 0)[1] == 0
 
 
 def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
@@ -106,24 +197,48 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]
+    if args.rt_priority > 0:
+        act_args += ["--rt-priority", str(args.rt_priority)]
     if mode == "up":
         # Not --once: a service that exits ends the whole set; the conductor decides when we're done.
         learner_args = ["--plan-dir", str(rec_dir / "plans"), "--run-dir", str(rec_dir / "runs" / f"up-{stamp}")]
-        if args.budget:
+        if args.budget:   # else the learner's own default (services/learner), named once there
             learner_args += ["--budget-steps", str(args.budget)]
-        procs.append(Proc("learner", "services.learner", learner_args))
+        procs.append(Proc("learner", "services.learner", learner_args, nice=args.nice))
     procs.append(Proc("actuator", "services.actuator", act_args))
     if not args.no_viewer:
-        procs.append(Proc("viewer", "services.viewer", ["--save", str(rec_dir / f"{stamp}.rrd")]))
+        procs.append(Proc("viewer", "services.viewer", ["--save", str(rec_dir / f"{stamp}.rrd")], nice=args.nice))
     if mode == "up":
         procs.append(Proc("conductor", "services.launch.conductor",
                           ["--mcap", str(mcap), "--rrd", "" if args.no_viewer else str(rec_dir / f"{stamp}.rrd"),
-                           "--take-duration", str(args.take_duration)]))
+                           "--take-duration", str(args.take_duration), "--up-timeout", str(args.up_timeout),
+                           "--train-timeout", str(args.train_timeout)]))
     return procs
+
+
+def registry_disagreements(procs: list[Proc]) -> list[str]:
+    """How a service set and the topic registry disagree (empty: they agree).
+
+    Every service the registry names as a producer, consumer or queryable server/client must be
+    started, and every started service must be one the registry knows ("any" is anyone).
+    """
+    named = {t.producer for t in topics.TOPICS} | {c for t in topics.TOPICS for c in t.consumers}
+    named |= {s.server for s in topics.SERVICES} | {c for s in topics.SERVICES for c in s.clients}
+    named |= set(topics.TAKES_EVERYTHING)
+    named.discard("any")
+    started = {p.service for p in procs}
+    out = [f"the registry names {s!r}, which the launcher does not start" for s in sorted(named - started)]
+    out += [f"the launcher starts {s!r}, which the registry does not name" for s in sorted(started - named)]
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    if args.rt_priority > 0 and not fifo_permitted():
+        print(f"launch: SCHED_FIFO not permitted for this user (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO "
+              f">= {args.rt_priority}); the actuator's cycle runs at normal priority, learner and viewer niced "
+              f"+{args.nice}", flush=True)
+        args.rt_priority = 0
     procs = service_set(args.mode, args, stamp)
     missing = [p for p in procs if not p.exists()]
     procs = [p for p in procs if p.exists()]
@@ -131,6 +246,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"launch: {p.name} ({p.module}) is not built yet; starting without it", flush=True)
     env = dict(os.environ, TSC_ZENOH_PORT=str(args.zenoh_port), PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1",
                MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    env.pop("BUDGET", None)   # the budget reaches the learner as a flag, or not at all (its own default)
     Path(args.out_dir).mkdir(parents=True, exist_ok=True)
     manager = Manager()
     for p in procs:
@@ -151,6 +267,11 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_int(name: str) -> int | None:
+    text = os.environ.get(name, "").strip()   # make passes BUDGET="" when the user set none
+    return int(text) if text else None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.launch", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -159,13 +280,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="serial port of a real shelf (env SHELF_PORT); empty: start the emulator")
     ap.add_argument("--can", default=os.environ.get("CAN", ""),
                     help="CAN interface, e.g. socketcan:can0 (env CAN); empty: emulated drives on virtual")
-    ap.add_argument("--budget", type=int, default=int(os.environ.get("BUDGET") or 40000),
-                    help="learner training budget in env steps per agent (env BUDGET, default %(default)s: "
-                         "200 episodes, about 2 minutes on 2 cores)")
+    ap.add_argument("--budget", type=int, default=_env_int("BUDGET"),
+                    help="learner training budget in env steps per agent (env BUDGET); unset: the learner's "
+                         "default (python -m services.learner --help)")
     ap.add_argument("--take-duration", type=float, default=float(os.environ.get("TAKE_DURATION") or 8.0),
                     help="seconds of demonstration to capture (env TAKE_DURATION, default %(default)s)")
+    ap.add_argument("--up-timeout", type=float, default=90.0,
+                    help="seconds the conductor waits for every service to come up (default %(default)s)")
+    ap.add_argument("--train-timeout", type=float, default=1800.0,
+                    help="seconds the conductor waits for the learner's plan (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the emulated demonstrator")
     ap.add_argument("--no-viewer", action="store_true", help="don't start the Rerun viewer")
+    ap.add_argument("--nice", type=int, default=NICE_BATCH,
+                    help="niceness added to the learner and viewer, so the drives' cycle comes first "
+                         "(default %(default)s; 0: none)")
+    ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="N",
+                    help="SCHED_FIFO priority of the actuator's cycle thread where permitted (root or "
+                         "CAP_SYS_NICE; else normal priority, said at start), default %(default)s; 0: never")
     ap.add_argument("--out-dir", default=str(ROOT / "recordings"), help="where the MCAP and .rrd go")
     ap.add_argument("--zenoh-port", type=int, default=int(os.environ.get("TSC_ZENOH_PORT", 7447)),
                     help="loopback port the services meet on (env TSC_ZENOH_PORT)")

@@ -16,8 +16,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import zenoh
-
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 
@@ -63,39 +62,39 @@ class Seen:
 
 
 def subscribe_all(bus: Bus, seen: Seen) -> None:
-    bus.subscribe("tsc/shelf/status", lambda m, _: seen.update(shelf=m))
-    bus.subscribe("tsc/demo/*", lambda m, _: seen.update(demo=m, demo_at=time.monotonic()))
+    bus.subscribe(topics.SHELF_STATUS, lambda m, _: seen.update(shelf=m))
+    bus.subscribe(topics.DEMO, lambda m, _: seen.update(demo=m, demo_at=time.monotonic()))
 
     def on_episode(m, _):
         seen.update(episodes=seen.episodes + 1, last_episode=m)
 
-    bus.subscribe("tsc/learner/episode", on_episode)
-    bus.subscribe("tsc/plan/trajectory", lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
+    bus.subscribe(topics.LEARNER_EPISODE, on_episode)
+    bus.subscribe(topics.PLAN, lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
 
     def on_task(m, _):
         if m.mode == "plan_done":
             seen.update(plan_checked=m)
 
-    bus.subscribe("tsc/twin/task", on_task)
+    bus.subscribe(topics.TWIN_TASK, on_task)
 
     def on_command(m, _):
         if seen.plan is not None and not seen.first_command_at:
             seen.update(first_command_at=time.monotonic())
 
-    bus.subscribe("tsc/actuator/command", on_command)
+    bus.subscribe(topics.ACTUATOR_COMMAND, on_command)
 
     def on_actuator(m, _):
         seen.update(actuator=m)
         if m.mode == "done" and seen.plan is not None:
             seen.update(actuator_done=m)
 
-    bus.subscribe("tsc/actuator/status", on_actuator)
-    bus.subscribe("tsc/recorder/status", lambda m, _: seen.update(recorder=m))
+    bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
+    bus.subscribe(topics.RECORDER_STATUS, lambda m, _: seen.update(recorder=m))
 
     def on_frames(m, _):
         seen.can_frames += len(m.frames)
 
-    bus.subscribe("tsc/can/frames", on_frames)
+    bus.subscribe(topics.CAN_FRAMES, on_frames)
 
 
 def wait_alive(bus: Bus, services: list[str], timeout: float, stop: threading.Event) -> None:
@@ -109,7 +108,16 @@ def wait_alive(bus: Bus, services: list[str], timeout: float, stop: threading.Ev
         time.sleep(0.3)
 
 
-def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
+def needed_services() -> list[str]:
+    """The services whose streams or queryables the conductor uses, as the registry says."""
+    used = {t.producer for t in topics.TOPICS if "launch" in t.consumers}
+    used |= {s.server for s in topics.SERVICES if "launch" in s.clients}
+    return sorted(used - {"any"})
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging("conductor", args.verbose)
+    zconf = config_from_args(args)
     seen = Seen()
     summary: dict[str, str] = {}
     t_start = time.monotonic()
@@ -121,30 +129,31 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
             print(f"conductor: [{time.monotonic() - t_start:6.1f} s] {text}", flush=True)
 
         try:
-            stage("waiting for shelf, sim, learner, actuator, recorder")
-            wait_alive(bus, ["shelf", "sim", "learner", "actuator", "recorder"], args.up_timeout, stop)
+            services = needed_services()
+            stage(f"waiting for {', '.join(services)}")
+            wait_alive(bus, services, args.up_timeout, stop)
             seen.wait(lambda s: s.shelf is not None and s.shelf.connected, args.up_timeout,
                       "the shelf to connect to its device", stop)
             name = time.strftime("steer_left_%Y%m%dT%H%M%SZ", time.gmtime())
             stage(f"demonstration take {name!r}: recording {args.take_duration:.1f} s")
-            reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.START, name=name))
+            reply = bus.call(topics.SHELF_TAKE, tsc.TakeRequest(command=tsc.TakeRequest.START, name=name))
             if not reply.ok:
                 raise StageFailed(f"shelf refused to start the take: {reply.message}")
             if stop.wait(args.take_duration):
                 # Ctrl-C during the take: the shelf saves what it has as it stops; we don't race it.
                 raise StageFailed("interrupted during the take")
-            reply = bus.call("tsc/shelf/take", tsc.TakeRequest(command=tsc.TakeRequest.STOP, name=name))
+            reply = bus.call(topics.SHELF_TAKE, tsc.TakeRequest(command=tsc.TakeRequest.STOP, name=name))
             take_end = time.monotonic()
             if not reply.ok:
                 raise StageFailed(f"shelf could not save the take: {reply.message}")
             stage(f"take saved: {reply.path} ({reply.samples} samples)")
-            seen.wait(lambda s: s.demo is not None, 10, f"the announcement on tsc/demo/{name}", stop)
+            seen.wait(lambda s: s.demo is not None, 10, f"the announcement on {topics.demo_key(name)}", stop)
             demo = seen.demo
             span = demo.samples[-1].t_s - demo.samples[0].t_s if demo.samples else 0.0
             summary["demo"] = f"{demo.name}: {len(demo.samples)} samples, {span:.2f} s ({reply.path})"
 
             stage("learner training DDPG+TSC on the twin")
-            seen.wait(lambda s: s.plan is not None, args.train_timeout, "the learner's plan on tsc/plan/trajectory",
+            seen.wait(lambda s: s.plan is not None, args.train_timeout, f"the learner's plan on {topics.PLAN}",
                       stop)
             plan = seen.plan
             summary["training_time_s"] = f"{seen.plan_at - seen.demo_at:.1f}"
@@ -154,7 +163,7 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
             summary["plan"] = f"{plan.name}: {len(plan.points)} points ({plan.path})"
             stage(f"plan {plan.name!r} published: {len(plan.points)} points; checking it in the twin")
 
-            seen.wait(lambda s: s.plan_checked is not None, 60, "the sim's plan check (tsc/twin/task plan_done)", stop)
+            seen.wait(lambda s: s.plan_checked is not None, 60, f"the sim's plan check ({topics.TWIN_TASK} plan_done)", stop)
             chk = seen.plan_checked
             summary["final_wheel_deg"] = f"{math.degrees(chk.wheel_rad):.2f} (target {math.degrees(chk.wheel_target_rad):.1f})"
             summary["palm_dist_m"] = (f"l_l {chk.palm_dist_left_m:.4f}, l_r {chk.palm_dist_right_m:.4f}, "
@@ -162,7 +171,7 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
 
             stage("streaming the plan to the drives at 4 ms")
             seen.wait(lambda s: s.actuator_done is not None, args.stream_timeout,
-                      "the actuator to finish the plan (tsc/actuator/status mode done)", stop)
+                      f"the actuator to finish the plan ({topics.ACTUATOR_STATUS} mode done)", stop)
             done = seen.actuator_done
             summary["drive_tracking_error_max_deg"] = f"{math.degrees(done.tracking_error_max_rad):.3f}"
             summary["drive_deadline_misses"] = f"{done.deadline_misses} of {done.cycles} cycles"
@@ -184,7 +193,7 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
         if args.rrd:
             summary["rrd"] = args.rrd
         summary["wall_time_s"] = f"{time.monotonic() - t_start:.1f}"
-        bus.publish("tsc/run/summary", tsc.RunSummary(fields=summary))
+        bus.publish(topics.RUN_SUMMARY, tsc.RunSummary(fields=summary))
         print("\n================ tsc-twin run summary ================", flush=True)
         for k, v in summary.items():
             print(f"  {k:32s} {v}", flush=True)
@@ -208,6 +217,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 if __name__ == "__main__":
-    args = build_parser().parse_args()
-    setup_logging("conductor", args.verbose)
-    sys.exit(main(args, config_from_args(args)))
+    sys.exit(main(build_parser().parse_args()))
