@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.learner import experiments
+from services.learner import experiments, stats
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -78,6 +78,25 @@ def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
         assert "acceptance" in summary and summary["acceptance"]["seeds"] == 2
         rollouts = json.loads((out / "rollouts.json").read_text())
         assert len(rollouts[0]["joints_rad"]) == 40 and len(rollouts[0]["joints_rad"][0]) == 6
+        check_report_only(out, summary)
+
+
+def check_report_only(out: Path, summary: dict) -> None:
+    """--report-only rewrites report.md from summary.json and the figures, and trains nothing."""
+    summary["variants"]["tsc"]["seeds"][1]["final_return"] = -12345.0     # a figure only the summary has
+    (out / "summary.json").write_text(json.dumps(summary))
+    untouched = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"}
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
+    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only",
+                        "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert f"exp2: rewrote {out}/report.md" in p.stdout
+    report = (out / "report.md").read_text()
+    assert "| tsc | 1 | - | -1.23e+04 |" in report and "fig32_policy.png" in report
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"} == untouched
+    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "--report-only needs --out RUN_DIR" in p.stderr
 
 
 @pytest.mark.timeout(300)
@@ -97,21 +116,21 @@ def test_sweep_smoke_runs_table5_groups(tmp_path):
 
 def test_statistics_follow_rliable_definitions():
     scores = np.array([1.0, 2.0, 3.0, 4.0, 100.0, 5.0, 6.0, 7.0])
-    iqm, lo, hi = experiments.iqm_ci(scores)
+    iqm, lo, hi = stats.iqm_ci(scores)
     assert iqm == pytest.approx(np.mean(np.sort(scores)[2:6]))       # middle half, outlier ignored
     assert lo <= iqm <= hi
-    p, plo, phi = experiments.prob_improvement(np.array([5.0, 6, 7, 8]), np.array([1.0, 2, 3, 4]))
+    p, plo, phi = stats.prob_improvement(np.array([5.0, 6, 7, 8]), np.array([1.0, 2, 3, 4]))
     assert p == 1.0 and phi == 1.0
-    p, _, _ = experiments.prob_improvement(np.array([1.0, 2, 3, 4]), np.array([1.0, 2, 3, 4]))
+    p, _, _ = stats.prob_improvement(np.array([1.0, 2, 3, 4]), np.array([1.0, 2, 3, 4]))
     assert p == 0.5
     # the closed form used for the bootstrap is rliable's statistic
     from rliable import metrics
     x, y = np.array([3.0, 1.0, 4.0, 1.0, 5.0]), np.array([2.0, 7.0, 1.0, 8.0])
-    p, _, _ = experiments.prob_improvement(x, y)
+    p, _, _ = stats.prob_improvement(x, y)
     assert p == pytest.approx(((x[:, None] > y[None]) + 0.5 * (x[:, None] == y[None])).mean())
     assert p == pytest.approx(metrics.probability_of_improvement(x[:, None], y[:, None]))
-    assert experiments.pct_change(-80.0, -100.0) == pytest.approx(20.0)   # less negative is better
-    acc = experiments.exp2_acceptance([{"final_wheel_deg": 29.0, "final_palm_dist_m": 0.02},
+    assert stats.pct_change(-80.0, -100.0) == pytest.approx(20.0)   # less negative is better
+    acc = stats.exp2_acceptance([{"final_wheel_deg": 29.0, "final_palm_dist_m": 0.02},
                                        {"final_wheel_deg": 31.9, "final_palm_dist_m": 0.01},
                                        {"final_wheel_deg": 33.0, "final_palm_dist_m": 0.01},
                                        {"final_wheel_deg": 30.0, "final_palm_dist_m": 0.029}])
@@ -130,3 +149,30 @@ def test_experiment_resume_continues_from_checkpoint(tmp_path):
     assert len(rows) == 4 and sorted(int(r["episode"]) for r in rows) == [0, 0, 1, 1]
     assert rows[:2] == first                                  # the first episodes were kept, not rerun
     assert s["variants"]["tsc"]["seeds"][0]["steps"] == 40
+
+
+@pytest.mark.timeout(300)
+def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port, tmp_path):
+    """--remote-sim steps every agent's env in the sim service (its step counter shows it) and the
+    episodes come out as in-process, return for return."""
+    statuses = []
+    bus.subscribe("tsc/sim/status", lambda msg, meta: statuses.append(msg))
+    start_service("services.sim", "--no-mirror", "--no-plan").wait_for_output("sim: ready", timeout=60)
+    tiny = ("--episodes", "1", "--seeds", "0", "--max-episode-steps", "20", "--learning-starts", "10",
+            "--hidden", "16")
+    # the in-process run through the same CLI, in this process (no second interpreter start-up)
+    args = ["exp2", "--quick", "--no-progress", "--out", str(tmp_path / "local"), *tiny]
+    assert experiments.main(experiments.build_parser().parse_args(args)) == 0
+    remote = run_make_level("exp2", tmp_path / "remote", *tiny, "--remote-sim", "--zenoh-port", str(zenoh_port))
+    assert remote.returncode == 0, remote.stderr[-3000:]
+    assert json.loads((tmp_path / "remote" / "config.json").read_text())["remote_sim"] is True
+    rows_l = experiments.read_episodes_csv(tmp_path / "local" / "episodes.csv")
+    rows_r = experiments.read_episodes_csv(tmp_path / "remote" / "episodes.csv")
+    assert len(rows_l) == len(rows_r) == 2
+    for a, b in zip(rows_l, rows_r):
+        assert (a["label"], a["episode"], a["steps"]) == (b["label"], b["episode"], b["steps"])
+        assert a["episode_return"] == b["episode_return"] and a["r3"] == b["r3"]
+    # 2 agents x (20 training + 20 evaluation steps) went through the service
+    from conftest import wait_until
+    wait_until(lambda: statuses and statuses[-1].counters.get("steps", 0) >= 80, 10, "the sim's step counter")
+    assert statuses[-1].counters["steps"] == 80

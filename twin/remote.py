@@ -21,6 +21,7 @@ The spaces come from the service: the constructor sends one reset (no seed) to l
 from __future__ import annotations
 
 import json
+import time
 import uuid
 
 import gymnasium as gym
@@ -45,7 +46,20 @@ class RemoteEnv(gym.Env):
         self.control_period_s = None
         self.start_joints_rad = None
         self._spaces_known = False
+        self._wait_for_service(timeout)
         self.reset()  # learn the spaces from the service
+
+    def _wait_for_service(self, timeout: float) -> None:
+        """Until the sim's queryables are reachable: a query sent before discovery has met them
+        gets no reply at once (a client started beside the sim would fail by chance)."""
+        deadline = time.monotonic() + timeout
+        for q in (self._reset_q, self._step_q):
+            matched = getattr(q, "matched", None)       # a querier that cannot tell is taken as ready
+            while matched is not None and not matched():
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"RemoteEnv {self.env_id}: no sim service answers {q.key} "
+                                       f"within {timeout} s (is python -m services.sim running?)")
+                time.sleep(0.005)
 
     def _call_reset(self, seed, options) -> tuple[np.ndarray, dict]:
         kw = dict(self.make_kwargs)
