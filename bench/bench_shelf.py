@@ -6,8 +6,10 @@ write to the service's own publish stamp. Baseline, same process, same pty write
 thread (pyserial + the frame parser, nothing else), i.e. what the kernel's pty and pyserial cost
 before the service does any work. Frames lost = written - received on the bus; CPU share = the
 service process's CPU time over the streaming window (100% = one core). Then an unplug/replug
-soak (30 quick, 300 full): the emulator vanishes and reboots that many times while dropping and
-corrupting frames; the service's counters are compared with the emulator's manifest.
+soak (30 quick, 300 full), twice: with the default delays (the emulator's 200 ms drain before each
+unplug, the service's 50 ms first retry) and with the soak test's (30 ms, 10 ms); the emulator
+vanishes and reboots that many times while dropping and corrupting frames, and the service's
+counters are compared with the emulator's manifest each time.
 
     python -m bench shelf [--quick]
 """
@@ -25,10 +27,10 @@ import numpy as np
 import psutil
 import serial
 
-from services.bus import Bus, make_config
+from schemas import topics
+from services.bus import Bus, free_port, make_config
 from services.shelf import protocol
 from twin.shelf_model import Calibration, ShelfConfig
-from services.bus import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RATE_HZ = 1000
@@ -142,9 +144,9 @@ def service_run(tmp: Path, duration_s: float) -> dict:
         def on_joints(m, meta):
             joints_recv[m.timestamp.ToNanoseconds()] = meta.recv_ns
 
-        bus.subscribe("tsc/shelf/raw", on_raw)
-        bus.subscribe("tsc/shelf/joints", on_joints)
-        bus.subscribe("tsc/shelf/status", lambda m, _: status.append(m))
+        bus.subscribe(topics.SHELF_RAW, on_raw)
+        bus.subscribe(topics.SHELF_JOINTS, on_joints)
+        bus.subscribe(topics.SHELF_STATUS, lambda m, _: status.append(m))
         try:
             if not board.wait_start(30):
                 raise RuntimeError("the service never sent START:\n" + (tmp / "bench-shelf-service.log").read_text())
@@ -176,8 +178,12 @@ def service_run(tmp: Path, duration_s: float) -> dict:
             "cpu_share": cpu}
 
 
-def unplug_soak(tmp: Path, unplugs: int) -> dict:
-    """Emulator unplugged `unplugs` times (burst mode, with drops and corruption): counters vs manifest."""
+def unplug_soak(tmp: Path, unplugs: int, drain_settle_s: float = 0.2, retry_first_s: float = 0.05) -> dict:
+    """Emulator unplugged `unplugs` times (burst mode, with drops and corruption): counters vs manifest.
+
+    drain_settle_s: the emulator's wait for an empty host queue before each unplug; retry_first_s:
+    the service's first reconnect delay (the defaults are the programs' own).
+    """
     import json
     port = free_port()
     link = tmp / "bench-shelf-soak"
@@ -187,15 +193,17 @@ def unplug_soak(tmp: Path, unplugs: int) -> dict:
     logs = [open(tmp / f"soak-{n}.log", "wb") for n in ("svc", "emu")]
     svc = subprocess.Popen([sys.executable, "-m", "services.shelf", "--port", str(link), "--rate", str(RATE_HZ),
                             "--zenoh-port", str(port), "--calibration-dir", str(tmp / "cal"),
+                            "--retry-first", str(retry_first_s),
                             "--demo-dir", str(tmp / "demos")], cwd=ROOT, env=env, stdout=logs[0],
                            stderr=subprocess.STDOUT)
     t0 = time.monotonic()
     with Bus.open("bench-shelf-soak", make_config(port=port)) as bus:
-        bus.subscribe("tsc/shelf/status", lambda m, _: status.append(m))
+        bus.subscribe(topics.SHELF_STATUS, lambda m, _: status.append(m))
         emu = subprocess.run([sys.executable, "-m", "services.shelf.emulator", "--link", str(link), "--burst",
                               "--rate", str(RATE_HZ), "--frames", str(frames_per * (unplugs + 1)),
                               "--vanish-count", str(unplugs), "--vanish-frames", str(frames_per),
                               "--vanish-for", "0.02", "--drop-rate", "0.02", "--corrupt-rate", "0.02",
+                              "--drain-settle", str(drain_settle_s),
                               "--manifest", str(tmp / "soak.json")], cwd=ROOT, env=env, stdout=logs[1],
                              stderr=subprocess.STDOUT, timeout=600)
         wall = time.monotonic() - t0
@@ -226,7 +234,9 @@ def main(quick: bool = False) -> dict:
         tmp = Path(d)
         base = baseline(tmp, min(duration, 5.0))
         svc = service_run(tmp, duration)
-        soak = unplug_soak(tmp, 30 if quick else 300)
+        n = 30 if quick else 300
+        soak = unplug_soak(tmp, n)
+        fast = unplug_soak(tmp, n, drain_settle_s=0.03, retry_first_s=0.01)
     b_med, b_p99 = base["lat_med_us"], base["lat_p99_us"]
     lost = svc["sent"] - svc["received_raw"]
     rows = [
@@ -244,12 +254,14 @@ def main(quick: bool = False) -> dict:
         print(f"{name:42s} {med:8.0f} ({med / b_med:5.1f}x) {p99:8.0f} ({p99 / b_p99:5.1f}x) {lost_n:6d} {cpu:>7s}")
     print(f"target: median < 1000 us, none lost -> "
           f"{'met' if svc['lat_raw_med_us'] < 1000 and lost == 0 else 'NOT met'}; service gaps {svc['service_gaps']}")
-    print(f"\nunplug/replug soak: {soak['unplugs']} unplugs ({soak['cycle_ms']:.0f} ms per cycle, outage "
-          f"{soak['outage_per_unplug_ms']:.0f} ms per unplug incl. the emulator's 20 ms away + 200 ms drain); "
-          f"reconnects {soak['reconnects']}, frames good {soak['frames_good']}/{soak['frames_intact']}, "
-          f"bad CRC {soak['bad_crc']}/{soak['corrupted']}, gaps {soak['gaps']}/{soak['expected_gaps']} -> "
-          f"counters {'equal' if soak['counters_equal'] else 'DIFFER'}")
-    return {"baseline": base, "service": svc, "unplug_soak": soak, "ratio_raw_median_vs_baseline": svc["lat_raw_med_us"] / b_med,
+    for label, r in (("drain 200 ms, retry 50 ms (defaults)", soak), ("drain 30 ms, retry 10 ms (soak test)", fast)):
+        print(f"\nunplug/replug soak, {label}: {r['unplugs']} unplugs ({r['cycle_ms']:.0f} ms per cycle, "
+              f"x{r['cycle_ms'] / soak['cycle_ms']:.2f}; outage {r['outage_per_unplug_ms']:.0f} ms per unplug incl. "
+              f"the emulator's 20 ms away); reconnects {r['reconnects']}, frames good {r['frames_good']}/"
+              f"{r['frames_intact']}, bad CRC {r['bad_crc']}/{r['corrupted']}, gaps {r['gaps']}/{r['expected_gaps']}"
+              f" -> counters {'equal' if r['counters_equal'] else 'DIFFER'}")
+    return {"baseline": base, "service": svc, "unplug_soak": soak, "unplug_soak_fast": fast,
+            "ratio_raw_median_vs_baseline": svc["lat_raw_med_us"] / b_med,
             "frames_lost": lost, "target_met": bool(svc["lat_raw_med_us"] < 1000 and lost == 0)}
 
 
