@@ -108,7 +108,7 @@ def main(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         rec = run([sys.executable, "-m", "services.recorder", "--out", str(out)], rate, duration, "recorder: recording")
-        from services.replay.recording import read_messages
+        from twin.recording import read_messages
         seqs: dict[str, list[int]] = {}
         for m in read_messages(out):
             seqs.setdefault(m.key, []).append(m.sequence)

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def offered_rate_hz() -> float:
     """What `make up` offers: the sum of the registered rates of the streams it runs."""
     from schemas import topics
-    return sum(t.rate_hz or 0.0 for t in topics.TOPICS if t.key != "tsc/viewer/status")
+    return sum(t.rate_hz or 0.0 for t in topics.TOPICS if t.key != topics.VIEWER_STATUS)
 
 
 def offline(seconds: float, tmp: Path) -> dict:
@@ -72,18 +72,18 @@ def recorded(path: Path, tmp: Path) -> dict:
     import rerun as rr
 
     from services.viewer.geometry import load_models
-    from services.viewer.mcap_source import McapSource
     from services.viewer.recording import TwinRecording
+    from twin.recording import ReadStats, read_messages
 
     rr.init("bench_viewer_recorded", spawn=False)
     rr.set_log_time_enabled(False)
     rr.set_log_tick_enabled(False)
     rr.save(str(tmp / "recorded.rrd"))
-    rec = TwinRecording(load_models("auto", ROOT / "twin"))
-    source = McapSource(path)
+    rec = TwinRecording(load_models("auto"))
+    source = ReadStats(str(path))
     t0, c0 = time.perf_counter(), time.process_time()
-    for i, (key, schema, payload, meta) in enumerate(source):
-        rec.ingest(key, payload, meta, schema)
+    for i, m in enumerate(read_messages(path, source)):
+        rec.ingest_recorded(m)
         if i % 5000 == 4999:
             rec.flush()
     rec.flush()
@@ -99,7 +99,8 @@ def newest_recording() -> Path | None:
     """BENCH_VIEWER_MCAP, else the newest recordings/*.mcap (what `make up` writes), else None."""
     if os.environ.get("BENCH_VIEWER_MCAP"):
         return Path(os.environ["BENCH_VIEWER_MCAP"])
-    found = sorted((ROOT / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    from twin.recording import RECORDINGS_DIR
+    found = sorted(RECORDINGS_DIR.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     return found[-1] if found else None
 
 

@@ -1,33 +1,50 @@
-"""End to end: the whole `make up` flow, headless, on emulated hardware, with a short budget.
+"""End to end: the whole `make up` flow, headless, on emulated hardware, with a short budget that trains.
 
 One run of the launcher (the same `python -m services.launch up` that `make up` runs) is shared
 by the checks below; a second test interrupts a run with Ctrl-C.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import random
-import signal
 import subprocess
 import sys
-import threading
 import time
+from collections import Counter
 from pathlib import Path
 
+import psutil
 import pytest
+import torch
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
+from conftest import LaunchRun
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.bus import free_port
-from services.replay.recording import read_messages, scan
+from services.bus import Bus, free_port, make_config
+from services.launch.__main__ import fifo_permitted
+from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
-BUDGET = os.environ.get("E2E_BUDGET", "600")
+# exp2 updates from its 1,000th env step on (learning_starts): 8,000 steps are 40 episodes and 7,001
+# DDPG updates, enough for the plan to beat the untrained actor, and 30-60 s of training, so the
+# learner's progress lines (one per 10 s) come several times while it trains.
+BUDGET = os.environ.get("E2E_BUDGET", "8000")
+# The shared run takes 1-3 min on 2 loaded cores. Its own limit applies before pytest's (the module
+# timeout below, which covers the first test's fixture setup), so a hung run is killed, every service
+# with it, and reported with its log, instead of being cut off by pytest with the services still up.
+UP_RUN_TIMEOUT_S = 420
+pytestmark = pytest.mark.timeout(UP_RUN_TIMEOUT_S + 120)
+# A DROP stream (reliable=False in the registry) may lose samples when the 2 cores are congested;
+# the bus waits 50 ms for queue room first, so a healthy run loses a handful of its ~10^5 (0 to a
+# few 2-message gaps). 1 % is a subscriber that stalls ~1 s in every 100 s of a 200 Hz stream, or a
+# publisher back on zenoh's 1 ms drop: a regression, not congestion.
+DROP_LOSS_BOUND = 0.01
 
 # Streams a normal `make up` run does not produce: the e-stop is only sent on demand.
-NOT_IN_A_NORMAL_RUN = {"tsc/actuator/estop"}
+NOT_IN_A_NORMAL_RUN = {topics.ESTOP}
 
 
 def rerun_env(tmp: Path) -> dict:
@@ -42,29 +59,146 @@ def rerun(*args: str, env: dict, timeout: float = 180) -> subprocess.CompletedPr
                           text=True, timeout=timeout)
 
 
+def service_process(run: LaunchRun, module: str) -> psutil.Process:
+    for p in list(run.seen.values()):
+        try:
+            cmd = p.cmdline()
+        except psutil.NoSuchProcess:
+            continue
+        if "-m" in cmd and cmd[cmd.index("-m") + 1] == module:
+            return p
+    raise LookupError(module)
+
+
+def fifo_threads(proc: psutil.Process) -> list[int]:
+    out = []
+    for t in proc.threads():
+        try:
+            if os.sched_getscheduler(t.id) == os.SCHED_FIFO:
+                out.append(t.id)
+        except OSError:
+            pass
+    return out
+
+
 @pytest.fixture(scope="module")
 def up_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("up")
-    port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), BUDGET=BUDGET, MUJOCO_GL="egl",
-               XDG_CONFIG_HOME=str(out / "xdg-config"), XDG_DATA_HOME=str(out / "xdg-data"))
-    t0 = time.time()
-    proc = subprocess.run([sys.executable, "-m", "services.launch", "up", "--out-dir", str(out),
-                           "--zenoh-port", str(port), "--budget", BUDGET], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=900)
-    wall = time.time() - t0
-    (out / "launch.log").write_text(proc.stdout + proc.stderr)
-    return {"out": out, "proc": proc, "log": proc.stdout + proc.stderr, "wall": wall}
+    env = {"BUDGET": "", "XDG_CONFIG_HOME": str(out / "xdg-config"), "XDG_DATA_HOME": str(out / "xdg-data")}
+    run = LaunchRun("up", ["--out-dir", str(out), "--budget", BUDGET], free_port(), env=env)
+    facts: dict = {}
+    try:
+        # While it runs: the priorities the launcher gave (the drives first, batch work niced).
+        run.wait_for("learner: waiting for demonstrations", 120)
+        run.wait_for("actuator: drives operation enabled", 120)
+        facts["learner_nice"] = service_process(run, "services.learner").nice()
+        facts["viewer_nice"] = service_process(run, "services.viewer").nice()
+        facts["actuator_fifo_threads"] = fifo_threads(service_process(run, "services.actuator"))
+        rc = run.wait(UP_RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        run.kill()
+        (out / "launch.log").write_text(run.log)
+        pytest.fail(f"make up did not finish within {UP_RUN_TIMEOUT_S} s; killed it and every service:\n"
+                    f"{run.log[-6000:]}")
+    except BaseException:
+        run.kill()
+        (out / "launch.log").write_text(run.log)
+        raise
+    facts["leftovers"] = run.leftovers()
+    run.kill()
+    (out / "launch.log").write_text(run.log)
+    return {"out": out, "rc": rc, "log": run.log, "lines": list(run.lines), **facts}
+
+
+def summary_fields(log: str) -> dict[str, str]:
+    """The conductor's printed run summary: `  key   value` lines between its rules."""
+    body = log.split("tsc-twin run summary", 1)[1].split("=====\n", 1)[1]
+    fields = {}
+    for line in body.splitlines():
+        text = line.split("| ", 1)[-1]
+        if text.startswith("===="):
+            break
+        if text.startswith("  "):
+            key, _, value = text.strip().partition(" ")
+            fields[key] = value.strip()
+    return fields
 
 
 def test_up_finishes_with_a_summary(up_run):
     log = up_run["log"]
-    assert up_run["proc"].returncode == 0, log[-6000:]
+    assert up_run["rc"] == 0, log[-6000:]
     assert "tsc-twin run summary" in log
+    fields = summary_fields(log)
     for field in ("demo", "training_time_s", "final_wheel_deg", "palm_dist_m", "drive_tracking_error_max_deg",
-                  "frames_recorded", "mcap"):
-        assert field in log, f"summary lacks {field}"
+                  "drive_deadline_misses", "frames_recorded", "mcap"):
+        assert field in fields, f"summary lacks {field}: {fields}"
+    print(f"e2e: drive deadline misses {fields['drive_deadline_misses']}, training {fields['training_time_s']} s")
     assert "launch: all processes stopped cleanly" in log
+    assert not up_run["leftovers"], up_run["leftovers"]
+
+
+def learner_summary(up_run) -> tuple[dict, Path]:
+    """The learner's summary.json of the run (updates, untrained and trained returns) and its folder."""
+    files = list((up_run["out"] / "runs").glob("up-*/*/summary.json"))
+    assert len(files) == 1, files
+    return json.loads(files[0].read_text()), files[0].parent
+
+
+def test_training_happened_and_the_plan_beats_the_untrained_actor(up_run):
+    from services.learner.config import LearnerConfig
+    from services.learner.train import AgentSpec, Trainer, make_env
+    s, run_dir = learner_summary(up_run)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    cfg = LearnerConfig(**ckpt["cfg"])
+    best = s["best_agent"]
+    # Updates happened: one per env step from learning_starts on, for the whole budget.
+    assert s["env_steps"][best] == int(BUDGET), s
+    assert s["updates"][best] == int(BUDGET) - cfg.learning_starts + 1 > 0, s
+    # The untrained actor is computed here too, from the seed and config the learner trained with, so
+    # the baseline in the learner's summary is the actor training started from and nothing else.
+    specs = [AgentSpec(**d) for d in ckpt["specs"]]
+    trainer = Trainer(cfg, specs, [make_env(cfg, sp.tsc) for sp in specs])
+    untrained = trainer.evaluate()[best]
+    assert untrained["return"] == pytest.approx(s["untrained_plan_return"], rel=1e-9), (untrained["return"], s)
+    assert s["plan_return"] > untrained["return"], s
+    # ...and the twin's own check of the published plan lands the wheel nearer its target than the
+    # untrained actor does.
+    check = None
+    for m in read_messages(recording(up_run)):
+        if m.key == topics.TWIN_TASK:
+            task = tsc.TwinTask.FromString(m.data)
+            if task.mode == "plan_done":
+                check = task
+    assert check is not None, "no plan_done from the sim"
+    target = math.degrees(check.wheel_target_rad)
+    plan_err = abs(math.degrees(check.wheel_rad) - target)
+    untrained_err = abs(untrained["final"]["wheel_deg"] - target)
+    print(f"e2e: {s['updates'][best]} updates; return {s['plan_return']:.1f} vs untrained {untrained['return']:.1f}; "
+          f"wheel error {plan_err:.2f} deg vs untrained {untrained_err:.2f} deg")
+    assert plan_err < untrained_err, (plan_err, untrained_err)
+
+
+def test_progress_arrives_while_training(up_run):
+    """The learner's progress lines reach the launcher's output as they are written (every 10 s),
+    not all at once when training ends."""
+    lines = up_run["lines"]
+    progress = [t for t, line in lines if "learner: progress" in line]
+    published = next(t for t, line in lines if "learner: plan published" in line)
+    assert len(progress) >= 2, [line for _, line in lines if "learner" in line][-20:]
+    gaps = [b - a for a, b in zip(progress, progress[1:])]
+    assert min(gaps) > 5.0, f"progress lines arrived bunched: gaps {gaps}"
+    assert published - progress[0] > 5.0, (published - progress[0])
+
+
+def test_drives_come_first(up_run):
+    """Learner and viewer niced by the launcher; the actuator's cycle thread SCHED_FIFO where permitted."""
+    assert up_run["learner_nice"] >= 10, up_run["learner_nice"]
+    assert up_run["viewer_nice"] >= 10, up_run["viewer_nice"]
+    if fifo_permitted():
+        assert len(up_run["actuator_fifo_threads"]) == 1, up_run["actuator_fifo_threads"]
+    else:
+        assert "SCHED_FIFO not permitted" in up_run["log"]
+        assert not up_run["actuator_fifo_threads"]
 
 
 def test_take_captured_and_plan_saved(up_run):
@@ -85,7 +219,7 @@ def recording(up_run) -> Path:
     return files[0]
 
 
-def test_mcap_holds_every_stream_without_gaps(up_run):
+def test_mcap_holds_every_stream_reliable_ones_without_gaps(up_run):
     path = recording(up_run)
     stats = scan(path)
     assert stats.complete, stats.describe()
@@ -95,24 +229,40 @@ def test_mcap_holds_every_stream_without_gaps(up_run):
     expected = {t.key for t in topics.TOPICS if "*" not in t.key} - NOT_IN_A_NORMAL_RUN
     missing = expected - set(stats.channels)
     assert not missing, f"streams missing from the recording: {sorted(missing)}"
-    assert any(k.startswith("tsc/demo/") for k in stats.channels)
-    gaps = {k: int(v) for k, v in stats.metadata["tsc.gaps"].items() if int(v)}
-    assert not gaps, f"gaps: {gaps}"
-    # ...and check sequence numbers ourselves rather than trusting the recorder's word.
+    assert any(k.startswith(topics.demo_key("")) for k in stats.channels)
+    # Sequence numbers checked here rather than taken on the recorder's word. BLOCK streams
+    # (reliable=True) lose nothing: every seq follows the last. DROP streams may lose a few under
+    # congestion; what they lose is counted, must agree with the recorder's count key by key, and
+    # stays under DROP_LOSS_BOUND.
     last: dict[str, int] = {}
+    lost: Counter[str] = Counter()
+    got: Counter[str] = Counter()
     for m in read_messages(path):
-        if m.key in last:
-            assert m.sequence == last[m.key] + 1, f"{m.key}: seq {last[m.key]} -> {m.sequence}"
+        prev = last.get(m.key)
+        if prev is not None:
+            if topics.topic(m.key).reliable:
+                assert m.sequence == prev + 1, f"{m.key} (reliable): seq {prev} -> {m.sequence}"
+            else:
+                assert m.sequence > prev, f"{m.key}: seq {prev} -> {m.sequence} (repeated or reordered)"
+                lost[m.key] += m.sequence - prev - 1
         last[m.key] = m.sequence
+        got[m.key] += 1
+    recorded_gaps = {k: int(v) for k, v in stats.metadata["tsc.gaps"].items() if int(v)}
+    assert recorded_gaps == {k: v for k, v in lost.items() if v}, (recorded_gaps, dict(lost))
+    drop = sorted(k for k in got if not topics.topic(k).reliable)
+    report = {k: f"{lost[k]} of {got[k] + lost[k]} ({lost[k] / (got[k] + lost[k]):.4%})" for k in drop}
+    print("e2e: DROP stream loss: " + ", ".join(f"{k} {v}" for k, v in report.items()))
+    for k in drop:
+        assert lost[k] / (got[k] + lost[k]) < DROP_LOSS_BOUND, f"{k} lost {report[k]}"
 
 
 def test_drives_reached_the_plans_final_pose(up_run):
     path = recording(up_run)
     plan = feedback = None
     for m in read_messages(path):
-        if m.key == "tsc/plan/trajectory":
+        if m.key == topics.PLAN:
             plan = tsc.Trajectory.FromString(m.data)
-        elif m.key == "tsc/actuator/feedback":
+        elif m.key == topics.ACTUATOR_FEEDBACK:
             feedback = JointStates.FromString(m.data)
     assert plan is not None and feedback is not None
     final = dict(zip(plan.joint_names, plan.points[-1].positions_rad))
@@ -136,53 +286,50 @@ def test_replaying_the_recording_gives_the_same_entities(up_run, tmp_path):
     env = dict(rerun_env(tmp_path), PYTHONPATH=str(ROOT), MUJOCO_GL="egl")
     rrd = tmp_path / "offline.rrd"
     r = subprocess.run([sys.executable, "-m", "services.viewer", "--mcap", str(path), "--save", str(rrd)], cwd=ROOT,
-                       env=env, capture_output=True, text=True, timeout=600)
+                       env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     live = set(inspect.entities(next(up_run["out"].glob("*.rrd"))))
     offline = set(inspect.entities(rrd))
     assert live == offline, sorted(live ^ offline)[:20]
 
 
-def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path):
-    port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), MUJOCO_GL="egl",
-               XDG_CONFIG_HOME=str(tmp_path / "c"), XDG_DATA_HOME=str(tmp_path / "d"))
-    proc = subprocess.Popen([sys.executable, "-m", "services.launch", "up", "--out-dir", str(tmp_path),
-                             "--zenoh-port", str(port), "--budget", BUDGET], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    lines: list[str] = []
-    recording_opened = threading.Event()
-
-    def read_output():
-        for line in proc.stdout:
-            lines.append(line)
-            if "recorder INFO recording to " in line:
-                recording_opened.set()
-
-    reader = threading.Thread(target=read_output, daemon=True)
-    reader.start()
-    # The moment is counted from the recorder opening its file (before that there is no MCAP to
-    # leave): the other services are then still importing and opening sessions, and 25 s reach
-    # through the take into training. E2E_CTRL_C_AT=seconds pins it, to reproduce a failure CI
-    # found at a random one.
-    assert recording_opened.wait(30), "".join(lines)[-4000:]
-    at = float(os.environ.get("E2E_CTRL_C_AT") or random.Random().uniform(0.0, 25))
-    print(f"Ctrl-C at {at:.2f} s after the recording was opened")
-    time.sleep(at)
-    t0 = time.time()
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=30)
-    reader.join(10)
-    out = "".join(lines)
-    assert time.time() - t0 < 5.0, out[-4000:]
-    assert proc.returncode in (0, 130), out[-4000:]
-    # Nothing of that run is left behind (the shelf pair carries the port in its link name).
-    leftovers = subprocess.run(["pgrep", "-f", f"tsc-shelf-{port}"], capture_output=True, text=True).stdout
-    assert not leftovers.strip(), f"processes still running: {leftovers}"
+def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path, zenoh_port):
+    env = {"BUDGET": "", "XDG_CONFIG_HOME": str(tmp_path / "c"), "XDG_DATA_HOME": str(tmp_path / "d")}
+    # The test watches the recorder's status on the bus: what it says it has written before the
+    # Ctrl-C must be in the file after it, whatever the moment.
+    written_before = [0]
+    with Bus.open("test", make_config(port=zenoh_port)) as bus:
+        bus.subscribe(topics.RECORDER_STATUS,
+                      lambda m, _: written_before.__setitem__(0, max(written_before[0], m.counters.get("written", 0))))
+        run = LaunchRun("up", ["--out-dir", str(tmp_path), "--budget", BUDGET], zenoh_port, env=env)
+        try:
+            # The moment is counted from the recorder opening its file (before that there is no MCAP to
+            # leave): the other services are then still importing and opening sessions, and 25 s reach
+            # through the take into training. E2E_CTRL_C_AT=seconds pins it, to reproduce a failure CI
+            # found at a random one.
+            run.wait_for("recorder INFO recording to ", 60)
+            at = float(os.environ.get("E2E_CTRL_C_AT") or random.Random().uniform(0.0, 25))
+            print(f"Ctrl-C at {at:.2f} s after the recording was opened")
+            try:
+                run.wait(at)   # a launcher that ends by itself before the moment is a failure below
+            except subprocess.TimeoutExpired:
+                pass
+            assert run.proc.poll() is None, f"the launcher ended before the Ctrl-C:\n{run.log[-4000:]}"
+            seen_written = written_before[0]
+            t0 = run.interrupt()
+            rc = run.wait(30)
+            stopped_in = time.monotonic() - t0
+            leftovers = run.leftovers()
+        finally:
+            run.kill()
+    out = run.log
+    assert stopped_in < 5.0, out[-4000:]
+    assert rc in (0, 130), out[-4000:]
+    assert not leftovers, f"processes still running: {leftovers}"
     mcap = next(tmp_path.glob("*.mcap"))
     stats = scan(mcap)
     assert stats.complete and not stats.error, stats.describe()
-    if at >= 8:  # by then every service is up and streaming (the take starts ~5 s in)
-        assert stats.messages > 0, stats.describe()
+    assert stats.messages >= seen_written, (seen_written, stats.describe())
+    print(f"recorder had reported {seen_written} messages written before the Ctrl-C; the file holds {stats.messages}")
     check = rerun("mcap", "check", str(mcap), env=rerun_env(tmp_path))
     assert check.returncode == 0, check.stdout[-3000:] + check.stderr[-3000:]

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import io
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,8 +20,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from schemas import topics
 from schemas.build import generate
 from schemas.gen import tsc_pb2 as tsc
-from services.bus import Bus, make_config
-from services.replay.recording import ReadStats, read_messages, scan
+from conftest import wait_matched, wait_until
+from services.bus import Bus, make_config, unpack_attachment
+from twin.recording import ReadStats, read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -56,17 +59,15 @@ def test_typed_bus_seq_stamp_and_rejects(bus, zenoh_port):
     got = []
     bus.subscribe("tsc/shelf/status", lambda m, meta: got.append((m, meta)))
     with Bus.open("pub", make_config(port=zenoh_port)) as other:
-        time.sleep(0.5)
         pub = other.publisher("tsc/shelf/status")
+        wait_matched(pub)
         with pytest.raises(TypeError):
             pub.put(JointStates())
         pub.put(tsc.ShelfStatus(frames_good=1), stamp_ns=123)
         other.session.put("tsc/shelf/status", b"\xff\xff\xff\xff not protobuf")
         pub.put(tsc.ShelfStatus(frames_good=2))
         assert {"pub", "test"} <= other.alive()
-        deadline = time.time() + 5
-        while len(got) < 2 and time.time() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: len(got) >= 2 and bus.rejected["tsc/shelf/status"] >= 1, 10, "two messages and a reject")
     assert [m.frames_good for m, _ in got] == [1, 2]
     assert [meta.seq for _, meta in got] == [0, 1]
     assert got[0][1].stamp_ns == 123
@@ -81,10 +82,11 @@ def test_queryable_roundtrip_and_errors(bus, zenoh_port):
 
     bus.serve("tsc/sim/step", step)
     with Bus.open("client", make_config(port=zenoh_port)) as client:
-        time.sleep(0.5)
+        querier = client.querier("tsc/sim/step")
+        wait_until(querier.matched, 20, "the client to see the queryable")
         assert client.call("tsc/sim/step", tsc.SimStepRequest(action=[1, 2])).reward == 3
         with pytest.raises(RuntimeError, match="empty action"):
-            client.querier("tsc/sim/step").call(tsc.SimStepRequest())
+            querier.call(tsc.SimStepRequest())
 
 
 # ---- recorder -------------------------------------------------------------------------------
@@ -96,17 +98,18 @@ PUBLISHER = textwrap.dedent("""
     from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
     port, n, period = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
     with Bus.open("testpub", make_config(port=port)) as bus:
-        time.sleep(1.0)
+        pubs = [bus.publisher(k) for k in ("tsc/shelf/status", "tsc/twin/joints", "tsc/learner/episode")]
+        for p in pubs:  # the recorder has met us: nothing put from here on is lost to a late match
+            assert p.wait_matched(30), p.key
         print("publishing", flush=True)
         for i in range(n):
-            bus.publish("tsc/shelf/status", tsc.ShelfStatus(frames_good=i, port=f"p{i}"))
+            pubs[0].put(tsc.ShelfStatus(frames_good=i, port=f"p{i}"))
             js = JointStates(); j = js.joints.add(name="j", position=i * 0.5)
-            bus.publish("tsc/twin/joints", js)
-            bus.publish("tsc/learner/episode", tsc.LearnerEpisode(episode=i, episode_return=-i / 3))
+            pubs[1].put(js)
+            pubs[2].put(tsc.LearnerEpisode(episode=i, episode_return=-i / 3))
             if i % 50 == 0:
                 bus.session.put("tsc/twin/task", b"\\xff\\xff garbage \\x00")
             time.sleep(period)
-        time.sleep(0.5)
         print("done", flush=True)
 """)
 
@@ -116,12 +119,23 @@ def run_publisher(port: int, n: int, period: float) -> subprocess.Popen:
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
 
 
-def test_record_three_keys_from_another_process(start_service, zenoh_port, tmp_path):
+def recorder_status(bus) -> list:
+    """The recorder's counters as they arrive on tsc/recorder/status (once a second)."""
+    statuses: list = []
+    bus.subscribe("tsc/recorder/status", lambda msg, meta: statuses.append(msg.counters))
+    return statuses
+
+
+def test_record_three_keys_from_another_process(start_service, bus, zenoh_port, tmp_path):
     out = tmp_path / "rec.mcap"
+    statuses = recorder_status(bus)
     rec = start_service("services.recorder", "--out", str(out))
     rec.wait_for_output("recorder: recording")
     pub = run_publisher(zenoh_port, 200, 0.002)
     assert pub.wait(60) == 0
+    # All three streams are reliable (BLOCK): the recorder gets every message; stop once it has.
+    wait_until(lambda: statuses and statuses[-1]["written"] >= 600 and statuses[-1]["rejected"] >= 4, 30,
+               "the recorder to write 600 messages")
     assert rec.stop() == 0
     assert "rejected" in rec.output()
 
@@ -156,13 +170,57 @@ def test_record_three_keys_from_another_process(start_service, zenoh_port, tmp_p
     assert stats.metadata["tsc.recording"]["git_revision"]
 
 
-def test_sigkill_loses_at_most_the_last_second(start_service, zenoh_port, tmp_path):
+# Sequence numbers a lossy stream skipped: 3 + 1 + 5 = 9 missing of 0..59.
+MISSING = {10, 11, 12, 30, 45, 46, 47, 48, 49}
+
+
+def test_recorder_counts_gaps_unregistered_keys_and_leaves_out_excluded(start_service, bus, tmp_path):
+    """Gaps as a lossy stream's replay has them (put_bytes with skipped seqs), exactly counted;
+    an unregistered key counted, not recorded; an --exclude'd key not recorded at all."""
+    out = tmp_path / "gaps.mcap"
+    statuses = recorder_status(bus)
+    rec = start_service("services.recorder", "--out", str(out), "--exclude", "tsc/learner/**")
+    rec.wait_for_output("recorder: recording")
+    status = bus.publisher("tsc/shelf/status")
+    episodes = bus.publisher("tsc/learner/episode")
+    stray = bus.session.declare_publisher("tsc/unregistered/stream")
+    wait_matched(status)
+    wait_matched(episodes)
+    wait_until(lambda: stray.matching_status.matching, 20, "the recorder to match tsc/unregistered/stream")
+    for i in range(5):
+        episodes.put(tsc.LearnerEpisode(episode=i))
+    sent = [s for s in range(60) if s not in MISSING]
+    for s in sent:
+        status.put_bytes(tsc.ShelfStatus(frames_good=s).SerializeToString(), seq=s)
+    for _ in range(7):
+        stray.put(b"\x08\x01")
+    # (`written` also counts the recorder's own tsc/recorder/status, once a second)
+    wait_until(lambda: statuses and statuses[-1]["written"] >= len(sent) and statuses[-1]["unregistered"] == 7,
+               30, "the recorder to see every message")
+    assert statuses[-1]["gaps"] == len(MISSING)
+    assert rec.stop() == 0
+    stats = ReadStats(str(out))
+    recorded = [m for m in read_messages(out, stats) if m.key != "tsc/recorder/status"]
+    assert [m.sequence for m in recorded] == sent
+    assert {m.key for m in recorded} == {"tsc/shelf/status"}   # excluded and unregistered keys left out
+    gaps = stats.metadata["tsc.gaps"]
+    assert gaps.pop("tsc/shelf/status") == str(len(MISSING)) and set(gaps.values()) <= {"0"}, gaps
+    counts = stats.metadata["tsc.counts"]
+    assert counts["unregistered:tsc/unregistered/stream"] == "7"
+    assert counts["messages_in_file"] == counts["messages_total"] == str(stats.messages)
+    assert not any("learner" in k for k in counts)
+    assert "tsc/unregistered/stream: 7 messages not recorded" in rec.output()
+
+
+def test_sigkill_loses_at_most_the_last_second(start_service, bus, zenoh_port, tmp_path):
     out = tmp_path / "killed.mcap"
+    statuses = recorder_status(bus)
     rec = start_service("services.recorder", "--out", str(out))
     rec.wait_for_output("recorder: recording")
     pub = run_publisher(zenoh_port, 3000, 0.001)
     assert pub.stdout.readline().strip() == "publishing"
-    time.sleep(2.5)
+    # Kill once the recorder has written well over 1.5 s of the publisher's 1 kHz x 3 streams.
+    wait_until(lambda: statuses and statuses[-1]["written"] >= 3 * 1500, 60, "the recorder to write 4500 messages")
     kill_ns = time.time_ns()
     rec.proc.send_signal(signal.SIGKILL)
     rec.proc.wait()
@@ -170,6 +228,10 @@ def test_sigkill_loses_at_most_the_last_second(start_service, zenoh_port, tmp_pa
     pub.wait()
     stats = scan(out)
     assert not stats.complete  # no footer: the recorder never finished
+    # What produced the file is in it although the recorder never closed it.
+    info = stats.metadata["tsc.recording"]
+    assert info["git_revision"] and info["file_index"] == "0" and info["host"]
+    assert json.loads(info["config"])["out"] == str(out)
     msgs = list(read_messages(out))
     status = [m for m in msgs if m.key == "tsc/shelf/status"]
     assert status, stats.describe()
@@ -183,12 +245,14 @@ def test_sigkill_loses_at_most_the_last_second(start_service, zenoh_port, tmp_pa
     assert r.returncode == 0 and "INCOMPLETE" in r.stdout and f"read {stats.messages} messages" in r.stdout
 
 
-def test_split_by_size_and_duration(start_service, zenoh_port, tmp_path):
+def test_split_by_size_and_duration(start_service, bus, zenoh_port, tmp_path):
+    statuses = recorder_status(bus)
     out = tmp_path / "split.mcap"
     rec = start_service("services.recorder", "--out", str(out), "--split-duration", "1", "--flush-interval", "0.2")
     rec.wait_for_output("recorder: recording")
     pub = run_publisher(zenoh_port, 1500, 0.002)
     assert pub.wait(60) == 0
+    wait_until(lambda: statuses and statuses[-1]["written"] >= 3 * 1500, 30, "the recorder to write 4500 messages")
     assert rec.stop() == 0
     files = sorted(tmp_path.glob("split_*.mcap"))
     assert len(files) >= 3
@@ -196,11 +260,15 @@ def test_split_by_size_and_duration(start_service, zenoh_port, tmp_path):
     assert seqs == list(range(1500))
     assert all(scan(f).complete for f in files)
 
+    statuses.clear()
     out2 = tmp_path / "size.mcap"
     rec2 = start_service("services.recorder", "--out", str(out2), "--split-size", "0.02", "--flush-interval", "0.2")
     rec2.wait_for_output("recorder: recording")
     pub = run_publisher(zenoh_port, 1500, 0.001)
     assert pub.wait(60) == 0
+    # Two recorders have published statuses on this bus; the second one's count reaches 4500 last.
+    wait_until(lambda: any(s["written"] >= 3 * 1500 and s["files"] >= 2 for s in statuses), 30,
+               "the second recorder to write 4500 messages")
     assert rec2.stop() == 0
     files2 = sorted(tmp_path.glob("size_*.mcap"))
     assert len(files2) >= 2
@@ -209,14 +277,17 @@ def test_split_by_size_and_duration(start_service, zenoh_port, tmp_path):
 
 # ---- replay ---------------------------------------------------------------------------------
 
-def write_recording(path: Path, n: int = 300) -> list[float]:
-    """A recording with irregular timing, written through the recorder's own sink."""
+T0 = 1_700_000_000_000_000_000
+
+
+def write_recording(path: Path, n: int = 300, t0: int = T0, chunk_size: int = 1 << 20, seed: int = 4) -> list[int]:
+    """A recording with irregular timing, written through the recorder's own sink; returns the log times."""
     from services.recorder.__main__ import McapSink, RecorderConfig
     from services.bus import pack_attachment
     import random
-    rnd = random.Random(4)
-    sink = McapSink(RecorderConfig(out=str(path)), {"test": "1"})
-    t = 1_700_000_000_000_000_000
+    rnd = random.Random(seed)
+    sink = McapSink(RecorderConfig(out=str(path), chunk_size=chunk_size), {"test": "1"})
+    t = t0
     offsets = []
     for i in range(n):
         t += int(rnd.uniform(2e6, 12e6))
@@ -229,29 +300,52 @@ def write_recording(path: Path, n: int = 300) -> list[float]:
     return offsets
 
 
-def replay_and_listen(bus, zenoh_port, path, *flags, listen="tsc/**", expect=None, timeout=60):
-    got = []
-    bus.subscribe(listen, lambda m, meta: got.append((meta.key, meta.recv_ns, meta.stamp_ns, meta.seq)))
-    r = subprocess.run([sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(zenoh_port),
-                        "--delay", "1.0", *flags], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+def listen(bus, keyexpr: str) -> list[tuple[str, int, int, int]]:
+    """(key, receive ns, stamp ns, seq) per sample, stamped in zenoh's own callback thread:
+    arrival times that do not wait for a Python thread of the test to be scheduled."""
+    got: list[tuple[str, int, int, int]] = []
+
+    def on_sample(sample) -> None:
+        now = time.perf_counter_ns()
+        seq, stamp = unpack_attachment(sample.attachment)
+        got.append((str(sample.key_expr), now, stamp, seq))
+
+    bus.subscribe_raw(keyexpr, on_sample)
+    return got
+
+
+def published(out: str) -> int:
+    m = re.search(r"replay: published (\d+) messages", out)
+    assert m, out
+    return int(m.group(1))
+
+
+def replay_and_listen(bus, zenoh_port, paths, *flags, keyexpr="tsc/**", timeout=60):
+    """Run services.replay to its end; return what arrived (all of it: the replay says how many it put)."""
+    got = listen(bus, keyexpr)
+    paths = [paths] if isinstance(paths, Path) else paths
+    # --delay: the replay waits (at most this long) until every key's publisher has met our subscriber.
+    r = subprocess.run([sys.executable, "-m", "services.replay", *map(str, paths), "--zenoh-port", str(zenoh_port),
+                        "--delay", "30", *flags], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                        capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr
-    deadline = time.time() + 3
-    while expect is not None and len(got) < expect and time.time() < deadline:
-        time.sleep(0.02)
-    time.sleep(0.2)
+    n = published(r.stdout)
+    wait_until(lambda: len(got) >= n, 10, f"{n} replayed messages")
     return [g for g in got if not g[0].endswith("recorder/status")], r.stdout
+
+
+def intervals_ms(got) -> list[float]:
+    return [(b[1] - a[1]) / 1e6 for a, b in zip(got, got[1:])]
 
 
 def test_replay_timing_at_rate_1(bus, zenoh_port, tmp_path):
     path = tmp_path / "timing.mcap"
     offsets = write_recording(path)
-    got, out = replay_and_listen(bus, zenoh_port, path, expect=len(offsets))
+    got, out = replay_and_listen(bus, zenoh_port, path)
     assert len(got) == len(offsets), out
     assert [g[2] for g in got] == offsets  # stamps kept
     want = [(b - a) / 1e6 for a, b in zip(offsets, offsets[1:])]
-    have = [(b[1] - a[1]) / 1e6 for a, b in zip(got, got[1:])]
-    errors = sorted(abs(w - h) for w, h in zip(want, have))
+    errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
     assert errors[len(errors) // 2] < 2.0, f"median inter-message error {errors[len(errors) // 2]:.3f} ms"
 
 
@@ -259,35 +353,67 @@ def test_replay_flags(bus, zenoh_port, tmp_path):
     path = tmp_path / "flags.mcap"
     offsets = write_recording(path, 90)
     span = (offsets[-1] - offsets[0]) / 1e9
-    t0 = time.time()
     got, _ = replay_and_listen(bus, zenoh_port, path, "--rate", "4", "--topics", "tsc/shelf/**", "--prefix", "rp",
-                               listen="rp/**", expect=30)
+                               keyexpr="rp/**")
     assert {g[0] for g in got} == {"rp/tsc/shelf/status"} and len(got) == 30
+    shelf = [t for i, t in enumerate(offsets) if i % 3 == 0]
     wall = (got[-1][1] - got[0][1]) / 1e9
-    assert wall == pytest.approx(span / 4, rel=0.25, abs=0.03)
+    assert wall == pytest.approx((shelf[-1] - shelf[0]) / 1e9 / 4, abs=0.01)
 
     got, _ = replay_and_listen(bus, zenoh_port, path, "--exclude", "tsc/shelf/**", "tsc/twin/**",
-                               "--start", str(span / 2), "--prefix", "ex", listen="ex/**")
-    assert {g[0] for g in got} == {"ex/tsc/learner/episode"}
+                               "--start", str(span / 2), "--prefix", "ex", keyexpr="ex/**")
     first = next(i for i, t in enumerate(offsets) if (t - offsets[0]) / 1e9 >= span / 2)
-    assert got[0][3] == [i // 3 for i in range(90) if i % 3 == 2 and i >= first][0]
+    assert [g[3] for g in got] == [i // 3 for i in range(90) if i % 3 == 2 and i >= first]
+    assert {g[0] for g in got} == {"ex/tsc/learner/episode"}
 
-    got, _ = replay_and_listen(bus, zenoh_port, path, "--duration", str(span / 3), "--prefix", "du", listen="du/**")
-    assert 20 <= len(got) <= 40
+    got, _ = replay_and_listen(bus, zenoh_port, path, "--duration", str(span / 3), "--prefix", "du", keyexpr="du/**")
+    assert [g[2] for g in got] == [t for t in offsets if t - offsets[0] <= span / 3 * 1e9]
 
+
+def test_replay_plays_several_files_on_one_clock_and_a_torn_one_to_its_tear(bus, zenoh_port, tmp_path):
+    first, torn = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    a = write_recording(first, 60)
+    # The second file starts 50 ms after the first ends; small chunks, so a tear keeps most of it.
+    b = write_recording(torn, 300, t0=a[-1] + 50_000_000, chunk_size=2_000, seed=5)
+    data = torn.read_bytes()
+    torn.write_bytes(data[: int(len(data) * 0.4)])  # no summary, no footer, half a chunk at the end (indexes and summary fill the last half)
+    readable = scan(torn)
+    assert not readable.complete and 0 < readable.messages < 300
+    got, out = replay_and_listen(bus, zenoh_port, [first, torn])
+    # Everything of the first file, then the torn one's messages up to its last whole chunk, in order.
+    assert [g[2] for g in got] == a + b[: readable.messages], out
+    assert f"{first}: read 60 messages" in out and "complete" in out
+    assert f"{torn}: read {readable.messages} messages" in out and "INCOMPLETE" in out
+    # One clock across files: the 50 ms between them is kept too.
+    want = [(y - x) / 1e6 for x, y in zip(a + b, (a + b)[1:])][: len(got) - 1]
+    errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
+    assert errors[len(errors) // 2] < 2.0, f"median inter-message error {errors[len(errors) // 2]:.3f} ms"
+    assert intervals_ms(got)[59] == pytest.approx(want[59], abs=10)
+
+
+def test_replay_loop_repeats_with_the_recorded_timing(bus, zenoh_port, tmp_path):
+    path = tmp_path / "loop.mcap"
+    offsets = write_recording(path, 90)
+    got = listen(bus, "lp/**")
     proc = subprocess.Popen([sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(zenoh_port),
-                             "--loop", "--rate", "20", "--prefix", "lp", "--delay", "0.5"], cwd=ROOT,
+                             "--loop", "--rate", "4", "--prefix", "lp", "--delay", "30"], cwd=ROOT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
-    looped = []
-    bus.subscribe("lp/**", lambda m, meta: looped.append(meta.seq))
-    deadline = time.time() + 20
-    while len(looped) < 3 * 90 and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=10)
-    assert proc.returncode == 0
-    assert len(looped) >= 3 * 90, out
-    assert time.time() - t0 < 60
+    try:
+        wait_until(lambda: len(got) >= 3 * 90 + 1, 30, "three passes of the loop")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0, out
+    passes = [got[k * 90:(k + 1) * 90] for k in range(3)]
+    span_s = (offsets[-1] - offsets[0]) / 1e9 / 4
+    for k, p in enumerate(passes):
+        assert [g[2] for g in p] == offsets, f"pass {k} is not the recording"
+        assert (p[-1][1] - p[0][1]) / 1e9 == pytest.approx(span_s, abs=0.01), f"pass {k} duration"
+    # The next pass starts right away (the clock restarts at its first message).
+    for k in range(3):
+        nxt = got[(k + 1) * 90]
+        assert (nxt[1] - passes[k][-1][1]) / 1e9 < 0.05, f"pause after pass {k}"
+    assert "pass(es)" in out
 
 
 def test_rerun_converts_frame_transforms(tmp_path):

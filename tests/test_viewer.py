@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import signal
 import subprocess
 import sys
 import time
@@ -16,14 +18,20 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import wait_matched, wait_until
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.viewer import inspect as rrd
 from services.viewer.geometry import Kinematics, from_mujoco, from_scene_update, load_models
-from services.viewer.recording import Rejected, decode
+from services.viewer.recording import STATUS_TABLE_HEADER, Rejected, decode
 from services.viewer.synthetic import MJCF, Run, scene_update, write_mcap, write_model
+from twin import bhr
+from twin.recording import read_messages, scan
+from twin.robot import BHR_JOINTS
 
 REWARD_TERMS = ("r_o", "r_d", "r_p", "r1", "r2", "r3")
 RERUN = str(Path(sys.executable).with_name("rerun"))
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -99,25 +107,21 @@ def test_ghost_kinematics_reproduce_the_twin_transforms(model_path):
 
 
 def test_twin_models_load_for_the_ghost():
-    kins = load_models("auto", Path(__file__).resolve().parent.parent / "twin")
-    if not kins:
-        pytest.skip("twin/ has no model yet")
-    bhr = next((k for k in kins if k.knows(["l_shoulder_pitch"])), None)
-    assert bhr is not None, [k.path for k in kins]
-    moved = bhr.poses(["l_elbow_pitch"], [0.5])
-    still = bhr.poses(["l_elbow_pitch"], [0.0])
+    kins = load_models("auto")
+    assert [k.path for k in kins] == ["twin.bhr", "twin.planar"]
+    bhr_kin, planar_kin = kins
+    assert bhr_kin.knows(["l_shoulder_pitch"]) and not bhr_kin.knows(["theta_o"])
+    moved = bhr_kin.poses(["l_elbow_pitch"], [0.5])
+    still = bhr_kin.poses(["l_elbow_pitch"], [0.0])
     # The elbow turns the forearm about its own origin: its orientation changes, the upper arm's does not.
     assert not np.allclose(moved["l_forearm"][1], still["l_forearm"][1])
     np.testing.assert_allclose(moved["l_upper_arm"][1], still["l_upper_arm"][1])
-    planar = next((k for k in kins if k.knows(["theta_o"])), None)   # exp1's arm, for its ghost
-    if planar is not None:
-        assert planar.arm_bodies() >= {"upper_arm", "forearm", "hand"}
+    assert planar_kin.knows(["theta_o"])   # exp1's arm, for its ghost
+    assert planar_kin.arm_bodies() >= {"upper_arm", "forearm", "hand"}
 
 
 def test_offline_with_the_sims_own_scene_and_the_real_twin(start_service, tmp_path):
     """The sim's twin/foxglove.py messages of the real BHR model, drawn with the ghost from twin.bhr."""
-    bhr = pytest.importorskip("twin.bhr")
-    pytest.importorskip("twin.foxglove")
     mcap, out = tmp_path / "bhr.mcap", tmp_path / "bhr.rrd"
     write_mcap(mcap, Run(seconds=1.0, mjcf=bhr.mjcf(bhr.BHRConfig()), sim_messages=True).messages())
     p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(out))
@@ -151,9 +155,7 @@ def test_each_copy_is_posed_by_the_model_that_knows_its_joints():
     from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
     from services.bus import Meta
     from services.viewer.recording import TwinRecording
-    kins = load_models("auto", Path(__file__).resolve().parent.parent / "twin")
-    if len(kins) < 2:
-        pytest.skip("twin/ lacks the BHR or the planar model")
+    kins = load_models("auto")
     rr.init("test_viewer_models", spawn=False)
     rr.memory_recording()
     rec = TwinRecording(kins)
@@ -189,12 +191,48 @@ def test_help_explains_every_flag():
 
 # ---- offline ---------------------------------------------------------------------------
 
-def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path, tmp_path):
+def viewer_output(p) -> dict[str, int]:
+    """The counts of the viewer's last line: drew N messages (R rejected, U undrawable, G gaps[, D dropped])."""
+    line = p.output().split("viewer: drew ")[-1].split("\n")[0]
+    counts = {"received": int(line.split(" ")[0])}
+    for value, name in re.findall(r"(\d+) (rejected|undrawable|gaps|dropped)", line):
+        counts[name] = int(value)
+    return counts
+
+
+def status_rows(rrd_path: Path) -> dict[str, dict[str, int]]:
+    """The per-key table of the last /status/viewer panel drawn into an .rrd."""
+    text = rrd.rows(rrd_path, "/status/viewer", "TextDocument:text")[-1][1][0]
+    header = [h.strip() for h in STATUS_TABLE_HEADER.strip("|").split("|")]
+    out = {}
+    for line in text.splitlines():
+        m = re.match(r"^\| `([^`]+)` \|(.*)\|$", line)
+        if m:
+            out[m.group(1)] = dict(zip(header[1:], map(int, m.group(2).split("|"))))
+    return out
+
+
+def recorded(mcap: Path, key: str) -> list[tuple[int, object]]:
+    """(publish stamp, decoded message) of every `key` message in a recording."""
+    msg_type = topics.topic(key).msg
+    return [(m.publish_time, msg_type.FromString(m.data)) for m in read_messages(mcap) if m.key == key]
+
+
+@pytest.fixture(scope="module")
+def offline_rrd(recording, model_path, rerun_home, tmp_path_factory) -> Path:
+    """The viewer run offline once on the module's recording: the .rrd several tests read."""
     mcap, n = recording
-    out = tmp_path / "run.rrd"
-    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(out), "--model", str(model_path))
-    assert wait_exit(p) == 0, p.output()
-    assert f"drew {n} messages" in p.output() and "0 rejected" in p.output()
+    out = tmp_path_factory.mktemp("offline") / "run.rrd"
+    p = subprocess.run([sys.executable, "-m", "services.viewer", "--mcap", str(mcap), "--save", str(out),
+                        "--model", str(model_path)], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT), **rerun_home))
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert f"drew {n} messages" in p.stdout and "0 rejected, 0 undrawable, 0 gaps" in p.stdout, p.stdout
+    return out
+
+
+def test_offline_mcap_to_rrd_has_every_view(offline_rrd):
+    out = offline_rrd
     assert rrd.check(out, reward_terms=REWARD_TERMS) == []
     ents = rrd.entities(out)
     # The 200 Hz shelf and 250 Hz drive streams arrive whole (+1: the static series name row).
@@ -211,45 +249,132 @@ def test_offline_mcap_to_rrd_has_every_view(start_service, recording, model_path
         assert lines.get(timeline, 0) > 0, lines
 
 
-def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, recording, model_path, tmp_path):
-    mcap, n = recording
+def test_offline_draws_the_recorded_values(offline_rrd, recording, model_path):
+    """What is drawn is what was recorded: each joint's angle in degrees on its own plot at its stamp,
+    the wheel, and the ghost and drive poses where MuJoCo's forward kinematics puts the bodies."""
+    out, (mcap, _) = offline_rrd, recording
+    shelf, feedback = recorded(mcap, topics.SHELF_JOINTS), recorded(mcap, topics.ACTUATOR_FEEDBACK)
+    for source, msgs in (("shelf", shelf), ("actual", feedback)):
+        for name in BHR_JOINTS:   # the synthetic run moves no two joints alike: a swap fails here
+            entity = f"/plots/joint/{name}/{source}"
+            want = [(stamp, math.degrees(next(j.position for j in msg.joints if j.name == name))) for stamp, msg in msgs]
+            drawn = rrd.rows(out, entity, "Scalars:scalars")
+            assert [t for t, _ in drawn] == [t for t, _ in want], entity
+            np.testing.assert_allclose([v for _, [v] in drawn], [v for _, v in want], rtol=0, atol=1e-9,
+                                       err_msg=entity)
+            assert rrd.static(out, entity, "SeriesLines:names") == [[source]], entity
+    tasks = recorded(mcap, topics.TWIN_TASK)
+    wheel = rrd.rows(out, "/plots/task/wheel_deg", "Scalars:scalars")
+    assert [t for t, _ in wheel] == [t for t, _ in tasks]
+    np.testing.assert_allclose([v for _, v in wheel], [[math.degrees(m.wheel_rad), math.degrees(m.wheel_target_rad)]
+                                                       for _, m in tasks], rtol=0, atol=1e-9)
+
+    model = mujoco.MjModel.from_xml_path(str(model_path))
+    data = mujoco.MjData(model)
+    for layer, msgs in (("/world/ghost", shelf), ("/world/drives/actual", feedback)):
+        by_stamp = dict(msgs)
+        for body in ("l_forearm", "r_palm"):
+            positions = rrd.rows(out, f"{layer}/{body}", "Transform3D:translation")
+            quats = dict(rrd.rows(out, f"{layer}/{body}", "Transform3D:quaternion"))
+            assert len(positions) >= 55, (layer, body)
+            for stamp, [pos] in positions:
+                for j in by_stamp[stamp].joints:
+                    data.qpos[model.joint(j.name).qposadr[0]] = j.position
+                mujoco.mj_kinematics(model, data)
+                b = model.body(body).id
+                np.testing.assert_allclose(pos, data.xpos[b], atol=1e-6, err_msg=f"{layer}/{body} at {stamp}")
+                w, x, y, z = data.xquat[b]
+                assert abs(abs(np.dot(quats[stamp][0], [x, y, z, w])) - 1) < 1e-6, f"{layer}/{body} at {stamp}"
+
+
+def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, model_path, tmp_path):
     torn = tmp_path / "crashed.mcap"
     # Small chunks so a tear leaves most of the file readable, as a recorder's periodic flushes do.
-    from mcap_protobuf.writer import Writer
-    with open(torn, "wb") as f:
-        w = Writer(f, chunk_size=16_384)
-        for i, (key, msg, stamp) in enumerate(Run(seconds=2.0).messages()):
-            w.write_message(key, msg, log_time=stamp, publish_time=stamp, sequence=i)
-        w.finish()
+    n = write_mcap(torn, Run(seconds=2.0).messages(), chunk_size=16_384)
     data = torn.read_bytes()
     torn.write_bytes(data[: int(len(data) * 0.6)])  # no summary, no footer, half a chunk at the end
+    readable = scan(torn)
+    assert not readable.complete and 0.3 * n < readable.messages < n
     out = tmp_path / "crashed.rrd"
     p = start_service("services.viewer", "--mcap", str(torn), "--save", str(out), "--model", str(model_path))
     assert wait_exit(p) == 0, p.output()
     assert "torn record" in p.output()
-    drew = int(p.output().split("viewer: drew ")[1].split(" ")[0])
-    assert 0.3 * n < drew < n
+    assert viewer_output(p)["received"] == readable.messages
     ok, text = rrd.verify(out)
     assert ok, text
     assert "/world/twin/l_forearm" in data_entities(out)
 
 
+def _blocked_reading(pid: int) -> bool:
+    """The process's main thread sits in read(2): Linux's /proc/<pid>/syscall starts with its number."""
+    try:
+        return Path(f"/proc/{pid}/syscall").read_text().split()[0] in ("0", "63")   # read: x86-64 0, arm64 63
+    except (OSError, IndexError):
+        return False
+
+
+def test_offline_ctrl_c_keeps_what_was_drawn_and_exits_130(start_service, model_path, tmp_path):
+    """Ctrl-C in the middle of a file: a valid .rrd of every message drawn so far, exit status 130.
+
+    The recording comes through a FIFO, so "the middle" is a fact, not a moment guessed: half the
+    file is written, the viewer reads all of it and blocks for more, then it gets SIGINT."""
+    import fcntl
+    import termios
+
+    whole = tmp_path / "whole.mcap"
+    write_mcap(whole, Run(seconds=2.0).messages(), chunk_size=16_384)
+    data = whole.read_bytes()
+    half = tmp_path / "half.mcap"
+    half.write_bytes(data[: len(data) // 2])
+    expected = scan(half).messages            # the complete chunks of the first half
+    fifo = tmp_path / "live.mcap"
+    os.mkfifo(fifo)
+    out = tmp_path / "interrupted.rrd"
+    p = start_service("services.viewer", "--mcap", str(fifo), "--save", str(out), "--model", str(model_path))
+    with open(fifo, "wb") as w:                 # opens once the viewer does
+        w.write(data[: len(data) // 2])
+        w.flush()
+        unread = lambda: int.from_bytes(fcntl.ioctl(w, termios.FIONREAD, b"\0\0\0\0"), "little")  # noqa: E731
+        wait_until(lambda: unread() == 0 and _blocked_reading(p.proc.pid), 60, "the viewer to wait for more")
+        p.proc.send_signal(signal.SIGINT)
+        assert wait_exit(p) == 130, p.output()
+    assert "interrupted" in p.output()
+    assert viewer_output(p)["received"] == expected
+    ok, text = rrd.verify(out)
+    assert ok, text
+    shelf = [m for m in read_messages(half) if m.key == topics.SHELF_JOINTS]
+    assert len(rrd.rows(out, "/plots/joint/l_elbow_pitch/shelf", "Scalars:scalars")) == len(shelf) > 0
+
+
 # ---- live ------------------------------------------------------------------------------
 
+def heard(bus, key: str) -> list:
+    """Every message that arrives on `key` (a service's status: proof that it is up and met us)."""
+    got: list = []
+    bus.subscribe(key, lambda msg, meta: got.append(msg))
+    return got
+
+
 def publish_run(bus, run: Run, prefix: str = "", speed: float = 4.0, extra=()) -> int:
-    """Publish a synthetic run on the bus, paced at `speed` x real time, keeping its stamps."""
+    """Publish a synthetic run on the bus, paced at `speed` x real time, keeping its stamps.
+
+    Every key's publisher is declared and matched first: a message put before a subscriber has
+    met its publisher is lost."""
+    messages = list(run.messages())
     pubs = {}
+    for key, _, _ in messages:
+        out_key = f"{prefix}/{key}" if prefix else key
+        if out_key not in pubs:
+            pubs[out_key] = bus.publisher(out_key)
+            wait_matched(pubs[out_key])
     t0_wall, t0_stamp, n = time.perf_counter(), None, 0
-    for key, msg, stamp in run.messages():
+    for key, msg, stamp in messages:
         t0_stamp = stamp if t0_stamp is None else t0_stamp
         due = (stamp - t0_stamp) / 1e9 / speed
         delay = due - (time.perf_counter() - t0_wall)
         if delay > 0:
             time.sleep(delay)
-        out_key = f"{prefix}/{key}" if prefix else key
-        if out_key not in pubs:
-            pubs[out_key] = bus.publisher(out_key)
-        pubs[out_key].put(msg, stamp_ns=stamp)
+        pubs[f"{prefix}/{key}" if prefix else key].put(msg, stamp_ns=stamp)
         n += 1
     for key, payload in extra:
         bus.session.put(key, payload)
@@ -258,59 +383,116 @@ def publish_run(bus, run: Run, prefix: str = "", speed: float = 4.0, extra=()) -
 
 def test_live_viewer_draws_the_bus_and_counts_bad_input(start_service, bus, model_path, tmp_path):
     out = tmp_path / "live.rrd"
-    statuses = []
-    bus.subscribe("tsc/viewer/status", lambda msg, meta: statuses.append(msg))
+    statuses = heard(bus, "tsc/viewer/status")
     p = start_service("services.viewer", "--save", str(out), "--model", str(model_path))
-    p.wait_for_output("viewer: listening on tsc/**", timeout=30)
-    time.sleep(0.5)  # let the peers mesh before the take starts
+    wait_until(lambda: statuses, 30, "the viewer's first tsc/viewer/status")
     from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
     nan_joint = JointStates()
     nan_joint.joints.add(name="l_elbow_pitch", position=float("nan"))
     garbage = [("tsc/twin/task", b"\xff\xff\xff\xff\xff"), ("tsc/unregistered/stream", b"\x08\x01"),
                ("tsc/shelf/joints", nan_joint.SerializeToString())]
-    publish_run(bus, Run(seconds=2.0), extra=garbage)
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not (statuses and statuses[-1].counters["rejected"] >= 2
-                                               and statuses[-1].counters["undrawable"] >= 1):
-        time.sleep(0.1)
-    assert statuses, "the viewer published no tsc/viewer/status"
+    n = publish_run(bus, Run(seconds=2.0), extra=garbage)
+    wait_until(lambda: statuses[-1].counters["rejected"] >= 2 and statuses[-1].counters["undrawable"] >= 1, 20,
+               "the viewer to count the bad input")
     last = statuses[-1]
     assert last.counters["rejected"] == 2 and last.counters["undrawable"] == 1, last
-    assert last.counters["received"] > 2000 and last.counters["dropped"] == 0, last
+    assert last.counters["received"] >= n and last.counters["dropped"] == 0, last
     assert p.proc.poll() is None, "bad input must not stop the viewer"
     assert p.stop() == 0, p.output()
     assert "rejected tsc/twin/task" in p.output()
     assert rrd.check(out, reward_terms=REWARD_TERMS) == []
 
 
-def test_replayed_run_gives_the_same_entities_as_offline(start_service, recording, model_path, tmp_path):
+# Sequence numbers a lossy stream skipped: 3 + 1 + 5 = 9 missing of 0..59.
+MISSING = {10, 11, 12, 30, 45, 46, 47, 48, 49}
+
+
+def test_gaps_are_counted_exactly_by_the_recorder_and_the_viewer(start_service, bus, tmp_path):
+    """A stream with holes in its sequence numbers (put_bytes with skipped seqs, as a replay of a
+    lossy recording puts them): the recorder's metadata, the live viewer's counters and the
+    offline viewer of that recording all count the 9 missing messages, no more, no less."""
+    mcap, live, offline = tmp_path / "gaps.mcap", tmp_path / "gaps-live.rrd", tmp_path / "gaps-offline.rrd"
+    recorder_up, viewer_status = heard(bus, "tsc/recorder/status"), heard(bus, "tsc/viewer/status")
+    recorder = start_service("services.recorder", "--out", str(mcap))
+    viewer = start_service("services.viewer", "--save", str(live), "--model", "none")
+    wait_until(lambda: recorder_up and viewer_status, 30, "the recorder's and the viewer's first status")
+    pub = bus.publisher("tsc/shelf/status")
+    wait_matched(pub)
+    sent = [s for s in range(60) if s not in MISSING]
+    for s in sent:
+        pub.put_bytes(tsc.ShelfStatus(frames_good=s).SerializeToString(), seq=s)
+    wait_until(lambda: viewer_status[-1].counters["gaps"] >= len(MISSING), 20, "the viewer to count the gaps")
+    assert viewer_status[-1].counters["gaps"] == len(MISSING)
+    # The recorder has the whole stream once its last message is in the (still open) file.
+    wait_until(lambda: 59 in {m.sequence for m in read_messages(mcap) if m.key == "tsc/shelf/status"}, 20,
+               "the recorder to flush the last message")
+    assert viewer.stop() == 0, viewer.output()
+    assert recorder.stop() == 0, recorder.output()
+    assert viewer_output(viewer)["gaps"] == len(MISSING)
+    assert status_rows(live)["tsc/shelf/status"]["gaps"] == len(MISSING)
+    stats = scan(mcap)
+    assert stats.metadata["tsc.gaps"]["tsc/shelf/status"] == str(len(MISSING))
+    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", "none")
+    assert wait_exit(p) == 0, p.output()
+    assert viewer_output(p)["gaps"] == len(MISSING)
+    assert status_rows(offline)["tsc/shelf/status"] == {"received": len(sent), "gaps": len(MISSING),
+                                                         "rejected": 0, "dropped": 0}
+
+
+def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus, tmp_path):
+    """--max-backlog: a viewer that cannot keep up sheds queued messages, and every one is
+    accounted for: drawn + dropped = sent, and a dropped message is no gap on the bus."""
+    out = tmp_path / "behind.rrd"
+    statuses = heard(bus, "tsc/viewer/status")
+    # One message drawn per pass of the loop, at most 5 queued: a burst of 3000 is far too fast.
+    p = start_service("services.viewer", "--save", str(out), "--model", "none", "--max-batch", "1",
+                      "--max-backlog", "5", "--exit-on-summary")
+    wait_until(lambda: statuses, 30, "the viewer's first tsc/viewer/status")
+    flood, summary = bus.publisher("tsc/shelf/status"), bus.publisher("tsc/run/summary")
+    wait_matched(flood)
+    wait_matched(summary)
+    n = 3000
+    for i in range(n):
+        flood.put(tsc.ShelfStatus(frames_good=i))
+    summary.put(tsc.RunSummary(fields={"sent": str(n)}))   # the newest message is never the one shed
+    assert wait_exit(p) == 0, p.output()
+    row = status_rows(out)["tsc/shelf/status"]
+    assert row["dropped"] > 0, row
+    assert row["received"] + row["dropped"] == n and row["gaps"] == 0, row
+    counts = viewer_output(p)
+    assert counts["dropped"] == sum(r["dropped"] for r in status_rows(out).values()) and counts["gaps"] == 0
+    assert "fell behind, dropped" in p.output()
+    assert rrd.verify(out)[0]
+
+
+def test_replayed_run_gives_the_same_entities_as_offline(start_service, recording, offline_rrd, model_path, tmp_path):
     """A recording put back on the bus by services.replay under a prefix draws what the file draws."""
     mcap, _ = recording
-    offline = tmp_path / "offline.rrd"
-    p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
-    assert wait_exit(p) == 0, p.output()
     live = tmp_path / "replayed.rrd"
     q = start_service("services.viewer", "--prefix", "replay", "--save", str(live), "--model", str(model_path),
                       "--exit-on-summary")
     q.wait_for_output("viewer: listening on replay/tsc/**", timeout=30)
-    replay = start_service("services.replay", str(mcap), "--prefix", "replay", "--rate", "2")
+    # --delay: the replay waits (at most 30 s) for the viewer to match every key before playing.
+    replay = start_service("services.replay", str(mcap), "--prefix", "replay", "--rate", "2", "--delay", "30")
     assert wait_exit(replay, 60) == 0, replay.output()
     assert wait_exit(q, 30) == 0, q.output()   # --exit-on-summary: the run's last message ends it
     assert "0 rejected" in q.output()
-    assert data_entities(live) == data_entities(offline)
+    assert data_entities(live) == data_entities(offline_rrd)
 
 
 def test_live_and_recorded_run_give_the_same_entities(start_service, bus, model_path, tmp_path):
     """The live viewer and the viewer on the recorder's MCAP of that same run draw the same things."""
     mcap, live, offline = tmp_path / "rec.mcap", tmp_path / "live.rrd", tmp_path / "from-mcap.rrd"
+    recorder_up, viewer_up = heard(bus, "tsc/recorder/status"), heard(bus, "tsc/viewer/status")
     recorder = start_service("services.recorder", "--out", str(mcap))
-    viewer = start_service("services.viewer", "--save", str(live), "--model", str(model_path))
-    recorder.wait_for_output("recorder: recording", timeout=30)
-    viewer.wait_for_output("viewer: listening", timeout=30)
-    time.sleep(0.5)
+    viewer = start_service("services.viewer", "--save", str(live), "--model", str(model_path), "--exit-on-summary")
+    wait_until(lambda: recorder_up and viewer_up, 30, "the recorder's and the viewer's first status")
     publish_run(bus, Run(seconds=2.0))
-    time.sleep(1.5)  # the recorder flushes every 0.5 s; the viewer every 0.1 s
-    assert viewer.stop() == 0, viewer.output()
+    # The run ends with tsc/run/summary: the viewer stops once it has drawn it, the recorder is
+    # stopped once it is in the file.
+    assert wait_exit(viewer, 30) == 0, viewer.output()
+    wait_until(lambda: any(m.key == "tsc/run/summary" for m in read_messages(mcap)), 20,
+               "the recorder to flush the run's last message")
     assert recorder.stop() == 0, recorder.output()
     p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
     assert wait_exit(p) == 0, p.output()
@@ -335,22 +517,8 @@ def test_serve_gives_a_web_viewer_on_localhost(start_service, tmp_path):
     assert p.stop() == 0, p.output()
 
 
-def _camel_conflicts() -> list[str]:
-    """Fields whose JSON camel-case names collide (protoc's rule); Rerun's MCAP importer refuses them."""
-    out = []
-    for name, d in tsc.DESCRIPTOR.message_types_by_name.items():
-        seen: dict[str, str] = {}
-        for f in d.fields:
-            k = f.name.replace("_", "").lower()
-            if k in seen:
-                out.append(f"tsc.{name}: {seen[k]} / {f.name}")
-            seen[k] = f.name
-    return out
-
-
-@pytest.mark.xfail(bool(_camel_conflicts()), strict=False,
-                   reason=f"schemas/proto/tsc.proto has camel-case name conflicts {_camel_conflicts()}: "
-                          "Rerun's MCAP importer then refuses the whole recording")
+# A schema that breaks protoc's JSON-name rule makes Rerun's importer refuse the whole recording:
+# tests/test_foundation.py::test_no_field_names_clash_in_camel_case names the field when this fails.
 def test_plain_rerun_imports_a_recording_in_our_layout(recording, tmp_path):
     """`rerun FILE.mcap` (no viewer of ours) shows the twin's transforms from the recorder's layout."""
     mcap, _ = recording

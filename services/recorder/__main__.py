@@ -3,12 +3,11 @@
     python -m services.recorder                       # -> recordings/<UTC stamp>.mcap
     python -m services.recorder --out run.mcap --split-size 512 --split-duration 600
 
-One MCAP channel per key (topic = the key), protobuf schemas as FileDescriptorSets named by
-their full type name, zstd chunks, log_time = receive time, publish_time = the publisher's
-stamp, sequence = the publisher's sequence number. A chunk is flushed at least every
-`--flush-interval` seconds (default 0.5), so a `kill -9` loses at most that much. Gaps per
-channel (from sequence numbers), rejected payloads, the run's config and the git revision
-are written as MCAP metadata.
+The file layout (one channel per key, protobuf schemas, stamps, sequence numbers, metadata) is
+described once, in twin/recording.py. A chunk is flushed at least every `--flush-interval`
+seconds (default 0.5), so a `kill -9` loses at most that much. Gaps per channel (from sequence
+numbers), rejected payloads, unregistered keys, the run's config and the git revision are
+written as MCAP metadata.
 """
 from __future__ import annotations
 
@@ -34,12 +33,11 @@ if __name__ == "__main__":
         signal.signal(_sig, lambda *_: EARLY_STOP.set())
 
 import zenoh
-from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, setup_logging, unpack_attachment
+from twin.recording import META_COUNTS, META_GAPS, META_RECORDING, McapFile, stamped_path
 
 log = logging.getLogger("tsc.recorder")
 ROOT = Path(__file__).resolve().parents[2]
@@ -48,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[2]
 @dataclass
 class RecorderConfig:
     out: str = ""                  # output file; "" -> recordings/<UTC stamp>.mcap
-    topics: tuple[str, ...] = ("tsc/**",)   # key expressions to record
+    topics: tuple[str, ...] = (topics.ALL,)  # key expressions to record
     exclude: tuple[str, ...] = ()  # key expressions to leave out
     split_size_mb: float = 0.0     # start a new file past this size (0: never)
     split_duration_s: float = 0.0  # start a new file past this duration (0: never)
@@ -66,21 +64,19 @@ def git_revision() -> str:
 
 
 class McapSink:
-    """Writes bus samples into (a sequence of split) MCAP files."""
+    """Writes bus samples into (a sequence of split) MCAP files, counting gaps, rejects and strays."""
 
     def __init__(self, cfg: RecorderConfig, run_info: dict[str, str]):
         self.cfg = cfg
         self.run_info = run_info
-        base = Path(cfg.out) if cfg.out else ROOT / "recordings" / f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
-        self.base = base
+        self.base = Path(cfg.out) if cfg.out else stamped_path()
         self.splitting = cfg.split_size_mb > 0 or cfg.split_duration_s > 0
         self.files: list[Path] = []
         self.gaps = GapCounter()
         self.rejected: Counter[str] = Counter()
         self.unregistered: Counter[str] = Counter()
         self.written = 0
-        self._writer: Writer | None = None
-        self._stream = None
+        self._file: McapFile | None = None
         self._open()
 
     # files
@@ -91,41 +87,23 @@ class McapSink:
 
     def _open(self) -> None:
         path = self._next_path()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = open(path, "wb")
-        self._writer = Writer(self._stream, chunk_size=self.cfg.chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="tsc-twin recorder")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._file = McapFile(path, chunk_size=self.cfg.chunk_size)
         self._opened_at = time.monotonic()
-        self._file_messages = 0
         self.files.append(path)
         # Written first so even a file cut off by kill -9 says what produced it.
-        self._writer.add_metadata("tsc.recording", {**self.run_info, "file_index": str(len(self.files) - 1)})
+        self._file.metadata(META_RECORDING, {**self.run_info, "file_index": str(len(self.files) - 1)})
+        self._file.flush()
         log.info("recording to %s", path)
 
     def _close(self) -> None:
-        w = self._writer
-        w.add_metadata("tsc.gaps", {k: str(v) for k, v in sorted(self.gaps.gaps.items())})
-        w.add_metadata("tsc.counts", {
-            "messages_in_file": str(self._file_messages), "messages_total": str(self.written),
+        f = self._file
+        f.metadata(META_GAPS, {k: str(v) for k, v in sorted(self.gaps.gaps.items())})
+        f.metadata(META_COUNTS, {
+            "messages_in_file": str(f.messages), "messages_total": str(self.written),
             **{f"rejected:{k}": str(v) for k, v in sorted(self.rejected.items())},
             **{f"unregistered:{k}": str(v) for k, v in sorted(self.unregistered.items())},
         })
-        w.finish()
-        self._stream.close()
-
-    def _channel(self, key: str, topic: topics.Topic) -> int:
-        ch = self._channels.get(key)
-        if ch is None:
-            name = topic.schema_name
-            sid = self._schemas.get(name)
-            if sid is None:
-                fds = build_file_descriptor_set(topic.msg).SerializeToString()
-                sid = self._schemas[name] = self._writer.register_schema(name, "protobuf", fds)
-            ch = self._channels[key] = self._writer.register_channel(
-                key, "protobuf", sid, metadata={"rate_hz": str(topic.rate_hz or 0), "reliable": str(topic.reliable)})
-        return ch
+        f.close()
 
     # messages
     def write(self, key: str, payload: bytes, attachment, recv_ns: int) -> bool:
@@ -148,19 +126,17 @@ class McapSink:
         missing = self.gaps.see(key, seq)
         if missing:
             log.warning("gap on %s: %d message(s) missing before seq %d", key, missing, seq)
-        self._writer.add_message(self._channel(key, topic), log_time=recv_ns, data=payload,
-                                 publish_time=stamp or recv_ns, sequence=max(seq, 0) & 0xFFFFFFFF)
+        self._file.write(key, topic, payload, log_time=recv_ns, publish_time=stamp or recv_ns, sequence=seq)
         self.written += 1
-        self._file_messages += 1
         return True
 
     def flush(self) -> None:
-        self._writer.flush()
+        self._file.flush()
 
     def maybe_split(self) -> None:
-        if not self.splitting or self._file_messages == 0:
+        if not self.splitting or self._file.messages == 0:
             return
-        too_big = self.cfg.split_size_mb > 0 and self._stream.tell() >= self.cfg.split_size_mb * 1e6
+        too_big = self.cfg.split_size_mb > 0 and self._file.size() >= self.cfg.split_size_mb * 1e6
         too_long = self.cfg.split_duration_s > 0 and time.monotonic() - self._opened_at >= self.cfg.split_duration_s
         if too_big or too_long:
             self._close()
@@ -170,7 +146,14 @@ class McapSink:
         self._close()
 
 
-def main(cfg: RecorderConfig, zconf: zenoh.Config) -> int:
+def config_from(args: argparse.Namespace) -> RecorderConfig:
+    return RecorderConfig(args.out, tuple(args.topics), tuple(args.exclude), args.split_size, args.split_duration,
+                          args.flush_interval, args.chunk_size)
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging("recorder", args.verbose)
+    cfg, zconf = config_from(args), config_from_args(args)
     run_info = {"config": json.dumps(asdict(cfg)), "git_revision": git_revision(), "host": socket.gethostname(),
                 "started_unix_ns": str(time.time_ns()), "argv": " ".join(sys.argv)}
     sink = McapSink(cfg, run_info)   # the file exists (header + run metadata) before the session does
@@ -180,9 +163,12 @@ def main(cfg: RecorderConfig, zconf: zenoh.Config) -> int:
         sink.finish()
     total_gaps = sum(sink.gaps.gaps.values())
     print(f"recorder: wrote {sink.written} messages on {len(sink.gaps.received)} channels to "
-          f"{', '.join(map(str, sink.files))}; gaps {total_gaps}, rejected {sum(sink.rejected.values())}", flush=True)
+          f"{', '.join(map(str, sink.files))}; gaps {total_gaps}, rejected {sum(sink.rejected.values())}, "
+          f"unregistered {sum(sink.unregistered.values())}", flush=True)
     for key, n in sorted(sink.gaps.received.items()):
         print(f"  {key}: {n} messages, {sink.gaps.gaps.get(key, 0)} gaps, {sink.rejected.get(key, 0)} rejected")
+    for key, n in sorted(sink.unregistered.items()):
+        print(f"  {key}: {n} messages not recorded (key not in the topic registry)")
     return 0
 
 
@@ -196,7 +182,7 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
         # When a FIFO is full, reliable BLOCK publishers wait instead of losing data.
         subs = [bus.session.declare_subscriber(k, zenoh.handlers.FifoChannel(cfg.queue_capacity)) for k in cfg.topics]
         excluded = [zenoh.KeyExpr(e) for e in cfg.exclude]
-        status_pub = bus.publisher("tsc/recorder/status")
+        status_pub = bus.publisher(topics.RECORDER_STATUS)
         last_flush = last_status = time.monotonic()
         print(f"recorder: recording {', '.join(cfg.topics)} to {sink.files[-1]}", flush=True)
         while True:
@@ -221,6 +207,7 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
                 st = tsc.ServiceStatus(service="recorder", state="recording", message=str(sink.files[-1]))
                 st.counters.update({"written": sink.written, "gaps": sum(sink.gaps.gaps.values()),
                                     "rejected": sum(sink.rejected.values()), "files": len(sink.files),
+                                    "unregistered": sum(sink.unregistered.values()),
                                     "channels": len(sink.gaps.received)})
                 status_pub.put(st)
             if stop.is_set():
@@ -231,13 +218,13 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
             sub.undeclare()
 
 
-def parse_args(argv: list[str] | None = None) -> tuple[RecorderConfig, argparse.Namespace]:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", "-o", default="", help="output .mcap (default recordings/<UTC stamp>.mcap); "
                     "with splitting, files are <stem>_0000.mcap, <stem>_0001.mcap, ...")
-    ap.add_argument("--topics", nargs="+", default=["tsc/**"], metavar="KEYEXPR",
-                    help="key expressions to record (default tsc/**)")
+    ap.add_argument("--topics", nargs="+", default=[topics.ALL], metavar="KEYEXPR",
+                    help="key expressions to record (default %(default)s)")
     ap.add_argument("--exclude", nargs="+", default=[], metavar="KEYEXPR", help="key expressions to leave out")
     ap.add_argument("--split-size", type=float, default=0.0, metavar="MB", help="new file past this size")
     ap.add_argument("--split-duration", type=float, default=0.0, metavar="S", help="new file past this duration")
@@ -246,13 +233,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[RecorderConfig, argparse.
     ap.add_argument("--chunk-size", type=int, default=1 << 20, metavar="BYTES")
     ap.add_argument("-v", "--verbose", action="store_true")
     add_bus_args(ap)
-    args = ap.parse_args(argv)
-    cfg = RecorderConfig(args.out, tuple(args.topics), tuple(args.exclude), args.split_size, args.split_duration,
-                         args.flush_interval, args.chunk_size)
-    return cfg, args
+    return ap
 
 
 if __name__ == "__main__":
-    cfg, args = parse_args()
-    setup_logging("recorder", args.verbose)
-    sys.exit(main(cfg, config_from_args(args)))
+    sys.exit(main(build_parser().parse_args()))

@@ -6,8 +6,11 @@
 
 Messages keep their recorded stamps and sequence numbers. `--prefix replay` publishes
 `tsc/x` as `replay/tsc/x`, so a replay can run beside the live system without colliding.
-A recording cut off by a crash (no summary section, half a chunk at the end) plays up to
-the last complete chunk, and the replay says how much it read.
+Several files play one after the other, on one clock. A recording cut off by a crash (no
+summary section, half a chunk at the end) plays up to the last complete chunk, and the replay
+says how much it read. Before the first message the replay declares a publisher per recorded
+key and waits (at most `--delay` s) until each has met a subscriber, since a message put before
+that is simply lost. The file layout is described in twin/recording.py.
 """
 from __future__ import annotations
 
@@ -19,9 +22,9 @@ from pathlib import Path
 
 import zenoh
 
-from services.bus import Bus, TypedPublisher, add_bus_args, config_from_args, setup_logging
-from services.replay.recording import ReadStats, read_messages, scan
 from schemas import topics
+from services.bus import Bus, TypedPublisher, add_bus_args, config_from_args, setup_logging
+from twin.recording import ReadStats, read_messages, scan
 
 log = logging.getLogger("tsc.replay")
 
@@ -94,7 +97,38 @@ def print_info(paths: list[Path]) -> None:
             print(f"  metadata {name}: {md}")
 
 
-def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
+def out_key(key: str, prefix: str) -> str:
+    return f"{prefix.rstrip('/')}/{key}" if prefix else key
+
+
+def declare_publishers(bus: Bus, paths: list[Path], include, exclude, prefix: str) -> dict[str, TypedPublisher | None]:
+    """One publisher per selected recorded key (None: not in the registry, skipped)."""
+    publishers: dict[str, TypedPublisher | None] = {}
+    for path in paths:
+        for key in scan(path).channels:
+            if not selected(key, include, exclude) or out_key(key, prefix) in publishers:
+                continue
+            try:
+                publishers[out_key(key, prefix)] = TypedPublisher(bus, out_key(key, prefix), topics.topic(key))
+            except topics.UnknownTopic:
+                log.warning("skipping %s: not in the topic registry", key)
+                publishers[out_key(key, prefix)] = None
+    return publishers
+
+
+def wait_matched(publishers: dict[str, TypedPublisher | None], timeout: float, stop) -> list[str]:
+    """Wait until every publisher has met a subscriber, at most `timeout` s; return the unmatched keys."""
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        unmatched = [k for k, p in publishers.items() if p is not None and not p.matched()]
+        if not unmatched or time.monotonic() >= deadline:
+            return unmatched
+        time.sleep(0.005)
+    return []
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging("replay", args.verbose)
     paths = [Path(p) for p in args.files]
     for p in paths:
         if not p.exists():
@@ -105,10 +139,12 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
         return 0
     include = [zenoh.KeyExpr(t) for t in args.topics]
     exclude = [zenoh.KeyExpr(t) for t in args.exclude]
-    with Bus.open("replay", zconf) as bus:
+    with Bus.open("replay", config_from_args(args)) as bus:
         stop = bus.install_signal_handlers()
-        publishers: dict[str, TypedPublisher] = {}
-        stop.wait(args.delay)  # let the session mesh with its peers before the first message
+        publishers = declare_publishers(bus, paths, include, exclude, args.prefix)
+        unmatched = wait_matched(publishers, args.delay, stop)
+        if unmatched:
+            log.info("replay: no subscriber yet for %s after %.1f s; playing anyway", ", ".join(unmatched), args.delay)
         pacer = Pacer(args.rate)
         lateness: list[float] = []
         sent = 0
@@ -126,20 +162,12 @@ def main(args: argparse.Namespace, zconf: zenoh.Config) -> int:
             for m in window(recorded(), args.start, args.duration):
                 if stop.is_set():
                     break
-                if not selected(m.key, include, exclude):
+                pub = publishers.get(out_key(m.key, args.prefix))
+                if pub is None:   # not selected, or not in the registry
                     continue
                 lateness.append(pacer.wait(m.log_time))
-                out_key = f"{args.prefix.rstrip('/')}/{m.key}" if args.prefix else m.key
-                if out_key not in publishers:
-                    try:
-                        publishers[out_key] = TypedPublisher(bus, out_key, topics.topic(m.key))
-                    except topics.UnknownTopic:
-                        log.warning("skipping %s: not in the topic registry", m.key)
-                        publishers[out_key] = None
-                pub = publishers[out_key]
-                if pub is not None:
-                    pub.put_bytes(m.data, stamp_ns=m.publish_time, seq=m.sequence)
-                    sent += 1
+                pub.put_bytes(m.data, stamp_ns=m.publish_time, seq=m.sequence)
+                sent += 1
             for stats in all_stats:
                 print(f"replay: {stats.describe()}", flush=True)
             passes += 1
@@ -163,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="play only S seconds")
     ap.add_argument("--prefix", default="", help="publish under PREFIX/<key> instead of <key>")
     ap.add_argument("--delay", type=float, default=1.0, metavar="S",
-                    help="wait before the first message so subscribers are matched (default 1)")
+                    help="before the first message, wait at most this long for every key's publisher to meet a "
+                         "subscriber (default %(default)s)")
     ap.add_argument("--info", action="store_true", help="print channels, counts, metadata and exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     add_bus_args(ap)
@@ -171,6 +200,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 if __name__ == "__main__":
-    args = build_parser().parse_args()
-    setup_logging("replay", args.verbose)
-    sys.exit(main(args, config_from_args(args)))
+    sys.exit(main(build_parser().parse_args()))

@@ -26,15 +26,15 @@ from pathlib import Path
 
 import rerun as rr
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, Meta, add_bus_args, config_from_args, setup_logging, unpack_attachment
 from services.viewer.blueprint import make_blueprint
 from services.viewer.geometry import Kinematics, load_models
-from services.viewer.mcap_source import McapSource
 from services.viewer.recording import TwinRecording
+from twin.recording import ReadStats, read_messages, stamped_path
 
 log = logging.getLogger("tsc.viewer")
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass
@@ -69,7 +69,7 @@ def open_output(cfg: ViewerConfig) -> str:
     """Start the Rerun recording and its sink; returns where it goes, in words."""
     save = cfg.save
     if save is None and not cfg.serve and not cfg.spawn and not has_display():
-        save = str(ROOT / "recordings" / f"viewer-{time.strftime('%Y%m%dT%H%M%S')}.rrd")
+        save = str(stamped_path("viewer-", ".rrd"))
     # Nobody watches a file being written: let Rerun's batcher gather 2 s per chunk (the default
     # 8 ms makes a live run's .rrd twice as big with chunk headers).
     batcher = rr.ChunkBatcherConfig(flush_tick=2.0) if save is not None else None
@@ -98,7 +98,7 @@ def has_display() -> bool:
 
 
 def load_kinematics(cfg: ViewerConfig) -> list[Kinematics]:
-    kins = load_models(cfg.model, ROOT / "twin")
+    kins = load_models(cfg.model)
     if not kins:
         log.warning("viewer: no MJCF model (--model %s): ghost and drive poses off", cfg.model)
     for k in kins:
@@ -106,25 +106,38 @@ def load_kinematics(cfg: ViewerConfig) -> list[Kinematics]:
     return kins
 
 
-def run_offline(cfg: ViewerConfig, rec: TwinRecording) -> None:
-    source = McapSource(Path(cfg.mcap))
+def run_offline(cfg: ViewerConfig, rec: TwinRecording) -> ReadStats:
+    stats = ReadStats(cfg.mcap)
     t0 = time.perf_counter()
-    for i, (key, schema, payload, meta) in enumerate(source):
-        rec.ingest(key, payload, meta, schema)
+    for i, m in enumerate(read_messages(cfg.mcap, stats)):
+        rec.ingest_recorded(m)
         if i % cfg.batch == cfg.batch - 1:
             rec.flush()
     rec.flush()
     elapsed = time.perf_counter() - t0
-    extra = {"source": cfg.mcap, "messages read": source.messages, "ingest rate": f"{source.messages / max(elapsed, 1e-9):.0f} msg/s"}
-    if source.truncated:
-        extra["file"] = f"truncated, read up to the tear ({source.truncated})"
+    extra = {"source": cfg.mcap, "messages read": stats.messages,
+             "ingest rate": f"{stats.messages / max(elapsed, 1e-9):.0f} msg/s"}
+    if not stats.complete:
+        # A recorder killed mid-file: no footer, maybe half a chunk. Everything before it is drawn.
+        why = stats.error or "no footer"
+        extra["file"] = f"truncated, read up to the tear ({why})"
         log.warning("viewer: %s ends in a torn record (%s); drew the %d complete messages before it",
-                    cfg.mcap, source.truncated, source.messages)
+                    cfg.mcap, why, stats.messages)
     rec.draw_status(rec.last_wall_ns or time.time_ns(), extra)
     rec.flush()
+    return stats
 
 
-def main(args: argparse.Namespace) -> None:
+def main(args: argparse.Namespace) -> int:
+    """0 when done; 130 when an offline conversion was interrupted (what was drawn is saved)."""
+    try:
+        return run(args)
+    except KeyboardInterrupt:  # Ctrl-C before the signal handlers are in: still close the .rrd cleanly
+        rr.disconnect()
+        return 130
+
+
+def run(args: argparse.Namespace) -> int:
     cfg = ViewerConfig.from_args(args)
     setup_logging("viewer", cfg.verbose)
     where = open_output(cfg)
@@ -145,15 +158,13 @@ def main(args: argparse.Namespace) -> None:
             rec.flush()
         c = rec.counters()
         print(f"viewer: drew {c['received']} messages from {cfg.mcap} ({c['rejected']} rejected, "
-              f"{c['undrawable']} undrawable{', interrupted' if interrupted else ''}) -> {where}", flush=True)
+              f"{c['undrawable']} undrawable, {c['gaps']} gaps{', interrupted' if interrupted else ''}) -> {where}",
+              flush=True)
         rr.disconnect()
-        if interrupted:
-            sys.exit(130)
-        return
+        return 130 if interrupted else 0
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    keyexpr = f"{cfg.prefix.rstrip('/')}/tsc/**" if cfg.prefix else "tsc/**"
-    dropped = 0
+    keyexpr = f"{cfg.prefix.rstrip('/')}/{topics.ALL}" if cfg.prefix else topics.ALL
 
     def on_sample(sample) -> None:
         # Zenoh's thread only copies bytes; decoding and drawing happen in the main loop.
@@ -166,7 +177,7 @@ def main(args: argparse.Namespace) -> None:
     with Bus.open("viewer", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
         bus.subscribe_raw(keyexpr, on_sample)
-        status_pub = bus.publisher("tsc/viewer/status")
+        status_pub = bus.publisher(topics.VIEWER_STATUS)
         print(f"viewer: listening on {keyexpr} -> {where}", flush=True)
         started = time.monotonic()
         next_status, next_flush = started, started + cfg.flush_s
@@ -190,24 +201,23 @@ def main(args: argparse.Namespace) -> None:
             if backlog > cfg.max_backlog:
                 # Falling behind for good: shed the oldest rather than grow without bound, and say so.
                 for _ in range(backlog - cfg.max_backlog):
-                    inbox.get_nowait()
-                    dropped += 1
-                log.warning("viewer: fell behind, dropped %d queued messages so far", dropped)
+                    key, _payload, seq, _stamp, _recv = inbox.get_nowait()
+                    rec.drop(key, seq)
+                log.warning("viewer: fell behind, dropped %d queued messages so far", sum(rec.dropped.values()))
             now = time.monotonic()
             if now >= next_flush:
                 next_flush = now + cfg.flush_s
                 rec.flush()
             if now >= next_status:
                 next_status = now + 1.0
-                extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "dropped (behind)": dropped,
-                         "lag ms": f"{lag_ms:.1f}"}
+                extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "lag ms": f"{lag_ms:.1f}"}
                 rec.draw_status(time.time_ns(), extra)
-                counters = {k: int(v) for k, v in rec.counters().items()} | {"dropped": dropped, "backlog": backlog}
+                counters = {k: int(v) for k, v in rec.counters().items()} | {"backlog": backlog}
                 status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
                                                  message=f"-> {where}; lag {lag_ms:.1f} ms"))
             if cfg.duration and now - started >= cfg.duration:
                 break
-            if cfg.exit_on_summary and rec.received["tsc/run/summary"]:
+            if cfg.exit_on_summary and rec.received[topics.RUN_SUMMARY]:
                 break
         # Stopping must take seconds, not minutes (make up's Ctrl-C budget is 5 s): should the drain,
         # the final flush or the session close ever hang, dump every thread's stack and exit.
@@ -219,15 +229,16 @@ def main(args: argparse.Namespace) -> None:
             except queue.Empty:
                 break
             rec.ingest(key, payload, Meta(key, seq, stamp, recv))
-        rec.draw_status(time.time_ns(), {"listening on": keyexpr, "output": where, "dropped (behind)": dropped})
+        rec.draw_status(time.time_ns(), {"listening on": keyexpr, "output": where})
         rec.flush()
     c = rec.counters()
     print(f"viewer: drew {c['received']} messages ({c['rejected']} rejected, {c['undrawable']} undrawable, "
-          f"{dropped} dropped) -> {where}", flush=True)
+          f"{c['gaps']} gaps, {c['dropped']} dropped) -> {where}", flush=True)
     rr.disconnect()
+    return 0
 
 
-if __name__ == "__main__":
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.viewer", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     src = parser.add_argument_group("input")
@@ -278,8 +289,8 @@ if __name__ == "__main__":
                            "4 ms loop and the learner come first (0: unchanged; default %(default)s)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(parser)
-    try:
-        main(parser.parse_args())
-    except KeyboardInterrupt:  # Ctrl-C before the signal handlers are in: still close the .rrd cleanly
-        rr.disconnect()
-        sys.exit(130)
+    return parser
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))

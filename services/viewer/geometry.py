@@ -285,9 +285,13 @@ class Kinematics:
                 for b, name in enumerate(self.bodies)}
 
 
-def load_models(spec: str, search_root: Path) -> list[Kinematics]:
-    """`--model`: "auto" (the twin's BHR and planar models from twin/, else an MJCF file under
-    twin/ naming every BHR joint), "bhr", "planar", "none", or a path to an MJCF file."""
+def load_models(spec: str) -> list[Kinematics]:
+    """`--model`: "auto" (the twin's BHR and planar models, twin.bhr and twin.planar), "bhr",
+    "planar", "none", or a path to an MJCF file.
+
+    The twin's models are the project's own code: one that fails to import is a breakage to
+    report, not a model to do without, so ImportError propagates.
+    """
     if spec == "none":
         return []
     if spec not in ("auto", "bhr", "planar"):
@@ -295,35 +299,9 @@ def load_models(spec: str, search_root: Path) -> list[Kinematics]:
     import mujoco
     out = []
     if spec in ("auto", "bhr"):
-        try:
-            from twin.bhr import BHRConfig, mjcf as bhr_mjcf
-            out.append(Kinematics(mujoco.MjModel.from_xml_string(bhr_mjcf(BHRConfig())), "twin.bhr"))
-        except ImportError:
-            if spec == "bhr":
-                raise
+        from twin.bhr import BHRConfig, mjcf as bhr_mjcf
+        out.append(Kinematics(mujoco.MjModel.from_xml_string(bhr_mjcf(BHRConfig())), "twin.bhr"))
     if spec in ("auto", "planar"):
-        try:
-            from twin.planar import PlanarConfig, mjcf as planar_mjcf
-            out.append(Kinematics(mujoco.MjModel.from_xml_string(planar_mjcf(PlanarConfig())), "twin.planar"))
-        except ImportError:
-            if spec == "planar":
-                raise
-    if not out:
-        path = find_model(search_root)
-        if path is not None:
-            out.append(Kinematics.load(path))
+        from twin.planar import PlanarConfig, mjcf as planar_mjcf
+        out.append(Kinematics(mujoco.MjModel.from_xml_string(planar_mjcf(PlanarConfig())), "twin.planar"))
     return out
-
-
-def find_model(search_root: Path) -> Path | None:
-    """The twin's MJCF: the first *.xml under twin/ whose joints include every BHR joint name."""
-    if not search_root.exists():
-        return None
-    for path in sorted(search_root.rglob("*.xml")):
-        try:
-            text = path.read_text(errors="replace")
-        except OSError:
-            continue
-        if all(f'"{j}"' in text for j in BHR_JOINTS):
-            return path
-    return None

@@ -5,7 +5,8 @@
 
 Reads the file with the `rerun` CLI next to this Python (`rerun rrd verify`, `rerun rrd print`), so
 it checks exactly what the Rerun viewer would load. The end-to-end test of `make up` uses
-`check()`; the viewer's own tests use it too.
+`check()`; the viewer's own tests use it too, and read drawn values back with `rows()` and
+`static()` (Rerun's own chunk reader, `rerun.chunk.RrdReader`).
 """
 from __future__ import annotations
 
@@ -74,6 +75,45 @@ def timelines(path: str | Path) -> dict[str, int]:
             break
         if name != "blueprint":
             out[name] = int(count.replace(" ", ""))
+    return out
+
+
+def _chunks(path: str | Path, entity: str):
+    import rerun.chunk as rrc
+
+    for chunk in rrc.RrdReader(path).stream().filter(content=entity):
+        if chunk.entity_path == entity:
+            yield chunk
+
+
+def rows(path: str | Path, entity: str, component: str, index: str = "wall_time") -> list[tuple[int, list]]:
+    """What was drawn on `entity`: (index value, value of `component`) per row, in index order.
+
+    `index` is a timeline (`wall_time` in ns since the epoch, `sim_time` in ns); `component` a
+    column such as `Scalars:scalars` or `Transform3D:translation`. Static rows are left out.
+    """
+    import pyarrow as pa
+
+    out: list[tuple[int, list]] = []
+    for chunk in _chunks(path, entity):
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        if component not in batch.schema.names or index not in batch.schema.names:
+            continue
+        times = batch.column(index).cast(pa.int64()).to_pylist()
+        out += [(t, v) for t, v in zip(times, batch.column(component).to_pylist()) if v is not None]
+    return sorted(out, key=lambda r: r[0])
+
+
+def static(path: str | Path, entity: str, component: str) -> list:
+    """The static value(s) of `component` on `entity` (e.g. a series' `SeriesLines:names`)."""
+    out = []
+    for chunk in _chunks(path, entity):
+        if chunk.is_static:
+            batch = chunk.to_record_batch()
+            if component in batch.schema.names:
+                out += [v for v in batch.column(component).to_pylist() if v is not None]
     return out
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf.message import DecodeError, Message
 from scipy.spatial.transform import Rotation
 
@@ -29,6 +30,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services.bus import GapCounter, Meta
 from services.viewer import blueprint as bp
 from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
+from twin.recording import RecordedMessage
 from twin.robot import BHR_JOINTS
 
 log = logging.getLogger("tsc.viewer")
@@ -36,7 +38,12 @@ log = logging.getLogger("tsc.viewer")
 GHOST_STYLE = Style(alpha=70, tint=(80, 160, 255))
 COMMAND_STYLE = Style(alpha=110, tint=(255, 170, 40))
 ACTUAL_STYLE = Style(alpha=200, tint=(60, 200, 90))
-_LOG_LEVEL = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
+# foxglove.Log level -> Rerun's TextLog level (the bus's logging -> foxglove map is services.bus.FOXGLOVE_LEVEL)
+_RERUN_LEVEL = {Log.UNKNOWN: "INFO", Log.DEBUG: "DEBUG", Log.INFO: "INFO", Log.WARNING: "WARN", Log.ERROR: "ERROR",
+                Log.FATAL: "CRITICAL"}
+
+
+STATUS_TABLE_HEADER = "| key | received | gaps | rejected | dropped |"   # /status/viewer, per key
 
 
 class Rejected(ValueError):
@@ -138,7 +145,8 @@ class TwinRecording:
         self.received: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.failed: Counter[str] = Counter()
-        self.gaps = GapCounter()
+        self.dropped: Counter[str] = Counter()   # live: shed unread because the viewer fell behind
+        self.gaps = GapCounter()                  # lost on the bus (a dropped message is no gap)
         self.last_error = ""
         self.sim_time_s: float | None = None
         self.first_wall_ns: int | None = None
@@ -158,16 +166,16 @@ class TwinRecording:
         self._reject_log_at: dict[str, float] = {}
         self._blueprint_joints: tuple[str, ...] = BHR_JOINTS  # what open_output's blueprint shows
         self.handlers = {
-            "tsc/shelf/raw": self._shelf_raw, "tsc/shelf/joints": self._shelf_joints,
-            "tsc/shelf/status": self._shelf_status, "tsc/demo/*": self._demo,
-            "tsc/twin/joints": self._twin_joints, "tsc/twin/tf": self._twin_tf,
-            "tsc/twin/scene": self._twin_scene, "tsc/twin/task": self._twin_task,
-            "tsc/learner/step": self._learner_step, "tsc/learner/episode": self._learner_episode,
-            "tsc/plan/trajectory": self._plan, "tsc/actuator/command": self._actuator_command,
-            "tsc/actuator/feedback": self._actuator_feedback, "tsc/actuator/status": self._actuator_status,
-            "tsc/actuator/estop": self._estop, "tsc/can/frames": self._can_frames, "tsc/log/*": self._log,
-            "tsc/run/summary": self._run_summary,
-            "tsc/viewer/status": lambda msg, meta: None,  # our own heartbeat: drawn locally already
+            topics.SHELF_RAW: self._shelf_raw, topics.SHELF_JOINTS: self._shelf_joints,
+            topics.SHELF_STATUS: self._shelf_status, topics.DEMO: self._demo,
+            topics.TWIN_JOINTS: self._twin_joints, topics.TWIN_TF: self._twin_tf,
+            topics.TWIN_SCENE: self._twin_scene, topics.TWIN_TASK: self._twin_task,
+            topics.LEARNER_STEP: self._learner_step, topics.LEARNER_EPISODE: self._learner_episode,
+            topics.PLAN: self._plan, topics.ACTUATOR_COMMAND: self._actuator_command,
+            topics.ACTUATOR_FEEDBACK: self._actuator_feedback, topics.ACTUATOR_STATUS: self._actuator_status,
+            topics.ESTOP: self._estop, topics.CAN_FRAMES: self._can_frames, topics.LOG: self._log,
+            topics.RUN_SUMMARY: self._run_summary,
+            topics.VIEWER_STATUS: lambda msg, meta: None,  # our own heartbeat: drawn locally already
         }
         if draw_model and self.kins:
             self._twin_geom_paths = log_geoms(bp.TWIN, from_mujoco(self.kins[0].model))
@@ -182,6 +190,16 @@ class TwinRecording:
             self._reject(bare, str(e))
             return False
         return self.draw(bare, spec, msg, meta)
+
+    def ingest_recorded(self, m: RecordedMessage) -> bool:
+        """One message of a recording (twin/recording.py) read back."""
+        return self.ingest(m.key, m.data, Meta(m.key, m.sequence, m.publish_time, m.log_time), m.schema_name)
+
+    def drop(self, key: str, seq: int) -> None:
+        """Count a message shed unread (live, behind): it reached us, so it is no gap on the bus."""
+        bare = topics.strip_prefix(key)
+        self.dropped[bare] += 1
+        self.gaps.see(bare, seq)
 
     def draw(self, key: str, spec: topics.Topic | None, msg: Message, meta: Meta) -> bool:
         self.received[key] += 1
@@ -503,7 +521,7 @@ class TwinRecording:
         wall = msg.timestamp.ToNanoseconds() if msg.HasField("timestamp") else meta.stamp_ns
         self._at(wall or meta.stamp_ns)
         rr.log(f"/logs/{bp.part(msg.name or meta.key.rsplit('/', 1)[-1])}",
-               rr.TextLog(msg.message, level=_LOG_LEVEL.get(int(msg.level), "INFO")))
+               rr.TextLog(msg.message, level=_RERUN_LEVEL.get(int(msg.level), "INFO")))
 
     def _service_status(self, msg, meta: Meta) -> None:
         service = msg.service or meta.key.split("/")[1]
@@ -519,16 +537,17 @@ class TwinRecording:
     def counters(self) -> dict[str, int]:
         return {"received": sum(self.received.values()), "rejected": sum(self.rejected.values()),
                 "undrawable": sum(self.failed.values()), "gaps": sum(self.gaps.gaps.values()),
-                "rows_sent": self.series.rows_sent}
+                "dropped": sum(self.dropped.values()), "rows_sent": self.series.rows_sent}
 
     def status_markdown(self, extra: dict[str, object] | None = None) -> str:
         c = self.counters()
         lines = [f"### viewer: {c['received']} messages, {c['rejected']} rejected, {c['undrawable']} undrawable, "
-                 f"{c['gaps']} gaps", ""]
+                 f"{c['gaps']} gaps, {c['dropped']} dropped (behind)", ""]
         lines += [f"- {k}: {v}" for k, v in (extra or {}).items()]
-        lines += ["", "| key | received | gaps | rejected |", "|---|---|---|---|"]
-        for key in sorted(set(self.received) | set(self.rejected)):
-            lines.append(f"| `{key}` | {self.received[key]} | {self.gaps.gaps[key]} | {self.rejected[key]} |")
+        lines += ["", STATUS_TABLE_HEADER, "|---|---|---|---|---|"]
+        for key in sorted(set(self.received) | set(self.rejected) | set(self.dropped)):
+            lines.append(f"| `{key}` | {self.received[key]} | {self.gaps.gaps[key]} | {self.rejected[key]} "
+                         f"| {self.dropped[key]} |")
         if not self.kins:
             lines.append("\nghost and drive poses off: no MJCF model (see `--model`)")
         else:

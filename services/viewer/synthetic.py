@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -28,6 +29,7 @@ from google.protobuf.message import Message
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.viewer.geometry import Geom, from_mujoco
+from twin.recording import McapFile
 from twin.robot import BHR_JOINTS
 
 # A small BHR-like upper body: trunk, two 3-joint arms with capsule links and palms, a head mesh,
@@ -136,9 +138,11 @@ class Run:
         self.bodies = {b: g for b, g in from_mujoco(self.model).items() if b != "world"}
 
     def pose(self, t: float) -> np.ndarray:
-        """Demonstrated joint angles (rad) at t: both arms push the wheel round by 30 degrees."""
+        """Demonstrated joint angles (rad) at t: both arms push the wheel round by 30 degrees.
+
+        No two joints move alike, so a test can tell which joint landed on which plot."""
         s = 0.5 - 0.5 * math.cos(math.pi * min(t / max(self.seconds, 1e-9), 1.0))
-        return np.radians(np.array([10 * s, 5 * s, 30 * s, -10 * s, 5 * s, 20 * s]))
+        return np.radians(np.array([10 * s, 5 * s, 30 * s, -10 * s, 7 * s, 20 * s]))
 
     def _joint_states(self, stamp: int, q) -> JointStates:
         msg = JointStates()
@@ -203,99 +207,103 @@ class Run:
 
         if self.sim_messages:
             from twin.foxglove import scene_update as sim_scene_update
-            at(0.0, "tsc/twin/scene", sim_scene_update(self.model, self.start_ns))
+            at(0.0, topics.TWIN_SCENE, sim_scene_update(self.model, self.start_ns))
         else:
-            at(0.0, "tsc/twin/scene", scene_update(self.bodies, self.start_ns))
-        at(0.0, "tsc/log/sim", Log(level=Log.INFO, message="twin up: bhr_viewer_test", name="sim"))
+            at(0.0, topics.TWIN_SCENE, scene_update(self.bodies, self.start_ns))
+        at(0.0, topics.log_key("sim"), Log(level=Log.INFO, message="twin up: bhr_viewer_test", name="sim"))
         to_counts = self._counts_from_robot()
         for t in every(200.0):
             q = self.pose(t)
             shelf_id, counts = to_counts(q + 0.01 * math.sin(90 * t))  # raw: noisier than the filtered joints
             raw = tsc.ShelfRaw(shelf_id=shelf_id, device_seq=int(t * 200) & 0xFFFF, device_time_us=int(t * 1e6),
                                counts=counts)
-            at(t, "tsc/shelf/raw", raw)
-            at(t, "tsc/shelf/joints", self._joint_states(self.start_ns + int(t * 1e9), q + 0.002 * math.sin(40 * t)))
+            at(t, topics.SHELF_RAW, raw)
+            at(t, topics.SHELF_JOINTS, self._joint_states(self.start_ns + int(t * 1e9), q + 0.002 * math.sin(40 * t)))
         for t in every(8.0):
             q, stamp = self.pose(t) * 0.97, self.start_ns + int(t * 1e9)
             wheel = WHEEL_TARGET_RAD * min(t / max(self.seconds, 1e-9), 1.0)
-            at(t, "tsc/twin/task", tsc.TwinTask(
+            at(t, topics.TWIN_TASK, tsc.TwinTask(
                 task="steer", sim_time_s=t, episode=0, step=int(t * 8), wheel_rad=wheel,
                 wheel_target_rad=WHEEL_TARGET_RAD, palm_dist_left_m=0.01 * (1 - t / self.seconds),
                 palm_dist_right_m=0.012 * (1 - t / self.seconds), mode="plan",
                 reward_terms={"r1": -abs(WHEEL_TARGET_RAD - wheel), "r2": -0.1 * t, "r3": 0.5}))
-            at(t, "tsc/twin/joints", self._joint_states(stamp, q))
-            at(t, "tsc/twin/tf", self._tf(stamp, q, wheel))
+            at(t, topics.TWIN_JOINTS, self._joint_states(stamp, q))
+            at(t, topics.TWIN_TF, self._tf(stamp, q, wheel))
         for t in every(50.0):
-            at(t, "tsc/learner/step", tsc.LearnerStep(
+            at(t, topics.LEARNER_STEP, tsc.LearnerStep(
                 run="viewer-test", agent=0, global_step=int(t * 50), episode=int(t), reward=-1 + t / self.seconds,
                 reward_terms={"r1": -0.5, "r2": -0.3, "r3": 0.1 * t, "r_o": -0.2, "r_d": 0.1, "r_p": 0.3},
                 critic_loss=1 / (1 + t), actor_loss=-t, steps_per_s=900.0))
         for t in every(1.0):
-            at(t, "tsc/learner/episode", tsc.LearnerEpisode(run="viewer-test", agent=0, episode=int(t),
+            at(t, topics.LEARNER_EPISODE, tsc.LearnerEpisode(run="viewer-test", agent=0, episode=int(t),
                                                             episode_return=-10 + 2 * t, steps=25, wall_s=0.5,
                                                             final_wheel_deg=20 + t, final_palm_dist_m=0.01))
-            at(t, "tsc/shelf/status", tsc.ShelfStatus(shelf_id="emu", port="/dev/pts/9", connected=True,
+            at(t, topics.SHELF_STATUS, tsc.ShelfStatus(shelf_id="emu", port="/dev/pts/9", connected=True,
                                                       frames_good=int(200 * t), rate_hz=200.0))
             for status in topics.TOPICS:  # every service heartbeat in the registry (recorder, sim, ...)
-                if status.msg is tsc.ServiceStatus and status.key != "tsc/viewer/status":
+                if status.msg is tsc.ServiceStatus and status.key != topics.VIEWER_STATUS:
                     service = status.key.split("/")[1]
                     at(t, status.key, tsc.ServiceStatus(service=service, state="running",
                                                         counters={"messages": int(1200 * t)}))
         plan = tsc.Trajectory(name="steer-plan", source="viewer-test", joint_names=list(self.joints), period_s=0.125)
         for k in range(17):
             plan.points.add(t_s=k * 0.125, positions_rad=self.pose(k / 16 * self.seconds).tolist())
-        at(0.05, "tsc/plan/trajectory", plan)
+        at(0.05, topics.PLAN, plan)
         demo = tsc.Demonstration(name="take-1", source="shelf:emu", joint_names=list(self.joints))
         for k in range(50):
             demo.samples.add(t_s=k * 0.02, positions_rad=self.pose(k / 49 * self.seconds).tolist())
-        at(0.02, "tsc/demo/take-1", demo)
-        at(0.03, "tsc/actuator/estop", tsc.EStop(engage=False, reason="synthetic run: drives released"))
+        at(0.02, topics.demo_key("take-1"), demo)
+        at(0.03, topics.ESTOP, tsc.EStop(engage=False, reason="synthetic run: drives released"))
         for t in every(250.0):
             q, stamp = self.pose(t), self.start_ns + int(t * 1e9)
-            at(t, "tsc/actuator/command", self._joint_states(stamp, q))
-            at(t, "tsc/actuator/feedback", self._joint_states(stamp, q - 0.001))
+            at(t, topics.ACTUATOR_COMMAND, self._joint_states(stamp, q))
+            at(t, topics.ACTUATOR_FEEDBACK, self._joint_states(stamp, q - 0.001))
             frames = tsc.CanFrames(channel="virtual:tsc")
             for node in range(1, 7):
                 frames.frames.add(arbitration_id=0x200 + node, data=b"\x0f\x00\x00\x10\x00\x00", timestamp_s=t)
             frames.frames.add(arbitration_id=0x80, data=b"", timestamp_s=t)
-            at(t, "tsc/can/frames", frames)
+            at(t, topics.CAN_FRAMES, frames)
         for t in every(2.0):
             status = tsc.ActuatorStatus(interface="virtual:tsc", mode="plan", cycles=int(t * 250), late_cycles=1,
                                         lateness_median_us=80, lateness_p99_us=400, tracking_error_max_rad=0.001)
             for i, name in enumerate(self.joints):
                 status.drives.add(node_id=i + 1, joint=name, state="OPERATION ENABLED",
                                   position_rad=float(self.pose(t)[i]))
-            at(t, "tsc/actuator/status", status)
-        at(self.seconds, "tsc/run/summary", tsc.RunSummary(fields={"final_wheel_deg": "30.0", "frames": "n/a"}))
+            at(t, topics.ACTUATOR_STATUS, status)
+        at(self.seconds, topics.RUN_SUMMARY, tsc.RunSummary(fields={"final_wheel_deg": "30.0", "frames": "n/a"}))
         events.sort(key=lambda e: (e[0], e[1]))
         for stamp, _, key, msg in events:
             yield key, msg, stamp
 
 
-def write_mcap(path: Path, messages, log_delay_ns: int = 200_000) -> int:
-    """Write (key, msg, stamp) in the recorder's layout; returns the number of messages."""
-    from mcap_protobuf.writer import Writer
-
+def write_mcap(path: Path, messages, log_delay_ns: int = 200_000, chunk_size: int = 1 << 20) -> int:
+    """Write (key, msg, stamp) in the recorder's layout, through its writer; returns the number of messages."""
+    out = McapFile(path, chunk_size=chunk_size, library="tsc-twin synthetic run")
     seq: dict[str, int] = {}
     n = 0
-    with open(path, "wb") as f:
-        writer = Writer(f)
-        for key, msg, stamp in messages:
-            s = seq.get(key, 0)
-            seq[key] = s + 1
-            writer.write_message(key, msg, log_time=stamp + log_delay_ns, publish_time=stamp, sequence=s)
-            n += 1
-        writer.finish()
+    for key, msg, stamp in messages:
+        s = seq.get(key, 0)
+        seq[key] = s + 1
+        out.write(key, topics.topic(key), msg.SerializeToString(), log_time=stamp + log_delay_ns,
+                  publish_time=stamp, sequence=s)
+        n += 1
+    out.close()
     return n
 
 
-def main(args: argparse.Namespace) -> None:
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m services.viewer.synthetic", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out", help="MCAP file to write")
+    parser.add_argument("--seconds", type=float, default=5.0, help="length of the synthetic run (default %(default)s)")
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
     n = write_mcap(Path(args.out), Run(seconds=args.seconds).messages())
     print(f"wrote {n} messages ({args.seconds} s of every stream) to {args.out}")
+    return 0
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("out", help="MCAP file to write")
-    parser.add_argument("--seconds", type=float, default=5.0, help="length of the synthetic run (default %(default)s)")
-    main(parser.parse_args())
+    sys.exit(main(build_parser().parse_args()))
