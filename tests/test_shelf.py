@@ -23,6 +23,10 @@ from twin.shelf_model import Calibration, Converter, ShelfConfig
 ROOT = Path(__file__).resolve().parent.parent
 SHELF = ShelfConfig.load("default")
 TAKE = "tsc/shelf/take"
+# Upper bounds only (a wait returns as soon as its fact is seen): generous, because on two cores
+# shared with other test runs a service's start-up (imports, zenoh) alone has taken over 20 s.
+STARTUP_S = 90.0
+WAIT_S = 40.0
 
 
 def write_trajectory(path: Path, duration_s: float = 3.0) -> Path:
@@ -84,7 +88,8 @@ class Collector:
         with self.lock:
             lst.append(m)
 
-    def wait(self, pred, timeout: float, what: str):
+    def wait(self, pred, timeout: float, what: str, also=None):
+        """Poll pred(self) under the lock; on timeout fail with the last status (and `also`'s output)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self.lock:
@@ -93,7 +98,8 @@ class Collector:
             time.sleep(0.05)
         with self.lock:
             last = self.status[-1] if self.status else None
-        raise AssertionError(f"timed out waiting for {what}; last status: {last}")
+        extra = f"\n{also.module} output:\n{also.output()[-2000:]}" if also is not None else ""
+        raise AssertionError(f"timed out waiting for {what}; last status: {last}{extra}")
 
 
 def emulator_args(tmp_path: Path, *extra: str) -> list[str]:
@@ -121,9 +127,9 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     # an unattended take, ended by the --max-take guard before its own 30 s are up
     svc = start_service("services.shelf", *service_args(tmp_path, "--take", "unattended", "--take-after", "0.2",
                                                         "--take-duration", "30", "--max-take", "1.0"))
-    svc.wait_for_output("shelf: connected to")
-    c.wait(lambda c: len(c.joints) >= 1000, 20, "1000 joint messages (5 s at 200 Hz)")
-    c.wait(lambda c: len(c.demos) == 1, 5, "the unattended take on tsc/demo/unattended")
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
+    c.wait(lambda c: len(c.joints) >= 1000, WAIT_S, "1000 joint messages (5 s at 200 Hz)")
+    c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the unattended take on tsc/demo/unattended")
     assert c.demos[0].name == "unattended" and 150 <= len(c.demos[0].samples) <= 210
     svc.stop()
     emu.stop()  # flushes the truth file
@@ -184,18 +190,18 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
         "--dead-spots", "4", "--dead-spot-width-deg", "2.0", "--vanish-count", "12", "--vanish-frames", "1700",
         "--vanish-for", "0.2", "--noise-deg", "0.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000"))
-    svc.wait_for_output("shelf: connected to")
-    emu.wait_for_output("shelf emulator: stopped after", timeout=120)
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
+    emu.wait_for_output("shelf emulator: stopped after", timeout=240)
     m = json.loads((tmp_path / "manifest.json").read_text())
     print({k: v for k, v in m.items() if isinstance(v, int)})
     for kind in ("frames_corrupted", "frames_malformed", "frames_dropped", "garbage_bursts", "dead_spot_samples"):
         assert m[kind] >= 1000, kind
     assert m["vanishes"] == 12 and m["frames_unsent"] == 0
-    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
-           f"frames_good == {m['frames_intact']}")
+    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], WAIT_S,
+           f"frames_good == {m['frames_intact']}", also=emu)
     with c.lock:
         n_status = len(c.status)
-    c.wait(lambda c: len(c.status) >= n_status + 2, 10, "two more status periods")  # nothing late may change the counts
+    c.wait(lambda c: len(c.status) >= n_status + 2, WAIT_S, "two more status periods")  # nothing late may change the counts
     assert svc.proc.poll() is None, "the service died"
     with c.lock:
         st = c.status[-1]
@@ -224,22 +230,22 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--vanish-every", "1.5", "--vanish-for", "0.8"))
     svc = start_service("services.shelf", *service_args(tmp_path))
-    svc.wait_for_output("shelf: connected to")
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     # a take that spans the unplug
-    c.wait(lambda c: len(c.joints) > 20, 10, "joints flowing")
+    c.wait(lambda c: len(c.joints) > 20, WAIT_S, "joints flowing")
     assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "across")).ok
-    c.wait(lambda c: any(not s.connected for s in c.status[1:]), 10, "a status showing the outage")
-    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, 10, "reconnected")
+    c.wait(lambda c: any(not s.connected for s in c.status[1:]), WAIT_S, "a status showing the outage")
+    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, WAIT_S, "reconnected")
     with c.lock:
         n_before = len(c.joints)
-    c.wait(lambda c: len(c.joints) > n_before + 100, 10, "joints flowing again after the replug")
+    c.wait(lambda c: len(c.joints) > n_before + 100, WAIT_S, "joints flowing again after the replug")
     with c.lock:
         st = c.status[-1]
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
     assert bus.call(TAKE, take_request(tsc.TakeRequest.STOP)).ok
-    c.wait(lambda c: len(c.demos) == 1, 10, "the take")
+    c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the take")
     take = demo_format.Demo.from_proto(c.demos[0])
     assert float(take.metadata["outage_s"]) > 0.5
     assert np.all(np.diff(take.t_s) > 0)
@@ -250,17 +256,17 @@ def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--hold-zero", "30", "--seed", "5"))
     link = tmp_path / "shelf-link"
-    wait_until(link.exists, 10, "the emulator's link")
+    wait_until(link.exists, STARTUP_S, "the emulator's link")
     cal_dir = tmp_path / "cal"
     run = subprocess.run([sys.executable, "-m", "services.shelf", "calibrate", "--port", str(link),
                           "--calibration-dir", str(cal_dir), "--duration", "2"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stdout + run.stderr
     cal = json.loads((cal_dir / "default.json").read_text())
     assert cal["method"] == "zero-pose capture"
     svc = start_service("services.shelf", *service_args(tmp_path))
-    svc.wait_for_output("calibration: zero-pose capture")
-    c.wait(lambda c: len(c.joints) >= 300, 15, "300 joint messages")
+    svc.wait_for_output("calibration: zero-pose capture", timeout=STARTUP_S)
+    c.wait(lambda c: len(c.joints) >= 300, WAIT_S, "300 joint messages")
     with c.lock:
         angles = np.array(list(joint_rows(c).values())[100:])
     zero_pose_robot = np.array([ch.offset_deg for ch in SHELF.mapped])  # shelf 0 = arms drooping
@@ -278,10 +284,10 @@ def test_calibrate_refuses_if_the_arm_moved(tmp_path, start_service):
     traj = write_trajectory(tmp_path / "move.csv", duration_s=2.0)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
     link = tmp_path / "shelf-link"
-    wait_until(link.exists, 10, "the emulator's link")
+    wait_until(link.exists, STARTUP_S, "the emulator's link")
     run = subprocess.run([sys.executable, "-m", "services.shelf", "calibrate", "--port", str(link),
                           "--calibration-dir", str(tmp_path / "cal"), "--duration", "1.5"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert run.returncode == 1, run.stdout + run.stderr
     assert "moved" in run.stderr
     assert not (tmp_path / "cal" / "default.json").exists()
@@ -292,22 +298,22 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
     svc = start_service("services.shelf", *service_args(tmp_path, "--accel-std", "35"))
-    svc.wait_for_output("shelf: connected to")
-    c.wait(lambda c: len(c.joints) >= 50, 10, "joints flowing")
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
+    c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
     env_port = ["--zenoh-port", str(zenoh_port)]
     t_start = time.monotonic()
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "start", "steer_test", *env_port],
-                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0 and "ok" in cli.stdout, cli.stdout + cli.stderr
     # a second START while one runs, and a bad name, are refused and change nothing
     again = bus.call(TAKE, take_request(tsc.TakeRequest.START, "other"))
     assert not again.ok and "already running" in again.message
-    wait_until(lambda: take_samples(bus) > 300, 15, "300 samples in the take (1.5 s at 200 Hz)")
+    wait_until(lambda: take_samples(bus) > 300, WAIT_S, "300 samples in the take (1.5 s at 200 Hz)")
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "stop", *env_port],
-                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stdout + cli.stderr
     wall_s = time.monotonic() - t_start
-    c.wait(lambda c: len(c.demos) == 1, 10, "the take announced on tsc/demo/steer_test")
+    c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the take announced on tsc/demo/steer_test")
     announced = c.demos[0]
     path = Path(announced.path)
     assert path == tmp_path / "demos" / "steer_test.demo.pb" and path.exists()
@@ -346,10 +352,10 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     c = Collector(bus)
     start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
     svc = start_service("services.shelf", *service_args(tmp_path))
-    svc.wait_for_output("shelf: connected to")
-    c.wait(lambda c: len(c.joints) >= 50, 10, "joints flowing")
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
+    c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
     assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "cut_short")).ok
-    wait_until(lambda: take_samples(bus) > 100, 10, "100 samples in the take")
+    wait_until(lambda: take_samples(bus) > 100, WAIT_S, "100 samples in the take")
     path = tmp_path / "demos" / "cut_short.demo.pb"
     svc.proc.send_signal(signal.SIGINT)
     try:
@@ -381,18 +387,18 @@ def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
         "--vanish-count", str(unplugs), "--vanish-frames", str(per), "--vanish-for", "0.005",
         "--drain-settle", "0.03", "--noise-deg", "0.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000", "--retry-first", "0.01"))
-    svc.wait_for_output("shelf: connected to")
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     t0 = time.monotonic()
     emu.wait_for_output("shelf emulator: stopped after", timeout=0.5 * unplugs + 30)
     print(f"{unplugs} unplugs in {time.monotonic() - t0:.1f} s "
           f"({1e3 * (time.monotonic() - t0) / unplugs:.0f} ms per cycle)")
     m = json.loads((tmp_path / "manifest.json").read_text())
     assert m["vanishes"] == unplugs and m["frames_unsent"] == 0
-    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], 30,
-           f"frames_good == {m['frames_intact']}")
+    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], WAIT_S,
+           f"frames_good == {m['frames_intact']}", also=emu)
     with c.lock:
         n_status = len(c.status)
-    c.wait(lambda c: len(c.status) >= n_status + 2, 10, "two more status periods")
+    c.wait(lambda c: len(c.status) >= n_status + 2, WAIT_S, "two more status periods")
     assert svc.proc.poll() is None, "the service died"
     with c.lock:
         st = c.status[-1]
@@ -402,27 +408,27 @@ def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
 
 
 def test_kalman_restarts_after_a_silence(tmp_path, start_service, bus):
-    """The firmware stalls for 0.8 s with the link up and its clock running on (README: after a
+    """The firmware stalls for 0.7 s with the link up and its clock running on (README: after a
     silence > 0.5 s the filter restarts): the first sample after it is a fresh filter state
     (velocity exactly 0), not a prediction across the gap, and no START was needed (< 1 s)."""
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
     emu = start_service("services.shelf.emulator", *emulator_args(
-        tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.8"))
+        tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.7"))
     svc = start_service("services.shelf", *service_args(tmp_path))
-    c.wait(lambda c: len(c.joints) >= 20, 15, "joints flowing")
+    c.wait(lambda c: len(c.joints) >= 20, WAIT_S, "joints flowing")
     assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "stall")).ok
-    emu.wait_for_output("shelf emulator: stalled for", timeout=15)
+    emu.wait_for_output("shelf emulator: stalled for", timeout=STARTUP_S)
     with c.lock:
         n = len(c.joints)
-    c.wait(lambda c: len(c.joints) > n + 200, 15, "joints flowing again after the stall")
+    c.wait(lambda c: len(c.joints) > n + 200, WAIT_S, "joints flowing again after the stall")
     reply = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "stall"))
     assert reply.ok, reply
     take = demo_format.load(reply.path)
     gaps = np.flatnonzero(np.diff(take.t_s) > 0.5)
     assert len(gaps) == 1, np.diff(take.t_s).max()
     after = gaps[0] + 1
-    assert 0.75 < take.t_s[after] - take.t_s[after - 1] < 0.9  # the device clock's 0.8 s + one period
+    assert 0.65 < take.t_s[after] - take.t_s[after - 1] < 0.8  # the device clock's 0.7 s + one period
     assert np.all(take.velocities_rad_s[after] == 0.0), take.velocities_rad_s[after]
     # ... which no running filter produces: elsewhere the velocities are never all exactly 0
     others = np.delete(take.velocities_rad_s, after, axis=0)
@@ -446,13 +452,13 @@ def test_start_and_rate_resent_after_a_board_reboot(tmp_path, start_service, bus
     emu = start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--reboot-after", "1.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "100"))
-    emu.wait_for_output("shelf emulator: rebooted in place", timeout=20)
+    emu.wait_for_output("shelf emulator: rebooted in place", timeout=STARTUP_S)
 
     def reboot_index(raw) -> int | None:
         """Index of the first raw frame of the new boot (its device seq starts again)."""
         return next((i for i in range(1, len(raw)) if raw[i].device_seq < raw[i - 1].device_seq), None)
 
-    c.wait(lambda c: (i := reboot_index(c.raw)) is not None and len(c.raw) - i >= 100, 15,
+    c.wait(lambda c: (i := reboot_index(c.raw)) is not None and len(c.raw) - i >= 100, WAIT_S,
            "100 frames after the reboot")
     with c.lock:
         raw = list(c.raw)
@@ -479,10 +485,10 @@ def test_planar_shelf_plays_the_exp1_arc(tmp_path, start_service, bus):
     c = Collector(bus)
     emu = start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--demo", "exp1-arc", "--zero-offset-counts", "0", "--seed", "2"))
-    emu.wait_for_output("service needs --shelf planar")
+    emu.wait_for_output("service needs --shelf planar", timeout=STARTUP_S)
     svc = start_service("services.shelf", *service_args(tmp_path, "--shelf", "planar"))
-    svc.wait_for_output("shelf: shelf planar (3 joints from 3 channels)")
-    c.wait(lambda c: len(c.joints) >= 1100, 25, "1100 joint messages (the 4.9 s arc at 200 Hz)")
+    svc.wait_for_output("shelf: shelf planar (3 joints from 3 channels)", timeout=STARTUP_S)
+    c.wait(lambda c: len(c.joints) >= 1100, WAIT_S, "1100 joint messages (the 4.9 s arc at 200 Hz)")
     svc.stop()
     emu.stop()
     with c.lock:

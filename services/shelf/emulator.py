@@ -558,19 +558,26 @@ def drain(link, timeout: float = 10.0, settle_s: float = 0.2) -> None:
     """Wait until the host has read everything (so an unplug loses nothing already counted).
 
     The pty's input queue can read empty while the kernel still holds written bytes in its flip
-    buffer, so the queue must stay empty for settle_s.
+    buffer, so the queue must stay empty for settle_s. A slow host (a loaded machine reads the
+    64 kB the pty buffers at a few hundred frames a second) is waited for as long as it keeps
+    reading: only `timeout` s without any change in the queue gives up.
     """
     deadline = time.monotonic() + timeout
     empty_since = None
+    last = link.unread()
     while time.monotonic() < deadline:
-        if link.unread() > 0:
+        n = link.unread()
+        if n != last:
+            last = n
+            deadline = time.monotonic() + timeout  # the host is reading: keep waiting
+        if n > 0:
             empty_since = None
         elif empty_since is None:
             empty_since = time.monotonic()
         elif time.monotonic() - empty_since >= settle_s:
             return
         time.sleep(0.002)
-    log.warning("host did not read everything within %.0f s; %d bytes left", timeout, link.unread())
+    log.warning("host read nothing for %.0f s; %d bytes left unread", timeout, link.unread())
 
 
 def main(args: argparse.Namespace) -> int:
