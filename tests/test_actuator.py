@@ -20,8 +20,9 @@ from services.actuator import config as robot_config
 from services.actuator.__main__ import BusSink
 from services.actuator.emulator import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
-from services.actuator.safety import PlanRejected
+from services.actuator.safety import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig
+from conftest import wait_until
 
 logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
 CFG = robot_config.load()
@@ -30,16 +31,25 @@ IDS = [j.node_id for j in CFG.joints]
 LO = np.array([CFG.to_counts(j.min_rad) for j in CFG.joints])
 HI = np.array([CFG.to_counts(j.max_rad) for j in CFG.joints])
 VMAX_COUNTS = np.array([j.max_vel * CFG.counts_per_rad * DT for j in CFG.joints])
+AMAX_COUNTS = np.array([j.max_acc * CFG.counts_per_rad * DT * DT for j in CFG.joints])   # per cycle^2
 
 
 class Sniffer(can.Listener):
     def __init__(self, channel: str):
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.frames: list[can.Message] = []
+        self.syncs = 0
         self.notifier = can.Notifier(self.bus, [self], timeout=0.1)
 
     def on_message_received(self, msg):
         self.frames.append(msg)
+        if msg.arbitration_id == 0x80:
+            self.syncs += 1
+
+    def wait_syncs(self, n: int, timeout: float = 20.0) -> None:
+        """Until n more SYNCs (cycles) have crossed the wire: the frames of the cycles before are in."""
+        target = self.syncs + n
+        wait_until(lambda: self.syncs >= target, timeout, f"{n} more SYNCs on the wire")
 
     def close(self):
         self.notifier.stop()
@@ -60,8 +70,10 @@ class RecSink:
         self.statuses: list[tsc.ActuatorStatus] = []
         self.said: list[tuple[float, str]] = []
         self.forward = forward
+        self.reported: list[can.Message] = []   # every frame the actuator reports (tsc/can/frames)
 
     def cycle(self, *a):
+        self.reported.extend(a[3])
         if self.forward:
             self.forward.cycle(*a)
 
@@ -119,15 +131,25 @@ def sine_plan(name="sine", seconds=3.0, amp_deg=8.0):
     return tr
 
 
-def assert_safe(targets):
-    """No set-point on the wire outside the limits or faster than the velocity limit."""
+def assert_safe(targets, following: bool = False):
+    """No set-point on the wire outside the limits, and no two consecutive ones of a drive
+    further apart than the velocity limit allows in one cycle (+1 count: each target is rounded
+    to counts). following=True (the drives followed throughout: no e-stop or fault in the
+    sequence) checks the acceleration limit on every three consecutive targets as well (+2 counts)."""
     n = 0
     for i, node in enumerate(IDS):
         t = np.array([x[2] for x in targets[node]])
         n += len(t)
         assert t.min() >= LO[i] and t.max() <= HI[i], f"node {node}: set-point outside limits"
         step = np.abs(np.diff(t))
-        assert step.max() <= VMAX_COUNTS[i] + 1.0, f"node {node}: set-point step {step.max()} > {VMAX_COUNTS[i]}"
+        k = int(step.argmax())
+        assert step.max() <= VMAX_COUNTS[i] + 1.0, \
+            f"node {node}: targets {t[k]} -> {t[k + 1]}: step {step.max()} > {VMAX_COUNTS[i]:.1f} counts"
+        if following:
+            acc = np.abs(np.diff(t, 2))
+            k = int(acc.argmax())
+            assert acc.max() <= AMAX_COUNTS[i] + 2.0, \
+                f"node {node}: targets {t[k:k + 3]}: second difference {acc.max()} > {AMAX_COUNTS[i]:.1f} counts"
     return n
 
 
@@ -137,7 +159,7 @@ def test_six_drives_enable_and_follow_a_plan(rig):
     rig.core.submit_plan(plan)
     done = rig.sink.wait(lambda s: s.mode == "done", timeout=15)
     assert done.reason == "plan sine finished" and done.plan_to_first_setpoint_ms > 0
-    time.sleep(0.1)
+    rig.sniffer.wait_syncs(25)      # the drives' answers to the plan's last SYNCs are in
     # From the wire: actual (TPDO after SYNC k) vs the target latched at SYNC k
     # (the last RPDO before it). First-order motor, time constant tau: steady lag of a ramp
     # moving r counts per cycle is r (1 - a) / a with a = 1 - exp(-dt / tau).
@@ -175,7 +197,7 @@ def test_six_drives_enable_and_follow_a_plan(rig):
     assert all(0 < d.following_error_max_rad <= 1.5 * bound + 1e-4 for d in done.drives)
     goal = plan.points[-1].positions_rad
     rig.sink.wait(lambda s: np.allclose([d.position_rad for d in s.drives], goal, atol=2e-3))
-    assert_safe(rig.sniffer.targets())
+    assert_safe(rig.sniffer.targets(), following=True)
 
 
 def test_bad_plans_are_rejected_before_anything_moves(rig):
@@ -194,7 +216,7 @@ def test_bad_plans_are_rejected_before_anything_moves(rig):
             rig.core.submit_plan(tr)
     st = rig.sink.wait(lambda s: s.plans_rejected == len(cases))
     assert "not increasing" in st.last_rejection or "positions" in st.last_rejection
-    time.sleep(0.2)
+    rig.sniffer.wait_syncs(50)
     t = rig.sniffer.targets()
     assert len(t[1]) > before                      # still cycling...
     for i, n in enumerate(IDS):                    # ...but nothing moved
@@ -235,8 +257,8 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
                 pass
             events += 1
             time.sleep(float(rng.uniform(0, 0.006)))
-        time.sleep(0.3)
-        assert r.core.plans_rejected >= 300
+        r.sniffer.wait_syncs(75)
+        assert r.core.player.rejected >= 300
         n_plan = assert_safe(r.sniffer.targets())
     finally:
         r.close()
@@ -280,12 +302,12 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
                 events += 1
             else:
                 time.sleep(0.01)
-        time.sleep(0.2)
-        assert m.core.samples_rejected >= 90
+        m.sniffer.wait_syncs(50)
+        assert m.core.mirror.samples_rejected >= 90
         n_mirror = assert_safe(m.sniffer.targets())
         # Watchdog: the hold is decided at the first cycle start past 50 ms of silence, so
         # within 50 ms + one cycle of the last valid sample, plus that cycle's own lateness.
-        silent_holds = [e for e in m.core.hold_events if e[3]]
+        silent_holds = [e for e in m.core.mirror.hold_events if e[3]]
         assert len(silent_holds) >= len(holds)
         for decided, last_rx, late, _ in silent_holds:
             assert decided - last_rx <= 0.050 + DT + late + 0.001, (decided - last_rx, late)
@@ -306,7 +328,7 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
                 assert len(set(seg)) <= 1, f"node {n} still moving while held: {seg[:5]}..."
                 checked += len(seg)
         assert checked > 300
-        assert m.core.watchdog_holds >= len(holds)
+        assert m.core.mirror.holds >= len(holds)
     finally:
         m.close()
     assert events >= 1000
@@ -348,7 +370,8 @@ def test_every_can_frame_is_published(bus):
         r.core.submit_plan(sine_plan(seconds=0.5))
         r.sink.wait(lambda s: s.mode == "done")
         r.core.halt()
-        time.sleep(0.5)
+        n_wire = len(r.sniffer.frames)   # no SYNC after halt(), so nothing more on the wire
+        wait_until(lambda: sum(len(b.frames) for b in got) >= n_wire, 20, f"{n_wire} frames published")
         wire = sorted((f.arbitration_id, bytes(f.data)) for f in r.sniffer.frames)
         published = sorted((f.arbitration_id, bytes(f.data)) for b in got for f in b.frames)
         assert len(wire) > 1000
@@ -379,7 +402,8 @@ def test_drive_limit_and_following_error_faults_come_as_emcy(rig):
     # A following-error window of 1 count with no time-out: the first motion trips it.
     sdo_write(rig.sniffer.bus, 6, 0x6066, 0, 0, 2)
     sdo_write(rig.sniffer.bus, 6, 0x6065, 0, 1, 4)
-    time.sleep(0.05)
+    drive6 = rig.emu.drives[6].node
+    wait_until(lambda: int.from_bytes(drive6.get_data(0x6065, 0), "little") == 1, 5, "drive 6 took the new window")
     mark = len(rig.sink.statuses)
     rig.core.submit_plan(sine_plan(seconds=1.0))
     st = rig.sink.wait(lambda s: s.mode == "fault", since=mark)
@@ -413,7 +437,7 @@ def test_mirror_of_an_8_hz_twin_moves_smoothly():
         assert stalled < 0.35, f"set-point stalls in {stalled:.0%} of the cycles between samples"
         expected = math.radians(4.0) * CFG.counts_per_rad * DT
         assert abs(np.median(seg) - expected) < 0.4 * expected, (np.median(seg), expected)
-        assert m.core.watchdog_holds <= 1   # one 300 ms stall of this shared machine is possible
+        assert m.core.mirror.holds <= 1   # one 300 ms stall of this shared machine is possible
     finally:
         m.close()
 
@@ -426,3 +450,245 @@ def test_bring_up_names_the_drive_that_does_not_answer():
             master.configure()
     finally:
         master.network.disconnect()
+
+
+# ---- refused plans, pre-emption, unnamed joints ------------------------------------------
+
+def _dense_plan_bytes(name: str, points: int, dt: float) -> bytes:
+    """A valid Trajectory of `points` points, dt apart, serialised without a Python loop per
+    point (tsc.Trajectory field 4 = TrajectoryPoint{1: t_s double, 2: packed positions})."""
+    pt = np.dtype([("tag", "u1"), ("len", "u1"), ("t_tag", "u1"), ("t", "<f8"),
+                   ("q_tag", "u1"), ("q_len", "u1"), ("q", "<f8", (6,))])
+    a = np.zeros(points, dtype=pt)
+    a["tag"], a["len"], a["t_tag"], a["q_tag"], a["q_len"] = 0x22, pt.itemsize - 2, 0x09, 0x12, 48
+    a["t"] = np.arange(points) * dt
+    head = tsc.Trajectory(name=name, joint_names=list(CFG.joint_names)).SerializeToString()
+    return head + a.tobytes()
+
+
+def test_duplicate_joints_too_many_points_and_too_long_plans_are_refused(rig):
+    dup = sine_plan(name="dup")
+    dup.joint_names[3] = dup.joint_names[0]
+    crowded = tsc.Trajectory.FromString(_dense_plan_bytes("crowded", MAX_PLAN_POINTS + 1, 1e-3))
+    assert len(crowded.points) == MAX_PLAN_POINTS + 1 and crowded.points[-1].t_s < MAX_PLAN_DURATION_S
+    long_ = tsc.Trajectory(name="long", joint_names=list(CFG.joint_names))
+    long_.points.add(t_s=0.0, positions_rad=[0.0] * 6)
+    long_.points.add(t_s=MAX_PLAN_DURATION_S + 1.0, positions_rad=[0.01] * 6)
+    before = rig.sniffer.syncs
+    for plan, why in ((dup, "duplicate joint names"), (crowded, f"more than {MAX_PLAN_POINTS}"),
+                      (long_, f"more than {MAX_PLAN_DURATION_S:.0f} s")):
+        with pytest.raises(PlanRejected, match=why):
+            rig.core.submit_plan(plan)
+        st = rig.sink.wait(lambda s: s.last_rejection.startswith(f"plan {plan.name}:"))
+        assert why in st.last_rejection and st.mode == "idle"
+    assert rig.sink.statuses[-1].plans_rejected == 3
+    rig.sniffer.wait_syncs(50)
+    t = rig.sniffer.targets()
+    assert rig.sniffer.syncs > before
+    assert all(len({x[2] for x in t[n]}) == 1 for n in IDS), "a refused plan moved a drive"
+
+
+def _goal_plan(name: str, goal: dict[str, float], seconds: float) -> tsc.Trajectory:
+    """Straight from 0 to `goal` (only the joints named) in `seconds`."""
+    tr = tsc.Trajectory(name=name, joint_names=list(goal), period_s=0.125)
+    for k in range(int(seconds / 0.125) + 1):
+        s = k * 0.125 / seconds
+        tr.points.add(t_s=k * 0.125, positions_rad=[s * x for x in goal.values()])
+    return tr
+
+
+def test_a_new_plan_pre_empts_the_one_playing(rig):
+    slow = _goal_plan("slow", {n: math.radians(8) for n in CFG.joint_names}, seconds=4.0)
+    rig.core.submit_plan(slow)
+    rig.sink.wait(lambda s: s.mode == "plan" and s.plan == "slow")
+    goal = {n: math.radians(-3) for n in CFG.joint_names}
+    rig.core.submit_plan(_goal_plan("quick", goal, seconds=0.5))
+    done = rig.sink.wait(lambda s: s.mode == "done", timeout=15, since=0)
+    assert done.plan == "quick" and done.plans_done == 1, "the first plan played on to its end"
+    assert not any(text.startswith("actuator: plan slow finished") for _, text in rig.sink.said)
+    assert any(s.mode == "ramp" and s.plan == "quick" for s in rig.sink.statuses)
+    end = CFG.to_counts(math.radians(-3))
+    wait_until(lambda: all(abs(v[-1][2] - end) <= 1 for v in rig.sniffer.targets().values()), 10,
+               "every drive's target at the new plan's last point")
+    rig.sink.wait(lambda s: np.allclose([d.position_rad for d in s.drives], list(goal.values()), atol=2e-3))
+    t = rig.sniffer.targets()
+    assert_safe(t, following=True)     # the switch from one plan to the next made no jump
+
+
+def test_joints_a_plan_does_not_name_hold_their_position(rig):
+    pose = {j.name: 0.5 * (j.min_rad + j.max_rad) + math.radians(2) for j in CFG.joints}
+    rig.core.submit_plan(_goal_plan("pose", pose, seconds=1.0))
+    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "pose", timeout=15)
+    rig.sniffer.wait_syncs(10)
+    mark = {n: len(v) for n, v in rig.sniffer.targets().items()}
+    elbows = {"l_elbow_pitch": math.radians(40), "r_elbow_pitch": math.radians(5)}
+    sub = tsc.Trajectory(name="elbows", joint_names=list(elbows))
+    sub.points.add(t_s=0.0, positions_rad=[pose[n] for n in elbows])
+    sub.points.add(t_s=1.0, positions_rad=list(elbows.values()))
+    rig.core.submit_plan(sub)
+    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "elbows", timeout=15)
+    ends = {CFG.joints[CFG.joint_names.index(n)].node_id: CFG.to_counts(x) for n, x in elbows.items()}
+    wait_until(lambda: all(abs(rig.sniffer.targets()[n][-1][2] - c) <= 1 for n, c in ends.items()), 10,
+               "the elbows' targets at the plan's last point")
+    t = rig.sniffer.targets()
+    for j in CFG.joints:
+        seg = [x[2] for x in t[j.node_id][mark[j.node_id]:]]
+        assert len(seg) > 250
+        if j.name in elbows:
+            assert abs(seg[-1] - CFG.to_counts(elbows[j.name])) <= 1, j.name
+        else:
+            assert set(seg) == {CFG.to_counts(pose[j.name])}, f"{j.name} moved though the plan does not name it"
+    assert_safe(t, following=True)
+
+
+# ---- the drives' faults, and the loop's own ----------------------------------------------
+
+def _quick_stopped_on_wire(rig, after: int, nodes) -> bool:
+    """Each of `nodes` was sent controlword 0x0002 and answered QUICK STOP ACTIVE, after frame `after`."""
+    cw, state = set(), set()
+    for f in list(rig.sniffer.frames)[after:]:
+        cid = f.arbitration_id
+        if cid - 0x200 in nodes and struct.unpack_from("<H", f.data)[0] == 0x0002:
+            cw.add(cid - 0x200)
+        elif cid - 0x180 in nodes and struct.unpack_from("<H", f.data)[0] & 0x6F == 0x07:
+            state.add(cid - 0x180)
+    return cw == state == set(nodes)
+
+
+def test_a_silent_drive_faults_and_the_others_quick_stop(rig):
+    rig.core.submit_plan(sine_plan(seconds=4.0))
+    rig.sink.wait(lambda s: s.mode == "plan")
+    mark = len(rig.sniffer.frames)
+    # NMT stop to drive 4, as a tool on the bus would send it: it stops answering SYNC (no TPDO)
+    rig.sniffer.bus.send(can.Message(arbitration_id=0x000, data=[0x02, 4], is_extended_id=False))
+    st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
+    assert st.reason == f"drive 4 (r_shoulder_pitch) silent: no TPDO for {StreamConfig.drive_silence_cycles} cycles"
+    others = [n for n in IDS if n != 4]
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, others), 5, "every other drive quick-stopped")
+    # not before the silence was long enough: SYNCs since the NMT stop, up to the fault's quick stop
+    first_qs = next(i for i, f in enumerate(rig.sniffer.frames) if i >= mark and f.arbitration_id == 0x201
+                    and struct.unpack_from("<H", f.data)[0] == 0x0002)
+    assert sum(f.arbitration_id == 0x80 for f in rig.sniffer.frames[mark:first_qs]) > StreamConfig.drive_silence_cycles
+    rig.sniffer.bus.send(can.Message(arbitration_id=0x000, data=[0x01, 4], is_extended_id=False))
+    rig.core.estop(False, "drive 4 back")
+    rig.sink.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+    assert_safe(rig.sniffer.targets())
+
+
+def test_a_fault_seen_only_in_the_statusword_stops_every_drive(rig):
+    rig.core.submit_plan(sine_plan(seconds=4.0))
+    rig.sink.wait(lambda s: s.mode == "plan")
+    mark = len(rig.sniffer.frames)
+    rig.emu.drives[2].fault(0x5441, emcy=False)      # its EMCY never reaches the master
+    st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
+    assert st.reason == "drive 2 (l_shoulder_roll) reports FAULT (statusword 0x0218)"
+    assert not any(f.arbitration_id == 0x82 for f in rig.sniffer.frames[mark:])    # no EMCY on the wire
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, [n for n in IDS if n != 2]), 5,
+               "every other drive quick-stopped")
+    assert [d.node_id for d in rig.sink.wait(lambda s: s.mode == "fault").drives if d.fault] == [2]
+    rig.core.estop(False, "fault cleared")
+    rig.sink.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+
+
+def test_an_exception_inside_a_cycle_quick_stops_and_faults(rig, caplog):
+    caplog.set_level(logging.ERROR, logger="tsc.actuator")
+    real_feedback, failing = rig.master.feedback, [False]
+
+    def feedback():          # a bug in the loop, injected where every cycle starts
+        if failing[0]:
+            raise RuntimeError("injected")
+        return real_feedback()
+
+    rig.master.feedback = feedback
+    rig.core.submit_plan(sine_plan(seconds=4.0))
+    rig.sink.wait(lambda s: s.mode == "plan")
+    mark = len(rig.sniffer.frames)
+    failing[0] = True
+    t0 = time.monotonic()
+    st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
+    assert st.reason == "cycle failed: RuntimeError: injected"
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, IDS), 5, "every drive quick-stopped")
+    wait_until(lambda: rig.core.cycle_failures >= 300 and time.monotonic() - t0 > 1.5, 20, "300 failed cycles")
+    failing[0] = False
+    logged = [r.created for r in caplog.records if "cycle failed" in r.getMessage()]
+    assert 1 <= len(logged) <= 1 + (time.monotonic() - t0) / 1.0, f"{len(logged)} log lines"
+    assert all(b - a >= 0.99 for a, b in zip(logged, logged[1:])), "logged more often than once a second"
+    assert sum("fault: cycle failed" in text for _, text in rig.sink.said) == 1
+    with pytest.raises(PlanRejected, match="drives stopped"):
+        rig.core.submit_plan(sine_plan())
+    rig.core.estop(False, "bug fixed")
+    rig.sink.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+    assert_safe(rig.sniffer.targets())
+
+
+# ---- the set-point guard under a flood of plans ------------------------------------------
+
+def reported_targets(frames) -> dict[int, np.ndarray]:
+    """node -> every RPDO1 target (counts) among the frames the actuator reported, in order."""
+    out = {n: [] for n in IDS}
+    for f in frames:
+        if not f.is_rx and f.arbitration_id - 0x200 in out:
+            out[f.arbitration_id - 0x200].append(struct.unpack_from("<Hi", f.data)[1])
+    return {n: np.array(v) for n, v in out.items()}
+
+
+def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
+    """Plans pre-empting each other at random moments (bang-bang between the joint limits,
+    random poses, subsets), then e-stops and a drive fault in the middle of motion: from the
+    frames the actuator reports, every consecutive pair of targets of every drive is within
+    one cycle's velocity-limited step, and while the drives follow, every triple within the
+    acceleration limit."""
+    rng = np.random.default_rng(11)
+    lo, hi = np.array([j.min_rad for j in CFG.joints]), np.array([j.max_rad for j in CFG.joints])
+
+    def flood(seconds: float, tag: str) -> int:
+        end, k = time.monotonic() + seconds, 0
+        while time.monotonic() < end:
+            kind = k % 3
+            cols = list(range(6)) if kind < 2 else sorted(rng.choice(6, int(rng.integers(1, 6)), replace=False))
+            tr = tsc.Trajectory(name=f"{tag}{k}", joint_names=[CFG.joint_names[c] for c in cols])
+            for i in range(int(rng.integers(2, 9))):
+                q = (hi if i % 2 else lo) if kind == 0 else rng.uniform(lo - 0.1, hi + 0.1)
+                tr.points.add(t_s=0.125 * i, positions_rad=[float(q[c]) for c in cols])
+            try:
+                rig.core.submit_plan(tr)
+            except PlanRejected:     # while stopped
+                pass
+            k += 1
+            time.sleep(float(rng.choice([rng.uniform(0.0, 0.03), rng.uniform(0.15, 0.6)])))
+        return k
+
+    sent = flood(3.0, "a")
+    rig.sniffer.wait_syncs(5)
+    following = len(rig.sink.reported)
+    for stop in ("estop", "fault"):
+        rig.core.submit_plan(_goal_plan("full", {n: float(h) for n, h in zip(CFG.joint_names, hi)}, 0.125))
+        wait_until(lambda: rig.core.mode in ("plan", "done") and np.abs(rig.core.guard.vel).max() > 0.9 * CFG.joints[0].max_vel,
+                   10, "drives at full speed")
+        if stop == "estop":
+            rig.core.estop(True, "flood e-stop")
+        else:
+            rig.emu.drives[1].fault(0x2310)
+        rig.sink.wait(lambda s: s.mode == stop, since=0)
+        rig.core.estop(False, "go on")
+        rig.sink.wait(lambda s: s.mode == "idle")
+        sent += flood(0.8, stop)
+    rig.sniffer.wait_syncs(5)
+    assert sent > 20
+    for frames, acc in ((rig.sink.reported[:following], True), (rig.sink.reported, False)):
+        targets = reported_targets(frames)
+        for i, n in enumerate(IDS):
+            t = targets[n]
+            assert len(t) > 500
+            step = np.abs(np.diff(t))
+            k = int(step.argmax())
+            assert step.max() <= VMAX_COUNTS[i] + 1.0, \
+                f"node {n}: targets {t[k]} -> {t[k + 1]}: {step.max() / VMAX_COUNTS[i]:.3f}x the per-cycle step"
+            if not acc:
+                assert step.max() > 0.95 * VMAX_COUNTS[i], "the flood never drove a joint at its velocity limit"
+            else:
+                a = np.abs(np.diff(t, 2))
+                assert a.max() <= AMAX_COUNTS[i] + 2.0, f"node {n}: second difference {a.max()} counts"
+    # what the actuator reports is what crossed the wire
+    wire = {n: np.array([x[2] for x in v]) for n, v in rig.sniffer.targets().items()}
+    assert all(len(wire[n]) >= len(targets[n]) - 13 for n in IDS)

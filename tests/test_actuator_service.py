@@ -9,12 +9,13 @@ import time
 from collections import Counter
 
 import can
-import zenoh
 from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from conftest import wait_matched, wait_until
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import config as robot_config
 from services.bus import Bus, make_config
@@ -33,15 +34,26 @@ class Statuses:
         with self.lock:
             self.items.append(msg)
 
+    def find(self, pred) -> tsc.ActuatorStatus | None:
+        with self.lock:
+            return next((st for st in reversed(self.items) if pred(st)), None)
+
     def wait(self, pred, timeout=15.0) -> tsc.ActuatorStatus:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                for st in reversed(self.items):
-                    if pred(st):
-                        return st
-            time.sleep(0.02)
-        raise AssertionError(f"no matching status in {timeout} s; last: {self.items[-1] if self.items else None}")
+        try:
+            return wait_until(lambda: self.find(pred), timeout, "a matching tsc/actuator/status")
+        except AssertionError:
+            raise AssertionError(f"no matching status in {timeout} s; last: {self.items[-1] if self.items else None}")
+
+
+class Inbox:
+    """Every message of one key, for waiting on."""
+
+    def __init__(self, bus: Bus, key: str):
+        self.items: list = []
+        bus.subscribe(key, lambda msg, meta: self.items.append(msg))
+
+    def find(self, pred):
+        return next((m for m in reversed(list(self.items)) if pred(m)), None)
 
 
 def plan(name: str, seconds: float = 1.5) -> tsc.Trajectory:
@@ -65,22 +77,26 @@ def test_help_explains_every_flag():
 def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     mcap_path, log_path = tmp_path / "run.mcap", tmp_path / "frames.asc"
     statuses = Statuses(bus)
+    recorder = Inbox(bus, topics.RECORDER_STATUS)
     seen: list[tsc.CanFrames] = []
-    bus.subscribe("tsc/can/frames", lambda msg, meta: seen.append(msg))
+    bus.subscribe(topics.CAN_FRAMES, lambda msg, meta: seen.append(msg))
     rec = start_service("services.recorder", "--out", str(mcap_path), "--topics", "tsc/can/frames",
                         "tsc/actuator/status")
     rec.wait_for_output("recorder: recording")
     act = start_service("services.actuator", "--can-log", str(log_path))
     act.wait_for_output("actuator: drives operation enabled", timeout=30)
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+    plans, estop = bus.publisher(topics.PLAN), bus.publisher(topics.ESTOP)
+    wait_matched(plans)
+    wait_matched(estop)
 
     bad = plan("bad")
     bad.points[2].positions_rad[1] = float("nan")
-    bus.publish("tsc/plan/trajectory", bad)
+    plans.put(bad)
     st = statuses.wait(lambda s: s.plans_rejected == 1)
     assert "non-finite" in st.last_rejection and st.mode == "idle"
 
-    bus.publish("tsc/plan/trajectory", plan("wave"))
+    plans.put(plan("wave"))
     act.wait_for_output("actuator: plan wave finished, max tracking error")
     done = statuses.wait(lambda s: s.mode == "done")
     assert done.reason == "plan wave finished" and done.plan == "wave"
@@ -88,15 +104,18 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     assert 0 < done.plan_to_first_setpoint_ms < 1000
     assert all(abs(d.position_rad - p) < 2e-3 for d, p in zip(done.drives, plan("wave").points[-1].positions_rad))
 
-    bus.publish("tsc/actuator/estop", tsc.EStop(engage=True, reason="test e-stop"))
+    estop.put(tsc.EStop(engage=True, reason="test e-stop"))
     st = statuses.wait(lambda s: s.mode == "estop" and all(d.state == "QUICK STOP ACTIVE" for d in s.drives))
     assert st.reason == "test e-stop"
-    bus.publish("tsc/actuator/estop", tsc.EStop(engage=False, reason="clear"))
+    estop.put(tsc.EStop(engage=False, reason="clear"))
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
     last = statuses.items[-1]
 
     assert act.stop() == 0
-    time.sleep(0.5)
+    # the recorder has written every message the test received (its status counts them, 1 Hz)
+    on_bus = lambda: len(seen) + len(statuses.items)
+    wait_until(lambda: recorder.find(lambda m: m.counters["written"] == on_bus()), 15,
+               "the recorder to have written what the test received")
     assert rec.stop() == 0
 
     with open(mcap_path, "rb") as f:
@@ -120,47 +139,62 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
 def test_standalone_emulator_runs_as_a_service(start_service, bus):
     emu = start_service("services.actuator.emulator", "--can", "virtual:standalone")
     emu.wait_for_output("actuator-emulator: 6 CiA 402 drives (nodes 1, 2, 3, 4, 5, 6) on virtual:standalone")
-    deadline = time.monotonic() + 10
-    while "actuator-emulator" not in bus.alive() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert "actuator-emulator" in bus.alive()
+    wait_until(lambda: "actuator-emulator" in bus.alive(), 10, "the emulator's liveliness token")
     assert emu.stop() == 0
 
 
-def test_mirror_watchdog_and_liveliness(start_service, zenoh_port):
-    observer = Bus.open("observer", make_config(port=zenoh_port))
-    statuses = Statuses(observer)
+class Feeder(threading.Thread):
+    """Streams tsc/twin/joints every 10 ms from its own session while `kind` says so: "good"
+    samples, "nan" (garbage, counts as silence) or "off"."""
+
+    def __init__(self, bus: Bus):
+        super().__init__(daemon=True)
+        self.pub = bus.publisher(topics.TWIN_JOINTS)
+        self.kind, self.sent, self.done = "off", 0, threading.Event()
+
+    def run(self):
+        t0 = time.monotonic()
+        while not self.done.is_set():
+            if self.kind != "off":
+                x = float("nan") if self.kind == "nan" else math.radians(3) * math.sin(time.monotonic() - t0)
+                self.pub.put(JointStates(joints=[JointState(name=n, position=x) for n in CFG.joint_names]))
+                self.sent += 1
+            time.sleep(0.01)
+
+
+def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
+    """The samples come from one session, the source's liveliness token from another: the
+    liveliness loss is tested while the stream goes on (so the 50 ms watchdog cannot win the
+    race to the hold), and the watchdog while the source stays alive."""
+    statuses = Statuses(bus)
     act = start_service("services.actuator", "--mode", "mirror", "--mirror-source", "feeder", "--status-hz", "10")
     act.wait_for_output("actuator: drives operation enabled", timeout=30)
-    feeder = Bus.open("feeder", make_config(port=zenoh_port))
+    source = Bus.open("feeder", make_config(port=zenoh_port))       # holds tsc/@alive/feeder
+    data = Bus.open("feeder-data", make_config(port=zenoh_port))
+    feeder = Feeder(data)
     try:
-        def stream(seconds: float, nan: bool = False):
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < seconds:
-                x = math.radians(3) * math.sin(time.monotonic() - t0)
-                msg = JointStates(joints=[JointState(name=n, position=float("nan") if nan else x)
-                                          for n in CFG.joint_names])
-                try:
-                    feeder.publish("tsc/twin/joints", msg)
-                except zenoh.ZError:        # the feeder was closed under us: that is the point
-                    return
-                time.sleep(0.01)
-
-        stream(0.6)
+        # the actuator watches the source's liveliness before it subscribes to the joints
+        wait_matched(feeder.pub)
+        feeder.start()
+        feeder.kind = "good"
         statuses.wait(lambda s: s.mode == "mirror")
-        stream(0.3, nan=True)                       # garbage counts as silence
-        st = statuses.wait(lambda s: s.mode == "hold")
-        assert "silent" in st.reason and st.watchdog_holds >= 1 and st.samples_rejected >= 10
-        stream(0.4)
-        statuses.wait(lambda s: s.mode == "mirror" and s.watchdog_holds >= 1)
-        threading.Thread(target=stream, args=(1.0,), daemon=True).start()
-        time.sleep(0.2)
-        feeder.close()                              # the source dies mid-stream
-        st = statuses.wait(lambda s: s.mode == "hold" and "liveliness" in s.reason)
+        feeder.kind = "nan"                                        # garbage counts as silence
+        st = statuses.wait(lambda s: s.mode == "hold" and s.samples_rejected >= 10)
+        assert "silent" in st.reason and st.watchdog_holds >= 1
+        feeder.kind = "good"
+        resumed = statuses.wait(lambda s: s.mode == "mirror" and s.watchdog_holds >= 1)
+        source.close()                                             # the source dies; its stream goes on
+        st = statuses.wait(lambda s: s.mode == "hold" and s.reason == "source liveliness lost")
         assert all(d.state == "OPERATION ENABLED" for d in st.drives)   # held, not dropped
+        assert st.watchdog_holds > resumed.watchdog_holds
+        # ... and stays held while good samples keep coming (0.2 s of cycles later)
+        sent = feeder.sent
+        later = statuses.wait(lambda s: s.cycles >= st.cycles + 50 and feeder.sent > sent + 10)
+        assert later.mode == "hold" and later.samples_rejected == st.samples_rejected
     finally:
-        observer.close()
-        feeder.close()
+        feeder.done.set()
+        source.close()
+        data.close()
     assert act.stop() == 0
 
 
@@ -168,12 +202,14 @@ def test_fault_drill_stops_every_drive(start_service, bus):
     statuses = Statuses(bus)
     act = start_service("services.actuator", "--fault-drill", "5@0.5:0x4310")
     act.wait_for_output("actuator: drives operation enabled", timeout=30)
-    bus.publish("tsc/plan/trajectory", plan("long", seconds=6.0))
+    plans = bus.publisher(topics.PLAN)
+    wait_matched(plans)
+    plans.put(plan("long", seconds=6.0))
     st = statuses.wait(lambda s: s.mode == "fault" and sum(d.state == "QUICK STOP ACTIVE" for d in s.drives) == 5)
     assert "drive 5 (r_shoulder_roll) fault 0x4310" in st.reason
     assert [d.node_id for d in st.drives if d.fault] == [5]
     assert "fault: drive 5" in act.output()
-    bus.publish("tsc/plan/trajectory", plan("refused"))
+    plans.put(plan("refused"))
     st = statuses.wait(lambda s: s.plans_rejected == 1)
     assert "drives stopped" in st.last_rejection
     assert act.stop() == 0

@@ -30,6 +30,7 @@ from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import config as robot_config
 from services.actuator.emulator import DriveEmulator, parse_can
@@ -47,11 +48,11 @@ class BusSink:
 
     def __init__(self, bus: Bus, names: tuple[str, ...], channel: str):
         self.bus, self.names, self.channel = bus, names, channel
-        self.command = bus.publisher("tsc/actuator/command")
-        self.feedback = bus.publisher("tsc/actuator/feedback")
-        self.frames = bus.publisher("tsc/can/frames")
-        self.status_pub = bus.publisher("tsc/actuator/status")
-        self.log = bus.publisher("tsc/log/actuator")
+        self.command = bus.publisher(topics.ACTUATOR_COMMAND)
+        self.feedback = bus.publisher(topics.ACTUATOR_FEEDBACK)
+        self.frames = bus.publisher(topics.CAN_FRAMES)
+        self.status_pub = bus.publisher(topics.ACTUATOR_STATUS)
+        self.log = bus.publisher(topics.log_key("actuator"))
 
     def _joints(self, stamp_ns: int, values: np.ndarray) -> JointStates:
         msg = JointStates(joints=[JointState(name=n, position=float(v)) for n, v in zip(self.names, values)])
@@ -85,6 +86,40 @@ def parse_fault_drill(spec: str) -> tuple[int, float, int]:
     node, _, rest = spec.partition("@")
     at, _, code = rest.partition(":")
     return int(node), float(at), int(code, 0) if code else 0x2310
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m services.actuator", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
+                    help="robot config JSON: node id, EDS file and limits per joint (default %(default)s)")
+    ap.add_argument("--can", default="virtual:tsc",
+                    help="python-can INTERFACE[:CHANNEL]: virtual (emulated drives started in this process), "
+                         "socketcan:can0 (real drives; SYNC from the kernel's broadcast manager), or any "
+                         "python-can interface, e.g. pcan:PCAN_USBBUS1 (default %(default)s)")
+    ap.add_argument("--bitrate", type=int, default=0,
+                    help="CAN bitrate in bit/s for interfaces that set it (SocketCAN: set with `ip link`)")
+    ap.add_argument("--mode", choices=("plan", "mirror"), default="plan",
+                    help="plan: play each tsc/plan/trajectory; mirror: follow tsc/twin/joints live (default %(default)s)")
+    ap.add_argument("--watchdog-ms", type=float, default=50.0,
+                    help="mirror mode: hold the drives when no valid sample came for this long (default %(default)s)")
+    ap.add_argument("--mirror-source", default="sim",
+                    help=f"mirror mode: service whose liveliness token {topics.ALIVE}/<name> must stay (default %(default)s)")
+    ap.add_argument("--status-hz", type=float, default=2.0, help=f"{topics.ACTUATOR_STATUS} rate (default %(default)s)")
+    ap.add_argument("--can-log", metavar="FILE",
+                    help="also write every CAN frame to a python-can log (.log, .asc, .blf), replayable "
+                         "with `python -m can.player FILE`")
+    ap.add_argument("--no-kernel-sync", action="store_true",
+                    help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
+                         "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
+    ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
+                    help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
+                         "(default 0x2310 over-current), to exercise the fault path")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_bus_args(ap)
+    return ap
 
 
 def main(args: argparse.Namespace) -> int:
@@ -121,16 +156,16 @@ def main(args: argparse.Namespace) -> int:
             try:
                 core.mirror_sample(msg, meta.stamp_ns)
             except PlanRejected as e:
-                bus.reject("tsc/twin/joints", e)
+                bus.reject(topics.TWIN_JOINTS, e)
 
         def on_estop(msg, meta):
             core.estop(msg.engage, msg.reason)
 
-        bus.subscribe("tsc/actuator/estop", on_estop)
+        bus.subscribe(topics.ESTOP, on_estop)
         if args.mode == "plan":
             # Before bring-up: once "drives operation enabled" is printed, a plan published at that
             # moment must find us subscribed (a plan arriving early waits for the drives).
-            bus.subscribe("tsc/plan/trajectory", on_plan)
+            bus.subscribe(topics.PLAN, on_plan)
         try:
             core.start()
         except BringUpError as e:
@@ -138,8 +173,10 @@ def main(args: argparse.Namespace) -> int:
             master.close()
             return 2
         if args.mode == "mirror":
-            bus.subscribe("tsc/twin/joints", on_joints)
+            # The source's liveliness first: once a publisher of the joints has matched us, the
+            # watch is in place too, so the source's going away is never missed.
             bus.watch_alive(args.mirror_source, lambda name, alive: core.set_source_alive(alive))
+            bus.subscribe(topics.TWIN_JOINTS, on_joints)
         drill = parse_fault_drill(args.fault_drill) if args.fault_drill else None
         t_enabled = time.monotonic()
         try:
@@ -155,34 +192,4 @@ def main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(prog="python -m services.actuator", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
-                    help="robot config JSON: node id, EDS file and limits per joint (default %(default)s)")
-    ap.add_argument("--can", default="virtual:tsc",
-                    help="python-can INTERFACE[:CHANNEL]: virtual (emulated drives started in this process), "
-                         "socketcan:can0 (real drives; SYNC from the kernel's broadcast manager), or any "
-                         "python-can interface, e.g. pcan:PCAN_USBBUS1 (default %(default)s)")
-    ap.add_argument("--bitrate", type=int, default=0,
-                    help="CAN bitrate in bit/s for interfaces that set it (SocketCAN: set with `ip link`)")
-    ap.add_argument("--mode", choices=("plan", "mirror"), default="plan",
-                    help="plan: play each tsc/plan/trajectory; mirror: follow tsc/twin/joints live (default %(default)s)")
-    ap.add_argument("--watchdog-ms", type=float, default=50.0,
-                    help="mirror mode: hold the drives when no valid sample came for this long (default %(default)s)")
-    ap.add_argument("--mirror-source", default="sim",
-                    help="mirror mode: service whose liveliness token tsc/@alive/<name> must stay (default %(default)s)")
-    ap.add_argument("--status-hz", type=float, default=2.0, help="tsc/actuator/status rate (default %(default)s)")
-    ap.add_argument("--can-log", metavar="FILE",
-                    help="also write every CAN frame to a python-can log (.log, .asc, .blf), replayable "
-                         "with `python -m can.player FILE`")
-    ap.add_argument("--no-kernel-sync", action="store_true",
-                    help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
-    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
-                         "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
-    ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
-                    help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
-                         "(default 0x2310 over-current), to exercise the fault path")
-    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_args(ap)
-    sys.exit(main(ap.parse_args()))
+    sys.exit(main(build_parser().parse_args()))

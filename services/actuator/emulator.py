@@ -17,6 +17,7 @@ import argparse
 import logging
 import math
 import struct
+import sys
 import threading
 
 import can
@@ -26,6 +27,7 @@ from services.actuator import config as robot_config
 from services.actuator.cia402 import (CSP, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT, STATUSWORD,
                                       SW_FOLLOWING_ERROR, SW_TARGET_FOLLOWED, emcy_text)
 from services.actuator.config import RobotConfig
+from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 
 log = logging.getLogger("tsc.actuator.emulator")
 
@@ -138,7 +140,9 @@ class EmulatedDrive:
                 self.state = "OPERATION ENABLED"
         self._publish_statusword()
 
-    def fault(self, code: int) -> None:
+    def fault(self, code: int, emcy: bool = True) -> None:
+        """Go to FAULT with error code `code`; emcy=False: a drive whose EMCY is lost (or that
+        never sends one), so the master can only tell from the statusword."""
         with self._lock:
             if self.state == "FAULT":
                 return
@@ -148,7 +152,8 @@ class EmulatedDrive:
             self._store(0x1001, 0, "<B", 0x01)
             self._publish_statusword()
         log.warning("drive %d: fault 0x%04X (%s)", self.id, code, emcy_text(code))
-        self.node.emcy.send(code, 0x01)
+        if emcy:
+            self.node.emcy.send(code, 0x01)
 
     # one SYNC: latch, move, report
     def on_sync(self, dt: float) -> None:
@@ -228,7 +233,6 @@ def parse_can(spec: str) -> tuple[str, str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from services.bus import Bus, config_from_args, setup_logging
     setup_logging("actuator-emulator", args.verbose)
     if not args.verbose:
         logging.getLogger("canopen").setLevel(logging.WARNING)
@@ -249,8 +253,7 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    from services.bus import add_bus_args
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.actuator.emulator", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
@@ -261,4 +264,8 @@ if __name__ == "__main__":
     ap.add_argument("--bitrate", type=int, default=0, help="CAN bitrate in bit/s where the interface needs one")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)
-    raise SystemExit(main(ap.parse_args()))
+    return ap
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))

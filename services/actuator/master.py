@@ -32,6 +32,7 @@ CW_QUICK_STOP = State402.CW_QUICK_STOP
 CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
 _TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display (as mapped in configure)
 _TARGET = struct.Struct("<i")    # 0x607A at byte 2 of RPDO1, after the controlword
+SDO_TIMEOUT_S = 1.0
 
 
 class BringUpError(RuntimeError):
@@ -119,6 +120,9 @@ class DriveMaster:
         self.last_emcy: dict[int, int] = {}
         for j in cfg.joints:
             node = BaseNode402(j.node_id, str(cfg.eds))
+            # canopen's 0.3 s SDO timeout aborted bring-up when the host was busy (2 loaded cores);
+            # a drive that does not answer at all is still named within a few seconds
+            node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
             self.network.add_node(node)
             node.emcy.add_callback(lambda e, j=j: self._on_emcy(j.node_id, j.name, e))
             self.nodes.append(node)
@@ -207,6 +211,12 @@ class DriveMaster:
         for node in self.nodes:
             if node.state != "FAULT":
                 node.rpdo_pointers[0x6040].raw = CW_QUICK_STOP
+
+    def transmit_controlwords(self) -> None:
+        """Send every RPDO now (controlword + the target already in it): a quick stop set by
+        quick_stop_all() goes out at once instead of with the next cycle's targets."""
+        for rpdo in self._rpdo:
+            rpdo.transmit()
 
     # ---- cyclic I/O ----------------------------------------------------------------------
     def _rpdo_set(self, node: BaseNode402, controlword: int | None, target: int) -> None:

@@ -10,7 +10,8 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 
 from services.actuator.config import RobotConfig
-from services.actuator.safety import ValidPlan
+from twin.plan_check import ValidPlan
+from twin.trajectory import minimum_jerk, minimum_jerk_duration
 
 
 def resample(plan: ValidPlan, base: np.ndarray, dt: float) -> np.ndarray:
@@ -33,18 +34,15 @@ def resample(plan: ValidPlan, base: np.ndarray, dt: float) -> np.ndarray:
 def ramp(start: np.ndarray, goal: np.ndarray, cfg: RobotConfig) -> np.ndarray:
     """Minimum-jerk move start -> goal whose peak speed/acceleration respect every joint's limits.
 
-    Min-jerk peaks: v = 1.875 d/T, a = 5.7735 d/T^2; T is the longest any joint needs.
+    Min-jerk peaks (twin.trajectory): v = 1.875 d/T, a = 5.7735 d/T^2; T is the longest any joint needs.
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     lo = np.array([j.min_rad for j in cfg.joints])
     hi = np.array([j.max_rad for j in cfg.joints])
     goal = np.clip(goal, lo, hi)
-    d = np.abs(goal - start)
     vmax = np.array([j.max_vel for j in cfg.joints])
     amax = np.array([j.max_acc for j in cfg.joints])
     # 0.9: stay a little under the guard's limits so it passes the ramp through unchanged.
-    T = float(np.max(np.maximum(1.875 * d / (0.9 * vmax), np.sqrt(5.7735 * d / (0.9 * amax)))))
+    T = minimum_jerk_duration(goal - start, 0.9 * vmax, 0.9 * amax)
     n = max(1, int(np.ceil(T / cfg.cycle_s)))
-    s = np.arange(1, n + 1) / n
-    shape = 10 * s**3 - 15 * s**4 + 6 * s**5
-    return start + np.outer(shape, goal - start)
+    return start + np.outer(minimum_jerk(np.arange(1, n + 1) / n), goal - start)

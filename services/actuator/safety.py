@@ -1,97 +1,43 @@
-"""The one place set-points are made safe. Every path (ramp, plan, mirror, hold) ends in
-`SetpointGuard.step`, and every plan passes `validate_plan` before anything moves.
+"""The one place set-points are made safe. Every path (ramp, plan, mirror, hold, stopped) ends in
+`SetpointGuard` (step, brake, follow), and every plan passes `validate_plan` (the rule set of
+twin.plan_check, shared with the sim) before anything moves.
 
 Guarantees on what reaches the bus, per joint and per cycle:
   * position within [min_rad, max_rad] (Table 3 for BHR),
   * |velocity| <= max_vel and |acceleration| <= max_acc (in the finite-difference sense),
-    except that the last hard position clamp may brake harder than max_acc.
+    except that the last hard position clamp may brake harder than max_acc;
+  * while the drives are stopped (quick stop, fault, enabling) they ignore the target, and
+    `follow` moves it to their actual position still within |velocity| <= max_vel, so from
+    one cycle to the next no target ever moves more than max_vel * cycle, whatever the mode.
 The guard brakes ahead of each limit (v <= sqrt(2 a d)), so the clamp only bites on
 pathological starts.
 """
 from __future__ import annotations
-
-import math
-from dataclasses import dataclass
 
 import numpy as np
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator.config import RobotConfig
+from twin import plan_check
+from twin.plan_check import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected, ValidPlan
+
+__all__ = ["MAX_PLAN_DURATION_S", "MAX_PLAN_POINTS", "PlanRejected", "SetpointGuard", "ValidPlan",
+           "validate_plan", "validate_sample"]
 
 
-class PlanRejected(ValueError):
-    """A plan or stream sample that must not move the robot; the message says why."""
-
-
-@dataclass
-class ValidPlan:
-    name: str
-    joint_index: np.ndarray   # column j of positions drives joint joint_index[j] of the robot
-    t_s: np.ndarray           # strictly increasing, starting at 0
-    positions: np.ndarray     # (points, columns), rad, finite (not yet clamped)
-    out_of_range_points: int  # points outside the joint limits (they get clamped)
-
-
-MAX_PLAN_POINTS = 1_000_000
-MAX_PLAN_DURATION_S = 3600.0
+def _limits(cfg: RobotConfig) -> tuple[list[float], list[float]]:
+    return [j.min_rad for j in cfg.joints], [j.max_rad for j in cfg.joints]
 
 
 def validate_plan(traj: tsc.Trajectory, cfg: RobotConfig) -> ValidPlan:
-    name = traj.name or "(unnamed)"
-    names = list(traj.joint_names)
-    if not names:
-        raise PlanRejected(f"plan {name}: no joint_names")
-    if len(set(names)) != len(names):
-        raise PlanRejected(f"plan {name}: duplicate joint names {names}")
-    known = {n: i for i, n in enumerate(cfg.joint_names)}
-    unknown = [n for n in names if n not in known]
-    if unknown:
-        raise PlanRejected(f"plan {name}: unknown joints {unknown} (this robot has {list(cfg.joint_names)})")
-    if not traj.points:
-        raise PlanRejected(f"plan {name}: no points")
-    if len(traj.points) > MAX_PLAN_POINTS:
-        raise PlanRejected(f"plan {name}: {len(traj.points)} points, more than {MAX_PLAN_POINTS}")
-    bad_len = [i for i, p in enumerate(traj.points) if len(p.positions_rad) != len(names)]
-    if bad_len:
-        raise PlanRejected(f"plan {name}: point {bad_len[0]} has {len(traj.points[bad_len[0]].positions_rad)} "
-                           f"positions for {len(names)} joints")
-    t = np.array([p.t_s for p in traj.points], dtype=float)
-    q = np.array([list(p.positions_rad) for p in traj.points], dtype=float).reshape(len(t), len(names))
-    if not np.all(np.isfinite(t)):
-        raise PlanRejected(f"plan {name}: non-finite time at point {int(np.flatnonzero(~np.isfinite(t))[0])}")
-    bad = ~np.isfinite(q)
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
-        raise PlanRejected(f"plan {name}: non-finite position {q[i, j]} at point {i}, joint {names[j]}")
-    if len(t) > 1:
-        dt = np.diff(t)
-        if np.any(dt <= 0):
-            i = int(np.flatnonzero(dt <= 0)[0])
-            raise PlanRejected(f"plan {name}: times not increasing at point {i + 1} "
-                               f"({t[i]:.6g} s then {t[i + 1]:.6g} s)")
-    if t[-1] - t[0] > MAX_PLAN_DURATION_S:
-        raise PlanRejected(f"plan {name}: lasts {t[-1] - t[0]:.0f} s, more than {MAX_PLAN_DURATION_S:.0f} s")
-    idx = np.array([known[n] for n in names])
-    lo = np.array([cfg.joints[i].min_rad for i in idx])
-    hi = np.array([cfg.joints[i].max_rad for i in idx])
-    outside = int(np.any((q < lo) | (q > hi), axis=1).sum())
-    return ValidPlan(name, idx, t - t[0], q, outside)
+    """The house's one plan rule (twin.plan_check) against this robot config's joints and limits."""
+    return plan_check.validate_plan(traj, cfg.joint_names, *_limits(cfg))
 
 
 def validate_sample(msg: JointStates, cfg: RobotConfig) -> dict[int, float]:
-    """A mirror-stream sample -> {joint index: rad}; raises PlanRejected on bad content."""
-    if len(msg.joints) == 0:
-        raise PlanRejected("joint sample with no joints")
-    known = {n: i for i, n in enumerate(cfg.joint_names)}
-    out: dict[int, float] = {}
-    for js in msg.joints:
-        if js.name not in known:
-            raise PlanRejected(f"joint sample names unknown joint {js.name!r}")
-        if not math.isfinite(js.position):
-            raise PlanRejected(f"joint sample: non-finite position {js.position} for {js.name}")
-        out[known[js.name]] = js.position
-    return out
+    """A mirror-stream sample -> {joint index: rad} (twin.plan_check's rule); raises PlanRejected."""
+    return plan_check.validate_sample(msg, cfg.joint_names)
 
 
 class SetpointGuard:
@@ -154,6 +100,23 @@ class SetpointGuard:
         v*dt (this cycle) + v*dt/2 + v^2/(2a) (the discrete braking run) <= room."""
         a, dt = self.amax, self.dt
         return a * (np.sqrt(2.25 * dt * dt + 2.0 * room / a) - 1.5 * dt)
+
+    @property
+    def last_desired(self) -> np.ndarray | None:
+        """The last desired pose `step` was given (clamped), None after brake/follow/reset."""
+        return self._prev_desired
+
+    def follow(self, target: np.ndarray) -> np.ndarray:
+        """Drives stopped (they ignore the target): move toward their measured pose at most
+        max_vel * dt per cycle, at rest afterwards (velocity 0), so that enabling them again
+        starts from where they are without a jump on the wire."""
+        dt = self.dt
+        target = np.asarray(target, dtype=float)
+        target = np.where(np.isfinite(target), target, self.pos)
+        self.pos = self.pos + np.clip(target - self.pos, -self.vmax * dt, self.vmax * dt)
+        self.vel = np.zeros_like(self.pos)
+        self._prev_desired = None
+        return self.pos.copy()
 
     def brake(self) -> np.ndarray:
         """Hold: decelerate to zero velocity under max_acc, then stay put."""

@@ -5,6 +5,14 @@ anywhere. Plans and mirror samples arrive on other threads and are validated the
 cycle thread alone decides what is sent, and every set-point it sends comes out of
 `SetpointGuard` (safety.py).
 
+One job per room:
+  ActuatorCore    lifecycle, the cycle, the mode and why; hands inputs to the rooms below
+  PlanPlayer      plan playback: the plan waiting, its ramp-in, one resampled row per SYNC
+  MirrorFollower  mirror mode: the newest valid sample, the source's liveliness, interpolation
+  DriveWatch      the drives' faults: EMCY, FAULT statusword, no TPDO (drive silent)
+  CycleTiming     the cycle clock's figures: lateness, late cycles, deadline misses
+  Tracking        following error (per drive) and tracking error (against the plan)
+
 Timing: each cycle starts at an absolute deadline t0 + k*period; its lateness is measured
 every cycle. Plan time advances one period per SYNC, not by the wall clock, so a late cycle
 stretches the motion slightly instead of making it jump. A cycle later than a whole period
@@ -15,7 +23,9 @@ liveliness token gone -> HOLD: the master keeps the drives in OPERATION ENABLED 
 set-point to rest under the acceleration limit (a master-side hold, not a CiA 402 quick stop,
 so the stream can resume without re-enabling). Plans are complete when accepted and play to
 the end even if their publisher goes away. E-stop and drive faults use CiA 402 quick stop
-(controlword 0x0002, drives decelerate at 0x6085 and stay in QUICK STOP ACTIVE).
+(controlword 0x0002, drives decelerate at 0x6085 and stay in QUICK STOP ACTIVE). So does a
+fault of the loop itself: an exception inside a cycle quick-stops every drive and puts the
+actuator in fault (logged at most once a second); the loop keeps the SYNC going.
 """
 from __future__ import annotations
 
@@ -31,14 +41,17 @@ from typing import Protocol
 import can
 import numpy as np
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import plan as plan_mod
 from services.actuator.config import RobotConfig
 from services.actuator.cia402 import emcy_text, state_name
-from services.actuator.master import DriveMaster
-from services.actuator.safety import PlanRejected, SetpointGuard, validate_plan, validate_sample
+from services.actuator.master import DriveFault, DriveMaster
+from services.actuator.safety import PlanRejected, SetpointGuard, ValidPlan, validate_plan, validate_sample
 
 log = logging.getLogger("tsc.actuator")
+
+STOPPED = ("estop", "fault", "enabling")   # modes in which the drives do not follow the set-point
 
 
 @dataclass
@@ -55,6 +68,7 @@ class StreamConfig:
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
     rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
     late_s: float = 0.001           # a cycle later than this counts as late
+    failure_log_s: float = 1.0      # a failing cycle is logged at most once per this many seconds
 
 
 def set_realtime_hints() -> None:
@@ -76,6 +90,250 @@ class Sink(Protocol):
     def say(self, level: int, text: str) -> None: ...
 
 
+# ---- the rooms ---------------------------------------------------------------------------
+
+class CycleTiming:
+    """The cycle clock's figures: lateness of every cycle (a rolling window), late cycles
+    (> late_s), deadline misses (later than a whole period)."""
+
+    def __init__(self, window: int, late_s: float, period_s: float):
+        self.late_s, self.period_s = late_s, period_s
+        self._lateness = np.zeros(window)
+        self.cycles = 0
+        self.late_cycles = 0
+        self.deadline_misses = 0
+        self.last_late = 0.0
+        self.trace: list[tuple[float, float]] | None = None   # the bench sets a list: (start, lateness) per cycle
+
+    def account(self, start: float, late: float) -> None:
+        if self.trace is not None:
+            self.trace.append((start, late))
+        self._lateness[self.cycles % len(self._lateness)] = late
+        self.last_late = late
+        self.cycles += 1
+        if late > self.late_s:
+            self.late_cycles += 1
+        if late > self.period_s:
+            self.deadline_misses += 1
+
+    def fill(self, st: tsc.ActuatorStatus) -> None:
+        lat = self._lateness[:min(self.cycles, len(self._lateness))]
+        st.cycles, st.late_cycles, st.deadline_misses = self.cycles, self.late_cycles, self.deadline_misses
+        if len(lat):
+            st.lateness_median_us = float(np.median(lat) * 1e6)
+            st.lateness_p99_us = float(np.percentile(lat, 99) * 1e6)
+            st.lateness_max_us = float(lat.max() * 1e6)
+
+
+class DriveWatch:
+    """The drives' own faults, decided once per cycle: an EMCY, a FAULT statusword, or a drive
+    silent (no TPDO) for `silence_cycles` of our cycles."""
+
+    def __init__(self, cfg: RobotConfig, silence_cycles: int):
+        self.cfg, self.silence_cycles = cfg, silence_cycles
+        n = len(cfg.joints)
+        self._index = {j.node_id: i for i, j in enumerate(cfg.joints)}
+        self.statuswords = [0] * n
+        self.error_codes = [0] * n
+        self._tpdo_count: list[int | None] = [None] * n
+        self._tpdo_age = [0] * n
+
+    def observe(self, sw: list[int]) -> bool:
+        """This cycle's statuswords; True if a drive changed state."""
+        changed = sw != self.statuswords
+        self.statuswords = sw
+        return changed
+
+    def check(self, faults: list[DriveFault], tpdo_counts: list[int]) -> str | None:
+        """The first fault found this cycle (why, for the status), or None."""
+        for fault in faults:
+            self.error_codes[self._index[fault.node_id]] = fault.code
+            return str(fault)
+        for i, (word, count) in enumerate(zip(self.statuswords, tpdo_counts)):
+            j = self.cfg.joints[i]
+            if word & 0x4F in (0x08, 0x0F):
+                return f"drive {j.node_id} ({j.name}) reports FAULT (statusword 0x{word:04X})"
+            if count != self._tpdo_count[i]:
+                self._tpdo_count[i], self._tpdo_age[i] = count, 0
+            else:
+                self._tpdo_age[i] += 1
+            if self._tpdo_age[i] > self.silence_cycles:
+                return f"drive {j.node_id} ({j.name}) silent: no TPDO for {self.silence_cycles} cycles"
+        return None
+
+    def clear(self) -> None:
+        """After the drives were re-enabled: old faults are gone, silence counts from now."""
+        self._tpdo_age = [0] * len(self._tpdo_age)
+        self.error_codes = [0] * len(self.error_codes)
+
+
+class PlanPlayer:
+    """Plan playback: the validated plan waiting for the cycle thread, then its minimum-jerk
+    ramp-in from the current set-point, then the plan resampled to one row per SYNC."""
+
+    def __init__(self, cfg: RobotConfig):
+        self.cfg = cfg
+        self._pending: tuple[ValidPlan, np.ndarray, int] | None = None
+        self._ramp: np.ndarray | None = None
+        self._points: np.ndarray | None = None
+        self._k = 0                        # next row of whichever is playing
+        self.name = ""
+        self.first_pending_ns = 0          # arrival stamp of a plan not yet on CAN
+        self.first_setpoint_ms = 0.0
+        self.done = 0
+        self.rejected = 0
+        self.last_rejection = ""
+
+    def offer(self, valid: ValidPlan, points: np.ndarray, arrival_ns: int) -> None:
+        self._pending = (valid, points, arrival_ns)   # a newer plan replaces one not yet begun
+
+    def drop_pending(self) -> None:
+        self._pending = None
+
+    def begin(self, pos: np.ndarray) -> str | None:
+        """Start the plan waiting, if any (pre-empting the one playing); its name."""
+        if self._pending is None:
+            return None
+        valid, points, arrival = self._pending
+        self._pending = None
+        self._ramp = plan_mod.ramp(pos, points[0], self.cfg)
+        self._points, self._k = points, 0
+        self.name = valid.name
+        self.first_pending_ns = arrival
+        return valid.name
+
+    def next_ramp(self) -> np.ndarray | None:
+        """The ramp's next row; None once it is done (the plan proper starts from row 0)."""
+        if self._ramp is not None and self._k < len(self._ramp):
+            self._k += 1
+            return self._ramp[self._k - 1]
+        self._ramp, self._k = None, 0
+        return None
+
+    def next_point(self) -> np.ndarray | None:
+        """The plan's next row; None once every row was played."""
+        if self._points is not None and self._k < len(self._points):
+            self._k += 1
+            return self._points[self._k - 1]
+        return None
+
+    def finish(self) -> np.ndarray:
+        """The plan has played: count it, return its last row (held from now on)."""
+        self.done += 1
+        last = self._points[-1]
+        self._points = None
+        return last
+
+    def first_setpoint_sent(self, stamp_ns: int) -> bool:
+        """Called once a set-point of a ramp/plan went out; True the first time for a plan."""
+        if not self.first_pending_ns:
+            return False
+        self.first_setpoint_ms = (stamp_ns - self.first_pending_ns) / 1e6
+        self.first_pending_ns = 0
+        return True
+
+    def abort(self) -> None:
+        self._points = self._ramp = None
+        self.first_pending_ns = 0
+
+    def reject(self, why: str) -> None:
+        self.rejected += 1
+        self.last_rejection = why
+
+
+class MirrorFollower:
+    """Mirror mode: the newest valid sample and when it came, the source's liveliness, and the
+    set-point running linearly from the last point to the newest sample over one (smoothed)
+    sample interval, so a twin publishing at a few Hz moves the drives smoothly, one sample late."""
+
+    def __init__(self, cycle_s: float):
+        self.cycle_s = cycle_s
+        self._target: dict[int, float] = {}
+        self.rx = 0.0                  # monotonic time of the last valid sample
+        self.fresh = False
+        self._seq = 0                  # valid samples so far
+        self._used = 0                 # the sample the interpolation runs toward
+        self._interval = 0.0           # smoothed time between samples
+        self._from = self._to = self._cur = None
+        self._t0 = 0.0
+        self.source_alive = True
+        self.samples_rejected = 0
+        self.holds = 0
+        # (decided at, last valid sample at, that cycle's lateness, stream silent?) per hold
+        self.hold_events: list[tuple[float, float, float, bool]] = []
+
+    def accept(self, target: dict[int, float], now: float) -> None:
+        self._target.update(target)
+        gap = now - self.rx
+        if gap < 1.0:
+            self._interval = gap if not self._interval else 0.7 * self._interval + 0.3 * gap
+        self.rx = now
+        self.fresh = True
+        self._seq += 1
+
+    def silent(self, now: float, watchdog_s: float) -> bool:
+        return now - self.rx > watchdog_s
+
+    def hold(self, now: float, last_late: float, silent: bool) -> None:
+        """The watchdog held the drives: record it, forget the interpolation."""
+        self.holds += 1
+        self.hold_events.append((now, self.rx, last_late, silent))
+        self.fresh = False
+        self._cur = self._from = self._to = None
+
+    def desired(self, now: float, pos: np.ndarray) -> np.ndarray:
+        if self._cur is None:
+            self._cur = pos.copy()
+        if self._seq != self._used:
+            self._used = self._seq
+            self._from = self._cur.copy()
+            self._to = self._cur.copy()
+            for i, x in self._target.items():
+                self._to[i] = x
+            self._t0 = self.rx
+        if self._to is not None:
+            span = min(max(self._interval, self.cycle_s), 0.5)
+            s = min(max((now - self._t0) / span, 0.0), 1.0)
+            self._cur = self._from + (self._to - self._from) * s
+        return self._cur.copy()
+
+
+class Tracking:
+    """Following error per drive (against the set-point each TPDO actually answers) and, while a
+    plan plays, tracking error against the plan's reference as clamped to the limits."""
+
+    HISTORY = 500   # cycles of set-points kept to pair with late TPDOs
+
+    def __init__(self, n: int):
+        self._hist: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}   # cycle -> (set-point, plan ref)
+        self.fe_now = np.zeros(n)
+        self.fe_max = np.zeros(n)
+        self.tracking_max = 0.0
+
+    def following(self, actual: np.ndarray, tpdo_counts: list[int]) -> None:
+        # TPDO number n answers SYNC n, which latched the set-point of cycle n-1.
+        in_force = np.array([self._hist.get(c - 1, (actual, None))[0][i] for i, c in enumerate(tpdo_counts)])
+        self.fe_now = in_force - actual
+
+    def against_plan(self, actual: np.ndarray, tpdo_counts: list[int], lo: np.ndarray, hi: np.ndarray) -> None:
+        refs = [self._hist.get(c - 1, (None, None))[1] for c in tpdo_counts]
+        if all(r is not None for r in refs):
+            ref = np.array([r[i] for i, r in enumerate(refs)])
+            err = np.abs(np.clip(ref, lo, hi) - actual)
+            self.fe_max = np.maximum(self.fe_max, np.abs(self.fe_now))
+            self.tracking_max = max(self.tracking_max, float(err.max()))
+
+    def record(self, cycle_no: int, setpoint: np.ndarray, plan_ref: np.ndarray | None) -> None:
+        self._hist[cycle_no] = (setpoint, plan_ref)
+        self._hist.pop(cycle_no - self.HISTORY, None)
+
+    def new_plan(self) -> None:
+        self.tracking_max = 0.0
+        self.fe_max = np.zeros_like(self.fe_max)
+
+
+# ---- the core ----------------------------------------------------------------------------
+
 class ActuatorCore:
     """The actuator minus the bus: feed it plans, samples and e-stops; it drives the master."""
 
@@ -89,49 +347,30 @@ class ActuatorCore:
         self.reason = "bringing the drives up"
         self.guard: SetpointGuard | None = None
         self._lock = threading.Lock()          # guards everything other threads hand in
-        self._pending_plan = None
-        self._ramp_points: np.ndarray | None = None   # playing: ramp-in, then the resampled plan
-        self._plan_points: np.ndarray | None = None
-        self._plan_k = 0                               # next row of whichever is playing
-        self._first_pending = 0                        # arrival stamp (ns) of a plan not yet on CAN
-        self._mirror_target: dict[int, float] = {}
-        self._mirror_rx = 0.0                  # monotonic time of the last valid sample
-        self._mirror_fresh = False
-        self._mirror_seq = 0                   # valid samples so far
-        self._mirror_used = 0                  # the sample the interpolation runs toward
-        self._mirror_interval = 0.0            # smoothed time between samples
-        self._mir_from = self._mir_to = self._mir_cur = None
-        self._mir_t0 = 0.0
-        self.source_alive = True
+        self.player = PlanPlayer(cfg)
+        self.mirror = MirrorFollower(cfg.cycle_s)
+        self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles)
+        self.timing = CycleTiming(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
+        self.tracking = Tracking(self.n)
+        self.actual = np.zeros(self.n)
+        self.cycle_failures = 0                # cycles that raised
+        self._failure_logged = -1e9
         self._estop_request: tuple[bool, str] | None = None
         self._stop = threading.Event()
         self._out: queue.SimpleQueue = queue.SimpleQueue()
-        # figures
-        self.cycles = 0
-        self.late_cycles = 0
-        self.deadline_misses = 0
-        self._lateness = np.zeros(self.scfg.lateness_window)
-        self.trace: list[tuple[float, float]] | None = None   # the bench sets a list: (start, lateness) per cycle
-        self.plans_rejected = 0
-        self.plans_done = 0
-        self.last_rejection = ""
-        self.samples_rejected = 0
-        self.watchdog_holds = 0
-        # (decided at, last valid sample at, that cycle's lateness, stream silent?) per hold
-        self.hold_events: list[tuple[float, float, float, bool]] = []
-        self._last_late = 0.0
-        self.plan_name = ""
-        self.first_setpoint_ms = 0.0
-        self.tracking_max = 0.0
-        self.fe_max = np.zeros(self.n)
-        self.fe_now = np.zeros(self.n)
-        self.actual = np.zeros(self.n)
-        self.statuswords = [0] * self.n
-        self.error_codes = [0] * self.n
         self._status_due = 0.0
         self._status_now = False
         self.enabled = threading.Event()
         self._threads: list[threading.Thread] = []
+
+    # figures the tests and the bench read
+    @property
+    def trace(self):
+        return self.timing.trace
+
+    @trace.setter
+    def trace(self, value) -> None:
+        self.timing.trace = value
 
     # ---- lifecycle -----------------------------------------------------------------------
     def start(self, enable_timeout: float = 5.0) -> None:
@@ -139,9 +378,6 @@ class ActuatorCore:
         self.actual = np.array([self.cfg.to_rad(c) for c in actual])
         self.guard = SetpointGuard(self.cfg, self.actual)
         self._cycle_no = 0      # SYNCs sent; TPDO n answers SYNC n
-        self._hist: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}   # cycle -> (set-point, plan ref)
-        self._tpdo_stamp = [None] * self.n
-        self._tpdo_age = [0] * self.n
         for target, name in ((self._publish_loop, "actuator-publish"), (self._run, "actuator-cycle")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -165,7 +401,11 @@ class ActuatorCore:
         while not self._out.empty():         # what the last cycle queued after the publisher left
             item = self._out.get()
             self.sink.cycle(*item[1:]) if item[0] == "cycle" else self.sink.status(item[1])
-        time.sleep(3 * self.cfg.cycle_s)     # the drives' answers to the last SYNC
+        # the drives' answers to the last SYNC (TPDO n answers SYNC n), or 0.2 s for a silent drive
+        deadline = time.monotonic() + 0.2
+        while min(self.master.feedback()[2]) < getattr(self, "_cycle_no", 0) and time.monotonic() < deadline:
+            time.sleep(self.cfg.cycle_s)
+        time.sleep(self.cfg.cycle_s)         # ... and the tap's copy of the last of them
         late = self.master.tap.drain()
         if late and self.guard is not None:
             self.sink.cycle(time.time_ns(), self.guard.pos.copy(), self.actual, late)
@@ -189,13 +429,12 @@ class ActuatorCore:
             points = plan_mod.resample(valid, base, self.cfg.cycle_s)
         except PlanRejected as e:
             with self._lock:
-                self.plans_rejected += 1
-                self.last_rejection = str(e)
+                self.player.reject(str(e))
                 self._status_now = True
             self.sink.say(logging.WARNING, f"actuator: rejected {e}")
             raise
         with self._lock:
-            self._pending_plan = (valid, points, arrival_ns)
+            self.player.offer(valid, points, arrival_ns)
         if valid.out_of_range_points:
             self.sink.say(logging.WARNING, f"actuator: plan {valid.name}: {valid.out_of_range_points} points "
                                            "outside the joint limits, clamped")
@@ -210,42 +449,24 @@ class ActuatorCore:
                 raise PlanRejected(f"stale joint sample, {(time.time_ns() - stamp_ns) / 1e6:.0f} ms old")
         except PlanRejected:
             with self._lock:
-                self.samples_rejected += 1
+                self.mirror.samples_rejected += 1
             raise
         with self._lock:
-            self._mirror_target.update(target)
-            now = time.monotonic()
-            gap = now - self._mirror_rx
-            if gap < 1.0:
-                self._mirror_interval = gap if not self._mirror_interval else 0.7 * self._mirror_interval + 0.3 * gap
-            self._mirror_rx = now
-            self._mirror_fresh = True
-            self._mirror_seq += 1
+            self.mirror.accept(target, time.monotonic())
 
     def set_source_alive(self, alive: bool) -> None:
         with self._lock:
-            self.source_alive = alive
+            self.mirror.source_alive = alive
 
     def estop(self, engage: bool, reason: str = "") -> None:
         with self._lock:
             self._estop_request = (engage, reason or ("e-stop" if engage else "e-stop released"))
 
     # ---- the loop ------------------------------------------------------------------------
-    def _account(self, k: int, start: float, late: float) -> None:
-        if self.trace is not None:
-            self.trace.append((start, late))
-        self._lateness[k % len(self._lateness)] = late
-        self._last_late = late
-        self.cycles += 1
-        if late > self.scfg.late_s:
-            self.late_cycles += 1
-        if late > self.cfg.cycle_s:
-            self.deadline_misses += 1
-
     def _run_on_kernel_sync(self) -> None:
         """SocketCAN: the broadcast manager sends SYNC; each cycle runs when its loopback copy
         arrives and must get its RPDOs out before the next one. Lateness = SYNC -> cycle start."""
-        period, k, warned = self.cfg.cycle_s, 0, False
+        period, warned = self.cfg.cycle_s, False
         while not self._stop.is_set():
             stamp = self.master.wait_sync(20 * period)
             if stamp is None:
@@ -253,12 +474,8 @@ class ActuatorCore:
                     self.sink.say(logging.ERROR, "actuator: no SYNC seen from the kernel broadcast manager")
                     warned = True
                 continue
-            self._account(k, time.perf_counter(), max(0.0, time.time() - stamp))
-            k += 1
-            try:
-                self._cycle()
-            except Exception:
-                log.exception("actuator: cycle failed")
+            self.timing.account(time.perf_counter(), max(0.0, time.time() - stamp))
+            self._guarded_cycle()
 
     def _run(self) -> None:
         if self.scfg.rt_priority > 0:
@@ -271,22 +488,43 @@ class ActuatorCore:
             return self._run_on_kernel_sync()
         period = self.cfg.cycle_s
         next_t = time.perf_counter()
-        k = 0
         while not self._stop.is_set():
             delay = next_t - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
             now = time.perf_counter()
             late = now - next_t
-            self._account(k, now, late)
-            k += 1
+            self.timing.account(now, late)
             if late > period:
                 next_t += int(late // period) * period
-            try:
-                self._cycle()
-            except Exception:   # a bug must not leave the drives without SYNC silently
-                log.exception("actuator: cycle failed")
+            self._guarded_cycle()
             next_t += period
+
+    def _guarded_cycle(self) -> None:
+        try:
+            self._cycle()
+        except Exception as e:   # the loop that drives the motors failed: stop them, say so
+            self._cycle_failed(e)
+
+    def _cycle_failed(self, e: Exception) -> None:
+        """A cycle raised: quick-stop every drive at once (the RPDOs and a SYNC go out now, not
+        with a next cycle that may fail the same way), fault, and log at most once a second."""
+        self.cycle_failures += 1
+        now = time.monotonic()
+        if now - self._failure_logged >= self.scfg.failure_log_s:
+            self._failure_logged = now
+            log.error("actuator: cycle failed (%d so far), drives quick-stopped", self.cycle_failures, exc_info=e)
+        try:
+            with self._lock:
+                self._fault(f"cycle failed: {type(e).__name__}: {e}")
+            self.master.transmit_controlwords()
+            self.master.send_sync()
+            if self._status_now:   # the cycle that would have said so did not get there
+                self._status_now = False
+                self._out.put(("status", self.status_msg()))
+        except Exception as e2:   # the bus itself may be what failed; the loop must go on
+            if now == self._failure_logged:
+                log.error("actuator: quick stop after a failed cycle failed too: %s", e2)
 
     def _enter(self, mode: str, reason: str, level: int = logging.INFO) -> None:
         if mode != self.mode or reason != self.reason:
@@ -297,21 +535,21 @@ class ActuatorCore:
     def _cycle(self) -> None:
         cfg, g = self.cfg, self.guard
         now = time.monotonic()
-        pos, sw, stamps = self.master.feedback()
+        pos, sw, tpdo_counts = self.master.feedback()
         self.actual = np.array([cfg.to_rad(c) for c in pos])
         self._cycle_no = self.master.sync_count if self.master.kernel_sync else self._cycle_no + 1
-        if sw != self.statuswords:
+        if self.drives.observe(sw):
             self._status_now = True    # a drive changed state: say so at once
-        self.statuswords = sw
-        # Following error: TPDO number n answers SYNC n, which latched the set-point of cycle n-1.
-        in_force = np.array([self._hist.get(c - 1, (self.actual, None))[0][i] for i, c in enumerate(stamps)])
-        self.fe_now = in_force - self.actual
+        self.tracking.following(self.actual, tpdo_counts)
         with self._lock:
-            self._apply_requests(now, sw, stamps)
-            desired = self._desired(now)
-        if self.mode in ("estop", "fault", "enabling"):
-            g.reset(self.actual)
-            sp = self.actual.copy()
+            self._apply_requests(now, tpdo_counts)
+            desired = None if self.mode in STOPPED else self._desired(now)
+            mode = self.mode
+        if mode in STOPPED:
+            # The drives ignore the target now, but it must meet their actual position before
+            # they are enabled again: moved there at most one velocity-limited step per cycle,
+            # so no step on the wire is ever larger than a moving drive's.
+            sp = g.follow(self.actual)
         elif desired is None:
             sp = g.brake()
         else:
@@ -319,94 +557,60 @@ class ActuatorCore:
         self.master.send_sync()
         self.master.send_targets([cfg.to_counts(x) for x in sp])
         stamp = time.time_ns()
-        if self._first_pending and self.mode in ("ramp", "plan"):
-            self.first_setpoint_ms = (stamp - self._first_pending) / 1e6
-            self._first_pending = 0
+        if mode in ("ramp", "plan") and self.player.first_setpoint_sent(stamp):
             self._status_now = True
-        if self.mode == "plan":
-            # against the plan's reference as clamped to the limits (the drives are never sent more)
-            refs = [self._hist.get(c - 1, (None, None))[1] for c in stamps]
-            if all(r is not None for r in refs):
-                ref = np.array([r[i] for i, r in enumerate(refs)])
-                err = np.abs(np.clip(ref, g.lo, g.hi) - self.actual)
-                self.fe_max = np.maximum(self.fe_max, np.abs(self.fe_now))
-                self.tracking_max = max(self.tracking_max, float(err.max()))
-        self._hist[self._cycle_no] = (sp, desired if self.mode == "plan" else None)
-        self._hist.pop(self._cycle_no - 500, None)
+        if mode == "plan":
+            self.tracking.against_plan(self.actual, tpdo_counts, g.lo, g.hi)
+        self.tracking.record(self._cycle_no, sp, desired if mode == "plan" else None)
         self._out.put(("cycle", stamp, sp, self.actual, self.master.tap.drain()))
         if self._status_now or now >= self._status_due:
             self._status_now = False
             self._status_due = now + self.scfg.status_period_s
             self._out.put(("status", self.status_msg()))
 
-    def _apply_requests(self, now: float, sw: list[int], stamps: list) -> None:
-        """Under the lock: e-stop, faults, new plans; decides the mode for this cycle."""
+    def _apply_requests(self, now: float, tpdo_counts: list[int]) -> None:
+        """Under the lock: e-stop, faults, new plans, the watchdog; decides the mode for this cycle."""
         req, self._estop_request = self._estop_request, None
         if req is not None:
             engage, reason = req
             if engage and self.mode != "estop":
                 self.master.quick_stop_all()
-                self._abort_plan()
+                self.player.abort()
                 self._enter("estop", reason, logging.WARNING)
             elif not engage and self.mode in ("estop", "fault"):
                 self._enter("enabling", f"re-enabling after {self.reason} ({reason})")
                 threading.Thread(target=self._re_enable, daemon=True).start()
         if self.mode not in ("enabling", "fault"):
-            for fault in self.master.take_faults():
-                self.error_codes[[j.node_id for j in self.cfg.joints].index(fault.node_id)] = fault.code
-                self._fault(str(fault))
-                break
-            else:
-                for i, (word, stamp) in enumerate(zip(sw, stamps)):   # stamp: TPDO count
-                    j = self.cfg.joints[i]
-                    if word & 0x4F in (0x08, 0x0F):
-                        self._fault(f"drive {j.node_id} ({j.name}) reports FAULT (statusword 0x{word:04X})")
-                        break
-                    if stamp != self._tpdo_stamp[i]:
-                        self._tpdo_stamp[i], self._tpdo_age[i] = stamp, 0
-                    else:
-                        self._tpdo_age[i] += 1
-                    if self._tpdo_age[i] > self.scfg.drive_silence_cycles:
-                        self._fault(f"drive {j.node_id} ({j.name}) silent: no TPDO for "
-                                    f"{self.scfg.drive_silence_cycles} cycles")
-                        break
+            why = self.drives.check(self.master.take_faults(), tpdo_counts)
+            if why:
+                self._fault(why)
         if self.mode in ("estop", "fault"):
-            self._pending_plan = None
+            self.player.drop_pending()
             return
         if self.mode == "enabling":   # a plan that came early plays once the drives are up
             return
-        if self._pending_plan is not None:
-            valid, points, arrival = self._pending_plan
-            self._pending_plan = None
-            goal = points[0]
-            self._ramp_points = plan_mod.ramp(self.guard.pos, goal, self.cfg)
-            self._plan_points, self._plan_k = points, 0
-            self.plan_name = valid.name
-            self._first_pending = arrival
-            self.tracking_max = 0.0
-            self.fe_max = np.zeros(self.n)
-            self._enter("ramp", f"plan {valid.name}: ramp to its first point")
+        name = self.player.begin(self.guard.pos)
+        if name is not None:
+            self.tracking.new_plan()
+            self._enter("ramp", f"plan {name}: ramp to its first point")
         if self.scfg.mode == "mirror" and self.mode in ("idle", "mirror", "hold"):
-            silent = now - self._mirror_rx > self.scfg.watchdog_s
-            if self.mode == "mirror" and (silent or not self.source_alive):
-                self.watchdog_holds += 1
-                self.hold_events.append((now, self._mirror_rx, self._last_late, silent))
-                why = ("source liveliness lost" if not self.source_alive
+            m = self.mirror
+            silent = m.silent(now, self.scfg.watchdog_s)
+            if self.mode == "mirror" and (silent or not m.source_alive):
+                m.hold(now, self.timing.last_late, silent)
+                why = ("source liveliness lost" if not m.source_alive
                        else f"mirror stream silent for more than {self.scfg.watchdog_s * 1000:.0f} ms")
-                self._mirror_fresh = False
-                self._mir_cur = self._mir_from = self._mir_to = None
                 self._enter("hold", why, logging.WARNING)
-            elif self.mode in ("idle", "hold") and self._mirror_fresh and not silent and self.source_alive:
-                self._enter("mirror", "following tsc/twin/joints")
+            elif self.mode == "hold" and not m.source_alive and self.reason != "source liveliness lost":
+                # held for silence, and now the source is gone as well: say the lasting cause
+                self._enter("hold", "source liveliness lost", logging.WARNING)
+            elif self.mode in ("idle", "hold") and m.fresh and not silent and m.source_alive:
+                self._enter("mirror", f"following {topics.TWIN_JOINTS}")
 
     def _fault(self, why: str) -> None:
         self.master.quick_stop_all()
-        self._abort_plan()
+        self.player.abort()
         self._enter("fault", why, logging.ERROR)
-
-    def _abort_plan(self) -> None:
-        self._plan_points = self._ramp_points = None
-        self._first_pending = 0
 
     def _re_enable(self) -> None:
         try:
@@ -417,9 +621,9 @@ class ActuatorCore:
             return
         self.master.take_faults()   # EMCYs of the fault just cleared
         with self._lock:
-            self._tpdo_age = [0] * self.n
-            self.guard.reset(self.actual)
-            self.error_codes = [0] * self.n
+            # The set-point has been following the drives' position while they were stopped
+            # (SetpointGuard.follow, on the cycle thread): nothing to reset here.
+            self.drives.clear()
             if self.mode == "enabling":
                 self._enter("idle", "drives operation enabled")
             else:
@@ -427,70 +631,47 @@ class ActuatorCore:
 
     def _desired(self, now: float) -> np.ndarray | None:
         """Under the lock: this cycle's desired pose; None means brake and hold."""
-        g = self.guard
+        g, p = self.guard, self.player
         if self.mode == "ramp":
-            if self._ramp_points is not None and self._plan_k < len(self._ramp_points):
-                d = self._ramp_points[self._plan_k]
-                self._plan_k += 1
+            d = p.next_ramp()
+            if d is not None:
                 return d
-            self._plan_k = 0
-            self._enter("plan", f"playing plan {self.plan_name}")
+            self._enter("plan", f"playing plan {p.name}")
         if self.mode == "plan":
-            if self._plan_k < len(self._plan_points):
-                d = self._plan_points[self._plan_k]
-                self._plan_k += 1
+            d = p.next_point()
+            if d is not None:
                 return d
-            self.plans_done += 1
-            last = self._plan_points[-1]
-            self._plan_points = None
-            self._enter("done", f"plan {self.plan_name} finished")
-            self.sink.say(logging.INFO, f"actuator: plan {self.plan_name} finished, max tracking error "
-                                        f"{np.degrees(self.tracking_max):.3f} deg")
+            last = p.finish()
+            self._enter("done", f"plan {p.name} finished")
+            self.sink.say(logging.INFO, f"actuator: plan {p.name} finished, max tracking error "
+                                        f"{np.degrees(self.tracking.tracking_max):.3f} deg")
             return last
         if self.mode == "mirror":
-            # The twin publishes at a few Hz (8 by default): go from the last point to the newest
-            # sample linearly over one sample interval, so the drives move smoothly, one sample late.
-            if self._mir_cur is None:
-                self._mir_cur = g.pos.copy()
-            if self._mirror_seq != self._mirror_used:
-                self._mirror_used = self._mirror_seq
-                self._mir_from = self._mir_cur.copy()
-                self._mir_to = self._mir_cur.copy()
-                for i, x in self._mirror_target.items():
-                    self._mir_to[i] = x
-                self._mir_t0 = self._mirror_rx
-            if self._mir_to is not None:
-                span = min(max(self._mirror_interval, self.cfg.cycle_s), 0.5)
-                s = min(max((now - self._mir_t0) / span, 0.0), 1.0)
-                self._mir_cur = self._mir_from + (self._mir_to - self._mir_from) * s
-            return self._mir_cur.copy()
+            return self.mirror.desired(now, g.pos)
         if self.mode == "hold":
             return None
-        return g._prev_desired if g._prev_desired is not None else None
+        return g.last_desired   # idle/done: hold the last pose asked for (None: brake)
 
     # ---- outputs ---------------------------------------------------------------------------
     def status_msg(self) -> tsc.ActuatorStatus:
-        lat = self._lateness[:min(self.cycles, len(self._lateness))]
+        p, m, tr, d = self.player, self.mirror, self.tracking, self.drives
         st = tsc.ActuatorStatus(
-            interface=self.interface, mode=self.mode, reason=self.reason, cycles=self.cycles,
-            late_cycles=self.late_cycles, deadline_misses=self.deadline_misses,
-            lateness_median_us=float(np.median(lat) * 1e6) if len(lat) else 0.0,
-            lateness_p99_us=float(np.percentile(lat, 99) * 1e6) if len(lat) else 0.0,
-            lateness_max_us=float(lat.max() * 1e6) if len(lat) else 0.0,
-            plans_rejected=self.plans_rejected, last_rejection=self.last_rejection,
+            interface=self.interface, mode=self.mode, reason=self.reason,
+            plans_rejected=p.rejected, last_rejection=p.last_rejection,
             setpoints_clamped=self.guard.clamped if self.guard else 0,
-            tracking_error_max_rad=self.tracking_max, plan=self.plan_name,
-            plan_to_first_setpoint_ms=self.first_setpoint_ms, watchdog_holds=self.watchdog_holds,
-            samples_rejected=self.samples_rejected, frames_sent=self.master.tap.sent,
+            tracking_error_max_rad=tr.tracking_max, plan=p.name,
+            plan_to_first_setpoint_ms=p.first_setpoint_ms, watchdog_holds=m.holds,
+            samples_rejected=m.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
-            sync_period_s=self.cfg.cycle_s, plans_done=self.plans_done)
+            sync_period_s=self.cfg.cycle_s, plans_done=p.done)
+        self.timing.fill(st)
         for i, j in enumerate(self.cfg.joints):
-            sw = self.statuswords[i]
-            code = self.error_codes[i] or self.master.last_emcy.get(j.node_id, 0)
+            sw = d.statuswords[i]
+            code = d.error_codes[i] or self.master.last_emcy.get(j.node_id, 0)
             st.drives.add(node_id=j.node_id, joint=j.name, state=state_name(sw), statusword=sw,
                           fault=state_name(sw) in ("FAULT", "FAULT REACTION ACTIVE"), error_code=code,
                           error_text=emcy_text(code) if code else "", position_rad=float(self.actual[i]),
-                          following_error_rad=float(self.fe_now[i]), following_error_max_rad=float(self.fe_max[i]))
+                          following_error_rad=float(tr.fe_now[i]), following_error_max_rad=float(tr.fe_max[i]))
         return st
 
     def _publish_loop(self) -> None:
