@@ -26,6 +26,7 @@ from twin import foxglove as fx
 from twin.bhr import BHRWorld
 from twin.envs import BHRSteerEnv, PlanarTrackEnv, _config
 from twin.robot import BHR_JOINTS
+from twin.plan_check import PlanRejected, validate_plan, validate_sample
 from twin.task import Task, TaskError
 from twin import bhr as bhr_world
 
@@ -235,13 +236,12 @@ class Mirror:
         self._warned_at = 0.0
 
     def on_joints(self, msg, meta) -> None:
-        names = [j.name for j in msg.joints]
-        known = [(self.index[j.name], j.position) for j in msg.joints if j.name in self.index]
-        bad = None
-        if not known:
-            bad = f"no BHR joint in {names[:6]}"
-        elif not all(math.isfinite(v) for _, v in known):
-            bad = "NaN/inf joint angle"
+        # the house's one sample rule (twin.plan_check): BHR joints only, none twice, finite
+        try:
+            known = validate_sample(msg, BHR_JOINTS).items()
+            bad = None
+        except PlanRejected as e:
+            bad = str(e)
         if bad:
             self.counters["mirror_rejected"] += 1
             now = time.monotonic()
@@ -283,20 +283,12 @@ class PlanCheck:
         self.thread.start()
 
     def validate(self, traj: tsc.Trajectory) -> str | None:
-        if not traj.points:
-            return "no points"
-        names = list(traj.joint_names)
-        if sorted(names) != sorted(BHR_JOINTS):
-            return f"joint_names must be the six BHR joints, got {names}"
-        prev = -math.inf
-        for k, p in enumerate(traj.points):
-            if len(p.positions_rad) != len(names):
-                return f"point {k} has {len(p.positions_rad)} positions for {len(names)} joints"
-            if not all(math.isfinite(v) for v in p.positions_rad) or not math.isfinite(p.t_s):
-                return f"point {k} has NaN/inf"
-            if p.t_s <= prev:
-                return f"point {k}: t_s must increase"
-            prev = p.t_s
+        """Why the plan must not be checked (twin.plan_check's rule, the actuator's too), or None.
+        A plan may name a subset of the BHR joints: the others hold where the twin starts."""
+        try:
+            validate_plan(traj, BHR_JOINTS)
+        except PlanRejected as e:
+            return str(e)
         return None
 
     def on_plan(self, traj: tsc.Trajectory, meta) -> None:
@@ -331,11 +323,15 @@ class PlanCheck:
 
     def play(self, traj: tsc.Trajectory) -> tsc.TwinTask:
         w = self.world
-        order = [list(traj.joint_names).index(j) for j in BHR_JOINTS]
-        pts = [(p.t_s, np.asarray(p.positions_rad)[order]) for p in traj.points]
+        valid = validate_plan(traj, BHR_JOINTS)
+        w.reset()
+        pts = []
+        for t, row in zip(valid.t_s, valid.positions):
+            q = w.joints.copy() if not pts else pts[-1][1].copy()   # unnamed joints hold the start pose
+            q[valid.joint_index] = row
+            pts.append((float(t), q))
         clamped, worst = 0, 0.0
         t0, wall0 = pts[0][0], time.monotonic()
-        w.reset()
         for k, (t, q) in enumerate(pts):
             if np.any(q < w.lo - 1e-9) or np.any(q > w.hi + 1e-9):
                 clamped += 1
