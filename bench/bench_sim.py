@@ -119,17 +119,18 @@ def in_process(seconds: float) -> dict:
 def lockstep(seconds: float) -> dict:
     """The raw echo server and the sim service run at once on two separate zenoh networks
     (ports), so both answer on the registered key and the loops can be interleaved."""
-    import json
-
     from schemas.gen import tsc_pb2 as tsc
     from services.bus import Bus, make_config
+    from twin.contract import step_info
     from twin.remote import RemoteEnv
     import twin.envs  # noqa: F401
 
     probe = gym.make("tsc/BHRSteer-v0", tsc=True)
     probe.reset(seed=0)
     o, r, te, tr, info = probe.step(np.zeros(6))
-    size = len(tsc.SimStepReply(observation=o.tolist(), reward=r, info_json=json.dumps(info)).SerializeToString())
+    reply = tsc.SimStepReply(observation=o.tolist(), reward=r)
+    step_info(info).to_proto(reply.info)
+    size = len(reply.SerializeToString())     # the raw echo answers with a reply of the same size
     raw_port, sim_port = free_port(), free_port()
     raw = _spawn(["-c", RAW_SERVER, str(raw_port), str(size)], raw_port)
     sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], sim_port)

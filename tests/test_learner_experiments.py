@@ -46,16 +46,17 @@ def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
         import gymnasium as gym
 
         import twin.envs  # noqa: F401
+        from twin.contract import step_info
         rollouts = json.loads((out / "rollouts.json").read_text())
         rows = {(v, s["seed"]): s for v in ("tsc", "vanilla") for s in summary["variants"][v]["seeds"]}
         for ro in rollouts:
             env = gym.make("tsc/BHRSteer-v0", task="steer_left_30", max_episode_steps=40)
             env.reset(seed=ro["seed"] + 10_000_000)
             for a in ro["actions"]:
-                info = env.step(np.array(a))[4]
+                si = step_info(env.step(np.array(a))[4])
             row = rows[(ro["label"], ro["seed"])]
-            assert row["final_wheel_deg"] == info["wheel_deg"] == ro["final"]["wheel_deg"]
-            assert row["final_palm_dist_m"] == info["palm_dist_left_m"] + info["palm_dist_right_m"] > 0
+            assert row["final_wheel_deg"] == si.wheel_deg == ro["final"]["wheel_deg"]
+            assert row["final_palm_dist_m"] == si.palm_dist_left_m + si.palm_dist_right_m > 0
             assert row["policy_return"] == pytest.approx(ro["return"])
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["experiment"] == experiment and len(cfg["agents"]) == 4

@@ -1,7 +1,6 @@
 """The sim service as a real process: lock-step over the bus, mirror mode, plan check, recording."""
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from conftest import wait_matched
 from schemas.gen import tsc_pb2 as tsc
 from twin.remote import RemoteEnv
 from twin import foxglove as fx
+from twin.contract import step_info
 from twin.bhr import BHRWorld
 from twin.demo import load_csv
 from twin.robot import BHR_JOINTS
@@ -66,7 +66,7 @@ def test_lockstep_full_episode_over_the_bus_matches_in_process(bus, start_servic
 
     o_r, i_r = remote.reset(seed=11, options={"init_noise_deg": 0.5})
     o_l, i_l = local.reset(seed=11, options={"init_noise_deg": 0.5})
-    assert o_r.tobytes() == o_l.tobytes() and i_r == json.loads(json.dumps(i_l))
+    assert o_r.tobytes() == o_l.tobytes() and step_info(i_r) == step_info(i_l)
     np.testing.assert_array_equal(remote.start_joints_rad, local.unwrapped.start_joints_rad)
     p_r, _ = remote_planar.reset(seed=5)
     p_l, _ = local_planar.reset(seed=5)
@@ -79,11 +79,10 @@ def test_lockstep_full_episode_over_the_bus_matches_in_process(bus, start_servic
         l = local.step(a)
         assert r[0].tobytes() == l[0].tobytes(), f"observation differs at step {steps}"
         assert r[1:4] == l[1:4]
-        assert r[4]["reward_terms"] == l[4]["reward_terms"]
-        assert r[4]["wheel_deg"] == l[4]["wheel_deg"] and r[4]["joints_rad"] == l[4]["joints_rad"]
+        assert step_info(r[4]) == step_info(l[4])        # every field of the typed contract, exactly
         b = rng.uniform(-0.03, 0.03, 3)          # interleave the other session
         pr, pl = remote_planar.step(b), local_planar.step(b)
-        assert pr[0].tobytes() == pl[0].tobytes() and pr[1] == pl[1]
+        assert pr[0].tobytes() == pl[0].tobytes() and pr[1] == pl[1] and step_info(pr[4]) == step_info(pl[4])
         steps += 1
         if r[2] or r[3]:
             break
@@ -108,7 +107,8 @@ def test_lockstep_bad_requests_get_errors_and_the_service_keeps_going(bus, start
     reply = bus.call("tsc/sim/step", tsc.SimStepRequest(action=[float("nan")] * 6, session="s"))
     assert "NaN" in reply.error
     good = bus.call("tsc/sim/step", tsc.SimStepRequest(action=[0.01] * 6, session="s"))
-    assert not good.error and set(good.reward_terms) >= {"r1", "r2", "r3"}
+    assert not good.error and set(good.info.reward_terms) >= {"r1", "r2", "r3"}
+    assert good.info.step == 1 and len(good.info.theta_cmd_rad) == 6 and good.info.HasField("wheel_deg")
     s = status.wait_for(lambda m: m.counters.get("steps", 0) >= 1)
     assert s.counters["step_errors"] == 3 and s.counters["reset_errors"] == 3
     # lock-step shows the training twin (task, tf) but keeps exploration off tsc/twin/joints

@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 import twin.envs  # noqa: F401  registers the ids
 from twin import bhr, planar
+from twin.contract import StepInfo, step_info
 from twin.demo import Demo, load_csv, save_csv
 from twin.envs import BHR_ID, PLANAR_ID, BHRSteerEnv, PlanarTrackEnv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS, TABLE3_LIMITS_DEG
@@ -99,17 +100,17 @@ def test_joint_limits_hold_in_both_envs():
     for sign in (1.0, -1.0):
         for _ in range(60):
             _, _, _, _, info = env.step(sign * 10 * hi)   # beyond the bound: clipped
-        cmd = np.array(info["theta_cmd_rad"])
+        cmd = np.array(step_info(info).theta_cmd_rad)
         lo_hi = np.radians([TABLE3_LIMITS_DEG[j][0 if sign < 0 else 1] for j in BHR_JOINTS])
         np.testing.assert_allclose(cmd, lo_hi, atol=1e-12)
-        assert np.all(np.abs(np.array(info["joints_rad"]) - lo_hi) < math.radians(0.5))
-        assert abs(info["wheel_deg"]) <= 90.0
+        assert np.all(np.abs(np.array(step_info(info).joints_rad) - lo_hi) < math.radians(0.5))
+        assert abs(step_info(info).wheel_deg) <= 90.0
     p = PlanarTrackEnv("exp1_arc")
     p.reset(seed=0)
     for _ in range(300):
         _, _, _, _, info = p.step(np.full(3, 1.0))
-    assert np.all(np.array(info["joints_rad"]) <= math.pi + 1e-12)
-    assert np.allclose(np.diff(np.array([p.step(np.full(3, -1.0))[4]["joints_rad"] for _ in range(2)]), axis=0),
+    assert np.all(np.array(step_info(info).joints_rad) <= math.pi + 1e-12)
+    assert np.allclose(np.diff(np.array([step_info(p.step(np.full(3, -1.0))[4]).joints_rad for _ in range(2)]), axis=0),
                        -p.action_space.high)
 
 
@@ -164,8 +165,8 @@ def test_shipped_steer_demo_turns_the_servoed_twin(task):
     worst = 0.0
     for k in range(env.steps):
         _, _, _, _, info = env.step(ref[k] - np.array(env.theta_cmd))
-        worst = max(worst, info["palm_dist_left_m"] + info["palm_dist_right_m"])
-    assert abs(info["wheel_deg"] - t.target["wheel_deg"]) < 0.5
+        worst = max(worst, step_info(info).palm_dist_left_m + step_info(info).palm_dist_right_m)
+    assert abs(step_info(info).wheel_deg - t.target["wheel_deg"]) < 0.5
     assert worst < 0.01
 
 
@@ -195,7 +196,7 @@ def _rollout(env_id, seed, n, **kw):
     out = [obs]
     for _ in range(n):
         obs, r, te, tr, info = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-        out.append(np.r_[obs, r, te, tr, list(info["reward_terms"].values())])
+        out.append(np.r_[obs, r, te, tr, list(step_info(info).reward_terms.values())])
     return np.concatenate(out)
 
 
@@ -213,7 +214,7 @@ def test_envs_vectorise():
         v = gym.make_vec(env_id, num_envs=2, vectorization_mode="sync", tsc=True)
         obs, _ = v.reset(seed=3)
         obs2, r, te, tr, info = v.step(v.action_space.sample())
-        assert obs2.shape[0] == 2 and r.shape == (2,) and "reward_terms" in info
+        assert obs2.shape[0] == 2 and r.shape == (2,) and all(isinstance(si, StepInfo) for si in info["twin"])
         v.close()
 
 
@@ -221,20 +222,22 @@ def test_info_reports_every_term_and_task_figures():
     env = gym.make(BHR_ID, task="steer_left_30", tsc=True)
     env.reset(seed=0)
     _, r, _, _, info = env.step(np.zeros(6))
-    t = info["reward_terms"]
+    t = step_info(info).reward_terms
     assert set(t) >= {"r1", "r2", "r3"} and t["r3"] == t["r_p"]
     assert r == pytest.approx(t["r1"] + t["r2"] + t["r3"], abs=1e-12)
     assert t["r1"] == pytest.approx(-0.5 * 30.0, abs=1e-6)        # wheel at 0, target 30 deg
     assert t["r2"] == pytest.approx(-0.5 * math.log(100 * 0.001))  # palms on the grips: the floor
     for k in ("wheel_deg", "palm_dist_left_m", "palm_dist_right_m"):
-        assert isinstance(info[k], float)
-    assert len(info["joints_rad"]) == 6
+        assert isinstance(getattr(step_info(info), k), float)
+    assert len(step_info(info).joints_rad) == 6
     p = gym.make(PLANAR_ID, tsc=False)
     p.reset(seed=0)
     _, r, _, _, info = p.step(np.zeros(3))
-    assert set(info["reward_terms"]) == {"r_o", "r_d", "r_p"} and info["reward_terms"]["r_p"] == 0.0
-    assert {"fingertip", "target", "track_point", "joints_rad"} <= set(info)
-    assert r == pytest.approx(info["reward_terms"]["r_o"] + info["reward_terms"]["r_d"])
+    assert set(step_info(info).reward_terms) == {"r_o", "r_d", "r_p"} and step_info(info).reward_terms["r_p"] == 0.0
+    si = step_info(info)
+    assert len(si.fingertip) == len(si.target) == 2 and si.track_point == 0 and len(si.joints_rad) == 3
+    assert si.wheel_deg is None and si.palm_dist_m is None          # figures exp1 has not
+    assert r == pytest.approx(step_info(info).reward_terms["r_o"] + step_info(info).reward_terms["r_d"])
 
 
 def test_planar_track_points_advance_on_dwell():
@@ -247,10 +250,10 @@ def test_planar_track_points_advance_on_dwell():
         goal = env.track.demo_rad[min(k, env.K - 1)]
         obs, r, te, tr, info = env.step(goal - env.theta)
         steps += 1
-        k_seen.append(info["track_point"])
+        k_seen.append(step_info(info).track_point)
         if te:
             break
-    assert info["points_reached"] == 50
+    assert step_info(info).points_reached == 50
     assert obs[-1] in (0.0, 1.0) and steps < 50 * 400
     assert sorted(set(k_seen)) == list(range(50))
 
@@ -283,18 +286,18 @@ def test_tsc_wrapper_adds_r_p_against_the_resampled_demo(tmp_path):
     _, _, _, _, info = env.step(a)
     err = np.abs(np.degrees(a - ref[0]))
     expected = -2.0 * math.log(max(0.1, float(np.dot([1, 2, 1, 1, 1, 1], err)) / 6))
-    assert info["reward_terms"]["r3"] == pytest.approx(expected, rel=1e-12)
+    assert step_info(info).reward_terms["r3"] == pytest.approx(expected, rel=1e-12)
     _, _, _, _, info = env.step(a)
     err = np.abs(np.degrees(2 * a - ref[1]))
-    assert info["reward_terms"]["r3"] == pytest.approx(-2.0 * math.log(float(np.dot([1, 2, 1, 1, 1, 1], err)) / 6))
+    assert step_info(info).reward_terms["r3"] == pytest.approx(-2.0 * math.log(float(np.dot([1, 2, 1, 1, 1, 1], err)) / 6))
     # the exp1 default demo is the noisy B-spline, one sample per track point, eq. 6a
     p = gym.make(PLANAR_ID, tsc=True)
     p.reset(seed=0)
     wrapper = _tsc_layer(p)
     assert wrapper.reference.shape == (50, 3) and wrapper.error == "square"
     _, _, _, _, info = p.step(np.zeros(3))
-    e2 = np.degrees(np.array(info["theta_cmd_rad"]) - wrapper.reference[0]) ** 2
-    assert info["reward_terms"]["r_p"] == pytest.approx(-0.1 * math.log(max(0.1, e2.mean())))
+    e2 = np.degrees(np.array(step_info(info).theta_cmd_rad) - wrapper.reference[0]) ** 2
+    assert step_info(info).reward_terms["r_p"] == pytest.approx(-0.1 * math.log(max(0.1, e2.mean())))
 
 
 # ---- tasks are data ---------------------------------------------------------------------
@@ -309,7 +312,7 @@ def test_a_new_task_is_a_file_not_code(tmp_path):
     env = gym.make(BHR_ID, task=str(path), tsc=True)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(6))
-    assert info["target_wheel_deg"] == -20.0 and info["reward_terms"]["r1"] == pytest.approx(-20.0, abs=1e-6)
+    assert step_info(info).target_wheel_deg == -20.0 and step_info(info).reward_terms["r1"] == pytest.approx(-20.0, abs=1e-6)
     arc = json.loads(load_task("exp1_arc").path.read_text())
     arc["world_config"]["via_points"] = [[6, 140.0, 0.40], [15, 90.0, 0.42], [24, 40.0, 0.40]]
     arc["target"]["n_points"] = 30

@@ -8,18 +8,21 @@ Common make kwargs: task (name in twin/tasks/ or a path), tsc (add the TSC rewar
 demo (a twin.demo.Demo, a .demo.pb or a .csv path; None: the task's default demonstration),
 tsc_lambda / tsc_eta / tsc_eps (override the task's λ, η and ε), render_mode (None or "rgb_array").
 
+`info["twin"]` is a typed twin.contract.StepInfo (joints, eq. 7's commanded angles, the demo
+index, reward terms and the task figures); `twin.contract.step_info(info)` returns it.
+
 Actions are joint-angle increments in RADIANS per step (eq. 7), bounded by the task's
 `episode.max_step_deg` (2° by default: Box(-0.0349, 0.0349)); the commanded angle θ = Σ a is
 clipped to the joint limits. Observations are float64 (so a remote twin is bit-identical).
 
 BHRSteer-v0 (exp2). obs (10): six joint angles (rad, measured), wheel angle (rad), l_l, l_r (m),
 step / steps. Arms are position-servoed in MuJoCo for one control period (0.125 s) per step; the
-wheel follows the palms (twin.bhr). reward = r1 + r2 (+ r3 with tsc):
+wheel follows the palms (twin.bhr). reward = r1 + r2 (+ r3 with tsc), eqs. 13-15 (twin/rewards.py):
     r1 = -α |θs - θt| (degrees),  r2 = -β ln(100 max(l_l + l_r, dist_floor_m)).
 The episode is truncated after `episode.steps` steps (200); it never terminates early.
 
 PlanarTrack-v0 (exp1). obs (13, the paper's state): A, B, C (m), T-A, T-B, T-C (m), I (1 when C
-is on the target). reward = r_o + r_d (+ r_p with tsc): r_o = -distance_coef |C - T| / reach,
+is on the target). reward = r_o + r_d (+ r_p with tsc), eq. 8 (twin/rewards.py): r_o = -distance_coef |C - T| / reach,
 r_d = dwell_reward while C is within on_target_radius_m of T. A track point is done after
 dwell_steps consecutive steps on it or max_steps_per_point steps; the episode terminates after
 the last point. The arm is kinematic (as the paper's own Python script); MuJoCo gives the poses.
@@ -37,15 +40,21 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from twin import bhr, planar
+from twin import bhr, planar, rewards
+from twin.contract import StepInfo, make_info
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 from twin.task import Task, load_task
 from twin.tsc import TSCReward, resolve_demo
 
-# Gymnasium ids (namespace "tsc"), not bus keys.
-TWIN_ENV_PREFIX = "tsc/"
-PLANAR_ID = TWIN_ENV_PREFIX + "PlanarTrack-v0"
-BHR_ID = TWIN_ENV_PREFIX + "BHRSteer-v0"
+# Gymnasium ids in the namespace "tsc" (env ids, not bus keys).
+GYM_NAMESPACE = "tsc"
+PLANAR_ID = "tsc/PlanarTrack-v0"
+BHR_ID = "tsc/BHRSteer-v0"
+
+
+def is_twin_env(env_id: str) -> bool:
+    """True for the twin's own envs (which take task/tsc/demo kwargs), False for gymnasium's."""
+    return env_id.partition("/")[0] == GYM_NAMESPACE and "/" in env_id
 
 
 def _config(cls, overrides: dict):
@@ -118,11 +127,11 @@ class BHRSteerEnv(_Renderable, gym.Env):
 
     def _info(self, terms: dict) -> dict:
         d = self.world.palm_distances()
-        return {"wheel_deg": math.degrees(self.world.wheel), "palm_dist_left_m": float(d[0]),
-                "palm_dist_right_m": float(d[1]), "joints_rad": self.world.joints.tolist(),
-                "theta_cmd_rad": self.theta_cmd.tolist(), "step": self.t,
-                "demo_index": max(0, self.t - 1), "sim_time_s": self.t * self.period_s,
-                "target_wheel_deg": math.degrees(self.target_rad), "reward_terms": terms}
+        return make_info(StepInfo(step=self.t, sim_time_s=self.t * self.period_s, joints_rad=self.world.joints,
+                                  theta_cmd_rad=self.theta_cmd, demo_index=max(0, self.t - 1), reward_terms=terms,
+                                  wheel_deg=math.degrees(self.world.wheel),
+                                  target_wheel_deg=math.degrees(self.target_rad),
+                                  palm_dist_left_m=float(d[0]), palm_dist_right_m=float(d[1])))
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -141,15 +150,14 @@ class BHRSteerEnv(_Renderable, gym.Env):
         a = np.asarray(action, dtype=np.float64).reshape(6)
         if not math.isfinite(float(a.sum())):   # any NaN or inf makes the sum non-finite
             raise ValueError(f"action contains NaN or inf: {action}")
-        a = np.clip(a, -self.max_step, self.max_step)
-        self.theta_cmd = np.clip(self.theta_cmd + a, self.world.lo, self.world.hi)
+        self.theta_cmd = rewards.accumulate_action(self.theta_cmd, a, self.max_step, self.world.lo, self.world.hi)
         self.world.step_servo(self.theta_cmd, self.n_substeps)
         self.t += 1
         d = self.world.palm_distances()
-        r1 = -self.alpha * abs(math.degrees(self.world.wheel - self.target_rad))
-        r2 = -self.beta * math.log(100.0 * max(float(d.sum()), self.dist_floor))
-        terms = {"r1": r1, "r2": r2, "r3": 0.0, "r_p": 0.0}
-        return self._obs(), r1 + r2, False, self.t >= self.steps, self._info(terms)
+        r1 = rewards.wheel_reward(self.world.wheel, self.target_rad, self.alpha)          # eq. 14
+        r2 = rewards.palm_reward(float(d[0]), float(d[1]), self.beta, self.dist_floor)    # eq. 15
+        terms = {"r1": r1, "r2": r2, "r3": 0.0, "r_p": 0.0}      # r3 / r_p: the TSC wrapper fills them
+        return self._obs(), rewards.exp2_reward(r1, r2), False, self.t >= self.steps, self._info(terms)
 
 
 class PlanarTrackEnv(_Renderable, gym.Env):
@@ -210,9 +218,10 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         return obs
 
     def _info(self, abc, target, terms, point) -> dict:
-        return {"fingertip": abc[2].tolist(), "target": target.tolist(), "track_point": point,
-                "joints_rad": self.theta.tolist(), "theta_cmd_rad": self.theta.tolist(), "demo_index": point,
-                "step": self.t, "points_reached": self.reached, "reward_terms": terms}
+        # kinematic arm: the measured joints are the commanded ones
+        return make_info(StepInfo(step=self.t, sim_time_s=0.0, joints_rad=self.theta, theta_cmd_rad=self.theta,
+                                  demo_index=point, reward_terms=terms, fingertip=abc[2], target=target,
+                                  track_point=point, points_reached=self.reached))
 
     def _place_target(self) -> None:
         tgt = self.track.points[min(self.k, self.K - 1)]
@@ -234,13 +243,13 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         a = np.asarray(action, dtype=np.float64).reshape(3)
         if not math.isfinite(float(a.sum())):   # any NaN or inf makes the sum non-finite
             raise ValueError(f"action contains NaN or inf: {action}")
-        self.theta = np.clip(self.theta + np.clip(a, -self.max_step, self.max_step), self.lo, self.hi)
+        self.theta = rewards.accumulate_action(self.theta, a, self.max_step, self.lo, self.hi)   # eq. 7
         abc, target = self._pose()
         dist = math.hypot(abc[2, 0] - target[0], abc[2, 1] - target[1])
         on = dist < self.radius
         self.dwell = self.dwell + 1 if on else 0
-        r_o = -self.distance_coef * dist / self.reach
-        r_d = self.dwell_reward if on else 0.0
+        r_o = rewards.distance_reward(dist, self.reach, self.distance_coef)     # eq. 8
+        r_d = rewards.dwell_reward(on, self.dwell_reward)                      # eq. 8
         point = self.k
         self.t += 1
         self.t_point += 1
@@ -253,7 +262,8 @@ class PlanarTrackEnv(_Renderable, gym.Env):
         terminated = self.k >= self.K
         target_next = self.track.points[min(self.k, self.K - 1)]
         obs = self._obs(abc, target_next, on)
-        return obs, r_o + r_d, terminated, False, self._info(abc, target, {"r_o": r_o, "r_d": r_d, "r_p": 0.0}, point)
+        return (obs, rewards.exp1_reward(r_o, r_d), terminated, False,
+                self._info(abc, target, {"r_o": r_o, "r_d": r_d, "r_p": 0.0}, point))
 
 
 # ---- factories behind the registered ids --------------------------------------------------

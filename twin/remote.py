@@ -10,9 +10,11 @@ with `call(request) -> reply` (services.bus.Bus is one).
         obs, info = env.reset(seed=0)
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
-Every make kwarg travels as JSON (options_json), so a `demo` must be a path the sim host can
-read. Observations and rewards are float64 on both sides: a remote rollout is bit-identical to
-an in-process one with the same seed and actions. Each RemoteEnv has its own session on the
+Make kwargs travel as JSON (options_json), except a `demo` given as a twin.demo.Demo, which
+travels as the tsc.Demonstration itself (a demo given as a path must be readable on the sim
+host). The replies are typed (tsc.TwinStepInfo -> twin.contract.StepInfo in info["twin"], the
+spaces as tsc.TwinEnvSpec); observations, rewards and every figure are float64 on both sides: a
+remote rollout is bit-identical to an in-process one with the same seed and actions. Each RemoteEnv has its own session on the
 service (its own env there), so several agents can share one sim service.
 
 The spaces come from the service: the constructor sends one reset (no seed) to learn them.
@@ -30,6 +32,8 @@ from gymnasium import spaces
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from twin.contract import EnvSpec, StepInfo, make_info
+from twin.demo import Demo
 
 
 class RemoteEnv(gym.Env):
@@ -46,6 +50,7 @@ class RemoteEnv(gym.Env):
         self.control_period_s = None
         self.start_joints_rad = None
         self._spaces_known = False
+        self._demo_cache: tuple[Demo, tsc.Demonstration] | None = None
         self._wait_for_service(timeout)
         self.reset()  # learn the spaces from the service
 
@@ -63,23 +68,32 @@ class RemoteEnv(gym.Env):
 
     def _call_reset(self, seed, options) -> tuple[np.ndarray, dict]:
         kw = dict(self.make_kwargs)
+        demo = kw.pop("demo", None)
         if options:
             kw["reset_options"] = options
         req = tsc.SimResetRequest(env_id=self.env_id, seed=-1 if seed is None else int(seed), task=self.task,
-                                  options_json=json.dumps(kw), session=self.session)
+                                  session=self.session)
+        if isinstance(demo, Demo):
+            req.demo.CopyFrom(self._demo_msg(demo))    # the demonstration itself, no shared disk needed
+        elif demo is not None:
+            kw["demo"] = str(demo)                     # a path the sim host reads
+        req.options_json = json.dumps(kw)
         reply = self._reset_q.call(req)
         if reply.error:
             raise RuntimeError(f"sim reset of {self.env_id}: {reply.error}")
-        info = json.loads(reply.info_json)
-        sim = info.pop("_sim", {})
+        spec = EnvSpec.from_proto(reply.spec)
         if not self._spaces_known:
-            self.observation_space = spaces.Box(np.array(sim["obs_low"]), np.array(sim["obs_high"]), dtype=np.float64)
-            self.action_space = spaces.Box(np.array(sim["act_low"]), np.array(sim["act_high"]), dtype=np.float64)
+            self.observation_space = spaces.Box(spec.obs_low, spec.obs_high, dtype=np.float64)
+            self.action_space = spaces.Box(spec.act_low, spec.act_high, dtype=np.float64)
             self._spaces_known = True
-        self.control_period_s = sim.get("control_period_s")
-        start = sim.get("start_joints_rad")
-        self.start_joints_rad = np.array(start) if start else None
-        return np.array(reply.observation, dtype=np.float64), info
+        self.control_period_s = spec.control_period_s
+        self.start_joints_rad = spec.start_joints_rad
+        return np.array(reply.observation, dtype=np.float64), make_info(StepInfo.from_proto(reply.info))
+
+    def _demo_msg(self, demo: Demo) -> tsc.Demonstration:
+        if self._demo_cache is None or self._demo_cache[0] is not demo:
+            self._demo_cache = (demo, demo.to_proto())
+        return self._demo_cache[1]
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -92,5 +106,5 @@ class RemoteEnv(gym.Env):
         reply = self._step_q.call(req)
         if reply.error:
             raise RuntimeError(f"sim step of {self.env_id}: {reply.error}")
-        info = json.loads(reply.info_json)
-        return (np.array(reply.observation, dtype=np.float64), reply.reward, reply.terminated, reply.truncated, info)
+        return (np.array(reply.observation, dtype=np.float64), reply.reward, reply.terminated, reply.truncated,
+                make_info(StepInfo.from_proto(reply.info)))

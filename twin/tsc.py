@@ -3,15 +3,15 @@
     r_p = -λ ln( max(ε, (1/n) Σ η_i (θ_i - θ̂_i)²) )    eq. 6a / 12   (exp1, error "square")
     r_p = -λ ln( max(ε, (1/n) Σ η_i |θ_i - θ̂_i|) )     eq. 6b / 16   (exp2, error "abs")
 
-θ_i is the accumulated action of joint i (eq. 7: the commanded angle, `info["theta_cmd_rad"]`),
+θ_i is the accumulated action of joint i (eq. 7: the commanded angle, StepInfo.theta_cmd_rad),
 θ̂_i the demonstration resampled to the env's steps (exp2) or track points (exp1), indexed by
-`info["demo_index"]`: exp2 step t (1-based) meets sample t-1, so the episode's first step is
+StepInfo.demo_index: exp2 step t (1-based) meets sample t-1, so the episode's first step is
 compared with the demo's start and its last with the demo's end however long the take was;
 exp1 every step at track point k meets sample k. Errors are in DEGREES, as in the paper: r_p = 0 exactly when the mean
 (weighted) error is 1° (or 1 deg²) and rises sharply below that. ε (task `tsc.eps`, default 0.1,
 in deg or deg²) bounds the reward when the error is zero: r_p ≤ -λ ln ε (= 2.3 λ for ε = 0.1).
 
-The wrapper adds r_p to the reward and reports it in `info["reward_terms"]` as "r_p" (and as
+The wrapper adds r_p to the reward and reports it in StepInfo.reward_terms as "r_p" (and as
 "r3" for the BHR env, the paper's name there).
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from twin import demo as demo_format
+from twin.contract import step_info
 from twin.demo import Demo
 
 
@@ -65,9 +66,10 @@ class TSCReward(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        k = min(int(info["demo_index"]), len(self.reference) - 1)
-        r_p = tsc_reward(info["theta_cmd_rad"], self.reference[k], self.eta, self.lam, self.error, self.eps)
-        terms = info["reward_terms"]
+        si = step_info(info)
+        k = min(si.demo_index, len(self.reference) - 1)
+        r_p = tsc_reward(si.theta_cmd_rad, self.reference[k], self.eta, self.lam, self.error, self.eps)
+        terms = si.reward_terms
         terms["r_p"] = r_p
         if self.alias:
             terms[self.alias] = r_p

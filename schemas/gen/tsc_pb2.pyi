@@ -126,28 +126,87 @@ class TakeReply(_message.Message):
     def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., path: _Optional[str] = ..., samples: _Optional[int] = ...) -> None: ...
 
 class SimResetRequest(_message.Message):
-    __slots__ = ("env_id", "seed", "task", "options_json", "session")
+    __slots__ = ("env_id", "seed", "task", "options_json", "session", "demo")
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_JSON_FIELD_NUMBER: _ClassVar[int]
     SESSION_FIELD_NUMBER: _ClassVar[int]
+    DEMO_FIELD_NUMBER: _ClassVar[int]
     env_id: str
     seed: int
     task: str
     options_json: str
     session: str
-    def __init__(self, env_id: _Optional[str] = ..., seed: _Optional[int] = ..., task: _Optional[str] = ..., options_json: _Optional[str] = ..., session: _Optional[str] = ...) -> None: ...
+    demo: Demonstration
+    def __init__(self, env_id: _Optional[str] = ..., seed: _Optional[int] = ..., task: _Optional[str] = ..., options_json: _Optional[str] = ..., session: _Optional[str] = ..., demo: _Optional[_Union[Demonstration, _Mapping]] = ...) -> None: ...
+
+class TwinStepInfo(_message.Message):
+    __slots__ = ("step", "sim_time_s", "joints_rad", "theta_cmd_rad", "demo_index", "reward_terms", "wheel_deg", "target_wheel_deg", "palm_dist_left_m", "palm_dist_right_m", "fingertip", "target", "track_point", "points_reached")
+    class RewardTermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
+    JOINTS_RAD_FIELD_NUMBER: _ClassVar[int]
+    THETA_CMD_RAD_FIELD_NUMBER: _ClassVar[int]
+    DEMO_INDEX_FIELD_NUMBER: _ClassVar[int]
+    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_DEG_FIELD_NUMBER: _ClassVar[int]
+    TARGET_WHEEL_DEG_FIELD_NUMBER: _ClassVar[int]
+    PALM_DIST_LEFT_M_FIELD_NUMBER: _ClassVar[int]
+    PALM_DIST_RIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    FINGERTIP_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    TRACK_POINT_FIELD_NUMBER: _ClassVar[int]
+    POINTS_REACHED_FIELD_NUMBER: _ClassVar[int]
+    step: int
+    sim_time_s: float
+    joints_rad: _containers.RepeatedScalarFieldContainer[float]
+    theta_cmd_rad: _containers.RepeatedScalarFieldContainer[float]
+    demo_index: int
+    reward_terms: _containers.ScalarMap[str, float]
+    wheel_deg: float
+    target_wheel_deg: float
+    palm_dist_left_m: float
+    palm_dist_right_m: float
+    fingertip: _containers.RepeatedScalarFieldContainer[float]
+    target: _containers.RepeatedScalarFieldContainer[float]
+    track_point: int
+    points_reached: int
+    def __init__(self, step: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., joints_rad: _Optional[_Iterable[float]] = ..., theta_cmd_rad: _Optional[_Iterable[float]] = ..., demo_index: _Optional[int] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., wheel_deg: _Optional[float] = ..., target_wheel_deg: _Optional[float] = ..., palm_dist_left_m: _Optional[float] = ..., palm_dist_right_m: _Optional[float] = ..., fingertip: _Optional[_Iterable[float]] = ..., target: _Optional[_Iterable[float]] = ..., track_point: _Optional[int] = ..., points_reached: _Optional[int] = ...) -> None: ...
+
+class TwinEnvSpec(_message.Message):
+    __slots__ = ("obs_low", "obs_high", "act_low", "act_high", "control_period_s", "start_joints_rad")
+    OBS_LOW_FIELD_NUMBER: _ClassVar[int]
+    OBS_HIGH_FIELD_NUMBER: _ClassVar[int]
+    ACT_LOW_FIELD_NUMBER: _ClassVar[int]
+    ACT_HIGH_FIELD_NUMBER: _ClassVar[int]
+    CONTROL_PERIOD_S_FIELD_NUMBER: _ClassVar[int]
+    START_JOINTS_RAD_FIELD_NUMBER: _ClassVar[int]
+    obs_low: _containers.RepeatedScalarFieldContainer[float]
+    obs_high: _containers.RepeatedScalarFieldContainer[float]
+    act_low: _containers.RepeatedScalarFieldContainer[float]
+    act_high: _containers.RepeatedScalarFieldContainer[float]
+    control_period_s: float
+    start_joints_rad: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, obs_low: _Optional[_Iterable[float]] = ..., obs_high: _Optional[_Iterable[float]] = ..., act_low: _Optional[_Iterable[float]] = ..., act_high: _Optional[_Iterable[float]] = ..., control_period_s: _Optional[float] = ..., start_joints_rad: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class SimResetReply(_message.Message):
-    __slots__ = ("observation", "info_json", "error")
+    __slots__ = ("observation", "error", "info", "spec")
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
-    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    INFO_FIELD_NUMBER: _ClassVar[int]
+    SPEC_FIELD_NUMBER: _ClassVar[int]
     observation: _containers.RepeatedScalarFieldContainer[float]
-    info_json: str
     error: str
-    def __init__(self, observation: _Optional[_Iterable[float]] = ..., info_json: _Optional[str] = ..., error: _Optional[str] = ...) -> None: ...
+    info: TwinStepInfo
+    spec: TwinEnvSpec
+    def __init__(self, observation: _Optional[_Iterable[float]] = ..., error: _Optional[str] = ..., info: _Optional[_Union[TwinStepInfo, _Mapping]] = ..., spec: _Optional[_Union[TwinEnvSpec, _Mapping]] = ...) -> None: ...
 
 class SimStepRequest(_message.Message):
     __slots__ = ("action", "session")
@@ -158,29 +217,20 @@ class SimStepRequest(_message.Message):
     def __init__(self, action: _Optional[_Iterable[float]] = ..., session: _Optional[str] = ...) -> None: ...
 
 class SimStepReply(_message.Message):
-    __slots__ = ("observation", "reward", "terminated", "truncated", "info_json", "reward_terms", "error")
-    class RewardTermsEntry(_message.Message):
-        __slots__ = ("key", "value")
-        KEY_FIELD_NUMBER: _ClassVar[int]
-        VALUE_FIELD_NUMBER: _ClassVar[int]
-        key: str
-        value: float
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    __slots__ = ("observation", "reward", "terminated", "truncated", "error", "info")
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
-    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
-    REWARD_TERMS_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    INFO_FIELD_NUMBER: _ClassVar[int]
     observation: _containers.RepeatedScalarFieldContainer[float]
     reward: float
     terminated: bool
     truncated: bool
-    info_json: str
-    reward_terms: _containers.ScalarMap[str, float]
     error: str
-    def __init__(self, observation: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., info_json: _Optional[str] = ..., reward_terms: _Optional[_Mapping[str, float]] = ..., error: _Optional[str] = ...) -> None: ...
+    info: TwinStepInfo
+    def __init__(self, observation: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., error: _Optional[str] = ..., info: _Optional[_Union[TwinStepInfo, _Mapping]] = ...) -> None: ...
 
 class TwinTask(_message.Message):
     __slots__ = ("task", "sim_time_s", "episode", "step", "wheel_rad", "wheel_target_rad", "palm_dist_left_m", "palm_dist_right_m", "fingertip_x", "fingertip_y", "target_x", "target_y", "track_point", "reward_terms", "mode", "plan_name", "plan_points", "max_palm_dist_m", "clamped_points", "joints_rad", "wheel_final_error_rad")

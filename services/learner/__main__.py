@@ -89,14 +89,14 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, arg
     run = f"learner-{safe_name(demo.name)}"
     run_dir = Path(args.run_dir) / safe_name(demo.name)
     run_dir.mkdir(parents=True, exist_ok=True)
-    # In-process envs get the Demo itself; a remote sim gets the copy on disk (its own process reads it).
+    # The envs get the Demo itself (a remote sim with the reset request); cfg.demo names the copy on
+    # disk for the checkpoint's record of what this run trained on.
     cfg = cfg.replace(demo=str(demo_path))
     if args.budget_steps:
         steps_per_episode = cfg.max_episode_steps or 200
         cfg = cfg.replace(episodes=max(1, math.ceil(args.budget_steps / steps_per_episode)))
     specs = agent_specs(cfg, variants=("tsc",))
-    envs = [make_env(cfg, True, bus if args.remote_sim else None, None if args.remote_sim else demo)
-            for _ in specs]
+    envs = [make_env(cfg, True, bus if args.remote_sim else None, demo) for _ in specs]
     step_pub, ep_pub = bus.publisher(topics.LEARNER_STEP), bus.publisher(topics.LEARNER_EPISODE)
     t0 = [time.perf_counter(), 0]
 

@@ -25,7 +25,8 @@ import torch
 
 from services.learner.config import LearnerConfig
 from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
-from twin.envs import TWIN_ENV_PREFIX  # importing twin.envs registers the twin's gymnasium ids
+from twin.contract import INFO_KEY, StepInfo
+from twin.envs import is_twin_env  # importing twin.envs registers the twin's gymnasium ids
 from twin.remote import RemoteEnv
 
 log = logging.getLogger("tsc.learner")
@@ -66,7 +67,7 @@ def env_kwargs(cfg: LearnerConfig, tsc: bool, demo=None) -> dict:
     `demo` (a twin.demo.Demo in hand) wins over cfg.demo (a file); the TSC settings left at None
     in the config keep the task file's values.
     """
-    if not cfg.env_id.startswith(TWIN_ENV_PREFIX):
+    if not is_twin_env(cfg.env_id):
         return {}
     kw: dict = {"tsc": tsc}
     if cfg.task:
@@ -104,7 +105,7 @@ class EpisodeRecord:
     steps: int
     wall_s: float              # wall time of this episode (the whole batch shares the clock)
     total_steps: int           # agent's env steps so far
-    reward_terms: dict = field(default_factory=dict)   # per-episode sums of info["reward_terms"]
+    reward_terms: dict = field(default_factory=dict)   # per-episode sums of StepInfo.reward_terms
     final_info: dict = field(default_factory=dict)     # scalar task figures at the last step
 
     @property
@@ -112,15 +113,20 @@ class EpisodeRecord:
         return self.episode_return / max(self.steps, 1)
 
 
+def twin_info(info: dict) -> StepInfo | None:
+    """The twin's typed step info, None for a non-twin env (gymnasium's Pendulum)."""
+    return info.get(INFO_KEY)
+
+
 def scalar_info(info: dict) -> dict:
     """The task figures worth keeping from an env's info (exp2: wheel angle, palm distances)."""
-    out = {}
-    for k in ("wheel_deg", "palm_dist_left_m", "palm_dist_right_m", "track_point", "points_reached"):
-        if k in info and np.isscalar(info[k]):
-            out[k] = float(info[k])
-    if "palm_dist_left_m" in out and "palm_dist_right_m" in out:
-        out["palm_dist_m"] = out["palm_dist_left_m"] + out["palm_dist_right_m"]
-    return out
+    si = twin_info(info)
+    return {} if si is None else si.figures()
+
+
+def reward_terms(info: dict) -> dict:
+    si = twin_info(info)
+    return {} if si is None else si.reward_terms
 
 
 class Progress:
@@ -283,7 +289,7 @@ class Trainer:
             for i in np.flatnonzero(active):
                 o, r, te, tr, info = self.envs[i].step(action[i])
                 next_obs[i], rew[i], term[i], ended[i] = np.ravel(o), r, te, te or tr
-                for k, v in (info.get("reward_terms") or {}).items():
+                for k, v in reward_terms(info).items():
                     ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
                 last_info[i] = info
             self.replay.add(active, obs, action, rew * cfg.reward_scale, next_obs, term)
@@ -299,7 +305,7 @@ class Trainer:
             if self.on_step is not None and self.global_step % self.step_every == 0:
                 for i in np.flatnonzero(active):
                     self.on_step(i, int(self.total_steps[i]), float(rew[i]),
-                                 dict(last_info[i].get("reward_terms") or {}), float(closs[i]), float(aloss[i]))
+                                 dict(reward_terms(last_info[i])), float(closs[i]), float(aloss[i]))
             for i in np.flatnonzero(ended):
                 now = time.perf_counter()
                 rec = EpisodeRecord(agent=int(i), label=self.specs[i].label, seed=self.specs[i].seed,
@@ -353,8 +359,9 @@ class Trainer:
                 obs[i] = np.ravel(o)
                 out[i]["rewards"].append(float(r))
                 out[i]["actions"].append(action[i].tolist())
-                if "joints_rad" in info:
-                    out[i]["joints_rad"].append(np.asarray(info["joints_rad"], dtype=float).tolist())
+                si = twin_info(info)
+                if si is not None:
+                    out[i]["joints_rad"].append(list(si.joints_rad))
                 out[i]["info"].append(scalar_info(info))
                 if te or tr:
                     running[i] = False

@@ -15,16 +15,18 @@ tsc/sim/status once a second.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import Counter
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.sim.server import LockStep, Mirror, PlanCheck, TwinPublisher
 from twin.task import available, load_task
 
 
-def main(args: argparse.Namespace) -> None:
+def main(args: argparse.Namespace) -> int:
     setup_logging("sim", args.verbose)
     task = load_task(args.task)
     if task.world != "bhr":
@@ -34,17 +36,17 @@ def main(args: argparse.Namespace) -> None:
         bus.install_signal_handlers()
         out = TwinPublisher(bus, args.publish_hz)
         lockstep = LockStep(bus, out, counters, publish_joints=args.lockstep_joints)
-        bus.serve("tsc/sim/reset", lockstep.reset)
-        bus.serve("tsc/sim/step", lockstep.step)
+        bus.serve(topics.SIM_RESET, lockstep.reset)
+        bus.serve(topics.SIM_STEP, lockstep.step)
         mirror = None
         if not args.no_mirror:
             mirror = Mirror(bus, out, task, counters)
-            bus.subscribe("tsc/shelf/joints", mirror.on_joints)
+            bus.subscribe(topics.SHELF_JOINTS, mirror.on_joints)
         plans = None
         if not args.no_plan:
             plans = PlanCheck(bus, out, task, counters, args.plan_speed)
-            bus.subscribe("tsc/plan/trajectory", plans.on_plan)
-        status = bus.publisher("tsc/sim/status")
+            bus.subscribe(topics.PLAN, plans.on_plan)
+        status = bus.publisher(topics.SIM_STATUS)
         if mirror is not None:
             mirror.publish_if_dirty()   # the zero pose at once, so a viewer has a twin to draw
         print(f"sim: ready (lock-step tsc/sim/{{reset,step}}, mirror {'off' if mirror is None else 'on'}, "
@@ -69,9 +71,10 @@ def main(args: argparse.Namespace) -> None:
         if plans is not None:
             plans.stop()
         print(f"sim: stopped; counters {dict(counters)}", flush=True)
+    return 0
 
 
-if __name__ == "__main__":
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="steer_left_30",
@@ -92,4 +95,8 @@ if __name__ == "__main__":
     ap.add_argument("--no-plan", action="store_true", help="do not play tsc/plan/trajectory")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)
-    main(ap.parse_args())
+    return ap
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))

@@ -7,6 +7,7 @@ action length, NaN angles, malformed plans) is answered with an error / logged a
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -19,30 +20,22 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-import twin.envs  # noqa: F401  registers tsc/PlanarTrack-v0 and tsc/BHRSteer-v0
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus
+from twin import bhr as bhr_world
 from twin import foxglove as fx
+from twin import rewards
 from twin.bhr import BHRWorld
-from twin.envs import BHRSteerEnv, PlanarTrackEnv, _config
+from twin.contract import EnvSpec, step_info
+from twin.demo import Demo
+# importing twin.envs registers tsc/PlanarTrack-v0 and tsc/BHRSteer-v0 with gymnasium
+from twin.envs import BHR_ID, PLANAR_ID, BHRSteerEnv, PlanarTrackEnv, _config, is_twin_env
 from twin.robot import BHR_JOINTS
 from twin.plan_check import PlanRejected, validate_plan, validate_sample
 from twin.task import Task, TaskError
-from twin import bhr as bhr_world
 
 log = logging.getLogger("tsc.sim")
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    return str(o)
-
-
-# info dicts are fresh trees of lists and floats: no cycles to look for on the hot path
-_INFO_JSON = json.JSONEncoder(default=_jsonable, check_circular=False)
 
 
 def _geometry_signature(model: mujoco.MjModel) -> bytes:
@@ -56,10 +49,10 @@ class TwinPublisher:
     def __init__(self, bus: Bus, publish_hz: float):
         self.bus = bus
         self.period = 1.0 / publish_hz if publish_hz > 0 else 0.0
-        self.joints = bus.publisher("tsc/twin/joints")
-        self.tf = bus.publisher("tsc/twin/tf")
-        self.task = bus.publisher("tsc/twin/task")
-        self.scene = bus.publisher("tsc/twin/scene")
+        self.joints = bus.publisher(topics.TWIN_JOINTS)
+        self.tf = bus.publisher(topics.TWIN_TF)
+        self.task = bus.publisher(topics.TWIN_TASK)
+        self.scene = bus.publisher(topics.TWIN_SCENE)
         self._model: mujoco.MjModel | None = None
         self._bodies: list[int] = []
         self._scene_msg = None
@@ -102,8 +95,9 @@ def bhr_task_msg(world: BHRWorld, task: Task, mode: str, **fields) -> tsc.TwinTa
     d = world.palm_distances()
     target = math.radians(float(task.target["wheel_deg"]))
     rw = task.reward
-    r1 = -float(rw.get("alpha", 0.5)) * abs(math.degrees(world.wheel - target))
-    r2 = -float(rw.get("beta", 0.5)) * math.log(100.0 * max(float(d.sum()), float(rw.get("dist_floor_m", 1e-3))))
+    r1 = rewards.wheel_reward(world.wheel, target, float(rw.get("alpha", 0.5)))                  # eq. 14
+    r2 = rewards.palm_reward(float(d[0]), float(d[1]), float(rw.get("beta", 0.5)),
+                             float(rw.get("dist_floor_m", 1e-3)))                               # eq. 15
     msg = tsc.TwinTask(task=task.name, wheel_rad=world.wheel, wheel_target_rad=target, palm_dist_left_m=float(d[0]),
                        palm_dist_right_m=float(d[1]), mode=mode, joints_rad=world.joints.tolist(), **fields)
     msg.reward_terms.update({"r1": r1, "r2": r2})
@@ -132,7 +126,6 @@ class LockStep:
         self.sessions: OrderedDict[str, Session] = OrderedDict()   # least recently reset first
         self.max_sessions = max_sessions
         self._lock = threading.Lock()
-        self._empty_terms: dict = {}
 
     def reset(self, req: tsc.SimResetRequest) -> tsc.SimResetReply:
         try:
@@ -142,9 +135,13 @@ class LockStep:
             reset_options = kwargs.pop("reset_options", None)
             if req.task:
                 kwargs["task"] = req.task
-            if not req.env_id.startswith("tsc/"):
-                raise ValueError(f"env_id {req.env_id!r} is not a twin env (tsc/PlanarTrack-v0, tsc/BHRSteer-v0)")
+            if not is_twin_env(req.env_id):
+                raise ValueError(f"env_id {req.env_id!r} is not a twin env ({PLANAR_ID}, {BHR_ID})")
             key = req.env_id + json.dumps(kwargs, sort_keys=True)
+            if req.HasField("demo"):
+                # the demonstration itself came with the request: same content, same env
+                key += hashlib.sha256(req.demo.SerializeToString(deterministic=True)).hexdigest()
+                kwargs["demo"] = Demo.from_proto(req.demo)
             with self._lock:
                 s = self.sessions.get(req.session)
                 if s is None or s.key != key:
@@ -162,16 +159,12 @@ class LockStep:
                 obs, info = s.env.reset(seed=None if req.seed < 0 else int(req.seed), options=reset_options)
                 s.episode += 1
                 s.step = 0
-                u = s.env.unwrapped
-                info["_sim"] = {"obs_low": u.observation_space.low.tolist(),
-                                "obs_high": u.observation_space.high.tolist(),
-                                "act_low": u.action_space.low.tolist(), "act_high": u.action_space.high.tolist(),
-                                "control_period_s": getattr(u, "control_period_s", None),
-                                "start_joints_rad": np.asarray(getattr(u, "start_joints_rad", [])).tolist()}
                 self.counters["resets"] += 1
                 self._publish(s, info, force=True)
-            return tsc.SimResetReply(observation=np.asarray(obs, dtype=np.float64).tolist(),
-                                     info_json=json.dumps(info, default=_jsonable))
+            reply = tsc.SimResetReply(observation=np.asarray(obs, dtype=np.float64).tolist())
+            step_info(info).to_proto(reply.info)
+            EnvSpec.of(s.env).to_proto(reply.spec)
+            return reply
         except (ValueError, KeyError, TypeError, OSError, TaskError, gym.error.Error) as e:
             self.counters["reset_errors"] += 1
             self.bus.log(logging.WARNING, f"sim/reset rejected ({req.env_id!r}, task {req.task!r}): {e}")
@@ -198,13 +191,14 @@ class LockStep:
             if self.out.due():
                 self._publish(s, info)
         reply = tsc.SimStepReply(observation=obs.tolist(), reward=float(reward), terminated=bool(terminated),
-                                 truncated=bool(truncated), info_json=_INFO_JSON.encode(info))
-        reply.reward_terms.update(info.get("reward_terms", self._empty_terms))
+                                 truncated=bool(truncated))
+        step_info(info).to_proto(reply.info)
         return reply
 
     def _publish(self, s: Session, info: dict, force: bool = False) -> None:
         u = s.env.unwrapped
-        terms = info.get("reward_terms", {})
+        si = step_info(info)
+        terms = si.reward_terms
         if isinstance(u, BHRSteerEnv):
             msg = bhr_task_msg(u.world, u.task, "lockstep", episode=s.episode, step=s.step,
                                sim_time_s=s.step * u.period_s)
@@ -212,10 +206,10 @@ class LockStep:
             msg.reward_terms.update(terms)
             self.out.publish(u.model, u.data, u.joint_names, u.world.joints, msg, self.publish_joints)
         elif isinstance(u, PlanarTrackEnv):
-            tip, target = info["fingertip"], info["target"]
+            tip, target = si.fingertip, si.target
             msg = tsc.TwinTask(task=u.task.name, episode=s.episode, step=s.step, fingertip_x=tip[0],
                                fingertip_y=tip[1], target_x=target[0], target_y=target[1],
-                               track_point=int(info["track_point"]), mode="lockstep", joints_rad=list(u.theta))
+                               track_point=int(si.track_point), mode="lockstep", joints_rad=list(u.theta))
             msg.reward_terms.update(terms)
             self.out.publish(u.model, u.data, u.joint_names, u.theta, msg, self.publish_joints)
 
