@@ -17,11 +17,7 @@ from twin import bhr, planar
 from twin.demo import Demo, save_csv
 from twin.robot import BHR_JOINTS
 from twin.task import DEMO_CSV_DIR
-
-
-def minimum_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
+from twin.trajectory import minimum_jerk
 
 
 def steer_demo(wheel_deg: float, name: str, hold_s: float = 0.5, turn_s: float = 4.0, dt: float = 0.02,

@@ -46,6 +46,7 @@ from scipy.interpolate import make_interp_spline
 from services.bus import setup_logging
 from services.shelf import protocol
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.trajectory import minimum_jerk as min_jerk
 
 log = logging.getLogger("tsc.shelf.emulator")
 
@@ -219,14 +220,9 @@ def placeholder_steer_left(n: int = 61, duration_s: float = 3.0) -> tuple[list[s
     """
     t = np.linspace(0.0, duration_s, n)
     s = t / duration_s
-    mj = 10 * s**3 - 15 * s**4 + 6 * s**5  # minimum-jerk 0 -> 1
+    mj = min_jerk(s)
     end = np.array([12.0, 6.0, 20.0, -12.0, 2.0, 35.0])
     return list(BHR_JOINTS), t, mj[:, None] * end[None, :]
-
-
-def min_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
 class Demonstrator:
