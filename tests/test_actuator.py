@@ -692,3 +692,73 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
     # what the actuator reports is what crossed the wire
     wire = {n: np.array([x[2] for x in v]) for n, v in rig.sniffer.targets().items()}
     assert all(len(wire[n]) >= len(targets[n]) - 13 for n in IDS)
+
+
+def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
+    """twin.plan_check is the one rule: the actuator and the sim's plan check give the same
+    verdict, word for word, on each plan; a subset of the joints is a valid plan for both."""
+    from services.actuator.safety import validate_plan, validate_sample
+    from services.sim.server import PlanCheck
+
+    def tr(names, points):
+        t = tsc.Trajectory(name="p", joint_names=names)
+        for ts, q in points:
+            t.points.add(t_s=ts, positions_rad=q)
+        return t
+
+    six, two = list(CFG.joint_names), ["l_elbow_pitch", "r_elbow_pitch"]
+    plans = {
+        "all six": tr(six, [(0.0, [0.0] * 6), (0.5, [0.1] * 6)]),
+        "a subset": tr(two, [(0.0, [0.0] * 2), (0.5, [0.3, 0.2])]),
+        "one point": tr(two, [(0.0, [0.1, 0.1])]),
+        "duplicate": tr([*two, "l_elbow_pitch"], [(0.0, [0.0] * 3)]),
+        "unknown": tr(["wheel"], [(0.0, [0.0])]),
+        "no names": tr([], [(0.0, [])]),
+        "no points": tr(six, []),
+        "ragged": tr(two, [(0.0, [0.0])]),
+        "nan": tr(two, [(0.0, [0.0, float("nan")])]),
+        "inf time": tr(two, [(float("inf"), [0.0, 0.0])]),
+        "not increasing": tr(two, [(0.5, [0.0, 0.0]), (0.5, [0.1, 0.1])]),
+        "too long": tr(two, [(0.0, [0.0, 0.0]), (MAX_PLAN_DURATION_S + 1, [0.1, 0.1])]),
+    }
+    verdicts = {}
+    for why, plan in plans.items():
+        try:
+            validate_plan(plan, CFG)
+            actuator = None
+        except PlanRejected as e:
+            actuator = str(e)
+        verdicts[why] = actuator
+        assert PlanCheck.validate(None, plan) == actuator, why
+    assert [w for w, v in verdicts.items() if v is None] == ["all six", "a subset", "one point"]
+
+    def sample(pairs):
+        return JointStates(joints=[JointState(name=n, position=x) for n, x in pairs])
+
+    assert validate_sample(sample([("r_elbow_pitch", 0.2)]), CFG) == {5: 0.2}
+    for bad in ([], [("wheel", 0.0)], [("r_elbow_pitch", 0.1), ("r_elbow_pitch", 0.2)],
+                [("r_elbow_pitch", float("nan"))]):
+        with pytest.raises(PlanRejected):
+            validate_sample(sample(bad), CFG)
+
+
+def test_the_sim_plays_a_subset_plan_with_the_other_joints_held(bus):
+    """The sim's plan check under the shared rule: the joints a plan does not name stay at the
+    twin's start pose, the named ones end where the plan does."""
+    from collections import Counter
+
+    from services.sim.server import PlanCheck, TwinPublisher
+    from twin.task import load_task
+
+    check = PlanCheck(bus, TwinPublisher(bus, 0.0), load_task("steer_left_30"), Counter(), speed=0.0)
+    try:
+        plan = tsc.Trajectory(name="elbows", joint_names=["r_elbow_pitch", "l_elbow_pitch"])
+        for k in range(9):
+            plan.points.add(t_s=0.125 * k, positions_rad=[math.radians(2.5 * k), math.radians(5.0 * k)])
+        done = check.play(plan)
+        q = np.degrees(done.joints_rad)
+        assert done.plan_points == 9 and done.clamped_points == 0
+        np.testing.assert_allclose(q[[0, 1, 3, 4]], 0.0, atol=0.2)       # held at the start pose (servoed)
+        np.testing.assert_allclose(q[[2, 5]], [40.0, 20.0], atol=1.0)    # l_elbow, r_elbow followed
+    finally:
+        check.stop()
