@@ -9,10 +9,10 @@ import pytest
 import scipy.stats
 import torch
 
-from services.learner.config import add_config_args, config_from_args, load_config
+from services.learner.config import CONFIG_DIR, add_config_args, config_from_args, load_config
 from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
 from services.learner.reference import PlainDDPG
-from services.learner.train import Trainer, agent_specs, make_env
+from services.learner.train import Trainer, agent_specs, env_kwargs, make_env
 
 # Small MLPs: one thread is fastest, and two threads on a loaded 2-core box spin each other out.
 torch.set_num_threads(1)
@@ -341,3 +341,39 @@ def test_config_every_field_overridable_from_cli():
     assert (exp2.tau, exp2.memory_capacity, exp2.episodes, exp2.batch_size) == (0.001, 15000, 500, 32)
     with pytest.raises(FileNotFoundError):
         load_config("no_such_config")
+
+
+def test_tsc_lambda_eta_eps_come_from_the_learner_config(tmp_path):
+    """λ, η and ε of the TSC reward (eq. 16) are learner settings: TOML and flags reach the env's reward;
+    unset, the task file's values stand."""
+    from twin.contract import step_info
+    from twin.tsc import TSCReward, tsc_reward
+
+    def wrapper(env):
+        while not isinstance(env, TSCReward):
+            env = env.env
+        return env
+
+    default = wrapper(make_env(load_config("exp2"), True))
+    assert (default.lam, default.eps, default.eta.tolist()) == (20.0, 0.1, [1.0] * 6)   # steer_left_30.json
+    toml = tmp_path / "mine.toml"
+    toml.write_text((CONFIG_DIR / "exp2.toml").read_text() + "tsc_lambda = 3.5\n")
+    assert wrapper(make_env(load_config(str(toml)), True)).lam == 3.5
+    ap = argparse.ArgumentParser()
+    add_config_args(ap)
+    cfg = config_from_args(ap.parse_args(["--config", str(toml), "--tsc-lambda", "2", "--tsc-eta", "1", "2", "1",
+                                          "1", "1", "3", "--tsc-eps", "0.5"]))
+    assert (cfg.tsc_lambda, cfg.tsc_eta, cfg.tsc_eps) == (2.0, [1.0, 2.0, 1.0, 1.0, 1.0, 3.0], 0.5)
+    env = make_env(cfg, True)
+    w = wrapper(env)
+    assert (w.lam, w.eps, w.eta.tolist()) == (2.0, 0.5, [1.0, 2.0, 1.0, 1.0, 1.0, 3.0])
+    env.reset(seed=0)
+    a = np.radians([1.0, -0.5, 0.2, 0.0, 0.3, -1.0])
+    _, r, _, _, info = env.step(a)
+    si = step_info(info)
+    assert si.reward_terms["r3"] == tsc_reward(a, w.reference[0], [1, 2, 1, 1, 1, 3], 2.0, "abs", 0.5)
+    assert r == si.reward_terms["r1"] + si.reward_terms["r2"] + si.reward_terms["r3"]
+    # vanilla agents get no TSC settings at all
+    assert "tsc_lambda" not in env_kwargs(cfg, False)
+    with pytest.raises(ValueError, match="tsc_eps must be > 0"):
+        make_env(cfg.replace(tsc_eps=0.0), True)
