@@ -4,6 +4,10 @@ A publisher process floods 10 keys at a fixed total rate (reliable + BLOCK, as r
 streams that must not be lost); the recorder runs as its own process; afterwards the MCAP is
 read back and every sequence number checked. The baseline is the same publisher with a bare
 zenoh subscriber that only counts (no decoding, no MCAP), measured in the same run.
+
+Read-back: the same file through twin.recording.read_messages (the one crash-tolerant reader of
+replay and the offline viewer: streamed, CRCs checked) against mcap's own summary-indexed
+reader (`make_reader(...).iter_messages()`, which needs a complete file), in this process.
 """
 from __future__ import annotations
 
@@ -100,6 +104,31 @@ def run(consumer_cmd: list[str], rate: float, duration: float, ready: str) -> di
     return {"sent": sent, "elapsed_s": t1 - t0, "cpu_share": cpu, "out": out}
 
 
+def readback(path: Path) -> dict:
+    """msg/s of our tolerant reader vs mcap's indexed reader on one file (best of 3 each)."""
+    from mcap.reader import make_reader
+
+    from twin.recording import read_messages
+
+    def ours() -> int:
+        return sum(1 for _ in read_messages(path))
+
+    def indexed() -> int:
+        with open(path, "rb") as f:
+            return sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
+
+    rates = {}
+    for name, fn in (("mcap_indexed_reader", indexed), ("twin_recording_reader", ours)):
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            n = fn()
+            best = min(best, time.perf_counter() - t0)
+        rates[name] = n / best
+    return {"readback_msgs": n, **{f"readback_{k}_msgs_per_s": round(v) for k, v in rates.items()},
+            "readback_ratio": round(rates["twin_recording_reader"] / rates["mcap_indexed_reader"], 3)}
+
+
 def main(quick: bool = False) -> dict:
     duration = 10.0 if quick else 60.0
     rate = 50_000.0
@@ -116,6 +145,7 @@ def main(quick: bool = False) -> dict:
         lost = rec["sent"] - recorded
         in_order = all(v == list(range(len(v))) for k, v in seqs.items() if k in KEYS)
         size_mb = out.stat().st_size / 1e6
+        rb = readback(out)
     res = {
         "offered_msgs_per_s": rate,
         "duration_s": duration,
@@ -127,12 +157,16 @@ def main(quick: bool = False) -> dict:
         "recorder_cpu_share": round(rec["cpu_share"], 3),
         "cpu_ratio_vs_bare_subscriber": round(rec["cpu_share"] / max(base["cpu_share"], 1e-9), 2),
         "mcap_mb": round(size_mb, 2),
+        **rb,
     }
     print(f"recorder over {duration:.0f} s at {rate:.0f} msg/s offered across {len(KEYS)} keys:")
     print(f"  bare zenoh counter : received {received}/{base['sent']}, CPU {base['cpu_share']:.0%} of a core")
     print(f"  recorder           : recorded {recorded}/{rec['sent']} (lost {lost}, in order: {in_order}), "
           f"{res['recorder_msgs_per_s']} msg/s, CPU {rec['cpu_share']:.0%} of a core "
           f"({res['cpu_ratio_vs_bare_subscriber']}x the bare subscriber), {size_mb:.1f} MB")
+    print(f"  read back {rb['readback_msgs']} messages: twin.recording "
+          f"{rb['readback_twin_recording_reader_msgs_per_s']} msg/s vs mcap's indexed reader "
+          f"{rb['readback_mcap_indexed_reader_msgs_per_s']} msg/s ({rb['readback_ratio']}x)")
     return res
 
 

@@ -338,6 +338,22 @@ def intervals_ms(got) -> list[float]:
     return [(b[1] - a[1]) / 1e6 for a, b in zip(got, got[1:])]
 
 
+def residuals_ms(got, stamps: list[int], rate: float = 1.0) -> list[float]:
+    """Arrival minus where the replay's clock puts each message (its recorded offset / rate), in ms,
+    up to a constant: flat when the clock runs at `rate`.
+
+    The replay never sends early, and a scheduler holding back the replay or the receiver only
+    makes messages late, so the clock is the lower envelope of these: timing is judged on minima
+    over many messages, never on one message, which a busy machine may hold back any time."""
+    return [(g[1] - (s - stamps[0]) / rate) / 1e6 for g, s in zip(got, stamps)]
+
+
+def drift_ms(r: list[float]) -> float:
+    """How far the clock behind residuals `r` ran slow (+) or fast (-) from their first half to the second."""
+    half = len(r) // 2
+    return min(r[half:]) - min(r[:half])
+
+
 def test_replay_timing_at_rate_1(bus, zenoh_port, tmp_path):
     path = tmp_path / "timing.mcap"
     offsets = write_recording(path)
@@ -356,9 +372,7 @@ def test_replay_flags(bus, zenoh_port, tmp_path):
     got, _ = replay_and_listen(bus, zenoh_port, path, "--rate", "4", "--topics", "tsc/shelf/**", "--prefix", "rp",
                                keyexpr="rp/**")
     assert {g[0] for g in got} == {"rp/tsc/shelf/status"} and len(got) == 30
-    shelf = [t for i, t in enumerate(offsets) if i % 3 == 0]
-    wall = (got[-1][1] - got[0][1]) / 1e9
-    assert wall == pytest.approx((shelf[-1] - shelf[0]) / 1e9 / 4, abs=0.01)
+    assert [g[2] for g in got] == [t for i, t in enumerate(offsets) if i % 3 == 0]   # (--rate: the loop test)
 
     got, _ = replay_and_listen(bus, zenoh_port, path, "--exclude", "tsc/shelf/**", "tsc/twin/**",
                                "--start", str(span / 2), "--prefix", "ex", keyexpr="ex/**")
@@ -384,36 +398,41 @@ def test_replay_plays_several_files_on_one_clock_and_a_torn_one_to_its_tear(bus,
     assert [g[2] for g in got] == a + b[: readable.messages], out
     assert f"{first}: read 60 messages" in out and "complete" in out
     assert f"{torn}: read {readable.messages} messages" in out and "INCOMPLETE" in out
-    # One clock across files: the 50 ms between them is kept too.
+    # One clock across files, the 50 ms between them kept: no step in the residuals at the seam.
     want = [(y - x) / 1e6 for x, y in zip(a + b, (a + b)[1:])][: len(got) - 1]
     errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
     assert errors[len(errors) // 2] < 2.0, f"median inter-message error {errors[len(errors) // 2]:.3f} ms"
-    assert intervals_ms(got)[59] == pytest.approx(want[59], abs=10)
+    assert abs(drift_ms(residuals_ms(got, a + b)[30:90])) < 5.0
 
 
 def test_replay_loop_repeats_with_the_recorded_timing(bus, zenoh_port, tmp_path):
+    """--loop --rate 2: every pass is the recording, played at twice its pace, and the next pass
+    follows at once (the clock restarts at its first message)."""
     path = tmp_path / "loop.mcap"
-    offsets = write_recording(path, 90)
+    offsets = write_recording(path, 180)      # 1.3 s recorded, 0.63 s a pass
     got = listen(bus, "lp/**")
     proc = subprocess.Popen([sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(zenoh_port),
-                             "--loop", "--rate", "4", "--prefix", "lp", "--delay", "30"], cwd=ROOT,
+                             "--loop", "--rate", "2", "--prefix", "lp", "--delay", "30"], cwd=ROOT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
     try:
-        wait_until(lambda: len(got) >= 3 * 90 + 1, 30, "three passes of the loop")
+        wait_until(lambda: len(got) >= 3 * 180 + 1, 30, "three passes of the loop")
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=10)
     assert proc.returncode == 0, out
-    passes = [got[k * 90:(k + 1) * 90] for k in range(3)]
-    span_s = (offsets[-1] - offsets[0]) / 1e9 / 4
+    passes = [got[k * 180:(k + 1) * 180] for k in range(3)]
+    play_ms = (offsets[-1] - offsets[0]) / 1e6 / 2
+    starts = []
     for k, p in enumerate(passes):
         assert [g[2] for g in p] == offsets, f"pass {k} is not the recording"
-        assert (p[-1][1] - p[0][1]) / 1e9 == pytest.approx(span_s, abs=0.01), f"pass {k} duration"
-    # The next pass starts right away (the clock restarts at its first message).
-    for k in range(3):
-        nxt = got[(k + 1) * 90]
-        assert (nxt[1] - passes[k][-1][1]) / 1e9 < 0.05, f"pause after pass {k}"
-    assert "pass(es)" in out
+        r = residuals_ms(p, offsets, rate=2)
+        # At rate 1 or 4 instead of 2 the second half would be 160 ms late or early.
+        assert abs(drift_ms(r)) < 5.0, f"pass {k} ran at the wrong rate: {drift_ms(r):.1f} ms"
+        starts.append(min(r))   # when the pass's offset 0 was due, as seen by the receiver
+    for k in range(2):
+        pause = starts[k + 1] - (starts[k] + play_ms)
+        assert -5.0 < pause < 50.0, f"pause of {pause:.1f} ms after pass {k}"
+    assert int(re.search(r"in (\d+) pass\(es\)", out).group(1)) >= 4, out   # stopped in the 4th pass or later
 
 
 def test_rerun_converts_frame_transforms(tmp_path):
