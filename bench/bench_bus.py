@@ -20,16 +20,29 @@ import time
 
 import zenoh
 
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.bus import Bus, make_config
-from services.bus import free_port
+from services.bus import Bus, free_port, make_config
+
+# Raw-zenoh keys of this bench only (no registry entry: raw sessions take any key).
+PING, PONG, FLOOD = (f"{topics.ROOT}/bench/{k}" for k in ("ping", "pong", "flood"))
+
+
+def _wait_matched(pub, what: str, timeout: float = 20.0) -> None:
+    """A raw or typed publisher has met its subscriber (instead of a guessed sleep)."""
+    deadline = time.monotonic() + timeout
+    matched = pub.matched if hasattr(pub, "matched") else (lambda: pub.matching_status.matching)
+    while not matched():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"bench bus: no subscriber matched {what} within {timeout} s")
+        time.sleep(0.005)
 
 
 def rtt_raw(a: zenoh.Session, b: zenoh.Session, n: int, decode: bool) -> float:
     msg = tsc.RunSummary(fields={"x": "ping"})
     payload = msg.SerializeToString()
     got = threading.Event()
-    pong_pub = b.declare_publisher("tsc/bench/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+    pong_pub = b.declare_publisher(PONG, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def echo(s):
         if decode:
@@ -43,10 +56,11 @@ def rtt_raw(a: zenoh.Session, b: zenoh.Session, n: int, decode: bool) -> float:
             tsc.EStop.FromString(s.payload.to_bytes())
         got.set()
 
-    s1 = b.declare_subscriber("tsc/bench/ping", echo)
-    s2 = a.declare_subscriber("tsc/bench/pong", back)
-    ping = a.declare_publisher("tsc/bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
-    time.sleep(0.5)
+    s1 = b.declare_subscriber(PING, echo)
+    s2 = a.declare_subscriber(PONG, back)
+    ping = a.declare_publisher(PING, congestion_control=zenoh.CongestionControl.BLOCK)
+    _wait_matched(ping, PING)
+    _wait_matched(pong_pub, PONG)
     times = []
     for _ in range(n):
         got.clear()
@@ -62,12 +76,13 @@ def rtt_raw(a: zenoh.Session, b: zenoh.Session, n: int, decode: bool) -> float:
 def rtt_typed(a: Bus, b: Bus, n: int) -> float:
     # Two registered reliable keys stand in for ping/pong.
     got = threading.Event()
-    pong = b.publisher("tsc/actuator/estop")
-    subs = [b.subscribe("tsc/run/summary", lambda m, meta: pong.put(tsc.EStop(reason=m.fields["x"]))),
-            a.subscribe("tsc/actuator/estop", lambda m, meta: got.set())]
-    ping = a.publisher("tsc/run/summary")
+    pong = b.publisher(topics.ESTOP)
+    subs = [b.subscribe(topics.RUN_SUMMARY, lambda m, meta: pong.put(tsc.EStop(reason=m.fields["x"]))),
+            a.subscribe(topics.ESTOP, lambda m, meta: got.set())]
+    ping = a.publisher(topics.RUN_SUMMARY)
     msg = tsc.RunSummary(fields={"x": "ping"})
-    time.sleep(0.5)
+    _wait_matched(ping, topics.RUN_SUMMARY)
+    _wait_matched(pong, topics.ESTOP)
     times = []
     for _ in range(n):
         got.clear()
@@ -88,12 +103,12 @@ def throughput_raw(a: zenoh.Session, b: zenoh.Session, seconds: float, decode: b
             tsc.ShelfStatus.FromString(s.payload.to_bytes())
         count[0] += 1
 
-    sub = b.declare_subscriber("tsc/bench/flood", on)
-    pub = a.declare_publisher("tsc/bench/flood", congestion_control=zenoh.CongestionControl.BLOCK,
+    sub = b.declare_subscriber(FLOOD, on)
+    pub = a.declare_publisher(FLOOD, congestion_control=zenoh.CongestionControl.BLOCK,
                               reliability=zenoh.Reliability.RELIABLE)
     msg = tsc.ShelfStatus(frames_good=123456, port="/dev/ttyUSB0")
     payload = msg.SerializeToString()
-    time.sleep(0.5)
+    _wait_matched(pub, FLOOD)
     t0 = time.perf_counter()
     end = t0 + seconds
     while time.perf_counter() < end:
@@ -108,10 +123,10 @@ def throughput_raw(a: zenoh.Session, b: zenoh.Session, seconds: float, decode: b
 
 def throughput_typed(a: Bus, b: Bus, seconds: float) -> float:
     count = [0]
-    sub = b.subscribe("tsc/shelf/status", lambda m, meta: count.__setitem__(0, count[0] + 1))
-    pub = a.publisher("tsc/shelf/status")
+    sub = b.subscribe(topics.SHELF_STATUS, lambda m, meta: count.__setitem__(0, count[0] + 1))
+    pub = a.publisher(topics.SHELF_STATUS)
     msg = tsc.ShelfStatus(frames_good=123456, port="/dev/ttyUSB0")
-    time.sleep(0.5)
+    _wait_matched(pub, topics.SHELF_STATUS)
     t0 = time.perf_counter()
     end = t0 + seconds
     while time.perf_counter() < end:
@@ -123,15 +138,14 @@ def throughput_typed(a: Bus, b: Bus, seconds: float) -> float:
 
 
 def main(quick: bool = False) -> dict:
-    n = 500 if quick else 3000
-    seconds = 2.0 if quick else 8.0
-    rounds = 3 if quick else 5
+    n = 100 if quick == "smoke" else 500 if quick else 3000
+    seconds = 0.5 if quick == "smoke" else 2.0 if quick else 8.0
+    rounds = 1 if quick == "smoke" else 3 if quick else 5
     port = free_port()
     # One pair of sessions for every variant, the typed Bus wrapping the same sessions, and the
     # variants interleaved round by round: load from other processes hits them all alike.
     ra, rb = zenoh.open(make_config(port=port)), zenoh.open(make_config(port=port))
     ta, tb = Bus("bench-a", ra), Bus("bench-b", rb)
-    time.sleep(0.5)
     acc: dict[str, list[float]] = {}
     for r in range(rounds):
         acc.setdefault("rtt_bytes_us", []).append(rtt_raw(ra, rb, n // rounds, decode=False) * 1e6)

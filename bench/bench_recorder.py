@@ -21,10 +21,11 @@ from pathlib import Path
 
 import psutil
 
+from schemas import topics
 from services.bus import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
-KEYS = ["tsc/shelf/status" if i == 0 else f"tsc/log/bench{i}" for i in range(10)]
+KEYS = [topics.SHELF_STATUS if i == 0 else topics.log_key(f"bench{i}") for i in range(10)]
 
 PUBLISHER = r"""
 import sys, time, struct, zenoh

@@ -105,6 +105,7 @@ def newest_recording() -> Path | None:
 
 
 def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
+    from schemas import topics
     from services.bus import Bus, make_config
     from services.viewer.synthetic import Run, write_model
 
@@ -119,7 +120,7 @@ def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
     statuses = []
     try:
         with Bus.open("bench", make_config(port=port)) as bus:
-            bus.subscribe("tsc/viewer/status", lambda msg, meta: statuses.append(msg))
+            bus.subscribe(topics.VIEWER_STATUS, lambda msg, meta: statuses.append(msg))
             deadline = time.monotonic() + 60
             while b"listening" not in (tmp / "viewer.log").read_bytes():
                 if time.monotonic() > deadline or proc.poll() is not None:
@@ -167,7 +168,7 @@ def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
 
 
 def main(quick: bool) -> dict:
-    seconds = 3.0 if quick else 10.0
+    seconds = 1.0 if quick == "smoke" else 3.0 if quick else 10.0
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         env_home = {"XDG_CONFIG_HOME": str(tmp / "cfg"), "XDG_DATA_HOME": str(tmp / "data")}
