@@ -2,7 +2,13 @@
 
 Each module has `main(quick: bool) -> dict` that prints its own table and returns its figures;
 this runner runs each in a fresh process (so one's threads and sessions don't skew another's),
-and writes all figures to recordings/bench/<stamp>.json.
+and writes all figures to recordings/bench/<stamp>.json (or --out-dir).
+
+    python -m bench                  # every bench, full durations (make bench)
+    python -m bench --quick sim bus  # short durations: figures to glance at
+    python -m bench --smoke          # shortest: each bench runs and returns its figures (tests/test_bench.py)
+
+A module's main gets quick=False, True or "smoke" and picks its durations and counts by it.
 """
 from __future__ import annotations
 
@@ -16,23 +22,29 @@ from pathlib import Path
 HERE = Path(__file__).parent
 
 
-def main() -> int:
-    names = sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("names", nargs="*", help=f"which to run (default all: {', '.join(names)})")
-    ap.add_argument("--quick", action="store_true", help="short durations, for a smoke check")
-    args = ap.parse_args()
-    out_dir = HERE.parent / "recordings" / "bench"
+def bench_names() -> list[str]:
+    return sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
+
+
+def main(args: argparse.Namespace) -> int:
+    names = bench_names()
+    unknown = sorted(set(args.names) - set(names))
+    if unknown:
+        print(f"unknown bench {', '.join(unknown)} (known: {', '.join(names)})", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    level = "smoke" if args.smoke else args.quick
     results, failed = {}, []
     for name in args.names or names:
         out = out_dir / f"{name}.json"
+        out.unlink(missing_ok=True)   # a failed run must not leave the previous run's figures behind
         cmd = [sys.executable, "-c",
                f"import json,sys; from bench.bench_{name} import main; "
-               f"r = main(quick={args.quick}); json.dump(r, open({str(out)!r}, 'w'), indent=1)"]
+               f"r = main(quick={level!r}); json.dump(r, open({str(out)!r}, 'w'), indent=1)"]
         print(f"\n=== bench {name} ===", flush=True)
         t0 = time.time()
-        rc = subprocess.call(cmd)
+        rc = subprocess.call(cmd, cwd=HERE.parent)
         if rc != 0:
             failed.append(name)
             continue
@@ -46,5 +58,17 @@ def main() -> int:
     return 0
 
 
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", help=f"which to run (default all: {', '.join(bench_names())})")
+    ap.add_argument("--quick", action="store_true", help="short durations (figures to glance at)")
+    ap.add_argument("--smoke", action="store_true",
+                    help="shortest durations: only that each bench runs and returns its figures (the test suite)")
+    ap.add_argument("--out-dir", default=str(HERE.parent / "recordings" / "bench"),
+                    help="where <name>.json and all-<stamp>.json go (default %(default)s)")
+    return ap
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(build_parser().parse_args()))

@@ -122,7 +122,7 @@ def rt_allowed() -> bool:
 def main(quick: bool = False) -> dict:
     logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
     set_realtime_hints()
-    total = 10.0 if quick else 60.0
+    total = 2.0 if quick == "smoke" else 10.0 if quick else 60.0
     blocks = 2 if quick else 6
     cfg = robot_config.load()
     period = cfg.cycle_s

@@ -81,9 +81,9 @@ def main(quick: bool = False) -> dict:
     torch.set_num_threads(1)
     cfg = load_config("exp2")
     res: dict = {}
-    upd = update_cost(cfg, 200 if quick else 2000)
+    upd = update_cost(cfg, 20 if quick == "smoke" else 200 if quick else 2000)
     res["update"] = upd
-    steps = 300 if quick else 2000
+    steps = 40 if quick == "smoke" else 300 if quick else 2000
     sps = {n: throughput(cfg, n, steps) for n in (1, 4, 10)}
     res["agent_steps_per_s"] = sps
     res["batched_speedup"] = {n: sps[n] / sps[1] for n in sps}

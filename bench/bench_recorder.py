@@ -131,7 +131,7 @@ def readback(path: Path) -> dict:
 
 
 def main(quick: bool = False) -> dict:
-    duration = 10.0 if quick else 60.0
+    duration = 1.5 if quick == "smoke" else 10.0 if quick else 60.0
     rate = 50_000.0
     base = run([sys.executable, "-c", COUNTER], rate, duration, "ready")
     received = int(base["out"].strip().splitlines()[-1].split()[1])

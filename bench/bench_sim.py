@@ -178,7 +178,7 @@ def lockstep(seconds: float) -> dict:
 
 
 def main(quick: bool = False) -> dict:
-    seconds = 0.5 if quick else 3.0
+    seconds = 0.2 if quick == "smoke" else 0.5 if quick else 3.0
     res = {"in_process": in_process(seconds), "lockstep": lockstep(seconds)}
     ip, ls = res["in_process"], res["lockstep"]
     print(f"{'figure':<46}{'value':>14}{'baseline':>14}{'ratio':>9}")
