@@ -70,12 +70,14 @@ def service_process(run: LaunchRun, module: str) -> psutil.Process:
     raise LookupError(module)
 
 
-def fifo_threads(proc: psutil.Process) -> list[int]:
+def fifo_threads(proc: psutil.Process) -> list[str]:
+    """`tid name` of the process's threads that run SCHED_FIFO."""
     out = []
     for t in proc.threads():
         try:
             if os.sched_getscheduler(t.id) == os.SCHED_FIFO:
-                out.append(t.id)
+                name = Path(f"/proc/{proc.pid}/task/{t.id}/comm").read_text().strip()
+                out.append(f"{t.id} {name}")
         except OSError:
             pass
     return out
@@ -195,7 +197,9 @@ def test_drives_come_first(up_run):
     assert up_run["learner_nice"] >= 10, up_run["learner_nice"]
     assert up_run["viewer_nice"] >= 10, up_run["viewer_nice"]
     if fifo_permitted():
-        assert len(up_run["actuator_fifo_threads"]) == 1, up_run["actuator_fifo_threads"]
+        # The cycle thread, and any thread it starts (they inherit its policy).
+        assert up_run["actuator_fifo_threads"], "no SCHED_FIFO thread in the actuator"
+        print(f"e2e: actuator threads under SCHED_FIFO: {up_run['actuator_fifo_threads']}")
     else:
         assert "SCHED_FIFO not permitted" in up_run["log"]
         assert not up_run["actuator_fifo_threads"]
