@@ -10,7 +10,7 @@ One job per room:
   PlanPlayer      plan playback: the plan waiting, its ramp-in, one resampled row per SYNC
   MirrorFollower  mirror mode: the newest valid sample, the source's liveliness, interpolation
   DriveWatch      the drives' faults: EMCY, FAULT statusword, no TPDO (drive silent)
-  CycleTiming     the cycle clock's figures: lateness, late cycles, deadline misses
+  CycleClock      when cycles run (absolute deadlines or the kernel's SYNC), and how late
   Tracking        following error (per drive) and tracking error (against the plan)
 
 Timing: each cycle starts at an absolute deadline t0 + k*period; its lateness is measured
@@ -92,9 +92,10 @@ class Sink(Protocol):
 
 # ---- the rooms ---------------------------------------------------------------------------
 
-class CycleTiming:
-    """The cycle clock's figures: lateness of every cycle (a rolling window), late cycles
-    (> late_s), deadline misses (later than a whole period)."""
+class CycleClock:
+    """When cycles run, and how late: absolute deadlines t0 + k*period (or the kernel's SYNC),
+    lateness of every cycle (a rolling window), late cycles (> late_s), deadline misses (later
+    than a whole period)."""
 
     def __init__(self, window: int, late_s: float, period_s: float):
         self.late_s, self.period_s = late_s, period_s
@@ -115,6 +116,37 @@ class CycleTiming:
             self.late_cycles += 1
         if late > self.period_s:
             self.deadline_misses += 1
+
+    def run(self, stop: threading.Event, cycle) -> None:
+        """Call cycle() once per period until `stop`. A cycle later than a whole period
+        re-anchors the schedule: no burst of catch-up cycles."""
+        period = self.period_s
+        next_t = time.perf_counter()
+        while not stop.is_set():
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.perf_counter()
+            late = now - next_t
+            self.account(now, late)
+            if late > period:
+                next_t += int(late // period) * period
+            cycle()
+            next_t += period
+
+    def run_on_kernel_sync(self, stop: threading.Event, master: DriveMaster, cycle, say) -> None:
+        """SocketCAN: the broadcast manager sends SYNC; each cycle runs when its loopback copy
+        arrives and must get its RPDOs out before the next one. Lateness = SYNC -> cycle start."""
+        warned = False
+        while not stop.is_set():
+            stamp = master.wait_sync(20 * self.period_s)
+            if stamp is None:
+                if not warned:
+                    say(logging.ERROR, "actuator: no SYNC seen from the kernel broadcast manager")
+                    warned = True
+                continue
+            self.account(time.perf_counter(), max(0.0, time.time() - stamp))
+            cycle()
 
     def fill(self, st: tsc.ActuatorStatus) -> None:
         lat = self._lateness[:min(self.cycles, len(self._lateness))]
@@ -350,7 +382,7 @@ class ActuatorCore:
         self.player = PlanPlayer(cfg)
         self.mirror = MirrorFollower(cfg.cycle_s)
         self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles)
-        self.timing = CycleTiming(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
+        self.clock = CycleClock(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
         self.tracking = Tracking(self.n)
         self.actual = np.zeros(self.n)
         self.cycle_failures = 0                # cycles that raised
@@ -363,14 +395,14 @@ class ActuatorCore:
         self.enabled = threading.Event()
         self._threads: list[threading.Thread] = []
 
-    # figures the tests and the bench read
+    # the bench sets a list here: (start, lateness) per cycle
     @property
     def trace(self):
-        return self.timing.trace
+        return self.clock.trace
 
     @trace.setter
     def trace(self, value) -> None:
-        self.timing.trace = value
+        self.clock.trace = value
 
     # ---- lifecycle -----------------------------------------------------------------------
     def start(self, enable_timeout: float = 5.0) -> None:
@@ -463,20 +495,6 @@ class ActuatorCore:
             self._estop_request = (engage, reason or ("e-stop" if engage else "e-stop released"))
 
     # ---- the loop ------------------------------------------------------------------------
-    def _run_on_kernel_sync(self) -> None:
-        """SocketCAN: the broadcast manager sends SYNC; each cycle runs when its loopback copy
-        arrives and must get its RPDOs out before the next one. Lateness = SYNC -> cycle start."""
-        period, warned = self.cfg.cycle_s, False
-        while not self._stop.is_set():
-            stamp = self.master.wait_sync(20 * period)
-            if stamp is None:
-                if not warned:
-                    self.sink.say(logging.ERROR, "actuator: no SYNC seen from the kernel broadcast manager")
-                    warned = True
-                continue
-            self.timing.account(time.perf_counter(), max(0.0, time.time() - stamp))
-            self._guarded_cycle()
-
     def _run(self) -> None:
         if self.scfg.rt_priority > 0:
             try:
@@ -485,20 +503,9 @@ class ActuatorCore:
                 self.sink.say(logging.WARNING, f"actuator: SCHED_FIFO {self.scfg.rt_priority} refused ({e}); "
                                                "running at normal priority")
         if self.master.kernel_sync:
-            return self._run_on_kernel_sync()
-        period = self.cfg.cycle_s
-        next_t = time.perf_counter()
-        while not self._stop.is_set():
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            now = time.perf_counter()
-            late = now - next_t
-            self.timing.account(now, late)
-            if late > period:
-                next_t += int(late // period) * period
-            self._guarded_cycle()
-            next_t += period
+            self.clock.run_on_kernel_sync(self._stop, self.master, self._guarded_cycle, self.sink.say)
+        else:
+            self.clock.run(self._stop, self._guarded_cycle)
 
     def _guarded_cycle(self) -> None:
         try:
@@ -597,7 +604,7 @@ class ActuatorCore:
             m = self.mirror
             silent = m.silent(now, self.scfg.watchdog_s)
             if self.mode == "mirror" and (silent or not m.source_alive):
-                m.hold(now, self.timing.last_late, silent)
+                m.hold(now, self.clock.last_late, silent)
                 why = ("source liveliness lost" if not m.source_alive
                        else f"mirror stream silent for more than {self.scfg.watchdog_s * 1000:.0f} ms")
                 self._enter("hold", why, logging.WARNING)
@@ -664,7 +671,7 @@ class ActuatorCore:
             samples_rejected=m.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
             sync_period_s=self.cfg.cycle_s, plans_done=p.done)
-        self.timing.fill(st)
+        self.clock.fill(st)
         for i, j in enumerate(self.cfg.joints):
             sw = d.statuswords[i]
             code = d.error_codes[i] or self.master.last_emcy.get(j.node_id, 0)
