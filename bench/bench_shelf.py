@@ -6,8 +6,8 @@ write to the service's own publish stamp. Baseline, same process, same pty write
 thread (pyserial + the frame parser, nothing else), i.e. what the kernel's pty and pyserial cost
 before the service does any work. Frames lost = written - received on the bus; CPU share = the
 service process's CPU time over the streaming window (100% = one core). Then an unplug/replug
-soak (30 quick, 300 full), twice: with the default delays (the emulator's 200 ms drain before each
-unplug, the service's 50 ms first retry) and with the soak test's (30 ms, 10 ms); the emulator
+soak (30 quick, 300 full), twice: as it was (the emulator settling 200 ms before each unplug, the
+service's default 50 ms first retry) and as the soak test runs it (the exact drain alone, 10 ms); the emulator
 vanishes and reboots that many times while dropping and corrupting frames, and the service's
 counters are compared with the emulator's manifest each time.
 
@@ -178,7 +178,7 @@ def service_run(tmp: Path, duration_s: float) -> dict:
             "cpu_share": cpu}
 
 
-def unplug_soak(tmp: Path, unplugs: int, drain_settle_s: float = 0.2, retry_first_s: float = 0.05) -> dict:
+def unplug_soak(tmp: Path, unplugs: int, drain_settle_s: float = 0.0, retry_first_s: float = 0.05) -> dict:
     """Emulator unplugged `unplugs` times (burst mode, with drops and corruption): counters vs manifest.
 
     drain_settle_s: the emulator's wait for an empty host queue before each unplug; retry_first_s:
@@ -235,8 +235,8 @@ def main(quick: bool = False) -> dict:
         base = baseline(tmp, min(duration, 5.0))
         svc = service_run(tmp, duration)
         n = 30 if quick else 300
-        soak = unplug_soak(tmp, n)
-        fast = unplug_soak(tmp, n, drain_settle_s=0.03, retry_first_s=0.01)
+        soak = unplug_soak(tmp, n, drain_settle_s=0.2)
+        fast = unplug_soak(tmp, n, drain_settle_s=0.0, retry_first_s=0.01)
     b_med, b_p99 = base["lat_med_us"], base["lat_p99_us"]
     lost = svc["sent"] - svc["received_raw"]
     rows = [
@@ -254,7 +254,8 @@ def main(quick: bool = False) -> dict:
         print(f"{name:42s} {med:8.0f} ({med / b_med:5.1f}x) {p99:8.0f} ({p99 / b_p99:5.1f}x) {lost_n:6d} {cpu:>7s}")
     print(f"target: median < 1000 us, none lost -> "
           f"{'met' if svc['lat_raw_med_us'] < 1000 and lost == 0 else 'NOT met'}; service gaps {svc['service_gaps']}")
-    for label, r in (("drain 200 ms, retry 50 ms (defaults)", soak), ("drain 30 ms, retry 10 ms (soak test)", fast)):
+    for label, r in (("drain + 200 ms settle, retry 50 ms (before)", soak),
+                     ("exact drain, retry 10 ms (soak test)", fast)):
         print(f"\nunplug/replug soak, {label}: {r['unplugs']} unplugs ({r['cycle_ms']:.0f} ms per cycle, "
               f"x{r['cycle_ms'] / soak['cycle_ms']:.2f}; outage {r['outage_per_unplug_ms']:.0f} ms per unplug incl. "
               f"the emulator's 20 ms away); reconnects {r['reconnects']}, frames good {r['frames_good']}/"

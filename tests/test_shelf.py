@@ -378,14 +378,14 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
 def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
     """The vanishing device, hundreds of times in `make test`, 1,000 in `make soak`: every outage is
     reconnected by itself and counted, every intact frame still accepted (the storm above covers the
-    other fault kinds >= 1,000 times). The emulator drains for 30 ms before each unplug and the
-    service retries after 10 ms, so a cycle takes ~0.1 s instead of ~0.28 s."""
+    other fault kinds >= 1,000 times). The emulator's drain before each unplug is exact (no 0.2 s
+    settling) and the service retries after 10 ms, so a cycle takes ~50 ms instead of ~0.28 s."""
     c = Collector(bus)
     per = 15
     emu = start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--burst", "--rate", "1000", "--frames", str(per * (unplugs + 1) + 500), "--seed", "5",
         "--vanish-count", str(unplugs), "--vanish-frames", str(per), "--vanish-for", "0.005",
-        "--drain-settle", "0.03", "--noise-deg", "0.5"))
+        "--noise-deg", "0.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "1000", "--retry-first", "0.01"))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     t0 = time.monotonic()

@@ -82,7 +82,7 @@ class EmulatorConfig:
     vanish_for_s: float = 0.5         # how long it stays away
     vanish_count: int = 0             # unplug after every vanish_frames frames, this many times
     vanish_frames: int = 1000
-    drain_settle_s: float = 0.2       # burst unplugs: the host's queue must read empty this long first
+    drain_settle_s: float = 0.0       # burst unplugs: the host's queue must read empty this long first
     stall_after_s: float = 0.0        # streaming this long, the firmware stalls once (0: never) ...
     stall_for_s: float = 0.8          # ... sending nothing for this long; clock and sequence run on
     reboot_after_s: float = 0.0       # streaming this long, the MCU resets in place once (0: never):
@@ -338,6 +338,8 @@ class PtyLink:
         # Raw at once: a cooked pty would echo the host's commands back and mangle 0x0A/0x0D.
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)
+        self._poll = select.poll()
+        self._poll.register(self.slave, select.POLLIN)
         self.path = os.ttyname(self.slave)
         if self.link:
             tmp = f"{self.link}.tmp{os.getpid()}"
@@ -348,7 +350,14 @@ class PtyLink:
         return self.path
 
     def unread(self) -> int:
-        """Bytes written that the host has not read yet."""
+        """Bytes written that the host has not read yet, exactly.
+
+        A write to the master lands in the slave's flip buffer, and a kernel worker moves it to the
+        input queue that FIONREAD counts later (measured: p99 40 ms, max 0.1 s at load 12 on 2
+        cores), so FIONREAD alone can read 0 with a frame still in flight. Polling the slave first
+        makes n_tty flush that work synchronously (tty_buffer_flush_work), without reading anything.
+        """
+        self._poll.poll(0)
         buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
         return int.from_bytes(buf, sys.byteorder)
 
@@ -550,13 +559,13 @@ class Board:
             self.truth.close()
 
 
-def drain(link, timeout: float = 10.0, settle_s: float = 0.2) -> None:
+def drain(link, timeout: float = 10.0, settle_s: float = 0.0) -> None:
     """Wait until the host has read everything (so an unplug loses nothing already counted).
 
-    The pty's input queue can read empty while the kernel still holds written bytes in its flip
-    buffer, so the queue must stay empty for settle_s. A slow host (a loaded machine reads the
-    64 kB the pty buffers at a few hundred frames a second) is waited for as long as it keeps
-    reading: only `timeout` s without any change in the queue gives up.
+    A pty's `unread()` is exact (see PtyLink.unread), so no settling is needed there; `settle_s`
+    (--drain-settle) keeps the queue empty that long first, for a real port whose USB bridge
+    buffers beyond what the driver reports. A slow host is waited for as long as it keeps
+    reading: only `timeout` s without any change in the queue gives up (and says so).
     """
     deadline = time.monotonic() + timeout
     empty_since = None
@@ -568,10 +577,11 @@ def drain(link, timeout: float = 10.0, settle_s: float = 0.2) -> None:
             deadline = time.monotonic() + timeout  # the host is reading: keep waiting
         if n > 0:
             empty_since = None
-        elif empty_since is None:
-            empty_since = time.monotonic()
-        elif time.monotonic() - empty_since >= settle_s:
-            return
+        else:
+            if empty_since is None:
+                empty_since = time.monotonic()
+            if time.monotonic() - empty_since >= settle_s:
+                return
         time.sleep(0.002)
     log.warning("host read nothing for %.0f s; %d bytes left unread", timeout, link.unread())
 
@@ -771,9 +781,9 @@ if __name__ == "__main__":
     g.add_argument("--vanish-count", type=int, default=0,
                    help="unplug this many times, every --vanish-frames frames (for --burst runs)")
     g.add_argument("--vanish-frames", type=int, default=1000, help="frames between unplugs with --vanish-count")
-    g.add_argument("--drain-settle", type=float, default=0.2, metavar="S",
-                   help="--burst unplugs: first wait until the host's queue has read empty for S s, so no "
-                        "counted frame is lost with the pty (default %(default)s; soaks use less)")
+    g.add_argument("--drain-settle", type=float, default=0.0, metavar="S",
+                   help="--burst unplugs wait until the host has read everything (exact on a pty); with --port, "
+                        "also until the queue has read empty for S s (default %(default)s)")
     g.add_argument("--stall-after", type=float, default=0.0, metavar="S",
                    help="after S s of streaming the firmware stalls once for --stall-for s (clock runs on)")
     g.add_argument("--stall-for", type=float, default=0.8, metavar="S", help="length of that stall (default %(default)s)")
