@@ -229,12 +229,12 @@ def unplug_soak(tmp: Path, unplugs: int, drain_settle_s: float = 0.0, retry_firs
 
 def main(quick: bool = False) -> dict:
     import tempfile
-    duration = 3.0 if quick else 20.0
+    duration = 1.0 if quick == "smoke" else 3.0 if quick else 20.0
     with tempfile.TemporaryDirectory(prefix="bench-shelf-") as d:
         tmp = Path(d)
         base = baseline(tmp, min(duration, 5.0))
         svc = service_run(tmp, duration)
-        n = 30 if quick else 300
+        n = 3 if quick == "smoke" else 30 if quick else 300
         soak = unplug_soak(tmp, n, drain_settle_s=0.2)
         fast = unplug_soak(tmp, n, drain_settle_s=0.0, retry_first_s=0.01)
     b_med, b_p99 = base["lat_med_us"], base["lat_p99_us"]
