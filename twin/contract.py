@@ -25,7 +25,12 @@ INFO_KEY = "twin"
 
 
 def _tuple(v) -> tuple[float, ...]:
-    return tuple(float(x) for x in np.asarray(v, dtype=float).ravel())
+    """Immutable float tuple (comparable with ==, unlike arrays); fast for what arrives on the hot path."""
+    if type(v) is tuple:
+        return v
+    if isinstance(v, np.ndarray):
+        return tuple(v.astype(float, copy=False).ravel().tolist())
+    return tuple(float(x) for x in v)
 
 
 @dataclass
