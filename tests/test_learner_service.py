@@ -166,9 +166,13 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
                         "--max-episode-steps", "40", "--learning-starts", "20", "--hidden", "16",
                         "--progress", "--progress-every-s", "0.3", "--checkpoint-every-s", "3600",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
+    svc.wait_for_output("learner: training on demo 'long_take'", timeout=120)    # start-up is not training
     pattern = re.compile(r"^learner: progress (\d+)/\d+ episodes, (\d+) steps, (\d+) updates, .*$", re.M)
-    lines = wait_until(lambda: (m := pattern.findall(svc.output())) and len(m) >= 3 and m, 90,
-                       "three progress lines")
+    try:
+        lines = wait_until(lambda: (m := pattern.findall(svc.output())) and len(m) >= 3 and m, 60,
+                           "three progress lines")
+    except AssertionError as e:
+        raise AssertionError(f"{e}; learner output:\n{svc.output()[-3000:]}") from None
     assert svc.proc.poll() is None                # training goes on: the lines came as it happened
     steps = [int(s) for _, s, _ in lines]
     assert steps == sorted(steps) and steps[-1] > steps[0]
