@@ -325,6 +325,9 @@ class Sensor:
 
 # ---- the link --------------------------------------------------------------------------
 
+TTY_QUEUE_BYTES = 4095  # n_tty's input queue (N_TTY_BUF_SIZE - 1): what FIONREAD can count
+
+
 class PtyLink:
     """A pseudo-terminal whose slave the host opens; `link` is a stable symlink to it."""
 
@@ -362,6 +365,8 @@ class PtyLink:
         return int.from_bytes(buf, sys.byteorder)
 
     def write(self, data: bytes, block: bool, give_up_s: float = 5.0) -> bool:
+        if block and not self._room_for(len(data), give_up_s):
+            return False
         view = memoryview(data)
         deadline = time.monotonic() + give_up_s
         while view:
@@ -372,6 +377,23 @@ class PtyLink:
                 if (not block and len(view) == len(data)) or time.monotonic() > deadline:
                     return False  # nothing (more) went out: nobody is reading
                 select.select([], [self.master], [], 0.05)  # never leave half a frame behind
+        return True
+
+    def _room_for(self, n: int, give_up_s: float) -> bool:
+        """Block until the host's input queue has room for n more bytes (False: it stopped reading).
+
+        Burst mode never has more in flight than that queue holds: bytes written behind a full
+        queue wait in the flip buffer until the host's read kicks the kernel's worker, a moment
+        unread() cannot see, so the drain before an unplug could close the pty on them.
+        """
+        deadline = time.monotonic() + give_up_s
+        last = -1
+        while (queued := self.unread()) + n > TTY_QUEUE_BYTES:
+            if queued != last:
+                last, deadline = queued, time.monotonic() + give_up_s  # the host is reading
+            elif time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
         return True
 
     def read(self) -> bytes:
