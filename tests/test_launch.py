@@ -58,10 +58,15 @@ def test_launcher_reports_a_dead_service(tmp_path, launch):
 def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     """`make mirror` as a whole: shelf -> twin -> drives live, viewer and recorder on, Ctrl-C ends it."""
     latest: dict[str, dict[str, float]] = {}
+    twin_history: list[tuple[float, dict[str, float]]] = []
     status = []
 
     def keep(key):
-        return lambda m, _: latest.__setitem__(key, {j.name: j.position for j in m.joints})
+        def on_joints(m, _):
+            latest[key] = {j.name: j.position for j in m.joints}
+            if key == "twin":
+                twin_history.append((time.monotonic(), latest[key]))
+        return on_joints
 
     bus.subscribe(topics.SHELF_JOINTS, keep("shelf"))
     bus.subscribe(topics.TWIN_JOINTS, keep("twin"))
@@ -73,10 +78,19 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
         x, y = latest.get(a), latest.get(b)
         return bool(x and y) and set(x) == set(y) and all(abs(x[n] - y[n]) < math.radians(tol_deg) for n in x)
 
+    def held() -> bool:
+        """The twin moved the arms more than 5 deg and has kept still (within 0.3 deg) for 1 s."""
+        if not twin_history or twin_history[-1][0] - twin_history[0][0] < 1.0:
+            return False
+        now = twin_history[-1][0]
+        window = [q for t, q in twin_history if now - t <= 1.0]
+        moved = max(abs(v) for v in window[-1].values()) > math.radians(5)
+        still = all(max(q[n] for q in window) - min(q[n] for q in window) < math.radians(0.3) for n in window[-1])
+        return moved and still
+
     # The demonstrator stands 2.5 s, then turns the wheel for 5 s, moving the arms about 10 deg
-    # (twin/demos/steer_left_30.csv), and holds that pose.
-    wait_until(lambda: max((abs(q) for q in latest.get("twin", {}).values()), default=0) > math.radians(5), 90,
-               "the twin to follow the demonstrator's arms by more than 5 deg")
+    # (twin/demos/steer_left_30.csv, at rest from 4.4 s on), and holds that pose.
+    wait_until(held, 90, "the twin to follow the demonstrator's arms by more than 5 deg and hold still")
     # Held: the twin shows the shelf's pose and the drives' set-points are the twin's (the samples are
     # taken at slightly different moments, with the shelf's noise: 0.5 deg).
     wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
