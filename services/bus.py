@@ -27,9 +27,11 @@ import os
 import signal
 import socket
 import struct
+import sys
 import threading
 import time
 from collections import Counter
+from pathlib import Path
 from typing import Callable, NamedTuple
 
 import zenoh
@@ -37,6 +39,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf.message import DecodeError, Message
 
 from schemas import topics
+from services import security
 
 log = logging.getLogger("tsc.bus")
 
@@ -58,36 +61,56 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
                    help="extra endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="extra endpoint to listen on (repeatable)")
+    g.add_argument("--tls", metavar="DIR", default=os.environ.get("TSC_TLS_DIR") or None,
+                   help="mutual TLS with the identity's certificate from DIR, and the registry's access control "
+                        "(env TSC_TLS_DIR; make one with `python -m services.security certs DIR`)")
+    g.add_argument("--identity", metavar="NAME", default=os.environ.get("TSC_IDENTITY") or None,
+                   help="the certificate's name under --tls (env TSC_IDENTITY; default: this service's name)")
 
 
 def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
-                listen: list[str] | None = None, config_file: str | None = None) -> zenoh.Config:
+                listen: list[str] | None = None, config_file: str | None = None,
+                tls_dir: str | os.PathLike | None = None, identity: str | None = None) -> zenoh.Config:
+    """The session config. With `tls_dir`, every link is TLS with mutual authentication as
+    `identity`, and the registry's access control applies (services/security.py)."""
     if config_file:
         conf = zenoh.Config.from_file(config_file)
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
         conf.insert_json5("scouting/multicast/enabled", "false")
         # Losing the race for the well-known port is normal: someone else is the meeting point.
         conf.insert_json5("listen/exit_on_failure", "false")
-        hub = f"tcp/127.0.0.1:{port}"
-        conf.insert_json5("listen/endpoints", json.dumps([hub, "tcp/127.0.0.1:0", *(listen or [])]))
+        proto = "tls" if tls_dir else "tcp"
+        hub = f"{proto}/127.0.0.1:{port}"
+        conf.insert_json5("listen/endpoints", json.dumps([hub, f"{proto}/127.0.0.1:0", *(listen or [])]))
         conf.insert_json5("connect/endpoints", json.dumps([hub, *(connect or [])]))
         # DROP streams wait this long (µs) for room in the tx queue before dropping. Zenoh's 1 ms
         # default is shorter than this machine's 5-20 ms scheduling hiccups, so a starved network
         # thread cost 200 Hz shelf streams messages under load; 50 ms still never stalls a
         # producer for long, and sustained congestion still drops (and the recorder counts it).
         conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US))
-        return conf
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if tls_dir:
+        name = identity or _service_name()
+        security.check_identity(Path(tls_dir), name)   # a clear error now, not a silent handshake retry
+        conf.insert_json5("transport/link/tls", json.dumps(security.tls_config(Path(tls_dir), name)))
+        conf.insert_json5("access_control", json.dumps(security.access_control()))
     return conf
 
 
+def _service_name() -> str:
+    """`python -m services.<name>` runs services/<name>/__main__.py: that folder is the identity."""
+    main = Path(sys.argv[0])
+    return main.parent.name if main.name == "__main__.py" else main.stem
+
+
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    return make_config(args.zenoh_port, args.connect, args.listen, args.zenoh_config)
+    return make_config(args.zenoh_port, args.connect, args.listen, args.zenoh_config,
+                       getattr(args, "tls", None), getattr(args, "identity", None))
 
 
 def free_port() -> int:

@@ -1,0 +1,160 @@
+"""Identity and authorization on the bus (services/security.py): real TLS sessions on loopback.
+
+The rules are generated from the registry; each test puts through real Zenoh sessions and checks
+what arrives, so a rule that let too much (or too little) through fails here.
+"""
+from __future__ import annotations
+
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, wait_until
+from schemas import topics
+from schemas.gen import tsc_pb2 as tsc
+from services import security
+from services.bus import Bus, free_port, make_config
+from twin.recording import read_messages
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    base = tmp_path_factory.mktemp("pki")
+    security.make_certs(base / "site")
+    security.make_certs(base / "foreign", ["learner"], ca_name="another CA")
+    return base
+
+
+def open_as(pki_dir: Path, name: str, port: int) -> Bus:
+    return Bus.open(name, make_config(port=port, tls_dir=pki_dir, identity=name))
+
+
+def test_certs_are_signed_private_and_named(pki):
+    site = pki / "site"
+    for name in security.identities():
+        assert stat.S_IMODE((site / f"{name}.key").stat().st_mode) == 0o600
+        security.check_identity(site, name)
+    assert stat.S_IMODE((site / "ca.key").stat().st_mode) == 0o600
+
+
+def test_bad_identities_fail_clearly(pki, tmp_path):
+    site = pki / "site"
+    with pytest.raises(security.IdentityError, match="no certificate"):
+        security.check_identity(site, "nobody")
+    # a certificate from another CA, next to our CA
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    (mixed / "ca.pem").write_bytes((site / "ca.pem").read_bytes())
+    for ext in ("pem", "key"):
+        (mixed / f"learner.{ext}").write_bytes((pki / "foreign" / f"learner.{ext}").read_bytes())
+    (mixed / "learner.key").chmod(0o600)
+    with pytest.raises(security.IdentityError, match="not signed by"):
+        security.check_identity(mixed, "learner")
+    (mixed / "learner.key").chmod(0o644)
+    with pytest.raises(security.IdentityError, match="readable by others"):
+        security.check_identity(mixed, "learner")
+
+
+def test_only_the_registry_producer_may_put(pki):
+    port = free_port()
+    site = pki / "site"
+    with open_as(site, "actuator", port) as actuator:
+        plans: list[str] = []
+        actuator.subscribe(topics.PLAN, lambda m, meta: plans.append(m.name))
+        with open_as(site, "viewer", port) as viewer:   # authenticated, but not a planner
+            pub = viewer.publisher(topics.PLAN)
+            assert pub.wait_matched(10)
+            for _ in range(5):
+                pub.put(tsc.Trajectory(name="from the viewer"))
+            # ...and it may still engage the e-stop, which anyone authenticated may
+            stops: list[str] = []
+            actuator.subscribe(topics.ESTOP, lambda m, meta: stops.append(m.reason))
+            estop = viewer.publisher(topics.ESTOP)
+            assert estop.wait_matched(10)
+            estop.put(tsc.EStop(engage=True, reason="viewer says stop"))
+            wait_until(lambda: stops, 10, "the viewer's e-stop")
+        with open_as(site, "learner", port) as learner:
+            pub = learner.publisher(topics.PLAN)
+            assert pub.wait_matched(10)
+            pub.put(tsc.Trajectory(name="from the learner"))
+            wait_until(lambda: plans, 10, "the learner's plan")
+        # The learner's plan went after the viewer's five on the same subscription, in order:
+        # had any of the viewer's passed, it would be here first.
+        assert plans == ["from the learner"]
+
+
+def test_a_foreign_ca_cannot_join(pki):
+    port = free_port()
+    with open_as(pki / "site", "actuator", port) as actuator:
+        plans: list[str] = []
+        actuator.subscribe(topics.PLAN, lambda m, meta: plans.append(m.name))
+        with open_as(pki / "foreign", "learner", port) as intruder:
+            pub = intruder.publisher(topics.PLAN)
+            assert not pub.wait_matched(2.0)
+            pub.put(tsc.Trajectory(name="intruder"))
+            assert list(intruder.session.info.peers_zid()) == []
+            assert actuator.alive() == {"actuator"}
+        time.sleep(0.3)
+        assert plans == []
+
+
+def test_lock_step_only_between_learner_and_sim(pki):
+    port = free_port()
+    site = pki / "site"
+    with open_as(site, "sim", port) as sim, open_as(site, "viewer", port) as impostor:
+        calls = {"sim": 0, "impostor": 0}
+
+        def answer(who):
+            def handler(req):
+                calls[who] += 1
+                return tsc.SimResetReply()
+            return handler
+        sim.serve(topics.SIM_RESET, answer("sim"))
+        impostor.serve(topics.SIM_RESET, answer("impostor"))   # not the sim: must get no query
+        with open_as(site, "learner", port) as learner:
+            wait_until(lambda: learner.querier(topics.SIM_RESET, 2.0).matched(), 10, "the sim's queryable")
+            for _ in range(3):
+                learner.call(topics.SIM_RESET, tsc.SimResetRequest(), timeout=5.0)
+        with open_as(site, "recorder", port) as other:      # nor may anyone else step the twin
+            with pytest.raises(Exception):
+                other.call(topics.SIM_RESET, tsc.SimResetRequest(), timeout=1.0)
+        assert calls == {"sim": 3, "impostor": 0}
+
+
+def test_a_forged_liveliness_token_is_dropped(pki):
+    port = free_port()
+    site = pki / "site"
+    with open_as(site, "actuator", port) as actuator, open_as(site, "viewer", port) as viewer:
+        wait_until(lambda: "viewer" in actuator.alive(), 10, "the viewer's own token")
+        viewer.session.liveliness().declare_token(f"{topics.ALIVE}/sim")   # claims to be the twin
+        time.sleep(0.5)
+        assert "sim" not in actuator.alive()
+
+
+def test_a_service_process_runs_with_its_identity(pki, tmp_path):
+    """The recorder as a real process, `--tls DIR`: its identity is its service name."""
+    port = free_port()
+    out = tmp_path / "r.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--out", str(out), "--zenoh-port", str(port),
+                             "--tls", str(pki / "site")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    try:
+        with open_as(pki / "site", "learner", port) as learner:
+            wait_until(lambda: "recorder" in learner.alive(), 30, "the recorder's token")
+            pub = learner.publisher(topics.LEARNER_EPISODE)
+            assert pub.wait_matched(10)
+            for k in range(3):
+                pub.put(tsc.LearnerEpisode(episode=k))
+            status: list = []
+            learner.subscribe(topics.RECORDER_STATUS, lambda m, meta: status.append(m))
+            wait_until(lambda: status, 20, "the recorder's status, through TLS and the rules")
+    finally:
+        proc.terminate()
+        out_text = proc.communicate(timeout=20)[0].decode(errors="replace")
+    assert proc.returncode == 0, out_text[-3000:]
+    episodes = [m for m in read_messages(out) if m.key == topics.LEARNER_EPISODE]
+    assert [tsc.LearnerEpisode.FromString(m.data).episode for m in episodes] == [0, 1, 2]
