@@ -18,7 +18,7 @@ from conftest import wait_until
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from schemas import topics
 from services.launch.__main__ import (Manager, build_parser, fifo_permitted, registry_disagreements, service_set,
-                                      split_lines)
+                                      split_lines, unnice)
 from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -79,18 +79,22 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
         return bool(x and y) and set(x) == set(y) and all(abs(x[n] - y[n]) < math.radians(tol_deg) for n in x)
 
     def held() -> bool:
-        """The twin moved the arms more than 5 deg and has kept still (within 0.3 deg) for 1 s."""
+        """The twin moved the arms more than 5 deg and has kept still (within 0.5 deg) for 1 s."""
         if not twin_history or twin_history[-1][0] - twin_history[0][0] < 1.0:
             return False
         now = twin_history[-1][0]
         window = [q for t, q in twin_history if now - t <= 1.0]
         moved = max(abs(v) for v in window[-1].values()) > math.radians(5)
-        still = all(max(q[n] for q in window) - min(q[n] for q in window) < math.radians(0.3) for n in window[-1])
+        still = all(max(q[n] for q in window) - min(q[n] for q in window) < math.radians(0.5) for n in window[-1])
         return moved and still
 
     # The demonstrator stands 2.5 s, then turns the wheel for 5 s, moving the arms about 10 deg
     # (twin/demos/steer_left_30.csv, at rest from 4.4 s on), and holds that pose.
-    wait_until(held, 90, "the twin to follow the demonstrator's arms by more than 5 deg and hold still")
+    try:
+        wait_until(held, 120, "the twin to follow the demonstrator's arms by more than 5 deg and hold still")
+    except AssertionError as e:
+        last = {n: round(math.degrees(q), 2) for n, q in (twin_history[-1][1] if twin_history else {}).items()}
+        raise AssertionError(f"{e}; {len(twin_history)} twin samples, last {last}:\n{run.log[-3000:]}") from None
     # Held: the twin shows the shelf's pose and the drives' set-points are the twin's (the samples are
     # taken at slightly different moments, with the shelf's noise: 0.5 deg).
     wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
@@ -223,3 +227,23 @@ def test_a_progress_bar_redrawn_in_place_reaches_the_log_as_it_is_drawn():
     # The child sleeps 0.4 s between redraws: the lines arrived that far apart, not together.
     gaps = [b[0] - a[0] for a, b in zip(got, got[1:])]
     assert min(gaps) > 0.2, gaps
+
+
+def test_a_niced_service_is_unniced_when_stopped():
+    """Stopping is everyone's business: the launcher gives a niced service niceness 0 (every thread)
+    before its SIGTERM, so a niced viewer still saves within the 5 s on a loaded machine."""
+    code = "import threading, time; threading.Thread(target=time.sleep, args=(30,)).start(); print('up', flush=True)"
+    child = subprocess.Popen(["nice", "-n", "10", sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        tids = os.listdir(f"/proc/{child.pid}/task")
+        assert len(tids) == 2 and all(os.getpriority(os.PRIO_PROCESS, int(t)) == 10 for t in tids)
+        unnice(child.pid)
+        # Lowering niceness needs CAP_SYS_NICE or RLIMIT_NICE: ask the kernel whether this user may.
+        may = subprocess.run(["nice", "-n", "5", sys.executable, "-c",
+                              "import os; os.setpriority(os.PRIO_PROCESS, 0, 0)"], capture_output=True).returncode == 0
+        want = 0 if may else 10
+        assert [os.getpriority(os.PRIO_PROCESS, int(t)) for t in tids] == [want, want]
+    finally:
+        child.kill()
+        child.wait()

@@ -106,6 +106,7 @@ class Manager(honcho.manager.Manager):
     def __init__(self, printer=None):
         super().__init__(printer)
         self._process_ctor = Process
+        self.niced: set[str] = set()   # services started under nice(1): un-niced when stopped
 
     def _start(self):
         handler = signal.signal(signal.SIGINT, signal.SIG_IGN)   # inherited through fork and exec
@@ -134,8 +135,26 @@ class Manager(honcho.manager.Manager):
                 self._send(name, p, p.pop("stop_on_start"), " (stopped during start-up)")
 
     def _send(self, name: str, p: dict, signame: str, why: str = "") -> None:
+        if name in self.niced:
+            # Stopping is everyone's business now (5 s for the whole set): a niced viewer saving its
+            # .rrd on a loaded machine would otherwise miss its own stop timeout.
+            unnice(p["pid"])
         super()._system_print(f"sending {signame} to {name} (pid {p['pid']}){why}\n")
         (self._procmgr.kill if signame == "SIGKILL" else self._procmgr.terminate)(p["pid"])
+
+
+def unnice(pid: int) -> None:
+    """Niceness 0 for every thread of a process (Linux keeps one per thread), where permitted:
+    lowering niceness needs CAP_SYS_NICE or an RLIMIT_NICE; without, the process stays niced."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+        except OSError:
+            pass
 
 
 @dataclass
@@ -251,6 +270,8 @@ def main(args: argparse.Namespace) -> int:
     manager = Manager()
     for p in procs:
         manager.add_process(p.name, p.command(), env=env, cwd=str(ROOT))
+        if p.nice:
+            manager.niced.add(p.name)
     manager.loop()
     # honcho keeps the first exit code only; look at every process to say who failed.
     # (Manager has no public accessor for per-process return codes.)
