@@ -24,7 +24,7 @@ def run_make_level(experiment: str, out: Path, *extra: str) -> subprocess.Comple
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("experiment,extra", [
     ("exp1", ("--episodes", "1", "--max-episode-steps", "120")),
     ("exp2", ("--episodes", "2", "--max-episode-steps", "40", "--learning-starts", "30")),
@@ -89,14 +89,14 @@ def check_report_only(out: Path, summary: dict) -> None:
     untouched = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"}
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
     p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only",
-                        "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+                        "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]
     assert f"exp2: rewrote {out}/report.md" in p.stdout
     report = (out / "report.md").read_text()
     assert "| tsc | 1 | - | -1.23e+04 |" in report and "fig32_policy.png" in report
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"} == untouched
     p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode != 0 and "--report-only needs --out RUN_DIR" in p.stderr
 
 
@@ -152,13 +152,13 @@ def test_experiment_resume_continues_from_checkpoint(tmp_path):
     assert s["variants"]["tsc"]["seeds"][0]["steps"] == 40
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port, tmp_path):
     """--remote-sim steps every agent's env in the sim service (its step counter shows it) and the
     episodes come out as in-process, return for return."""
     statuses = []
     bus.subscribe("tsc/sim/status", lambda msg, meta: statuses.append(msg))
-    start_service("services.sim", "--no-mirror", "--no-plan").wait_for_output("sim: ready", timeout=60)
+    start_service("services.sim", "--no-mirror", "--no-plan").wait_for_output("sim: ready", timeout=180)
     tiny = ("--episodes", "1", "--seeds", "0", "--max-episode-steps", "20", "--learning-starts", "10",
             "--hidden", "16")
     # the in-process run through the same CLI, in this process (no second interpreter start-up)
@@ -175,5 +175,5 @@ def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port,
         assert a["episode_return"] == b["episode_return"] and a["r3"] == b["r3"]
     # 2 agents x (20 training + 20 evaluation steps) went through the service
     from conftest import wait_until
-    wait_until(lambda: statuses and statuses[-1].counters.get("steps", 0) >= 80, 10, "the sim's step counter")
+    wait_until(lambda: statuses and statuses[-1].counters.get("steps", 0) >= 80, 60, "the sim's step counter")
     assert statuses[-1].counters["steps"] == 80

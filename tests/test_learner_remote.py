@@ -7,14 +7,16 @@ import torch
 
 from conftest import wait_matched, wait_until
 
+SLOW = 240   # upper bound for a process start-up on the loaded 2-core machine (returns as soon as seen)
+
 from services.learner.config import load_config
 from services.learner.train import Trainer, agent_specs, make_env
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(600)
 def test_remote_sim_training_matches_in_process(bus, start_service):
     sim = start_service("services.sim", "--no-mirror", "--no-plan")
-    sim.wait_for_output("sim: ready", timeout=60)
+    sim.wait_for_output("sim: ready", timeout=SLOW)
     cfg = load_config("exp2", episodes=2, max_episode_steps=60, learning_starts=30, hidden=32, seeds=[5])
     results = []
     for remote in (False, True):
@@ -38,24 +40,24 @@ def test_remote_sim_training_matches_in_process(bus, start_service):
         assert a["return"] == pytest.approx(b["return"], rel=1e-9)
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(600)
 def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
     from pathlib import Path
 
     from twin.demo import load_csv
     root = Path(__file__).resolve().parent.parent
     sim = start_service("services.sim", "--no-mirror", "--no-plan")
-    sim.wait_for_output("sim: ready", timeout=60)
+    sim.wait_for_output("sim: ready", timeout=SLOW)
     plans = []
     bus.subscribe("tsc/plan/trajectory", lambda msg, meta: plans.append(msg))
     svc = start_service("services.learner", "--once", "--remote-sim", "--budget-steps", "60",
                         "--max-episode-steps", "30", "--learning-starts", "20", "--hidden", "16", "--no-progress",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
-    svc.wait_for_output("learner: waiting for demonstrations", timeout=60)
+    svc.wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
     pub = bus.publisher("tsc/demo/remote_take")
-    wait_matched(pub, 60)
+    wait_matched(pub, SLOW)
     pub.put(load_csv(root / "twin" / "demos" / "steer_left_30.csv", name="remote_take").to_proto())
-    svc.wait_for_output("learner: plan published remote_take", timeout=90)
-    assert svc.proc.wait(timeout=30) == 0
+    svc.wait_for_output("learner: plan published remote_take", timeout=SLOW)
+    assert svc.proc.wait(timeout=60) == 0
     wait_until(lambda: plans, 10, "the plan on tsc/plan/trajectory")
     assert len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125)

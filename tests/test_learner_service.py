@@ -22,6 +22,9 @@ from twin.demo import Demo, load_csv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 
 ROOT = Path(__file__).resolve().parent.parent
+# Upper bounds, not sleeps: start-up of a torch + MuJoCo + zenoh process took over 90 s at load 29 on
+# the 2-core machine; a passing wait returns the moment its fact is seen.
+SLOW = 240
 TINY = ("--budget-steps", "120", "--max-episode-steps", "40", "--learning-starts", "20", "--hidden", "32",
         "--no-progress", "--step-every", "5")
 
@@ -35,7 +38,7 @@ class Collector:
         with self.lock:
             self.items.append(msg)
 
-    def wait(self, n=1, timeout=60.0):
+    def wait(self, n=1, timeout=SLOW):
         wait_until(lambda: len(self.items) >= n, timeout, f"{n} message(s)")
         return self.items
 
@@ -55,27 +58,27 @@ def trainer_from_checkpoint(ck: dict, **cfg_changes) -> Trainer:
     return Trainer(cfg, specs, [make_env(cfg, s.tsc) for s in specs])
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(600)
 def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path):
     plans, episodes = Collector(bus, "tsc/plan/trajectory"), Collector(bus, "tsc/learner/episode")
     steps = Collector(bus, "tsc/learner/step")
     runs = tmp_path / "runs"
     svc = start_service("services.learner", "--once", *TINY, "--seeds", "0", "1", "2",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs))
-    svc.wait_for_output("learner: waiting for demonstrations", timeout=60)
+    svc.wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
     # first a demonstration of the wrong robot: counted, logged, skipped
     bad = Demo("wrong_robot", list(PLANAR_JOINTS), [0.0, 1.0], [[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]])
     bad_pub = bus.publisher("tsc/demo/wrong_robot")
-    wait_matched(bad_pub, 60)
+    wait_matched(bad_pub, SLOW)
     bad_pub.put(bad.to_proto())
-    svc.wait_for_output("1 rejected so far", timeout=60)
+    svc.wait_for_output("1 rejected so far", timeout=SLOW)
     # then garbage on the demo key: the bus layer rejects it, the service keeps going
     bus.session.put("tsc/demo/garbage", b"\xff\xfe not a protobuf")
     bus.publisher("tsc/demo/take_7").put(steer_demo("take_7").to_proto())
-    out = svc.wait_for_output("learner: plan published", timeout=120)
+    out = svc.wait_for_output("learner: plan published", timeout=SLOW)
     assert "take_7" in out
     plan = plans.wait(1)[0]
-    assert svc.proc.wait(timeout=30) == 0        # --once
+    assert svc.proc.wait(timeout=60) == 0        # --once
     assert list(plan.joint_names) == list(BHR_JOINTS)
     assert plan.period_s == pytest.approx(0.125)
     assert len(plan.points) == 41                 # start pose + 40 steps
@@ -122,6 +125,7 @@ def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path)
     assert f"(untrained {summary['untrained_plan_return']:.2f}), 101 updates" in out
 
 
+@pytest.mark.timeout(900)
 def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_path):
     """--demo-file trains at start-up without a bus message; a second process with --resume carries on
     from the first one's checkpoint and ends exactly where one uninterrupted run ends."""
@@ -130,14 +134,14 @@ def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_pa
     common = ("--demo-file", str(demo_file), "--once", "--max-episode-steps", "40", "--learning-starts", "20",
               "--hidden", "32", "--no-progress", "--plan-dir", str(plans), "--run-dir", str(runs))
     first = start_service("services.learner", *common, "--budget-steps", "80")
-    first.wait_for_output("learner: plan published file_take", timeout=90)
-    assert first.proc.wait(timeout=30) == 0
+    first.wait_for_output("learner: plan published file_take", timeout=SLOW)
+    assert first.proc.wait(timeout=60) == 0
     after_two = checkpoint(runs / "file_take")
     assert after_two["episode"].tolist() == [2] and after_two["updates"].tolist() == [61]
 
     second = start_service("services.learner", *common, "--budget-steps", "120", "--resume")
-    out = second.wait_for_output("learner: plan published file_take", timeout=90)
-    assert second.proc.wait(timeout=30) == 0
+    out = second.wait_for_output("learner: plan published file_take", timeout=SLOW)
+    assert second.proc.wait(timeout=60) == 0
     assert f"learner: resumed {runs / 'file_take' / 'checkpoint.pt'} at episode [2]" in out
     resumed = checkpoint(runs / "file_take")
     assert resumed["episode"].tolist() == [3] and resumed["updates"].tolist() == [101]
@@ -158,6 +162,7 @@ def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_pa
     assert [r.bit_generator.state for r in straight.noise.rngs] == resumed["noise"]["rngs"]
 
 
+@pytest.mark.timeout(600)
 def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
     """Into a file (as into make up's pipe) progress comes as whole lines during training, not at its end;
     Ctrl-C mid-training leaves a checkpoint and exit 0."""
@@ -166,10 +171,10 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
                         "--max-episode-steps", "40", "--learning-starts", "20", "--hidden", "16",
                         "--progress", "--progress-every-s", "0.3", "--checkpoint-every-s", "3600",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
-    svc.wait_for_output("learner: training on demo 'long_take'", timeout=120)    # start-up is not training
+    svc.wait_for_output("learner: training on demo 'long_take'", timeout=SLOW)    # start-up is not training
     pattern = re.compile(r"^learner: progress (\d+)/\d+ episodes, (\d+) steps, (\d+) updates, .*$", re.M)
     try:
-        lines = wait_until(lambda: (m := pattern.findall(svc.output())) and len(m) >= 3 and m, 60,
+        lines = wait_until(lambda: (m := pattern.findall(svc.output())) and len(m) >= 3 and m, SLOW,
                            "three progress lines")
     except AssertionError as e:
         raise AssertionError(f"{e}; learner output:\n{svc.output()[-3000:]}") from None
@@ -178,16 +183,16 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
     assert steps == sorted(steps) and steps[-1] > steps[0]
     assert "\r" not in svc.output()                # whole lines: nothing a line reader holds back
     svc.proc.send_signal(signal.SIGINT)
-    assert svc.proc.wait(timeout=30) == 0
+    assert svc.proc.wait(timeout=60) == 0
     out = svc.output()
     assert "learner: interrupted; checkpoint in" in out and "plan published" not in out
     assert checkpoint(tmp_path / "runs" / "long_take")["total_steps"][0] >= steps[-1]
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_service_help_explains_flags():
     p = subprocess.run([sys.executable, "-m", "services.learner", "--help"], cwd=ROOT, capture_output=True,
-                       text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=60)
+                       text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=SLOW)
     assert p.returncode == 0
     for flag in ("--budget-steps", "--remote-sim", "--once", "--resume", "--zenoh-port", "--actor-lr", "--task",
                  "--tsc-lambda", "--tsc-eta", "--tsc-eps", "--progress-every-s", "--demo-file"):

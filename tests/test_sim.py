@@ -36,7 +36,7 @@ class Inbox:
             self.msgs.append(msg)
             self.cv.notify_all()
 
-    def wait_for(self, pred, timeout=15.0, poke=None):
+    def wait_for(self, pred, timeout=60.0, poke=None):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self.cv:
@@ -51,7 +51,7 @@ class Inbox:
 
 def _start_sim(start_service, *args):
     p = start_service("services.sim", *args)
-    p.wait_for_output("sim: ready")
+    p.wait_for_output("sim: ready", timeout=180)    # an upper bound for start-up on a loaded machine
     return p
 
 
@@ -167,7 +167,7 @@ def test_plan_check_plays_a_trajectory_and_reports_plan_done(bus, start_service)
     wait_matched(pub)
     pub.put(broken)
     pub.put(plan)
-    done = task_in.wait_for(lambda m: m.mode == "plan_done" and m.plan_name == "demo_as_plan", timeout=20)
+    done = task_in.wait_for(lambda m: m.mode == "plan_done" and m.plan_name == "demo_as_plan", timeout=60)
     assert abs(math.degrees(done.wheel_rad) - 30) < 0.5
     assert done.max_palm_dist_m < 0.01 and done.clamped_points == 0 and done.plan_points == 41
     assert done.wheel_final_error_rad == pytest.approx(done.wheel_rad - done.wheel_target_rad)
@@ -194,7 +194,7 @@ def test_mirror_recording_converts_to_rerun_transforms(bus, start_service, tmp_p
     tf_in.wait_for(lambda t: len(t.transforms) > 0, poke=_shelf_poke(pub, demo.positions_rad[-1]))
     # stop only once the recorder says it has written all three streams (its status, once a second)
     rec_status.wait_for(lambda m: m.counters.get("channels", 0) >= 3 and m.counters.get("written", 0) >= 10,
-                        timeout=30, poke=_shelf_poke(pub, demo.positions_rad[-1]))
+                        timeout=60, poke=_shelf_poke(pub, demo.positions_rad[-1]))
     rec.stop()
     assert out.exists() and out.stat().st_size > 0, rec.output()
     rrd = tmp_path / "mirror.rrd"
