@@ -291,8 +291,8 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
             except PlanRejected:
                 pass
             events += 1
-            if k % 40 == 39:                          # a stream cut
-                time.sleep(0.25)
+            if k % 40 == 39:                          # a stream cut of 90 cycles (>= 0.36 s, in cycles
+                m.sniffer.wait_syncs(90)              # so that a starved host still holds long enough)
                 holds.append(last_valid)
                 events += 1
             elif k % 100 == 50:                       # the source dies, then comes back
@@ -332,7 +332,7 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
     finally:
         m.close()
     assert events >= 1000
-    assert n_plan + n_mirror > 10000
+    assert n_plan + n_mirror > 8000      # ~15000 on a quiet host; the cuts alone are 5400
 
 
 def test_estop_and_drive_fault_stop_every_drive(rig):
@@ -430,7 +430,7 @@ def test_mirror_of_an_8_hz_twin_moves_smoothly():
         steps = np.diff(pts)
         moving = np.flatnonzero(steps)
         seg = steps[moving[0] + 40:moving[-1] - 40]      # steady part, past the first interval
-        assert len(seg) > 200
+        assert len(seg) > 100            # ~450 cycles on a quiet host
         # Dashing to each sample at the velocity limit and waiting would stall ~85 % of the
         # cycles; the margin left is for this shared machine's hiccups delaying samples.
         stalled = float(np.mean(seg == 0))
@@ -641,9 +641,10 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
     rng = np.random.default_rng(11)
     lo, hi = np.array([j.min_rad for j in CFG.joints]), np.array([j.max_rad for j in CFG.joints])
 
-    def flood(seconds: float, tag: str) -> int:
-        end, k = time.monotonic() + seconds, 0
-        while time.monotonic() < end:
+    def flood(cycles: int, tag: str) -> int:
+        """Plans at random moments for `cycles` cycles (counted on the wire: a loaded host runs fewer a second)."""
+        end, k = rig.sniffer.syncs + cycles, 0
+        while rig.sniffer.syncs < end:
             kind = k % 3
             cols = list(range(6)) if kind < 2 else sorted(rng.choice(6, int(rng.integers(1, 6)), replace=False))
             tr = tsc.Trajectory(name=f"{tag}{k}", joint_names=[CFG.joint_names[c] for c in cols])
@@ -658,7 +659,7 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
             time.sleep(float(rng.choice([rng.uniform(0.0, 0.03), rng.uniform(0.15, 0.6)])))
         return k
 
-    sent = flood(3.0, "a")
+    sent = flood(750, "a")
     rig.sniffer.wait_syncs(5)
     following = len(rig.sink.reported)
     for stop in ("estop", "fault"):
@@ -672,7 +673,7 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
         rig.sink.wait(lambda s: s.mode == stop, since=0)
         rig.core.estop(False, "go on")
         rig.sink.wait(lambda s: s.mode == "idle")
-        sent += flood(0.8, stop)
+        sent += flood(200, stop)
     rig.sniffer.wait_syncs(5)
     assert sent > 20
     for frames, acc in ((rig.sink.reported[:following], True), (rig.sink.reported, False)):

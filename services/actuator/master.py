@@ -193,6 +193,15 @@ class DriveMaster:
     def enable(self, timeout: float = 5.0) -> None:
         """Walk every drive to OPERATION ENABLED (needs the cycle loop running)."""
         deadline = time.monotonic() + timeout
+        # Judge each drive by a statusword it sent after this call: a drive that has just sent
+        # its EMCY may still show OPERATION ENABLED in the last TPDO, and "enabling" it then
+        # would succeed against a stale word while it sits in FAULT.
+        since = [f[0] for f in self._fb]
+        while any(f[0] < c + 2 for f, c in zip(self._fb, since)):
+            if time.monotonic() > deadline:
+                silent = [j for j, f, c in zip(self.cfg.joints, self._fb, since) if f[0] < c + 2]
+                raise BringUpError(f"drive {silent[0].node_id} ({silent[0].name}) sends no TPDO")
+            time.sleep(self.cfg.cycle_s)
         for j, node in zip(self.cfg.joints, self.nodes):
             while True:
                 try:
