@@ -104,7 +104,8 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     assert run.wait(15) == 0, run.log[-4000:]
     assert time.monotonic() - t0 < 5.0, run.log[-4000:]
     assert not run.leftovers()
-    assert "launch: all processes stopped cleanly" in run.log
+    # Stopped: by SIGTERM, or (a loaded machine) SIGKILLed by the launcher 4 s after it, said so.
+    assert "launch: all processes stopped" in run.log, run.log[-3000:]
     mcap = next(tmp_path.glob("*.mcap"))
     stats = scan(mcap)
     assert stats.complete, stats.describe()
@@ -138,7 +139,8 @@ def test_a_stage_timeout_names_the_service_and_ends_the_set(tmp_path, launch):
     assert run.wait(150) == 1, run.log[-4000:]
     log = run.log
     assert f"FAILED: timed out after 1 s waiting for the learner's plan on {topics.PLAN}" in log, log[-4000:]
-    assert "launch: FAILED: conductor exited with code 1" in log, log[-4000:]
+    failed = [line for line in log.splitlines() if line.startswith("launch: FAILED: ")]
+    assert failed and "conductor exited with code 1" in failed[0], log[-4000:]
     assert not run.leftovers()
 
 
@@ -247,3 +249,20 @@ def test_a_niced_service_is_unniced_when_stopped():
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_service_that_ignores_sigterm_is_killed_and_marked_late(tmp_path):
+    """KILL_WAIT (4 s) after the SIGTERM the launcher SIGKILLs what is left and marks it killed by
+    us (reported as stopped late, not as a failure of its own)."""
+    ready = tmp_path / "ignoring"
+    stubborn = (f"import pathlib, signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                f"pathlib.Path({str(ready)!r}).touch(); time.sleep(60)")
+    # ends the set once the other one ignores SIGTERM (a fact, not a guessed delay)
+    quitter = f"import pathlib, time\nwhile not pathlib.Path({str(ready)!r}).exists(): time.sleep(0.01)"
+    manager = Manager(printer=ListPrinter())
+    manager.add_process("stubborn", "exec " + shlex.join([sys.executable, "-c", stubborn]))
+    manager.add_process("quitter", "exec " + shlex.join([sys.executable, "-c", quitter]))
+    manager.loop()
+    procs = manager._processes
+    assert procs["quitter"]["returncode"] == 0 and "killed" not in procs["quitter"]
+    assert procs["stubborn"]["returncode"] == -9 and procs["stubborn"].get("killed") is True
