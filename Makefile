@@ -11,7 +11,7 @@ SHELF_PORT ?=
 CAN ?=
 BUDGET ?=
 
-.PHONY: venv up mirror test soak bench schemas replay view exp1 exp2 sweep clean
+.PHONY: venv up mirror test soak certs bench schemas replay view exp1 exp2 sweep clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -37,6 +37,11 @@ test: venv
 # The long soaks (pytest marker `soak`, which make test leaves out): e.g. 1,000 shelf unplugs.
 soak: venv
 	$(PY) -m pytest -q -m soak tests
+
+# A CA and a key + certificate per service identity for mutual TLS (keys 0600): make certs DIR=...
+CERTS_DIR ?= recordings/certs
+certs: venv
+	$(PY) -m services.security certs $(CERTS_DIR)
 
 bench: venv
 	$(PY) -m bench
