@@ -16,13 +16,13 @@ import pytest
 
 from conftest import wait_until
 from schemas.gen import tsc_pb2 as tsc
+from services.shelf import take as take_cli
 from twin import demo as demo_format
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 from twin.shelf_model import Calibration, Converter, ShelfConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SHELF = ShelfConfig.load("default")
-TAKE = "tsc/shelf/take"
 # Upper bounds only (a wait returns as soon as its fact is seen): generous, because on two cores
 # shared with other test runs a service's start-up (imports, zenoh) alone has taken over 20 s.
 STARTUP_S = 90.0
@@ -66,8 +66,14 @@ def take_request(command, name: str = "") -> tsc.TakeRequest:
     return tsc.TakeRequest(command=command, name=name)
 
 
+def call_take(bus, command, name: str = "", timeout: float = WAIT_S) -> tsc.TakeReply:
+    """The shelf service's reply; zenoh's own "Timeout" (a loaded machine) is no reply (TimeoutError),
+    while an error reply of the service itself fails the test (RuntimeError)."""
+    return take_cli.call(bus, take_request(command, name), timeout)
+
+
 def take_samples(bus) -> int:
-    return bus.call(TAKE, take_request(tsc.TakeRequest.STATUS)).samples
+    return call_take(bus, tsc.TakeRequest.STATUS).samples
 
 
 class Collector:
@@ -233,7 +239,7 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     # a take that spans the unplug
     c.wait(lambda c: len(c.joints) > 20, WAIT_S, "joints flowing")
-    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "across")).ok
+    assert call_take(bus, tsc.TakeRequest.START, "across").ok
     c.wait(lambda c: any(not s.connected for s in c.status[1:]), WAIT_S, "a status showing the outage")
     c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, WAIT_S, "reconnected")
     with c.lock:
@@ -244,7 +250,7 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
-    assert bus.call(TAKE, take_request(tsc.TakeRequest.STOP)).ok
+    assert call_take(bus, tsc.TakeRequest.STOP, "across").ok  # named: a retried STOP is idempotent
     c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the take")
     take = demo_format.Demo.from_proto(c.demos[0])
     assert float(take.metadata["outage_s"]) > 0.5
@@ -302,14 +308,15 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
     env_port = ["--zenoh-port", str(zenoh_port)]
     t_start = time.monotonic()
+    env_port = [*env_port, "--timeout", str(WAIT_S)]
     cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "start", "steer_test", *env_port],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0 and "ok" in cli.stdout, cli.stdout + cli.stderr
     # a second START while one runs, and a bad name, are refused and change nothing
-    again = bus.call(TAKE, take_request(tsc.TakeRequest.START, "other"))
+    again = call_take(bus, tsc.TakeRequest.START, "other")
     assert not again.ok and "already running" in again.message
     wait_until(lambda: take_samples(bus) > 300, WAIT_S, "300 samples in the take (1.5 s at 200 Hz)")
-    cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "stop", *env_port],
+    cli = subprocess.run([sys.executable, "-m", "services.shelf", "take", "stop", "steer_test", *env_port],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stdout + cli.stderr
     wall_s = time.monotonic() - t_start
@@ -335,13 +342,13 @@ def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh
     saved = [tuple(np.round(p, 12)) for p in loaded.positions_rad]
     assert sum(p in published for p in saved) >= 0.95 * len(saved)
     # a STOP of the take just saved (its reply lost, or the service saved it first) gets the same reply
-    retried = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "steer_test"))
+    retried = call_take(bus, tsc.TakeRequest.STOP, "steer_test")
     assert retried.ok and retried.path == str(path) and retried.samples == len(loaded.t_s), retried
     assert len(list((tmp_path / "demos").iterdir())) == 1
     # an unnamed STOP, or one naming another take, has nothing to stop
-    assert not bus.call(TAKE, take_request(tsc.TakeRequest.STOP)).ok
-    assert not bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "other")).ok
-    bad = bus.call(TAKE, take_request(tsc.TakeRequest.START, "../evil"))
+    assert not call_take(bus, tsc.TakeRequest.STOP).ok
+    assert not call_take(bus, tsc.TakeRequest.STOP, "other").ok
+    bad = call_take(bus, tsc.TakeRequest.START, "../evil")
     assert not bad.ok
 
 
@@ -354,12 +361,12 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
-    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "cut_short")).ok
+    assert call_take(bus, tsc.TakeRequest.START, "cut_short").ok
     wait_until(lambda: take_samples(bus) > 100, WAIT_S, "100 samples in the take")
     path = tmp_path / "demos" / "cut_short.demo.pb"
     svc.proc.send_signal(signal.SIGINT)
     try:
-        reply = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "cut_short"), timeout=2.0)
+        reply = call_take(bus, tsc.TakeRequest.STOP, "cut_short", timeout=5.0)
     except TimeoutError:
         reply = None  # the service was already gone; it saved the take itself on the way out
     # An error reply (RuntimeError) fails the test. A reply, from before, during or after the
@@ -417,12 +424,12 @@ def test_kalman_restarts_after_a_silence(tmp_path, start_service, bus):
         tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.7"))
     svc = start_service("services.shelf", *service_args(tmp_path))
     c.wait(lambda c: len(c.joints) >= 20, WAIT_S, "joints flowing")
-    assert bus.call(TAKE, take_request(tsc.TakeRequest.START, "stall")).ok
+    assert call_take(bus, tsc.TakeRequest.START, "stall").ok
     emu.wait_for_output("shelf emulator: stalled for", timeout=STARTUP_S)
     with c.lock:
         n = len(c.joints)
     c.wait(lambda c: len(c.joints) > n + 200, WAIT_S, "joints flowing again after the stall")
-    reply = bus.call(TAKE, take_request(tsc.TakeRequest.STOP, "stall"))
+    reply = call_take(bus, tsc.TakeRequest.STOP, "stall")
     assert reply.ok, reply
     take = demo_format.load(reply.path)
     gaps = np.flatnonzero(np.diff(take.t_s) > 0.5)

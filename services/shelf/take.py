@@ -20,6 +20,28 @@ def add_args(p: argparse.ArgumentParser) -> None:
     add_bus_args(p)
 
 
+def call(bus: Bus, req: tsc.TakeRequest, timeout: float) -> tsc.TakeReply:
+    """The service's reply, retried until `timeout` s while nobody has answered.
+
+    Right after opening, the session may not have met the service yet: the get then returns at
+    once with no reply (TimeoutError). A service too busy to answer in time shows as zenoh's own
+    "Timeout" error reply; both are retried. Any other error reply is the service's: raised.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            return bus.call(topics.SHELF_TAKE, req, timeout=max(0.5, left))
+        except TimeoutError:
+            pass
+        except RuntimeError as e:
+            if not str(e).endswith(": Timeout"):
+                raise
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f"{topics.SHELF_TAKE}: no reply within {timeout} s")
+        time.sleep(0.1)
+
+
 def main(args: argparse.Namespace) -> int:
     """0: the service did it; 1: it refused (message printed); 2: no service answered."""
     setup_logging("shelf-take", args.verbose)
@@ -28,18 +50,15 @@ def main(args: argparse.Namespace) -> int:
         return 2
     req = tsc.TakeRequest(command=COMMANDS[args.action], name=args.name or "")
     with Bus.open("shelf-take-cli", config_from_args(args)) as bus:
-        deadline = time.monotonic() + args.timeout
-        while True:
-            try:
-                # Short tries: right after opening, the session may not have met the service yet.
-                reply = bus.call(topics.SHELF_TAKE, req, timeout=min(1.0, args.timeout))
-                break
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    print(f"take {args.action}: no shelf service answered on {topics.SHELF_TAKE} "
-                          f"within {args.timeout} s", file=sys.stderr)
-                    return 2
-                time.sleep(0.1)  # an unanswered get returns at once when nobody serves the key
+        try:
+            reply = call(bus, req, args.timeout)
+        except TimeoutError:
+            print(f"take {args.action}: no shelf service answered on {topics.SHELF_TAKE} "
+                  f"within {args.timeout} s", file=sys.stderr)
+            return 2
+        except RuntimeError as e:  # the service's own error reply
+            print(f"take {args.action}: the shelf service failed: {e}", file=sys.stderr)
+            return 2
     print(f"take {args.action}: {'ok' if reply.ok else 'refused'}: {reply.message}"
           + (f" ({reply.samples} samples, {reply.path})" if reply.path else ""))
     return 0 if reply.ok else 1
