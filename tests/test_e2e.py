@@ -32,10 +32,12 @@ ROOT = Path(__file__).resolve().parent.parent
 # DDPG updates, enough for the plan to beat the untrained actor, and 30-60 s of training, so the
 # learner's progress lines (one per 10 s) come several times while it trains.
 BUDGET = os.environ.get("E2E_BUDGET", "8000")
-# The shared run takes 1-3 min on 2 loaded cores. Its own limit applies before pytest's (the module
-# timeout below, which covers the first test's fixture setup), so a hung run is killed, every service
-# with it, and reported with its log, instead of being cut off by pytest with the services still up.
-UP_RUN_TIMEOUT_S = 420
+# The shared run takes 1-3 min on 2 cores with one busy; on a machine loaded ~20x over, the niced
+# learner trains at 5-40 steps/s and the run takes 8-10 min. Its own limit applies before pytest's
+# (the module timeout below, which covers the first test's fixture setup), so a hung run is killed,
+# every service with it, and reported with its log, instead of being cut off by pytest with the
+# services still up.
+UP_RUN_TIMEOUT_S = 720
 pytestmark = pytest.mark.timeout(UP_RUN_TIMEOUT_S + 120)
 # A DROP stream (reliable=False in the registry) may lose samples when the 2 cores are congested;
 # the bus waits 50 ms for queue room first, so a healthy run loses a handful of its ~10^5 (0 to a
