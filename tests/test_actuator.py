@@ -83,7 +83,7 @@ class RecSink:
     def say(self, level, text):
         self.said.append((time.monotonic(), text))
 
-    def wait(self, pred, timeout=10.0, since: int | None = None):
+    def wait(self, pred, timeout=30.0, since: int | None = None):
         """A status matching pred among the latest few (or any after index `since`)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -157,7 +157,7 @@ def test_six_drives_enable_and_follow_a_plan(rig):
     assert rig.master.states() == ["OPERATION ENABLED"] * 6
     plan = sine_plan(seconds=2.0)
     rig.core.submit_plan(plan)
-    done = rig.sink.wait(lambda s: s.mode == "done", timeout=15)
+    done = rig.sink.wait(lambda s: s.mode == "done", timeout=40)
     assert done.reason == "plan sine finished" and done.plan_to_first_setpoint_ms > 0
     rig.sniffer.wait_syncs(25)      # the drives' answers to the plan's last SYNCs are in
     # From the wire: actual (TPDO after SYNC k) vs the target latched at SYNC k
@@ -403,7 +403,7 @@ def test_drive_limit_and_following_error_faults_come_as_emcy(rig):
     sdo_write(rig.sniffer.bus, 6, 0x6066, 0, 0, 2)
     sdo_write(rig.sniffer.bus, 6, 0x6065, 0, 1, 4)
     drive6 = rig.emu.drives[6].node
-    wait_until(lambda: int.from_bytes(drive6.get_data(0x6065, 0), "little") == 1, 5, "drive 6 took the new window")
+    wait_until(lambda: int.from_bytes(drive6.get_data(0x6065, 0), "little") == 1, 20, "drive 6 took the new window")
     mark = len(rig.sink.statuses)
     rig.core.submit_plan(sine_plan(seconds=1.0))
     st = rig.sink.wait(lambda s: s.mode == "fault", since=mark)
@@ -427,16 +427,22 @@ def test_mirror_of_an_8_hz_twin_moves_smoothly():
             time.sleep(max(0.0, t0 + (k + 1) * 0.125 - time.monotonic()))
         targets = m.sniffer.targets()[1]
         pts = np.array([x[2] for x in targets])
+        stamps = np.array([x[0] for x in targets])
         steps = np.diff(pts)
         moving = np.flatnonzero(steps)
-        seg = steps[moving[0] + 40:moving[-1] - 40]      # steady part, past the first interval
+        part = slice(moving[0] + 40, moving[-1] - 40)    # steady part, past the first interval
+        seg = steps[part]
         assert len(seg) > 100            # ~450 cycles on a quiet host
         # Dashing to each sample at the velocity limit and waiting would stall ~85 % of the
         # cycles; the margin left is for this shared machine's hiccups delaying samples.
         stalled = float(np.mean(seg == 0))
         assert stalled < 0.35, f"set-point stalls in {stalled:.0%} of the cycles between samples"
-        expected = math.radians(4.0) * CFG.counts_per_rad * DT
-        assert abs(np.median(seg) - expected) < 0.4 * expected, (np.median(seg), expected)
+        # The interpolation runs on the wall clock, so its speed is per second, not per cycle
+        # (a loaded host runs fewer, longer cycles): median of step / time between the frames.
+        dt = np.diff(stamps)[part]
+        speed = np.median(seg[dt > 0] / dt[dt > 0])
+        expected = math.radians(4.0) * CFG.counts_per_rad
+        assert abs(speed - expected) < 0.4 * expected, (speed, expected)
         assert m.core.mirror.holds <= 1   # one 300 ms stall of this shared machine is possible
     finally:
         m.close()
@@ -503,12 +509,12 @@ def test_a_new_plan_pre_empts_the_one_playing(rig):
     rig.sink.wait(lambda s: s.mode == "plan" and s.plan == "slow")
     goal = {n: math.radians(-3) for n in CFG.joint_names}
     rig.core.submit_plan(_goal_plan("quick", goal, seconds=0.5))
-    done = rig.sink.wait(lambda s: s.mode == "done", timeout=15, since=0)
+    done = rig.sink.wait(lambda s: s.mode == "done", timeout=40, since=0)
     assert done.plan == "quick" and done.plans_done == 1, "the first plan played on to its end"
     assert not any(text.startswith("actuator: plan slow finished") for _, text in rig.sink.said)
     assert any(s.mode == "ramp" and s.plan == "quick" for s in rig.sink.statuses)
     end = CFG.to_counts(math.radians(-3))
-    wait_until(lambda: all(abs(v[-1][2] - end) <= 1 for v in rig.sniffer.targets().values()), 10,
+    wait_until(lambda: all(abs(v[-1][2] - end) <= 1 for v in rig.sniffer.targets().values()), 30,
                "every drive's target at the new plan's last point")
     rig.sink.wait(lambda s: np.allclose([d.position_rad for d in s.drives], list(goal.values()), atol=2e-3))
     t = rig.sniffer.targets()
@@ -518,7 +524,7 @@ def test_a_new_plan_pre_empts_the_one_playing(rig):
 def test_joints_a_plan_does_not_name_hold_their_position(rig):
     pose = {j.name: 0.5 * (j.min_rad + j.max_rad) + math.radians(2) for j in CFG.joints}
     rig.core.submit_plan(_goal_plan("pose", pose, seconds=1.0))
-    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "pose", timeout=15)
+    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "pose", timeout=40)
     rig.sniffer.wait_syncs(10)
     mark = {n: len(v) for n, v in rig.sniffer.targets().items()}
     elbows = {"l_elbow_pitch": math.radians(40), "r_elbow_pitch": math.radians(5)}
@@ -526,9 +532,9 @@ def test_joints_a_plan_does_not_name_hold_their_position(rig):
     sub.points.add(t_s=0.0, positions_rad=[pose[n] for n in elbows])
     sub.points.add(t_s=1.0, positions_rad=list(elbows.values()))
     rig.core.submit_plan(sub)
-    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "elbows", timeout=15)
+    rig.sink.wait(lambda s: s.mode == "done" and s.plan == "elbows", timeout=40)
     ends = {CFG.joints[CFG.joint_names.index(n)].node_id: CFG.to_counts(x) for n, x in elbows.items()}
-    wait_until(lambda: all(abs(rig.sniffer.targets()[n][-1][2] - c) <= 1 for n, c in ends.items()), 10,
+    wait_until(lambda: all(abs(rig.sniffer.targets()[n][-1][2] - c) <= 1 for n, c in ends.items()), 30,
                "the elbows' targets at the plan's last point")
     t = rig.sniffer.targets()
     for j in CFG.joints:
@@ -564,7 +570,7 @@ def test_a_silent_drive_faults_and_the_others_quick_stop(rig):
     st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
     assert st.reason == f"drive 4 (r_shoulder_pitch) silent: no TPDO for {StreamConfig.drive_silence_cycles} cycles"
     others = [n for n in IDS if n != 4]
-    wait_until(lambda: _quick_stopped_on_wire(rig, mark, others), 5, "every other drive quick-stopped")
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, others), 20, "every other drive quick-stopped")
     # not before the silence was long enough: SYNCs since the NMT stop, up to the fault's quick stop
     first_qs = next(i for i, f in enumerate(rig.sniffer.frames) if i >= mark and f.arbitration_id == 0x201
                     and struct.unpack_from("<H", f.data)[0] == 0x0002)
@@ -583,7 +589,7 @@ def test_a_fault_seen_only_in_the_statusword_stops_every_drive(rig):
     st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
     assert st.reason == "drive 2 (l_shoulder_roll) reports FAULT (statusword 0x0218)"
     assert not any(f.arbitration_id == 0x82 for f in rig.sniffer.frames[mark:])    # no EMCY on the wire
-    wait_until(lambda: _quick_stopped_on_wire(rig, mark, [n for n in IDS if n != 2]), 5,
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, [n for n in IDS if n != 2]), 20,
                "every other drive quick-stopped")
     assert [d.node_id for d in rig.sink.wait(lambda s: s.mode == "fault").drives if d.fault] == [2]
     rig.core.estop(False, "fault cleared")
@@ -607,7 +613,7 @@ def test_an_exception_inside_a_cycle_quick_stops_and_faults(rig, caplog):
     t0 = time.monotonic()
     st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
     assert st.reason == "cycle failed: RuntimeError: injected"
-    wait_until(lambda: _quick_stopped_on_wire(rig, mark, IDS), 5, "every drive quick-stopped")
+    wait_until(lambda: _quick_stopped_on_wire(rig, mark, IDS), 20, "every drive quick-stopped")
     wait_until(lambda: rig.core.cycle_failures >= 300 and time.monotonic() - t0 > 1.5, 20, "300 failed cycles")
     failing[0] = False
     logged = [r.created for r in caplog.records if "cycle failed" in r.getMessage()]
@@ -665,7 +671,7 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
     for stop in ("estop", "fault"):
         rig.core.submit_plan(_goal_plan("full", {n: float(h) for n, h in zip(CFG.joint_names, hi)}, 0.125))
         wait_until(lambda: rig.core.mode in ("plan", "done") and np.abs(rig.core.guard.vel).max() > 0.9 * CFG.joints[0].max_vel,
-                   10, "drives at full speed")
+                   30, "drives at full speed")
         if stop == "estop":
             rig.core.estop(True, "flood e-stop")
         else:

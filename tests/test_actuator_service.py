@@ -38,7 +38,7 @@ class Statuses:
         with self.lock:
             return next((st for st in reversed(self.items) if pred(st)), None)
 
-    def wait(self, pred, timeout=15.0) -> tsc.ActuatorStatus:
+    def wait(self, pred, timeout=30.0) -> tsc.ActuatorStatus:
         try:
             return wait_until(lambda: self.find(pred), timeout, "a matching tsc/actuator/status")
         except AssertionError:
@@ -84,7 +84,7 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
                         "tsc/actuator/status")
     rec.wait_for_output("recorder: recording")
     act = start_service("services.actuator", "--can-log", str(log_path))
-    act.wait_for_output("actuator: drives operation enabled", timeout=30)
+    act.wait_for_output("actuator: drives operation enabled", timeout=90)
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
     plans, estop = bus.publisher(topics.PLAN), bus.publisher(topics.ESTOP)
     wait_matched(plans)
@@ -114,7 +114,7 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     assert act.stop() == 0
     # the recorder has written every message the test received (its status counts them, 1 Hz)
     on_bus = lambda: len(seen) + len(statuses.items)
-    wait_until(lambda: recorder.find(lambda m: m.counters["written"] == on_bus()), 15,
+    wait_until(lambda: recorder.find(lambda m: m.counters["written"] == on_bus()), 30,
                "the recorder to have written what the test received")
     assert rec.stop() == 0
 
@@ -138,8 +138,8 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
 
 def test_standalone_emulator_runs_as_a_service(start_service, bus):
     emu = start_service("services.actuator.emulator", "--can", "virtual:standalone")
-    emu.wait_for_output("actuator-emulator: 6 CiA 402 drives (nodes 1, 2, 3, 4, 5, 6) on virtual:standalone")
-    wait_until(lambda: "actuator-emulator" in bus.alive(), 10, "the emulator's liveliness token")
+    emu.wait_for_output("actuator-emulator: 6 CiA 402 drives (nodes 1, 2, 3, 4, 5, 6) on virtual:standalone", timeout=60)
+    wait_until(lambda: "actuator-emulator" in bus.alive(), 30, "the emulator's liveliness token")
     assert emu.stop() == 0
 
 
@@ -168,7 +168,7 @@ def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
     race to the hold), and the watchdog while the source stays alive."""
     statuses = Statuses(bus)
     act = start_service("services.actuator", "--mode", "mirror", "--mirror-source", "feeder", "--status-hz", "10")
-    act.wait_for_output("actuator: drives operation enabled", timeout=30)
+    act.wait_for_output("actuator: drives operation enabled", timeout=90)
     source = Bus.open("feeder", make_config(port=zenoh_port))       # holds tsc/@alive/feeder
     data = Bus.open("feeder-data", make_config(port=zenoh_port))
     feeder = Feeder(data)
@@ -201,7 +201,7 @@ def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
 def test_fault_drill_stops_every_drive(start_service, bus):
     statuses = Statuses(bus)
     act = start_service("services.actuator", "--fault-drill", "5@0.5:0x4310")
-    act.wait_for_output("actuator: drives operation enabled", timeout=30)
+    act.wait_for_output("actuator: drives operation enabled", timeout=90)
     plans = bus.publisher(topics.PLAN)
     wait_matched(plans)
     plans.put(plan("long", seconds=6.0))

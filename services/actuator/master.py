@@ -32,7 +32,7 @@ CW_QUICK_STOP = State402.CW_QUICK_STOP
 CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
 _TPDO1 = struct.Struct("<Hib")   # statusword, position actual, mode display (as mapped in configure)
 _TARGET = struct.Struct("<i")    # 0x607A at byte 2 of RPDO1, after the controlword
-SDO_TIMEOUT_S = 1.0
+SDO_TIMEOUT_S = 2.0
 
 
 class BringUpError(RuntimeError):
@@ -120,8 +120,8 @@ class DriveMaster:
         self.last_emcy: dict[int, int] = {}
         for j in cfg.joints:
             node = BaseNode402(j.node_id, str(cfg.eds))
-            # canopen's 0.3 s SDO timeout aborted bring-up when the host was busy (2 loaded cores);
-            # a drive that does not answer at all is still named within a few seconds
+            # canopen's 0.3 s SDO timeout aborted bring-up when the host was busy (2 cores at load
+            # 30 needed more than 1 s); a drive that does not answer at all is named within 4 s
             node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
             self.network.add_node(node)
             node.emcy.add_callback(lambda e, j=j: self._on_emcy(j.node_id, j.name, e))
@@ -190,8 +190,9 @@ class DriveMaster:
             self.network.sync.start(self.cfg.cycle_s)
         return actual
 
-    def enable(self, timeout: float = 5.0) -> None:
-        """Walk every drive to OPERATION ENABLED (needs the cycle loop running)."""
+    def enable(self, timeout: float = 15.0) -> None:
+        """Walk every drive to OPERATION ENABLED (needs the cycle loop running). 15 s: the 5 s
+        it had ran out on a 2-core host at load 30 (each transition waits for a TPDO)."""
         deadline = time.monotonic() + timeout
         # Judge each drive by a statusword it sent after this call: a drive that has just sent
         # its EMCY may still show OPERATION ENABLED in the last TPDO, and "enabling" it then

@@ -118,20 +118,21 @@ class CycleClock:
             self.deadline_misses += 1
 
     def run(self, stop: threading.Event, cycle) -> None:
-        """Call cycle() once per period until `stop`. A cycle later than a whole period
-        re-anchors the schedule: no burst of catch-up cycles."""
+        """Call cycle(t) once per period until `stop`, t = time.monotonic() of the instant its
+        lateness was measured (the cycle's decisions, e.g. the watchdog's, are as of that instant).
+        A cycle later than a whole period re-anchors the schedule: no burst of catch-up cycles."""
         period = self.period_s
         next_t = time.perf_counter()
         while not stop.is_set():
             delay = next_t - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-            now = time.perf_counter()
+            now, wall = time.perf_counter(), time.monotonic()
             late = now - next_t
             self.account(now, late)
             if late > period:
                 next_t += int(late // period) * period
-            cycle()
+            cycle(wall)
             next_t += period
 
     def run_on_kernel_sync(self, stop: threading.Event, master: DriveMaster, cycle, say) -> None:
@@ -145,8 +146,9 @@ class CycleClock:
                     say(logging.ERROR, "actuator: no SYNC seen from the kernel broadcast manager")
                     warned = True
                 continue
-            self.account(time.perf_counter(), max(0.0, time.time() - stamp))
-            cycle()
+            now, wall = time.perf_counter(), time.monotonic()
+            self.account(now, max(0.0, time.time() - stamp))
+            cycle(wall)
 
     def fill(self, st: tsc.ActuatorStatus) -> None:
         lat = self._lateness[:min(self.cycles, len(self._lateness))]
@@ -405,7 +407,7 @@ class ActuatorCore:
         self.clock.trace = value
 
     # ---- lifecycle -----------------------------------------------------------------------
-    def start(self, enable_timeout: float = 5.0) -> None:
+    def start(self, enable_timeout: float = 15.0) -> None:
         actual = self.master.configure()
         self.actual = np.array([self.cfg.to_rad(c) for c in actual])
         self.guard = SetpointGuard(self.cfg, self.actual)
@@ -507,9 +509,9 @@ class ActuatorCore:
         else:
             self.clock.run(self._stop, self._guarded_cycle)
 
-    def _guarded_cycle(self) -> None:
+    def _guarded_cycle(self, now: float) -> None:
         try:
-            self._cycle()
+            self._cycle(now)
         except Exception as e:   # the loop that drives the motors failed: stop them, say so
             self._cycle_failed(e)
 
@@ -539,9 +541,9 @@ class ActuatorCore:
             self._status_now = True
             self.sink.say(level, f"actuator: {mode}: {reason}")
 
-    def _cycle(self) -> None:
+    def _cycle(self, now: float) -> None:
+        """One cycle as of `now` (time.monotonic() when the clock woke it)."""
         cfg, g = self.cfg, self.guard
-        now = time.monotonic()
         pos, sw, tpdo_counts = self.master.feedback()
         self.actual = np.array([cfg.to_rad(c) for c in pos])
         self._cycle_no = self.master.sync_count if self.master.kernel_sync else self._cycle_no + 1
