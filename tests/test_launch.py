@@ -130,10 +130,11 @@ def test_a_silent_service_is_named_when_the_services_come_up(tmp_path, start_ser
     """The conductor's first stage names every service whose liveliness token did not appear."""
     rec = start_service("services.recorder", "--out", str(tmp_path / "r.mcap"))
     rec.wait_for_output("recording", 30)
-    cond = start_service("services.launch.conductor", "--up-timeout", "2")
+    # 6 s: long enough for the conductor's session to see the recorder's token on a loaded machine
+    cond = start_service("services.launch.conductor", "--up-timeout", "6")
     assert cond.proc.wait(60) == 1, cond.output()
     out = cond.output()
-    assert "FAILED: services not up after 2 s: actuator, learner, shelf, sim" in out, out[-3000:]
+    assert "FAILED: services not up after 6 s: actuator, learner, shelf, sim" in out, out[-3000:]
 
 
 def test_a_stage_timeout_names_the_service_and_ends_the_set(tmp_path, launch):
