@@ -240,8 +240,10 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
     # a take that spans the unplug
     c.wait(lambda c: len(c.joints) > 20, WAIT_S, "joints flowing")
     assert call_take(bus, tsc.TakeRequest.START, "across").ok
-    c.wait(lambda c: any(not s.connected for s in c.status[1:]), WAIT_S, "a status showing the outage")
-    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, WAIT_S, "reconnected")
+    with c.lock:  # the outage must fall inside the take, not before it (a loaded machine starts late)
+        n0, r0 = len(c.status), (c.status[-1].reconnects if c.status else 0)
+    c.wait(lambda c: any(not s.connected for s in c.status[n0:]), WAIT_S, "a status showing the outage")
+    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects > r0, WAIT_S, "reconnected")
     with c.lock:
         n_before = len(c.joints)
     c.wait(lambda c: len(c.joints) > n_before + 100, WAIT_S, "joints flowing again after the replug")

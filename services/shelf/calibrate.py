@@ -18,7 +18,8 @@ from twin.shelf_model import Calibration, NotStill, ShelfConfig, capture_zero
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=2.0, help="seconds of still pose to average (default %(default)s)")
+    p.add_argument("--duration", type=float, default=2.0,
+                   help="seconds of still pose to average, by the board's clock (default %(default)s)")
     p.add_argument("--max-motion-deg", type=float, default=1.0,
                    help="refuse if a joint's 0.25 s means spread more than this (default %(default)s)")
 

@@ -75,18 +75,29 @@ class SerialLink:
 
 
 def capture(port: str, duration_s: float, rate_hz: int, baud: int = 921600,
-            stop: threading.Event | None = None) -> Iterator[protocol.Frame]:
-    """Open the port, start streaming, yield SAMPLES frames for duration_s, stop streaming."""
+            stop: threading.Event | None = None, max_wall_s: float | None = None) -> Iterator[protocol.Frame]:
+    """Open the port, start streaming, yield SAMPLES frames spanning duration_s of the board's own
+    clock (not ours: a busy host reads late, not less), then stop streaming.
+
+    Gives up after max_wall_s (default: 5 x duration_s, at least 10 s) of wall time, whatever came.
+    """
     link = SerialLink(port, baud)
     link.open()
     try:
         link.send(protocol.SET_RATE, rate_hz)
         link.send(protocol.START)
-        t_end = time.monotonic() + duration_s
-        while time.monotonic() < t_end and not (stop and stop.is_set()):
+        give_up = time.monotonic() + (max_wall_s if max_wall_s is not None else max(10.0, 5 * duration_s))
+        first_us = span_us = None
+        while time.monotonic() < give_up and not (stop and stop.is_set()):
             for f in link.read_frames():
-                if f.type == protocol.SAMPLES:
-                    yield f
+                if f.type != protocol.SAMPLES:
+                    continue
+                if first_us is None:
+                    first_us = f.time_us
+                span_us = (f.time_us - first_us) % (1 << 32)
+                yield f
+            if span_us is not None and span_us >= duration_s * 1e6:
+                break
         link.send(protocol.STOP)
     finally:
         link.close()
