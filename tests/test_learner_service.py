@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -189,11 +188,13 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
     assert checkpoint(tmp_path / "runs" / "long_take")["total_steps"][0] >= steps[-1]
 
 
-@pytest.mark.timeout(300)
 def test_service_help_explains_flags():
-    p = subprocess.run([sys.executable, "-m", "services.learner", "--help"], cwd=ROOT, capture_output=True,
-                       text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=SLOW)
-    assert p.returncode == 0
+    """The parser the service runs with (`main(build_parser().parse_args())`; the process tests above
+    start it as `python -m services.learner`), so no extra interpreter start-up here."""
+    from services.learner.__main__ import DEFAULT_BUDGET_STEPS, build_parser
+    text = build_parser().format_help()
     for flag in ("--budget-steps", "--remote-sim", "--once", "--resume", "--zenoh-port", "--actor-lr", "--task",
                  "--tsc-lambda", "--tsc-eta", "--tsc-eps", "--progress-every-s", "--demo-file"):
-        assert flag in p.stdout
+        assert flag in text
+    if "BUDGET" not in os.environ:                 # the one default of the training budget
+        assert build_parser().parse_args([]).budget_steps == DEFAULT_BUDGET_STEPS == 20000
