@@ -7,7 +7,8 @@ zenoh subscriber that only counts (no decoding, no MCAP), measured in the same r
 
 Read-back: the same file through twin.recording.read_messages (the one crash-tolerant reader of
 replay and the offline viewer: streamed, CRCs checked) against mcap's own summary-indexed
-reader (`make_reader(...).iter_messages()`, which needs a complete file), in this process.
+reader (`make_reader(...).iter_messages()`, which needs a complete file) and its non-seeking
+reader with CRCs (the offline viewer's reader before), in this process.
 """
 from __future__ import annotations
 
@@ -107,7 +108,7 @@ def run(consumer_cmd: list[str], rate: float, duration: float, ready: str) -> di
 
 def readback(path: Path) -> dict:
     """msg/s of our tolerant reader vs mcap's indexed reader on one file (best of 3 each)."""
-    from mcap.reader import make_reader
+    from mcap.reader import NonSeekingReader, make_reader
 
     from twin.recording import read_messages
 
@@ -118,8 +119,13 @@ def readback(path: Path) -> dict:
         with open(path, "rb") as f:
             return sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
 
+    def streamed() -> int:   # what the offline viewer used before twin/recording.py
+        with open(path, "rb") as f:
+            return sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
+
     rates = {}
-    for name, fn in (("mcap_indexed_reader", indexed), ("twin_recording_reader", ours)):
+    for name, fn in (("mcap_indexed_reader", indexed), ("mcap_nonseeking_reader", streamed),
+                     ("twin_recording_reader", ours)):
         best = float("inf")
         for _ in range(3):
             t0 = time.perf_counter()
@@ -167,7 +173,8 @@ def main(quick: bool = False) -> dict:
           f"({res['cpu_ratio_vs_bare_subscriber']}x the bare subscriber), {size_mb:.1f} MB")
     print(f"  read back {rb['readback_msgs']} messages: twin.recording "
           f"{rb['readback_twin_recording_reader_msgs_per_s']} msg/s vs mcap's indexed reader "
-          f"{rb['readback_mcap_indexed_reader_msgs_per_s']} msg/s ({rb['readback_ratio']}x)")
+          f"{rb['readback_mcap_indexed_reader_msgs_per_s']} msg/s ({rb['readback_ratio']}x), its non-seeking "
+          f"reader {rb['readback_mcap_nonseeking_reader_msgs_per_s']} msg/s")
     return res
 
 

@@ -60,7 +60,7 @@ def recording(tmp_path_factory) -> tuple[Path, int]:
     return path, write_mcap(path, Run(seconds=2.0).messages())
 
 
-def wait_exit(proc, timeout=60.0) -> int:
+def wait_exit(proc, timeout=180.0) -> int:   # a bound, not a pause: a busy machine makes 6 s into 60
     proc.proc.wait(timeout)
     return proc.proc.returncode
 
@@ -348,6 +348,10 @@ def test_offline_ctrl_c_keeps_what_was_drawn_and_exits_130(start_service, model_
 
 # ---- live ------------------------------------------------------------------------------
 
+# A live viewer's stop is bounded by --stop-timeout-s (4 s, make up's Ctrl-C budget, tested with the
+# launcher); these tests check what it draws, so a machine busy enough to stretch that is no failure.
+LIVE = ("--stop-timeout-s", "30")
+
 def heard(bus, key: str) -> list:
     """Every message that arrives on `key` (a service's status: proof that it is up and met us)."""
     got: list = []
@@ -384,15 +388,15 @@ def publish_run(bus, run: Run, prefix: str = "", speed: float = 4.0, extra=()) -
 def test_live_viewer_draws_the_bus_and_counts_bad_input(start_service, bus, model_path, tmp_path):
     out = tmp_path / "live.rrd"
     statuses = heard(bus, "tsc/viewer/status")
-    p = start_service("services.viewer", "--save", str(out), "--model", str(model_path))
-    wait_until(lambda: statuses, 30, "the viewer's first tsc/viewer/status")
+    p = start_service("services.viewer", *LIVE, "--save", str(out), "--model", str(model_path))
+    wait_until(lambda: statuses, 60, "the viewer's first tsc/viewer/status")
     from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
     nan_joint = JointStates()
     nan_joint.joints.add(name="l_elbow_pitch", position=float("nan"))
     garbage = [("tsc/twin/task", b"\xff\xff\xff\xff\xff"), ("tsc/unregistered/stream", b"\x08\x01"),
                ("tsc/shelf/joints", nan_joint.SerializeToString())]
     n = publish_run(bus, Run(seconds=2.0), extra=garbage)
-    wait_until(lambda: statuses[-1].counters["rejected"] >= 2 and statuses[-1].counters["undrawable"] >= 1, 20,
+    wait_until(lambda: statuses[-1].counters["rejected"] >= 2 and statuses[-1].counters["undrawable"] >= 1, 60,
                "the viewer to count the bad input")
     last = statuses[-1]
     assert last.counters["rejected"] == 2 and last.counters["undrawable"] == 1, last
@@ -414,17 +418,17 @@ def test_gaps_are_counted_exactly_by_the_recorder_and_the_viewer(start_service, 
     mcap, live, offline = tmp_path / "gaps.mcap", tmp_path / "gaps-live.rrd", tmp_path / "gaps-offline.rrd"
     recorder_up, viewer_status = heard(bus, "tsc/recorder/status"), heard(bus, "tsc/viewer/status")
     recorder = start_service("services.recorder", "--out", str(mcap))
-    viewer = start_service("services.viewer", "--save", str(live), "--model", "none")
-    wait_until(lambda: recorder_up and viewer_status, 30, "the recorder's and the viewer's first status")
+    viewer = start_service("services.viewer", *LIVE, "--save", str(live), "--model", "none")
+    wait_until(lambda: recorder_up and viewer_status, 60, "the recorder's and the viewer's first status")
     pub = bus.publisher("tsc/shelf/status")
     wait_matched(pub)
     sent = [s for s in range(60) if s not in MISSING]
     for s in sent:
         pub.put_bytes(tsc.ShelfStatus(frames_good=s).SerializeToString(), seq=s)
-    wait_until(lambda: viewer_status[-1].counters["gaps"] >= len(MISSING), 20, "the viewer to count the gaps")
+    wait_until(lambda: viewer_status[-1].counters["gaps"] >= len(MISSING), 60, "the viewer to count the gaps")
     assert viewer_status[-1].counters["gaps"] == len(MISSING)
     # The recorder has the whole stream once its last message is in the (still open) file.
-    wait_until(lambda: 59 in {m.sequence for m in read_messages(mcap) if m.key == "tsc/shelf/status"}, 20,
+    wait_until(lambda: 59 in {m.sequence for m in read_messages(mcap) if m.key == "tsc/shelf/status"}, 60,
                "the recorder to flush the last message")
     assert viewer.stop() == 0, viewer.output()
     assert recorder.stop() == 0, recorder.output()
@@ -445,9 +449,9 @@ def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus,
     out = tmp_path / "behind.rrd"
     statuses = heard(bus, "tsc/viewer/status")
     # One message drawn per pass of the loop, at most 5 queued: a burst of 3000 is far too fast.
-    p = start_service("services.viewer", "--save", str(out), "--model", "none", "--max-batch", "1",
+    p = start_service("services.viewer", *LIVE, "--save", str(out), "--model", "none", "--max-batch", "1",
                       "--max-backlog", "5", "--exit-on-summary")
-    wait_until(lambda: statuses, 30, "the viewer's first tsc/viewer/status")
+    wait_until(lambda: statuses, 60, "the viewer's first tsc/viewer/status")
     flood, summary = bus.publisher("tsc/shelf/status"), bus.publisher("tsc/run/summary")
     wait_matched(flood)
     wait_matched(summary)
@@ -469,13 +473,13 @@ def test_replayed_run_gives_the_same_entities_as_offline(start_service, recordin
     """A recording put back on the bus by services.replay under a prefix draws what the file draws."""
     mcap, _ = recording
     live = tmp_path / "replayed.rrd"
-    q = start_service("services.viewer", "--prefix", "replay", "--save", str(live), "--model", str(model_path),
+    q = start_service("services.viewer", *LIVE, "--prefix", "replay", "--save", str(live), "--model", str(model_path),
                       "--exit-on-summary")
     q.wait_for_output("viewer: listening on replay/tsc/**", timeout=30)
     # --delay: the replay waits (at most 30 s) for the viewer to match every key before playing.
     replay = start_service("services.replay", str(mcap), "--prefix", "replay", "--rate", "2", "--delay", "30")
-    assert wait_exit(replay, 60) == 0, replay.output()
-    assert wait_exit(q, 30) == 0, q.output()   # --exit-on-summary: the run's last message ends it
+    assert wait_exit(replay) == 0, replay.output()
+    assert wait_exit(q) == 0, q.output()   # --exit-on-summary: the run's last message ends it
     assert "0 rejected" in q.output()
     assert data_entities(live) == data_entities(offline_rrd)
 
@@ -485,13 +489,13 @@ def test_live_and_recorded_run_give_the_same_entities(start_service, bus, model_
     mcap, live, offline = tmp_path / "rec.mcap", tmp_path / "live.rrd", tmp_path / "from-mcap.rrd"
     recorder_up, viewer_up = heard(bus, "tsc/recorder/status"), heard(bus, "tsc/viewer/status")
     recorder = start_service("services.recorder", "--out", str(mcap))
-    viewer = start_service("services.viewer", "--save", str(live), "--model", str(model_path), "--exit-on-summary")
-    wait_until(lambda: recorder_up and viewer_up, 30, "the recorder's and the viewer's first status")
+    viewer = start_service("services.viewer", *LIVE, "--save", str(live), "--model", str(model_path), "--exit-on-summary")
+    wait_until(lambda: recorder_up and viewer_up, 60, "the recorder's and the viewer's first status")
     publish_run(bus, Run(seconds=2.0))
     # The run ends with tsc/run/summary: the viewer stops once it has drawn it, the recorder is
     # stopped once it is in the file.
-    assert wait_exit(viewer, 30) == 0, viewer.output()
-    wait_until(lambda: any(m.key == "tsc/run/summary" for m in read_messages(mcap)), 20,
+    assert wait_exit(viewer) == 0, viewer.output()
+    wait_until(lambda: any(m.key == "tsc/run/summary" for m in read_messages(mcap)), 60,
                "the recorder to flush the run's last message")
     assert recorder.stop() == 0, recorder.output()
     p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", str(model_path))
@@ -507,7 +511,7 @@ def test_serve_gives_a_web_viewer_on_localhost(start_service, tmp_path):
 
     from services.bus import free_port
     web, grpc = free_port(), free_port()
-    p = start_service("services.viewer", "--serve", "--web-port", str(web), "--grpc-port", str(grpc), "--model", "none")
+    p = start_service("services.viewer", *LIVE, "--serve", "--web-port", str(web), "--grpc-port", str(grpc), "--model", "none")
     p.wait_for_output("viewer: listening", timeout=30)
     assert f"http://localhost:{web}" in p.output()
     with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -107,8 +107,7 @@ class McapFile:
 
 # ---- reading -------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class RecordedMessage:
+class RecordedMessage(NamedTuple):   # a tuple, not a dataclass: one is built for every message read
     key: str            # the channel topic = the bus key it was received on
     schema_name: str    # full protobuf name, e.g. "foxglove.JointStates"
     log_time: int       # ns, when the recorder received it
@@ -161,7 +160,10 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
     channels: dict[int, str] = {}
     channel_schema: dict[int, int] = {}
     with open(path, "rb") as raw:
-        f = _Counted(raw)
+        # A pipe cannot tell(): count what it gives instead (a wrapper costs a Python call per read,
+        # so a regular file is read directly).
+        f = raw if raw.seekable() else _Counted(raw)
+        position = raw.tell if raw.seekable() else (lambda: f.count)
         records = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records
         while True:
             try:
@@ -169,9 +171,8 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
             except StopIteration:
                 break
             except Exception as e:  # a torn or corrupt tail (any of mcap's or zstd's errors): keep what came before
-                stats.error = f"{type(e).__name__} at byte {f.count}: {e}"[:300]
+                stats.error = f"{type(e).__name__} at byte {position()}: {e}"[:300]
                 break
-            stats.bytes_read = f.count
             if isinstance(rec, Message):
                 key = channels.get(rec.channel_id)
                 if key is None:
@@ -182,7 +183,10 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
                 stats.last_log_time = rec.log_time
                 yield RecordedMessage(key, schemas.get(channel_schema[rec.channel_id], ""),
                                       rec.log_time, rec.publish_time, rec.sequence, rec.data)
-            elif isinstance(rec, Schema):
+                continue
+            # Every other record (a chunk's message index follows each chunk) marks how far we got.
+            stats.bytes_read = position()
+            if isinstance(rec, Schema):
                 schemas[rec.id] = rec.name
             elif isinstance(rec, Channel):
                 if rec.message_encoding == ENCODING:
@@ -192,6 +196,7 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
                 stats.metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Footer):
                 stats.complete = True
+        stats.bytes_read = position()
     return stats
 
 
