@@ -186,7 +186,7 @@ def main(args: argparse.Namespace) -> int:
     return 1 if missing else 0
 
 
-if __name__ == "__main__":
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.viewer.inspect", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("rrd", help="the viewer's .rrd file")
@@ -196,4 +196,8 @@ if __name__ == "__main__":
     parser.add_argument("--no-drives", action="store_true", help="do not require the actuator's streams")
     parser.add_argument("--reward-term", action="append", default=[], metavar="NAME",
                         help="require this reward term (r_o, r_d, r_p, r1, r2, r3), repeatable")
-    sys.exit(main(parser.parse_args()))
+    return parser
+
+
+if __name__ == "__main__":
+    sys.exit(main(build_parser().parse_args()))
