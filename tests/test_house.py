@@ -38,7 +38,7 @@ def _docstrings(tree: ast.AST) -> set[int]:
     return ids
 
 
-def key_literals(path: Path) -> list[str]:
+def key_literals(path: Path, root: Path = ROOT) -> list[str]:
     """`file:line: literal` for every string (or f-string head) that starts with `tsc/` and is no gym id."""
     tree = ast.parse(path.read_text(), str(path))
     docs = _docstrings(tree)
@@ -52,7 +52,7 @@ def key_literals(path: Path) -> list[str]:
             for v in node.values:  # the f-string's own pieces are not separate literals
                 docs.add(id(v))
         if text is not None and text.startswith("tsc/") and not GYM_ID.match(text):
-            found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {text!r}")
+            found.append(f"{path.relative_to(root)}:{node.lineno}: {text!r}")
     return found
 
 
@@ -69,13 +69,7 @@ def test_the_key_literal_check_can_fail(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text('"""tsc/x in a docstring is fine."""\nA = "tsc/plan/trajectory"\nB = f"tsc/log/{A}"\n'
                    'C = "tsc/BHRSteer-v0"\n')
-    # key_literals reports paths relative to ROOT: place the probe inside the tree's view of it.
-    rel = ROOT / "tests" / f"_probe_{tmp_path.name}.py"
-    rel.write_text(bad.read_text())
-    try:
-        found = key_literals(rel)
-    finally:
-        rel.unlink()
+    found = key_literals(bad, root=tmp_path)
     assert [f.split(": ", 1)[1] for f in found] == ["'tsc/plan/trajectory'", "'tsc/log/{...}'"], found
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -98,8 +97,14 @@ def test_a_foreign_ca_cannot_join(pki):
             pub.put(tsc.Trajectory(name="intruder"))
             assert list(intruder.session.info.peers_zid()) == []
             assert actuator.alive() == {"actuator"}
-        time.sleep(0.3)
-        assert plans == []
+        # A legitimate plan after the intruder's, on the same subscription: once it is here, the
+        # intruder's would have been too.
+        with open_as(pki / "site", "learner", port) as learner:
+            pub = learner.publisher(topics.PLAN)
+            assert pub.wait_matched(10)
+            pub.put(tsc.Trajectory(name="learner"))
+            wait_until(lambda: plans, 10, "the learner's plan")
+        assert plans == ["learner"]
 
 
 def test_lock_step_only_between_learner_and_sim(pki):
@@ -131,8 +136,12 @@ def test_a_forged_liveliness_token_is_dropped(pki):
     with open_as(site, "actuator", port) as actuator, open_as(site, "viewer", port) as viewer:
         wait_until(lambda: "viewer" in actuator.alive(), 10, "the viewer's own token")
         viewer.session.liveliness().declare_token(f"{topics.ALIVE}/sim")   # claims to be the twin
-        time.sleep(0.5)
-        assert "sim" not in actuator.alive()
+        # The real twin's token, declared after the forgery, is the marker: when the actuator sees
+        # it, it would have seen the forged one too. Close the twin and only a forgery could remain.
+        with open_as(site, "sim", port):
+            wait_until(lambda: "sim" in actuator.alive(), 10, "the real twin's token")
+        wait_until(lambda: "sim" not in actuator.alive(), 10, "the twin's token gone with it")
+        assert actuator.alive() == {"actuator", "viewer"}
 
 
 def test_a_service_process_runs_with_its_identity(pki, tmp_path):
