@@ -101,6 +101,8 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
                "shelf, twin and drive set-points at one pose")
     # (on a loaded machine the 50 ms watchdog may hold the drives now and then: mirror at some point)
     assert any(st.mode == "mirror" for st in status), [st.mode for st in status]
+    # The niced viewer may still be starting on a loaded machine: its .rrd exists once it listens.
+    run.wait_for("viewer: listening on", 120)
     t0 = run.interrupt()
     assert run.wait(15) == 0, run.log[-4000:]
     assert time.monotonic() - t0 < 5.0, run.log[-4000:]
