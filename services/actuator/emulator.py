@@ -150,10 +150,12 @@ class EmulatedDrive:
             self.velocity = 0.0
             self._store(0x603F, 0, "<H", code)
             self._store(0x1001, 0, "<B", 0x01)
+            # The EMCY goes out before any TPDO can show FAULT (on_sync waits for this lock), as
+            # a drive sends it: the master then names the fault by its code, not by the statusword.
+            if emcy:
+                self.node.emcy.send(code, 0x01)
             self._publish_statusword()
         log.warning("drive %d: fault 0x%04X (%s)", self.id, code, emcy_text(code))
-        if emcy:
-            self.node.emcy.send(code, 0x01)
 
     # one SYNC: latch, move, report
     def on_sync(self, dt: float) -> None:
