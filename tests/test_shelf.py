@@ -237,27 +237,26 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
         tmp_path, "--trajectory", str(traj), "--vanish-every", "1.5", "--vanish-for", "0.8"))
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
-    # a take that spans the unplug
     c.wait(lambda c: len(c.joints) > 20, WAIT_S, "joints flowing")
+    # A take that spans an unplug whenever it starts: the board streams at most 1.5 s (300 samples)
+    # between unplugs, so 700 samples hold two streaming periods and the outage between them.
     assert call_take(bus, tsc.TakeRequest.START, "across").ok
-    with c.lock:  # the outage must fall inside the take, not before it (a loaded machine starts late)
-        n0, r0 = len(c.status), (c.status[-1].reconnects if c.status else 0)
-    c.wait(lambda c: any(not s.connected for s in c.status[n0:]), WAIT_S, "a status showing the outage")
-    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects > r0, WAIT_S, "reconnected")
-    with c.lock:
-        n_before = len(c.joints)
-    c.wait(lambda c: len(c.joints) > n_before + 100, WAIT_S, "joints flowing again after the replug")
+    wait_until(lambda: take_samples(bus) >= 700, 3 * WAIT_S, "700 samples in the take")
+    reply = call_take(bus, tsc.TakeRequest.STOP, "across")  # named: a retried STOP is idempotent
+    assert reply.ok, reply
+    take = demo_format.load(reply.path)
+    assert np.all(np.diff(take.t_s) > 0)
+    assert np.diff(take.t_s).max() > 0.5  # the take's clock runs on across the outage, no splice
+    assert float(take.metadata["outage_s"]) > 0.5
+    c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the take announced")
+    # the link's own report: outages seen, counted, reconnected by itself
+    c.wait(lambda c: c.status[-1].connected and c.status[-1].reconnects >= 1, WAIT_S, "reconnected")
     with c.lock:
         st = c.status[-1]
+        assert any(not s.connected for s in c.status[1:])
     assert st.outage_s >= 0.5, st
     assert st.last_error
     assert svc.output().count("shelf: connected to") >= 2
-    assert call_take(bus, tsc.TakeRequest.STOP, "across").ok  # named: a retried STOP is idempotent
-    c.wait(lambda c: len(c.demos) == 1, WAIT_S, "the take")
-    take = demo_format.Demo.from_proto(c.demos[0])
-    assert float(take.metadata["outage_s"]) > 0.5
-    assert np.all(np.diff(take.t_s) > 0)
-    assert np.diff(take.t_s).max() > 0.5  # the take's clock runs on across the outage, no splice
 
 
 def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):
