@@ -24,7 +24,6 @@ from conftest import LaunchRun
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, free_port, make_config
-from services.launch.__main__ import fifo_permitted
 from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -195,16 +194,12 @@ def test_progress_arrives_while_training(up_run):
 
 
 def test_drives_come_first(up_run):
-    """Learner and viewer niced by the launcher; the actuator's cycle thread SCHED_FIFO where permitted."""
+    """Learner and viewer niced by the launcher. The emulated drives run inside the actuator at normal
+    priority, so its cycle thread stays at normal priority too (SCHED_FIFO is for real drives)."""
     assert up_run["learner_nice"] >= 10, up_run["learner_nice"]
     assert up_run["viewer_nice"] >= 10, up_run["viewer_nice"]
-    if fifo_permitted():
-        # The cycle thread, and any thread it starts (they inherit its policy).
-        assert up_run["actuator_fifo_threads"], "no SCHED_FIFO thread in the actuator"
-        print(f"e2e: actuator threads under SCHED_FIFO: {up_run['actuator_fifo_threads']}")
-    else:
-        assert "SCHED_FIFO not permitted" in up_run["log"]
-        assert not up_run["actuator_fifo_threads"]
+    assert "launch: emulated drives: the actuator's cycle runs at normal priority" in up_run["log"]
+    assert not up_run["actuator_fifo_threads"], up_run["actuator_fifo_threads"]
 
 
 def test_take_captured_and_plan_saved(up_run):

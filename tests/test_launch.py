@@ -176,14 +176,18 @@ def test_budget_is_passed_only_when_set(monkeypatch):
     assert learner.args[learner.args.index("--budget-steps") + 1] == "1234"
 
 
-def test_batch_work_is_niced_and_the_drives_raised():
+def test_batch_work_is_niced_and_real_drives_raised():
     args = build_parser().parse_args(["up"])
     by_name = {p.name: p for p in service_set("up", args, "s")}
     assert by_name["learner"].command().startswith("exec nice -n 10 ")
     assert by_name["viewer"].command().startswith("exec nice -n 10 ")
-    assert "--rt-priority 40" in by_name["actuator"].command()
     for name in ("recorder", "shelf", "sim", "actuator", "conductor"):
         assert " nice " not in by_name[name].command()
+    # Emulated drives answer from the actuator's own normal-priority threads: no SCHED_FIFO there.
+    assert "--rt-priority" not in by_name["actuator"].command()
+    real = build_parser().parse_args(["up", "--can", "socketcan:can0"])
+    actuator = next(p for p in service_set("up", real, "s") if p.name == "actuator")
+    assert "--rt-priority 40" in actuator.command()
 
 
 def test_fifo_probe_says_no_without_privileges():

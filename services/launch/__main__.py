@@ -200,6 +200,16 @@ def fifo_permitted() -> bool:
     return os.waitpid(pid, 0)[1] == 0
 
 
+def emulated_drives(args: argparse.Namespace) -> bool:
+    """True when the actuator runs its own emulated drives (python-can virtual, in its process).
+
+    Those answer from threads of the actuator process at normal priority: a SCHED_FIFO cycle thread
+    keeps its 4 ms while they starve on a loaded machine, and their late TPDOs read as silent drives
+    (a quick stop; seen at load 25). So SCHED_FIFO is for real drives only.
+    """
+    return not args.can or args.can.split(":")[0] == "virtual"
+
+
 def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     rec_dir = Path(args.out_dir)
     mcap = rec_dir / f"{stamp}.mcap"
@@ -218,7 +228,7 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]
-    if args.rt_priority > 0:
+    if args.rt_priority > 0 and not emulated_drives(args):
         act_args += ["--rt-priority", str(args.rt_priority)]
     if mode == "up":
         # Not --once: a service that exits ends the whole set; the conductor decides when we're done.
@@ -255,7 +265,10 @@ def registry_disagreements(procs: list[Proc]) -> list[str]:
 
 def main(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    if args.rt_priority > 0 and not fifo_permitted():
+    if args.rt_priority > 0 and mode_has_actuator(args.mode) and emulated_drives(args):
+        print("launch: emulated drives: the actuator's cycle runs at normal priority (SCHED_FIFO is for real "
+              f"drives, CAN=...); learner and viewer niced +{args.nice}", flush=True)
+    elif args.rt_priority > 0 and mode_has_actuator(args.mode) and not fifo_permitted():
         print(f"launch: SCHED_FIFO not permitted for this user (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO "
               f">= {args.rt_priority}); the actuator's cycle runs at normal priority, learner and viewer niced "
               f"+{args.nice}", flush=True)
@@ -293,6 +306,10 @@ def main(args: argparse.Namespace) -> int:
         return 130 if manager.returncode == 130 else 1
     print("launch: all processes stopped" + (" (some killed late)" if late else " cleanly"), flush=True)
     return 0
+
+
+def mode_has_actuator(mode: str) -> bool:
+    return mode in ("up", "mirror")
 
 
 def _env_int(name: str) -> int | None:
