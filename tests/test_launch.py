@@ -72,6 +72,8 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     bus.subscribe(topics.TWIN_JOINTS, keep("twin"))
     bus.subscribe(topics.ACTUATOR_COMMAND, keep("command"))
     bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: status.append(m))
+    viewer = []
+    bus.subscribe(topics.VIEWER_STATUS, lambda m, _: viewer.append(m))
     run = launch("mirror", "--out-dir", str(tmp_path))
 
     def close(a: str, b: str, tol_deg: float) -> bool:
@@ -101,8 +103,10 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
                "shelf, twin and drive set-points at one pose")
     # (on a loaded machine the 50 ms watchdog may hold the drives now and then: mirror at some point)
     assert any(st.mode == "mirror" for st in status), [st.mode for st in status]
-    # The niced viewer may still be starting on a loaded machine: its .rrd exists once it listens.
-    run.wait_for("viewer: listening on", 120)
+    # The niced viewer may still be starting on a loaded machine: Ctrl-C once it is drawing (its
+    # status counts 1,000 messages received), not in its first second.
+    wait_until(lambda: any(v.counters.get("received", 0) >= 1000 for v in viewer), 120,
+               "the viewer to have drawn 1,000 messages")
     t0 = run.interrupt()
     assert run.wait(15) == 0, run.log[-4000:]
     assert time.monotonic() - t0 < 5.0, run.log[-4000:]
