@@ -204,8 +204,8 @@ def emulated_drives(args: argparse.Namespace) -> bool:
     """True when the actuator runs its own emulated drives (python-can virtual, in its process).
 
     Those answer from threads of the actuator process at normal priority: a SCHED_FIFO cycle thread
-    keeps its 4 ms while they starve on a loaded machine, and their late TPDOs read as silent drives
-    (a quick stop; seen at load 25). So SCHED_FIFO is for real drives only.
+    would keep its 4 ms while they starve on a loaded machine, and read their late TPDOs as silent
+    drives (a quick stop). So SCHED_FIFO is for real drives only.
     """
     return not args.can or args.can.split(":")[0] == "virtual"
 
