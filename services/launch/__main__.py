@@ -136,6 +136,8 @@ class Manager(honcho.manager.Manager):
 
     def _send(self, name: str, p: dict, signame: str, why: str = "") -> None:
         if signame == "SIGKILL":
+            if p.get("killed"):
+                return           # honcho's loop asks again every 0.1 s until the stop arrives: once is enough
             p["killed"] = True   # by us, after KILL_WAIT: stopped late, not failed on its own
         if name in self.niced:
             # Stopping is everyone's business now (5 s for the whole set): a niced viewer saving its
