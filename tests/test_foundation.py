@@ -360,13 +360,21 @@ def test_replay_timing_at_rate_1(bus, zenoh_port, tmp_path):
     got, out = replay_and_listen(bus, zenoh_port, path)
     assert len(got) == len(offsets), out
     assert [g[2] for g in got] == offsets  # stamps kept
-    want = [(b - a) / 1e6 for a, b in zip(offsets, offsets[1:])]
+    assert_paced(got, offsets, out)
+
+
+def assert_paced(got, stamps: list[int], out: str, rate: float = 1.0) -> None:
+    """The replay kept the recorded timing. README: 2 ms median inter-message error with a core to
+    spare; a machine loaded far past that (load average 30 on 2 cores, seen while five suites
+    looped) makes the replay itself late, as its own printed lateness says. So the test asks what a
+    pacing bug breaks at any load: unpaced or at half the rate, the first quartile of interval
+    errors is ~4.5 ms here, at twice the rate ~2.3 ms, paced under 1.5 ms; a clock that drifts (relative
+    sleeps adding up) shows in the lower envelope of the residuals over the whole recording."""
+    want = [(b - a) / 1e6 / rate for a, b in zip(stamps, stamps[1:])]
     errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
-    # 2 ms median with a core to spare (README); a machine loaded past that makes the replay
-    # itself late (its own printed lateness says so), so the test asks what a pacing bug would
-    # break at any load: a quarter of the intervals right to 1 ms.
-    assert errors[len(errors) // 4] < 1.0, (f"inter-message error: first quartile {errors[len(errors) // 4]:.3f} ms, "
-                                           f"median {errors[len(errors) // 2]:.3f} ms; {out.strip()}")
+    q1, med = errors[len(errors) // 4], errors[len(errors) // 2]
+    assert q1 < 1.5, f"inter-message error: first quartile {q1:.3f} ms, median {med:.3f} ms; {out.strip()}"
+    assert abs(drift_ms(residuals_ms(got, stamps, rate))) < 5.0, f"clock drift; {out.strip()}"
 
 
 def test_replay_flags(bus, zenoh_port, tmp_path):
@@ -403,9 +411,7 @@ def test_replay_plays_several_files_on_one_clock_and_a_torn_one_to_its_tear(bus,
     assert f"{first}: read 60 messages" in out and "complete" in out
     assert f"{torn}: read {readable.messages} messages" in out and "INCOMPLETE" in out
     # One clock across files, the 50 ms between them kept: no step in the residuals at the seam.
-    want = [(y - x) / 1e6 for x, y in zip(a + b, (a + b)[1:])][: len(got) - 1]
-    errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
-    assert errors[len(errors) // 2] < 2.0, f"median inter-message error {errors[len(errors) // 2]:.3f} ms"
+    assert_paced(got, (a + b)[: len(got)], out)
     assert abs(drift_ms(residuals_ms(got, a + b)[30:90])) < 5.0
 
 
