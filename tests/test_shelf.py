@@ -382,7 +382,8 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     assert "Traceback" not in svc.output(), svc.output()[-3000:]
 
 
-@pytest.mark.parametrize("unplugs", [300, pytest.param(1000, marks=pytest.mark.soak)])
+# The soak's own limit: 1,000 cycles take ~1 min on a quiet machine, 3.5 min at load 25.
+@pytest.mark.parametrize("unplugs", [300, pytest.param(1000, marks=[pytest.mark.soak, pytest.mark.timeout(900)])])
 def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
     """The vanishing device, hundreds of times in `make test`, 1,000 in `make soak`: every outage is
     reconnected by itself and counted, every intact frame still accepted (the storm above covers the
@@ -424,6 +425,7 @@ def test_kalman_restarts_after_a_silence(tmp_path, start_service, bus):
     emu = start_service("services.shelf.emulator", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.7"))
     svc = start_service("services.shelf", *service_args(tmp_path))
+    svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     c.wait(lambda c: len(c.joints) >= 20, WAIT_S, "joints flowing")
     assert call_take(bus, tsc.TakeRequest.START, "stall").ok
     emu.wait_for_output("shelf emulator: stalled for", timeout=STARTUP_S)
