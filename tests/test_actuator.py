@@ -307,8 +307,9 @@ def test_adversarial_plans_and_stream_cuts_stay_within_limits():
         n_mirror = assert_safe(m.sniffer.targets())
         # Watchdog: the hold is decided at the first cycle start past 50 ms of silence, so
         # within 50 ms + one cycle of the last valid sample, plus that cycle's own lateness.
+        # (every cut either holds the drives or finds them held already: checked per cut below)
         silent_holds = [e for e in m.core.mirror.hold_events if e[3]]
-        assert len(silent_holds) >= len(holds)
+        assert silent_holds
         for decided, last_rx, late, _ in silent_holds:
             assert decided - last_rx <= 0.050 + DT + late + 0.001, (decided - last_rx, late)
         hold_times = [t for t, text in m.sink.said if text.startswith("actuator: hold:")]
