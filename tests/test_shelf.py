@@ -374,7 +374,8 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     # service's own save, says the take is saved, and where.
     if reply is not None:
         assert reply.ok and reply.path == str(path), reply
-    assert svc.stop() == 0, svc.output()[-3000:]
+    # It exits by itself: a second SIGINT (svc.stop) landing in the interpreter's exit would kill it.
+    assert svc.proc.wait(STARTUP_S) == 0, svc.output()[-3000:]
     loaded = demo_format.load(path)
     assert len(loaded.t_s) > 100
     if reply is not None:

@@ -284,11 +284,14 @@ class ShelfService:
         saved = f"take {demo.name!r}: {len(t_us)} samples, {demo.duration_s:.2f} s -> {path}"
         try:
             self.bus.publish(topics.demo_key(demo.name), demo.to_proto(path=str(path)))
-            self.bus.log(logging.INFO, saved)
         except zenoh.ZError as e:  # a STOP that races our own shutdown: the file is safe, say so
             print(f"shelf: {saved} (not announced: {e})", flush=True)
             return tsc.TakeReply(ok=True, message=f"take {demo.name!r} saved, not announced ({e})",
                                  path=str(path), samples=len(t_us))
+        try:
+            self.bus.log(logging.INFO, saved)
+        except zenoh.ZError:  # announced; only the log line's publication met the closing session
+            print(f"shelf: {saved}", flush=True)
         return tsc.TakeReply(ok=True, message=f"take {demo.name!r} saved", path=str(path), samples=len(t_us))
 
 
