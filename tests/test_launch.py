@@ -228,22 +228,34 @@ class ListPrinter:
             self.got.append((time.monotonic(), message.name, line))
 
 
-def test_a_progress_bar_redrawn_in_place_reaches_the_log_as_it_is_drawn():
+def test_a_progress_bar_redrawn_in_place_reaches_the_log_as_it_is_drawn(tmp_path):
     """tqdm into a pipe redraws with \\r and no newline; each redraw must come through when drawn,
-    not all at once at the end (as with honcho's readline)."""
-    bar = ("import sys, time\n"
+    not all at once at the end (as with honcho's readline). The child draws the next state only once
+    the launcher's printer has passed on the last one (it touches got-<k>), so with line-at-a-newline
+    reading it would wait in vain and exit 1."""
+    bar = ("import pathlib, sys, time\n"
+           f"d = pathlib.Path({str(tmp_path)!r})\n"
            "for k in range(4):\n"
-           "    sys.stderr.write(f'\\rprogress {k}'); sys.stderr.flush(); time.sleep(0.4)\n"
+           "    sys.stderr.write(f'\\rprogress {k}'); sys.stderr.flush()\n"
+           "    deadline = time.monotonic() + 30\n"
+           "    while not (d / f'got-{k}').exists():\n"
+           "        if time.monotonic() > deadline: sys.exit(1)\n"
+           "        time.sleep(0.01)\n"
            "sys.stderr.write('\\n')\n")
-    printer = ListPrinter()
+
+    class Acking(ListPrinter):
+        def write(self, message):
+            super().write(message)
+            for _, name, line in self.got:
+                if name == "bar" and line.startswith("progress "):
+                    (tmp_path / f"got-{line.split()[1]}").touch()
+
+    printer = Acking()
     manager = Manager(printer=printer)
     manager.add_process("bar", "exec " + shlex.join([sys.executable, "-c", bar]))
     manager.loop()
-    got = [(t, line) for t, name, line in printer.got if name == "bar"]
-    assert [line for _, line in got] == [f"progress {k}" for k in range(4)], printer.got
-    # The child sleeps 0.4 s between redraws: the lines arrived that far apart, not together.
-    gaps = [b[0] - a[0] for a, b in zip(got, got[1:])]
-    assert min(gaps) > 0.2, gaps
+    assert manager._processes["bar"]["returncode"] == 0, printer.got
+    assert [line for _, name, line in printer.got if name == "bar"] == [f"progress {k}" for k in range(4)]
 
 
 def test_a_niced_service_is_unniced_when_stopped():

@@ -79,8 +79,16 @@ class Process(honcho.process.Process):
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         fd, rest = self._child.stdout.fileno(), b""
+        shown = False   # the last read ended with a redraw, passed on at once
         while chunk := os.read(fd, 65536):   # returns what is there, without waiting for a newline
-            lines, rest = split_lines(rest + chunk)
+            buf = rest + chunk
+            lines, rest = split_lines(buf)
+            if shown and lines and lines[0] == b"":
+                lines = lines[1:]   # the newline that ends a redraw already shown is no blank line
+            shown = False
+            if rest and buf[:len(buf) - len(rest)].endswith(b"\r") and not rest.endswith(b"\r"):
+                # A redraw ("\r" + bar, flushed in one write): shown now, not when the next one begins.
+                lines, rest, shown = lines + [rest], b"", True
             if not self.quiet:
                 for line in lines:
                     self._send_message(line + b"\n")
