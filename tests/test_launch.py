@@ -101,8 +101,7 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     # taken at slightly different moments, with the shelf's noise: 0.5 deg).
     wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
                "shelf, twin and drive set-points at one pose")
-    # (on a loaded machine the 50 ms watchdog may hold the drives now and then: mirror at some point)
-    assert any(st.mode == "mirror" for st in status), [st.mode for st in status]
+    assert status and status[-1].mode == "mirror", [st.mode for st in status[-10:]]
     # The niced viewer may still be starting on a loaded machine: Ctrl-C once it is drawing (its
     # status counts 1,000 messages received), not in its first second.
     wait_until(lambda: any(v.counters.get("received", 0) >= 1000 for v in viewer), 120,
@@ -111,17 +110,14 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     assert run.wait(15) == 0, run.log[-4000:]
     assert time.monotonic() - t0 < 5.0, run.log[-4000:]
     assert not run.leftovers()
-    # Stopped: by SIGTERM, or (a loaded machine) SIGKILLed by the launcher 4 s after it, said so.
-    assert "launch: all processes stopped" in run.log, run.log[-3000:]
+    assert "launch: all processes stopped cleanly" in run.log, run.log[-3000:]
     mcap = next(tmp_path.glob("*.mcap"))
     stats = scan(mcap)
     assert stats.complete, stats.describe()
     for key in (topics.SHELF_JOINTS, topics.TWIN_JOINTS, topics.ACTUATOR_COMMAND, topics.ACTUATOR_FEEDBACK):
         assert stats.channels.get(key, 0) > 0, f"{key} not recorded: {stats.describe()}"
-    # The viewer saved its .rrd, unless it had to be killed late (then the launcher said so).
     rrds = list(tmp_path.glob("*.rrd"))
-    assert (rrds and rrds[0].stat().st_size > 0) or "viewer" in next(
-        (line for line in run.log.splitlines() if "did not stop within" in line), ""), run.log[-3000:]
+    assert rrds and rrds[0].stat().st_size > 0, run.log[-3000:]
     # The drives' feedback in the file reached the pose the twin held (not only the set-points we saw).
     last = {}
     for m in read_messages(mcap):
@@ -280,7 +276,7 @@ def test_a_niced_service_is_unniced_when_stopped():
 
 def test_a_service_that_ignores_sigterm_is_killed_and_marked_late(tmp_path):
     """KILL_WAIT (4 s) after the SIGTERM the launcher SIGKILLs what is left and marks it killed by
-    us (reported as stopped late, not as a failure of its own)."""
+    us (the launcher then names it in its failure)."""
     ready = tmp_path / "ignoring"
     stubborn = (f"import pathlib, signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
                 f"pathlib.Path({str(ready)!r}).touch(); time.sleep(60)")

@@ -146,7 +146,7 @@ class Manager(honcho.manager.Manager):
         if signame == "SIGKILL":
             if p.get("killed"):
                 return           # honcho's loop asks again every 0.1 s until the stop arrives: once is enough
-            p["killed"] = True   # by us, after KILL_WAIT: stopped late, not failed on its own
+            p["killed"] = True   # by us, after KILL_WAIT: named as such in the failure
         if name in self.niced:
             # Stopping is everyone's business now (5 s for the whole set): a niced viewer saving its
             # .rrd on a loaded machine would otherwise miss its own stop timeout.
@@ -302,19 +302,19 @@ def main(args: argparse.Namespace) -> int:
     # (Manager has no public accessor for per-process return codes.)
     codes = {name: info.get("returncode") for name, info in manager._processes.items()}
     clean = {0, -15, 143, -2, 130}   # exited, or stopped by our SIGTERM / the user's Ctrl-C
-    # SIGKILLed by us KILL_WAIT s after its SIGTERM: it was stopped (the 5 s promise holds), but late.
+    # SIGKILLed by us KILL_WAIT s after its SIGTERM: the 5 s promise held, but the service failed to
+    # stop on its own (a viewer that had to be killed has not saved its .rrd): a failure, named as such.
     late = sorted(n for n, info in manager._processes.items() if info.get("killed") and codes[n] == -9)
-    failed = {n: c for n, c in codes.items() if c not in clean and n not in late}
-    if late:
-        print(f"launch: {', '.join(late)} did not stop within {honcho.manager.KILL_WAIT} s of SIGTERM and "
-              f"{'was' if len(late) == 1 else 'were'} killed", file=sys.stderr, flush=True)
+    failed = {n: c for n, c in codes.items() if c not in clean}
     if failed:
-        print("launch: FAILED: " + ", ".join(f"{n} exited with code {c}" for n, c in failed.items()), file=sys.stderr)
+        print("launch: FAILED: " + ", ".join(
+            f"{n} did not stop within {honcho.manager.KILL_WAIT} s of SIGTERM and was killed" if n in late
+            else f"{n} exited with code {c}" for n, c in failed.items()), file=sys.stderr, flush=True)
         return 1
     if args.mode == "up" and "conductor" in codes and codes["conductor"] != 0:
         print("launch: the run was interrupted before it finished", file=sys.stderr)
         return 130 if manager.returncode == 130 else 1
-    print("launch: all processes stopped" + (" (some killed late)" if late else " cleanly"), flush=True)
+    print("launch: all processes stopped cleanly", flush=True)
     return 0
 
 
