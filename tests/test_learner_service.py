@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import threading
@@ -188,7 +187,7 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
     assert checkpoint(tmp_path / "runs" / "long_take")["total_steps"][0] >= steps[-1]
 
 
-def test_service_help_explains_flags():
+def test_service_help_explains_flags(monkeypatch):
     """The parser the service runs with (`main(build_parser().parse_args())`; the process tests above
     start it as `python -m services.learner`), so no extra interpreter start-up here."""
     from services.learner.__main__ import DEFAULT_BUDGET_STEPS, build_parser
@@ -196,5 +195,5 @@ def test_service_help_explains_flags():
     for flag in ("--budget-steps", "--remote-sim", "--once", "--resume", "--zenoh-port", "--actor-lr", "--task",
                  "--tsc-lambda", "--tsc-eta", "--tsc-eps", "--progress-every-s", "--demo-file"):
         assert flag in text
-    if "BUDGET" not in os.environ:                 # the one default of the training budget
-        assert build_parser().parse_args([]).budget_steps == DEFAULT_BUDGET_STEPS == 20000
+    monkeypatch.delenv("BUDGET", raising=False)    # the one default of the training budget
+    assert build_parser().parse_args([]).budget_steps == DEFAULT_BUDGET_STEPS == 20000
