@@ -364,16 +364,15 @@ def test_replay_timing_at_rate_1(bus, zenoh_port, tmp_path):
 
 
 def assert_paced(got, stamps: list[int], out: str, rate: float = 1.0) -> None:
-    """The replay kept the recorded timing. README: 2 ms median inter-message error with a core to
-    spare; a machine loaded far past that (load average 30 on 2 cores, seen while five suites
-    looped) makes the replay itself late, as its own printed lateness says. So the test asks what a
-    pacing bug breaks at any load: unpaced or at half the rate, the first quartile of interval
-    errors is ~4.5 ms here, at twice the rate ~2.3 ms, paced under 1.5 ms; a clock that drifts (relative
-    sleeps adding up) shows in the lower envelope of the residuals over the whole recording."""
+    """The replay kept the recorded timing: the README's 2 ms median inter-message error, and no
+    drift. Intervals are stamped in zenoh's callback (not the test thread's wake-ups). The first
+    quartile tells a pacing bug from a busy scheduler: unpaced or at half the rate it is ~4.5 ms,
+    at twice the rate ~2.3 ms, paced under 1.5 ms; a clock that drifts (relative sleeps adding up)
+    shows in the lower envelope of the residuals over the whole recording."""
     want = [(b - a) / 1e6 / rate for a, b in zip(stamps, stamps[1:])]
     errors = sorted(abs(w - h) for w, h in zip(want, intervals_ms(got)))
     q1, med = errors[len(errors) // 4], errors[len(errors) // 2]
-    assert q1 < 1.5, f"inter-message error: first quartile {q1:.3f} ms, median {med:.3f} ms; {out.strip()}"
+    assert q1 < 1.5 and med < 2.0, f"inter-message error: first quartile {q1:.3f} ms, median {med:.3f} ms; {out.strip()}"
     assert abs(drift_ms(residuals_ms(got, stamps, rate))) < 5.0, f"clock drift; {out.strip()}"
 
 
