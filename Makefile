@@ -32,7 +32,7 @@ mirror: venv
 	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" $(PY) -m services.launch mirror
 
 test: venv
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=10 tests
 
 # The long soaks (pytest marker `soak`, which make test leaves out): e.g. 1,000 shelf unplugs.
 soak: venv
