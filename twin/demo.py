@@ -127,6 +127,8 @@ def load_csv(path: Path | str, name: str | None = None) -> Demo:
         raise ValueError(f"{path}: {e}") from e
     if rows.ndim != 2 or rows.shape[1] != len(header):
         raise ValueError(f"{path}: every row needs {len(header)} values")
+    if len(rows) < 2 or np.any(np.diff(rows[:, 0]) <= 0):
+        raise ValueError(f"{path}: needs at least two rows with increasing t_s")
     return Demo(name or path.stem, header[1:], rows[:, 0], np.radians(rows[:, 1:]), source=f"file:{path}")
 
 

@@ -45,6 +45,7 @@ from scipy.interpolate import make_interp_spline
 
 from services.bus import setup_logging
 from services.shelf import protocol
+from twin.demo import load_csv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 from twin.trajectory import minimum_jerk as min_jerk
 
@@ -201,16 +202,9 @@ class BoardModel:
 # ---- the demonstrator ------------------------------------------------------------------
 
 def read_trajectory(path: Path | str) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """CSV `t_s,<joint>...` (degrees, robot convention) -> (joint names, t (T,), deg (T, n))."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(r for r in f if r.strip() and not r.startswith("#")))
-    header, body = rows[0], rows[1:]
-    if header[0].strip() != "t_s" or len(header) < 2:
-        raise ValueError(f"{path}: header must be t_s,<joint names>, got {header}")
-    data = np.array(body, dtype=float)
-    if len(data) < 2 or np.any(np.diff(data[:, 0]) <= 0):
-        raise ValueError(f"{path}: needs at least two rows with increasing t_s")
-    return [h.strip() for h in header[1:]], data[:, 0] - data[0, 0], data[:, 1:]
+    """A demo CSV (twin.demo's one reader) -> (joint names, t from 0 (T,), robot degrees (T, n))."""
+    demo = load_csv(path)
+    return list(demo.joint_names), demo.t_s - demo.t_s[0], np.degrees(demo.positions_rad)
 
 
 def placeholder_steer_left(n: int = 61, duration_s: float = 3.0) -> tuple[list[str], np.ndarray, np.ndarray]:
