@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from twin.paths import RECORDINGS_DIR
+
 HERE = Path(__file__).parent
 
 
@@ -65,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="short durations (figures to glance at)")
     ap.add_argument("--smoke", action="store_true",
                     help="shortest durations: only that each bench runs and returns its figures (the test suite)")
-    ap.add_argument("--out-dir", default=str(HERE.parent / "recordings" / "bench"),
+    ap.add_argument("--out-dir", default=str(RECORDINGS_DIR / "bench"),
                     help="where <name>.json and all-<stamp>.json go (default %(default)s)")
     return ap
 

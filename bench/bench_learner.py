@@ -20,8 +20,8 @@ from services.learner.config import load_config
 from services.learner.ddpg import AgentParams, BatchedDDPG, Replay
 from services.learner.reference import PlainDDPG
 from services.learner.train import Trainer, agent_specs, make_env
+from twin.paths import RECORDINGS_DIR
 
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def time_updates(fn, n: int) -> float:
@@ -70,7 +70,7 @@ FULL_SCHEDULE = {"exp1": (300, 10), "exp2": (500, 8)}   # episodes, agents of th
 def newest_full_run(name: str) -> dict | None:
     """Newest run of `make <name>` on its full schedule (reduced-budget runs do not count)."""
     episodes, agents = FULL_SCHEDULE[name]
-    for path in sorted((ROOT / "recordings" / "runs").glob(f"{name}-2*/summary.json"), reverse=True):
+    for path in sorted((RECORDINGS_DIR / "runs").glob(f"{name}-2*/summary.json"), reverse=True):
         s = json.loads(path.read_text())
         if s.get("episodes", 0) >= episodes and s.get("agents", 0) >= agents:
             return s

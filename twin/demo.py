@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from schemas.gen import tsc_pb2 as tsc
+from twin.paths import RECORDINGS_DIR
 
 SUFFIX = ".demo.pb"
-DEMO_DIR = Path(__file__).resolve().parent.parent / "recordings" / "demos"
+DEMO_DIR = RECORDINGS_DIR / "demos"
 
 
 @dataclass

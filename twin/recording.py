@@ -37,11 +37,9 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from schemas import topics
+from twin.paths import RECORDINGS_DIR  # the one root; re-exported for the services
 
 # ---- where recordings live ---------------------------------------------------------------
-
-RECORDINGS_DIR = Path(__file__).resolve().parent.parent / "recordings"
-
 
 def stamped_path(stem_prefix: str = "", suffix: str = ".mcap", under: Path | None = None) -> Path:
     """recordings/<prefix><UTC stamp><suffix>: the default name of a recording or a viewer file."""

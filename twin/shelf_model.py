@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.paths import RECORDINGS_DIR
+
 SHELVES_DIR = Path(__file__).resolve().parent / "shelves"
-CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "recordings" / "calibration"
+CALIBRATION_DIR = RECORDINGS_DIR / "calibration"
 ADC_BITS = 12
 COUNT_MAX = (1 << ADC_BITS) - 1  # 4095: the STM32's A/D full scale (the wire protocol checks it too)
 MAX_CHANNELS = 20                # potentiometers the board samples (and one frame carries)

@@ -32,6 +32,7 @@ import honcho.manager
 import honcho.process
 
 from schemas import topics
+from twin.paths import RECORDINGS_DIR
 
 ROOT = Path(__file__).resolve().parents[2]
 # Ctrl-C must stop everything within 5 s (issue acceptance): SIGTERM, then SIGKILL after 4 s.
@@ -352,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="N",
                     help="SCHED_FIFO priority of the actuator's cycle thread where permitted (root or "
                          "CAP_SYS_NICE; else normal priority, said at start), default %(default)s; 0: never")
-    ap.add_argument("--out-dir", default=str(ROOT / "recordings"), help="where the MCAP and .rrd go")
+    ap.add_argument("--out-dir", default=str(RECORDINGS_DIR), help="where the MCAP and .rrd go")
     ap.add_argument("--zenoh-port", type=int, default=int(os.environ.get("TSC_ZENOH_PORT", 7447)),
                     help="loopback port the services meet on (env TSC_ZENOH_PORT)")
     return ap

@@ -35,11 +35,11 @@ from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.learner.config import LearnerConfig, add_config_args, config_from_args as learner_config
 from services.learner.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin.demo import Demo, load as load_demo
+from twin.paths import RECORDINGS_DIR
 from twin.robot import BHR_JOINTS
 
-ROOT = Path(__file__).resolve().parents[2]
-PLAN_DIR = ROOT / "recordings" / "plans"
-RUN_DIR = ROOT / "recordings" / "runs" / "learner"
+PLAN_DIR = RECORDINGS_DIR / "plans"
+RUN_DIR = RECORDINGS_DIR / "runs" / "learner"
 PLAN_SUFFIX = ".plan.pb"
 # The one default training budget (env steps per agent per demonstration): a few minutes on 2 cores.
 # `make up` passes BUDGET through the environment; the launcher sets no default of its own.

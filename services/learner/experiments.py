@@ -29,9 +29,9 @@ from services.learner.plots import plot
 from services.learner.report import report, rewrite_report
 from services.learner.stats import VARIANTS, summarize
 from services.learner.train import EpisodeRecord, Trainer, agent_specs, make_env
+from twin.paths import RECORDINGS_DIR
 
-ROOT = Path(__file__).resolve().parents[2]
-RUNS_DIR = ROOT / "recordings" / "runs"
+RUNS_DIR = RECORDINGS_DIR / "runs"
 # Budgets of --quick: about a minute each on 2 cores.
 QUICK = {"exp1": dict(episodes=2, seeds=[0, 1], max_episode_steps=1500, learning_starts=200),
          "exp2": dict(episodes=15, seeds=[0, 1], learning_starts=200),
