@@ -190,7 +190,7 @@ def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
         # ... and stays held while good samples keep coming (0.2 s of cycles later)
         sent = feeder.sent
         later = statuses.wait(lambda s: s.cycles >= st.cycles + 50 and feeder.sent > sent + 10)
-        assert later.mode == "hold"      # (samples may be refused as stale on a starved host: not counted here)
+        assert later.mode == "hold" and later.samples_rejected == st.samples_rejected
     finally:
         feeder.done.set()
         source.close()

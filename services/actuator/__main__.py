@@ -37,10 +37,9 @@ from services.actuator.emulator import DriveEmulator, parse_can
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
-from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from services.bus import FOXGLOVE_LEVEL, Bus, add_bus_args, config_from_args, setup_logging
 
 log = logging.getLogger("tsc.actuator")
-_LOG_LEVEL = {logging.INFO: Log.INFO, logging.WARNING: Log.WARNING, logging.ERROR: Log.ERROR}
 
 
 class BusSink:
@@ -76,7 +75,7 @@ class BusSink:
         # One clean line on stdout (the launcher waits for some of them) and one on tsc/log/actuator;
         # not bus.log(), which would print it a second time through logging.
         print(text, flush=True)
-        msg = Log(level=_LOG_LEVEL.get(level, Log.INFO), message=text, name="actuator")
+        msg = Log(level=FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name="actuator")
         msg.timestamp.FromNanoseconds(time.time_ns())
         self.log.put(msg)
 
