@@ -3,7 +3,7 @@
     python -m bench learner [--quick]
 
 Baselines are measured in the same process: the update cost is a ratio to a textbook
-nn.Linear + torch.optim.Adam DDPG update of the same size (services/learner/reference.py); the
+nn.Linear + torch.optim.Adam DDPG update of the same size (bench/reference_ddpg.py); the
 batched throughput is a ratio to one agent in the same loop. Whole `make exp1` / `make exp2`
 times are read from the newest full runs' summary.json under recordings/runs/ (not rerun here).
 """
@@ -17,7 +17,7 @@ import torch
 
 from services.learner.config import load_config
 from services.learner.ddpg import AgentParams, BatchedDDPG, Replay
-from services.learner.reference import PlainDDPG
+from bench.reference_ddpg import PlainDDPG
 from services.learner.train import Trainer, agent_specs, make_env
 from twin.paths import RECORDINGS_DIR
 

@@ -39,7 +39,7 @@ def offline(seconds: float, tmp: Path) -> dict:
     from services.bus import Meta
     from services.viewer.geometry import Kinematics
     from services.viewer.recording import TwinRecording
-    from services.viewer.synthetic import Run, write_model
+    from bench.synthetic import Run, write_model
 
     run = Run(seconds=seconds)
     msgs = [(key, msg.SerializeToString(), Meta(key, i, stamp, stamp)) for i, (key, msg, stamp) in enumerate(run.messages())]
@@ -107,7 +107,7 @@ def newest_recording() -> Path | None:
 def live(seconds: float, tmp: Path, extra_args: tuple[str, ...] = ()) -> dict:
     from schemas import topics
     from services.bus import Bus, make_config
-    from services.viewer.synthetic import Run, write_model
+    from bench.synthetic import Run, write_model
 
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), XDG_CONFIG_HOME=str(tmp / "cfg"),

@@ -11,7 +11,7 @@ import torch
 
 from services.learner.config import CONFIG_DIR, add_config_args, config_from_args, load_config
 from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
-from services.learner.reference import PlainDDPG
+from bench.reference_ddpg import PlainDDPG
 from services.learner.train import Trainer, agent_specs, env_kwargs, make_env
 
 # Small MLPs: one thread is fastest, and two threads on a loaded 2-core box spin each other out.

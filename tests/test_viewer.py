@@ -24,7 +24,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services.viewer import inspect as rrd
 from services.viewer.geometry import Kinematics, from_mujoco, from_scene_update, load_models
 from services.viewer.recording import STATUS_TABLE_HEADER, Rejected, decode
-from services.viewer.synthetic import MJCF, Run, scene_update, write_mcap, write_model
+from bench.synthetic import MJCF, Run, scene_update, write_mcap, write_model
 from twin import bhr
 from twin.recording import read_messages, scan
 from twin.robot import BHR_JOINTS
@@ -146,7 +146,7 @@ def test_every_registered_stream_is_drawn_and_synthesised():
     synthesised = {topics.topic(k).key for k, _, _ in Run(seconds=1.0).messages()}
     for t in topics.TOPICS:
         assert t.key in handlers or t.msg is tsc.ServiceStatus, f"{t.key}: no drawing in services/viewer/recording.py"
-        assert t.key in synthesised or t.key == "tsc/viewer/status", f"{t.key}: not in services/viewer/synthetic.py"
+        assert t.key in synthesised or t.key == "tsc/viewer/status", f"{t.key}: not in bench/synthetic.py"
 
 
 def test_each_copy_is_posed_by_the_model_that_knows_its_joints():

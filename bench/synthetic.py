@@ -7,7 +7,7 @@ starting them: the viewer's tests stay fast and its benchmark repeatable. `Run(m
 sim_messages=True)` builds the scene and transforms with the sim's own twin/foxglove.py instead.
 The demonstrator turns the wheel by 30 degrees.
 
-    python -m services.viewer.synthetic out.mcap --seconds 5     # write a recording in the recorder's layout
+    python -m bench.synthetic out.mcap --seconds 5     # write a recording in the recorder's layout
 """
 from __future__ import annotations
 
@@ -292,7 +292,7 @@ def write_mcap(path: Path, messages, log_delay_ns: int = 200_000, chunk_size: in
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.viewer.synthetic", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m bench.synthetic", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", help="MCAP file to write")
     parser.add_argument("--seconds", type=float, default=5.0, help="length of the synthetic run (default %(default)s)")
