@@ -38,7 +38,7 @@ test: venv
 soak: venv
 	$(PY) -m pytest -q -m soak tests
 
-# A CA and a key + certificate per service identity for mutual TLS (keys 0600): make certs DIR=...
+# A CA and a key + certificate per service identity for mutual TLS (keys 0600): make certs CERTS_DIR=...
 CERTS_DIR ?= recordings/certs
 certs: venv
 	$(PY) -m services.security certs $(CERTS_DIR)

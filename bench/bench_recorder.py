@@ -65,12 +65,13 @@ s.close()
 
 COUNTER = r"""
 import sys, time, zenoh
+from schemas import topics
 from services.bus import make_config
 port = int(sys.argv[1])
 s = zenoh.open(make_config(port=port))
 n = [0]
 def cb(sample): n[0] += 1
-sub = s.declare_subscriber("tsc/**", cb)
+sub = s.declare_subscriber(topics.ALL, cb)
 import signal, threading
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *a: stop.set())

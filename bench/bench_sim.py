@@ -25,6 +25,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from schemas import topics
 from services.bus import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # A raw zenoh queryable that answers every query with a canned SimStepReply (the baseline server).
 RAW_SERVER = r"""
 import sys, zenoh, json, threading
+from schemas import topics
 port, size = int(sys.argv[1]), int(sys.argv[2])
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
@@ -41,7 +43,7 @@ conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}", "tcp/
 conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
 payload = b"x" * size
 s = zenoh.open(conf)
-q = s.declare_queryable("tsc/sim/step", lambda query: query.reply(query.key_expr, payload))
+q = s.declare_queryable(topics.SIM_STEP, lambda query: query.reply(query.key_expr, payload))
 print("raw: ready", flush=True)
 threading.Event().wait()
 """
@@ -142,14 +144,14 @@ def lockstep(seconds: float) -> dict:
             session = raw_bus.session
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:   # wait for the route to the queryable
-                if any(rep.ok is not None for rep in session.get("tsc/sim/step", payload=request, timeout=1.0)):
+                if any(rep.ok is not None for rep in session.get(topics.SIM_STEP, payload=request, timeout=1.0)):
                     break
 
             def raw_get():
-                for rep in session.get("tsc/sim/step", payload=request, timeout=5.0):
+                for rep in session.get(topics.SIM_STEP, payload=request, timeout=5.0):
                     rep.ok.payload.to_bytes()
 
-            querier = session.declare_querier("tsc/sim/step", timeout=5.0)
+            querier = session.declare_querier(topics.SIM_STEP, timeout=5.0)
 
             def raw_querier():
                 for rep in querier.get(payload=request):

@@ -103,8 +103,17 @@ def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
 
 
 def _service_name() -> str:
-    """`python -m services.<name>` runs services/<name>/__main__.py: that folder is the identity."""
-    main = Path(sys.argv[0])
+    """The identity of `python -m services.<name>[.<module>]`: the service's folder, <name>.
+
+    The conductor (services/launch/conductor.py) is the launcher's, the drive emulator the actuator's,
+    the take CLI the shelf's, the experiments the learner's.
+    """
+    main = Path(sys.argv[0]).resolve()
+    parts = main.parts
+    if "services" in parts[:-1]:
+        i = len(parts) - 1 - parts[::-1].index("services")
+        if i + 1 < len(parts) - 1:
+            return parts[i + 1]
     return main.parent.name if main.name == "__main__.py" else main.stem
 
 
@@ -384,7 +393,7 @@ class Bus:
     def log(self, level: int, text: str) -> None:
         log.log(level, "%s: %s", self.service, text)
         if self._log_pub is None:
-            self._log_pub = self.publisher(f"{topics.ROOT}/log/{self.service}")
+            self._log_pub = self.publisher(topics.log_key(self.service))
         msg = Log(level=FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name=self.service)
         msg.timestamp.FromNanoseconds(time.time_ns())
         self._log_pub.put(msg)
