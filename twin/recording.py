@@ -204,3 +204,18 @@ def scan(path: str | Path) -> ReadStats:
     for _ in read_messages(path, stats):
         pass
     return stats
+
+
+def recorded_keys(path: str | Path) -> list[str]:
+    """The keys a recording holds: from its summary section when it has one (no decompression),
+    else (a torn file, a crashed recorder) from reading it through."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is not None and summary.channels:
+            return sorted({c.topic for c in summary.channels.values()})
+    except (McapError, OSError, ValueError, EOFError):
+        pass   # no usable summary: the tolerant reader below reads what there is
+    return sorted(scan(path).channels)

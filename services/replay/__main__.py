@@ -24,7 +24,7 @@ import zenoh
 
 from schemas import topics
 from services.bus import Bus, TypedPublisher, add_bus_args, config_from_args, setup_logging
-from twin.recording import ReadStats, read_messages, scan
+from twin.recording import ReadStats, read_messages, recorded_keys, scan
 
 log = logging.getLogger("tsc.replay")
 
@@ -105,7 +105,7 @@ def declare_publishers(bus: Bus, paths: list[Path], include, exclude, prefix: st
     """One publisher per selected recorded key (None: not in the registry, skipped)."""
     publishers: dict[str, TypedPublisher | None] = {}
     for path in paths:
-        for key in scan(path).channels:
+        for key in recorded_keys(path):
             if not selected(key, include, exclude) or out_key(key, prefix) in publishers:
                 continue
             try:
