@@ -157,6 +157,19 @@ SERVICES: tuple[Service, ...] = (
 )
 
 
+def services_named() -> list[str]:
+    """Every service the registry names: producers, consumers, servers, clients, and those that
+    take everything ("any", anyone, is no service). The launcher's set and the identities follow it."""
+    named: dict[str, None] = {}
+    for t in TOPICS:
+        named.update(dict.fromkeys((t.producer, *t.consumers)))
+    for s in SERVICES:
+        named.update(dict.fromkeys((s.server, *s.clients)))
+    named.update(dict.fromkeys(TAKES_EVERYTHING))
+    named.pop("any", None)
+    return sorted(named)
+
+
 class UnknownTopic(KeyError):
     pass
 

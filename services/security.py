@@ -29,15 +29,8 @@ EVERYONE = "any"        # the registry's producer for keys anyone may put (e-sto
 
 
 def identities() -> list[str]:
-    """Every identity the registry knows: producers, consumers, servers, clients, and the operator."""
-    names: dict[str, None] = {}
-    for t in topics.TOPICS:
-        names.update(dict.fromkeys((t.producer, *t.consumers)))
-    for s in topics.SERVICES:
-        names.update(dict.fromkeys((s.server, *s.clients)))
-    names.update(dict.fromkeys(topics.TAKES_EVERYTHING))
-    names.pop(EVERYONE, None)
-    return sorted(names) + [OPERATOR]
+    """Every identity the registry knows (its services), and the operator."""
+    return topics.services_named() + [OPERATOR]
 
 
 # ---- certificates ------------------------------------------------------------------------

@@ -264,10 +264,7 @@ def registry_disagreements(procs: list[Proc]) -> list[str]:
     Every service the registry names as a producer, consumer or queryable server/client must be
     started, and every started service must be one the registry knows ("any" is anyone).
     """
-    named = {t.producer for t in topics.TOPICS} | {c for t in topics.TOPICS for c in t.consumers}
-    named |= {s.server for s in topics.SERVICES} | {c for s in topics.SERVICES for c in s.clients}
-    named |= set(topics.TAKES_EVERYTHING)
-    named.discard("any")
+    named = set(topics.services_named())
     started = {p.service for p in procs}
     out = [f"the registry names {s!r}, which the launcher does not start" for s in sorted(named - started)]
     out += [f"the launcher starts {s!r}, which the registry does not name" for s in sorted(started - named)]
