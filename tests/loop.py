@@ -21,7 +21,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         for k in range(args.n):
             t0 = time.monotonic()
-            r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *args.tests],
+            r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
+                                *(["-m", args.marker] if args.marker else []), *args.tests],
                                cwd=ROOT, capture_output=True, text=True)
             ok = r.returncode == 0
             failures += not ok
@@ -40,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("tests", nargs="+", help="pytest node ids")
     p.add_argument("-n", type=int, default=20, help="runs (default 20)")
     p.add_argument("--load", action="store_true", help="keep one core busy while looping")
+    p.add_argument("-m", dest="marker", metavar="MARKEXPR",
+                   help="pytest -m (e.g. soak: the suite's addopts deselect those tests otherwise)")
     return p
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import wait_until
+from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.shelf import take as take_cli
 from twin import demo as demo_format
@@ -383,6 +384,22 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     assert "Traceback" not in svc.output(), svc.output()[-3000:]
 
 
+def short_connections(c: Collector, per: int) -> list[tuple[int, list[int]]]:
+    """(connection number, its device seqs) for each connection that did not deliver seq 0..per-1:
+    whether a lost frame was a connection's first (the host's flush on open) or its last (the drain
+    before the unplug)."""
+    with c.lock:
+        seqs = [r.device_seq for r in c.raw]
+    runs, cur = [], []
+    for s in seqs:
+        if cur and s <= cur[-1]:
+            runs.append(cur)
+            cur = []
+        cur.append(s)
+    runs.append(cur)
+    return [(i, r) for i, r in enumerate(runs[:-1]) if r != list(range(per))]
+
+
 # The soak's own limit: 1,000 cycles take ~1 min on a quiet machine, 3.5 min at load 25.
 @pytest.mark.parametrize("unplugs", [300, pytest.param(1000, marks=[pytest.mark.soak, pytest.mark.timeout(900)])])
 def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
@@ -404,8 +421,12 @@ def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
           f"({1e3 * (time.monotonic() - t0) / unplugs:.0f} ms per cycle)")
     m = json.loads((tmp_path / "manifest.json").read_text())
     assert m["vanishes"] == unplugs and m["frames_unsent"] == 0
-    c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], WAIT_S,
-           f"frames_good == {m['frames_intact']}", also=emu)
+    try:
+        c.wait(lambda c: c.status and c.status[-1].frames_good == m["frames_intact"], WAIT_S,
+               f"frames_good == {m['frames_intact']}", also=emu)
+    except AssertionError as e:
+        raise AssertionError(f"{e}\nconnections whose frames are not seq 0..{per - 1} (from {topics.SHELF_RAW}, "
+                             f"a DROP stream, so a hint only): {short_connections(c, per)}") from None
     with c.lock:
         n_status = len(c.status)
     c.wait(lambda c: len(c.status) >= n_status + 2, WAIT_S, "two more status periods")

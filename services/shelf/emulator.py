@@ -329,9 +329,11 @@ class PtyLink:
         self.link = link
         self.master = self.slave = -1
         self.path = ""
+        self._since_empty = 0   # bytes written since the host's queue was last seen empty
 
     def open(self) -> str:
         self.master, self.slave = os.openpty()
+        self._since_empty = 0
         # Raw at once: a cooked pty would echo the host's commands back and mangle 0x0A/0x0D.
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)
@@ -356,7 +358,10 @@ class PtyLink:
         """
         self._poll.poll(0)
         buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
-        return int.from_bytes(buf, sys.byteorder)
+        n = int.from_bytes(buf, sys.byteorder)
+        if n == 0:
+            self._since_empty = 0
+        return n
 
     def write(self, data: bytes, block: bool, give_up_s: float = 5.0) -> bool:
         if block and not self._room_for(len(data), give_up_s):
@@ -366,6 +371,7 @@ class PtyLink:
         while view:
             try:
                 n = os.write(self.master, view)
+                self._since_empty += n
                 view = view[n:]
             except BlockingIOError:
                 if (not block and len(view) == len(data)) or time.monotonic() > deadline:
@@ -374,20 +380,26 @@ class PtyLink:
         return True
 
     def _room_for(self, n: int, give_up_s: float) -> bool:
-        """Block until the host's input queue has room for n more bytes (False: it stopped reading).
+        """Block until n more bytes cannot overfill the host's input queue (False: it stopped reading).
 
-        Burst mode never has more in flight than that queue holds: bytes written behind a full
-        queue wait in the flip buffer until the host's read kicks the kernel's worker, a moment
-        unread() cannot see, so the drain before an unplug could close the pty on them.
+        Burst mode never has more in flight than that queue holds. The poll in unread() flushes
+        only while the queue is empty, so with bytes queued FIONREAD does not count those still in
+        the flip buffer: what is in flight is known exactly only as "at most what was written since
+        the queue was last seen empty". Past that budget we wait for empty. Were the queue ever
+        full, n_tty would park the rest in the flip buffer, and the host's read restarts that work
+        a moment after the queue reads empty: a drain at that moment would close the pty on them
+        (the likely cause of 2 frames of 15,515 lost once in CI's 1,000-unplug soak).
         """
+        if self._since_empty + n <= TTY_QUEUE_BYTES:
+            return True
         deadline = time.monotonic() + give_up_s
         last = -1
-        while (queued := self.unread()) + n > TTY_QUEUE_BYTES:
+        while (queued := self.unread()) > 0:
             if queued != last:
                 last, deadline = queued, time.monotonic() + give_up_s  # the host is reading
             elif time.monotonic() > deadline:
                 return False
-            time.sleep(0.001)
+            time.sleep(0.0005)
         return True
 
     def read(self) -> bytes:
