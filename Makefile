@@ -10,6 +10,7 @@ export MUJOCO_GL ?= egl
 SHELF_PORT ?=
 CAN ?=
 BUDGET ?=
+NO_TWIN ?=
 
 .PHONY: venv up mirror test soak certs bench schemas replay view exp1 exp2 sweep clean
 
@@ -26,7 +27,7 @@ schemas: venv
 	$(PY) -m schemas.build
 
 up: venv
-	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" $(PY) -m services.launch up
+	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" NO_TWIN="$(NO_TWIN)" $(PY) -m services.launch up
 
 mirror: venv
 	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" $(PY) -m services.launch mirror

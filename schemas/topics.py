@@ -40,7 +40,10 @@ TWIN_TASK = "tsc/twin/task"
 SIM_STATUS = "tsc/sim/status"
 LEARNER_STEP = "tsc/learner/step"
 LEARNER_EPISODE = "tsc/learner/episode"
-PLAN = "tsc/plan/trajectory"
+PLAN_CANDIDATE = "tsc/plan/candidate"   # a planner's proposal: nothing moves on it alone
+PLAN_VERDICT = "tsc/plan/verdict"       # the twin's approval or rejection, naming the candidate by digest
+TWIN_WATCH = "tsc/twin/watch"
+TWIN_GATE = "tsc/twin/gate"
 ACTUATOR_COMMAND = "tsc/actuator/command"
 ACTUATOR_FEEDBACK = "tsc/actuator/feedback"
 ACTUATOR_STATUS = "tsc/actuator/status"
@@ -102,27 +105,38 @@ TOPICS: tuple[Topic, ...] = (
           "a finished demonstration take, announced once under its name",
           consumers=("learner", "launch")),
     # sim: the MuJoCo twin
-    Topic(TWIN_JOINTS, JointStates, 8.0, True, "sim", "twin joint positions (rad)",
+    Topic(TWIN_JOINTS, JointStates, 200.0, True, "sim",
+          "twin joint positions (rad): in mirror mode every shelf pose that passes the twin's gate",
           consumers=("actuator",)),
     Topic(TWIN_TF, FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
     Topic(TWIN_SCENE, SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),
     Topic(TWIN_TASK, tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms",
           consumers=("launch",)),
+    Topic(PLAN_VERDICT, tsc.PlanVerdict, None, True, "sim",
+          "the twin's verdict on a candidate (by content digest): approved, or every reason it is not",
+          consumers=("actuator", "launch")),
+    Topic(TWIN_WATCH, tsc.TwinWatch, 50.0, True, "sim",
+          "while the drives play: the twin's predicted positions against the drives' feedback"),
+    Topic(TWIN_GATE, tsc.MirrorGate, 1.0, True, "sim",
+          "mirror mode: whether shelf poses pass the twin (limits, contacts), and why not",
+          consumers=("actuator",)),
     Topic(SIM_STATUS, tsc.ServiceStatus, 1.0, True, "sim",
           "sim service counters: resets, steps, errors, mirrored/rejected samples, plans checked/rejected"),
     # learner
     Topic(LEARNER_STEP, tsc.LearnerStep, 50.0, False, "learner", "per-step training metrics (decimated)"),
     Topic(LEARNER_EPISODE, tsc.LearnerEpisode, None, True, "learner", "per-episode return, steps, wall time",
           consumers=("launch",)),
-    Topic(PLAN, tsc.Trajectory, None, True, "learner", "planned joint trajectory (rad)",
+    Topic(PLAN_CANDIDATE, tsc.Trajectory, None, True, "learner",
+          "candidate joint trajectory (rad): the drives play it only once the twin approves it",
           consumers=("sim", "actuator", "launch")),
     # actuator: CANopen CiA 402 drives
     Topic(ACTUATOR_COMMAND, JointStates, 250.0, False, "actuator", "set-points sent to the drives (rad)",
-          consumers=("launch",)),
-    Topic(ACTUATOR_FEEDBACK, JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)"),
+          consumers=("sim",)),
+    Topic(ACTUATOR_FEEDBACK, JointStates, 250.0, False, "actuator", "actual positions from the drives (rad)",
+          consumers=("sim",)),
     Topic(ACTUATOR_STATUS, tsc.ActuatorStatus, 2.0, True, "actuator",
-          "CiA 402 state per drive, faults, cycle lateness, deadline misses",
-          consumers=("launch",)),
+          "CiA 402 state per drive, faults, cycle lateness, deadline misses, the plan gate",
+          consumers=("sim", "launch")),
     Topic(ESTOP, tsc.EStop, None, True, "any", "emergency stop: all drives stop at once",
           consumers=("actuator",)),
     Topic(CAN_FRAMES, tsc.CanFrames, 250.0, True, "actuator", "every CAN frame, batched per cycle",

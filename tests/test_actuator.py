@@ -16,13 +16,13 @@ from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator import config as robot_config
 from services.actuator.__main__ import BusSink
 from services.actuator.emulator import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.safety import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig
 from conftest import wait_until
+from twin import robot_config
 
 logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
 CFG = robot_config.load()
@@ -710,10 +710,14 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
 
 
 def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
-    """twin.plan_check is the one rule: the actuator and the sim's plan check give the same
-    verdict, word for word, on each plan; a subset of the joints is a valid plan for both."""
+    """twin.plan_check is the one rule: the actuator and the twin's gate (its "structure" check)
+    give the same verdict, word for word, on each plan; a subset of the joints is valid for both."""
     from services.actuator.safety import validate_plan, validate_sample
-    from services.sim.server import PlanCheck
+    from twin.bhr import BHRConfig
+    from twin.plan_gate import PlanGate
+    from twin.task import load_task
+
+    gate = PlanGate(CFG, load_task("steer_left_30"), BHRConfig())
 
     def tr(names, points):
         t = tsc.Trajectory(name="p", joint_names=names)
@@ -744,7 +748,8 @@ def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
         except PlanRejected as e:
             actuator = str(e)
         verdicts[why] = actuator
-        assert PlanCheck.validate(None, plan) == actuator, why
+        structure = next(c for c in gate.verify(plan).verdict.checks if c.check == "structure")
+        assert list(structure.reasons) == ([] if actuator is None else [actuator]), why
     assert [w for w, v in verdicts.items() if v is None] == ["all six", "a subset", "one point"]
 
     def sample(pairs):
@@ -757,23 +762,19 @@ def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
             validate_sample(sample(bad), CFG)
 
 
-def test_the_sim_plays_a_subset_plan_with_the_other_joints_held(bus):
-    """The sim's plan check under the shared rule: the joints a plan does not name stay at the
+def test_the_twin_verifies_a_subset_plan_with_the_other_joints_held():
+    """The gate's servoed twin under the shared rule: the joints a plan does not name stay at the
     twin's start pose, the named ones end where the plan does."""
-    from collections import Counter
-
-    from services.sim.server import PlanCheck, TwinPublisher
+    from twin.bhr import BHRConfig
+    from twin.plan_gate import PlanGate
     from twin.task import load_task
 
-    check = PlanCheck(bus, TwinPublisher(bus, 0.0), load_task("steer_left_30"), Counter(), speed=0.0)
-    try:
-        plan = tsc.Trajectory(name="elbows", joint_names=["r_elbow_pitch", "l_elbow_pitch"])
-        for k in range(9):
-            plan.points.add(t_s=0.125 * k, positions_rad=[math.radians(2.5 * k), math.radians(5.0 * k)])
-        done = check.play(plan)
-        q = np.degrees(done.joints_rad)
-        assert done.plan_points == 9 and done.clamped_points == 0
-        np.testing.assert_allclose(q[[0, 1, 3, 4]], 0.0, atol=0.2)       # held at the start pose (servoed)
-        np.testing.assert_allclose(q[[2, 5]], [40.0, 20.0], atol=1.0)    # l_elbow, r_elbow followed
-    finally:
-        check.stop()
+    plan = tsc.Trajectory(name="elbows", joint_names=["r_elbow_pitch", "l_elbow_pitch"])
+    for k in range(9):
+        plan.points.add(t_s=0.125 * k, positions_rad=[math.radians(2.5 * k), math.radians(5.0 * k)])
+    checked = PlanGate(CFG, load_task("steer_left_30"), BHRConfig()).verify(plan)
+    assert len(checked.verdict.verified.points) == 9
+    assert next(c for c in checked.verdict.checks if c.check == "joint_limits").passed
+    q = np.degrees(checked.path[-1])
+    np.testing.assert_allclose(q[[0, 1, 3, 4]], 0.0, atol=0.2)       # held at the start pose (servoed)
+    np.testing.assert_allclose(q[[2, 5]], [40.0, 20.0], atol=1.0)    # l_elbow, r_elbow followed

@@ -17,11 +17,11 @@ from mcap_protobuf.decoder import DecoderFactory
 from conftest import wait_matched, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator import config as robot_config
 from services.bus import Bus, make_config
+from twin import robot_config
 
 CFG = robot_config.load()
-ROOT = robot_config.ROBOTS_DIR.parents[2]
+ROOT = robot_config.ROBOTS_DIR.parents[1]
 
 
 class Statuses:
@@ -83,10 +83,11 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     rec = start_service("services.recorder", "--out", str(mcap_path), "--topics", "tsc/can/frames",
                         "tsc/actuator/status")
     rec.wait_for_output("recorder: recording")
-    act = start_service("services.actuator", "--can-log", str(log_path))
+    # Drives only, no twin: what is tested here is playback, e-stop and logging (the gate: test_plan_gate.py).
+    act = start_service("services.actuator", "--can-log", str(log_path), "--no-twin")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
-    plans, estop = bus.publisher(topics.PLAN), bus.publisher(topics.ESTOP)
+    plans, estop = bus.publisher(topics.PLAN_CANDIDATE), bus.publisher(topics.ESTOP)
     wait_matched(plans)
     wait_matched(estop)
 
@@ -99,7 +100,7 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     plans.put(plan("wave"))
     act.wait_for_output("actuator: plan wave finished, max tracking error")
     done = statuses.wait(lambda s: s.mode == "done")
-    assert done.reason == "plan wave finished" and done.plan == "wave"
+    assert done.reason == "plan wave finished" and done.plan == "wave" and done.gate == "off (--no-twin)"
     assert 0 < done.tracking_error_max_rad < math.radians(1.0)
     assert 0 < done.plan_to_first_setpoint_ms < 1000
     assert all(abs(d.position_rad - p) < 2e-3 for d, p in zip(done.drives, plan("wave").points[-1].positions_rad))
@@ -200,9 +201,9 @@ def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
 
 def test_fault_drill_stops_every_drive(start_service, bus):
     statuses = Statuses(bus)
-    act = start_service("services.actuator", "--fault-drill", "5@0.5:0x4310")
+    act = start_service("services.actuator", "--fault-drill", "5@0.5:0x4310", "--no-twin")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
-    plans = bus.publisher(topics.PLAN)
+    plans = bus.publisher(topics.PLAN_CANDIDATE)
     wait_matched(plans)
     plans.put(plan("long", seconds=6.0))
     st = statuses.wait(lambda s: s.mode == "fault" and sum(d.state == "QUICK STOP ACTIVE" for d in s.drives) == 5)

@@ -133,8 +133,12 @@ def test_up_finishes_with_a_summary(up_run):
     assert "tsc-twin run summary" in log
     fields = summary_fields(log)
     for field in ("demo", "training_time_s", "final_wheel_deg", "palm_dist_m", "drive_tracking_error_max_deg",
-                  "drive_deadline_misses", "frames_recorded", "mcap"):
+                  "drive_deadline_misses", "frames_recorded", "mcap", "plan_verdict", "plan_gate",
+                  "twin_watch_max_divergence_deg", "plan_verify_ms", "plan_to_first_setpoint_ms"):
         assert field in fields, f"summary lacks {field}: {fields}"
+    # The twin was the gate, and the recording says so.
+    assert fields["plan_verdict"].startswith("approved") and fields["plan_gate"] == "twin", fields
+    assert scan(recording(up_run)).metadata["tsc.recording"]["plan_gate"] == "twin"
     print(f"e2e: drive deadline misses {fields['drive_deadline_misses']}, training {fields['training_time_s']} s")
     assert "launch: all processes stopped cleanly" in log
     assert not up_run["leftovers"], up_run["leftovers"]
@@ -164,17 +168,15 @@ def test_training_happened_and_the_plan_beats_the_untrained_actor(up_run):
     untrained = trainer.evaluate()[best]
     assert untrained["return"] == pytest.approx(s["untrained_plan_return"], rel=1e-9), (untrained["return"], s)
     assert s["plan_return"] > untrained["return"], s
-    # ...and the twin's own check of the published plan lands the wheel nearer its target than the
-    # untrained actor does.
+    # ...and the twin's verdict on the published plan (approved: make up finished) lands the wheel
+    # nearer its target than the untrained actor does.
     check = None
     for m in read_messages(recording(up_run)):
-        if m.key == topics.TWIN_TASK:
-            task = tsc.TwinTask.FromString(m.data)
-            if task.mode == "plan_done":
-                check = task
-    assert check is not None, "no plan_done from the sim"
+        if m.key == topics.PLAN_VERDICT:
+            check = tsc.PlanVerdict.FromString(m.data)
+    assert check is not None and check.approved, f"no approving verdict from the twin: {check}"
     target = math.degrees(check.wheel_target_rad)
-    plan_err = abs(math.degrees(check.wheel_rad) - target)
+    plan_err = abs(math.degrees(check.final_wheel_rad) - target)
     untrained_err = abs(untrained["final"]["wheel_deg"] - target)
     print(f"e2e: {s['updates'][best]} updates; return {s['plan_return']:.1f} vs untrained {untrained['return']:.1f}; "
           f"wheel error {plan_err:.2f} deg vs untrained {untrained_err:.2f} deg")
@@ -261,7 +263,7 @@ def test_drives_reached_the_plans_final_pose(up_run):
     path = recording(up_run)
     plan = feedback = None
     for m in read_messages(path):
-        if m.key == topics.PLAN:
+        if m.key == topics.PLAN_CANDIDATE:
             plan = tsc.Trajectory.FromString(m.data)
         elif m.key == topics.ACTUATOR_FEEDBACK:
             feedback = JointStates.FromString(m.data)

@@ -3,7 +3,7 @@
 - The import contracts live in pyproject.toml ([tool.importlinter]) and are checked with
   import-linter, which reads every import statement, the lazy ones inside functions included.
 - A `"tsc/...` string literal outside schemas/topics.py is a key named twice: services use the
-  registry's names (topics.PLAN, topics.demo_key(take), ...). Gymnasium ids such as
+  registry's names (topics.PLAN_CANDIDATE, topics.demo_key(take), ...). Gymnasium ids such as
   `tsc/BHRSteer-v0` name environments, not keys, and are allowed.
 """
 from __future__ import annotations
@@ -67,10 +67,10 @@ def test_no_key_literal_outside_the_registry():
 
 def test_the_key_literal_check_can_fail(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text('"""tsc/x in a docstring is fine."""\nA = "tsc/plan/trajectory"\nB = f"tsc/log/{A}"\n'
+    bad.write_text('"""tsc/x in a docstring is fine."""\nA = "tsc/plan/candidate"\nB = f"tsc/log/{A}"\n'
                    'C = "tsc/BHRSteer-v0"\n')
     found = key_literals(bad, root=tmp_path)
-    assert [f.split(": ", 1)[1] for f in found] == ["'tsc/plan/trajectory'", "'tsc/log/{...}'"], found
+    assert [f.split(": ", 1)[1] for f in found] == ["'tsc/plan/candidate'", "'tsc/log/{...}'"], found
 
 
 def test_readme_picture_is_generated_from_the_registry():

@@ -145,7 +145,7 @@ def test_a_stage_timeout_names_the_service_and_ends_the_set(tmp_path, launch):
     run = launch("up", "--out-dir", str(tmp_path), "--no-viewer", "--take-duration", "1", "--train-timeout", "1")
     assert run.wait(150) == 1, run.log[-4000:]
     log = run.log
-    assert f"FAILED: timed out after 1 s waiting for the learner's plan on {topics.PLAN}" in log, log[-4000:]
+    assert f"FAILED: timed out after 1 s waiting for the learner's plan on {topics.PLAN_CANDIDATE}" in log, log[-4000:]
     failed = [line for line in log.splitlines() if line.startswith("launch: FAILED: ")]
     assert failed and "conductor exited with code 1" in failed[0], log[-4000:]
     assert not run.leftovers()

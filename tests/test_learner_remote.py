@@ -49,7 +49,7 @@ def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
     sim = start_service("services.sim", "--no-mirror", "--no-plan")
     sim.wait_for_output("sim: ready", timeout=SLOW)
     plans = []
-    bus.subscribe("tsc/plan/trajectory", lambda msg, meta: plans.append(msg))
+    bus.subscribe("tsc/plan/candidate", lambda msg, meta: plans.append(msg))
     svc = start_service("services.learner", "--once", "--remote-sim", "--budget-steps", "60",
                         "--max-episode-steps", "30", "--learning-starts", "20", "--hidden", "16", "--no-progress",
                         "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
@@ -59,5 +59,5 @@ def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
     pub.put(load_csv(root / "twin" / "demos" / "steer_left_30.csv", name="remote_take").to_proto())
     svc.wait_for_output("learner: plan published remote_take", timeout=SLOW)
     assert svc.proc.wait(timeout=60) == 0
-    wait_until(lambda: plans, 10, "the plan on tsc/plan/trajectory")
+    wait_until(lambda: plans, 10, "the plan on tsc/plan/candidate")
     assert len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125)

@@ -58,7 +58,7 @@ def trainer_from_checkpoint(ck: dict, **cfg_changes) -> Trainer:
 
 @pytest.mark.timeout(600)
 def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path):
-    plans, episodes = Collector(bus, "tsc/plan/trajectory"), Collector(bus, "tsc/learner/episode")
+    plans, episodes = Collector(bus, "tsc/plan/candidate"), Collector(bus, "tsc/learner/episode")
     steps = Collector(bus, "tsc/learner/step")
     runs = tmp_path / "runs"
     svc = start_service("services.learner", "--once", *TINY, "--seeds", "0", "1", "2",

@@ -63,9 +63,9 @@ def test_only_the_registry_producer_may_put(pki):
     site = pki / "site"
     with open_as(site, "actuator", port) as actuator:
         plans: list[str] = []
-        actuator.subscribe(topics.PLAN, lambda m, meta: plans.append(m.name))
+        actuator.subscribe(topics.PLAN_CANDIDATE, lambda m, meta: plans.append(m.name))
         with open_as(site, "viewer", port) as viewer:   # authenticated, but not a planner
-            pub = viewer.publisher(topics.PLAN)
+            pub = viewer.publisher(topics.PLAN_CANDIDATE)
             assert pub.wait_matched(10)
             for _ in range(5):
                 pub.put(tsc.Trajectory(name="from the viewer"))
@@ -77,7 +77,7 @@ def test_only_the_registry_producer_may_put(pki):
             estop.put(tsc.EStop(engage=True, reason="viewer says stop"))
             wait_until(lambda: stops, 10, "the viewer's e-stop")
         with open_as(site, "learner", port) as learner:
-            pub = learner.publisher(topics.PLAN)
+            pub = learner.publisher(topics.PLAN_CANDIDATE)
             assert pub.wait_matched(10)
             pub.put(tsc.Trajectory(name="from the learner"))
             wait_until(lambda: plans, 10, "the learner's plan")
@@ -90,9 +90,9 @@ def test_a_foreign_ca_cannot_join(pki):
     port = free_port()
     with open_as(pki / "site", "actuator", port) as actuator:
         plans: list[str] = []
-        actuator.subscribe(topics.PLAN, lambda m, meta: plans.append(m.name))
+        actuator.subscribe(topics.PLAN_CANDIDATE, lambda m, meta: plans.append(m.name))
         with open_as(pki / "foreign", "learner", port) as intruder:
-            pub = intruder.publisher(topics.PLAN)
+            pub = intruder.publisher(topics.PLAN_CANDIDATE)
             assert not pub.wait_matched(2.0)
             pub.put(tsc.Trajectory(name="intruder"))
             assert list(intruder.session.info.peers_zid()) == []
@@ -100,7 +100,7 @@ def test_a_foreign_ca_cannot_join(pki):
         # A legitimate plan after the intruder's, on the same subscription: once it is here, the
         # intruder's would have been too.
         with open_as(pki / "site", "learner", port) as learner:
-            pub = learner.publisher(topics.PLAN)
+            pub = learner.publisher(topics.PLAN_CANDIDATE)
             assert pub.wait_matched(10)
             pub.put(tsc.Trajectory(name="learner"))
             wait_until(lambda: plans, 10, "the learner's plan")

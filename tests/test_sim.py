@@ -19,6 +19,7 @@ from twin.remote import RemoteEnv
 from twin import foxglove as fx
 from twin.contract import step_info
 from twin.bhr import BHRWorld
+from twin.plan_check import plan_digest
 from twin.demo import load_csv
 from twin.robot import BHR_JOINTS
 from twin.task import DEMO_CSV_DIR
@@ -153,9 +154,10 @@ def test_mirror_follows_shelf_joints_and_publishes_the_twin(bus, start_service):
     assert s.counters["mirror_rejected"] == 2 and s.counters["mirror_samples"] >= 1
 
 
-def test_plan_check_plays_a_trajectory_and_reports_plan_done(bus, start_service):
-    _start_sim(start_service, "--no-mirror", "--plan-speed", "0")
+def test_the_gate_verifies_candidates_and_publishes_verdicts(bus, start_service):
+    _start_sim(start_service, "--no-mirror")
     task_in, status = Inbox(bus, "tsc/twin/task"), Inbox(bus, "tsc/sim/status")
+    verdicts = Inbox(bus, "tsc/plan/verdict")
     demo = load_csv(DEMO_CSV_DIR / "steer_left_30.csv")
     ref = demo.resample(41)
     plan = tsc.Trajectory(name="demo_as_plan", source="test", joint_names=list(BHR_JOINTS), period_s=0.125)
@@ -163,16 +165,20 @@ def test_plan_check_plays_a_trajectory_and_reports_plan_done(bus, start_service)
         plan.points.add(t_s=0.125 * k, positions_rad=q.tolist())
     broken = tsc.Trajectory(name="broken", joint_names=list(BHR_JOINTS))
     broken.points.add(t_s=0.0, positions_rad=[0.0] * 5)
-    pub = bus.publisher("tsc/plan/trajectory")
+    pub = bus.publisher("tsc/plan/candidate")
     wait_matched(pub)
     pub.put(broken)
     pub.put(plan)
-    done = task_in.wait_for(lambda m: m.mode == "plan_done" and m.plan_name == "demo_as_plan", timeout=60)
-    assert abs(math.degrees(done.wheel_rad) - 30) < 0.5
-    assert done.max_palm_dist_m < 0.01 and done.clamped_points == 0 and done.plan_points == 41
+    v = verdicts.wait_for(lambda m: m.plan_name == "demo_as_plan", timeout=60)
+    assert v.approved and v.plan_sha256 == plan_digest(plan) and v.verify_s < 2.0
+    assert abs(math.degrees(v.final_wheel_rad) - 30) < 0.5 and v.max_palm_dist_m < 0.01
+    assert [c.check for c in v.checks] == ["structure", "timing", "joint_limits", "drive_limits", "contacts", "task"]
+    bad = verdicts.wait_for(lambda m: m.plan_name == "broken")
+    assert not bad.approved and list(bad.reasons) == ["structure: plan broken: point 0 has 5 positions for 6 joints"]
+    done = task_in.wait_for(lambda m: m.mode == "verified" and m.plan_name == "demo_as_plan")
     assert done.wheel_final_error_rad == pytest.approx(done.wheel_rad - done.wheel_target_rad)
-    s = status.wait_for(lambda m: m.counters.get("plans_rejected", 0) >= 1 and m.counters.get("plans_checked", 0) >= 1)
-    assert s.counters["plans_rejected"] == 1
+    s = status.wait_for(lambda m: m.counters.get("plans_checked", 0) >= 2)
+    assert s.counters["plans_rejected"] == 1 and s.counters["plans_approved"] == 1
 
 
 def test_mirror_recording_converts_to_rerun_transforms(bus, start_service, tmp_path):

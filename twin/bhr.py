@@ -39,6 +39,10 @@ class BHRConfig:
     forearm_raise_deg: float = 70.0         # zero pose: forearm raised further, relative to the upper arm
     wheel_gap_m: float = 0.15               # chest front to wheel centre, along x ("about 15 cm", paper 3.1)
     chest_half_depth_m: float = 0.10        # chest box half depth (x)
+    # Chest box half width (y): clear of both upper arms everywhere inside Table 3 (the shoulder roll
+    # reaches -5 deg, towards the trunk), as a real robot's joint limits keep its arms off its body.
+    # Wider boxes make arm-body contacts possible inside the limits (the plan gate's tests use one).
+    chest_half_width_m: float = 0.085
     wheel_tilt_deg: float = 30.0            # wheel plane from the vertical, top away from the robot
     grip_reach_m: float = 0.05              # a palm closer than this to its grip turns the wheel
     timestep_s: float = 0.005               # physics step; the control period is a whole number of these
@@ -106,7 +110,7 @@ def mjcf(cfg: BHRConfig) -> str:
     <light pos="0.5 0 1.5" dir="-0.3 0 -1"/>
     <light pos="1.5 -1 1" dir="-1 0.7 -0.6"/>
     <camera name="view" pos="1.1 -0.75 0.45" mode="targetbody" target="wheel"/>
-    <geom name="chest" type="box" pos="{centre[0] - cfg.wheel_gap_m - cfg.chest_half_depth_m} 0 -0.2" size="{cfg.chest_half_depth_m} {s - 0.05} 0.25" rgba="0.25 0.25 0.3 1"/>
+    <geom name="chest" type="box" pos="{centre[0] - cfg.wheel_gap_m - cfg.chest_half_depth_m} 0 -0.2" size="{cfg.chest_half_depth_m} {cfg.chest_half_width_m} 0.25" rgba="0.25 0.25 0.3 1"/>
     <geom name="head" type="sphere" pos="0 0 0.16" size="0.1" rgba="0.3 0.3 0.35 1"/>
     {arm("l", 1)}
     {arm("r", -1)}

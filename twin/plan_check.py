@@ -1,4 +1,4 @@
-"""The one validator of plans (tsc/plan/trajectory) and joint samples (tsc/twin/joints,
+"""The one validator of plans (tsc/plan/candidate) and joint samples (tsc/twin/joints,
 tsc/shelf/joints), used by every service that takes them: the actuator before anything moves,
 the sim before it checks a plan or mirrors a sample.
 
@@ -14,10 +14,15 @@ The rule set, one for everyone:
   samples
     * at least one joint, each a joint of the robot, none twice, every position finite.
 Anything else raises PlanRejected, whose message names the plan and what is wrong with it.
+
+`plan_digest` names a plan by its content: the twin's verdict carries it, and the actuator plays a
+plan only if an approval names that very digest (a copy changed in any point has another one).
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import struct
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -41,6 +46,20 @@ class ValidPlan:
     t_s: np.ndarray           # strictly increasing, starting at 0
     positions: np.ndarray     # (points, columns), rad, finite (not yet clamped)
     out_of_range_points: int  # points outside the joint limits (they get clamped)
+
+
+def plan_digest(traj: tsc.Trajectory) -> str:
+    """Hex SHA-256 of what a plan makes the robot do: its name, joint names, and every time and
+    position as IEEE-754 float64 (little-endian), in order. Not of the protobuf bytes, whose
+    encoding is not canonical across implementations; `source`, `path` and `period_s` move nothing.
+    """
+    h = hashlib.sha256(b"tsc-plan-v1\0")
+    for text in (traj.name, *traj.joint_names):
+        h.update(text.encode() + b"\0")
+    h.update(struct.pack("<Q", len(traj.points)))
+    for p in traj.points:
+        h.update(struct.pack(f"<Id{len(p.positions_rad)}d", len(p.positions_rad), p.t_s, *p.positions_rad))
+    return h.hexdigest()
 
 
 def validate_plan(traj: tsc.Trajectory, joint_names: Sequence[str],

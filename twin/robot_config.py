@@ -1,4 +1,5 @@
-"""Robot config: which CANopen node drives which joint, with which EDS and limits.
+"""Robot config: which CANopen node drives which joint, with which EDS and limits. Shared by the
+actuator (what it may send) and the twin (what it approves): one robot, one set of limits.
 
 Degrees in the file (humans edit it), radians everywhere after `load()`.
 """

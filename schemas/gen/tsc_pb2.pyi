@@ -369,6 +369,90 @@ class Trajectory(_message.Message):
     path: str
     def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., points: _Optional[_Iterable[_Union[TrajectoryPoint, _Mapping]]] = ..., period_s: _Optional[float] = ..., path: _Optional[str] = ...) -> None: ...
 
+class PlanCheck(_message.Message):
+    __slots__ = ("check", "passed", "reasons")
+    CHECK_FIELD_NUMBER: _ClassVar[int]
+    PASSED_FIELD_NUMBER: _ClassVar[int]
+    REASONS_FIELD_NUMBER: _ClassVar[int]
+    check: str
+    passed: bool
+    reasons: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, check: _Optional[str] = ..., passed: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class PlanVerdict(_message.Message):
+    __slots__ = ("plan_name", "plan_sha256", "approved", "reasons", "checks", "issued_unix_ns", "valid_for_s", "verify_s", "plan_duration_s", "task", "robot", "final_wheel_rad", "wheel_target_rad", "max_palm_dist_m", "final_palm_dist_left_m", "final_palm_dist_right_m", "verified")
+    PLAN_NAME_FIELD_NUMBER: _ClassVar[int]
+    PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
+    APPROVED_FIELD_NUMBER: _ClassVar[int]
+    REASONS_FIELD_NUMBER: _ClassVar[int]
+    CHECKS_FIELD_NUMBER: _ClassVar[int]
+    ISSUED_UNIX_NS_FIELD_NUMBER: _ClassVar[int]
+    VALID_FOR_S_FIELD_NUMBER: _ClassVar[int]
+    VERIFY_S_FIELD_NUMBER: _ClassVar[int]
+    PLAN_DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_FIELD_NUMBER: _ClassVar[int]
+    FINAL_WHEEL_RAD_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_TARGET_RAD_FIELD_NUMBER: _ClassVar[int]
+    MAX_PALM_DIST_M_FIELD_NUMBER: _ClassVar[int]
+    FINAL_PALM_DIST_LEFT_M_FIELD_NUMBER: _ClassVar[int]
+    FINAL_PALM_DIST_RIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    VERIFIED_FIELD_NUMBER: _ClassVar[int]
+    plan_name: str
+    plan_sha256: str
+    approved: bool
+    reasons: _containers.RepeatedScalarFieldContainer[str]
+    checks: _containers.RepeatedCompositeFieldContainer[PlanCheck]
+    issued_unix_ns: int
+    valid_for_s: float
+    verify_s: float
+    plan_duration_s: float
+    task: str
+    robot: str
+    final_wheel_rad: float
+    wheel_target_rad: float
+    max_palm_dist_m: float
+    final_palm_dist_left_m: float
+    final_palm_dist_right_m: float
+    verified: Trajectory
+    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., approved: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ..., checks: _Optional[_Iterable[_Union[PlanCheck, _Mapping]]] = ..., issued_unix_ns: _Optional[int] = ..., valid_for_s: _Optional[float] = ..., verify_s: _Optional[float] = ..., plan_duration_s: _Optional[float] = ..., task: _Optional[str] = ..., robot: _Optional[str] = ..., final_wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., max_palm_dist_m: _Optional[float] = ..., final_palm_dist_left_m: _Optional[float] = ..., final_palm_dist_right_m: _Optional[float] = ..., verified: _Optional[_Union[Trajectory, _Mapping]] = ...) -> None: ...
+
+class TwinWatch(_message.Message):
+    __slots__ = ("plan_name", "plan_sha256", "state", "feedback_unix_ns", "predicted_rad", "actual_rad", "divergence_rad", "tolerance_rad", "max_divergence_rad", "reason", "samples")
+    PLAN_NAME_FIELD_NUMBER: _ClassVar[int]
+    PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    FEEDBACK_UNIX_NS_FIELD_NUMBER: _ClassVar[int]
+    PREDICTED_RAD_FIELD_NUMBER: _ClassVar[int]
+    ACTUAL_RAD_FIELD_NUMBER: _ClassVar[int]
+    DIVERGENCE_RAD_FIELD_NUMBER: _ClassVar[int]
+    TOLERANCE_RAD_FIELD_NUMBER: _ClassVar[int]
+    MAX_DIVERGENCE_RAD_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    plan_name: str
+    plan_sha256: str
+    state: str
+    feedback_unix_ns: int
+    predicted_rad: _containers.RepeatedScalarFieldContainer[float]
+    actual_rad: _containers.RepeatedScalarFieldContainer[float]
+    divergence_rad: _containers.RepeatedScalarFieldContainer[float]
+    tolerance_rad: float
+    max_divergence_rad: float
+    reason: str
+    samples: int
+    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., state: _Optional[str] = ..., feedback_unix_ns: _Optional[int] = ..., predicted_rad: _Optional[_Iterable[float]] = ..., actual_rad: _Optional[_Iterable[float]] = ..., divergence_rad: _Optional[_Iterable[float]] = ..., tolerance_rad: _Optional[float] = ..., max_divergence_rad: _Optional[float] = ..., reason: _Optional[str] = ..., samples: _Optional[int] = ...) -> None: ...
+
+class MirrorGate(_message.Message):
+    __slots__ = ("open", "reason", "rejected")
+    OPEN_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    open: bool
+    reason: str
+    rejected: int
+    def __init__(self, open: _Optional[bool] = ..., reason: _Optional[str] = ..., rejected: _Optional[int] = ...) -> None: ...
+
 class DriveStatus(_message.Message):
     __slots__ = ("node_id", "joint", "state", "statusword", "fault", "error_code", "position_rad", "following_error_rad", "error_text", "following_error_max_rad")
     NODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -394,7 +478,7 @@ class DriveStatus(_message.Message):
     def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ..., error_text: _Optional[str] = ..., following_error_max_rad: _Optional[float] = ...) -> None: ...
 
 class ActuatorStatus(_message.Message):
-    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done")
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting")
     INTERFACE_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DRIVES_FIELD_NUMBER: _ClassVar[int]
@@ -418,6 +502,9 @@ class ActuatorStatus(_message.Message):
     ESTOP_FIELD_NUMBER: _ClassVar[int]
     SYNC_PERIOD_S_FIELD_NUMBER: _ClassVar[int]
     PLANS_DONE_FIELD_NUMBER: _ClassVar[int]
+    GATE_FIELD_NUMBER: _ClassVar[int]
+    PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
+    PLANS_WAITING_FIELD_NUMBER: _ClassVar[int]
     interface: str
     mode: str
     drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
@@ -441,7 +528,10 @@ class ActuatorStatus(_message.Message):
     estop: bool
     sync_period_s: float
     plans_done: int
-    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ...) -> None: ...
+    gate: str
+    plan_sha256: str
+    plans_waiting: int
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ...) -> None: ...
 
 class EStop(_message.Message):
     __slots__ = ("engage", "reason")

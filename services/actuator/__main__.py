@@ -6,7 +6,14 @@ statusword and actual position back from the drives' TPDOs. Every set-point goes
 safety guard (joint limits, velocity and acceleration limits); plans with NaN/inf, times that
 don't increase or unknown joints are rejected before anything moves.
 
-  in:  tsc/plan/trajectory (plan mode), tsc/twin/joints (mirror mode), tsc/actuator/estop
+The twin is the gate (gate.py): a candidate on tsc/plan/candidate plays only once the sim's
+verdict on tsc/plan/verdict approves its content digest; a rejection is refused with the twin's
+reasons, a candidate without a verdict within --approval-wait s is refused. --no-twin plays
+every valid candidate, and says so in the status. While a plan plays, the twin watches the
+drives' feedback and sends tsc/actuator/estop when they diverge from its prediction.
+
+  in:  tsc/plan/candidate + tsc/plan/verdict (plan mode), tsc/twin/joints + tsc/twin/gate
+       (mirror mode), tsc/actuator/estop
   out: tsc/actuator/command, tsc/actuator/feedback, tsc/actuator/status, tsc/can/frames
 
 With --can virtual (the default) the drives are emulated in this same process (python-can's
@@ -32,12 +39,13 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator import config as robot_config
 from services.actuator.emulator import DriveEmulator, parse_can
+from services.actuator.gate import PlanGate
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
 from services.bus import FOXGLOVE_LEVEL, Bus, add_bus_args, config_from_args, setup_logging
+from twin import robot_config
 
 log = logging.getLogger("tsc.actuator")
 
@@ -87,6 +95,18 @@ def parse_fault_drill(spec: str) -> tuple[int, float, int]:
     return int(node), float(at), int(code, 0) if code else 0x2310
 
 
+DRILLS = ("block", "silence")
+
+
+def parse_plan_drill(spec: str) -> tuple[str, int, float]:
+    """KIND:NODE@SECONDS -> (block|silence, node id, seconds after the first plan starts playing)."""
+    kind, _, rest = spec.partition(":")
+    node, _, at = rest.partition("@")
+    if kind not in DRILLS or not node or not at:
+        raise argparse.ArgumentTypeError(f"--drill {spec!r}: expected KIND:NODE@SECONDS, KIND one of {DRILLS}")
+    return kind, int(node), float(at)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.actuator", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -99,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bitrate", type=int, default=0,
                     help="CAN bitrate in bit/s for interfaces that set it (SocketCAN: set with `ip link`)")
     ap.add_argument("--mode", choices=("plan", "mirror"), default="plan",
-                    help="plan: play each tsc/plan/trajectory; mirror: follow tsc/twin/joints live (default %(default)s)")
+                    help="plan: play each tsc/plan/candidate; mirror: follow tsc/twin/joints live (default %(default)s)")
     ap.add_argument("--watchdog-ms", type=float, default=50.0,
                     help="mirror mode: hold the drives when no valid sample came for this long (default %(default)s)")
     ap.add_argument("--mirror-source", default="sim",
@@ -116,6 +136,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
                     help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
                          "(default 0x2310 over-current), to exercise the fault path")
+    ap.add_argument("--drill", type=parse_plan_drill, metavar="KIND:NODE@SECONDS",
+                    help="emulated drives only: SECONDS into the first plan, drive NODE is blocked (block: the "
+                         "joint jams) or stops answering (silence), to exercise the twin's watch")
+    ap.add_argument("--no-twin", action="store_true",
+                    help="plan mode without the twin's approval: every valid candidate plays (shown in the status, "
+                         "the run summary and the recording); for bench work on drives only")
+    ap.add_argument("--approval-wait", type=float, default=10.0, metavar="S",
+                    help="seconds a candidate waits for the twin's verdict before it is refused (default %(default)s)")
+    ap.add_argument("--approval-max-age", type=float, default=60.0, metavar="S",
+                    help="an approval older than this is refused whatever its own validity (default %(default)s)")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)
     return ap
@@ -143,13 +173,28 @@ def main(args: argparse.Namespace) -> int:
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
-        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name)
+        gate = PlanGate(required=not args.no_twin, wait_s=args.approval_wait, max_age_s=args.approval_max_age)
+        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, gate)
+
+        def decide(decisions):
+            for d in decisions:
+                if d.refused:
+                    core.refuse(d.refused)
+                    continue
+                try:
+                    core.submit_plan(d.traj, d.arrival_ns, d.digest)
+                except PlanRejected:
+                    pass  # counted and reported by the core
 
         def on_plan(msg, meta):
             try:
-                core.submit_plan(msg, meta.recv_ns)
+                core.check_plan(msg)   # malformed: refused at once, it waits for no verdict
             except PlanRejected:
-                pass  # counted and reported by the core
+                return
+            decide(gate.candidate(msg, meta.recv_ns))
+
+        def on_verdict(msg, meta):
+            decide(gate.verdict(msg))
 
         def on_joints(msg, meta):
             try:
@@ -164,7 +209,10 @@ def main(args: argparse.Namespace) -> int:
         if args.mode == "plan":
             # Before bring-up: once "drives operation enabled" is printed, a plan published at that
             # moment must find us subscribed (a plan arriving early waits for the drives).
-            bus.subscribe(topics.PLAN, on_plan)
+            bus.subscribe(topics.PLAN_VERDICT, on_verdict)
+            bus.subscribe(topics.PLAN_CANDIDATE, on_plan)
+            if args.no_twin:
+                core.sink.say(logging.WARNING, "actuator: --no-twin: plans play without the twin's approval")
         try:
             core.start()
         except BringUpError as e:
@@ -175,14 +223,24 @@ def main(args: argparse.Namespace) -> int:
             # The source's liveliness first: once a publisher of the joints has matched us, the
             # watch is in place too, so the source's going away is never missed.
             bus.watch_alive(args.mirror_source, lambda name, alive: core.set_source_alive(alive))
+            bus.subscribe(topics.TWIN_GATE, lambda msg, meta: core.twin_gate(msg.open, msg.reason))
             bus.subscribe(topics.TWIN_JOINTS, on_joints)
         drill = parse_fault_drill(args.fault_drill) if args.fault_drill else None
+        plan_drill, plan_started = (args.drill if emulator else None), None
         t_enabled = time.monotonic()
         try:
-            while not shutdown.wait(0.05):
+            while not shutdown.wait(0.01):
+                decide(gate.expire())
                 if drill and emulator and time.monotonic() - t_enabled >= drill[1]:
                     emulator.drives[drill[0]].fault(drill[2])
                     drill = None
+                if plan_drill:
+                    if plan_started is None and core.mode == "plan":
+                        plan_started = time.monotonic()
+                    if plan_started is not None and time.monotonic() - plan_started >= plan_drill[2]:
+                        kind, node, _ = plan_drill
+                        getattr(emulator.drives[node], kind)()
+                        plan_drill = None
         finally:
             core.stop()
             if emulator:

@@ -5,7 +5,9 @@ SDO (read back when NMT starts it), the CiA 402 state machine driven by the cont
 (mode 8): the target 0x607A received before a SYNC is latched at that SYNC, a first-order motor
 (time constant 0x2000) moves toward it, the sync TPDOs are sent. Faults (EMCY sent, statusword
 FAULT): following error beyond 0x6065 for longer than 0x6066, a target outside 0x607D, or a
-fault drill (an EMCY code written to 0x2001). Quick stop decelerates at 0x6085.
+fault drill (an EMCY code written to 0x2001). Quick stop decelerates at 0x6085. Two more drills
+for the twin's watch: `block()` (the joint jams: the motor stops moving, its following error grows
+until the drive faults) and `silence()` (the drive stops answering: no TPDO any more).
 
     python -m services.actuator.emulator --can socketcan:vcan0      # drives for another process
 The actuator service starts these in-process itself on the `virtual` bus (python-can's
@@ -23,11 +25,11 @@ import threading
 import can
 import canopen
 
-from services.actuator import config as robot_config
 from services.actuator.cia402 import (CSP, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT, STATUSWORD,
                                       SW_FOLLOWING_ERROR, SW_TARGET_FOLLOWED, emcy_text)
-from services.actuator.config import RobotConfig
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from twin import robot_config
+from twin.robot_config import RobotConfig
 
 log = logging.getLogger("tsc.actuator.emulator")
 
@@ -41,6 +43,8 @@ class EmulatedDrive:
         self.latched_target = float(start_counts)
         self.over_window_s = 0.0
         self.syncs = 0
+        self.blocked = False   # drill: the joint jams (the motor does not move whatever the target)
+        self.silent = False    # drill: the drive stops sending TPDOs
         self._last_cw = 0
         self._tpdos: list = []
         self._lock = threading.RLock()
@@ -157,6 +161,16 @@ class EmulatedDrive:
             self._publish_statusword()
         log.warning("drive %d: fault 0x%04X (%s)", self.id, code, emcy_text(code))
 
+    def block(self) -> None:
+        with self._lock:
+            self.blocked = True
+        log.warning("drive %d: blocked (drill): the motor no longer moves", self.id)
+
+    def silence(self) -> None:
+        with self._lock:
+            self.silent = True
+        log.warning("drive %d: silent (drill): no more TPDOs", self.id)
+
     # one SYNC: latch, move, report
     def on_sync(self, dt: float) -> None:
         if self.node.nmt.state != "OPERATIONAL":
@@ -172,7 +186,8 @@ class EmulatedDrive:
                 else:
                     self.latched_target = float(target)
                     tau = max(self._get(0x2000), 1) / 1000.0
-                    self.position += (self.latched_target - self.position) * (1.0 - math.exp(-dt / tau))
+                    if not self.blocked:
+                        self.position += (self.latched_target - self.position) * (1.0 - math.exp(-dt / tau))
                     ferr = self.latched_target - self.position
                     self.over_window_s = self.over_window_s + dt if abs(ferr) > self._get(0x6065) else 0.0
                     if self.over_window_s * 1000.0 > self._get(0x6066):
@@ -186,7 +201,7 @@ class EmulatedDrive:
             self.velocity = (self.position - prev) / dt
             self._store(0x6064, 0, "<i", int(round(self.position)))
             self._publish_statusword()
-            for tpdo in self._tpdos:
+            for tpdo in () if self.silent else self._tpdos:
                 if self.syncs % tpdo.trans_type == 0:
                     for var in tpdo:
                         if var.length:

@@ -23,8 +23,8 @@ import can
 import canopen
 from canopen.profiles.p402 import BaseNode402, State402
 
-from services.actuator.config import RobotConfig
 from services.actuator.cia402 import CSP, emcy_text
+from twin.robot_config import RobotConfig
 
 log = logging.getLogger("tsc.actuator.master")
 

@@ -18,9 +18,9 @@ import numpy as np
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator.config import RobotConfig
 from twin import plan_check
 from twin.plan_check import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected, ValidPlan
+from twin.robot_config import RobotConfig
 
 __all__ = ["MAX_PLAN_DURATION_S", "MAX_PLAN_POINTS", "PlanRejected", "SetpointGuard", "ValidPlan",
            "validate_plan", "validate_sample"]

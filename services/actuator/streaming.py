@@ -44,10 +44,11 @@ import numpy as np
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator import plan as plan_mod
-from services.actuator.config import RobotConfig
 from services.actuator.cia402 import emcy_text, state_name
 from services.actuator.master import DriveFault, DriveMaster
 from services.actuator.safety import PlanRejected, SetpointGuard, ValidPlan, validate_plan, validate_sample
+from twin.robot_config import RobotConfig
+from twin.trajectory import resample
 
 log = logging.getLogger("tsc.actuator")
 
@@ -57,7 +58,7 @@ STOPPED = ("estop", "fault", "enabling")   # modes in which the drives do not fo
 @dataclass
 class StreamConfig:
     """Run-time behaviour of the cycle loop (robot facts live in the robot config)."""
-    mode: str = "plan"              # "plan": play tsc/plan/trajectory; "mirror": follow tsc/twin/joints
+    mode: str = "plan"              # "plan": play tsc/plan/candidate; "mirror": follow tsc/twin/joints
     watchdog_s: float = 0.050       # mirror stream silence before the drives are held
     status_period_s: float = 0.5    # tsc/actuator/status rate (and at once on every mode change)
     # A drive with no TPDO for this many of our cycles (0.3 s) is treated as lost: the span of a
@@ -207,19 +208,20 @@ class PlanPlayer:
 
     def __init__(self, cfg: RobotConfig):
         self.cfg = cfg
-        self._pending: tuple[ValidPlan, np.ndarray, int] | None = None
+        self._pending: tuple[ValidPlan, np.ndarray, int, str] | None = None
         self._ramp: np.ndarray | None = None
         self._points: np.ndarray | None = None
         self._k = 0                        # next row of whichever is playing
         self.name = ""
+        self.digest = ""                   # plan_digest of the plan playing or last played
         self.first_pending_ns = 0          # arrival stamp of a plan not yet on CAN
         self.first_setpoint_ms = 0.0
         self.done = 0
         self.rejected = 0
         self.last_rejection = ""
 
-    def offer(self, valid: ValidPlan, points: np.ndarray, arrival_ns: int) -> None:
-        self._pending = (valid, points, arrival_ns)   # a newer plan replaces one not yet begun
+    def offer(self, valid: ValidPlan, points: np.ndarray, arrival_ns: int, digest: str = "") -> None:
+        self._pending = (valid, points, arrival_ns, digest)   # a newer plan replaces one not yet begun
 
     def drop_pending(self) -> None:
         self._pending = None
@@ -228,7 +230,7 @@ class PlanPlayer:
         """Start the plan waiting, if any (pre-empting the one playing); its name."""
         if self._pending is None:
             return None
-        valid, points, arrival = self._pending
+        valid, points, arrival, self.digest = self._pending
         self._pending = None
         self._ramp = plan_mod.ramp(pos, points[0], self.cfg)
         self._points, self._k = points, 0
@@ -291,6 +293,7 @@ class MirrorFollower:
         self._from = self._to = self._cur = None
         self._t0 = 0.0
         self.source_alive = True
+        self.twin_holds = ""           # the twin's reason for holding poses back (tsc/twin/gate), or ""
         self.samples_rejected = 0
         self.holds = 0
         # (decided at, last valid sample at, that cycle's lateness, stream silent?) per hold
@@ -372,8 +375,9 @@ class ActuatorCore:
     """The actuator minus the bus: feed it plans, samples and e-stops; it drives the master."""
 
     def __init__(self, cfg: RobotConfig, master: DriveMaster, sink: Sink, scfg: StreamConfig | None = None,
-                 interface: str = "virtual"):
+                 interface: str = "virtual", gate=None):
         self.cfg, self.master, self.sink = cfg, master, sink
+        self.gate = gate                       # the plan gate (gate.PlanGate) in front of submit_plan: its label
         self.scfg = scfg or StreamConfig()
         self.interface = interface
         self.n = len(cfg.joints)
@@ -449,18 +453,38 @@ class ActuatorCore:
         self.master.close()
 
     # ---- inputs (any thread) -------------------------------------------------------------
-    def submit_plan(self, traj: tsc.Trajectory, arrival_ns: int | None = None) -> None:
-        """Validate and queue a plan; raises PlanRejected (counted, reported) if it must not play."""
+    def refuse(self, why: str) -> None:
+        """A plan that must not play for a reason outside the core (the plan gate): counted, reported."""
+        with self._lock:
+            self.player.reject(why)
+            self._status_now = True
+        self.sink.say(logging.WARNING, f"actuator: refused {why}")
+
+    def _valid(self, traj: tsc.Trajectory) -> ValidPlan:
+        if self.scfg.mode != "plan":
+            raise PlanRejected(f"plan {traj.name}: actuator runs in {self.scfg.mode} mode")
+        return validate_plan(traj, self.cfg)
+
+    def check_plan(self, traj: tsc.Trajectory) -> None:
+        """The house's plan rule at once, before the plan waits for anyone (the twin's verdict):
+        raises PlanRejected, counted and reported like any refusal."""
+        try:
+            self._valid(traj)
+        except PlanRejected as e:
+            self.refuse(str(e))
+            raise
+
+    def submit_plan(self, traj: tsc.Trajectory, arrival_ns: int | None = None, digest: str = "") -> None:
+        """Validate and queue a plan; raises PlanRejected (counted, reported) if it must not play.
+        Whoever calls this has decided the plan may play (the plan gate, in the service)."""
         arrival_ns = arrival_ns or time.time_ns()
         try:
-            if self.scfg.mode != "plan":
-                raise PlanRejected(f"plan {traj.name}: actuator runs in {self.scfg.mode} mode")
-            valid = validate_plan(traj, self.cfg)
+            valid = self._valid(traj)
             with self._lock:
                 if self.mode in ("estop", "fault"):
                     raise PlanRejected(f"plan {valid.name}: drives stopped ({self.reason}); release the e-stop first")
                 base = self.guard.pos.copy()
-            points = plan_mod.resample(valid, base, self.cfg.cycle_s)
+            points = resample(valid, base, self.cfg.cycle_s)
         except PlanRejected as e:
             with self._lock:
                 self.player.reject(str(e))
@@ -468,7 +492,7 @@ class ActuatorCore:
             self.sink.say(logging.WARNING, f"actuator: rejected {e}")
             raise
         with self._lock:
-            self.player.offer(valid, points, arrival_ns)
+            self.player.offer(valid, points, arrival_ns, digest)
         if valid.out_of_range_points:
             self.sink.say(logging.WARNING, f"actuator: plan {valid.name}: {valid.out_of_range_points} points "
                                            "outside the joint limits, clamped")
@@ -491,6 +515,11 @@ class ActuatorCore:
     def set_source_alive(self, alive: bool) -> None:
         with self._lock:
             self.mirror.source_alive = alive
+
+    def twin_gate(self, open_: bool, reason: str = "") -> None:
+        """Mirror mode: the twin holds poses back (a pose outside the limits or in contact)."""
+        with self._lock:
+            self.mirror.twin_holds = "" if open_ else (reason or "the twin holds the poses back")
 
     def estop(self, engage: bool, reason: str = "") -> None:
         with self._lock:
@@ -605,15 +634,20 @@ class ActuatorCore:
         if self.scfg.mode == "mirror" and self.mode in ("idle", "mirror", "hold"):
             m = self.mirror
             silent = m.silent(now, self.scfg.watchdog_s)
-            if self.mode == "mirror" and (silent or not m.source_alive):
+            if self.mode == "mirror" and (silent or not m.source_alive or m.twin_holds):
                 m.hold(now, self.clock.last_late, silent)
                 why = ("source liveliness lost" if not m.source_alive
+                       else f"twin: {m.twin_holds}" if m.twin_holds
                        else f"mirror stream silent for more than {self.scfg.watchdog_s * 1000:.0f} ms")
                 self._enter("hold", why, logging.WARNING)
+            elif self.mode == "hold" and m.twin_holds and self.reason != f"twin: {m.twin_holds}" \
+                    and m.source_alive:
+                # held for silence a moment before the twin said why: say the twin's reason
+                self._enter("hold", f"twin: {m.twin_holds}", logging.WARNING)
             elif self.mode == "hold" and not m.source_alive and self.reason != "source liveliness lost":
                 # held for silence, and now the source is gone as well: say the lasting cause
                 self._enter("hold", "source liveliness lost", logging.WARNING)
-            elif self.mode in ("idle", "hold") and m.fresh and not silent and m.source_alive:
+            elif self.mode in ("idle", "hold") and m.fresh and not silent and m.source_alive and not m.twin_holds:
                 self._enter("mirror", f"following {topics.TWIN_JOINTS}")
 
     def _fault(self, why: str) -> None:
@@ -672,7 +706,8 @@ class ActuatorCore:
             plan_to_first_setpoint_ms=p.first_setpoint_ms, watchdog_holds=m.holds,
             samples_rejected=m.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
-            sync_period_s=self.cfg.cycle_s, plans_done=p.done)
+            sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest,
+            gate=self.gate.label if self.gate is not None else "", plans_waiting=self.gate.waiting if self.gate else 0)
         self.clock.fill(st)
         for i, j in enumerate(self.cfg.joints):
             sw = d.statuswords[i]

@@ -224,7 +224,10 @@ def emulated_drives(args: argparse.Namespace) -> bool:
 def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     rec_dir = Path(args.out_dir)
     mcap = rec_dir / f"{stamp}.mcap"
-    procs = [Proc("recorder", "services.recorder", ["--out", str(mcap)])]
+    rec_args = ["--out", str(mcap)]
+    if mode == "up":
+        rec_args += ["--meta", f"plan_gate={'off (--no-twin)' if args.no_twin else 'twin'}"]
+    procs = [Proc("recorder", "services.recorder", rec_args)]
     if mode == "record":
         return procs
     shelf_port = args.shelf_port or f"/tmp/tsc-shelf-{args.zenoh_port}"
@@ -234,11 +237,13 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
         procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed),
                                                                    "--lead-in", "2.5", "--at-end", "hold"]))
     procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
-    # Mirror: the twin republishes the shelf at 50 Hz, so the actuator's 50 ms watchdog sees a live stream.
+    # Mirror: the twin forwards every shelf pose that passes it (200 Hz); its 3D (tf, task) at 50 Hz.
     procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else []))
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]
+    if args.no_twin:
+        act_args += ["--no-twin"]
     if args.rt_priority > 0 and not emulated_drives(args):
         act_args += ["--rt-priority", str(args.rt_priority)]
     if mode == "up":
@@ -344,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds the conductor waits for the learner's plan (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the emulated demonstrator")
     ap.add_argument("--no-viewer", action="store_true", help="don't start the Rerun viewer")
+    ap.add_argument("--no-twin", action="store_true", default=bool(os.environ.get("NO_TWIN")),
+                    help="the drives play the learner's plan without the twin's approval (env NO_TWIN=1; shown "
+                         "in the summary and the recording's metadata)")
     ap.add_argument("--nice", type=int, default=NICE_BATCH,
                     help="niceness added to the learner and viewer, so the drives' cycle comes first "
                          "(default %(default)s; 0: none)")

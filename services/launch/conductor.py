@@ -1,8 +1,9 @@
 """Conductor of `make up`: walks the demonstration-to-robot run through its stages, then prints
 the summary and exits, which ends the service set.
 
-    take (shelf) -> demo announced -> learner trains DDPG+TSC -> plan published
-    -> plan checked in the twin (sim) -> plan streamed to the drives (actuator) -> summary
+    take (shelf) -> demo announced -> learner trains DDPG+TSC -> candidate plan published
+    -> the twin's verdict (sim) -> approved: streamed to the drives (actuator), watched by the
+       twin -> summary;   rejected: the run fails with the twin's reasons, and nothing moved
 
 It only talks over the bus, like any other service, so it works the same with real hardware.
 Each stage has a timeout and a clear message naming the service that did not answer.
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from twin.plan_check import plan_digest
 
 
 class StageFailed(RuntimeError):
@@ -36,8 +38,8 @@ class Seen:
     last_episode: tsc.LearnerEpisode | None = None
     plan: tsc.Trajectory | None = None
     plan_at: float = 0.0
-    plan_checked: tsc.TwinTask | None = None
-    first_command_at: float = 0.0
+    verdict: tsc.PlanVerdict | None = None
+    watch: tsc.TwinWatch | None = None
     actuator: tsc.ActuatorStatus | None = None
     actuator_done: tsc.ActuatorStatus | None = None
     recorder: tsc.ServiceStatus | None = None
@@ -69,23 +71,19 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
         seen.update(episodes=seen.episodes + 1, last_episode=m)
 
     bus.subscribe(topics.LEARNER_EPISODE, on_episode)
-    bus.subscribe(topics.PLAN, lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
+    bus.subscribe(topics.PLAN_CANDIDATE, lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
 
-    def on_task(m, _):
-        if m.mode == "plan_done":
-            seen.update(plan_checked=m)
+    def on_verdict(m, _):
+        if seen.plan is not None and m.plan_sha256 == plan_digest(seen.plan):
+            seen.update(verdict=m)
 
-    bus.subscribe(topics.TWIN_TASK, on_task)
+    bus.subscribe(topics.PLAN_VERDICT, on_verdict)
+    bus.subscribe(topics.TWIN_WATCH, lambda m, _: seen.update(watch=m))
 
-    def on_command(m, _):
-        if seen.plan is not None and not seen.first_command_at:
-            seen.update(first_command_at=time.monotonic())
-
-    bus.subscribe(topics.ACTUATOR_COMMAND, on_command)
 
     def on_actuator(m, _):
         seen.update(actuator=m)
-        if m.mode == "done" and seen.plan is not None:
+        if m.mode == "done" and seen.plan is not None and m.plan_sha256 == plan_digest(seen.plan):
             seen.update(actuator_done=m)
 
     bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
@@ -153,7 +151,7 @@ def main(args: argparse.Namespace) -> int:
             summary["demo"] = f"{demo.name}: {len(demo.samples)} samples, {span:.2f} s ({reply.path})"
 
             stage("learner training DDPG+TSC on the twin")
-            seen.wait(lambda s: s.plan is not None, args.train_timeout, f"the learner's plan on {topics.PLAN}",
+            seen.wait(lambda s: s.plan is not None, args.train_timeout, f"the learner's plan on {topics.PLAN_CANDIDATE}",
                       stop)
             plan = seen.plan
             summary["training_time_s"] = f"{seen.plan_at - seen.demo_at:.1f}"
@@ -161,22 +159,48 @@ def main(args: argparse.Namespace) -> int:
             if seen.last_episode is not None:
                 summary["last_episode_return"] = f"{seen.last_episode.episode_return:.2f}"
             summary["plan"] = f"{plan.name}: {len(plan.points)} points ({plan.path})"
-            stage(f"plan {plan.name!r} published: {len(plan.points)} points; checking it in the twin")
+            digest = plan_digest(plan)
+            stage(f"candidate plan {plan.name!r} published: {len(plan.points)} points ({digest[:12]}); "
+                  "the twin verifies it")
 
-            seen.wait(lambda s: s.plan_checked is not None, 60, f"the sim's plan check ({topics.TWIN_TASK} plan_done)", stop)
-            chk = seen.plan_checked
-            summary["final_wheel_deg"] = f"{math.degrees(chk.wheel_rad):.2f} (target {math.degrees(chk.wheel_target_rad):.1f})"
-            summary["palm_dist_m"] = (f"l_l {chk.palm_dist_left_m:.4f}, l_r {chk.palm_dist_right_m:.4f}, "
-                                      f"sum {chk.palm_dist_left_m + chk.palm_dist_right_m:.4f}")
+            seen.wait(lambda s: s.verdict is not None, args.verdict_timeout,
+                      f"the twin's verdict on {topics.PLAN_VERDICT}", stop)
+            v = seen.verdict
+            summary["final_wheel_deg"] = (f"{math.degrees(v.final_wheel_rad):.2f} (target "
+                                          f"{math.degrees(v.wheel_target_rad):.1f}, in the twin)")
+            summary["palm_dist_m"] = (f"l_l {v.final_palm_dist_left_m:.4f}, l_r {v.final_palm_dist_right_m:.4f} at "
+                                      f"the end, worst sum {v.max_palm_dist_m:.4f} (in the twin)")
+            summary["plan_verify_ms"] = (f"{v.verify_s * 1000:.0f} for a {v.plan_duration_s:.1f} s plan "
+                                         f"({v.plan_duration_s / max(v.verify_s, 1e-9):.0f}x real time)")
+            if not v.approved:
+                summary["plan_verdict"] = "REJECTED: " + "; ".join(v.reasons)
+                raise StageFailed(f"the twin rejected plan {plan.name!r}; no drive moved. Reasons: "
+                                  + "; ".join(v.reasons))
+            summary["plan_verdict"] = f"approved ({digest[:12]})"
+            stage(f"the twin approved it in {v.verify_s * 1000:.0f} ms; streaming it to the drives at 4 ms")
 
-            stage("streaming the plan to the drives at 4 ms")
-            seen.wait(lambda s: s.actuator_done is not None, args.stream_timeout,
+            def finished_or_stopped(s):
+                a = s.actuator
+                return s.actuator_done is not None or (
+                    a is not None and a.plan_sha256 == digest and a.mode in ("estop", "fault"))
+
+            seen.wait(finished_or_stopped, args.stream_timeout,
                       f"the actuator to finish the plan ({topics.ACTUATOR_STATUS} mode done)", stop)
+            if seen.actuator_done is None:
+                a = seen.actuator
+                raise StageFailed(f"the drives stopped during plan {plan.name!r} ({a.mode}): {a.reason}")
             done = seen.actuator_done
+            summary["plan_gate"] = done.gate or "(actuator did not say)"
+            if seen.watch is not None and seen.watch.plan_sha256 == digest:
+                summary["twin_watch_max_divergence_deg"] = (
+                    f"{math.degrees(seen.watch.max_divergence_rad):.3f} over {seen.watch.samples} samples "
+                    f"(tolerance {math.degrees(seen.watch.tolerance_rad):.1f})")
             summary["drive_tracking_error_max_deg"] = f"{math.degrees(done.tracking_error_max_rad):.3f}"
             summary["drive_deadline_misses"] = f"{done.deadline_misses} of {done.cycles} cycles"
-            if seen.first_command_at:
-                summary["take_end_to_first_setpoint_s"] = f"{seen.first_command_at - take_end:.2f}"
+            # The actuator measures candidate arrival -> the plan's first set-point on CAN (the
+            # twin's verification included); the conductor saw the candidate arrive too.
+            summary["plan_to_first_setpoint_ms"] = f"{done.plan_to_first_setpoint_ms:.0f}"
+            summary["take_end_to_first_setpoint_s"] = f"{seen.plan_at - take_end + done.plan_to_first_setpoint_ms / 1000:.2f}"
             summary["can_frames_seen"] = str(seen.can_frames)
         except StageFailed as e:
             stage(f"FAILED: {e}")
@@ -208,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--take-duration", type=float, default=7.0, help="seconds of demonstration to capture")
     ap.add_argument("--up-timeout", type=float, default=90.0, help="seconds for all services to come up")
     ap.add_argument("--train-timeout", type=float, default=1800.0, help="seconds the learner may train")
+    ap.add_argument("--verdict-timeout", type=float, default=30.0, help="seconds the twin may take to verify the plan")
     ap.add_argument("--stream-timeout", type=float, default=120.0, help="seconds the drives may take")
     ap.add_argument("--mcap", default="", help="the recording's path, for the summary")
     ap.add_argument("--rrd", default="", help="the viewer's .rrd path, for the summary")

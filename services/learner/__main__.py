@@ -5,7 +5,7 @@
 
 For each demonstration it trains (exp2 config, task steer_left_30 unless --task), publishing
 tsc/learner/step (decimated) and tsc/learner/episode, then rolls out the trained actor without
-noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/trajectory, saved to
+noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/candidate, saved to
 recordings/plans/<name>.plan.pb. A demonstration that does not load is counted, logged and
 skipped; the service keeps waiting.
 
@@ -158,7 +158,7 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, demo: Demo, demo_path: Path, arg
     tmp = run_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(run_dir / "summary.json")
-    bus.publisher(topics.PLAN).put(traj)
+    bus.publisher(topics.PLAN_CANDIDATE).put(traj)
     print(f"learner: plan published {traj.name} ({len(traj.points)} points, {period:g} s apart, seed "
           f"{specs[best].seed}, return {rollouts[best]['return']:.2f} (untrained {untrained[best]['return']:.2f}), "
           f"{int(trainer.updates[best])} updates, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "

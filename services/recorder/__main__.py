@@ -151,11 +151,19 @@ def config_from(args: argparse.Namespace) -> RecorderConfig:
                           args.flush_interval, args.chunk_size)
 
 
+def meta_pair(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--meta {text!r}: expected KEY=VALUE")
+    return key, value
+
+
 def main(args: argparse.Namespace) -> int:
     setup_logging("recorder", args.verbose)
     cfg, zconf = config_from(args), config_from_args(args)
     run_info = {"config": json.dumps(asdict(cfg)), "git_revision": git_revision(), "host": socket.gethostname(),
                 "started_unix_ns": str(time.time_ns()), "argv": " ".join(sys.argv)}
+    run_info.update(args.meta)   # the launcher's facts about the run (e.g. plan_gate)
     sink = McapSink(cfg, run_info)   # the file exists (header + run metadata) before the session does
     try:
         record(sink, cfg, zconf)
@@ -231,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
                     help="flush a chunk at least this often (bounds what kill -9 loses)")
     ap.add_argument("--chunk-size", type=int, default=1 << 20, metavar="BYTES")
+    ap.add_argument("--meta", type=meta_pair, action="append", default=[], metavar="KEY=VALUE",
+                    help="also write KEY=VALUE into the recording's run metadata (repeatable), like "
+                         "rosbag2's custom_data: e.g. plan_gate=off")
     ap.add_argument("-v", "--verbose", action="store_true")
     add_bus_args(ap)
     return ap

@@ -1,20 +1,24 @@
-"""The MuJoCo twin as a bus service: lock-step envs, shelf mirror and plan check in one process.
+"""The MuJoCo twin as a bus service: lock-step envs, the shelf mirror, and the gate between a
+planner and the drives, in one process.
 
-    python -m services.sim                          # all three jobs, twin published at 8 Hz
-    python -m services.sim --no-mirror --plan-speed 0
+    python -m services.sim                          # every job, twin published at 8 Hz
+    python -m services.sim --no-mirror --watch-tolerance-deg 2
 
 Lock-step (like V-REP's synchronous mode): queryables tsc/sim/reset (tsc.SimResetRequest ->
 SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per client session;
-twin/remote.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows
-tsc/shelf/joints. Plan check: every tsc/plan/trajectory is played through a position-servoed
-twin, ending with a tsc/twin/task of mode "plan_done". All publish tsc/twin/tf, tsc/twin/task
-and tsc/twin/scene (re-sent every --scene-period s); mirror and plan check also publish
-tsc/twin/joints (lock-step only with --lockstep-joints). The service's counters go out on
+twin/remote.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows tsc/shelf/joints.
+Gate: every tsc/plan/candidate is verified flat out (twin/plan_gate.py: limits of the robot
+config, drive velocity and acceleration, contacts, the task's success criteria) and answered on
+tsc/plan/verdict; the actuator plays only what is approved. Watch: while the drives play, the
+twin predicts their positions from the set-points and e-stops them on a divergence. All publish
+tsc/twin/tf, tsc/twin/task and tsc/twin/scene (re-sent every --scene-period s); the mirror also
+publishes tsc/twin/joints (lock-step only with --lockstep-joints). Counters go out on
 tsc/sim/status once a second.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections import Counter
@@ -22,7 +26,12 @@ from collections import Counter
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
-from services.sim.server import LockStep, Mirror, PlanCheck, TwinPublisher
+from services.sim.server import ExecutionWatch, LockStep, Mirror, PlanVerifier, TwinPublisher
+from twin import bhr as bhr_world
+from twin import robot_config
+from twin.bhr import BHRWorld
+from twin.envs import _config
+from twin.plan_gate import PlanGate
 from twin.task import available, load_task
 
 
@@ -31,6 +40,8 @@ def main(args: argparse.Namespace) -> int:
     task = load_task(args.task)
     if task.world != "bhr":
         raise SystemExit(f"--task {args.task!r}: mirror and plan check need a BHR task")
+    robot = robot_config.load(args.robot)
+    world_config = _config(bhr_world.BHRConfig, task.world_config)
     counters: Counter = Counter()
     with Bus.open("sim", config_from_args(args)) as bus:
         bus.install_signal_handlers()
@@ -40,12 +51,18 @@ def main(args: argparse.Namespace) -> int:
         bus.serve(topics.SIM_STEP, lockstep.step)
         mirror = None
         if not args.no_mirror:
-            mirror = Mirror(bus, out, task, counters)
+            mirror = Mirror(bus, out, task, counters, robot)
             bus.subscribe(topics.SHELF_JOINTS, mirror.on_joints)
         plans = None
         if not args.no_plan:
-            plans = PlanCheck(bus, out, task, counters, args.plan_speed)
-            bus.subscribe(topics.PLAN, plans.on_plan)
+            gate = PlanGate(robot, task, world_config, valid_for_s=args.approval_valid_s)
+            plans = PlanVerifier(bus, out, gate, counters)
+            watch = ExecutionWatch(bus, out, BHRWorld(world_config), task, robot, plans.approved, counters,
+                                   math.radians(args.watch_tolerance_deg))
+            bus.subscribe(topics.ACTUATOR_STATUS, watch.on_status)
+            bus.subscribe(topics.ACTUATOR_COMMAND, watch.on_command)
+            bus.subscribe(topics.ACTUATOR_FEEDBACK, watch.on_feedback)
+            bus.subscribe(topics.PLAN_CANDIDATE, plans.on_plan)
         status = bus.publisher(topics.SIM_STATUS)
         if mirror is not None:
             mirror.publish_if_dirty()   # the zero pose at once, so a viewer has a twin to draw
@@ -85,14 +102,24 @@ def build_parser() -> argparse.ArgumentParser:
                          "control period of Table 4)")
     ap.add_argument("--scene-period", type=float, default=5.0,
                     help="seconds between re-sends of tsc/twin/scene for late joiners (default %(default)s)")
-    ap.add_argument("--plan-speed", type=float, default=1.0,
-                    help="plan check playback speed: 1 = real time, 0 = as fast as possible (default %(default)s)")
+    ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
+                    help="robot config whose joint, velocity and acceleration limits plans must keep (the "
+                         "actuator's; default %(default)s)")
+    ap.add_argument("--approval-valid-s", type=float, default=60.0, metavar="S",
+                    help="how long an approval holds: a plan not started by then must be verified again "
+                         "(default %(default)s)")
+    ap.add_argument("--watch-tolerance-deg", type=float, default=3.0, metavar="DEG",
+                    help="while the drives play: the largest distance between a drive's feedback and the twin's "
+                         "prediction before the twin e-stops them (default %(default)s; the drives' own "
+                         "following-error window is 6)")
     ap.add_argument("--no-mirror", action="store_true", help="do not follow tsc/shelf/joints")
     ap.add_argument("--lockstep-joints", action="store_true",
                     help="also publish tsc/twin/joints while lock-step envs train (off by default: a mirroring "
                          "actuator follows that topic, and training moves are exploration noise); tf and task "
                          "are always published")
-    ap.add_argument("--no-plan", action="store_true", help="do not play tsc/plan/trajectory")
+    ap.add_argument("--no-plan", action="store_true",
+                    help="no plan gate and no watch: tsc/plan/candidate gets no verdict (so no plan moves a drive "
+                         "unless the actuator runs --no-twin)")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)
     return ap

@@ -1,4 +1,4 @@
-"""The three jobs of the sim service: lock-step envs, mirroring the shelf, checking plans.
+"""The jobs of the sim service: lock-step envs, mirroring the shelf, the plan gate and the watch.
 
 Each publishes the twin through `TwinPublisher` (joints, body poses, geometry, task state) so a
 recording shows whichever twin is active in Foxglove and Rerun. Bad input (unknown env, wrong
@@ -32,7 +32,9 @@ from twin.demo import Demo
 # importing twin.envs registers tsc/PlanarTrack-v0 and tsc/BHRSteer-v0 with gymnasium
 from twin.envs import BHR_ID, PLANAR_ID, BHRSteerEnv, PlanarTrackEnv, _config, is_twin_env
 from twin.robot import BHR_JOINTS
-from twin.plan_check import PlanRejected, validate_plan, validate_sample
+from twin.plan_check import PlanRejected, validate_sample
+from twin.plan_gate import ContactCheck, PlanGate, Verified, outside_limits
+from twin.robot_config import RobotConfig
 from twin.task import Task, TaskError
 
 log = logging.getLogger("tsc.sim")
@@ -217,17 +219,32 @@ class LockStep:
 # ---- mirror -----------------------------------------------------------------------------
 
 class Mirror:
-    """The twin follows tsc/shelf/joints (kinematically: the shelf is the truth); the wheel follows."""
+    """The twin follows tsc/shelf/joints (kinematically: the shelf is the truth); the wheel follows.
 
-    def __init__(self, bus: Bus, out: TwinPublisher, task: Task, counters: Counter):
+    The twin is the gate of mirror mode too: a pose outside the robot config's limits, or one in
+    which the arms touch (twin.plan_gate.ContactCheck), is not forwarded on tsc/twin/joints (the
+    actuator follows that topic), and tsc/twin/gate says why, so the drives hold with the reason.
+    Every pose that passes is forwarded at once (at the shelf's rate: one sample of delay at most
+    on the way to the drives); tf and task go out at the publish rate.
+    """
+
+    def __init__(self, bus: Bus, out: TwinPublisher, task: Task, counters: Counter, robot: RobotConfig):
         self.bus, self.out, self.task, self.counters = bus, out, task, counters
         self.world = BHRWorld(_config(bhr_world.BHRConfig, task.world_config))
         self.world.reset()
+        self.contacts = ContactCheck(self.world.model)
+        self.lo = np.array([j.min_rad for j in robot.joints])
+        self.hi = np.array([j.max_rad for j in robot.joints])
         self.q = np.zeros(6)
         self.index = {n: i for i, n in enumerate(BHR_JOINTS)}
+        self.gate_pub = bus.publisher(topics.TWIN_GATE)
         self._lock = threading.Lock()
         self._dirty = True
         self._warned_at = 0.0
+        self.gate_open = True
+        self.gate_reason = ""
+        self._gate_what: tuple = ()
+        self._gate_sent_at = 0.0
 
     def on_joints(self, msg, meta) -> None:
         # the house's one sample rule (twin.plan_check): BHR joints only, none twice, finite
@@ -247,11 +264,39 @@ class Mirror:
         with self._lock:
             for i, v in known:
                 self.q[i] = v
-            if np.any(self.q < self.world.lo) or np.any(self.q > self.world.hi):
-                self.counters["mirror_clamped"] += 1     # the twin stops at Table 3; the shelf may not
-            self.world.set_joints_kinematic(self.q)
+            self.world.set_joints_kinematic(self.q)   # clamped at Table 3: the twin shows where the arms stop
+            what, why = self._why_not(self.q)
             self._dirty = True
             self.counters["mirror_samples"] += 1
+            if why:
+                self.counters["mirror_gated"] += 1
+            else:
+                stamp = time.time_ns()
+                self.out.joints.put(fx.joint_states(BHR_JOINTS, self.q, stamp), stamp)
+            self._set_gate(what, why)
+
+    def _why_not(self, q: np.ndarray) -> tuple[tuple, str]:
+        """Which joints or contacts keep this pose from the drives, and the words for it (empty: none)."""
+        out = outside_limits(q, self.lo, self.hi)
+        if out:
+            return tuple(out), "; ".join(f"{BHR_JOINTS[j]} at {math.degrees(q[j]):.1f} deg is outside "
+                                         f"[{math.degrees(self.lo[j]):g}, {math.degrees(self.hi[j]):g}] deg"
+                                         for j in out)
+        touching = [(what, a, b) for what, a, b, _ in self.contacts.touching(self.world.data)]
+        return tuple(touching), "; ".join(f"{what} {a} touches {b}" for what, a, b in touching)
+
+    def _set_gate(self, what: tuple, why: str) -> None:
+        """Under the lock: tsc/twin/gate on every change of what holds the drives (and once a second)."""
+        now = time.monotonic()
+        changed = what != self._gate_what
+        self._gate_what = what
+        if not changed and now - self._gate_sent_at < 1.0:
+            return
+        if changed:
+            self.bus.log(logging.WARNING if why else logging.INFO,
+                         f"mirror: {'holding the drives: ' + why if why else 'poses pass the twin again'}")
+        self.gate_open, self.gate_reason, self._gate_sent_at = not why, why, now
+        self.gate_pub.put(tsc.MirrorGate(open=not why, reason=why, rejected=self.counters["mirror_gated"]))
 
     def publish_if_dirty(self) -> None:
         with self._lock:
@@ -259,40 +304,27 @@ class Mirror:
                 return
             self._dirty = False
             self.out.publish(self.world.model, self.world.data, BHR_JOINTS, self.world.joints,
-                             bhr_task_msg(self.world, self.task, "mirror"))
+                             bhr_task_msg(self.world, self.task, "mirror"), joints=False)
 
 
-# ---- plan check -------------------------------------------------------------------------
+# ---- the plan gate ----------------------------------------------------------------------
 
-class PlanCheck:
-    """Plays each tsc/plan/trajectory through a position-servoed twin, then reports "plan_done"."""
+class PlanVerifier:
+    """Verifies each tsc/plan/candidate flat out (twin.plan_gate) and publishes the verdict on
+    tsc/plan/verdict; the twin's final state of the plan goes out on tsc/twin/task ("verified")."""
 
-    def __init__(self, bus: Bus, out: TwinPublisher, task: Task, counters: Counter, speed: float):
-        self.bus, self.out, self.task, self.counters, self.speed = bus, out, task, counters, speed
-        self.world = BHRWorld(_config(bhr_world.BHRConfig, task.world_config))
+    def __init__(self, bus: Bus, out: TwinPublisher, gate: PlanGate, counters: Counter):
+        self.bus, self.out, self.gate, self.counters = bus, out, gate, counters
+        self.verdicts = bus.publisher(topics.PLAN_VERDICT)
+        self.approved: OrderedDict[str, Verified] = OrderedDict()   # digest -> what the twin saw
         self._queue: list[tsc.Trajectory] = []
         self._cv = threading.Condition()
         self._stop = False
-        self.thread = threading.Thread(target=self._run, name="plan-check", daemon=True)
+        self.thread = threading.Thread(target=self._run, name="plan-verify", daemon=True)
         self.thread.start()
 
-    def validate(self, traj: tsc.Trajectory) -> str | None:
-        """Why the plan must not be checked (twin.plan_check's rule, the actuator's too), or None.
-        A plan may name a subset of the BHR joints: the others hold where the twin starts."""
-        try:
-            validate_plan(traj, BHR_JOINTS)
-        except PlanRejected as e:
-            return str(e)
-        return None
-
     def on_plan(self, traj: tsc.Trajectory, meta) -> None:
-        why = self.validate(traj)
-        if why:
-            self.counters["plans_rejected"] += 1
-            self.bus.log(logging.WARNING, f"plan check: rejected plan {traj.name!r}: {why}; "
-                                          f"{self.counters['plans_rejected']} rejected so far")
-            return
-        with self._cv:
+        with self._cv:     # off the subscriber's thread: a verification takes tens of milliseconds
             self._queue.append(traj)
             self._cv.notify()
 
@@ -310,49 +342,171 @@ class PlanCheck:
                     return
                 traj = self._queue.pop(0)
             try:
-                self.play(traj)
-            except Exception:  # one bad plan must not end plan checking
-                log.exception("plan check of %s failed", traj.name)
+                self.verify(traj)
+            except Exception:  # one plan that breaks the checker must not end plan checking
+                log.exception("verifying plan %s failed", traj.name)
                 self.counters["plan_errors"] += 1
 
-    def play(self, traj: tsc.Trajectory) -> tsc.TwinTask:
-        w = self.world
-        valid = validate_plan(traj, BHR_JOINTS)
-        w.reset()
-        pts = []
-        for t, row in zip(valid.t_s, valid.positions):
-            q = w.joints.copy() if not pts else pts[-1][1].copy()   # unnamed joints hold the start pose
-            q[valid.joint_index] = row
-            pts.append((float(t), q))
-        clamped, worst = 0, 0.0
-        t0, wall0 = pts[0][0], time.monotonic()
-        for k, (t, q) in enumerate(pts):
-            if np.any(q < w.lo - 1e-9) or np.any(q > w.hi + 1e-9):
-                clamped += 1
-            if k == 0:
-                w.set_joints_kinematic(q)
-            else:
-                dt = t - pts[k - 1][0]
-                w.step_servo(q, max(1, round(dt / w.model.opt.timestep)))
-            worst = max(worst, float(w.palm_distances().sum()))
-            if self.speed > 0:
-                delay = wall0 + (t - t0) / self.speed - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            if self.speed > 0 or self.out.due() or k == len(pts) - 1:
-                self.out.publish(w.model, w.data, BHR_JOINTS, w.joints,
-                                 bhr_task_msg(w, self.task, "plan", plan_name=traj.name, plan_points=k + 1,
-                                              max_palm_dist_m=worst, clamped_points=clamped, step=k,
-                                              sim_time_s=t - t0))
-        done = bhr_task_msg(w, self.task, "plan_done", plan_name=traj.name, plan_points=len(pts),
-                            max_palm_dist_m=worst, clamped_points=clamped, step=len(pts) - 1,
-                            sim_time_s=pts[-1][0] - t0)
-        done.wheel_final_error_rad = done.wheel_rad - done.wheel_target_rad
-        self.out.publish(w.model, w.data, BHR_JOINTS, w.joints, done)
+    def verify(self, traj: tsc.Trajectory) -> tsc.PlanVerdict:
+        checked = self.gate.verify(traj)
+        v = checked.verdict
         self.counters["plans_checked"] += 1
-        self.bus.log(logging.INFO, f"plan check {traj.name!r}: {len(pts)} points, wheel "
-                                   f"{math.degrees(done.wheel_rad):.2f} deg (target "
-                                   f"{math.degrees(done.wheel_target_rad):.1f}), palms "
-                                   f"{done.palm_dist_left_m * 1000:.1f}/{done.palm_dist_right_m * 1000:.1f} mm, "
-                                   f"worst l_l+l_r {worst * 1000:.1f} mm, {clamped} clamped")
-        return done
+        if v.approved:
+            self.counters["plans_approved"] += 1
+            self.approved[v.plan_sha256] = checked
+            while len(self.approved) > 16:
+                self.approved.popitem(last=False)
+        else:
+            self.counters["plans_rejected"] += 1
+        self.verdicts.put(v)
+        w = self.gate.world   # left at the plan's end by the verification
+        done = bhr_task_msg(w, self.gate.task, "verified", plan_name=v.plan_name, plan_points=len(traj.points),
+                            max_palm_dist_m=v.max_palm_dist_m, step=max(len(traj.points) - 1, 0),
+                            sim_time_s=v.plan_duration_s)
+        done.wheel_final_error_rad = done.wheel_rad - done.wheel_target_rad
+        self.out.publish(w.model, w.data, BHR_JOINTS, w.joints, done, joints=False)
+        head = (f"plan {v.plan_name!r} ({v.plan_sha256[:12]}, {len(traj.points)} points, {v.plan_duration_s:.1f} s) "
+                f"verified in {v.verify_s * 1000:.0f} ms: ")
+        if v.approved:
+            self.bus.log(logging.INFO, head + f"APPROVED: wheel {math.degrees(v.final_wheel_rad):.2f} deg (target "
+                                              f"{math.degrees(v.wheel_target_rad):g}), worst l_l+l_r "
+                                              f"{v.max_palm_dist_m * 1000:.1f} mm")
+        else:
+            self.bus.log(logging.WARNING, head + "REJECTED: " + "; ".join(v.reasons))
+        return v
+
+
+class ExecutionWatch:
+    """While the drives play a plan, the twin predicts where they must be and compares.
+
+    The prediction: the set-points the actuator sends (tsc/actuator/command), through the robot
+    config's first-order drive response (motor_time_constant_s), each latched by the SYNC after it
+    and reported by the TPDO after that: the feedback of cycle n answers the set-point of cycle
+    n-2. A joint whose feedback (tsc/actuator/feedback, same stamp as its cycle's command) leaves
+    the prediction by more than the tolerance is a drive the twin does not understand (jammed,
+    silent, slipping): the twin sends tsc/actuator/estop with the reason, once per plan. The twin
+    itself follows the prediction on tsc/twin/{tf,task} (mode "watch").
+    """
+
+    def __init__(self, bus: Bus, out: TwinPublisher, world: BHRWorld, task: Task, robot: RobotConfig,
+                 approved: OrderedDict, counters: Counter, tolerance_rad: float, publish_hz: float = 50.0):
+        self.bus, self.out, self.world, self.task, self.robot = bus, out, world, task, robot
+        self.approved, self.counters, self.tol = approved, counters, tolerance_rad
+        self.period_ns = robot.cycle_s * 1e9
+        self.alpha = 1.0 - math.exp(-robot.cycle_s / max(robot.motor_time_constant_s, 1e-6))
+        self.names = list(robot.joint_names)
+        self.watch_pub = bus.publisher(topics.TWIN_WATCH)
+        self.estop_pub = bus.publisher(topics.ESTOP)
+        self.publish_period_ns = 1e9 / publish_hz
+        self._lock = threading.Lock()
+        self.state = "idle"
+        self._reset("", "")
+
+    def _reset(self, name: str, digest: str) -> None:
+        self.plan, self.digest = name, digest
+        self.cmds: OrderedDict[int, np.ndarray] = OrderedDict()   # stamp -> set-points
+        self.pred: np.ndarray | None = None
+        self.last_ns = 0
+        self.max_div = 0.0
+        self.samples = 0
+        self.last_pub_ns = 0
+        self.reason = ""
+
+    def _order(self, msg) -> np.ndarray | None:
+        """A JointStates in robot-config order (None: not this robot's joints)."""
+        by = {j.name: j.position for j in msg.joints}
+        if set(by) != set(self.names):
+            return None
+        q = np.array([by[n] for n in self.names])
+        return q if np.all(np.isfinite(q)) else None
+
+    def on_status(self, st: tsc.ActuatorStatus, meta) -> None:
+        with self._lock:
+            playing = st.mode in ("ramp", "plan")
+            if playing and (self.state not in ("watching", "diverged") or st.plan_sha256 != self.digest):
+                self._reset(st.plan, st.plan_sha256)
+                self.state = "watching"
+                self.counters["plans_watched"] += 1
+                known = st.plan_sha256 in self.approved
+                self.bus.log(logging.INFO, f"watch: plan {st.plan!r} playing ({st.plan_sha256[:12] or 'no digest'}"
+                                           f"{'' if known else ', not approved by this twin'}); tolerance "
+                                           f"{math.degrees(self.tol):.1f} deg")
+            elif self.state == "watching" and not playing:
+                self.state = "done" if st.mode == "done" else f"ended ({st.mode}: {st.reason})"
+                self._publish(self.last_ns, None, None, force=True)
+                self.bus.log(logging.INFO, f"watch: plan {self.plan!r} {self.state}; largest divergence "
+                                           f"{math.degrees(self.max_div):.2f} deg over {self.samples} samples")
+
+    def on_command(self, msg, meta) -> None:
+        with self._lock:
+            if self.state != "watching":
+                return
+            q = self._order(msg)
+            if q is not None:
+                self.cmds[meta.stamp_ns] = q
+                while len(self.cmds) > 64:
+                    self.cmds.popitem(last=False)
+
+    def _in_force(self, stamp_ns: int) -> np.ndarray | None:
+        """The set-point the drives answered in the feedback stamped `stamp_ns`: two cycles earlier
+        (the newest at or before stamp - 1.5 periods; a lost sample falls back to the one before)."""
+        limit = stamp_ns - 1.5 * self.period_ns
+        best = None
+        for s, q in self.cmds.items():
+            if s <= limit:
+                best = q
+        return best
+
+    def on_feedback(self, msg, meta) -> None:
+        estop = None
+        with self._lock:
+            if self.state != "watching":
+                return
+            actual = self._order(msg)
+            if actual is None:
+                return
+            s = meta.stamp_ns
+            if self.pred is None:
+                self.pred, self.last_ns = actual.copy(), s   # the drives are where they say at the start
+                return
+            if s <= self.last_ns:
+                return
+            cmd = self._in_force(s)
+            if cmd is not None:
+                n = max(1, round((s - self.last_ns) / self.period_ns))
+                self.pred = cmd + (self.pred - cmd) * (1.0 - self.alpha) ** n
+            self.last_ns = s
+            self.samples += 1
+            div = np.abs(actual - self.pred)
+            self.max_div = max(self.max_div, float(div.max()))
+            if div.max() > self.tol:
+                j = int(div.argmax())
+                self.state = "diverged"
+                self.reason = (f"twin: {self.names[j]} is {math.degrees(actual[j]):.2f} deg, the twin predicts "
+                               f"{math.degrees(self.pred[j]):.2f} deg ({math.degrees(div[j]):.2f} deg apart, tolerance "
+                               f"{math.degrees(self.tol):.1f} deg) during plan {self.plan}")
+                self.counters["watch_estops"] += 1
+                estop = self.reason
+            self._publish(s, actual, div, force=estop is not None)
+        if estop:
+            self.estop_pub.put(tsc.EStop(engage=True, reason=estop))
+            self.bus.log(logging.ERROR, f"watch: {estop}; e-stop sent")
+
+    def _publish(self, stamp_ns: int, actual, div, force: bool = False) -> None:
+        if not force and stamp_ns - self.last_pub_ns < self.publish_period_ns:
+            return
+        self.last_pub_ns = stamp_ns
+        msg = tsc.TwinWatch(plan_name=self.plan, plan_sha256=self.digest, state=self.state,
+                            feedback_unix_ns=stamp_ns, tolerance_rad=self.tol, max_divergence_rad=self.max_div,
+                            reason=self.reason, samples=self.samples)
+        if self.pred is not None:
+            msg.predicted_rad.extend(self.pred.tolist())
+        if actual is not None:
+            msg.actual_rad.extend(actual.tolist())
+            msg.divergence_rad.extend(div.tolist())
+        self.watch_pub.put(msg, stamp_ns)
+        if self.pred is not None:
+            w = self.world
+            w.set_joints_kinematic(self.pred)
+            self.out.publish(w.model, w.data, BHR_JOINTS, w.joints,
+                             bhr_task_msg(w, self.task, "watch", plan_name=self.plan, step=self.samples), joints=False)

@@ -171,7 +171,7 @@ class TwinRecording:
             topics.TWIN_JOINTS: self._twin_joints, topics.TWIN_TF: self._twin_tf,
             topics.TWIN_SCENE: self._twin_scene, topics.TWIN_TASK: self._twin_task,
             topics.LEARNER_STEP: self._learner_step, topics.LEARNER_EPISODE: self._learner_episode,
-            topics.PLAN: self._plan, topics.ACTUATOR_COMMAND: self._actuator_command,
+            topics.PLAN_CANDIDATE: self._plan, topics.ACTUATOR_COMMAND: self._actuator_command,
             topics.ACTUATOR_FEEDBACK: self._actuator_feedback, topics.ACTUATOR_STATUS: self._actuator_status,
             topics.ESTOP: self._estop, topics.CAN_FRAMES: self._can_frames, topics.LOG: self._log,
             topics.RUN_SUMMARY: self._run_summary,

@@ -1,0 +1,102 @@
+"""The actuator's side of the plan gate: a candidate plays only with the twin's approval of its digest.
+
+    candidate (tsc/plan/candidate)   named by twin.plan_check.plan_digest; waits up to `wait_s`
+    verdict   (tsc/plan/verdict)     approved, naming that digest, issued at most valid_for_s ago
+                                     (and at most `max_age_s`): the plan goes to the drives;
+                                     rejected: refused with every reason the twin gave
+
+A copy of an approved plan changed anywhere has another digest, so no approval. A stale approval
+(a recording replayed onto the bus, say) is refused by its issue time. Verdicts and candidates come
+from two publishers with no order between them, so a verdict may arrive first: both are kept by
+digest until they meet or expire. `required=False` (`--no-twin`) plays every valid candidate at
+once, and the actuator's status, the run summary and the recording say so.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from schemas.gen import tsc_pb2 as tsc
+from twin.plan_check import plan_digest
+
+KEEP = 64             # verdicts and candidates remembered (oldest forgotten first)
+CLOCK_SKEW_S = 5.0    # a verdict issued this far in the future is still believed (hosts' clocks differ)
+
+
+@dataclass
+class Decision:
+    """What to do with one candidate: play it, or refuse it and say why."""
+    traj: tsc.Trajectory
+    digest: str
+    arrival_ns: int
+    refused: str = ""     # empty: play it
+
+
+class PlanGate:
+    def __init__(self, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0, clock=time.time_ns):
+        self.required, self.wait_s, self.max_age_s, self.clock = required, wait_s, max_age_s, clock
+        self._lock = threading.Lock()
+        self._waiting: OrderedDict[str, tuple[tsc.Trajectory, int]] = OrderedDict()
+        self._verdicts: OrderedDict[str, tsc.PlanVerdict] = OrderedDict()
+
+    @property
+    def label(self) -> str:
+        return "twin" if self.required else "off (--no-twin)"
+
+    @property
+    def waiting(self) -> int:
+        with self._lock:
+            return len(self._waiting)
+
+    def candidate(self, traj: tsc.Trajectory, arrival_ns: int) -> list[Decision]:
+        digest = plan_digest(traj)
+        if not self.required:
+            return [Decision(traj, digest, arrival_ns)]
+        with self._lock:
+            verdict = self._verdicts.get(digest)
+            if verdict is not None:
+                return [self._decide(traj, digest, arrival_ns, verdict)]
+            self._waiting[digest] = (traj, arrival_ns)
+            self._waiting.move_to_end(digest)
+            return [Decision(t, d, a, f"plan {t.name}: more than {KEEP} plans waiting for the twin")
+                    for d, (t, a) in self._overflow(self._waiting)]
+
+    def verdict(self, v: tsc.PlanVerdict) -> list[Decision]:
+        with self._lock:
+            self._verdicts[v.plan_sha256] = v
+            self._verdicts.move_to_end(v.plan_sha256)
+            self._overflow(self._verdicts)
+            waiting = self._waiting.pop(v.plan_sha256, None)
+            if waiting is None or not self.required:
+                return []
+            return [self._decide(waiting[0], v.plan_sha256, waiting[1], v)]
+
+    def expire(self) -> list[Decision]:
+        """Candidates that waited longer than wait_s for a verdict: refused."""
+        now = self.clock()
+        with self._lock:
+            late = [(d, t, a) for d, (t, a) in self._waiting.items() if now - a > self.wait_s * 1e9]
+            for d, _, _ in late:
+                del self._waiting[d]
+        return [Decision(t, d, a, f"plan {t.name}: no verdict from the twin within {self.wait_s:g} s "
+                                  f"(digest {d[:12]}; is the sim running its plan check?)") for d, t, a in late]
+
+    def _decide(self, traj: tsc.Trajectory, digest: str, arrival_ns: int, v: tsc.PlanVerdict) -> Decision:
+        if not v.approved:
+            why = "; ".join(v.reasons) or "no reason given"
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: rejected by the twin: {why}")
+        age = (self.clock() - v.issued_unix_ns) / 1e9
+        limit = min(v.valid_for_s or self.max_age_s, self.max_age_s)
+        if age > limit or age < -CLOCK_SKEW_S:
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval is {age:.0f} s old, "
+                                                      f"valid for {limit:g} s; send the plan again to have it verified")
+        return Decision(traj, digest, arrival_ns)
+
+    @staticmethod
+    def _overflow(d: OrderedDict) -> list:
+        out = []
+        while len(d) > KEEP:
+            out.append(d.popitem(last=False))
+        return out

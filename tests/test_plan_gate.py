@@ -1,0 +1,236 @@
+"""The twin as the gate and the watchdog: sim and actuator as real processes on a real bus.
+
+Whether a drive moved is read from the CAN frames the actuator reports (RPDO1 of every node:
+controlword and target position), not from its status.
+"""
+from __future__ import annotations
+
+import json
+import math
+import struct
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import wait_matched, wait_until
+from schemas import topics
+from schemas.gen import tsc_pb2 as tsc
+from twin import robot_config
+from twin.demo import load_csv
+from twin.plan_check import plan_digest
+from twin.plan_gate import PlanGate
+from twin.robot import BHR_JOINTS
+from twin.bhr import BHRConfig
+from twin.task import load_task
+
+CFG = robot_config.load()
+TASK = load_task("steer_left_30")
+STARTUP_S = 90.0
+WAIT_S = 30.0
+
+
+def demo_plan(name: str = "good", duration_s: float = 5.0, points: int = 41) -> tsc.Trajectory:
+    """The shipped demonstration as a plan: turns the wheel 30 deg with the palms on the grips."""
+    q = load_csv(TASK.demo_path("csv")).resample(points)
+    return plan_of(name, np.linspace(0.0, duration_s, points), q)
+
+
+def plan_of(name: str, t, q) -> tsc.Trajectory:
+    tr = tsc.Trajectory(name=name, source="test", joint_names=list(BHR_JOINTS), period_s=0.125)
+    for ti, row in zip(t, q):
+        tr.points.add(t_s=float(ti), positions_rad=[float(x) for x in row])
+    return tr
+
+
+def moved_to(name: str, deg: list[float], duration_s: float = 5.0, points: int = 41) -> tsc.Trajectory:
+    """From the zero pose to `deg` (all six joints) along a cosine, inside the drives' limits."""
+    s = (1 - np.cos(np.pi * np.linspace(0, 1, points))) / 2
+    return plan_of(name, np.linspace(0.0, duration_s, points), np.outer(s, np.radians(deg)))
+
+
+class Inbox:
+    """Every message of one key with its stamp, for waiting on."""
+
+    def __init__(self, bus, key: str):
+        self.items: list = []
+        self.lock = threading.Lock()
+        bus.subscribe(key, self._on)
+
+    def _on(self, msg, meta):
+        with self.lock:
+            self.items.append((msg, meta.stamp_ns))
+
+    def find(self, pred):
+        with self.lock:
+            return next((m for m, _ in reversed(self.items) if pred(m)), None)
+
+    def wait(self, pred, what: str, timeout: float = WAIT_S):
+        try:
+            return wait_until(lambda: self.find(pred), timeout, what)
+        except AssertionError:
+            with self.lock:
+                last = self.items[-1][0] if self.items else None
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {last}") from None
+
+
+class CanTargets:
+    """RPDO1 frames the actuator sent: (timestamp_s, node, controlword, target counts)."""
+
+    def __init__(self, bus):
+        self.rows: list[tuple[float, int, int, int]] = []
+        self.lock = threading.Lock()
+        bus.subscribe(topics.CAN_FRAMES, self._on)
+
+    def _on(self, msg, meta):
+        with self.lock:
+            for f in msg.frames:
+                if not f.is_rx and 0x201 <= f.arbitration_id <= 0x27F and len(f.data) >= 6:
+                    cw, target = struct.unpack_from("<Hi", f.data)
+                    self.rows.append((f.timestamp_s, f.arbitration_id - 0x200, cw, target))
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.rows)
+
+    def targets(self, since: int = 0) -> dict[int, set[int]]:
+        with self.lock:
+            out: dict[int, set[int]] = {}
+            for _, node, _, target in self.rows[since:]:
+                out.setdefault(node, set()).add(target)
+            return out
+
+    def first_quick_stop(self, after_s: float) -> float | None:
+        with self.lock:
+            return next((t for t, _, cw, _ in self.rows if t >= after_s and cw & 0x06 == 0x02), None)
+
+
+@pytest.fixture
+def rig(bus, start_service, tmp_path):
+    """Start the sim (no mirror) and the actuator; return (start, inboxes)."""
+    class Rig:
+        verdicts = Inbox(bus, topics.PLAN_VERDICT)
+        statuses = Inbox(bus, topics.ACTUATOR_STATUS)
+        watch = Inbox(bus, topics.TWIN_WATCH)
+        can = CanTargets(bus)
+        plans = bus.publisher(topics.PLAN_CANDIDATE)
+
+        def start(self, sim_args=(), act_args=()):
+            self.sim = start_service("services.sim", "--no-mirror", *sim_args) if sim_args is not None else None
+            self.act = start_service("services.actuator", *act_args)
+            if self.sim is not None:
+                self.sim.wait_for_output("sim: ready", timeout=STARTUP_S)
+            self.act.wait_for_output("actuator: drives operation enabled", timeout=STARTUP_S)
+            self.statuses.wait(lambda s: s.mode == "idle", "the actuator idle")
+            wait_until(lambda: self.can.count() > 0, WAIT_S, "the actuator's CAN frames")
+            wait_matched(self.plans)
+            return self
+
+    return Rig()
+
+
+def test_bad_plans_are_refused_and_nothing_moves_a_good_one_plays_watched(rig):
+    r = rig.start()
+    start = r.can.targets()
+    assert all(len(v) == 1 for v in start.values()), f"the drives moved before any plan: {start}"
+
+    fast = demo_plan("too_fast", duration_s=0.3)                           # 30 deg of wheel in 0.3 s
+    outside = demo_plan("outside_limits")
+    outside.points[20].positions_rad[2] = math.radians(70.0)               # l_elbow_pitch beyond 60 deg
+    bad = [
+        (outside, "joint_limits", "l_elbow_pitch at 70.00 deg"),
+        (moved_to("palms_off", [0, 0, 40, 0, 0, 40]), "task", "palms"),      # elbows lift the palms off
+        (moved_to("into_rim", [-20, -5, 10, -20, -5, 10]), "contacts", "touches rim"),
+        (fast, "drive_limits", "velocity"),
+    ]
+    for k, (plan, check, text) in enumerate(bad, 1):
+        r.plans.put(plan)
+        v = r.verdicts.wait(lambda v: v.plan_name == plan.name, f"the verdict on {plan.name}")
+        failed = {c.check: list(c.reasons) for c in v.checks if not c.passed}
+        assert not v.approved and check in failed, (plan.name, failed)
+        assert any(text in why for why in failed[check]), (plan.name, failed)
+        assert v.plan_sha256 == plan_digest(plan)
+        st = r.statuses.wait(lambda s: s.plans_rejected == k, f"the actuator to refuse {plan.name}")
+        assert f"plan {plan.name}: rejected by the twin" in st.last_rejection and check in st.last_rejection
+    assert r.can.targets() == start, "a refused plan moved a drive"
+
+    good = demo_plan("good")
+    r.plans.put(good)
+    v = r.verdicts.wait(lambda v: v.plan_name == "good", "the verdict on the good plan")
+    assert v.approved and not v.reasons, list(v.reasons)
+    assert v.plan_sha256 == plan_digest(good) and v.verify_s < 5.0
+    assert abs(math.degrees(v.final_wheel_rad) - 30.0) < 1.0
+    assert len(v.verified.points) == len(good.points)
+    done = r.statuses.wait(lambda s: s.mode == "done" and s.plan == "good", "the good plan to finish", timeout=60)
+    assert done.plan_sha256 == v.plan_sha256 and done.gate == "twin"
+    moved = r.can.targets()
+    assert all(len(moved[n]) > 10 for n in (1, 4)), "the good plan did not move the drives"
+    w = r.watch.wait(lambda m: m.state == "done" and m.plan_sha256 == v.plan_sha256, "the twin's watch to end")
+    assert w.samples > 500 and w.max_divergence_rad < w.tolerance_rad
+
+    # A copy of the approved plan, same name, one point changed: another digest, its own verdict.
+    tampered = demo_plan("good")
+    tampered.points[30].positions_rad[3] = math.radians(-25.0)
+    n = r.can.count()
+    r.plans.put(tampered)
+    st = r.statuses.wait(lambda s: s.plans_rejected == len(bad) + 1, "the actuator to refuse the tampered copy")
+    assert plan_digest(tampered) != v.plan_sha256
+    assert "plan good: rejected by the twin" in st.last_rejection and "r_shoulder_pitch" in st.last_rejection
+    after = r.can.targets(since=n)
+    assert all(len(t) == 1 for t in after.values()), f"the tampered copy moved a drive: {after}"
+
+
+def test_a_plan_without_the_twins_approval_is_refused(rig):
+    """Sent straight to the actuator (no twin verifies): refused once the wait for a verdict is over."""
+    r = rig.start(sim_args=None, act_args=("--approval-wait", "1.5"))
+    start = r.can.targets()
+    r.plans.put(demo_plan("straight"))
+    st = r.statuses.wait(lambda s: s.plans_rejected == 1, "the actuator to refuse the plan")
+    assert "no verdict from the twin within 1.5 s" in st.last_rejection and st.plans_waiting == 0
+    n = r.can.count()
+    wait_until(lambda: r.can.count() > n + 6 * 25, WAIT_S, "0.1 s more of CAN frames")
+    assert r.can.targets() == start, "an unapproved plan moved a drive"
+
+
+def test_a_self_collision_is_rejected(rig, tmp_path):
+    """A wider chest box (a robot whose limits do not keep its arms off its body): the twin sees
+    the upper arms inside it; the same plan in the shipped world touches nothing."""
+    task = json.loads(TASK.path.read_text())
+    task["world_config"] = {"chest_half_width_m": 0.11}
+    task["demo"] = {"csv": str(TASK.demo_path("csv"))}
+    (tmp_path / "wide_chest.json").write_text(json.dumps(task))
+    r = rig.start(sim_args=("--task", str(tmp_path / "wide_chest.json")))
+    start = r.can.targets()
+    hug = moved_to("hug", [-20, -5, -10, -20, -5, -10])
+    r.plans.put(hug)
+    v = r.verdicts.wait(lambda v: v.plan_name == "hug", "the verdict")
+    contacts = next(c for c in v.checks if c.check == "contacts")
+    assert not v.approved and not contacts.passed
+    assert any("arm-body" in why and "chest" in why for why in contacts.reasons), list(contacts.reasons)
+    r.statuses.wait(lambda s: s.plans_rejected == 1, "the actuator to refuse it")
+    assert r.can.targets() == start
+    shipped = PlanGate(CFG, TASK, BHRConfig()).verify(hug).verdict
+    assert next(c for c in shipped.checks if c.check == "contacts").passed
+
+
+@pytest.mark.parametrize("kind", ["block", "silence"])
+def test_a_drive_that_leaves_the_twins_prediction_is_stopped(rig, kind):
+    """r_shoulder_pitch (node 4) jams or goes silent 1.5 s into the plan, while it moves ~4 deg/s."""
+    r = rig.start(act_args=("--drill", f"{kind}:4@1.5"))
+    r.plans.put(demo_plan("good"))
+    v = r.verdicts.wait(lambda v: v.plan_name == "good", "the verdict")
+    assert v.approved
+    # Every drive that still answers reports the stop (a silent one cannot say anything).
+    answering = (lambda d: d.node_id != 4) if kind == "silence" else (lambda d: True)
+    st = r.statuses.wait(lambda s: s.mode in ("estop", "fault") and all(
+        d.state in ("QUICK STOP ACTIVE", "FAULT") for d in s.drives if answering(d)), "the drives to stop", timeout=60)
+    assert st.plan == "good" and "r_shoulder_pitch" in st.reason, st.reason
+    if kind == "block":
+        # The twin saw it first (the drive's own following-error window is 6 deg, the twin's 3).
+        assert st.mode == "estop" and st.reason.startswith("twin: r_shoulder_pitch"), st.reason
+        w = r.watch.wait(lambda m: m.state == "diverged", "the twin's divergence")
+        assert int(np.argmax(w.divergence_rad)) == 3 and max(w.divergence_rad) > w.tolerance_rad
+        stopped = wait_until(lambda: r.can.first_quick_stop(w.feedback_unix_ns / 1e9), WAIT_S, "a quick stop on CAN")
+        latency_ms = (stopped - w.feedback_unix_ns / 1e9) * 1000
+        print(f"divergence past tolerance -> quick stop on CAN: {latency_ms:.1f} ms")
+        assert latency_ms < 100.0

@@ -1,0 +1,258 @@
+"""The twin's verdict on a candidate plan: the gate between a planner and the drives.
+
+`PlanGate.verify` runs every check, flat out (not at playback speed), and reports each one, so a
+rejection names every reason, not only the first:
+
+  structure     twin.plan_check.validate_plan: joint names, point sizes, finite values, increasing times
+  timing        at least two points, no gap between points over `max_point_gap_s`, a duration
+                within the task's `success.max_duration_s`
+  joint_limits  every point inside the robot config's limits (Table 3 for BHR). The actuator would
+                clamp such a point; the gate does not pass a plan that needs clamping.
+  drive_limits  the set-points the actuator will send (twin.trajectory.resample at the drives'
+                cycle, the same PCHIP) within every drive's max_vel and max_acc
+  contacts      played through the position-servoed MuJoCo twin: no arm touching the other arm, the
+                body (chest, head), or the wheel anywhere but at its own grip (`contact_pairs`),
+                deeper than CONTACT_DEPTH_M
+  task          the task file's `success` criteria: the final wheel angle within `wheel_tol_deg` of
+                the target; l_l + l_r within `palm_along_m` at every point; each palm within
+                `palm_end_m` of its grip at the end
+
+The approval names the candidate by `plan_digest` (its content), so a copy changed anywhere is
+another plan that has no approval. The actuator's own ramp from wherever the drives stand to the
+plan's first point is the actuator's business: it is limited there, not checked here.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from schemas.gen import tsc_pb2 as tsc
+from twin import bhr as bhr_world
+from twin.bhr import BHRWorld
+from twin.plan_check import PlanRejected, ValidPlan, plan_digest, validate_plan
+from twin.robot import BHR_JOINTS
+from twin.robot_config import RobotConfig
+from twin.task import Task
+from twin.trajectory import resample
+
+# Defaults of a task's "success" section (twin/tasks/*.json may set each).
+SUCCESS_DEFAULTS = {
+    "wheel_tol_deg": 5.0,     # final wheel angle within this of the target
+    "palm_along_m": 0.08,     # l_l + l_r at every plan point (the wheel follows palms within grip_reach_m)
+    "palm_end_m": 0.03,       # each palm this close to its grip at the end
+    "max_duration_s": 120.0,  # a plan longer than this is no plan of this task
+}
+MAX_POINT_GAP_S = 1.0         # points further apart leave the interpolation to guess what happens between
+LIMIT_SLACK = 1e-6            # relative: float round-off of a plan that rides a limit exactly
+GRIP_ZONE_M = 0.065           # rim/spoke geometry this close to a palm's own grip is where it holds the wheel
+# The capsules and boxes are proxies of the robot's shells, good to a few millimetres: the shipped
+# demonstration itself grazes the chest box by 0.3 mm at the end of its turn. Deeper than this is
+# a contact (the deepest the arms can reach inside Table 3: 7.5 mm into the chest, 20 mm into the rim).
+CONTACT_DEPTH_M = 0.002
+
+
+def contact_pairs(model: mujoco.MjModel) -> list[tuple[int, int, str]]:
+    """(geom, geom, what) pairs that must never touch: arm-arm, arm-body, arm-wheel away from the grips.
+
+    A forearm ends in its palm, on the rim at its grip: the rim segments and the spoke within
+    GRIP_ZONE_M of that grip (in the wheel's own frame, so they turn with it) are its grip, not a
+    contact. Geoms of one arm touch each other at their joints and are no pair.
+    """
+    name = [model.geom(i).name for i in range(model.ngeom)]
+    gid = {n: i for i, n in enumerate(name)}
+    arm = {side: [n for n in name if n.startswith(f"{side}_")] for side in ("l", "r")}
+    wheel_body = model.body("wheel").id
+    wheel_geoms = [n for n in name if model.geom_bodyid[gid[n]] == wheel_body]
+    grip_local = {side: model.site_pos[model.site(f"{side}_grip").id] for side in ("l", "r")}
+    pairs = []
+    for a in arm["l"]:
+        pairs += [(gid[a], gid[b], "arm-arm") for b in arm["r"]]
+    for side in ("l", "r"):
+        for a in arm[side]:
+            pairs += [(gid[a], gid[b], "arm-body") for b in ("chest", "head")]
+            for w in wheel_geoms:
+                if a.endswith("forearm") and _near_grip(model, gid[w], grip_local[side]):
+                    continue
+                pairs.append((gid[a], gid[w], "arm-wheel"))
+    return pairs
+
+
+def _near_grip(model: mujoco.MjModel, g: int, grip: np.ndarray) -> bool:
+    """Whether capsule/geom g (wheel-local) comes within GRIP_ZONE_M of the grip point."""
+    pos = model.geom_pos[g]
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        q = model.geom_quat[g]
+        axis = np.zeros(3)
+        mujoco.mju_rotVecQuat(axis, np.array([0.0, 0.0, 1.0]), q)
+        half = model.geom_size[g][1]
+        u = np.clip(np.dot(grip - pos, axis), -half, half)
+        return float(np.linalg.norm(pos + u * axis - grip)) < GRIP_ZONE_M
+    return float(np.linalg.norm(pos - grip)) < GRIP_ZONE_M
+
+
+class ContactCheck:
+    """The pairs of `contact_pairs` that touch deeper than CONTACT_DEPTH_M in a world's current pose."""
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        self.pairs = contact_pairs(model)
+        self._fromto = np.zeros(6)
+
+    def touching(self, data: mujoco.MjData) -> list[tuple[str, str, str, float]]:
+        """(what, geom, geom, distance < 0) for each pair in contact."""
+        m, out = self.model, []
+        for a, b, what in self.pairs:
+            dist = mujoco.mj_geomDistance(m, data, a, b, 0.01, self._fromto)
+            if dist < -CONTACT_DEPTH_M:
+                out.append((what, m.geom(a).name, m.geom(b).name, dist))
+        return out
+
+
+def outside_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[int]:
+    """Joints of q outside [lo, hi] beyond float round-off."""
+    slack = LIMIT_SLACK * np.maximum(np.abs(lo), np.abs(hi))
+    return np.flatnonzero((q < lo - slack) | (q > hi + slack)).tolist()
+
+
+@dataclass
+class Verified:
+    """A verdict and what the twin saw: its joints at every plan point (rad)."""
+    verdict: tsc.PlanVerdict
+    path: np.ndarray
+
+
+class PlanGate:
+    """Verifies candidates against one robot config and one task, in its own MuJoCo world."""
+
+    def __init__(self, robot: RobotConfig, task: Task, world_config: bhr_world.BHRConfig, valid_for_s: float = 60.0):
+        if tuple(robot.joint_names) != tuple(BHR_JOINTS):
+            raise ValueError(f"robot config {robot.name!r} drives {robot.joint_names}, the BHR twin has {BHR_JOINTS}")
+        self.robot, self.task, self.valid_for_s = robot, task, valid_for_s
+        self.world = BHRWorld(world_config)
+        self.contacts = ContactCheck(self.world.model)
+        self.success = {**SUCCESS_DEFAULTS, **task.success}
+        self.lo = np.array([j.min_rad for j in robot.joints])
+        self.hi = np.array([j.max_rad for j in robot.joints])
+        self.vmax = np.array([j.max_vel for j in robot.joints])
+        self.amax = np.array([j.max_acc for j in robot.joints])
+
+    def verify(self, traj: tsc.Trajectory) -> Verified:
+        t0 = time.perf_counter()
+        v = tsc.PlanVerdict(plan_name=traj.name, plan_sha256=plan_digest(traj), task=self.task.name,
+                            robot=self.robot.name, valid_for_s=self.valid_for_s,
+                            wheel_target_rad=math.radians(float(self.task.target["wheel_deg"])))
+        path = np.zeros((0, len(BHR_JOINTS)))
+        try:
+            plan = validate_plan(traj, self.robot.joint_names, self.lo, self.hi)
+        except PlanRejected as e:
+            self._add(v, "structure", [str(e)])
+        else:
+            self._add(v, "structure", [])
+            v.plan_duration_s = float(plan.t_s[-1])
+            q = self._full(plan)
+            self._add(v, "timing", self._timing(plan))
+            self._add(v, "joint_limits", self._joint_limits(q, plan.t_s))
+            self._add(v, "drive_limits", self._drive_limits(plan))
+            contacts, task, path = self._play(v, plan.t_s, q)
+            self._add(v, "contacts", contacts)
+            self._add(v, "task", task)
+            v.verified.CopyFrom(tsc.Trajectory(name=traj.name, source="twin", joint_names=list(BHR_JOINTS),
+                                               period_s=traj.period_s))
+            for t, row in zip(plan.t_s, path):
+                v.verified.points.add(t_s=float(t), positions_rad=row.tolist())
+        v.approved = all(c.passed for c in v.checks)
+        v.verify_s = time.perf_counter() - t0
+        v.issued_unix_ns = time.time_ns()
+        return Verified(v, path)
+
+    @staticmethod
+    def _add(v: tsc.PlanVerdict, check: str, reasons: list[str]) -> None:
+        v.checks.add(check=check, passed=not reasons, reasons=reasons)
+        v.reasons.extend(f"{check}: {r}" for r in reasons)
+
+    def _full(self, plan: ValidPlan) -> np.ndarray:
+        """(points, 6) joints: a joint the plan does not name holds the twin's start pose (zero)."""
+        q = np.zeros((len(plan.t_s), len(BHR_JOINTS)))
+        q[:, plan.joint_index] = plan.positions
+        return q
+
+    def _timing(self, plan: ValidPlan) -> list[str]:
+        out = []
+        if len(plan.t_s) < 2:
+            out.append(f"{len(plan.t_s)} point: a plan needs a start and an end")
+        else:
+            gap = np.diff(plan.t_s)
+            if gap.max() > MAX_POINT_GAP_S:
+                i = int(gap.argmax())
+                out.append(f"{gap[i]:.2f} s between points {i} and {i + 1}, more than {MAX_POINT_GAP_S:g} s")
+        if plan.t_s[-1] > self.success["max_duration_s"]:
+            out.append(f"lasts {plan.t_s[-1]:.1f} s, more than the task's {self.success['max_duration_s']:g} s")
+        return out
+
+    def _joint_limits(self, q: np.ndarray, t: np.ndarray) -> list[str]:
+        out = []
+        slack = LIMIT_SLACK * np.maximum(np.abs(self.lo), np.abs(self.hi))
+        for j, name in enumerate(BHR_JOINTS):
+            bad = np.flatnonzero((q[:, j] < self.lo[j] - slack[j]) | (q[:, j] > self.hi[j] + slack[j]))
+            if len(bad):
+                k = bad[np.argmax(np.abs(q[bad, j]))]
+                out.append(f"{name} at {math.degrees(q[k, j]):.2f} deg (t {t[k]:.3f} s), outside "
+                           f"[{math.degrees(self.lo[j]):g}, {math.degrees(self.hi[j]):g}] deg at {len(bad)} point(s)")
+        return out
+
+    def _drive_limits(self, plan: ValidPlan) -> list[str]:
+        dt = self.robot.cycle_s
+        sp = resample(plan, np.zeros(len(BHR_JOINTS)), dt)
+        out = []
+        if len(sp) < 3:
+            return out
+        vel = np.diff(sp, axis=0) / dt
+        acc = np.diff(vel, axis=0) / dt
+        for what, val, lim, unit in (("velocity", vel, self.vmax, "deg/s"), ("acceleration", acc, self.amax, "deg/s^2")):
+            peak = np.abs(val).max(axis=0)
+            for j in np.flatnonzero(peak > lim * (1 + LIMIT_SLACK)):
+                k = int(np.abs(val[:, j]).argmax())
+                out.append(f"{BHR_JOINTS[j]} {what} {math.degrees(peak[j]):.1f} {unit} at t {k * dt:.3f} s, "
+                           f"the drive's limit is {math.degrees(lim[j]):g} {unit}")
+        return out
+
+    def _play(self, v: tsc.PlanVerdict, t: np.ndarray, q: np.ndarray) -> tuple[list[str], list[str], np.ndarray]:
+        """Through the servoed twin point by point: contacts and palm distances at every point."""
+        w, s = self.world, self.success
+        w.reset()
+        path = np.zeros_like(q)
+        worst, worst_at = 0.0, 0
+        first_contact: dict[tuple[str, str], tuple[float, float, str]] = {}
+        for k in range(len(t)):
+            if k == 0:
+                w.set_joints_kinematic(q[0])
+            else:
+                w.step_servo(q[k], max(1, round((t[k] - t[k - 1]) / w.model.opt.timestep)))
+            path[k] = w.joints
+            pd = float(w.palm_distances().sum())
+            if pd > worst:
+                worst, worst_at = pd, k
+            for what, a, b, dist in self.contacts.touching(w.data):
+                first_contact.setdefault((a, b), (float(t[k]), -dist, what))
+        contacts = [f"{what} {a} touches {b} at t {at:.3f} s ({depth * 1000:.1f} mm deep)"
+                    for (a, b), (at, depth, what) in first_contact.items()]
+        d_end = w.palm_distances()
+        v.final_wheel_rad, v.max_palm_dist_m = w.wheel, worst
+        v.final_palm_dist_left_m, v.final_palm_dist_right_m = float(d_end[0]), float(d_end[1])
+        task = []
+        err = math.degrees(w.wheel - v.wheel_target_rad)
+        if abs(err) > s["wheel_tol_deg"]:
+            task.append(f"final wheel {math.degrees(w.wheel):.2f} deg, {err:+.2f} deg from the target "
+                        f"{math.degrees(v.wheel_target_rad):g} deg (tolerance {s['wheel_tol_deg']:g} deg)")
+        if worst > s["palm_along_m"]:
+            task.append(f"palms {worst * 1000:.0f} mm off the grips (l_l + l_r) at t {t[worst_at]:.3f} s "
+                        f"(tolerance {s['palm_along_m'] * 1000:.0f} mm)")
+        for side, dist in zip(("left", "right"), d_end):
+            if dist > s["palm_end_m"]:
+                task.append(f"{side} palm {dist * 1000:.0f} mm from its grip at the end "
+                            f"(tolerance {s['palm_end_m'] * 1000:.0f} mm)")
+        return contacts, task, path
