@@ -22,12 +22,12 @@ import can
 import numpy as np
 
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator import config as robot_config
 from services.actuator.__main__ import BusSink
 from services.actuator.emulator import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.streaming import ActuatorCore, set_fifo_priority, set_realtime_hints
 from services.bus import Bus, make_config, free_port
+from twin import robot_config
 
 
 class _Quiet:

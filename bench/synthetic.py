@@ -248,7 +248,7 @@ class Run:
         plan = tsc.Trajectory(name="steer-plan", source="viewer-test", joint_names=list(self.joints), period_s=0.125)
         for k in range(17):
             plan.points.add(t_s=k * 0.125, positions_rad=self.pose(k / 16 * self.seconds).tolist())
-        at(0.05, topics.PLAN, plan)
+        at(0.05, topics.PLAN_CANDIDATE, plan)
         demo = tsc.Demonstration(name="take-1", source="shelf:emu", joint_names=list(self.joints))
         for k in range(50):
             demo.samples.add(t_s=k * 0.02, positions_rad=self.pose(k / 49 * self.seconds).tolist())
