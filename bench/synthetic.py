@@ -249,6 +249,24 @@ class Run:
         for k in range(17):
             plan.points.add(t_s=k * 0.125, positions_rad=self.pose(k / 16 * self.seconds).tolist())
         at(0.05, topics.PLAN_CANDIDATE, plan)
+        verdict = tsc.PlanVerdict(plan_name=plan.name, plan_sha256="0" * 64, approved=True, task="steer_left_30",
+                                  robot="synthetic", valid_for_s=60.0, verify_s=0.01, plan_duration_s=2.0,
+                                  issued_unix_ns=self.start_ns + 60_000_000, final_wheel_rad=0.5,
+                                  wheel_target_rad=0.52, max_palm_dist_m=0.01)
+        for check in ("structure", "timing", "joint_limits", "drive_limits", "contacts", "task"):
+            verdict.checks.add(check=check, passed=True)
+        verdict.verified.CopyFrom(plan)
+        for p in verdict.verified.points:
+            p.positions_rad[:] = [x + 0.002 for x in p.positions_rad]   # the twin's servo lags a little
+        at(0.06, topics.PLAN_VERDICT, verdict)
+        for t in every(50.0):
+            q, stamp = self.pose(t), self.start_ns + int(t * 1e9)
+            at(t, topics.TWIN_WATCH, tsc.TwinWatch(plan_name=plan.name, plan_sha256=verdict.plan_sha256,
+                                                   state="watching", feedback_unix_ns=stamp, tolerance_rad=0.05,
+                                                   predicted_rad=q.tolist(), actual_rad=(q - 0.001).tolist(),
+                                                   divergence_rad=[0.001] * len(q), max_divergence_rad=0.001))
+        for t in every(1.0):
+            at(t, topics.TWIN_GATE, tsc.MirrorGate(open=True))
         demo = tsc.Demonstration(name="take-1", source="shelf:emu", joint_names=list(self.joints))
         for k in range(50):
             demo.samples.add(t_s=k * 0.02, positions_rad=self.pose(k / 49 * self.seconds).tolist())

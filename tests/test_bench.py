@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 FIGURES = {
     "actuator": {"bare", "actuator", "ratio", "frames_sent", "frames_received", "target_median_err_under_50us",
                  "target_late_share_within_1_5x"},
+    "gate": {"verify", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",
             "rtt_ratio_typed_over_raw", "throughput_ratio_typed_over_raw"},
     "learner": {"update", "agent_steps_per_s", "batched_speedup", "exp2_run_s"},

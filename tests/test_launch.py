@@ -81,13 +81,19 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
         return bool(x and y) and set(x) == set(y) and all(abs(x[n] - y[n]) < math.radians(tol_deg) for n in x)
 
     def held() -> bool:
-        """The twin moved the arms more than 5 deg and has kept still (within 0.5 deg) for 1 s."""
+        """The twin moved the arms more than 5 deg and has kept still for 1 s: the means of its two
+        half-second halves within 0.2 deg (the twin forwards every shelf sample, 200 Hz, with the
+        sensor's noise: a range over 200 samples is a noise figure, a mean is the pose)."""
         if not twin_history or twin_history[-1][0] - twin_history[0][0] < 1.0:
             return False
         now = twin_history[-1][0]
-        window = [q for t, q in twin_history if now - t <= 1.0]
-        moved = max(abs(v) for v in window[-1].values()) > math.radians(5)
-        still = all(max(q[n] for q in window) - min(q[n] for q in window) < math.radians(0.5) for n in window[-1])
+        first = [q for t, q in twin_history if 0.5 < now - t <= 1.0]
+        second = [q for t, q in twin_history if now - t <= 0.5]
+        if len(first) < 10 or len(second) < 10:
+            return False
+        mean = lambda qs, n: sum(q[n] for q in qs) / len(qs)
+        moved = max(abs(mean(second, n)) for n in second[-1]) > math.radians(5)
+        still = all(abs(mean(first, n) - mean(second, n)) < math.radians(0.2) for n in second[-1])
         return moved and still
 
     # The demonstrator stands 2.5 s, then turns the wheel for 5 s, moving the arms about 10 deg

@@ -9,6 +9,7 @@ import json
 import math
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -234,3 +235,75 @@ def test_a_drive_that_leaves_the_twins_prediction_is_stopped(rig, kind):
         latency_ms = (stopped - w.feedback_unix_ns / 1e9) * 1000
         print(f"divergence past tolerance -> quick stop on CAN: {latency_ms:.1f} ms")
         assert latency_ms < 100.0
+
+
+def test_mirror_poses_pass_the_same_gate(bus, start_service):
+    """A shelf pose outside the limits, or one with an arm in the wheel's rim, is not forwarded: the
+    drives hold with the twin's reason, and follow again once the poses pass."""
+    from twin import foxglove as fx
+
+    statuses, gates = Inbox(bus, topics.ACTUATOR_STATUS), Inbox(bus, topics.TWIN_GATE)
+    can = CanTargets(bus)
+    sim = start_service("services.sim")
+    act = start_service("services.actuator", "--mode", "mirror")
+    sim.wait_for_output("sim: ready", timeout=STARTUP_S)
+    act.wait_for_output("actuator: drives operation enabled", timeout=STARTUP_S)
+    shelf = bus.publisher(topics.SHELF_JOINTS)
+    wait_matched(shelf)
+    pose = {"deg": [2.0, 0.0, 2.0, -2.0, 0.0, 2.0]}
+    stop = threading.Event()
+
+    def stream():   # the shelf at 100 Hz
+        while not stop.wait(0.01):
+            shelf.put(fx.joint_states(BHR_JOINTS, np.radians(pose["deg"]), time.time_ns()))
+
+    th = threading.Thread(target=stream, daemon=True)
+    th.start()
+    try:
+        statuses.wait(lambda s: s.mode == "mirror", "the drives to follow the twin")
+        for deg, why in (([2.0, 0.0, 70.0, -2.0, 0.0, 2.0], "l_elbow_pitch at 70.0 deg is outside"),
+                         ([-20.0, -5.0, 10.0, -20.0, -5.0, 10.0], "touches rim")):
+            pose["deg"] = deg
+            gates.wait(lambda g: not g.open and why in g.reason, f"the twin's gate to close ({why})")
+            st = statuses.wait(lambda s: s.mode == "hold" and why in s.reason, f"the drives to hold ({why})")
+            assert st.reason.startswith("twin: "), st.reason
+            n = can.count()
+            wait_until(lambda: can.count() > n + 6 * 50, WAIT_S, "0.2 s more of CAN frames")
+            held = can.targets(since=n + 6 * 25)   # braking done: the targets stand still
+            assert all(len(t) == 1 for t in held.values()), f"the drives moved on a pose the twin held back: {held}"
+            pose["deg"] = [2.0, 0.0, 2.0, -2.0, 0.0, 2.0]
+            gates.wait(lambda g: g.open, "the gate to open again")
+            statuses.wait(lambda s: s.mode == "mirror" and s.reason.startswith("following"), "the drives to follow again")
+    finally:
+        stop.set()
+        th.join(2)
+    assert act.stop() == 0 and sim.stop() == 0
+
+
+def test_a_rejected_plan_ends_the_run_non_zero_and_nothing_moves(bus, start_service, zenoh_port, tmp_path):
+    """The conductor, the shelf, the twin and the drives as real processes; this test is the learner
+    (its liveliness token and its candidate): the twin rejects the plan, the run fails naming why."""
+    from services.bus import Bus, make_config
+
+    can = CanTargets(bus)
+    link = tmp_path / "shelf-link"
+    start_service("services.shelf.emulator", "--link", str(link), "--lead-in", "0.5", "--at-end", "hold")
+    start_service("services.shelf", "--port", str(link), "--demo-dir", str(tmp_path / "demos"))
+    rec = start_service("services.recorder", "--out", str(tmp_path / "run.mcap"))
+    sim = start_service("services.sim", "--no-mirror")
+    act = start_service("services.actuator")
+    with Bus.open("learner", make_config(port=zenoh_port)) as learner:
+        demos = Inbox(learner, topics.DEMO)
+        cond = start_service("services.launch.conductor", "--take-duration", "1", "--up-timeout", "60")
+        demos.wait(lambda d: True, "the conductor's take", timeout=120)
+        start = can.targets()
+        plans = learner.publisher(topics.PLAN_CANDIDATE)
+        wait_matched(plans)
+        plans.put(moved_to("palms_off", [0, 0, 40, 0, 0, 40]))
+        assert cond.proc.wait(60) == 1, cond.output()[-3000:]
+    out = cond.output()
+    assert "FAILED: the twin rejected plan 'palms_off'; no drive moved. Reasons: " in out, out[-3000:]
+    assert "off the grips (l_l + l_r)" in out, out[-3000:]
+    assert can.targets() == start, "a drive moved"
+    for p in (act, sim, rec):
+        assert p.stop() == 0

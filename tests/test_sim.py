@@ -240,3 +240,11 @@ def test_lockstep_sessions_are_independent_and_the_oldest_is_evicted(bus):
     assert not ls.reset(tsc.SimResetRequest(env_id="tsc/PlanarTrack-v0", seed=0, session="c")).error
     assert set(ls.sessions) == {"b", "c"} and counters["sessions_evicted"] == 1
     assert "send tsc/sim/reset first" in ls.step(tsc.SimStepRequest(action=[0.0] * 3, session="a")).error
+
+
+def test_help_explains_every_flag():
+    out = subprocess.run([sys.executable, "-m", "services.sim", "--help"], cwd=Path(__file__).resolve().parent.parent,
+                         capture_output=True, text=True, timeout=60).stdout
+    for flag in ("--task", "--robot", "--publish-hz", "--approval-valid-s", "--watch-tolerance-deg", "--no-mirror",
+                 "--no-plan", "--lockstep-joints", "--zenoh-port"):
+        assert flag in out, flag

@@ -242,8 +242,13 @@ def test_offline_mcap_to_rrd_has_every_view(offline_rrd):
     assert 55 <= ents["/world/ghost/l_forearm"].rows <= 70
     assert ents["/world/twin/l_forearm"].rows == 16   # 8 Hz tf, all of them
     assert any(c.startswith("Mesh3D") for c in ents["/world/twin/trunk/geom/mesh/0"].components)
-    for panel in ("twin", "sim", "actuator", "shelf", "recorder", "run", "viewer"):
+    for panel in ("twin", "gate", "sim", "actuator", "shelf", "recorder", "run", "viewer"):
         assert f"/status/{panel}" in ents, panel
+    # the plan as proposed, as the twin verified it, and as the drives executed it, side by side
+    for layer in ("candidate", "verified", "executed"):
+        assert f"/plots/plan/{layer}/l_elbow_pitch" in ents, layer
+    assert ents["/plots/plan/verified/l_elbow_pitch"].rows == 17 + 1
+    assert "/plots/watch/divergence_deg" in ents
     lines = rrd.timelines(out)
     for timeline in ("wall_time", "sim_time", "episode", "plan_time", "demo_time"):
         assert lines.get(timeline, 0) > 0, lines

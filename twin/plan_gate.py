@@ -47,7 +47,7 @@ SUCCESS_DEFAULTS = {
     "max_duration_s": 120.0,  # a plan longer than this is no plan of this task
 }
 MAX_POINT_GAP_S = 1.0         # points further apart leave the interpolation to guess what happens between
-LIMIT_SLACK = 1e-6            # relative: float round-off of a plan that rides a limit exactly
+LIMIT_SLACK = 1e-6            # relative, on velocity and acceleration: float round-off at a limit
 GRIP_ZONE_M = 0.065           # rim/spoke geometry this close to a palm's own grip is where it holds the wheel
 # The capsules and boxes are proxies of the robot's shells, good to a few millimetres: the shipped
 # demonstration itself grazes the chest box by 0.3 mm at the end of its turn. Deeper than this is
@@ -112,9 +112,8 @@ class ContactCheck:
         return out
 
 
-def outside_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[int]:
-    """Joints of q outside [lo, hi] beyond float round-off."""
-    slack = LIMIT_SLACK * np.maximum(np.abs(lo), np.abs(hi))
+def outside_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, slack: float) -> list[int]:
+    """Joints of q outside [lo, hi] by more than `slack` (rad)."""
     return np.flatnonzero((q < lo - slack) | (q > hi + slack)).tolist()
 
 
@@ -139,6 +138,9 @@ class PlanGate:
         self.hi = np.array([j.max_rad for j in robot.joints])
         self.vmax = np.array([j.max_vel for j in robot.joints])
         self.amax = np.array([j.max_acc for j in robot.joints])
+        # A point less than one encoder count past a limit is on it, as the drive sees it (the
+        # learner's float32 env lands plans there, 4e-7 rad past -5 deg; one count is 1.2e-5 rad).
+        self.position_slack = 1.0 / robot.counts_per_rad
 
     def verify(self, traj: tsc.Trajectory) -> Verified:
         t0 = time.perf_counter()
@@ -194,10 +196,9 @@ class PlanGate:
         return out
 
     def _joint_limits(self, q: np.ndarray, t: np.ndarray) -> list[str]:
-        out = []
-        slack = LIMIT_SLACK * np.maximum(np.abs(self.lo), np.abs(self.hi))
+        out, slack = [], self.position_slack
         for j, name in enumerate(BHR_JOINTS):
-            bad = np.flatnonzero((q[:, j] < self.lo[j] - slack[j]) | (q[:, j] > self.hi[j] + slack[j]))
+            bad = np.flatnonzero((q[:, j] < self.lo[j] - slack) | (q[:, j] > self.hi[j] + slack))
             if len(bad):
                 k = bad[np.argmax(np.abs(q[bad, j]))]
                 out.append(f"{name} at {math.degrees(q[k, j]):.2f} deg (t {t[k]:.3f} s), outside "

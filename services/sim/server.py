@@ -235,6 +235,7 @@ class Mirror:
         self.contacts = ContactCheck(self.world.model)
         self.lo = np.array([j.min_rad for j in robot.joints])
         self.hi = np.array([j.max_rad for j in robot.joints])
+        self.slack = 1.0 / robot.counts_per_rad   # one encoder count: on the limit, as the drive sees it
         self.q = np.zeros(6)
         self.index = {n: i for i, n in enumerate(BHR_JOINTS)}
         self.gate_pub = bus.publisher(topics.TWIN_GATE)
@@ -277,7 +278,7 @@ class Mirror:
 
     def _why_not(self, q: np.ndarray) -> tuple[tuple, str]:
         """Which joints or contacts keep this pose from the drives, and the words for it (empty: none)."""
-        out = outside_limits(q, self.lo, self.hi)
+        out = outside_limits(q, self.lo, self.hi, self.slack)
         if out:
             return tuple(out), "; ".join(f"{BHR_JOINTS[j]} at {math.degrees(q[j]):.1f} deg is outside "
                                          f"[{math.degrees(self.lo[j]):g}, {math.degrees(self.hi[j]):g}] deg"

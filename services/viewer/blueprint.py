@@ -17,7 +17,7 @@ from twin.robot import BHR_JOINTS
 WORLD = "/world"
 TWIN, GHOST, DRIVES_COMMAND, DRIVES_ACTUAL = "/world/twin", "/world/ghost", "/world/drives/command", "/world/drives/actual"
 REWARD_TERMS = ("r_o", "r_d", "r_p", "r1", "r2", "r3")
-STATUS_PANELS = ("twin", "sim", "actuator", "shelf", "recorder", "run", "viewer")
+STATUS_PANELS = ("twin", "gate", "sim", "actuator", "shelf", "recorder", "run", "viewer")
 
 
 def part(name: str) -> str:
@@ -47,6 +47,10 @@ ACTUATOR_MISSES = "/plots/devices/actuator_deadline_misses"
 SHELF_HEALTH = "/plots/devices/shelf"     # [rate_hz, gaps]
 TRACKING_ERROR = "/plots/devices/tracking_error_deg"
 EVENTS = "/logs/events"
+PLAN_CANDIDATE = "/plots/plan/candidate"   # /<joint>, on plan_time
+PLAN_VERIFIED = "/plots/plan/verified"     # the twin's joints at each plan point (its verdict)
+PLAN_EXECUTED = "/plots/plan/executed"     # the drives' feedback while the plan plays
+WATCH_DIVERGENCE = "/plots/watch/divergence_deg"   # [largest, tolerance]
 
 
 def status(panel: str) -> str:
@@ -89,7 +93,9 @@ def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS) -> rrb.Blue
             rrb.TimeSeriesView(origin=CAN_FRAMES, name="CAN frames per cycle"),
             name="devices"),
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/plots/plan", name="plan (deg, on plan_time)"),
+            rrb.TimeSeriesView(origin="/plots/plan", name="plan: candidate / verified by the twin / executed "
+                                                          "(deg, on plan_time)"),
+            rrb.TimeSeriesView(origin=WATCH_DIVERGENCE, name="the twin's watch: drives vs prediction (deg)"),
             rrb.TimeSeriesView(origin="/plots/demo", name="demonstrations (deg, on demo_time)"),
             name="plan & demos"),
     )

@@ -127,6 +127,19 @@ class _PoseLayer:
     geom_paths: set[str] = field(default_factory=set)
 
 
+class _Every:
+    """Due once per `period_ns` of the stamps it is asked about."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns, self.last = period_ns, -(1 << 62)
+
+    def due(self, stamp_ns: int) -> bool:
+        if stamp_ns - self.last >= self.period_ns:
+            self.last = stamp_ns
+            return True
+        return False
+
+
 def _wall(meta: Meta) -> int:
     return meta.stamp_ns if meta.stamp_ns > 0 else meta.recv_ns
 
@@ -164,6 +177,10 @@ class TwinRecording:
         }
         self._tf_layer = _PoseLayer(bp.TWIN, Style())
         self._reject_log_at: dict[str, float] = {}
+        self._verdicts: dict[str, tsc.PlanVerdict] = {}
+        self._playing: int | None = None        # wall ns the plan playing entered "plan" mode
+        self._mirror_gate_open = True
+        self._executed_every = _Every(20_000_000)   # the executed path at 50 Hz is plenty for a plot
         self._blueprint_joints: tuple[str, ...] = BHR_JOINTS  # what open_output's blueprint shows
         self.handlers = {
             topics.SHELF_RAW: self._shelf_raw, topics.SHELF_JOINTS: self._shelf_joints,
@@ -175,6 +192,8 @@ class TwinRecording:
             topics.ACTUATOR_FEEDBACK: self._actuator_feedback, topics.ACTUATOR_STATUS: self._actuator_status,
             topics.ESTOP: self._estop, topics.CAN_FRAMES: self._can_frames, topics.LOG: self._log,
             topics.RUN_SUMMARY: self._run_summary,
+            topics.PLAN_VERDICT: self._verdict, topics.TWIN_WATCH: self._twin_watch,
+            topics.TWIN_GATE: self._twin_gate,
             topics.VIEWER_STATUS: lambda msg, meta: None,  # our own heartbeat: drawn locally already
         }
         if draw_model and self.kins:
@@ -467,14 +486,63 @@ class TwinRecording:
             if q.shape[1] != len(names):
                 raise ValueError(f"plan {msg.name!r}: {q.shape[1]} positions for {len(names)} joints")
             for j, name in enumerate(names):
-                entity = f"/plots/plan/{bp.part(name)}"
-                rr.log(entity, rr.SeriesLines(names=[name]), static=True)
+                entity = f"{bp.PLAN_CANDIDATE}/{bp.part(name)}"
+                rr.log(entity, rr.SeriesLines(names=[f"{name} candidate"]), static=True)
                 rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
                                 columns=rr.Scalars.columns(scalars=q[:, j]))
         self._event(meta.stamp_ns, f"plan {msg.name!r} from {msg.source or '?'}: {len(msg.points)} points over "
                                    f"{(msg.points[-1].t_s if msg.points else 0):.2f} s for {', '.join(names)}")
 
+    def _verdict(self, msg, meta: Meta) -> None:
+        """The twin's verdict: its panel, an event, and the path it verified on plan_time, beside
+        the candidate and (from the drives' feedback once it plays) the executed one."""
+        self._verdicts[msg.plan_sha256] = msg
+        v = msg.verified
+        if v.points:
+            t = np.array([p.t_s for p in v.points], dtype=float)
+            q = np.degrees(np.array([list(p.positions_rad) for p in v.points], dtype=float))
+            for j, name in enumerate(v.joint_names):
+                entity = f"{bp.PLAN_VERIFIED}/{bp.part(name)}"
+                rr.log(entity, rr.SeriesLines(names=[f"{name} verified (twin)"], widths=[2.0]), static=True)
+                rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
+                                columns=rr.Scalars.columns(scalars=q[:, j]))
+        head = (f"### plan `{msg.plan_name}`: **{'APPROVED' if msg.approved else 'REJECTED'}** by the twin\n\n"
+                f"- digest `{msg.plan_sha256[:16]}`, {msg.plan_duration_s:.1f} s verified in "
+                f"{msg.verify_s * 1000:.0f} ms against robot `{msg.robot}`, task `{msg.task}`\n"
+                f"- final wheel {math.degrees(msg.final_wheel_rad):.2f} deg (target "
+                f"{math.degrees(msg.wheel_target_rad):g}), worst l_l + l_r {msg.max_palm_dist_m * 1000:.1f} mm\n\n"
+                "| check | result |\n|---|---|\n")
+        rows = [f"| {c.check} | {'ok' if c.passed else '**' + '; '.join(c.reasons) + '**'} |" for c in msg.checks]
+        self._text("gate", meta.stamp_ns, head + "\n".join(rows))
+        self._event(meta.stamp_ns, f"twin {'approved' if msg.approved else 'REJECTED'} plan {msg.plan_name!r}"
+                                   + ("" if msg.approved else ": " + "; ".join(msg.reasons)),
+                    "INFO" if msg.approved else "WARN")
+
+    def _twin_watch(self, msg, meta: Meta) -> None:
+        wall = msg.feedback_unix_ns or meta.stamp_ns
+        if msg.divergence_rad:
+            self.series.add(bp.WATCH_DIVERGENCE, ("largest", "tolerance"), wall,
+                            [math.degrees(max(msg.divergence_rad)), math.degrees(msg.tolerance_rad)])
+        if msg.state == "diverged":
+            self._event(wall, msg.reason, "ERROR")
+
+    def _twin_gate(self, msg, meta: Meta) -> None:
+        """Mirror mode's gate: an event each time it closes or opens."""
+        if msg.open != self._mirror_gate_open:
+            self._mirror_gate_open = msg.open
+            self._event(meta.stamp_ns, "mirror: poses pass the twin again" if msg.open else
+                        f"mirror: the twin holds the drives: {msg.reason}", "INFO" if msg.open else "WARN")
+
     # ---- actuator -----------------------------------------------------------------------
+    def _executed(self, names, positions, stamp_ns: int) -> None:
+        """While a plan plays: the drives' actual positions on plan_time too, beside what was verified."""
+        if self._playing is None:
+            return
+        t = (stamp_ns - self._playing) / 1e9
+        for name, q in zip(names, positions):
+            rr.set_time("plan_time", duration=t)
+            rr.log(f"{bp.PLAN_EXECUTED}/{bp.part(name)}", rr.Scalars(math.degrees(q)))
+
     def _actuator_command(self, msg, meta: Meta) -> None:
         names, positions = self._joints(msg, "command", meta.stamp_ns)
         self._pose_layer("command", meta.stamp_ns, names, positions)
@@ -482,9 +550,16 @@ class TwinRecording:
     def _actuator_feedback(self, msg, meta: Meta) -> None:
         names, positions = self._joints(msg, "actual", meta.stamp_ns)
         self._pose_layer("actual", meta.stamp_ns, names, positions)
+        if self._playing is not None and self._executed_every.due(meta.stamp_ns):
+            self._at(meta.stamp_ns)
+            self._executed(names, positions, meta.stamp_ns)
 
     def _actuator_status(self, msg, meta: Meta) -> None:
         wall = meta.stamp_ns
+        if msg.mode == "plan" and self._playing is None:
+            self._playing = wall          # plan_time 0 of the executed path: the plan proper, after the ramp
+        elif msg.mode != "plan":
+            self._playing = None
         self.series.add(bp.ACTUATOR_LATENESS, ("median", "p99"), wall, [msg.lateness_median_us, msg.lateness_p99_us])
         self.series.add(bp.ACTUATOR_MISSES, ("late cycles", "deadline misses"), wall,
                         [float(msg.late_cycles), float(msg.deadline_misses)])

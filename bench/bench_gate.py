@@ -1,0 +1,185 @@
+"""The twin as the gate: how fast it verifies, what the gate adds before the drives move, and how
+fast a mirrored pose reaches them.
+
+    python -m bench gate [--quick]
+
+1. Verification of `make up`'s plan (the demonstration stretched to 25 s, 201 points at 0.125 s)
+   against its duration (target: under 0.5 s, at least 50x faster than real time), and against
+   the bare servoed playback of the same plan in the same process (what the checks cost on top).
+2. Candidate on the bus -> its first set-point on CAN (the actuator's plan_to_first_setpoint_ms),
+   with the gate (sim + actuator) and without it (actuator --no-twin), same plan, same run.
+3. Mirror latency: `services.launch mirror` (emulated shelf playing the demonstration, sim,
+   actuator, recorder) recorded, then bench.mirror_latency: shelf -> twin, -> drive command,
+   -> drive actual by cross-correlation of the joint that moves most (target: command <= 15 ms).
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.mirror_latency import mirror_latency
+from schemas import topics
+from schemas.gen import tsc_pb2 as tsc
+from services.bus import Bus, free_port, make_config
+from twin import robot_config
+from twin.bhr import BHRConfig
+from twin.demo import load_csv
+from twin.plan_gate import PlanGate
+from twin.robot import BHR_JOINTS
+from twin.task import load_task
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def up_plan(points: int = 201, period_s: float = 0.125) -> tsc.Trajectory:
+    task = load_task("steer_left_30")
+    q = load_csv(task.demo_path("csv")).resample(points)
+    tr = tsc.Trajectory(name="bench", source="bench", joint_names=list(BHR_JOINTS), period_s=period_s)
+    for k, row in enumerate(q):
+        tr.points.add(t_s=k * period_s, positions_rad=row.tolist())
+    return tr
+
+
+def verification(repeats: int) -> dict:
+    gate = PlanGate(robot_config.load(), load_task("steer_left_30"), BHRConfig())
+    plan = up_plan()
+    t = np.array([p.t_s for p in plan.points])
+    q = np.array([list(p.positions_rad) for p in plan.points])
+    w = gate.world
+
+    def bare():
+        w.reset()
+        w.set_joints_kinematic(q[0])
+        for k in range(1, len(t)):
+            w.step_servo(q[k], max(1, round((t[k] - t[k - 1]) / w.model.opt.timestep)))
+
+    verify_s, bare_s = [], []
+    for _ in range(repeats):   # alternated, so a change of load hits both
+        t0 = time.perf_counter()
+        v = gate.verify(plan).verdict
+        verify_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        bare()
+        bare_s.append(time.perf_counter() - t0)
+    assert v.approved, list(v.reasons)
+    med, bare_med = float(np.median(verify_s)), float(np.median(bare_s))
+    return {"plan_duration_s": float(t[-1]), "verify_s_median": med, "verify_s_max": float(np.max(verify_s)),
+            "x_real_time": float(t[-1] / med), "bare_playback_s_median": bare_med,
+            "verify_over_bare": med / bare_med}
+
+
+def _spawn(module: str, port: int, *args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 90.0) -> None:
+    found = threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            if text in line:
+                found.set()
+        found.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not found.wait(timeout) or proc.poll() is not None:
+        raise RuntimeError(f"{proc.args} did not print {text!r}")
+
+
+def _stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def first_setpoint(repeats: int) -> dict:
+    """plan_to_first_setpoint_ms with and without the twin, the same short plan, alternated."""
+    out = {}
+    for label, with_twin in (("gate", True), ("no_twin", False)):
+        port = free_port()
+        procs = [_spawn("services.actuator", port, *([] if with_twin else ["--no-twin"]))]
+        if with_twin:
+            procs.append(_spawn("services.sim", port, "--no-mirror"))
+        try:
+            _wait_line(procs[0], "actuator: drives operation enabled")
+            if with_twin:
+                _wait_line(procs[1], "sim: ready")
+            with Bus.open("bench-gate", make_config(port=port)) as bus:
+                statuses: list = []
+                bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))
+                pub = bus.publisher(topics.PLAN_CANDIDATE)
+                pub.wait_matched(20)
+                ms = []
+                for k in range(repeats):
+                    plan = up_plan(points=9)          # 1 s: the figure is the start, not the motion
+                    plan.name = f"bench{k}"
+                    pub.put(plan)
+                    deadline = time.monotonic() + 30
+                    while time.monotonic() < deadline:
+                        st = next((s for s in reversed(statuses) if s.plan == plan.name and s.mode == "done"), None)
+                        if st is not None:
+                            ms.append(st.plan_to_first_setpoint_ms)
+                            break
+                        time.sleep(0.01)
+                    else:
+                        raise RuntimeError(f"plan {plan.name} did not finish ({label})")
+            out[f"{label}_first_setpoint_ms_median"] = float(np.median(ms))
+            out[f"{label}_first_setpoint_ms_max"] = float(np.max(ms))
+        finally:
+            _stop(*procs)
+    out["gate_adds_ms"] = out["gate_first_setpoint_ms_median"] - out["no_twin_first_setpoint_ms_median"]
+    return out
+
+
+def mirror(seconds: float) -> dict:
+    """A real `services.launch mirror` run, recorded, then the latency by cross-correlation."""
+    with tempfile.TemporaryDirectory() as tmp:
+        port = free_port()
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        p = subprocess.Popen([sys.executable, "-m", "services.launch", "mirror", "--no-viewer", "--out-dir", tmp,
+                              "--zenoh-port", str(port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        try:
+            _wait_line(p, "actuator: mirror: following", timeout=120)
+            time.sleep(seconds)
+        finally:
+            os.killpg(p.pid, signal.SIGINT)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        mcap = next(Path(tmp).glob("*.mcap"))
+        return mirror_latency(mcap)
+
+
+def main(quick: bool = False) -> dict:
+    repeats = 2 if quick == "smoke" else 5 if quick else 20
+    res = {"verify": verification(repeats)}
+    v = res["verify"]
+    print(f"verification of a {v['plan_duration_s']:.0f} s plan: median {v['verify_s_median'] * 1000:.0f} ms "
+          f"(max {v['verify_s_max'] * 1000:.0f} ms), {v['x_real_time']:.0f}x real time; "
+          f"{v['verify_over_bare']:.2f}x the bare servoed playback ({v['bare_playback_s_median'] * 1000:.0f} ms)")
+    res["first_setpoint"] = first_setpoint(2 if quick == "smoke" else 5)
+    f = res["first_setpoint"]
+    print(f"candidate -> first CAN set-point: {f['gate_first_setpoint_ms_median']:.0f} ms with the gate, "
+          f"{f['no_twin_first_setpoint_ms_median']:.0f} ms without (the gate adds {f['gate_adds_ms']:.0f} ms)")
+    if quick != "smoke":
+        res["mirror"] = m = mirror(8.0 if quick else 12.0)
+        print(f"mirror ({m['joint']}): shelf -> twin {m.get('shelf_to_twin_ms', math.nan):.1f} ms, -> drive command "
+              f"{m.get('shelf_to_command_ms', math.nan):.1f} ms, -> drive actual {m.get('shelf_to_actual_ms', math.nan):.1f} ms")
+    return res
