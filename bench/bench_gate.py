@@ -7,7 +7,8 @@ fast a mirrored pose reaches them.
    against its duration (target: under 0.5 s, at least 50x faster than real time), and against
    the bare servoed playback of the same plan in the same process (what the checks cost on top).
 2. Candidate on the bus -> its first set-point on CAN (the actuator's plan_to_first_setpoint_ms),
-   with the gate (sim + actuator) and without it (actuator --no-twin), same plan, same run.
+   with the gate (sim + actuator) and without it (actuator --no-twin), the same 25 s plan, same
+   run. (Take end -> first set-point adds the training before it: `make up`'s summary.)
 3. Mirror latency: `services.launch mirror` (emulated shelf playing the demonstration, sim,
    actuator, recorder) recorded, then bench.mirror_latency: shelf -> twin, -> drive command,
    -> drive actual by cross-correlation of the joint that moves most (target: command <= 15 ms).
@@ -126,18 +127,20 @@ def first_setpoint(repeats: int) -> dict:
                 pub.wait_matched(20)
                 ms = []
                 for k in range(repeats):
-                    plan = up_plan(points=9)          # 1 s: the figure is the start, not the motion
+                    plan = up_plan()   # make up's 25 s plan; each pre-empts the last once it has started
                     plan.name = f"bench{k}"
                     pub.put(plan)
                     deadline = time.monotonic() + 30
                     while time.monotonic() < deadline:
-                        st = next((s for s in reversed(statuses) if s.plan == plan.name and s.mode == "done"), None)
+                        st = next((s for s in reversed(statuses) if s.plan == plan.name
+                                   and s.mode in ("ramp", "plan") and s.plan_to_first_setpoint_ms > 0), None)
                         if st is not None:
                             ms.append(st.plan_to_first_setpoint_ms)
                             break
                         time.sleep(0.01)
                     else:
-                        raise RuntimeError(f"plan {plan.name} did not finish ({label})")
+                        raise RuntimeError(f"plan {plan.name} did not start ({label})")
+                    time.sleep(0.3)
             out[f"{label}_first_setpoint_ms_median"] = float(np.median(ms))
             out[f"{label}_first_setpoint_ms_max"] = float(np.max(ms))
         finally:
