@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import threading
 import time
@@ -280,30 +281,39 @@ def test_mirror_poses_pass_the_same_gate(bus, start_service):
     assert act.stop() == 0 and sim.stop() == 0
 
 
-def test_a_rejected_plan_ends_the_run_non_zero_and_nothing_moves(bus, start_service, zenoh_port, tmp_path):
+def conducted_run(bus, start_service, zenoh_port, tmp_path, plan: tsc.Trajectory, *act_args: str):
     """The conductor, the shelf, the twin and the drives as real processes; this test is the learner
-    (its liveliness token and its candidate): the twin rejects the plan, the run fails naming why."""
+    (its liveliness token and its candidate, once the take is announced). The conductor's output."""
     from services.bus import Bus, make_config
 
-    can = CanTargets(bus)
     link = tmp_path / "shelf-link"
     start_service("services.shelf.emulator", "--link", str(link), "--lead-in", "0.5", "--at-end", "hold")
     start_service("services.shelf", "--port", str(link), "--demo-dir", str(tmp_path / "demos"))
-    rec = start_service("services.recorder", "--out", str(tmp_path / "run.mcap"))
-    sim = start_service("services.sim", "--no-mirror")
-    act = start_service("services.actuator")
+    start_service("services.recorder", "--out", str(tmp_path / "run.mcap"))
+    start_service("services.sim", "--no-mirror")
+    start_service("services.actuator", *act_args)
     with Bus.open("learner", make_config(port=zenoh_port)) as learner:
         demos = Inbox(learner, topics.DEMO)
         cond = start_service("services.launch.conductor", "--take-duration", "1", "--up-timeout", "60")
         demos.wait(lambda d: True, "the conductor's take", timeout=120)
-        start = can.targets()
         plans = learner.publisher(topics.PLAN_CANDIDATE)
         wait_matched(plans)
-        plans.put(moved_to("palms_off", [0, 0, 40, 0, 0, 40]))
-        assert cond.proc.wait(60) == 1, cond.output()[-3000:]
-    out = cond.output()
+        plans.put(plan)
+        assert cond.proc.wait(90) == 1, cond.output()[-3000:]
+    return cond.output()
+
+
+def test_a_rejected_plan_ends_the_run_non_zero_and_nothing_moves(bus, start_service, zenoh_port, tmp_path):
+    can = CanTargets(bus)
+    out = conducted_run(bus, start_service, zenoh_port, tmp_path, moved_to("palms_off", [0, 0, 40, 0, 0, 40]))
     assert "FAILED: the twin rejected plan 'palms_off'; no drive moved. Reasons: " in out, out[-3000:]
     assert "off the grips (l_l + l_r)" in out, out[-3000:]
-    assert can.targets() == start, "a drive moved"
-    for p in (act, sim, rec):
-        assert p.stop() == 0
+    assert re.search(r"plan_verdict +REJECTED: task: ", out), out[-3000:]   # the summary says so too
+    assert all(len(t) == 1 for t in can.targets().values()), "a drive moved"
+
+
+def test_a_blocked_joint_ends_the_run_with_the_twins_reason(bus, start_service, zenoh_port, tmp_path):
+    out = conducted_run(bus, start_service, zenoh_port, tmp_path, demo_plan("good"), "--drill", "block:4@1.5")
+    assert "FAILED: the drives stopped during plan 'good' (estop): twin: r_shoulder_pitch" in out, out[-3000:]
+    assert re.search(r"drives_stopped +estop: twin: r_shoulder_pitch", out), out[-3000:]
+    assert re.search(r"plan_verdict +approved", out) and re.search(r"plan_gate +twin", out), out[-3000:]

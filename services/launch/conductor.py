@@ -113,6 +113,22 @@ def needed_services() -> list[str]:
     return sorted(used - {"any"})
 
 
+def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argparse.Namespace, t_start: float) -> None:
+    if seen.recorder is not None:
+        summary["frames_recorded"] = str(seen.recorder.counters.get("written", 0))
+        summary["recording_gaps"] = str(seen.recorder.counters.get("gaps", 0))
+    summary["mcap"] = args.mcap
+    if args.rrd:
+        summary["rrd"] = args.rrd
+    summary["wall_time_s"] = f"{time.monotonic() - t_start:.1f}"
+    bus.publish(topics.RUN_SUMMARY, tsc.RunSummary(fields=summary))
+    print("\n================ tsc-twin run summary ================", flush=True)
+    for k, v in summary.items():
+        print(f"  {k:32s} {v}", flush=True)
+    print("======================================================", flush=True)
+    time.sleep(0.5)  # let the recorder receive the summary before everyone is stopped
+
+
 def main(args: argparse.Namespace) -> int:
     setup_logging("conductor", args.verbose)
     zconf = config_from_args(args)
@@ -188,6 +204,8 @@ def main(args: argparse.Namespace) -> int:
                       f"the actuator to finish the plan ({topics.ACTUATOR_STATUS} mode done)", stop)
             if seen.actuator_done is None:
                 a = seen.actuator
+                summary["plan_gate"] = a.gate
+                summary["drives_stopped"] = f"{a.mode}: {a.reason}"
                 raise StageFailed(f"the drives stopped during plan {plan.name!r} ({a.mode}): {a.reason}")
             done = seen.actuator_done
             summary["plan_gate"] = done.gate or "(actuator did not say)"
@@ -202,27 +220,17 @@ def main(args: argparse.Namespace) -> int:
             summary["plan_to_first_setpoint_ms"] = f"{done.plan_to_first_setpoint_ms:.0f}"
             summary["take_end_to_first_setpoint_s"] = f"{seen.plan_at - take_end + done.plan_to_first_setpoint_ms / 1000:.2f}"
             summary["can_frames_seen"] = str(seen.can_frames)
-        except StageFailed as e:
+        except (StageFailed, TimeoutError, RuntimeError) as e:
+            # (TimeoutError, RuntimeError: a service that is itself stopping on the same Ctrl-C may
+            # answer with an error.) A failed run gets its summary too: how far it got, and why not.
             stage(f"FAILED: {e}")
+            summary["result"] = f"FAILED: {e}"
+            if not stop.is_set():
+                publish_summary(bus, seen, summary, args, t_start)
             return 1 if not stop.is_set() else 130
-        except (TimeoutError, RuntimeError) as e:
-            # A service that is itself stopping on the same Ctrl-C may answer with an error.
-            stage(f"FAILED: {e}")
-            return 1 if not stop.is_set() else 130
+        summary["result"] = "ok"
         time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
-        if seen.recorder is not None:
-            summary["frames_recorded"] = str(seen.recorder.counters.get("written", 0))
-            summary["recording_gaps"] = str(seen.recorder.counters.get("gaps", 0))
-        summary["mcap"] = args.mcap
-        if args.rrd:
-            summary["rrd"] = args.rrd
-        summary["wall_time_s"] = f"{time.monotonic() - t_start:.1f}"
-        bus.publish(topics.RUN_SUMMARY, tsc.RunSummary(fields=summary))
-        print("\n================ tsc-twin run summary ================", flush=True)
-        for k, v in summary.items():
-            print(f"  {k:32s} {v}", flush=True)
-        print("======================================================", flush=True)
-        time.sleep(0.5)  # let the recorder receive the summary before everyone is stopped
+        publish_summary(bus, seen, summary, args, t_start)
     return 0
 
 
