@@ -105,8 +105,9 @@ TOPICS: tuple[Topic, ...] = (
           "a finished demonstration take, announced once under its name",
           consumers=("learner", "launch")),
     # sim: the MuJoCo twin
-    Topic(TWIN_JOINTS, JointStates, 200.0, True, "sim",
-          "twin joint positions (rad): in mirror mode every shelf pose that passes the twin's gate",
+    Topic(TWIN_JOINTS, JointStates, 200.0, False, "sim",
+          "twin joint positions (rad): in mirror mode every shelf pose that passes the twin's gate "
+          "(the newest counts: DROP, and the actuator's watchdog holds on silence)",
           consumers=("actuator",)),
     Topic(TWIN_TF, FrameTransforms, 8.0, True, "sim", "body poses of the twin (Foxglove/Rerun 3D)"),
     Topic(TWIN_SCENE, SceneUpdate, 0.2, True, "sim", "twin geometry from the MuJoCo model"),

@@ -238,7 +238,8 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
                                                                    "--lead-in", "2.5", "--at-end", "hold"]))
     procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
     # Mirror: the twin forwards every shelf pose that passes it (200 Hz); its 3D (tf, task) at 50 Hz.
-    procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else []))
+    # Up: nothing follows the twin's joints (the drives play the approved plan), so the view's 8 Hz.
+    procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else ["--mirror-hz", "8"]))
     act_args = ["--can", args.can or "virtual"]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]

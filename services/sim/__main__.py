@@ -51,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
         bus.serve(topics.SIM_STEP, lockstep.step)
         mirror = None
         if not args.no_mirror:
-            mirror = Mirror(bus, out, task, counters, robot)
+            mirror = Mirror(bus, out, task, counters, robot, args.mirror_hz)
             bus.subscribe(topics.SHELF_JOINTS, mirror.on_joints)
         plans = None
         if not args.no_plan:
@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "prediction before the twin e-stops them (default %(default)s; the drives' own "
                          "following-error window is 6)")
     ap.add_argument("--no-mirror", action="store_true", help="do not follow tsc/shelf/joints")
+    ap.add_argument("--mirror-hz", type=float, default=0.0, metavar="HZ",
+                    help="judge and forward at most this many shelf poses per second on tsc/twin/joints (default "
+                         "0: every one, for a mirroring actuator; `make up`, where nothing follows them, passes 8)")
     ap.add_argument("--lockstep-joints", action="store_true",
                     help="also publish tsc/twin/joints while lock-step envs train (off by default: a mirroring "
                          "actuator follows that topic, and training moves are exploration noise); tf and task "

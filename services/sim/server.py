@@ -228,8 +228,11 @@ class Mirror:
     on the way to the drives); tf and task go out at the publish rate.
     """
 
-    def __init__(self, bus: Bus, out: TwinPublisher, task: Task, counters: Counter, robot: RobotConfig):
+    def __init__(self, bus: Bus, out: TwinPublisher, task: Task, counters: Counter, robot: RobotConfig,
+                 forward_hz: float = 0.0):
         self.bus, self.out, self.task, self.counters = bus, out, task, counters
+        self.forward_period = 1.0 / forward_hz if forward_hz > 0 else 0.0   # 0: every sample
+        self._forwarded_at = 0.0
         self.world = BHRWorld(_config(bhr_world.BHRConfig, task.world_config))
         self.world.reset()
         self.contacts = ContactCheck(self.world.model)
@@ -266,9 +269,13 @@ class Mirror:
             for i, v in known:
                 self.q[i] = v
             self.world.set_joints_kinematic(self.q)   # clamped at Table 3: the twin shows where the arms stop
-            what, why = self._why_not(self.q)
             self._dirty = True
             self.counters["mirror_samples"] += 1
+            now = time.monotonic()
+            if now - self._forwarded_at < self.forward_period:
+                return   # between forwards (--mirror-hz): the twin moves, nothing is judged or sent
+            self._forwarded_at = now
+            what, why = self._why_not(self.q)
             if why:
                 self.counters["mirror_gated"] += 1
             else:
