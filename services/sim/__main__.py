@@ -53,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
         if not args.no_mirror:
             mirror = Mirror(bus, out, task, counters, robot, args.mirror_hz)
             bus.subscribe(topics.SHELF_JOINTS, mirror.on_joints)
-        plans = None
+        plans = watch = None
         if not args.no_plan:
             gate = PlanGate(robot, task, world_config, valid_for_s=args.approval_valid_s)
             plans = PlanVerifier(bus, out, gate, counters)
@@ -72,7 +72,8 @@ def main(args: argparse.Namespace) -> int:
         next_scene = next_status = time.monotonic()
         tick = 1.0 / args.publish_hz
         while not bus.wait_for_shutdown(tick):
-            if mirror is not None:
+            # While the drives play, the twin shows their execution (the watch), not the shelf's pose.
+            if mirror is not None and (watch is None or watch.state != "watching"):
                 mirror.publish_if_dirty()
             now = time.monotonic()
             if now >= next_scene:
