@@ -317,3 +317,27 @@ def test_a_blocked_joint_ends_the_run_with_the_twins_reason(bus, start_service, 
     assert "FAILED: the drives stopped during plan 'good' (estop): twin: r_shoulder_pitch" in out, out[-3000:]
     assert re.search(r"drives_stopped +estop: twin: r_shoulder_pitch", out), out[-3000:]
     assert re.search(r"plan_verdict +approved", out) and re.search(r"plan_gate +twin", out), out[-3000:]
+
+
+def test_a_sharp_stop_the_drives_follow_closely_passes_a_path_they_cannot_follow_does_not():
+    """A learned plan that runs into a joint limit stops there sharply: its set-points ask more than
+    the drives' acceleration for a few milliseconds, and the actuator's own guard (played by the
+    gate) leaves the plan by a fraction of a degree: approved. Ten times as fast: rejected."""
+    from twin.trajectory import resample
+    from twin.plan_check import validate_plan as rule
+
+    gate = PlanGate(CFG, TASK, BHRConfig())
+    demo = demo_plan("sharp")
+    q = np.array([list(p.positions_rad) for p in demo.points])
+    roll = np.concatenate([[0.0, -2.5], np.full(len(q) - 2, -5.0)])    # 20 deg/s into the -5 deg limit: ~600 deg/s²
+    q[:, 4] = np.radians(roll)
+    sharp = plan_of("sharp", [p.t_s for p in demo.points], q)
+    sp = resample(rule(sharp, CFG.joint_names), np.zeros(6), CFG.cycle_s)
+    acc = np.abs(np.diff(sp[:, 4], 2)) / CFG.cycle_s ** 2
+    assert acc.max() > CFG.joints[4].max_acc, "the test plan must ask more than the drive's acceleration"
+    v = gate.verify(sharp).verdict
+    assert next(c for c in v.checks if c.check == "drive_limits").passed, list(v.reasons)
+    assert 0 < gate.last_follow_error_rad < math.radians(1.0)
+    fast = plan_of("fast", [p.t_s / 10 for p in demo.points], q)
+    reasons = next(c for c in gate.verify(fast).verdict.checks if c.check == "drive_limits").reasons
+    assert any("the drives would leave the plan by" in r for r in reasons), list(reasons)

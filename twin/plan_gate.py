@@ -9,7 +9,9 @@ rejection names every reason, not only the first:
   joint_limits  every point inside the robot config's limits (Table 3 for BHR). The actuator would
                 clamp such a point; the gate does not pass a plan that needs clamping.
   drive_limits  the set-points the actuator will send (twin.trajectory.resample at the drives'
-                cycle, the same PCHIP) within every drive's max_vel and max_acc
+                cycle, the same PCHIP) within every drive's max_vel and max_acc, or, where they
+                ask for more, followed by the drives (the actuator's own SetpointGuard) within
+                FOLLOW_TOLERANCE_DEG of the plan
   contacts      played through the position-servoed MuJoCo twin: no arm touching the other arm, the
                 body (chest, head), or the wheel anywhere but at its own grip (`contact_pairs`),
                 deeper than CONTACT_DEPTH_M
@@ -36,6 +38,7 @@ from twin.bhr import BHRWorld
 from twin.plan_check import PlanRejected, ValidPlan, plan_digest, validate_plan
 from twin.robot import BHR_JOINTS
 from twin.robot_config import RobotConfig
+from twin.setpoint_guard import SetpointGuard
 from twin.task import Task
 from twin.trajectory import resample
 
@@ -46,6 +49,8 @@ SUCCESS_DEFAULTS = {
     "palm_end_m": 0.03,       # each palm this close to its grip at the end
     "max_duration_s": 120.0,  # a plan longer than this is no plan of this task
 }
+FOLLOW_WINDOW_S = 0.5         # the guard is played this long either side of a cycle over a limit
+FOLLOW_TOLERANCE_DEG = 1.0    # how far the drives, under their limits, may leave the plan they were sent
 MAX_POINT_GAP_S = 1.0         # points further apart leave the interpolation to guess what happens between
 LIMIT_SLACK = 1e-6            # relative, on velocity and acceleration: float round-off at a limit
 GRIP_ZONE_M = 0.065           # rim/spoke geometry this close to a palm's own grip is where it holds the wheel
@@ -138,6 +143,8 @@ class PlanGate:
         self.hi = np.array([j.max_rad for j in robot.joints])
         self.vmax = np.array([j.max_vel for j in robot.joints])
         self.amax = np.array([j.max_acc for j in robot.joints])
+        self.follow_tolerance_rad = math.radians(FOLLOW_TOLERANCE_DEG)
+        self.last_follow_error_rad = 0.0
         # A point less than one encoder count past a limit is on it, as the drive sees it (the
         # learner's float32 env lands plans there, 4e-7 rad past -5 deg; one count is 1.2e-5 rad).
         self.position_slack = 1.0 / robot.counts_per_rad
@@ -206,20 +213,54 @@ class PlanGate:
         return out
 
     def _drive_limits(self, plan: ValidPlan) -> list[str]:
+        """The set-points the actuator will send, against the drives' limits. Where they ask for more
+        (a learned plan that stops at a joint limit bends sharply: 600 deg/s² for a few ms against
+        500), the drives follow them through the actuator's own SetpointGuard, which keeps the
+        limits and leaves the plan a little: that is played here too, and only a plan the drives
+        would leave by more than `follow_tolerance_rad` is one they can't follow."""
         dt = self.robot.cycle_s
         sp = resample(plan, np.zeros(len(BHR_JOINTS)), dt)
-        out = []
         if len(sp) < 3:
-            return out
+            return []
         vel = np.diff(sp, axis=0) / dt
         acc = np.diff(vel, axis=0) / dt
+        over = []
         for what, val, lim, unit in (("velocity", vel, self.vmax, "deg/s"), ("acceleration", acc, self.amax, "deg/s^2")):
             peak = np.abs(val).max(axis=0)
             for j in np.flatnonzero(peak > lim * (1 + LIMIT_SLACK)):
                 k = int(np.abs(val[:, j]).argmax())
-                out.append(f"{BHR_JOINTS[j]} {what} {math.degrees(peak[j]):.1f} {unit} at t {k * dt:.3f} s, "
-                           f"the drive's limit is {math.degrees(lim[j]):g} {unit}")
-        return out
+                over.append((j, f"{BHR_JOINTS[j]} {what} {math.degrees(peak[j]):.1f} {unit} at t {k * dt:.3f} s, "
+                                f"the drive's limit is {math.degrees(lim[j]):g} {unit}"))
+        if not over:
+            return []   # within every limit: the guard passes such set-points through unchanged
+        off = self._followed_off(sp, vel, acc)
+        self.last_follow_error_rad = float(off.max())
+        return [f"{why}: the drives would leave the plan by {math.degrees(off[j]):.2f} deg "
+                f"(tolerance {math.degrees(self.follow_tolerance_rad):g} deg)"
+                for j, why in over if off[j] > self.follow_tolerance_rad]
+
+    def _followed_off(self, sp: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """Per joint, how far the guard's set-points leave `sp`. The guard is played only around the
+        cycles that ask more than a limit (FOLLOW_WINDOW_S either side, merged): elsewhere it follows
+        exactly, so each window starts as if it had tracked the plan up to there."""
+        bad = np.zeros(len(sp), dtype=bool)
+        bad[1:] |= np.any(np.abs(vel) > self.vmax * (1 + LIMIT_SLACK), axis=1)
+        bad[2:] |= np.any(np.abs(acc) > self.amax * (1 + LIMIT_SLACK), axis=1)
+        w = int(FOLLOW_WINDOW_S / self.robot.cycle_s)
+        near = np.convolve(bad, np.ones(2 * w + 1), "same") > 0
+        off = np.zeros(sp.shape[1])
+        guard = SetpointGuard(self.robot, sp[0])
+        k = 0
+        while k < len(sp):
+            if not near[k]:
+                k += 1
+                continue
+            start = max(k, 1)
+            guard.tracking(sp[max(start - 2, 0)], sp[start - 1])
+            while k < len(sp) and near[k]:
+                off = np.maximum(off, np.abs(guard.step(sp[k]) - sp[k]))
+                k += 1
+        return off
 
     def _play(self, v: tsc.PlanVerdict, t: np.ndarray, q: np.ndarray) -> tuple[list[str], list[str], np.ndarray]:
         """Through the servoed twin point by point: contacts and palm distances at every point."""
