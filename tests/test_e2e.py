@@ -24,13 +24,15 @@ from conftest import LaunchRun
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, free_port, make_config
+from services.learner.__main__ import DEFAULT_BUDGET_STEPS
 from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
-# exp2 updates from its 1,000th env step on (learning_starts): 8,000 steps are 40 episodes and 7,001
-# DDPG updates, enough for the plan to beat the untrained actor, and 30-60 s of training, so the
-# learner's progress lines (one per 10 s) come several times while it trains.
-BUDGET = os.environ.get("E2E_BUDGET", "8000")
+# `make up`'s own budget (the learner's default: 20,000 steps, 100 episodes, 19,001 DDPG updates from
+# the 1,000th step on, ~100 s of training on 2 cores). Since the twin is the gate, a plan must pass the
+# task's success criteria for the run to finish: 8,000 steps (40 episodes) beat the untrained actor
+# but left the wheel at 37 deg in one run of three (target 30 +- 5), and the twin rightly refused it.
+BUDGET = os.environ.get("E2E_BUDGET", str(DEFAULT_BUDGET_STEPS))
 # The shared run takes 1-3 min on 2 cores with one busy; on a machine loaded ~20x over, the niced
 # learner trains at 5-40 steps/s and the run takes 8-10 min. Its own limit applies before pytest's
 # (the module timeout below, which covers the first test's fixture setup), so a hung run is killed,
