@@ -21,13 +21,13 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from bench.mirror_latency import mirror_latency
+from bench.processes import spawn, stop, wait_line
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, free_port, make_config
@@ -78,48 +78,18 @@ def verification(repeats: int) -> dict:
             "verify_over_bare": med / bare_med}
 
 
-def _spawn(module: str, port: int, *args: str) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 90.0) -> None:
-    found = threading.Event()
-
-    def read():
-        for line in proc.stdout:
-            if text in line:
-                found.set()
-        found.set()
-
-    threading.Thread(target=read, daemon=True).start()
-    if not found.wait(timeout) or proc.poll() is not None:
-        raise RuntimeError(f"{proc.args} did not print {text!r}")
-
-
-def _stop(*procs: subprocess.Popen) -> None:
-    for p in procs:
-        p.send_signal(signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-
-
 def first_setpoint(repeats: int) -> dict:
     """plan_to_first_setpoint_ms with and without the twin, the same short plan, alternated."""
     out = {}
     for label, with_twin in (("gate", True), ("no_twin", False)):
         port = free_port()
-        procs = [_spawn("services.actuator", port, *([] if with_twin else ["--no-twin"]))]
+        procs = [spawn(["-m", "services.actuator", *([] if with_twin else ["--no-twin"])], port)]
         if with_twin:
-            procs.append(_spawn("services.sim", port, "--no-mirror"))
+            procs.append(spawn(["-m", "services.sim", "--no-mirror"], port))
         try:
-            _wait_line(procs[0], "actuator: drives operation enabled")
+            wait_line(procs[0], "actuator: drives operation enabled")
             if with_twin:
-                _wait_line(procs[1], "sim: ready")
+                wait_line(procs[1], "sim: ready")
             with Bus.open("bench-gate", make_config(port=port)) as bus:
                 statuses: list = []
                 bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))
@@ -144,7 +114,7 @@ def first_setpoint(repeats: int) -> dict:
             out[f"{label}_first_setpoint_ms_median"] = float(np.median(ms))
             out[f"{label}_first_setpoint_ms_max"] = float(np.max(ms))
         finally:
-            _stop(*procs)
+            stop(*procs, sig=signal.SIGINT)
     out["gate_adds_ms"] = out["gate_first_setpoint_ms_median"] - out["no_twin_first_setpoint_ms_median"]
     return out
 
@@ -158,7 +128,7 @@ def mirror(seconds: float) -> dict:
                               "--zenoh-port", str(port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
         try:
-            _wait_line(p, "actuator: mirror: following", timeout=120)
+            wait_line(p, "actuator: mirror: following", timeout=120)
             time.sleep(seconds)
         finally:
             os.killpg(p.pid, signal.SIGINT)

@@ -15,20 +15,16 @@ Baseline and subject are measured in alternating 0.1 s bursts (2 shared cores: t
 """
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
+from bench.processes import spawn, stop, wait_line
 from schemas import topics
 from services.bus import free_port
-
-ROOT = Path(__file__).resolve().parent.parent
 
 # A raw zenoh queryable that answers every query with a canned SimStepReply (the baseline server).
 RAW_SERVER = r"""
@@ -65,32 +61,6 @@ def _interleaved(fns: dict, seconds: float, burst: float = 0.1) -> dict:
                     break
             t[name] += time.perf_counter() - t0
     return {name: n[name] / t[name] for name in fns}
-
-
-def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if text in line:
-            return
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited before {text!r}")
-    raise RuntimeError(f"no {text!r} within {timeout} s")
-
-
-def _spawn(args: list[str], port: int) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def in_process(seconds: float) -> dict:
@@ -134,11 +104,11 @@ def lockstep(seconds: float) -> dict:
     step_info(info).to_proto(reply.info)
     size = len(reply.SerializeToString())     # the raw echo answers with a reply of the same size
     raw_port, sim_port = free_port(), free_port()
-    raw = _spawn(["-c", RAW_SERVER, str(raw_port), str(size)], raw_port)
-    sim = _spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], sim_port)
+    raw = spawn(["-c", RAW_SERVER, str(raw_port), str(size)], raw_port)
+    sim = spawn(["-m", "services.sim", "--no-mirror", "--no-plan"], sim_port)
     try:
-        _wait_line(raw, "raw: ready")
-        _wait_line(sim, "sim: ready")
+        wait_line(raw, "raw: ready", 30.0)
+        wait_line(sim, "sim: ready", 30.0)
         with Bus.open("bench", make_config(raw_port)) as raw_bus, Bus.open("bench", make_config(sim_port)) as bus:
             request = tsc.SimStepRequest(action=[0.01] * 6, session="bench").SerializeToString()
             session = raw_bus.session
@@ -171,8 +141,7 @@ def lockstep(seconds: float) -> dict:
                 loops[label] = step
             rates = _interleaved(loops, seconds)
     finally:
-        _stop(raw)
-        _stop(sim)
+        stop(raw, sim, timeout=10.0)
     out = {"raw_get_per_s": rates["raw_get"], "raw_querier_per_s": rates["raw_querier"], "reply_bytes": size}
     for label in ("bhr", "planar"):
         out[label] = {"lockstep_per_s": rates[label], "ratio_to_raw_get": rates[label] / rates["raw_get"]}

@@ -117,9 +117,11 @@ class ContactCheck:
         return out
 
 
-def outside_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, slack: float) -> list[int]:
-    """Joints of q outside [lo, hi] by more than `slack` (rad)."""
-    return np.flatnonzero((q < lo - slack) | (q > hi + slack)).tolist()
+def beyond_limits(q: np.ndarray, robot: RobotConfig) -> np.ndarray:
+    """Where q (a pose, or points x joints) is past the robot's joint limits by more than one encoder
+    count: a point closer than that is on its limit, as the drive sees it (the learner's float32 env
+    lands plans 4e-7 rad past -5 deg; one count is 1.2e-5 rad)."""
+    return (q < robot.lo - robot.count_rad) | (q > robot.hi + robot.count_rad)
 
 
 @dataclass
@@ -139,15 +141,9 @@ class PlanGate:
         self.world = BHRWorld(world_config)
         self.contacts = ContactCheck(self.world.model)
         self.success = {**SUCCESS_DEFAULTS, **task.success}
-        self.lo = np.array([j.min_rad for j in robot.joints])
-        self.hi = np.array([j.max_rad for j in robot.joints])
-        self.vmax = np.array([j.max_vel for j in robot.joints])
-        self.amax = np.array([j.max_acc for j in robot.joints])
+        self.lo, self.hi, self.vmax, self.amax = robot.lo, robot.hi, robot.vmax, robot.amax
         self.follow_tolerance_rad = math.radians(FOLLOW_TOLERANCE_DEG)
-        self.last_follow_error_rad = 0.0
-        # A point less than one encoder count past a limit is on it, as the drive sees it (the
-        # learner's float32 env lands plans there, 4e-7 rad past -5 deg; one count is 1.2e-5 rad).
-        self.position_slack = 1.0 / robot.counts_per_rad
+        self.last_follow_error_rad = 0.0   # of the last verify: how far the drives would leave the plan
 
     def verify(self, traj: tsc.Trajectory) -> Verified:
         t0 = time.perf_counter()
@@ -156,7 +152,7 @@ class PlanGate:
                             wheel_target_rad=math.radians(float(self.task.target["wheel_deg"])))
         path = np.zeros((0, len(BHR_JOINTS)))
         try:
-            plan = validate_plan(traj, self.robot.joint_names, self.lo, self.hi)
+            plan = validate_plan(traj, self.robot.joint_names)
         except PlanRejected as e:
             self._add(v, "structure", [str(e)])
         else:
@@ -203,9 +199,9 @@ class PlanGate:
         return out
 
     def _joint_limits(self, q: np.ndarray, t: np.ndarray) -> list[str]:
-        out, slack = [], self.position_slack
+        out, beyond = [], beyond_limits(q, self.robot)
         for j, name in enumerate(BHR_JOINTS):
-            bad = np.flatnonzero((q[:, j] < self.lo[j] - slack) | (q[:, j] > self.hi[j] + slack))
+            bad = np.flatnonzero(beyond[:, j])
             if len(bad):
                 k = bad[np.argmax(np.abs(q[bad, j]))]
                 out.append(f"{name} at {math.degrees(q[k, j]):.2f} deg (t {t[k]:.3f} s), outside "
@@ -218,34 +214,38 @@ class PlanGate:
         500), the drives follow them through the actuator's own SetpointGuard, which keeps the
         limits and leaves the plan a little: that is played here too, and only a plan the drives
         would leave by more than `follow_tolerance_rad` is one they can't follow."""
+        self.last_follow_error_rad = 0.0
         dt = self.robot.cycle_s
         sp = resample(plan, np.zeros(len(BHR_JOINTS)), dt)
         if len(sp) < 3:
             return []
         vel = np.diff(sp, axis=0) / dt
         acc = np.diff(vel, axis=0) / dt
+        # (cycles, joints) over a limit; row k of vel is the step into set-point k + 1, of acc into k + 2
+        over_vel = np.abs(vel) > self.vmax * (1 + LIMIT_SLACK)
+        over_acc = np.abs(acc) > self.amax * (1 + LIMIT_SLACK)
         over = []
-        for what, val, lim, unit in (("velocity", vel, self.vmax, "deg/s"), ("acceleration", acc, self.amax, "deg/s^2")):
-            peak = np.abs(val).max(axis=0)
-            for j in np.flatnonzero(peak > lim * (1 + LIMIT_SLACK)):
+        for what, val, bad, lim, unit in (("velocity", vel, over_vel, self.vmax, "deg/s"),
+                                          ("acceleration", acc, over_acc, self.amax, "deg/s^2")):
+            for j in np.flatnonzero(bad.any(axis=0)):
                 k = int(np.abs(val[:, j]).argmax())
-                over.append((j, f"{BHR_JOINTS[j]} {what} {math.degrees(peak[j]):.1f} {unit} at t {k * dt:.3f} s, "
+                over.append((j, f"{BHR_JOINTS[j]} {what} {math.degrees(abs(val[k, j])):.1f} {unit} at t {k * dt:.3f} s, "
                                 f"the drive's limit is {math.degrees(lim[j]):g} {unit}"))
         if not over:
             return []   # within every limit: the guard passes such set-points through unchanged
-        off = self._followed_off(sp, vel, acc)
+        cycles = np.zeros(len(sp), dtype=bool)
+        cycles[1:] |= over_vel.any(axis=1)
+        cycles[2:] |= over_acc.any(axis=1)
+        off = self._followed_off(sp, cycles)
         self.last_follow_error_rad = float(off.max())
         return [f"{why}: the drives would leave the plan by {math.degrees(off[j]):.2f} deg "
                 f"(tolerance {math.degrees(self.follow_tolerance_rad):g} deg)"
                 for j, why in over if off[j] > self.follow_tolerance_rad]
 
-    def _followed_off(self, sp: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
+    def _followed_off(self, sp: np.ndarray, bad: np.ndarray) -> np.ndarray:
         """Per joint, how far the guard's set-points leave `sp`. The guard is played only around the
-        cycles that ask more than a limit (FOLLOW_WINDOW_S either side, merged): elsewhere it follows
-        exactly, so each window starts as if it had tracked the plan up to there."""
-        bad = np.zeros(len(sp), dtype=bool)
-        bad[1:] |= np.any(np.abs(vel) > self.vmax * (1 + LIMIT_SLACK), axis=1)
-        bad[2:] |= np.any(np.abs(acc) > self.amax * (1 + LIMIT_SLACK), axis=1)
+        cycles that ask more than a limit (`bad`, FOLLOW_WINDOW_S either side, merged): elsewhere it
+        follows exactly, so each window starts as if it had tracked the plan up to there."""
         w = int(FOLLOW_WINDOW_S / self.robot.cycle_s)
         near = np.convolve(bad, np.ones(2 * w + 1), "same") > 0
         off = np.zeros(sp.shape[1])

@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from twin.robot import TABLE3_LIMITS_DEG
 
 ROBOTS_DIR = Path(__file__).parent / "robots"
@@ -40,6 +42,28 @@ class RobotConfig:
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(j.name for j in self.joints)
+
+    # Per-joint limits as arrays in joint order (a fresh array each time: callers may scale them).
+    @property
+    def lo(self) -> np.ndarray:
+        return np.array([j.min_rad for j in self.joints])
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.array([j.max_rad for j in self.joints])
+
+    @property
+    def vmax(self) -> np.ndarray:
+        return np.array([j.max_vel for j in self.joints])
+
+    @property
+    def amax(self) -> np.ndarray:
+        return np.array([j.max_acc for j in self.joints])
+
+    @property
+    def count_rad(self) -> float:
+        """One encoder count: a position closer to a limit than this is on it, as the drive sees it."""
+        return 1.0 / self.counts_per_rad
 
     def to_counts(self, rad: float) -> int:
         return int(round(rad * self.counts_per_rad))

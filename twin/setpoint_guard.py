@@ -24,10 +24,7 @@ class SetpointGuard:
 
     def __init__(self, cfg: RobotConfig, position: np.ndarray):
         self.dt = cfg.cycle_s
-        self.lo = np.array([j.min_rad for j in cfg.joints])
-        self.hi = np.array([j.max_rad for j in cfg.joints])
-        self.vmax = np.array([j.max_vel for j in cfg.joints])
-        self.amax = np.array([j.max_acc for j in cfg.joints])
+        self.lo, self.hi, self.vmax, self.amax = cfg.lo, cfg.hi, cfg.vmax, cfg.amax
         self.clamped = 0          # cycles in which the desired pose was outside the limits
         self.limited = 0          # cycles in which velocity/acceleration limits changed the set-point
         self.reset(position)

@@ -15,12 +15,8 @@ def ramp(start: np.ndarray, goal: np.ndarray, cfg: RobotConfig) -> np.ndarray:
     Min-jerk peaks (twin.trajectory): v = 1.875 d/T, a = 5.7735 d/T^2; T is the longest any joint needs.
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
-    lo = np.array([j.min_rad for j in cfg.joints])
-    hi = np.array([j.max_rad for j in cfg.joints])
-    goal = np.clip(goal, lo, hi)
-    vmax = np.array([j.max_vel for j in cfg.joints])
-    amax = np.array([j.max_acc for j in cfg.joints])
+    goal = np.clip(goal, cfg.lo, cfg.hi)
     # 0.9: stay a little under the guard's limits so it passes the ramp through unchanged.
-    T = minimum_jerk_duration(goal - start, 0.9 * vmax, 0.9 * amax)
+    T = minimum_jerk_duration(goal - start, 0.9 * cfg.vmax, 0.9 * cfg.amax)
     n = max(1, int(np.ceil(T / cfg.cycle_s)))
     return start + np.outer(minimum_jerk(np.arange(1, n + 1) / n), goal - start)

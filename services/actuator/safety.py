@@ -17,13 +17,9 @@ __all__ = ["MAX_PLAN_DURATION_S", "MAX_PLAN_POINTS", "PlanRejected", "SetpointGu
            "validate_plan", "validate_sample"]
 
 
-def _limits(cfg: RobotConfig) -> tuple[list[float], list[float]]:
-    return [j.min_rad for j in cfg.joints], [j.max_rad for j in cfg.joints]
-
-
 def validate_plan(traj: tsc.Trajectory, cfg: RobotConfig) -> ValidPlan:
     """The house's one plan rule (twin.plan_check) against this robot config's joints and limits."""
-    return plan_check.validate_plan(traj, cfg.joint_names, *_limits(cfg))
+    return plan_check.validate_plan(traj, cfg.joint_names, cfg.lo, cfg.hi)
 
 
 def validate_sample(msg: JointStates, cfg: RobotConfig) -> dict[int, float]:

@@ -37,6 +37,7 @@ class Seen:
     episodes: int = 0
     last_episode: tsc.LearnerEpisode | None = None
     plan: tsc.Trajectory | None = None
+    plan_sha256: str = ""          # its digest, the name verdicts and the actuator's status give it
     plan_at: float = 0.0
     verdict: tsc.PlanVerdict | None = None
     watch: tsc.TwinWatch | None = None
@@ -71,10 +72,11 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
         seen.update(episodes=seen.episodes + 1, last_episode=m)
 
     bus.subscribe(topics.LEARNER_EPISODE, on_episode)
-    bus.subscribe(topics.PLAN_CANDIDATE, lambda m, _: seen.update(plan=m, plan_at=time.monotonic()))
+    bus.subscribe(topics.PLAN_CANDIDATE,
+                  lambda m, _: seen.update(plan=m, plan_sha256=plan_digest(m), plan_at=time.monotonic()))
 
     def on_verdict(m, _):
-        if seen.plan is not None and m.plan_sha256 == plan_digest(seen.plan):
+        if seen.plan is not None and m.plan_sha256 == seen.plan_sha256:
             seen.update(verdict=m)
 
     bus.subscribe(topics.PLAN_VERDICT, on_verdict)
@@ -83,7 +85,7 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
 
     def on_actuator(m, _):
         seen.update(actuator=m)
-        if m.mode == "done" and seen.plan is not None and m.plan_sha256 == plan_digest(seen.plan):
+        if m.mode == "done" and seen.plan is not None and m.plan_sha256 == seen.plan_sha256:
             seen.update(actuator_done=m)
 
     bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
@@ -175,7 +177,7 @@ def main(args: argparse.Namespace) -> int:
             if seen.last_episode is not None:
                 summary["last_episode_return"] = f"{seen.last_episode.episode_return:.2f}"
             summary["plan"] = f"{plan.name}: {len(plan.points)} points ({plan.path})"
-            digest = plan_digest(plan)
+            digest = seen.plan_sha256
             stage(f"candidate plan {plan.name!r} published: {len(plan.points)} points ({digest[:12]}); "
                   "the twin verifies it")
 

@@ -33,7 +33,7 @@ from twin.demo import Demo
 from twin.envs import BHR_ID, PLANAR_ID, BHRSteerEnv, PlanarTrackEnv, _config, is_twin_env
 from twin.robot import BHR_JOINTS
 from twin.plan_check import PlanRejected, validate_sample
-from twin.plan_gate import ContactCheck, PlanGate, Verified, outside_limits
+from twin.plan_gate import ContactCheck, PlanGate, Verified, beyond_limits
 from twin.robot_config import RobotConfig
 from twin.task import Task, TaskError
 
@@ -236,18 +236,14 @@ class Mirror:
         self.world = BHRWorld(_config(bhr_world.BHRConfig, task.world_config))
         self.world.reset()
         self.contacts = ContactCheck(self.world.model)
-        self.lo = np.array([j.min_rad for j in robot.joints])
-        self.hi = np.array([j.max_rad for j in robot.joints])
-        self.slack = 1.0 / robot.counts_per_rad   # one encoder count: on the limit, as the drive sees it
+        self.robot = robot
         self.q = np.zeros(6)
         self.index = {n: i for i, n in enumerate(BHR_JOINTS)}
         self.gate_pub = bus.publisher(topics.TWIN_GATE)
         self._lock = threading.Lock()
         self._dirty = True
         self._warned_at = 0.0
-        self.gate_open = True
-        self.gate_reason = ""
-        self._gate_what: tuple = ()
+        self._gate_what: tuple = ()   # what held the drives at the last sample (joints or contacts; () = nothing)
         self._gate_sent_at = 0.0
 
     def on_joints(self, msg, meta) -> None:
@@ -285,11 +281,11 @@ class Mirror:
 
     def _why_not(self, q: np.ndarray) -> tuple[tuple, str]:
         """Which joints or contacts keep this pose from the drives, and the words for it (empty: none)."""
-        out = outside_limits(q, self.lo, self.hi, self.slack)
+        out = np.flatnonzero(beyond_limits(q, self.robot)).tolist()
         if out:
+            lo, hi = self.robot.lo, self.robot.hi
             return tuple(out), "; ".join(f"{BHR_JOINTS[j]} at {math.degrees(q[j]):.1f} deg is outside "
-                                         f"[{math.degrees(self.lo[j]):g}, {math.degrees(self.hi[j]):g}] deg"
-                                         for j in out)
+                                         f"[{math.degrees(lo[j]):g}, {math.degrees(hi[j]):g}] deg" for j in out)
         touching = [(what, a, b) for what, a, b, _ in self.contacts.touching(self.world.data)]
         return tuple(touching), "; ".join(f"{what} {a} touches {b}" for what, a, b in touching)
 
@@ -303,7 +299,7 @@ class Mirror:
         if changed:
             self.bus.log(logging.WARNING if why else logging.INFO,
                          f"mirror: {'holding the drives: ' + why if why else 'poses pass the twin again'}")
-        self.gate_open, self.gate_reason, self._gate_sent_at = not why, why, now
+        self._gate_sent_at = now
         self.gate_pub.put(tsc.MirrorGate(open=not why, reason=why, rejected=self.counters["mirror_gated"]))
 
     def publish_if_dirty(self) -> None:
