@@ -1,4 +1,4 @@
-"""Textbook single-agent DDPG in plain torch (nn.Linear, torch.optim.Adam): the yardstick.
+"""Textbook single-agent DDPG (and DDPGfD's update) in plain torch (nn.Linear, torch.optim.Adam): the yardstick.
 
 Tests check the batched learner against it update by update; the bench times one of its updates
 as the "bare torch DDPG update of the same size". It is never used for training.
@@ -36,6 +36,32 @@ class PlainDDPG:
         critic_loss.backward()
         self.critic_opt.step()
         actor_loss = -self.q(self.critic, s, self.pi(self.actor, s)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        with torch.no_grad():
+            for net, tgt in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
+                for p, t in zip(net.parameters(), tgt.parameters()):
+                    t.lerp_(p, self.tau)
+        return critic_loss.item(), actor_loss.item()
+
+    def update_fd(self, batch: tuple, demo: tuple, bc_weight: float) -> tuple[float, float]:
+        """DDPGfD's update (Nair et al. 2018), written out: one minibatch of the ring buffer's and the
+        demo's transitions (each a tuple s, a, r, s2, done) for the critic and the Q term, plus the
+        Q-filtered behaviour-cloning loss on the demo rows, ||pi(s) - a||^2 in units of the bound."""
+        s, a, r, s2, done = (torch.cat([x, y]) for x, y in zip(batch, demo))
+        with torch.no_grad():
+            y = r + self.gamma * (1 - done) * self.q(self.critic_target, s2, self.pi(self.actor_target, s2))
+        critic_loss = (self.q(self.critic, s, a) - y).pow(2).mean()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        ds, da = demo[0], demo[1]
+        pi_d = self.pi(self.actor, ds)
+        with torch.no_grad():
+            keep = (self.q(self.critic, ds, da) > self.q(self.critic, ds, pi_d)).float()
+        bc = (keep * ((pi_d - da) / self.scale).pow(2).sum(dim=-1, keepdim=True)).mean()
+        actor_loss = -self.q(self.critic, s, self.pi(self.actor, s)).mean() + bc_weight * bc
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()

@@ -31,7 +31,7 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
     rows = list(csv.DictReader((out / "agents.csv").open()))
     summary = json.loads((out / "summary.json").read_text())
     # every method with a demo once per demo, the demo-free ones once; every seed in every cell
-    want = {(m, d, s) for m in compare.QUICK_METHODS for d in (compare.QUICK_DEMOS if compare.METHODS[m][1] != "task"
+    want = {(m, d, s) for m in compare.QUICK_METHODS for d in (compare.QUICK_DEMOS if compare.uses_demo(m)
                                                                  else [""]) for s in compare.QUICK["seeds"]}
     assert {(r["method"], r["demo"], int(r["seed"])) for r in rows} == want
     assert all(int(r["episodes"]) == compare.QUICK["episodes"] for r in rows)
@@ -60,7 +60,13 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
     assert paper["ours_pct"]["total reward"] == pytest.approx(pct_change(mean(tsc, "final_return"), mean(van, "final_return")))
     assert paper["ours_pct"]["steps"] == pytest.approx(
         pct_change(mean(tsc, "mean_steps_last_tenth"), mean(van, "mean_steps_last_tenth")))
+    # DDPGfD and BC pretraining are set against TSC on the same demo, seed by seed
+    pairs = {(c["a"], c["b"], c["demo"]) for c in summary["comparisons"]}
+    for other in ("ddpg+fd", "ddpg+bc", "ddpg+pbrs"):
+        assert {("ddpg+tsc", other, d) for d in compare.QUICK_DEMOS} <= pairs
+        assert {(other, "ddpg", d) for d in compare.QUICK_DEMOS} <= pairs
     report = (out / "report.md").read_text()
+    assert "Not tuned" in report
     assert "Beside the paper" in report and "| total reward | +18.74 % |" in report
     assert report.count("\n| ddpg+tsc | ") >= 2 and "Paired by seed" in report
     assert (out / summary["figure"]).stat().st_size > 1000
@@ -106,3 +112,28 @@ def test_the_committed_reference_report_regenerates_from_its_summary(tmp_path):
         data = json.loads(summary.read_text())
         assert len(data["seeds"]) >= 10 and data["table"] and data["comparisons"]
         assert (summary.parent / data["figure"]).exists() and (summary.parent / "agents.csv").exists()
+
+
+def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best_cell(tmp_path):
+    """--tune: each method trains on every cell of its grid (reward scale x its noise) on the tuning
+    seeds, and the comparison then runs it with the cell of the best mean task return."""
+    methods = ["ddpg", "ddpg+tsc", "ddpg+fd", "td3"]
+    args = compare.build_parser().parse_args(
+        ["--methods", *methods, "--demos", "oracle", "--seeds", "0", "1", "--episodes", "1", "--max-episode-steps", "20",
+         "--learning-starts", "10", "--bc-pretrain-steps", "10", "--tune", "--tune-seeds", "7", "8",
+         "--tune-episodes", "2", "--out", str(tmp_path)])
+    assert compare.main(args) == 0
+    rows = list(csv.DictReader((tmp_path / "agents.csv").open()))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    tuning = summary["tuning"]
+    assert set(tuning["methods"]) == set(methods) and tuning["seeds"] == [7, 8] and tuning["episodes"] == 2
+    for m, t in tuning["methods"].items():
+        assert [c["settings"] for c in t["cells"]] == compare.tune_cells(m) and len(t["cells"]) == 4
+        assert all(math.isfinite(c["task_return_mean"]) for c in t["cells"])
+        assert t["chosen"] == max(t["cells"], key=lambda c: c["task_return_mean"])["settings"]
+        (group,) = {r["group"] for r in rows if r["method"] == m}
+        assert all(f"{k}={v}" in group.split() for k, v in t["chosen"].items()), group
+    # the grids differ between cells, so the returns do (a grid that changed nothing would tie)
+    assert len({c["task_return_mean"] for c in tuning["methods"]["ddpg"]["cells"]}) == 4
+    report = (tmp_path / "report.md").read_text()
+    assert "The tuning budget" in report and report.count("**") == 2 * len(methods)

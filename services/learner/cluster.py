@@ -81,6 +81,8 @@ class Group:
     specs: list[AgentSpec]
     make_envs: Callable[[], list]                  # runs on the node: one env per spec, in order (picklable)
     finish: Callable[[Trainer], list] | None = None  # per-agent results after training; None: Trainer.evaluate
+    # with cfg.demo_learning: each agent's played demo (from_demo.py), on the node; None: the config's demo
+    make_demos: Callable[[], list] | None = None
 
 
 @dataclass
@@ -126,7 +128,8 @@ def train(group: Group, checkpoint: str, checkpoint_every_s: float, tell: Callab
     def on_episode(rec: EpisodeRecord) -> None:
         tell(("episode", group.index, rec, int(trainer.updates[rec.agent])))
 
-    trainer = Trainer(group.cfg, group.specs, group.make_envs(), on_episode=on_episode)
+    trainer = Trainer(group.cfg, group.specs, group.make_envs(), on_episode=on_episode,
+                      demos=group.make_demos() if group.make_demos else None)
     resumed = None
     if Path(checkpoint).exists():
         trainer.load(checkpoint)

@@ -5,12 +5,17 @@
     make compare ARGS="--quick"
     make compare ARGS="--quick --ray auto"                             # on a Ray cluster (cluster.py)
 
-Methods (`METHODS`: learner and reward), all on the exp2 twin with the same config (exp2.toml):
+Methods (`METHODS`: learner, reward, demo learning), all on the exp2 twin with one config (exp2.toml):
 
   ddpg, td3, sac              the task's own reward (eqs. 13-15): no demonstration
   ddpg+tsc, td3+tsc, sac+tsc  TSC: the demonstration's term r3 added (eq. 16), the paper's method
   ddpg+pbrs                   potential-based shaping with the TSC term as potential, F = γΦ(s') - Φ(s)
                               (Ng et al. 1999; twin.tsc.PotentialShaping): the same demo, policy-invariant
+  ddpg+fd                     DDPGfD-style (Nair et al. 2018): the demo played through the env as
+                              transitions in a memory of their own, joining every batch, plus a
+                              Q-filtered behaviour-cloning loss; the task's own reward (from_demo.py)
+  ddpg+bc                     behaviour-cloning pretraining on those transitions, then DDPG on the
+                              task's own reward (from_demo.py)
 
 Demonstrations (`--demos`): `oracle` (the shipped IK solution, twin/demos/steer_left_30.csv) and
 `shelf:<variant>`, a take of a twin.demo_variants motion through the real shelf path
@@ -28,9 +33,14 @@ final wheel error, l_l + l_r, task-only return (r1 + r2). Paired per seed: each 
 its learner without a demo, and TSC against PBRS, as the mean paired difference with a paired
 bootstrap 95% interval, and rliable's probability of improvement.
 
+The tuning budget (`--tune`): before the comparison, every method gets the same small grid, its
+reward scale x its exploration noise (`TUNE_GRID`: OU sigma for DDPG, the Gaussian std for TD3,
+the initial temperature for SAC), on seeds the comparison does not use (`--tune-seeds`) and the
+oracle demo, judged as the comparison judges (mean task return); each method then runs with its
+best cell, and report.md shows the whole grid. Without --tune every method gets exp2's settings.
+
 Writes <out>/: config.json, agents.csv (one row per agent), summary.json, report.md (the method x
-demo table, the paired comparisons) and tsc_benefit_vs_demo_error.png. Not tuned per method: every
-method gets exp2's reward scale and noise (the tuning budget the issue asks for is not spent yet).
+demo table, the paired comparisons, the tuning grid) and tsc_benefit_vs_demo_error.png.
 """
 from __future__ import annotations
 
@@ -48,23 +58,45 @@ import numpy as np
 
 from services.learner.cluster import add_ray_args
 from services.learner.config import add_config_args, config_from_args
+from services.learner.from_demo import demo_transitions
 from services.learner.stats import prob_improvement
 from services.learner.train import AgentSpec, Trainer, env_kwargs
 from twin.contract import step_info
 from twin.paths import RECORDINGS_DIR
 
 RUNS_DIR = RECORDINGS_DIR / "runs"
-# method -> (learner, reward): "task" (no demo), "tsc" (eq. 16 added), "pbrs" (Ng 1999 shaping)
-METHODS = {"ddpg": ("ddpg", "task"), "ddpg+tsc": ("ddpg", "tsc"), "ddpg+pbrs": ("ddpg", "pbrs"),
-           "td3": ("td3", "task"), "td3+tsc": ("td3", "tsc"), "sac": ("sac", "task"), "sac+tsc": ("sac", "tsc")}
+# method -> (learner, reward, demo learning). reward: "task" (eqs. 13-15 only), "tsc" (eq. 16 added),
+# "pbrs" (Ng 1999 shaping); demo learning (cfg.demo_learning, from_demo.py): "" none, "fd" DDPGfD, "bc".
+METHODS = {"ddpg": ("ddpg", "task", ""), "ddpg+tsc": ("ddpg", "tsc", ""), "ddpg+pbrs": ("ddpg", "pbrs", ""),
+           "ddpg+fd": ("ddpg", "task", "fd"), "ddpg+bc": ("ddpg", "task", "bc"),
+           "td3": ("td3", "task", ""), "td3+tsc": ("td3", "tsc", ""), "sac": ("sac", "task", ""),
+           "sac+tsc": ("sac", "tsc", "")}
+# The other ways of using the same demo, each set against TSC on the same learner (DDPG)
+DEMO_BASELINES = ("ddpg+pbrs", "ddpg+fd", "ddpg+bc")
 DEMOS = ("oracle", "shelf:oracle", "shelf:offset", "shelf:fast", "shelf:kinematics", "shelf:angle25")
 SUCCESS_HOLD_STEPS = 8          # 1 s at the 0.125 s control period
 # The full default: 10 seeds (paired statistics need them), 60 episodes each (success usually comes
 # within 30 with TSC); --episodes / --seeds override. QUICK: the machinery in about a minute.
 FULL = dict(episodes=60, seeds=list(range(10)))
-QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100)
-QUICK_METHODS = ("ddpg", "ddpg+tsc", "ddpg+pbrs", "td3+tsc", "sac+tsc")
+QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100, bc_pretrain_steps=200)
+QUICK_METHODS = ("ddpg", "ddpg+tsc", "ddpg+pbrs", "ddpg+fd", "ddpg+bc", "td3+tsc", "sac+tsc")
 QUICK_DEMOS = ("oracle", "shelf:offset")
+# The tuning budget: the same grid for every method, reward scale x the learner's own exploration knob
+NOISE_FIELD = {"ddpg": "ou_sigma", "td3": "exploration_std", "sac": "sac_alpha"}
+TUNE_GRID = {"reward_scale": (0.01, 0.1), "noise": {"ou_sigma": (0.1, 0.3), "exploration_std": (0.1, 0.3),
+                                                    "sac_alpha": (0.2, 1.0)}}
+TUNE_SEEDS = [100, 101, 102]
+
+
+def uses_demo(method: str) -> bool:
+    _, reward, learning = METHODS[method]
+    return reward != "task" or bool(learning)
+
+
+def tune_cells(method: str) -> list[dict]:
+    """The method's tuning grid: config overrides, one dict per cell."""
+    knob = NOISE_FIELD[METHODS[method][0]]
+    return [{"reward_scale": rs, knob: nz} for rs in TUNE_GRID["reward_scale"] for nz in TUNE_GRID["noise"][knob]]
 
 
 # ---- demonstrations --------------------------------------------------------------------------
@@ -106,14 +138,21 @@ def demo_errors(files: dict[str, Path | None]) -> dict[str, float]:
 
 # ---- agents and envs ---------------------------------------------------------------------------
 
-def plan_agents(methods: list[str], demos: list[str], seeds: list[int]) -> dict[str, list[dict]]:
-    """learner -> its agents: {method, reward, demo (None without), seed}, every seed with every cell."""
-    out: dict[str, list[dict]] = {}
+def plan_agents(methods: list[str], demos: list[str], seeds: list[int],
+                settings: dict[str, dict] | None = None) -> dict[str, dict]:
+    """Trainer groups: name -> {"overrides": config overrides, "agents": [{method, reward, demo (None
+    without), seed, settings}]}, every seed with every cell. Agents share a batched Trainer where their
+    config is the same: one learner, one demo learning, one tuned setting (`settings`: method -> overrides)."""
+    out: dict[str, dict] = {}
     for m in methods:
-        algo, reward = METHODS[m]
-        for demo in ([None] if reward == "task" else demos):
+        algo, reward, learning = METHODS[m]
+        tuned = (settings or {}).get(m, {})
+        over = {"algo": algo, "demo_learning": learning, **tuned}
+        name = " ".join([algo + (f"+{learning}" if learning else ""), *(f"{k}={v}" for k, v in sorted(tuned.items()))])
+        for demo in (demos if uses_demo(m) else [None]):
             for seed in seeds:
-                out.setdefault(algo, []).append({"method": m, "reward": reward, "demo": demo, "seed": seed})
+                g = out.setdefault(name, {"overrides": over, "agents": []})
+                g["agents"].append({"method": m, "reward": reward, "demo": demo, "seed": seed})
     return out
 
 
@@ -157,48 +196,95 @@ def judge(trainer: Trainer, cfg, agents: list[dict], seed_offset: int = 10_000_0
     return out
 
 
-def learner_group(algo: str, cfg, agents: list[dict], files: dict):
-    """One learner's agents as one batched Trainer's: its config, specs and a picklable env builder."""
-    cfg = cfg.replace(algo=algo)
+def learner_group(cfg, group: dict, files: dict):
+    """One group's agents as one batched Trainer's: its config, specs and picklable env and demo builders."""
+    cfg = cfg.replace(**group["overrides"])
+    agents = group["agents"]
     specs = [AgentSpec(seed=a["seed"], tsc=a["reward"] == "tsc", label=f"{a['method']}@{a['demo'] or '-'}",
                        actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
                        batch_size=cfg.batch_size) for a in agents]
-    return cfg, specs, partial(learner_envs, cfg, agents, files)
+    demos = partial(learner_demos, cfg, agents, files) if cfg.demo_learning else None
+    return cfg, specs, partial(learner_envs, cfg, agents, files), demos
 
 
 def learner_envs(cfg, agents: list[dict], files: dict) -> list[gym.Env]:
     return [make_env(cfg, a["reward"], files.get(a["demo"])) for a in agents]
 
 
-def train_learner(algo: str, cfg, agents: list[dict], files: dict, progress: bool) -> list[dict]:
-    """One batched Trainer for every agent of one learner; a row per agent."""
-    cfg, specs, envs = learner_group(algo, cfg, agents, files)
-    trainer = Trainer(cfg, specs, envs())
+def learner_demos(cfg, agents: list[dict], files: dict) -> list:
+    """fd / bc: each agent's demo played through an env like its own (the task's reward, ending on success)."""
+    return [demo_transitions(make_env(cfg, a["reward"], None), str(files[a["demo"]]), seed=20_000_000 + a["seed"])
+            for a in agents]
+
+
+def train_learner(name: str, cfg, group: dict, files: dict, progress: bool) -> list[dict]:
+    """One batched Trainer for every agent of one group; a row per agent."""
+    cfg, specs, envs, demos = learner_group(cfg, group, files)
+    trainer = Trainer(cfg, specs, envs(), demos=demos() if demos else None)
     t0 = time.perf_counter()
     trainer.run(progress=progress)
     wall = time.perf_counter() - t0
-    return agent_rows(algo, cfg, agents, trainer.records, judge(trainer, cfg, agents), wall)
+    return agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]), wall)
 
 
-def train_on_cluster(address: str, cfg, agents: dict[str, list[dict]], files: dict, out: Path,
+def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, out: Path,
                      progress: bool, checkpoint_s: float) -> list[dict]:
-    """Each learner's trainer as one Ray task (cluster.py): the rows train_learner would give."""
+    """Each group's trainer as one Ray task (cluster.py): the rows train_learner would give."""
     from services.learner import cluster
-    parts = {algo: learner_group(algo, cfg, mine, files) for algo, mine in agents.items()}
+    parts = {name: learner_group(cfg, g, files) for name, g in groups.items()}
     first = 0
-    groups = []
-    for k, (algo, (c, specs, envs)) in enumerate(parts.items()):
-        groups.append(cluster.Group(k, list(range(first, first + len(specs))), c, specs, envs,
-                                    finish=partial(judge, cfg=c, agents=agents[algo])))
+    tasks = []
+    for k, (name, (c, specs, envs, demos)) in enumerate(parts.items()):
+        tasks.append(cluster.Group(k, list(range(first, first + len(specs))), c, specs, envs,
+                                   finish=partial(judge, cfg=c, agents=groups[name]["agents"]), make_demos=demos))
         first += len(specs)
-    results = cluster.run_groups(address, lambda cpus: groups, out, progress=progress, checkpoint_every_s=checkpoint_s)
+    results = cluster.run_groups(address, lambda cpus: tasks, out, progress=progress, checkpoint_every_s=checkpoint_s)
     rows = []
-    for (algo, (c, _, _)), r in zip(parts.items(), results):
-        rows += agent_rows(algo, c, agents[algo], r.records, r.results, r.wall_s)
+    for (name, (c, _, _, _)), r in zip(parts.items(), results):
+        rows += agent_rows(name, c, groups[name]["agents"], r.records, r.results, r.wall_s)
     return rows
 
 
-def agent_rows(algo: str, cfg, agents: list[dict], records: list, judged: list[dict], wall: float) -> list[dict]:
+def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> list[dict]:
+    if args.ray:
+        return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s)
+    rows = []
+    for name, g in groups.items():
+        print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
+        rows += train_learner(name, cfg, g, files, args.progress)
+    return rows
+
+
+def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dict]:
+    """The tuning budget: every method on every cell of its grid (tune_cells), on the tuning seeds and
+    the oracle demo (else the first), judged by mean task return; method -> {cells, chosen}."""
+    demo = "oracle" if "oracle" in files else next(iter(files))
+    seeds = list(args.tune_seeds)
+    c = cfg.replace(episodes=args.tune_episodes or cfg.episodes)
+    groups: dict[str, dict] = {}
+    for m in methods:
+        for k, cell in enumerate(tune_cells(m)):
+            for name, g in plan_agents([m], [demo], seeds, {m: cell}).items():
+                for a in g["agents"]:
+                    a["cell"] = k
+                # methods of one learner with the same cell train in one batch (ddpg, +tsc, +pbrs)
+                groups.setdefault(name, {"overrides": g["overrides"], "agents": []})["agents"] += g["agents"]
+    print(f"compare: tuning {len(methods)} methods x {len(tune_cells(methods[0]))} cells x {len(seeds)} seeds "
+          f"x {c.episodes} episodes on {demo}", flush=True)
+    rows = train_all(args, c, groups, files, out / "tuning")
+    result = {}
+    for m in methods:
+        cells = []
+        for k, cell in enumerate(tune_cells(m)):
+            mine = [r for r in rows if r["method"] == m and r["cell"] == k]
+            cells.append({"settings": cell, "task_return_mean": float(np.mean([r["task_return"] for r in mine])),
+                          "success_rate": float(np.mean([r["success"] for r in mine]))})
+        best = max(cells, key=lambda x: x["task_return_mean"])
+        result[m] = {"cells": cells, "chosen": best["settings"]}
+    return {"demo": demo, "seeds": seeds, "episodes": c.episodes, "methods": result}
+
+
+def agent_rows(group: str, cfg, agents: list[dict], records: list, judged: list[dict], wall: float) -> list[dict]:
     """A row per agent from its training records (numbered as `agents`) and its judged rollout."""
     rows = []
     for i, a in enumerate(agents):
@@ -207,7 +293,7 @@ def agent_rows(algo: str, cfg, agents: list[dict], records: list, judged: list[d
         limit = cfg.max_episode_steps or 200
         first = next((r for r in mine if r.steps < limit), None)
         last = mine[-max(1, len(mine) // 10):]   # the paper's "final" figures: the last tenth of training
-        rows.append({**a, "demo": a["demo"] or "", "algo": algo, "episodes": len(mine),
+        rows.append({**a, "demo": a["demo"] or "", "algo": cfg.algo, "group": group, "episodes": len(mine),
                      # each method's own reward (what the paper's percentages compare) and its schedule's length
                      "final_return": float(np.mean([r.episode_return for r in last])),
                      "final_mean_reward": float(np.mean([r.mean_reward for r in last])),
@@ -225,8 +311,7 @@ def paired(rows: list[dict], a: str, b: str, demo: str, key: str, seed: int = 0)
     """Method a against b on one demo (b may be demo-free), paired by seed: mean of a - b per seed,
     a paired bootstrap 95% interval, and P(a > b) (rliable) of the per-seed values."""
     def by_seed(method):
-        uses_demo = METHODS[method][1] != "task"
-        return {r["seed"]: r[key] for r in rows if r["method"] == method and (r["demo"] == demo or not uses_demo)}
+        return {r["seed"]: r[key] for r in rows if r["method"] == method and (r["demo"] == demo or not uses_demo(method))}
     xa, xb = by_seed(a), by_seed(b)
     seeds = sorted(set(xa) & set(xb))
     if len(seeds) < 2:
@@ -241,15 +326,17 @@ def paired(rows: list[dict], a: str, b: str, demo: str, key: str, seed: int = 0)
 
 
 def comparisons(rows: list[dict], methods: list[str], demos: list[str]) -> list[dict]:
-    """Each demo method against its learner without a demo; TSC against PBRS (DDPG)."""
+    """Each demo method against its learner without a demo; TSC against each other way of using the
+    demo (DDPG: PBRS, DDPGfD, BC pretraining)."""
     out = []
     for demo in demos:
         for m in methods:
-            algo, reward = METHODS[m]
-            if reward != "task" and algo in methods:
+            algo = METHODS[m][0]
+            if uses_demo(m) and algo in methods:
                 out.append(paired(rows, m, algo, demo, "task_return"))
-        if "ddpg+tsc" in methods and "ddpg+pbrs" in methods:
-            out.append(paired(rows, "ddpg+tsc", "ddpg+pbrs", demo, "task_return"))
+        for other in DEMO_BASELINES:
+            if "ddpg+tsc" in methods and other in methods:
+                out.append(paired(rows, "ddpg+tsc", other, demo, "task_return"))
     return [c for c in out if c is not None]
 
 
@@ -257,7 +344,7 @@ def table(rows: list[dict], methods: list[str], demos: list[str]) -> list[dict]:
     """One cell per (method, demo): success rate, first success, final wheel error, palms, task return."""
     cells = []
     for m in methods:
-        for demo in (["-"] if METHODS[m][1] == "task" else demos):
+        for demo in (demos if uses_demo(m) else ["-"]):
             mine = [r for r in rows if r["method"] == m and (r["demo"] or "-") == demo]
             if not mine:
                 continue
@@ -314,6 +401,21 @@ def report(summary: dict) -> str:
                   "| figure | paper | ours |", "|---|---|---|"]
         for k, v in paper["paper_pct"].items():
             lines.append(f"| {k} | {v:+.2f} % | {paper['ours_pct'][k]:+.2f} % |")
+    tuning = summary.get("tuning")
+    if tuning:
+        lines += ["", f"The tuning budget: every method got the same grid (reward scale x its exploration noise), "
+                      f"seeds {tuning['seeds']}, {tuning['episodes']} episodes, the {tuning['demo']} demo, "
+                      f"mean task return; each method ran above with its cell in bold.", "",
+                  "| method | " + " | ".join(f"cell {k + 1}" for k in range(len(next(iter(tuning['methods'].values()))['cells'])))
+                  + " |", "|---|" + "---|" * len(next(iter(tuning['methods'].values()))['cells'])]
+        for m, t in tuning["methods"].items():
+            cells = []
+            for c in t["cells"]:
+                text = ", ".join(f"{k} {v}" for k, v in c["settings"].items()) + f": {c['task_return_mean']:.0f}"
+                cells.append(f"**{text}**" if c["settings"] == t["chosen"] else text)
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    else:
+        lines += ["", "Not tuned: every method ran with exp2's reward scale and noise."]
     if summary.get("figure"):
         lines += ["", f"![TSC's benefit against the demonstration's error]({summary['figure']})"]
     return "\n".join(lines) + "\n"
@@ -364,19 +466,15 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     files = demo_files(demos, Path(args.takes) if args.takes else out / "takes")
     errors = demo_errors(files)
-    agents = plan_agents(methods, demos, list(cfg.seeds))
+    tuning = tune(args, cfg, methods, files, out) if args.tune else None
+    settings = {m: t["chosen"] for m, t in tuning["methods"].items()} if tuning else {}
+    groups = plan_agents(methods, demos, list(cfg.seeds), settings)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "methods": methods, "demos": demos,
-                                                 "success_hold_steps": SUCCESS_HOLD_STEPS, "agents": agents,
+                                                 "success_hold_steps": SUCCESS_HOLD_STEPS, "groups": groups,
                                                  "demo_files": {k: str(v) for k, v in files.items()},
                                                  "argv": sys.argv}, indent=1, default=str))
     t0 = time.perf_counter()
-    rows = []
-    if args.ray:
-        rows = train_on_cluster(args.ray, cfg, agents, files, out, args.progress, args.ray_checkpoint_s)
-    else:
-        for algo, mine in agents.items():
-            print(f"compare: {algo}: {len(mine)} agents", flush=True)
-            rows += train_learner(algo, cfg, mine, files, args.progress)
+    rows = train_all(args, cfg, groups, files, out)
     wall = time.perf_counter() - t0
     with (out / "agents.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -385,7 +483,7 @@ def main(args: argparse.Namespace) -> int:
     summary = {"episodes": cfg.episodes, "seeds": list(cfg.seeds), "agents": len(rows), "wall_s": wall,
                "methods": methods, "demos": demos, "demo_error_deg": {**errors, "-": math.nan},
                "table": table(rows, methods, demos), "comparisons": comparisons(rows, methods, demos),
-               "paper": beside_the_paper(rows)}
+               "paper": beside_the_paper(rows), "tuning": tuning}
     summary["figure"] = plot_benefit(summary, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "report.md").write_text(report(summary))
@@ -403,6 +501,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", help="run folder (default recordings/runs/compare-<UTC stamp>)")
     ap.add_argument("--report-only", action="store_true", help="rewrite <out>/report.md from its summary.json")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False, help="progress bar")
+    ap.add_argument("--tune", action="store_true", help="spend the tuning budget first (TUNE_GRID on --tune-seeds), "
+                                                        "then run each method with its best cell")
+    ap.add_argument("--tune-seeds", type=int, nargs="+", default=TUNE_SEEDS, help="seeds of the tuning runs "
+                    "(default %(default)s: none the comparison uses)")
+    ap.add_argument("--tune-episodes", type=int, help="episodes of each tuning run (default: --episodes)")
     add_ray_args(ap, groups=False)      # on a cluster, each learner's trainer is one group
     add_config_args(ap, default_config="exp2")
     return ap

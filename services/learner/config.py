@@ -97,6 +97,14 @@ class LearnerConfig:
     sac_alpha: float = _f(1.0, "sac: entropy temperature alpha at the start (fixed there if sac_autotune is false)")
     sac_autotune: bool = _f(True, "sac: tune alpha towards the target entropy -act_dim (Haarnoja et al. 2018b, "
                                   "section 5)")
+    demo_learning: str = _f("", "learn from the demonstration besides (or instead of) TSC's reward: fd (DDPGfD-style: "
+                                "the demo's transitions in a memory of their own, joining every batch, plus a "
+                                "Q-filtered behaviour-cloning loss) or bc (behaviour-cloning pretraining, then the "
+                                "learner as usual); ddpg only, see from_demo.py", choices=("", "fd", "bc"))
+    demo_batch_size: int = _f(8, "fd: demo transitions drawn into every update, on top of batch_size")
+    bc_weight: float = _f(1.0, "fd: weight of the Q-filtered behaviour-cloning loss (per demo row, ||pi(s) - a||^2 "
+                               "in units of the action bound)")
+    bc_pretrain_steps: int = _f(2000, "bc: actor Adam steps on the demo's actions before the first env step")
     seeds: list = _f([0], "one agent per seed (all trained at once, batched)")
     torch_threads: int = _f(1, "torch intra-op threads (1 is fastest for these small MLPs)")
     device: str = _f("cpu", "where the learner's tensors live (weights, targets, Adam moments, replay memory, "
@@ -110,6 +118,9 @@ class LearnerConfig:
         if (kind == "policy") != (self.algo == "sac"):
             raise ValueError(f"exploration {kind!r} does not go with algo {self.algo!r}: sac explores by sampling "
                              f"its policy ('policy'), ddpg and td3 add noise ('ou' or 'gaussian')")
+        if self.demo_learning and self.algo != "ddpg":
+            raise ValueError(f"demo_learning {self.demo_learning!r} is built for ddpg (DDPGfD, BC then DDPG), "
+                             f"not {self.algo}")
         # Only the form here: whether this machine has the device is resolve_device's business, so a
         # config (or checkpoint) written on a GPU machine still reads on another.
         if not re.fullmatch(r"cpu|auto|cuda(:\d+)?", self.device):

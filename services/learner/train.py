@@ -27,6 +27,8 @@ import torch
 
 from services.learner.config import EXPLORATION, LearnerConfig, resolve_device
 from services.learner.ddpg import AgentParams, BatchedDDPG, GaussianNoise, OUNoise, Replay, agent_streams
+from services.learner.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
+                                        demo_transitions, pretrain_bc)
 from services.learner.sac import BatchedSAC
 from services.learner.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo
@@ -117,7 +119,16 @@ def make_learner(cfg: LearnerConfig, obs_dim: int, act_dim: int, low: np.ndarray
     if cfg.algo == "sac":
         return BatchedSAC(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, alpha=cfg.sac_alpha,
                           autotune=cfg.sac_autotune, device=device)
+    if cfg.demo_learning == "fd":
+        return BatchedDDPGfD(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, device=device, bc_weight=cfg.bc_weight)
     return BatchedDDPG(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, device=device)
+
+
+def config_demo(cfg: LearnerConfig):
+    """The demonstration a config names: cfg.demo, else its task's own (what the TSC reward would use)."""
+    from twin.envs import default_demo
+    from twin.task import load_task
+    return cfg.demo or default_demo(load_task(cfg.task))
 
 
 @dataclass
@@ -220,7 +231,9 @@ class Trainer:
     def __init__(self, cfg: LearnerConfig, specs: list[AgentSpec], envs: list[gym.Env],
                  on_step: Callable[[int, int, float, dict, float, float], None] | None = None,
                  on_episode: Callable[[EpisodeRecord], None] | None = None,
-                 step_every: int = 20):
+                 step_every: int = 20, demos: list[DemoTransitions | None] | None = None):
+        """demos: with cfg.demo_learning, each agent's played demonstration (None: that agent has none);
+        left out, every agent's demo is config_demo(cfg) played through its own env."""
         if len(specs) != len(envs):
             raise ValueError(f"{len(specs)} agents but {len(envs)} envs")
         torch.set_num_threads(cfg.torch_threads)
@@ -246,6 +259,16 @@ class Trainer:
         self.device = self.agent.device
         self.replay = Replay([s[1] for s in streams], cfg.memory_capacity, obs_dim, act_dim, self.device)
         self.batch_sizes = hp.batch_size
+        # from_demo.py: the demo memory (fd: joins every update; bc: the pretraining's data)
+        self.demos: DemoReplay | None = None
+        self.bc_done = False
+        if cfg.demo_learning:
+            if demos is None:
+                demos = [demo_transitions(e, config_demo(cfg), seed=20_000_000 + s.seed) for e, s in zip(envs, specs)]
+            if len(demos) != n:
+                raise ValueError(f"{n} agents but {len(demos)} demos")
+            self.demos = DemoReplay([agent_demo_rng(s.seed) for s in specs], demos, cfg.reward_scale,
+                                    obs_dim, act_dim, self.device)
         self.episode = np.zeros(n, dtype=np.int64)
         self.total_steps = np.zeros(n, dtype=np.int64)
         self.updates = np.zeros(n, dtype=np.int64)
@@ -264,7 +287,8 @@ class Trainer:
                            "rngs": [r.bit_generator.state for r in self.noise.rngs]},
                  "episode": self.episode, "total_steps": self.total_steps, "updates": self.updates,
                  "records": [asdict(r) for r in self.records], "global_step": self.global_step,
-                 "wall_s": self.wall_s, "finished_wall_s": self.finished_wall_s}
+                 "wall_s": self.wall_s, "finished_wall_s": self.finished_wall_s, "bc_done": self.bc_done,
+                 "demos": None if self.demos is None else self.demos.state_dict()}
         tmp = path.with_suffix(path.suffix + ".tmp")
         torch.save(state, tmp)
         tmp.replace(path)
@@ -289,6 +313,9 @@ class Trainer:
         self.records = [EpisodeRecord(**d) for d in s["records"]]
         self.global_step, self.wall_s = s["global_step"], s["wall_s"]
         self.finished_wall_s[:] = s["finished_wall_s"]
+        self.bc_done = s.get("bc_done", False)
+        if self.demos is not None and s.get("demos"):
+            self.demos.load_state_dict(s["demos"])
 
     # ---- training ------------------------------------------------------------------------
     def run(self, progress: bool = False, checkpoint: Path | str | None = None,
@@ -307,6 +334,9 @@ class Trainer:
             # Episode e of an agent is seeded seed*100003+e, so a resumed run resets alike.
             obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
             ep_start[i] = time.perf_counter()
+        if cfg.demo_learning == "bc" and not self.bc_done:
+            pretrain_bc(self.agent, self.demos, cfg.bc_pretrain_steps, cfg.batch_size)
+            self.bc_done = True
         bar = Progress(self, progress_every_s) if progress else None
         last_ckpt = time.perf_counter()
         closs = aloss = np.zeros(n)
@@ -334,7 +364,11 @@ class Trainer:
             self.global_step += 1
             ready = active & (self.total_steps >= cfg.learning_starts) & (self.replay.size >= 1)
             if ready.any():
-                closs, aloss = self.agent.update(self.replay.sample(self.batch_sizes, ready), ready)
+                batch = self.replay.sample(self.batch_sizes, ready)
+                if cfg.demo_learning == "fd":
+                    closs, aloss = self.agent.update(batch, ready, demo=self.demos.sample(cfg.demo_batch_size, ready))
+                else:
+                    closs, aloss = self.agent.update(batch, ready)
                 self.updates[ready] += 1
             obs = next_obs
             if self.on_step is not None and self.global_step % self.step_every == 0:
