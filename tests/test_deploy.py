@@ -96,6 +96,8 @@ def rpdo_targets(mcap: Path) -> list[tuple[float, int, int]]:
     return out
 
 
+# The whole three-host flow takes ~95 s, a tenth of `make test`: it runs in `make soak` (CI runs both),
+# beside the link faults that reuse its lab.
 @pytest.fixture(scope="module")
 def lab_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lab")
@@ -143,6 +145,7 @@ def lab_run(tmp_path_factory):
     return facts
 
 
+@pytest.mark.soak
 def test_the_whole_flow_runs_across_the_hosts(lab_run):
     runs = lab_run["runs"]
     assert lab_run["rc"] == {"shelf-pc": 0, "trainer": 0, "robot": 0}, {h: r.log[-3000:] for h, r in runs.items()}
@@ -154,6 +157,7 @@ def test_the_whole_flow_runs_across_the_hosts(lab_run):
     assert "mutual TLS" in robot and "learner: waiting for demonstrations" in runs["trainer"].log
 
 
+@pytest.mark.soak
 def test_the_intruder_moves_nothing_and_is_seen(lab_run):
     by = {c["client"]: c for c in lab_run["drill"]}
     nocert, foreign, valid = by["no certificate"], by["another CA's 'learner'"], by["our CA's 'viewer'"]
@@ -198,6 +202,7 @@ def test_the_intruder_moves_nothing_and_is_seen(lab_run):
     assert "zenoh_link_tls::unicast" in robot
 
 
+@pytest.mark.soak
 def test_the_lab_leaves_nothing_behind(lab_run):
     left = [ns for ns in lab_run["lab_namespaces"] if ns in lab_run["netns_after"]]
     assert not left, left

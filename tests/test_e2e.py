@@ -158,7 +158,7 @@ def test_training_happened_and_the_plan_beats_the_untrained_actor(up_run):
     from services.learner.config import LearnerConfig
     from services.learner.train import AgentSpec, Trainer, make_env
     s, run_dir = learner_summary(up_run)
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
     cfg = LearnerConfig(**ckpt["cfg"])
     best = s["best_agent"]
     # Updates happened: one per env step from learning_starts on, for the whole budget.

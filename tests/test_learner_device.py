@@ -56,6 +56,13 @@ def test_device_field_parses_and_resolves():
     for bad in ("gpu", "cuda:", "cuda:x", "CPU", ""):
         with pytest.raises(ValueError, match="cpu, cuda, cuda:N or auto"):
             load_config("pendulum", device=bad)
+    # on a command line, a misspelt device (or any config that can't stand) is one line and exit 2
+    for argv in (["--device", "gpu"], ["--algo", "td3", "--demo-learning", "fd"], ["--config", "nonesuch"]):
+        p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", *argv,
+                            "--out", str(ROOT / "recordings" / "runs" / "never")], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, (argv, p.stderr)
+        assert p.stderr.startswith("learner: "), p.stderr
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto") == (torch.device("cuda", torch.cuda.current_device()) if HAS_CUDA
                                       else torch.device("cpu"))

@@ -46,7 +46,7 @@ def steer_demo(name: str) -> Demo:
 
 
 def checkpoint(run_dir: Path) -> dict:
-    return torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    return torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
 
 
 def trainer_from_checkpoint(ck: dict, **cfg_changes) -> Trainer:
@@ -163,6 +163,25 @@ def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_pa
         assert torch.equal(straight.replay.state_dict()[k], resumed["replay"][k])
     assert [r.episode_return for r in straight.records] == [r["episode_return"] for r in resumed["records"]]
     assert [r.bit_generator.state for r in straight.noise.rngs] == resumed["noise"]["rngs"]
+
+
+def test_service_learns_from_the_demo_it_was_given_with_ddpgfd(start_service, tmp_path):
+    """--demo-learning fd: the demo the service got (here --demo-file) is played into the demo memory,
+    and every update after learning_starts drew from it (its stream moved by exactly that many draws)."""
+    from services.learner.from_demo import agent_demo_rng
+    demo_file = steer_demo("fd_take").save(tmp_path / "fd_take.demo.pb")
+    runs = tmp_path / "runs"
+    svc = start_service("services.learner", "--demo-file", str(demo_file), "--once", "--max-episode-steps", "40",
+                        "--learning-starts", "20", "--hidden", "32", "--no-progress", "--budget-steps", "80",
+                        "--demo-learning", "fd", "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs))
+    svc.wait_for_output("learner: plan published fd_take", timeout=SLOW)
+    assert svc.proc.wait(timeout=60) == 0
+    ckpt = checkpoint(runs / "fd_take")
+    assert ckpt["cfg"]["demo_learning"] == "fd" and ckpt["updates"].tolist() == [61]
+    rng = agent_demo_rng(ckpt["specs"][0]["seed"])
+    for _ in range(61):
+        rng.integers(0, 40, size=8)          # the demo is one episode of 40 steps; 8 draws per update
+    assert ckpt["demos"]["rngs"][0] == rng.bit_generator.state
 
 
 @pytest.mark.timeout(600)

@@ -1,4 +1,5 @@
-"""Learner service: a demonstration arrives on tsc/demo/*, DDPG+TSC trains on it, a plan goes out.
+"""Learner service: a demonstration arrives on tsc/demo/*, a learner trains on it, a plan goes out
+(DDPG+TSC by default; --algo, --tsc and --demo-learning pick another).
 
     python -m services.learner                          # wait for demos, one plan per demo
     python -m services.learner --once --budget-steps 4000 --remote-sim
@@ -35,6 +36,7 @@ from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.learner.config import LearnerConfig, add_config_args, config_from_args as learner_config
+from services.learner.from_demo import demo_transitions
 from services.learner.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin.demo import Demo, load as load_demo
 from twin import robot_config
@@ -141,7 +143,11 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
         msg.reward_terms.update(rec.reward_terms)
         ep_pub.put(msg)
 
-    trainer = Trainer(cfg, specs, envs, on_step=on_step, on_episode=on_episode, step_every=args.step_every)
+    demos = None
+    if cfg.demo_learning:    # from_demo.py: the demo that arrived, played through a local twin like the agents'
+        demos = [demo_transitions(make_env(cfg, True, None, demo), demo, seed=20_000_000 + s.seed) for s in specs]
+    trainer = Trainer(cfg, specs, envs, on_step=on_step, on_episode=on_episode, step_every=args.step_every,
+                      demos=demos)
     # The untrained actors (the weights every seed starts from), rolled out before any checkpoint is
     # loaded: the baseline the plan must beat. Rollouts reset the envs with their own seeds and touch
     # no learning state, so training afterwards is what it would be without them.

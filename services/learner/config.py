@@ -187,13 +187,15 @@ def add_config_args(parser: argparse.ArgumentParser, default_config: str = "exp2
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> LearnerConfig:
-    """The config of a command line; a --device this machine lacks ends the command with one line, exit 2."""
+    """The config of a command line. One that can't stand (a misspelt --device, td3 with ddpg's OU
+    noise, --demo-learning for sac) or a --device this machine lacks ends the command with one line,
+    exit 2, as argparse's own refusals do."""
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(LearnerConfig)}
     given.update({k: v for k, v in overrides.items() if v is not None})
-    cfg = load_config(args.config, **given)
     try:
+        cfg = load_config(args.config, **given)
         resolve_device(cfg.device)
-    except DeviceUnavailable as e:
+    except (ValueError, FileNotFoundError) as e:       # DeviceUnavailable is a ValueError
         print(f"learner: {e}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
     return cfg
