@@ -261,6 +261,33 @@ class TypedPublisher:
         self._pub.undeclare()
 
 
+class RawDrain:
+    """Raw samples of several key expressions, queued by zenoh's threads in FIFO handlers (which
+    enqueue without taking the GIL) and taken by the caller's own loop between its other duties:
+    the recorder's and the Foxglove bridge's way in, which want bytes and attachments as they came,
+    not decoded messages. A full FIFO makes reliable BLOCK publishers wait instead of losing data."""
+
+    def __init__(self, session: zenoh.Session, keyexprs: list[str], capacity: int):
+        self.subs = [session.declare_subscriber(k, zenoh.handlers.FifoChannel(capacity)) for k in keyexprs]
+
+    def take(self, handle: Callable[[str, bytes, "zenoh.ZBytes | None", int], None], limit: int = 10000) -> int:
+        """handle(key, payload, attachment, receive time ns) for up to `limit` queued samples, each
+        FIFO in turn; returns how many (0: nothing was waiting, the caller may sleep)."""
+        got = 0
+        for sub in self.subs:
+            while got < limit:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                got += 1
+                handle(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment, time.time_ns())
+        return got
+
+    def undeclare(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+
+
 class Bus:
     """One Zenoh session of one service, typed through schemas.topics."""
 
@@ -314,6 +341,10 @@ class Bus:
         return self.publisher(key).put(msg, stamp_ns)
 
     # subscribing
+    def raw_drain(self, keyexprs: list[str], capacity: int) -> RawDrain:
+        """Untyped samples of `keyexprs` for the caller's own loop to take (RawDrain.take)."""
+        return RawDrain(self.session, keyexprs, capacity)
+
     def subscribe(self, keyexpr: str, callback: Callable[[Message, Meta], None],
                   queue: int = SUBSCRIBER_QUEUE) -> zenoh.Subscriber:
         """Typed subscription: callback(msg, meta), in order, from the subscription's own thread.

@@ -3,8 +3,6 @@ DDPGfD's update against a textbook one, the Q-filter, BC pretraining, and a Trai
 bit for bit with a demo memory."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -12,10 +10,8 @@ import torch
 from bench.reference_ddpg import PlainDDPG
 from services.learner.config import load_config
 from services.learner.ddpg import AgentParams, Batch, BatchedDDPG
-from services.learner.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, demo_transitions, joined,
-                                        pretrain_bc)
+from services.learner.from_demo import BatchedDDPGfD, DemoReplay, demo_transitions, joined, pretrain_bc
 from services.learner.train import Trainer, agent_specs, config_demo, make_env
-from twin.contract import step_info
 from twin.tsc import resolve_demo
 
 torch.set_num_threads(1)

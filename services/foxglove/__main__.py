@@ -31,7 +31,6 @@ import threading
 import time
 from collections import Counter
 
-import zenoh
 from google.protobuf.message import DecodeError
 
 from schemas import topics
@@ -145,28 +144,20 @@ def main(args: argparse.Namespace) -> int:
         with Bus.open("foxglove", zconf) as bus:
             stop = bus.install_signal_handlers()
             bridge = Bridge(bus)
-            subs = [bus.session.declare_subscriber(k, zenoh.handlers.FifoChannel(QUEUE)) for k in args.keys]
+            drain = bus.raw_drain(args.keys, QUEUE)
             status_pub = bus.publisher(topics.FOXGLOVE_STATUS)
             print(f"foxglove: serving the bus on {url}", flush=True)
             status_pub.put(bridge.status(clients, url))
             last_status = time.monotonic()
             while not stop.is_set():
-                got = 0
-                for sub in subs:
-                    while got < 10000:
-                        sample = sub.try_recv()
-                        if sample is None:
-                            break
-                        got += 1
-                        bridge.take(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment, time.time_ns())
+                got = drain.take(bridge.take)
                 now = time.monotonic()
                 if now - last_status >= args.status_period:
                     last_status = now
                     status_pub.put(bridge.status(clients, url))
                 if got == 0:
                     time.sleep(0.002)
-            for sub in subs:
-                sub.undeclare()
+            drain.undeclare()
     finally:
         server.stop()
     print(f"foxglove: forwarded {sum(bridge.forwarded.values())} messages on {len(bridge.channels)} channels to "

@@ -186,25 +186,19 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
         stop = bus.install_signal_handlers()
         if EARLY_STOP.is_set():
             stop.set()
-        # FIFO handlers: zenoh's threads enqueue without taking the GIL; this thread drains them.
-        # When a FIFO is full, reliable BLOCK publishers wait instead of losing data.
-        subs = [bus.session.declare_subscriber(k, zenoh.handlers.FifoChannel(cfg.queue_capacity)) for k in cfg.topics]
+        drain = bus.raw_drain(cfg.topics, cfg.queue_capacity)
         excluded = [zenoh.KeyExpr(e) for e in cfg.exclude]
+
+        def write(key: str, payload: bytes, attachment, t_ns: int) -> None:
+            if excluded and any(e.includes(zenoh.KeyExpr(key)) for e in excluded):
+                return
+            sink.write(key, payload, attachment, t_ns)
+
         status_pub = bus.publisher(topics.RECORDER_STATUS)
         last_flush = last_status = time.monotonic()
         print(f"recorder: recording {', '.join(cfg.topics)} to {sink.files[-1]}", flush=True)
         while True:
-            got = 0
-            for sub in subs:
-                while got < 10000:
-                    sample = sub.try_recv()
-                    if sample is None:
-                        break
-                    got += 1
-                    key = str(sample.key_expr)
-                    if excluded and any(e.includes(zenoh.KeyExpr(key)) for e in excluded):
-                        continue
-                    sink.write(key, sample.payload.to_bytes(), sample.attachment, time.time_ns())
+            got = drain.take(write)
             now = time.monotonic()
             if now - last_flush >= cfg.flush_interval_s:
                 sink.flush()
@@ -222,8 +216,7 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
                 break
             if got == 0:
                 time.sleep(0.002)
-        for sub in subs:
-            sub.undeclare()
+        drain.undeclare()
 
 
 def build_parser() -> argparse.ArgumentParser:
