@@ -4,7 +4,9 @@
 
 Baselines are measured in the same process: the update cost is a ratio to a textbook
 nn.Linear + torch.optim.Adam DDPG update of the same size (bench/reference_ddpg.py); the
-batched throughput is a ratio to one agent in the same loop. Whole `make exp1` / `make exp2`
+batched throughput is a ratio to one agent in the same loop, both with each agent's env stepped
+in turn and with all agents' twins in one call (cfg.vec_env, twin.vec_bhr; on 1 and 2 threads),
+and the env part is also timed alone, per agent-step, each way. Whole `make exp1` / `make exp2`
 times are read from the newest full runs' summary.json under recordings/runs/ (not rerun here).
 
     LEARNER_DEVICE=cuda python -m bench learner    # the same figures with the learner on a GPU
@@ -26,6 +28,7 @@ from services.learner.ddpg import AgentParams, BatchedDDPG, Replay
 from bench.reference_ddpg import PlainDDPG
 from services.learner.train import Trainer, agent_specs, make_env
 from twin.paths import RECORDINGS_DIR
+from twin.vec_bhr import VecBHR
 
 DEVICE = os.environ.get("LEARNER_DEVICE", "cpu")
 
@@ -63,15 +66,39 @@ def update_cost(cfg, n_updates: int) -> dict:
     return {"ours_s": ours, "bare_torch_s": bare, "ratio": ours / bare}
 
 
-def throughput(cfg, n_agents: int, steps: int) -> float:
-    """Agent-steps per second of the full loop (env step + act + store + update) on exp2."""
-    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=50, episodes=10_000)
+def throughput(cfg, n_agents: int, steps: int, vec: bool = False, threads: int = 2) -> float:
+    """Agent-steps per second of the full loop (env step + act + store + update) on exp2; vec: the
+    agents' twins stepped in one call (cfg.vec_env) on `threads` threads."""
+    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=50, episodes=10_000, vec_env=vec,
+                    vec_threads=threads)
     specs = agent_specs(c, ("tsc",))
     tr = Trainer(c, specs, [make_env(c, True) for _ in specs])
     tr.run(max_steps=60)                          # warm-up: past learning_starts, updates running
     t = time.perf_counter()
     tr.run(max_steps=60 + steps)
     return n_agents * steps / (time.perf_counter() - t)
+
+
+def env_cost(cfg, n_agents: int, steps: int, vec: bool = False, threads: int = 2) -> float:
+    """Seconds per agent-step of the env part alone: n exp2 TSC envs (the throughput's) stepped in
+    turn, or in one VecBHR call, on fixed random actions; resets as episodes end included."""
+    envs = [make_env(cfg, True) for _ in range(n_agents)]
+    v = VecBHR(envs, threads) if vec else None
+    for i, e in enumerate(envs):
+        v.reset(i, seed=i) if v else e.reset(seed=i)
+    acts = np.random.default_rng(0).uniform(-0.03, 0.03, (steps, n_agents, 6))
+    t = time.perf_counter()
+    for k in range(steps):
+        if v is not None:
+            _, _, te, tr, _ = v.step(acts[k])
+            for i in np.flatnonzero(te | tr):
+                v.reset(i, seed=k)
+            continue
+        for i, e in enumerate(envs):
+            _, _, te, tr, _ = e.step(acts[k, i])
+            if te or tr:
+                e.reset(seed=k)
+    return (time.perf_counter() - t) / (steps * n_agents)
 
 
 FULL_SCHEDULE = {"exp1": (300, 10), "exp2": (500, 8)}   # episodes, agents of the default `make` run
@@ -97,6 +124,15 @@ def main(quick: bool = False) -> dict:
     sps = {n: throughput(cfg, n, steps) for n in (1, 4, 10)}
     res["agent_steps_per_s"] = sps
     res["batched_speedup"] = {n: sps[n] / sps[1] for n in sps}
+    # The same loop with the vectorised twin, in this process right after the per-env figures.
+    vsps = {"1": throughput(cfg, 1, steps, vec=True), "10": throughput(cfg, 10, steps, vec=True),
+            "10_1_thread": throughput(cfg, 10, steps, vec=True, threads=1)}
+    res["vec_agent_steps_per_s"] = vsps
+    res["vec_speedup"] = {"10_vs_vec_1": vsps["10"] / vsps["1"], "10_vs_per_env_1": vsps["10"] / sps[1]}
+    env_steps = 20 if quick == "smoke" else 200 if quick else 1000
+    res["env_us_per_agent_step"] = {
+        f"{way}_{n}": env_cost(cfg, n, env_steps, vec=way != "per_env", threads=th) * 1e6
+        for way, th in (("per_env", 1), ("vec_1_thread", 1), ("vec_2_threads", 2)) for n in (1, 10)}
     # One exp2 run: 500 episodes x 200 steps, an update each step, one agent.
     total = cfg.episodes * 200
     if quick:
@@ -120,6 +156,18 @@ def main(quick: bool = False) -> dict:
     for n in (1, 4, 10):
         print(f"{'agent-steps/s, %2d batched agent(s) on BHRSteer (full loop)' % n:58s} {sps[n]:12.0f} "
               f"{sps[1]:12.0f} {sps[n] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if n == 10 else ""))
+    for key, label in (("1", " 1 agent,  2 threads"), ("10", "10 agents, 2 threads"),
+                       ("10_1_thread", "10 agents, 1 thread ")):
+        print(f"{'  vectorised twin, ' + label + ' (vs per-env 1)':58s} {vsps[key]:12.0f} "
+              f"{sps[1]:12.0f} {vsps[key] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if key == "10" else ""))
+    print(f"{'  vectorised twin, 10 agents vs its 1 agent':58s} {vsps['10']:12.0f} {vsps['1']:12.0f} "
+          f"{vsps['10'] / vsps['1']:7.2f}")
+    env = res["env_us_per_agent_step"]
+    for way, label in (("vec_1_thread", "1 thread "), ("vec_2_threads", "2 threads")):
+        for n in (1, 10):
+            v, solo = env[f"{way}_{n}"], env[f"per_env_{n}"]
+            print(f"{'env alone, us/agent-step, %2d env(s), vec %s vs solo' % (n, label):58s} "
+                  f"{v:12.1f} {solo:12.1f} {v / solo:7.2f}")
     paper = 6.7 * 3600
     tag = "measured" if res["exp2_run_measured"] else "extrapolated from 1-agent rate"
     print(f"{'one exp2 run, 100k steps + updates, s (' + tag + ')':58s} {res['exp2_run_s']:12.0f} "

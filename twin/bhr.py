@@ -176,10 +176,14 @@ class BHRWorld:
     def palms(self) -> np.ndarray:
         return self.data.site_xpos[self.palm_site].copy()
 
-    def grips(self, wheel_rad: float | None = None) -> np.ndarray:
-        w = self.wheel if wheel_rad is None else wheel_rad
-        ang = self.grip_local_angle + w
-        local = np.stack([np.cos(ang), np.sin(ang), np.zeros(2)], axis=1) * self.radius
+    def grips(self, wheel_rad: float | np.ndarray | None = None) -> np.ndarray:
+        """Tip 1 and Tip 2 (2, 3) for a wheel angle; for an array of angles (n,), (n, 2, 3)."""
+        ang = np.add.outer(self.wheel if wheel_rad is None else wheel_rad, self.grip_local_angle)
+        local = np.empty(ang.shape + (3,))     # (cos, sin, 0) r: the grips in the wheel's own frame
+        local[..., 0] = np.cos(ang)
+        local[..., 1] = np.sin(ang)
+        local[..., 2] = 0.0
+        local *= self.radius
         return self.centre + local @ self.wheel_rot0.T
 
     def palm_distances(self) -> np.ndarray:
@@ -190,18 +194,37 @@ class BHRWorld:
     def follow_palms(self, palms: np.ndarray | None = None) -> float:
         """Turn the wheel so the grips of the palms in contact follow them; returns the new angle."""
         palms = self.palms() if palms is None else palms
-        w_prev = self.wheel
-        in_contact = np.linalg.norm(palms - self.grips(w_prev), axis=1) < self.cfg.grip_reach_m
-        if not in_contact.any():
-            return w_prev
-        q = (palms - self.centre) @ self.wheel_rot0          # palms in the wheel's local frame
-        psi = np.arctan2(q[:, 1], q[:, 0]) - self.grip_local_angle
-        rho = np.hypot(q[:, 0], q[:, 1]) * in_contact
-        w = math.atan2(float(rho @ np.sin(psi)), float(rho @ np.cos(psi)))
-        w = float(np.clip(w, *self.wheel_lim))
-        self.data.qpos[self.wheel_qpos] = w
+        w, moved = self.follow_angles(np.asarray(palms)[None], np.array([self.wheel]))
+        if not moved[0]:
+            return float(w[0])
+        self.data.qpos[self.wheel_qpos] = w[0]
         self.data.qvel[self.wheel_dof] = 0.0
-        return w
+        return float(w[0])
+
+    def follow_angles(self, palms: np.ndarray, wheel_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rule of follow_palms for n wheels of this geometry at once, touching no MjData.
+
+        palms (n, 2, 3) and the wheel angles before (n,) in; the new angles (n,) and whether any palm
+        of that wheel was in contact (n,; where not, the angle given) out. follow_palms is this with
+        n = 1 and twin.vec_bhr calls it for many worlds, so the two compute the same bits. The sums
+        over the two palms are written out, left + right (the BLAS dot the one-wheel rule used to
+        call gave the same bits, checked with this build's OpenBLAS), and the angle stays libm's
+        math.atan2 per wheel.
+        """
+        wheel_rad = np.asarray(wheel_rad, dtype=float)
+        in_contact = np.linalg.norm(palms - self.grips(wheel_rad), axis=-1) < self.cfg.grip_reach_m
+        moved = in_contact.any(axis=-1)
+        if not moved.any():
+            return wheel_rad.copy(), moved
+        q = (palms - self.centre) @ self.wheel_rot0          # palms in the wheel's local frame
+        psi = np.arctan2(q[..., 1], q[..., 0]) - self.grip_local_angle
+        rho = np.hypot(q[..., 0], q[..., 1]) * in_contact
+        sin, cos = np.sin(psi), np.cos(psi)
+        # the least-squares angle: the palms' polar angles averaged with their radii as weights
+        y = rho[..., 0] * sin[..., 0] + rho[..., 1] * sin[..., 1]
+        x = rho[..., 0] * cos[..., 0] + rho[..., 1] * cos[..., 1]
+        w = np.clip([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())], *self.wheel_lim)
+        return np.where(moved, w, wheel_rad), moved
 
     def set_joints_kinematic(self, joints_rad: np.ndarray, follow: bool = True) -> None:
         """Place the arms exactly (no dynamics): mirror mode, IK and tests."""

@@ -54,6 +54,22 @@ def palm_reward(l_left_m: float, l_right_m: float, beta: float = 0.5, floor_m: f
     return -beta * math.log(100.0 * max(l_left_m + l_right_m, floor_m))
 
 
+# Array forms for many agents at once (twin.vec_bhr): element for element the bits of the scalar
+# functions above. np.degrees is the same one multiplication by 180/pi as math.degrees, but the
+# logarithm stays libm's math.log per element: numpy's SIMD log loops need not round alike.
+
+def wheel_reward_batch(wheel_rad: np.ndarray, target_rad: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """r1, eq. 14, per agent: -α |θs - θt| in degrees (as wheel_reward)."""
+    return -alpha * np.abs(np.degrees(wheel_rad - target_rad))
+
+
+def palm_reward_batch(l_left_m: np.ndarray, l_right_m: np.ndarray, beta: np.ndarray,
+                      floor_m: np.ndarray) -> np.ndarray:
+    """r2, eq. 15, per agent: -β ln[100 max(l_l + l_r, floor)] (as palm_reward)."""
+    x = 100.0 * np.maximum(l_left_m + l_right_m, floor_m)
+    return -beta * np.array([math.log(v) for v in x.tolist()])
+
+
 def exp2_reward(r1: float, r2: float, r3: float = 0.0) -> float:
     """Eq. 13: R = r1 + r2 + r3 (r3 = 0 for vanilla DDPG)."""
     return r1 + r2 + r3

@@ -36,10 +36,29 @@ from twin.demo import Demo
 def tsc_reward(theta_rad: np.ndarray, demo_rad: np.ndarray, eta: np.ndarray, lam: float,
                error: str = "abs", eps: float = 0.1) -> float:
     """r_p for one step (angles in radians in, errors taken in degrees)."""
-    diff = np.degrees(np.asarray(theta_rad, dtype=float) - np.asarray(demo_rad, dtype=float))
-    e = diff * diff if error == "square" else np.abs(diff)
-    mean = float(np.dot(np.asarray(eta, dtype=float), e)) / len(e)
-    return -lam * math.log(max(eps, mean))
+    one = np.ones(1)
+    return float(tsc_reward_batch(np.asarray(theta_rad, dtype=float)[None], np.asarray(demo_rad, dtype=float)[None],
+                                  np.asarray(eta, dtype=float)[None], lam * one, np.array([error == "square"]),
+                                  eps * one)[0])
+
+
+def tsc_reward_batch(theta_rad: np.ndarray, demo_rad: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+                     square: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """r_p for many agents at once (twin.vec_bhr), eq. 6a / 6b per row: theta_rad, demo_rad and eta
+    (n, joints); lam, eps and square (True: error "square") (n,). tsc_reward is this with n = 1.
+
+    The weighted sum runs joint by joint in order, vectorised over the agents (the BLAS dot the
+    one-agent form used to call gave the same bits, checked with this build's OpenBLAS), and the
+    logarithm stays libm's math.log per agent: numpy's SIMD log loops need not round alike.
+    """
+    diff = np.degrees(theta_rad - demo_rad)
+    e = np.where(square[:, None], diff * diff, np.abs(diff))
+    p = eta * e
+    total = p[:, 0]
+    for j in range(1, p.shape[1]):
+        total = total + p[:, j]
+    mean = total / p.shape[1]
+    return np.array([-lm * math.log(max(ep, m)) for lm, ep, m in zip(lam.tolist(), eps.tolist(), mean.tolist())])
 
 
 def resolve_demo(spec, joint_names: list[str]) -> Demo:

@@ -107,6 +107,11 @@ class LearnerConfig:
     bc_pretrain_steps: int = _f(2000, "bc: actor Adam steps on the demo's actions before the first env step")
     seeds: list = _f([0], "one agent per seed (all trained at once, batched)")
     torch_threads: int = _f(1, "torch intra-op threads (1 is fastest for these small MLPs)")
+    vec_env: bool = _f(False, "exp2 (tsc/BHRSteer-v0 envs): step all agents' twins in one call (twin.vec_bhr: "
+                              "MuJoCo's batch of one model, the rest numpy over the agents), bit-identical to "
+                              "stepping each env; other envs are stepped one by one as without it")
+    vec_threads: int = _f(2, "threads the vectorised twin (vec_env) steps its worlds on, the caller's included "
+                             "(at most this machine's CPUs and the number of agents)")
     device: str = _f("cpu", "where the learner's tensors live (weights, targets, Adam moments, replay memory, "
                             "batches): cpu, cuda, cuda:N, or auto (cuda if torch.cuda.is_available(), else cpu); "
                             "the random streams stay on the host, so cpu and cuda start from the same weights")

@@ -9,6 +9,8 @@
 The loop never asks which kind of env it has: anything with gymnasium's reset/step works, nor
 which learner it drives (cfg.algo): each has act / explore / end_episode / update (see
 BatchedDDPG). The TSC reward lives in the env, so every learner trains with or without it.
+With cfg.vec_env (or a twin.vec_bhr.VecBHR given) exp2's envs are stepped in one call per loop
+turn instead of one after another, bit-identically; any other env is stepped one by one.
 All agents step once per loop turn and each updates once per own step after `learning_starts`,
 so an agent's history does not depend on which others share the batch.
 """
@@ -34,6 +36,7 @@ from services.learner.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo
 from twin.envs import is_twin_env  # importing twin.envs registers the twin's gymnasium ids
 from twin.remote import RemoteEnv
+from twin.vec_bhr import TERMS, NotVectorisable, VecBHR
 
 log = logging.getLogger("tsc.learner")
 
@@ -231,13 +234,25 @@ class Trainer:
     def __init__(self, cfg: LearnerConfig, specs: list[AgentSpec], envs: list[gym.Env],
                  on_step: Callable[[int, int, float, dict, float, float], None] | None = None,
                  on_episode: Callable[[EpisodeRecord], None] | None = None,
-                 step_every: int = 20, demos: list[DemoTransitions | None] | None = None):
+                 step_every: int = 20, demos: list[DemoTransitions | None] | None = None,
+                 vec_env: VecBHR | None = None):
         """demos: with cfg.demo_learning, each agent's played demonstration (None: that agent has none);
-        left out, every agent's demo is config_demo(cfg) played through its own env."""
+        left out, every agent's demo is config_demo(cfg) played through its own env. vec_env: a
+        twin.vec_bhr.VecBHR over `envs` (or cfg.vec_env makes one where the envs allow)."""
         if len(specs) != len(envs):
             raise ValueError(f"{len(specs)} agents but {len(envs)} envs")
         torch.set_num_threads(cfg.torch_threads)
         self.cfg, self.specs, self.envs = cfg, specs, envs
+        # The vectorised twin that steps these envs in one call, or None: each env steps in turn.
+        self.vec = vec_env
+        if vec_env is None and cfg.vec_env:
+            try:
+                self.vec = VecBHR(envs, cfg.vec_threads)
+            except NotVectorisable as e:
+                log.info("vec_env: %s; stepping each env in turn", e)
+        if self.vec is not None and (len(self.vec.envs) != len(envs)
+                                     or any(a is not b for a, b in zip(self.vec.envs, envs))):
+            raise ValueError("vec_env must step the trainer's own envs, in their order")
         self.on_step, self.on_episode, self.step_every = on_step, on_episode, step_every
         space = envs[0].action_space
         if not isinstance(space, gym.spaces.Box):
@@ -328,11 +343,13 @@ class Trainer:
         ep_start = np.zeros(n)
         ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=np.int64)
         ep_terms: list[dict] = [{} for _ in range(n)]
-        last_info: list[dict] = [{} for _ in range(n)]
+        last_info: list[dict] = [{} for _ in range(n)]     # with the vectorised twin: its VecInfos
+        vec = self.vec
+        term_sums = np.zeros((n, len(TERMS)))               # the vectorised twin's ep_terms, over TERMS
         t_run = time.perf_counter() - self.wall_s
         for i in np.flatnonzero(active):
             # Episode e of an agent is seeded seed*100003+e, so a resumed run resets alike.
-            obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
+            obs[i] = np.ravel(self._reset(i, self._episode_seed(i)))
             ep_start[i] = time.perf_counter()
         if cfg.demo_learning == "bc" and not self.bc_done:
             pretrain_bc(self.agent, self.demos, cfg.bc_pretrain_steps, cfg.batch_size)
@@ -351,12 +368,19 @@ class Trainer:
             action = action.astype(np.float32).astype(np.float64)
             next_obs, rew, term = obs.copy(), np.zeros(n), np.zeros(n, dtype=bool)
             ended = np.zeros(n, dtype=bool)
-            for i in np.flatnonzero(active):
-                o, r, te, tr, info = self.envs[i].step(action[i])
-                next_obs[i], rew[i], term[i], ended[i] = np.ravel(o), r, te, te or tr
-                for k, v in reward_terms(info).items():
-                    ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
-                last_info[i] = info
+            if vec is None:
+                for i in np.flatnonzero(active):
+                    o, r, te, tr, info = self.envs[i].step(action[i])
+                    next_obs[i], rew[i], term[i], ended[i] = np.ravel(o), r, te, te or tr
+                    for k, v in reward_terms(info).items():
+                        ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
+                    last_info[i] = info
+            else:
+                # every active agent's twin in one call; the same sums, per term in an array
+                o, r, te, tr, last_info = vec.step(action, active)
+                next_obs[active], rew[active], term[active] = o[active], r[active], te[active]
+                ended = active & (te | tr)
+                term_sums[active] += last_info.terms[active]
             self.replay.add(active, obs, action, rew * cfg.reward_scale, next_obs, term)
             ep_ret[active] += rew[active]
             ep_len[active] += 1
@@ -377,6 +401,9 @@ class Trainer:
                                  dict(reward_terms(last_info[i])), float(closs[i]), float(aloss[i]))
             for i in np.flatnonzero(ended):
                 now = time.perf_counter()
+                if vec is not None:
+                    ep_terms[i] = last_info.term_dict(i, term_sums[i])
+                    term_sums[i] = 0.0
                 rec = EpisodeRecord(agent=int(i), label=self.specs[i].label, seed=self.specs[i].seed,
                                     group=self.specs[i].group, episode=int(self.episode[i]),
                                     episode_return=float(ep_ret[i]), steps=int(ep_len[i]),
@@ -392,7 +419,7 @@ class Trainer:
                     active[i] = False
                     self.finished_wall_s[i] = now - t_run
                 else:
-                    obs[i] = np.ravel(self.envs[i].reset(seed=self._episode_seed(i))[0])
+                    obs[i] = np.ravel(self._reset(i, self._episode_seed(i)))
                     ep_start[i] = now
                 if bar is not None:
                     bar.episode(rec)
@@ -412,18 +439,25 @@ class Trainer:
     def _episode_seed(self, i: int) -> int:
         return int(self.specs[i].seed * 100003 + self.episode[i])
 
+    def _reset(self, i: int, seed: int) -> np.ndarray:
+        """Agent i's first observation of a new episode (through the vectorised twin if there is one)."""
+        return (self.envs[i].reset(seed=seed) if self.vec is None else self.vec.reset(i, seed=seed))[0]
+
     # ---- the plan: deterministic rollouts ----------------------------------------------------
     def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:
         """One noise-free episode of every agent's actor; per step joints, task figures, rewards."""
         n = len(self.specs)
-        obs = np.stack([np.ravel(e.reset(seed=self.specs[i].seed + seed_offset)[0])
-                        for i, e in enumerate(self.envs)])
+        obs = np.stack([np.ravel(self._reset(i, self.specs[i].seed + seed_offset)) for i in range(n)])
         out = [{"rewards": [], "actions": [], "joints_rad": [], "info": []} for _ in range(n)]
         running = np.ones(n, dtype=bool)
         while running.any():
             action = self.agent.act(obs)
-            for i in np.flatnonzero(running):
-                o, r, te, tr, info = self.envs[i].step(action[i])
+            if self.vec is None:
+                steps = ((i, *self.envs[i].step(action[i])) for i in np.flatnonzero(running))
+            else:
+                o_, r_, te_, tr_, infos = self.vec.step(action, running)
+                steps = ((i, o_[i], r_[i], te_[i], tr_[i], infos[i]) for i in np.flatnonzero(running))
+            for i, o, r, te, tr, info in steps:
                 obs[i] = np.ravel(o)
                 out[i]["rewards"].append(float(r))
                 out[i]["actions"].append(action[i].tolist())
