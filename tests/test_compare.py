@@ -35,6 +35,14 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
                                                                  else [""]) for s in compare.QUICK["seeds"]}
     assert {(r["method"], r["demo"], int(r["seed"])) for r in rows} == want
     assert all(int(r["episodes"]) == compare.QUICK["episodes"] for r in rows)
+    # episodes.csv: every training episode of every agent, once, and the agents' figures come from them
+    eps = list(csv.DictReader((out / "episodes.csv").open()))
+    assert len(eps) == len(rows) * compare.QUICK["episodes"]
+    assert len({(e["method"], e["demo"], e["seed"], e["episode"]) for e in eps}) == len(eps)
+    for r in rows:
+        mine = [e for e in eps if (e["method"], e["demo"], e["seed"]) == (r["method"], r["demo"], r["seed"])]
+        assert int(r["env_steps_total"]) == sum(int(e["steps"]) for e in mine) == int(mine[-1]["total_steps"])
+        assert float(r["final_return"]) == pytest.approx(float(mine[-1]["return"]))    # the last tenth of 3: 1
     # the shelf take was made through the real shelf path, and it is further from the oracle than the oracle
     assert (out / "takes" / "offset.demo.pb").exists()
     assert summary["demo_error_deg"]["oracle"] < 1e-3 and summary["demo_error_deg"]["shelf:offset"] > 2.0
@@ -112,6 +120,10 @@ def test_the_committed_reference_report_regenerates_from_its_summary(tmp_path):
         data = json.loads(summary.read_text())
         assert len(data["seeds"]) >= 10 and data["table"] and data["comparisons"]
         assert (summary.parent / data["figure"]).exists() and (summary.parent / "agents.csv").exists()
+        # every agent's every episode is there, and no checkpoint
+        eps = list(csv.DictReader((summary.parent / "episodes.csv").open()))
+        assert len(eps) == data["agents"] * data["episodes"]
+        assert not list(summary.parent.rglob("*.pt"))
 
 
 def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best_cell(tmp_path):

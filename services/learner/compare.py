@@ -39,8 +39,9 @@ the initial temperature for SAC), on seeds the comparison does not use (`--tune-
 oracle demo, judged as the comparison judges (mean task return); each method then runs with its
 best cell, and report.md shows the whole grid. Without --tune every method gets exp2's settings.
 
-Writes <out>/: config.json, agents.csv (one row per agent), summary.json, report.md (the method x
-demo table, the paired comparisons, the tuning grid) and tsc_benefit_vs_demo_error.png.
+Writes <out>/: config.json, agents.csv (one row per agent), episodes.csv (one row per training
+episode), summary.json, report.md (the method x demo table, the paired comparisons, the tuning
+grid) and tsc_benefit_vs_demo_error.png.
 """
 from __future__ import annotations
 
@@ -217,18 +218,19 @@ def learner_demos(cfg, agents: list[dict], files: dict) -> list:
             for a in agents]
 
 
-def train_learner(name: str, cfg, group: dict, files: dict, progress: bool) -> list[dict]:
-    """One batched Trainer for every agent of one group; a row per agent."""
+def train_learner(name: str, cfg, group: dict, files: dict, progress: bool) -> tuple[list[dict], list[dict]]:
+    """One batched Trainer for every agent of one group: a row per agent, a row per episode."""
     cfg, specs, envs, demos = learner_group(cfg, group, files)
     trainer = Trainer(cfg, specs, envs(), demos=demos() if demos else None)
     t0 = time.perf_counter()
     trainer.run(progress=progress)
     wall = time.perf_counter() - t0
-    return agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]), wall)
+    return (agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]), wall),
+            episode_rows(cfg, group["agents"], trainer.records))
 
 
 def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, out: Path,
-                     progress: bool, checkpoint_s: float) -> list[dict]:
+                     progress: bool, checkpoint_s: float) -> tuple[list[dict], list[dict]]:
     """Each group's trainer as one Ray task (cluster.py): the rows train_learner would give."""
     from services.learner import cluster
     parts = {name: learner_group(cfg, g, files) for name, g in groups.items()}
@@ -239,20 +241,24 @@ def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, ou
                                    finish=partial(judge, cfg=c, agents=groups[name]["agents"]), make_demos=demos))
         first += len(specs)
     results = cluster.run_groups(address, lambda cpus: tasks, out, progress=progress, checkpoint_every_s=checkpoint_s)
-    rows = []
+    rows, episodes = [], []
     for (name, (c, _, _, _)), r in zip(parts.items(), results):
         rows += agent_rows(name, c, groups[name]["agents"], r.records, r.results, r.wall_s)
-    return rows
+        episodes += episode_rows(c, groups[name]["agents"], r.records)
+    return rows, episodes
 
 
-def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> list[dict]:
+def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> tuple[list[dict], list[dict]]:
+    """Every group, one after another (or on the Ray cluster): (a row per agent, a row per episode)."""
     if args.ray:
         return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s)
-    rows = []
+    rows, episodes = [], []
     for name, g in groups.items():
         print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
-        rows += train_learner(name, cfg, g, files, args.progress)
-    return rows
+        mine, eps = train_learner(name, cfg, g, files, args.progress)
+        rows += mine
+        episodes += eps
+    return rows, episodes
 
 
 def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dict]:
@@ -271,7 +277,7 @@ def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dic
                 groups.setdefault(name, {"overrides": g["overrides"], "agents": []})["agents"] += g["agents"]
     print(f"compare: tuning {len(methods)} methods x {len(tune_cells(methods[0]))} cells x {len(seeds)} seeds "
           f"x {c.episodes} episodes on {demo}", flush=True)
-    rows = train_all(args, c, groups, files, out / "tuning")
+    rows, _ = train_all(args, c, groups, files, out / "tuning")
     result = {}
     for m in methods:
         cells = []
@@ -282,6 +288,19 @@ def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dic
         best = max(cells, key=lambda x: x["task_return_mean"])
         result[m] = {"cells": cells, "chosen": best["settings"]}
     return {"demo": demo, "seeds": seeds, "episodes": c.episodes, "methods": result}
+
+
+def episode_rows(cfg, agents: list[dict], records: list) -> list[dict]:
+    """A row per training episode of every agent (records numbered as `agents`): episodes.csv."""
+    rows, limit = [], cfg.max_episode_steps or 200
+    for r in sorted(records, key=lambda r: (r.agent, r.episode)):
+        a = agents[r.agent]
+        rows.append({"method": a["method"], "demo": a["demo"] or "", "seed": a["seed"], "episode": r.episode,
+                     "return": r.episode_return, "steps": r.steps, "total_steps": r.total_steps,
+                     "ended_on_success": r.steps < limit,
+                     **{f"final_{k}": v for k, v in r.final_info.items()},
+                     **{f"sum_{k}": v for k, v in sorted(r.reward_terms.items())}})
+    return rows
 
 
 def agent_rows(group: str, cfg, agents: list[dict], records: list, judged: list[dict], wall: float) -> list[dict]:
@@ -422,21 +441,23 @@ def report(summary: dict) -> str:
 
 
 def plot_benefit(summary: dict, out: Path) -> str:
-    """TSC's benefit (paired mean task-return gain over its learner without a demo) against demo error."""
+    """Each demo method's benefit (paired mean task-return gain over its learner without a demo)
+    against the demo's error: TSC on each learner (solid), the other ways of using the demo (dashed)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
-    for method in sorted({c["a"] for c in summary["comparisons"] if c["a"].endswith("+tsc")}):
+    for method in sorted({c["a"] for c in summary["comparisons"]}, key=lambda m: (not m.endswith("+tsc"), m)):
         pts = sorted((summary["demo_error_deg"][c["demo"]], c["mean_diff"], *c["ci95"]) for c in summary["comparisons"]
                      if c["a"] == method and c["b"] == METHODS[method][0])
         if pts:
             x, y, lo, hi = map(np.array, zip(*pts))
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=method)
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o" if method.endswith("+tsc") else "s", capsize=3,
+                        ls="-" if method.endswith("+tsc") else "--", label=method)
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("demonstration error against the oracle (deg)")
     ax.set_ylabel("task return gained over no demo (paired)")
-    ax.legend()
+    ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
     name = "tsc_benefit_vs_demo_error.png"
     fig.savefig(out / name, dpi=100)
@@ -474,12 +495,10 @@ def main(args: argparse.Namespace) -> int:
                                                  "demo_files": {k: str(v) for k, v in files.items()},
                                                  "argv": sys.argv}, indent=1, default=str))
     t0 = time.perf_counter()
-    rows = train_all(args, cfg, groups, files, out)
+    rows, episodes = train_all(args, cfg, groups, files, out)
     wall = time.perf_counter() - t0
-    with (out / "agents.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "agents.csv", rows)
+    write_csv(out / "episodes.csv", episodes)
     summary = {"episodes": cfg.episodes, "seeds": list(cfg.seeds), "agents": len(rows), "wall_s": wall,
                "methods": methods, "demos": demos, "demo_error_deg": {**errors, "-": math.nan},
                "table": table(rows, methods, demos), "comparisons": comparisons(rows, methods, demos),
@@ -489,6 +508,15 @@ def main(args: argparse.Namespace) -> int:
     (out / "report.md").write_text(report(summary))
     print(f"compare: {len(rows)} agents x {cfg.episodes} episodes in {wall:.0f} s -> {out}/report.md", flush=True)
     return 0
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """Rows of dicts as CSV; the header is every key any row has, in first-seen order."""
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
 
 
 def build_parser() -> argparse.ArgumentParser:
