@@ -78,9 +78,13 @@ def verification(repeats: int) -> dict:
             "verify_over_bare": med / bare_med}
 
 
+RESEND_S = 5.0     # a candidate not started by then is sent again (see first_setpoint)
+
+
 def first_setpoint(repeats: int) -> dict:
     """plan_to_first_setpoint_ms with and without the twin, the same short plan, alternated."""
     out = {}
+    resends = 0
     for label, with_twin in (("gate", True), ("no_twin", False)):
         port = free_port()
         procs = [spawn(["-m", "services.actuator", *([] if with_twin else ["--no-twin"])], port)]
@@ -99,14 +103,22 @@ def first_setpoint(repeats: int) -> dict:
                 for k in range(repeats):
                     plan = up_plan()   # make up's 25 s plan; each pre-empts the last once it has started
                     plan.name = f"bench{k}"
+                    # wait_matched says one subscriber met us; with the twin there are two (the sim
+                    # verifies, the actuator plays), and the other may not have yet. A candidate only
+                    # one of them got starts nothing, so it is sent again until the plan starts (the
+                    # actuator times its first set-point from the candidate it plays).
                     pub.put(plan)
-                    deadline = time.monotonic() + 30
+                    deadline, resend_at = time.monotonic() + 30, time.monotonic() + RESEND_S
                     while time.monotonic() < deadline:
                         st = next((s for s in reversed(statuses) if s.plan == plan.name
                                    and s.mode in ("ramp", "plan") and s.plan_to_first_setpoint_ms > 0), None)
                         if st is not None:
                             ms.append(st.plan_to_first_setpoint_ms)
                             break
+                        if time.monotonic() > resend_at:
+                            pub.put(plan)
+                            resends += 1
+                            resend_at = time.monotonic() + RESEND_S
                         time.sleep(0.01)
                     else:
                         raise RuntimeError(f"plan {plan.name} did not start ({label})")
@@ -116,6 +128,7 @@ def first_setpoint(repeats: int) -> dict:
         finally:
             stop(*procs, sig=signal.SIGINT)
     out["gate_adds_ms"] = out["gate_first_setpoint_ms_median"] - out["no_twin_first_setpoint_ms_median"]
+    out["candidates_sent_again"] = resends
     return out
 
 

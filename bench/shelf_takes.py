@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import subprocess
+import signal
 import sys
 import tempfile
 import time
@@ -127,4 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 if __name__ == "__main__":
+    # SIGTERM (kill, a CI timeout) unwinds like Ctrl-C, so the shelf takes' emulator and shelf service
+    # are stopped by their finally instead of outliving this process
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     sys.exit(main(build_parser().parse_args()))

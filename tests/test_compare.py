@@ -149,3 +149,42 @@ def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best
     assert len({c["task_return_mean"] for c in tuning["methods"]["ddpg"]["cells"]}) == 4
     report = (tmp_path / "report.md").read_text()
     assert "The tuning budget" in report and report.count("**") == 2 * len(methods)
+
+
+def test_a_killed_compare_leaves_no_shelf_take_running(tmp_path):
+    """SIGTERM while the shelf takes are made: compare exits, and the emulator and shelf service it
+    started for them exit with it (they outlived it once, holding a core for an hour)."""
+    import os
+    import signal
+    import time
+    p = subprocess.Popen([sys.executable, "-m", "services.learner.compare", "--quick", "--out", str(tmp_path)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "through the shelf path" in p.stdout.readline()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not _children(p.pid):
+            time.sleep(0.1)
+        kids = _children(p.pid)
+        assert kids, "the takes started no process"
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(30) == 143
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(os.path.exists(f"/proc/{k}") for k in kids):
+            time.sleep(0.1)
+        assert not [k for k in kids if os.path.exists(f"/proc/{k}")], "a take's process outlived compare"
+    finally:
+        p.kill()
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is pid (from /proc; ignores ones that just ended)."""
+    import os
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                if int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out

@@ -49,6 +49,7 @@ import argparse
 import csv
 import json
 import math
+import signal
 import sys
 import time
 from functools import partial
@@ -540,4 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 if __name__ == "__main__":
+    # SIGTERM (kill, a CI timeout) unwinds like Ctrl-C, so the shelf takes' emulator and shelf service
+    # are stopped by their finally instead of outliving this process
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     sys.exit(main(build_parser().parse_args()))
