@@ -109,7 +109,10 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     # taken at slightly different moments, with the shelf's noise: 0.5 deg).
     wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
                "shelf, twin and drive set-points at one pose")
-    assert status and status[-1].mode == "mirror", [st.mode for st in status[-10:]]
+    # Mirroring: the actuator's watchdog may hold the drives for a moment when a twin sample is late on
+    # a busy machine (a CI run once caught 'hold' in one status), and mirroring resumes by itself.
+    wait_until(lambda: bool(status) and status[-1].mode == "mirror", 10,
+               f"the actuator mirroring (last modes {[st.mode for st in status[-10:]]})")
     # The niced viewer may still be starting on a loaded machine: Ctrl-C once it is drawing (its
     # status counts 1,000 messages received), not in its first second.
     wait_until(lambda: any(v.counters.get("received", 0) >= 1000 for v in viewer), 120,

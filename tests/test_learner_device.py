@@ -56,16 +56,24 @@ def test_device_field_parses_and_resolves():
     for bad in ("gpu", "cuda:", "cuda:x", "CPU", ""):
         with pytest.raises(ValueError, match="cpu, cuda, cuda:N or auto"):
             load_config("pendulum", device=bad)
-    # on a command line, a misspelt device (or any config that can't stand) is one line and exit 2
-    for argv in (["--device", "gpu"], ["--algo", "td3", "--demo-learning", "fd"], ["--config", "nonesuch"]):
-        p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", *argv,
-                            "--out", str(ROOT / "recordings" / "runs" / "never")], cwd=ROOT, capture_output=True,
-                           text=True, timeout=60)
-        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, (argv, p.stderr)
-        assert p.stderr.startswith("learner: "), p.stderr
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto") == (torch.device("cuda", torch.cuda.current_device()) if HAS_CUDA
                                       else torch.device("cpu"))
+
+
+def test_a_config_that_cannot_stand_is_one_line_and_exit_2(capsys):
+    """On a command line, a misspelt device (or any config that can't stand) is one line and exit 2,
+    in-process here and once as a real process."""
+    for argv in (["--device", "gpu"], ["--algo", "td3", "--demo-learning", "fd"], ["--config", "nonesuch"]):
+        with pytest.raises(SystemExit) as e:
+            config_from_args(_parse(*argv))
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and err.startswith("learner: "), (argv, err)
+    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", "--device", "gpu",
+                        "--out", str(ROOT / "recordings" / "runs" / "never")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.startswith("learner: --device gpu") or "device 'gpu'" in p.stderr, p.stderr
 
 
 @pytest.mark.skipif(HAS_CUDA, reason="checks the refusal where CUDA is absent")
