@@ -28,7 +28,9 @@ class PlainDDPG:
     def q(self, net: nn.Module, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return net(torch.cat([s, a], dim=-1))
 
-    def update(self, s, a, r, s2, done) -> tuple[float, float]:
+    def update(self, s, a, r, s2, done, bc: tuple | None = None) -> tuple[float, float]:
+        """One DDPG update; bc = (demo states, demo actions, weight) adds DDPGfD's Q-filtered
+        behaviour-cloning loss on those rows, ||pi(s) - a||^2 in units of the bound (Nair et al. 2018)."""
         with torch.no_grad():
             y = r + self.gamma * (1 - done) * self.q(self.critic_target, s2, self.pi(self.actor_target, s2))
         critic_loss = (self.q(self.critic, s, a) - y).pow(2).mean()
@@ -36,6 +38,12 @@ class PlainDDPG:
         critic_loss.backward()
         self.critic_opt.step()
         actor_loss = -self.q(self.critic, s, self.pi(self.actor, s)).mean()
+        if bc is not None:
+            ds, da, weight = bc
+            pi_d = self.pi(self.actor, ds)
+            with torch.no_grad():
+                keep = (self.q(self.critic, ds, da) > self.q(self.critic, ds, pi_d)).float()
+            actor_loss = actor_loss + weight * (keep * ((pi_d - da) / self.scale).pow(2).sum(dim=-1, keepdim=True)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -46,30 +54,10 @@ class PlainDDPG:
         return critic_loss.item(), actor_loss.item()
 
     def update_fd(self, batch: tuple, demo: tuple, bc_weight: float) -> tuple[float, float]:
-        """DDPGfD's update (Nair et al. 2018), written out: one minibatch of the ring buffer's and the
-        demo's transitions (each a tuple s, a, r, s2, done) for the critic and the Q term, plus the
-        Q-filtered behaviour-cloning loss on the demo rows, ||pi(s) - a||^2 in units of the bound."""
+        """DDPGfD's update, written out: one minibatch of the ring buffer's and the demo's transitions
+        (each a tuple s, a, r, s2, done) for the critic and the Q term, plus the BC loss on the demo rows."""
         s, a, r, s2, done = (torch.cat([x, y]) for x, y in zip(batch, demo))
-        with torch.no_grad():
-            y = r + self.gamma * (1 - done) * self.q(self.critic_target, s2, self.pi(self.actor_target, s2))
-        critic_loss = (self.q(self.critic, s, a) - y).pow(2).mean()
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
-        ds, da = demo[0], demo[1]
-        pi_d = self.pi(self.actor, ds)
-        with torch.no_grad():
-            keep = (self.q(self.critic, ds, da) > self.q(self.critic, ds, pi_d)).float()
-        bc = (keep * ((pi_d - da) / self.scale).pow(2).sum(dim=-1, keepdim=True)).mean()
-        actor_loss = -self.q(self.critic, s, self.pi(self.actor, s)).mean() + bc_weight * bc
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        with torch.no_grad():
-            for net, tgt in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                for p, t in zip(net.parameters(), tgt.parameters()):
-                    t.lerp_(p, self.tau)
-        return critic_loss.item(), actor_loss.item()
+        return self.update(s, a, r, s2, done, bc=(demo[0], demo[1], bc_weight))
 
     def load_from_stack(self, stacked_actor: list[torch.Tensor], stacked_critic: list[torch.Tensor], i: int) -> None:
         """Copy agent i's (in, out)-layout weights from a BatchedDDPG into the nn.Linear layout."""
