@@ -63,6 +63,9 @@ def test_the_demonstrators_kinematics_miss_the_robots_grips_and_25_is_not_30(var
     assert miss(a, 25.0) < 0.003 and miss(a, 30.0) > 0.02
 
 
+# ~22 s of real-time takes: in `make soak` (CI runs it after `make test`), which keeps `make test`
+# under its 15 minutes; `make test` still takes one shelf take through the path in compare --quick.
+@pytest.mark.soak
 def test_takes_through_the_shelf_path_carry_the_shelfs_own_errors(tmp_path):
     """The oracle and the offset motions, each played by the emulator and taken by the shelf service
     over a real bus: the takes are measured (noise, filter lag, the take's own timing) so even the
