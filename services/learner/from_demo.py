@@ -33,9 +33,6 @@ from services.learner.ddpg import Batch, BatchedDDPG, StackedAdam, to_device, to
 from twin.demo import Demo
 from twin.tsc import resolve_demo
 
-DEMO_LEARNING = ("", "fd", "bc")
-
-
 def agent_demo_rng(seed: int) -> np.random.Generator:
     """A fifth stream of the agent, for its demo-memory draws: SeedSequence children are numbered,
     so spawn(5)'s first four are agent_streams' three and agent_update_rng's, none of which moves."""
@@ -143,6 +140,13 @@ def joined(batch: Batch, demo: Batch) -> Batch:
                  cat(mine * w, theirs * w))
 
 
+def clone_error(agent: BatchedDDPG, demo: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actors' actions at the demo's states, and per row ||π(s) - a||² in units of the action
+    bound (N, B, 1): the behaviour-cloning error of both recipes."""
+    pi = agent.pi(agent.actor, demo.obs)
+    return pi, ((pi - demo.act) / agent.act_scale).square().sum(dim=-1, keepdim=True)
+
+
 # ---- DDPGfD: the mixed batch and the Q-filtered BC loss ------------------------------------------
 
 class BatchedDDPGfD(BatchedDDPG):
@@ -155,8 +159,7 @@ class BatchedDDPGfD(BatchedDDPG):
     def bc_error(self, demo: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Per demo row: ||π(s) - a||² in units of the action bound (N, B, 1), and the Q-filter
         1[Q(s, a) > Q(s, π(s))] (Nair et al. 2018, eq. 5), which takes no gradient."""
-        pi = self.pi(self.actor, demo.obs)
-        err = ((pi - demo.act) / self.act_scale).square().sum(dim=-1, keepdim=True)
+        pi, err = clone_error(self, demo)
         with torch.no_grad():
             keep = (self.q(self.critic, demo.obs, demo.act) > self.q(self.critic, demo.obs, pi)).float()
         return err, keep
@@ -194,8 +197,7 @@ def pretrain_bc(agent: BatchedDDPG, demos: DemoReplay, steps: int, batch_size: i
     loss = torch.zeros(agent.n)
     for _ in range(steps):
         d = demos.sample(batch_size, mask_np)
-        err = ((agent.pi(agent.actor, d.obs) - d.act) / agent.act_scale).square().sum(dim=-1, keepdim=True)
-        loss = (d.weight * err).sum(dim=(1, 2))
+        loss = (d.weight * clone_error(agent, d)[1]).sum(dim=(1, 2))
         opt.step(torch.autograd.grad(loss.sum(), agent.actor), mask)
     with torch.no_grad():
         for t, p in zip(agent.actor_target, agent.actor):
