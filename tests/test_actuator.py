@@ -555,8 +555,10 @@ def test_joints_a_plan_does_not_name_hold_their_position(rig):
     rig.core.submit_plan(sub)
     rig.sink.wait(lambda s: s.mode == "done" and s.plan == "elbows", timeout=40)
     ends = {CFG.joints[CFG.joint_names.index(n)].node_id: CFG.to_counts(x) for n, x in elbows.items()}
-    wait_until(lambda: all(abs(rig.sniffer.targets()[n][-1][2] - c) <= 1 for n, c in ends.items()), 30,
-               "the elbows' targets at the plan's last point")
+    # The two-point plan stops dead at its end, so the guard brakes past it under max_acc and comes
+    # back: a target passing through the end is not there yet. Settled = the last 25 cycles (100 ms) on it.
+    wait_until(lambda: all(len(x := rig.sniffer.targets()[n]) > 25 and all(abs(v[2] - c) <= 1 for v in x[-25:])
+                           for n, c in ends.items()), 30, "the elbows' targets settled at the plan's last point")
     t = rig.sniffer.targets()
     for j in CFG.joints:
         seg = [x[2] for x in t[j.node_id][mark[j.node_id]:]]
