@@ -207,38 +207,62 @@ def _linear_init(gens: list[torch.Generator], fan_in: int, fan_out: int) -> tupl
 
 
 def mlp(params: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """One hidden ReLU layer, batched over agents: x (N, B, in) -> (N, B, out)."""
+    """One hidden ReLU layer, batched over agents: x (N, B, in) -> (N, B, out).
+
+    Computed transposed, hᵀ = relu(w1ᵀ xᵀ + b1ᵀ), outᵀ = w2ᵀ hᵀ + b2ᵀ: the same products, and
+    with more than one agent MKL's batched matmul runs them about twice as fast this way round
+    (an actor's 6 outputs and a critic's 1 made x @ w the slow side); `python -m bench learner`
+    times the whole update.
+    """
     w1, b1, w2, b2 = params
-    return torch.baddbmm(b2, torch.relu(torch.baddbmm(b1, x, w1)), w2)
+    h_t = torch.relu(torch.baddbmm(b1.transpose(1, 2), w1.transpose(1, 2), x.transpose(1, 2)))
+    return torch.baddbmm(b2.transpose(1, 2), w2.transpose(1, 2), h_t).transpose(1, 2)
 
 
 class StackedAdam:
     """Adam over agent-stacked tensors with a per-agent learning rate and an update mask.
 
     torch.optim.Adam takes one scalar rate per parameter group and would advance the moments of
-    a masked agent; this is the same arithmetic (torch's non-fused formula) with lr of shape
-    (N, 1, 1), and agents outside the mask keep their weights, moments and step count.
+    a masked agent; this is the same arithmetic (torch's non-fused formula) with a rate per agent,
+    and agents outside the mask keep their weights, moments and step count.
+
+    The moments of all the parameters (each (N, ...)) are one (N, P) buffer, and a step runs the
+    formula once over it, then adds each parameter's slice of the result (one foreach call): the same
+    elementwise arithmetic as tensor by tensor, bit for bit, in a dozen kernel calls where it took a
+    dozen per tensor. At exp2's sizes a step was mostly call overhead.
     """
 
     def __init__(self, params: list[torch.Tensor], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params, self.lr = params, lr.view(-1, 1, 1)
+        n = len(lr)
+        self.params, self.lr = params, lr.view(-1, 1)
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-        self.step_count = torch.zeros(len(lr), 1, 1, device=lr.device)
+        self.sizes = [p[0].numel() for p in params]
+        self.m_flat = torch.zeros(n, sum(self.sizes), device=lr.device)
+        self.v_flat = torch.zeros_like(self.m_flat)
+        # per-parameter views of the moments, for the checkpoint (and its format)
+        self.m, self.v = self._per_param(self.m_flat), self._per_param(self.v_flat)
+        self.g_flat = torch.zeros_like(self.m_flat)
+        self.g = self._per_param(self.g_flat)
+        self.step_count = torch.zeros(n, 1, device=lr.device)
+
+    def _per_param(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        return [x.view_as(p) for p, x in zip(self.params, flat.split(self.sizes, dim=1))]
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], mask: torch.Tensor) -> None:
-        mask = mask.view(-1, 1, 1).to(torch.float32)
+        g = self.g_flat
+        for dst, gi in zip(self.g, grads):
+            dst.copy_(gi)          # into the flat buffer (one copy, whatever the gradient's layout)
+        mask = mask.view(-1, 1).to(torch.float32)
         self.step_count += mask
         t = self.step_count.clamp(min=1.0)
         bc1 = 1.0 - self.b1 ** t
         bc2_sqrt = (1.0 - self.b2 ** t).sqrt()
         step_size = self.lr * mask / bc1
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
-            m.lerp_(g, (1.0 - self.b1) * mask)
-            v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(g * mask, g, value=1.0 - self.b2)
-            p.sub_(step_size * m / (v.sqrt() / bc2_sqrt + self.eps))
+        m, v = self.m_flat, self.v_flat
+        m.lerp_(g, (1.0 - self.b1) * mask)
+        v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(g * mask, g, value=1.0 - self.b2)
+        torch._foreach_sub_(self.params, self._per_param(step_size * m / (v.sqrt() / bc2_sqrt + self.eps)))
 
     def state_dict(self) -> dict:
         return {"m": self.m, "v": self.v, "step": self.step_count, "lr": self.lr}
@@ -246,8 +270,8 @@ class StackedAdam:
     def load_state_dict(self, s: dict) -> None:
         for dst, src in zip(self.m + self.v, s["m"] + s["v"]):
             dst.copy_(src)
-        self.step_count.copy_(s["step"])
-        self.lr.copy_(s["lr"])
+        self.step_count.copy_(s["step"].view_as(self.step_count))
+        self.lr.copy_(s["lr"].view_as(self.lr))
 
 
 @dataclass
@@ -356,9 +380,8 @@ class BatchedDDPG:
     @torch.no_grad()
     def soft_update(self, mask: torch.Tensor) -> None:
         """theta' <- tau theta + (1 - tau) theta' for the agents in the mask."""
-        w = self.tau * mask.view(-1, 1, 1)
-        for t, p in zip(self.actor_target + self.critic_target, self.actor + self.critic):
-            t.lerp_(p.detach(), w)
+        targets, params = self.actor_target + self.critic_target, self.actor + self.critic
+        torch._foreach_lerp_(targets, [p.detach() for p in params], [self.tau * mask.view(-1, 1, 1)] * len(params))
 
     # one agent out of the stack (plans, checks)
     def agent_actor(self, i: int) -> list[torch.Tensor]:
