@@ -133,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
                          "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
+    ap.add_argument("--drive-silence-ms", type=float, default=None, metavar="MS",
+                    help="a drive with no TPDO for this long is lost: the drives stop (default 300, a CANopen "
+                         "heartbeat consumer's span; 1000 with the emulated drives of --can virtual, which answer "
+                         "from this process's own threads: a host stall of half a second is not a lost drive)")
     ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
                     help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
                          "(default 0x2310 over-current), to exercise the fault path")
@@ -168,8 +172,13 @@ def main(args: argparse.Namespace) -> int:
     can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
     tap = FrameTap(args.can_log)
     master = DriveMaster(cfg, can_bus, tap, kernel_sync=interface == "socketcan" and not args.no_kernel_sync)
+    # The emulated drives answer SYNC from threads of this process, so a stalled host delays their
+    # TPDOs and its own cycles alike: a fresh-clone CI run under load saw a 485 ms gap while the
+    # cycle thread went on, and the 300 ms of real drives faulted healthy emulated ones.
+    silence_ms = args.drive_silence_ms or (1000.0 if emulator is not None else 300.0)
     scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz,
-                        rt_priority=args.rt_priority)
+                        rt_priority=args.rt_priority,
+                        drive_silence_cycles=max(1, round(silence_ms / 1000.0 / cfg.cycle_s)))
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
