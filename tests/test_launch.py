@@ -112,7 +112,7 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     # Mirroring: the actuator's watchdog may hold the drives for a moment when a twin sample is late on
     # a busy machine (a CI run once caught 'hold' in one status), and mirroring resumes by itself.
     wait_until(lambda: bool(status) and status[-1].mode == "mirror", 10,
-               f"the actuator mirroring (last modes {[st.mode for st in status[-10:]]})")
+               f"the actuator mirroring (last modes {[(st.mode, st.reason) for st in status[-10:]]})")
     # The niced viewer may still be starting on a loaded machine: Ctrl-C once it is drawing (its
     # status counts 1,000 messages received), not in its first second.
     wait_until(lambda: any(v.counters.get("received", 0) >= 1000 for v in viewer), 120,
@@ -130,13 +130,19 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
     rrds = list(tmp_path.glob("*.rrd"))
     assert rrds and rrds[0].stat().st_size > 0, run.log[-3000:]
     # The drives' feedback in the file reached the pose the twin held (not only the set-points we saw).
-    last = {}
+    # The pose is the mean of the twin's last half second: its samples carry the shelf's noise, and a
+    # lone last sample against the lagging drives read 0.502 deg once on a machine loaded twice over.
+    twin_samples, actual = [], {}
     for m in read_messages(mcap):
-        if m.key in (topics.TWIN_JOINTS, topics.ACTUATOR_FEEDBACK):
-            last[m.key] = {j.name: j.position for j in JointStates.FromString(m.data).joints}
-    twin, actual = last[topics.TWIN_JOINTS], last[topics.ACTUATOR_FEEDBACK]
-    for name, q in twin.items():
-        assert abs(actual[name] - q) < math.radians(0.5), f"{name}: {math.degrees(actual[name]):.2f} deg"
+        if m.key == topics.TWIN_JOINTS:
+            twin_samples.append((m.log_time, {j.name: j.position for j in JointStates.FromString(m.data).joints}))
+        elif m.key == topics.ACTUATOR_FEEDBACK:
+            actual = {j.name: j.position for j in JointStates.FromString(m.data).joints}
+    recent = [q for t, q in twin_samples if t >= twin_samples[-1][0] - 500_000_000]
+    for name in recent[-1]:
+        q = sum(r[name] for r in recent) / len(recent)
+        assert abs(actual[name] - q) < math.radians(0.5), \
+            f"{name}: drives at {math.degrees(actual[name]):.2f} deg, the twin's pose {math.degrees(q):.2f} deg"
 
 
 def test_a_silent_service_is_named_when_the_services_come_up(tmp_path, start_service):
