@@ -175,10 +175,11 @@ def main(args: argparse.Namespace) -> int:
     # The emulated drives answer SYNC from threads of this process, so a stalled host delays their
     # TPDOs and its own cycles alike: a fresh-clone CI run under load saw a 485 ms gap while the
     # cycle thread went on, and the 300 ms of real drives faulted healthy emulated ones.
-    silence_ms = args.drive_silence_ms or (1000.0 if emulator is not None else 300.0)
+    # Real drives keep StreamConfig's own span unless the flag says otherwise.
+    silence_ms = args.drive_silence_ms or (1000.0 if emulator is not None else None)
+    silence = {} if silence_ms is None else {"drive_silence_cycles": max(1, round(silence_ms / 1000.0 / cfg.cycle_s))}
     scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz,
-                        rt_priority=args.rt_priority,
-                        drive_silence_cycles=max(1, round(silence_ms / 1000.0 / cfg.cycle_s)))
+                        rt_priority=args.rt_priority, **silence)
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
