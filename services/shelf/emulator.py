@@ -354,11 +354,19 @@ class PtyLink:
         A write to the master lands in the slave's flip buffer, and a kernel worker moves it to the
         input queue that FIONREAD counts later (measured: p99 40 ms, max 0.1 s at load 12 on 2
         cores), so FIONREAD alone can read 0 with a frame still in flight. Polling the slave first
-        makes n_tty flush that work synchronously (tty_buffer_flush_work), without reading anything.
+        makes n_tty flush that work synchronously (tty_buffer_flush_work), without reading anything,
+        but only when it finds the queue empty. The poll and the FIONREAD are two calls, and the host
+        can empty the queue between them: the poll saw bytes (so it did not flush) and FIONREAD
+        reads 0 with more still in the flip buffer. That cost the 1,000-unplug soak two frames once
+        in ~3,000 connections (caught by counting the bytes on both ends). So 0 counts only after
+        a poll that found nothing readable, and with it the flip buffer flushed.
         """
-        self._poll.poll(0)
-        buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
-        n = int.from_bytes(buf, sys.byteorder)
+        while True:
+            readable = any(ev & select.POLLIN for _, ev in self._poll.poll(0))
+            buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
+            n = int.from_bytes(buf, sys.byteorder)
+            if n or not readable:
+                break
         if n == 0:
             self._since_empty = 0
         return n
@@ -387,8 +395,7 @@ class PtyLink:
         the flip buffer: what is in flight is known exactly only as "at most what was written since
         the queue was last seen empty". Past that budget we wait for empty. Were the queue ever
         full, n_tty would park the rest in the flip buffer, and the host's read restarts that work
-        a moment after the queue reads empty: a drain at that moment would close the pty on them
-        (the likely cause of 2 frames of 15,515 lost once in CI's 1,000-unplug soak).
+        a moment after the queue reads empty: a drain at that moment would close the pty on them.
         """
         if self._since_empty + n <= TTY_QUEUE_BYTES:
             return True
