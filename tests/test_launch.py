@@ -107,8 +107,18 @@ def test_mirror_mode_drives_follow_the_shelf(tmp_path, launch, bus):
         raise AssertionError(f"{e}; {len(twin_history)} twin samples, last {last}:\n{run.log[-3000:]}") from None
     # Held: the twin shows the shelf's pose and the drives' set-points are the twin's (the samples are
     # taken at slightly different moments, with the shelf's noise: 0.5 deg).
-    wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
-               "shelf, twin and drive set-points at one pose")
+    def apart(a: str, b: str) -> str:
+        x, y = latest.get(a, {}), latest.get(b, {})
+        worst = max((abs(x[n] - y[n]), n) for n in set(x) & set(y)) if set(x) & set(y) else (0.0, "none")
+        return f"{a} vs {b}: {math.degrees(worst[0]):.2f} deg at {worst[1]} ({len(x)}, {len(y)} joints)"
+
+    try:
+        wait_until(lambda: close("twin", "shelf", 0.5) and close("command", "twin", 0.5), 60,
+                   "shelf, twin and drive set-points at one pose")
+    except AssertionError as e:
+        modes = [(st.mode, st.reason) for st in status[-10:]]
+        raise AssertionError(f"{e}: {apart('twin', 'shelf')}, {apart('command', 'twin')}; actuator "
+                             f"{modes}:\n{run.log[-3000:]}") from None
     # Mirroring: the actuator's watchdog may hold the drives for a moment when a twin sample is late on
     # a busy machine (a CI run once caught 'hold' in one status), and mirroring resumes by itself.
     wait_until(lambda: bool(status) and status[-1].mode == "mirror", 10,
