@@ -120,37 +120,35 @@ class GaussianNoise:
 
 class Replay:
     """Per-agent ring buffers in one (N, capacity, ...) tensor set on `device`; each agent samples
-    with its rng (on the host: the indices go to the device, the transitions never leave it)."""
+    with its rng (on the host: the indices go to the device, the transitions never leave it).
+
+    A transition is one float32 row (obs | act | rew | next_obs | done) of one (N, capacity, D)
+    tensor, and obs, act, ... are views of its columns: a step stores its transitions with one
+    indexed write and a mini-batch is one gather, where five of each were a tenth of a 10-agent step.
+    """
 
     def __init__(self, rngs: list[np.random.Generator], capacity: int, obs_dim: int, act_dim: int,
                  device: torch.device | str = "cpu"):
         n = len(rngs)
         self.rngs, self.capacity, self.device = rngs, capacity, torch.device(device)
-        self.obs = torch.zeros(n, capacity, obs_dim, device=self.device)
-        self.act = torch.zeros(n, capacity, act_dim, device=self.device)
-        self.rew = torch.zeros(n, capacity, 1, device=self.device)
-        self.next_obs = torch.zeros(n, capacity, obs_dim, device=self.device)
-        self.done = torch.zeros(n, capacity, 1, device=self.device)
+        self.widths = [obs_dim, act_dim, 1, obs_dim, 1]
+        self.rows = torch.zeros(n, capacity, sum(self.widths), device=self.device)
+        self.obs, self.act, self.rew, self.next_obs, self.done = self.rows.split(self.widths, dim=2)
         self.ptr = np.zeros(n, dtype=np.int64)
         self.size = np.zeros(n, dtype=np.int64)
+        self._weights: dict[bytes, torch.Tensor] = {}   # sample()'s weights, per mask of agents
 
     def add(self, agents: np.ndarray, obs, act, rew, next_obs, done) -> None:
         """Store one transition for each agent in the boolean mask `agents` (arrays are (N, ...))."""
         idx = np.flatnonzero(agents)
         if len(idx) == 0:
             return
-        # One float32 row per transition (obs | act | rew | next_obs | done) and one index pair, so a
-        # step's transitions cross to the device in one copy (float64 -> float32 rounds as torch does).
+        # The rows and their index pairs cross to the device in one copy each (float64 -> float32
+        # rounds as torch does).
         k = len(idx)
         parts = [np.asarray(x)[idx].reshape(k, -1) for x in (obs, act, rew, next_obs, done)]
-        rows = to_device(np.concatenate(parts, axis=1, dtype=np.float32), self.device)
-        o, a, r, o2, d = rows.split([p.shape[1] for p in parts], dim=1)
         ti, tp = to_device(np.stack([idx, self.ptr[idx]]), self.device, torch.int64)
-        self.obs[ti, tp] = o
-        self.act[ti, tp] = a
-        self.rew[ti, tp] = r
-        self.next_obs[ti, tp] = o2
-        self.done[ti, tp] = d
+        self.rows[ti, tp] = to_device(np.concatenate(parts, axis=1, dtype=np.float32), self.device)
         self.ptr[idx] = (self.ptr[idx] + 1) % self.capacity
         self.size[idx] = np.minimum(self.size[idx] + 1, self.capacity)
 
@@ -163,15 +161,19 @@ class Replay:
         """
         n, bmax = len(self.rngs), int(np.max(batch_sizes))
         index = np.zeros((n, bmax), dtype=np.int64)
-        weight = np.zeros((n, bmax, 1), dtype=np.float32)
-        for i in np.flatnonzero(agents):
-            b = int(batch_sizes[i])
-            index[i, :b] = self.rngs[i].integers(0, self.size[i], size=b)
-            weight[i, :b] = 1.0 / b
+        draw = np.flatnonzero(agents)
+        for i in draw:
+            index[i, :batch_sizes[i]] = self.rngs[i].integers(0, self.size[i], size=int(batch_sizes[i]))
+        key = np.asarray(agents, dtype=bool).tobytes() + np.asarray(batch_sizes).tobytes()
+        weight = self._weights.get(key)
+        if weight is None:   # a handful of masks over a run (agents start, finish)
+            w = np.zeros((n, bmax, 1), dtype=np.float32)
+            for i in draw:
+                w[i, :batch_sizes[i]] = 1.0 / int(batch_sizes[i])
+            weight = self._weights[key] = to_device(w, self.device)
         ti = torch.arange(n, device=self.device)[:, None]
-        tx = to_device(index, self.device, torch.int64)
-        return Batch(self.obs[ti, tx], self.act[ti, tx], self.rew[ti, tx], self.next_obs[ti, tx],
-                     self.done[ti, tx], to_device(weight, self.device))
+        rows = self.rows[ti, to_device(index, self.device, torch.int64)]
+        return Batch(*rows.split(self.widths, dim=2), weight)
 
     def state_dict(self) -> dict:
         return {"obs": self.obs, "act": self.act, "rew": self.rew, "next_obs": self.next_obs,
@@ -243,6 +245,8 @@ class StackedAdam:
         self.m, self.v = self._per_param(self.m_flat), self._per_param(self.v_flat)
         self.g_flat = torch.zeros_like(self.m_flat)
         self.g = self._per_param(self.g_flat)
+        self._denom, self._delta = torch.zeros_like(self.m_flat), torch.zeros_like(self.m_flat)  # step()'s scratch
+        self._deltas = self._per_param(self._delta)
         self.step_count = torch.zeros(n, 1, device=lr.device)
 
     def _per_param(self, flat: torch.Tensor) -> list[torch.Tensor]:
@@ -259,10 +263,15 @@ class StackedAdam:
         bc1 = 1.0 - self.b1 ** t
         bc2_sqrt = (1.0 - self.b2 ** t).sqrt()
         step_size = self.lr * mask / bc1
-        m, v = self.m_flat, self.v_flat
+        m, v, denom, delta = self.m_flat, self.v_flat, self._denom, self._delta
+        # The formula as m.lerp_(g, ..), v.mul_(..).addcmul_(g * mask, g, ..),
+        # step_size * m / (v.sqrt() / bc2_sqrt + eps), op for op, into two scratch buffers: a
+        # 10-agent critic's temporaries were ~0.7 MB each, six per step.
         m.lerp_(g, (1.0 - self.b1) * mask)
-        v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(g * mask, g, value=1.0 - self.b2)
-        torch._foreach_sub_(self.params, self._per_param(step_size * m / (v.sqrt() / bc2_sqrt + self.eps)))
+        v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(torch.mul(g, mask, out=delta), g, value=1.0 - self.b2)
+        torch.sqrt(v, out=denom).div_(bc2_sqrt).add_(self.eps)
+        torch.mul(step_size, m, out=delta).div_(denom)
+        torch._foreach_sub_(self.params, self._deltas)
 
     def state_dict(self) -> dict:
         return {"m": self.m, "v": self.v, "step": self.step_count, "lr": self.lr}
