@@ -187,3 +187,26 @@ def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port,
     from conftest import wait_until
     wait_until(lambda: statuses and statuses[-1].counters.get("steps", 0) >= 80, 60, "the sim's step counter")
     assert statuses[-1].counters["steps"] == 80
+
+
+def test_the_committed_sweep_reference_regenerates_from_its_summary(tmp_path):
+    """recordings/reference/sweep-500ep, the full Table 5 schedule the README compares with the paper:
+    its report.md is exactly what --report-only writes from its summary, config and figures, and
+    episodes.csv holds every agent's every episode."""
+    import csv
+    import shutil
+    ref = ROOT / "recordings" / "reference" / "sweep-500ep"
+    out = tmp_path / "sweep"
+    shutil.copytree(ref, out)
+    (out / "report.md").unlink()
+    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "sweep", "--report-only", "--out", str(out)],
+                       cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg"),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert (out / "report.md").read_text() == (ref / "report.md").read_text()
+    summary = json.loads((ref / "summary.json").read_text())
+    groups = {v: len(summary["variants"][v]["seeds"]) for v in ("tsc", "vanilla")}
+    assert groups == {"tsc": 17, "vanilla": 17}
+    eps = list(csv.DictReader((ref / "episodes.csv").open()))
+    assert len(eps) == 34 * 500
+    assert not (ref / "checkpoint.pt").exists()
