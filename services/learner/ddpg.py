@@ -124,7 +124,8 @@ class Replay:
 
     A transition is one float32 row (obs | act | rew | next_obs | done) of one (N, capacity, D)
     tensor, and obs, act, ... are views of its columns: a step stores its transitions with one
-    indexed write and a mini-batch is one gather, where five of each were a tenth of a 10-agent step.
+    indexed write and a mini-batch is one gather (five of each cost ~0.15 ms more of a ~5 ms
+    10-agent step).
     """
 
     def __init__(self, rngs: list[np.random.Generator], capacity: int, obs_dim: int, act_dim: int,
@@ -167,6 +168,8 @@ class Replay:
         key = np.asarray(agents, dtype=bool).tobytes() + np.asarray(batch_sizes).tobytes()
         weight = self._weights.get(key)
         if weight is None:   # a handful of masks over a run (agents start, finish)
+            if len(self._weights) >= 16:
+                self._weights.clear()   # bounded: a run whose agents end one by one sees up to 2N masks
             w = np.zeros((n, bmax, 1), dtype=np.float32)
             for i in draw:
                 w[i, :batch_sizes[i]] = 1.0 / int(batch_sizes[i])
