@@ -3,6 +3,7 @@ bus, with an independent sniffer bus on the same channel. Safety is checked from
 the sniffer saw, not from what the actuator says about itself."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import struct
@@ -96,13 +97,13 @@ class RecSink:
 
 
 class Rig:
-    def __init__(self, mode="plan", forward=None, watchdog_s=0.05):
+    def __init__(self, mode="plan", forward=None, watchdog_s=0.05, **stream):
         self.channel = f"test-{uuid.uuid4().hex[:8]}"
         self.emu = DriveEmulator(CFG, can.Bus(interface="virtual", channel=self.channel))
         self.sniffer = Sniffer(self.channel)
         self.master = DriveMaster(CFG, can.Bus(interface="virtual", channel=self.channel), FrameTap())
         self.sink = RecSink(forward)
-        self.core = ActuatorCore(CFG, self.master, self.sink, StreamConfig(mode=mode, watchdog_s=watchdog_s),
+        self.core = ActuatorCore(CFG, self.master, self.sink, StreamConfig(mode=mode, watchdog_s=watchdog_s, **stream),
                                  f"virtual:{self.channel}")
         self.core.start()
 
@@ -602,6 +603,60 @@ def test_a_silent_drive_faults_and_the_others_quick_stop(rig):
     rig.core.estop(False, "drive 4 back")
     rig.sink.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
     assert_safe(rig.sniffer.targets())
+
+
+@contextlib.contextmanager
+def emulator_stalled(emu: DriveEmulator, answered: int = 0):
+    """The emulated drives' thread stuck, as a starved host leaves it: its next SYNC waits on the
+    lock of the drive after the first `answered` (those answer it: a stall mid-sweep), so no more
+    drives answer until the block ends (the cycle thread goes on)."""
+    locks = [d._lock for d in emu.drives.values()][answered:]
+    for lock in locks:
+        lock.acquire()
+    try:
+        yield
+    finally:
+        for lock in reversed(locks):
+            lock.release()
+
+
+@pytest.mark.parametrize("answered", [0, 1], ids=["between-sweeps", "mid-sweep"])
+def test_every_emulated_drive_silent_at_once_is_a_host_stall_not_a_lost_drive(answered):
+    """Drives in this process share its fate: all of them silent together (0.6 s, twice the
+    single-drive span) is counted as a stall and the plan plays on, also when the stall caught
+    their thread after it answered one drive's SYNC; one drive silent while the others answer is
+    still a fault at the usual span, counted from the end of the stall."""
+    rig = Rig(shared_fate_silence_cycles=1250)
+    try:
+        rig.core.submit_plan(sine_plan(seconds=6.0))
+        rig.sink.wait(lambda s: s.mode == "plan")
+        with emulator_stalled(rig.emu, answered):
+            time.sleep(0.6)
+        st = rig.sink.wait(lambda s: s.host_stalls == 1, since=0)
+        assert st.mode == "plan", st.reason
+        assert 300 < st.host_stall_max_ms < 2000, st.host_stall_max_ms
+        rig.sink.wait(lambda s: s.mode in ("plan", "done") and all(d.state == "OPERATION ENABLED" for d in s.drives))
+        rig.sniffer.bus.send(can.Message(arbitration_id=0x000, data=[0x02, 4], is_extended_id=False))
+        st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
+        assert st.reason == f"drive 4 (r_shoulder_pitch) silent: no TPDO for {StreamConfig.drive_silence_cycles} cycles"
+        assert not any(s.mode == "fault" for s in rig.sink.statuses if s.host_stalls == 0)
+    finally:
+        rig.close()
+
+
+def test_every_emulated_drive_silent_past_the_stall_span_is_a_fault():
+    """Their thread died (here: stuck 1.5 s against a 1 s span): the drives stop, saying why."""
+    rig = Rig(shared_fate_silence_cycles=250)
+    try:
+        rig.core.submit_plan(sine_plan(seconds=6.0))
+        rig.sink.wait(lambda s: s.mode == "plan")
+        with emulator_stalled(rig.emu):
+            st = rig.sink.wait(lambda s: s.mode == "fault", since=0, timeout=10)
+        assert st.reason == ("every drive silent: no TPDO for 250 cycles (the emulated drives' thread in this "
+                             "process stopped answering)"), st.reason
+        assert st.host_stalls == 1 and st.host_stall_max_ms > 1000
+    finally:
+        rig.close()
 
 
 def test_a_fault_seen_only_in_the_statusword_stops_every_drive(rig):

@@ -68,7 +68,8 @@ def test_help_explains_every_flag():
     out = subprocess.run([sys.executable, "-m", "services.actuator", "--help"], cwd=ROOT, capture_output=True,
                          text=True, env={"PYTHONPATH": str(ROOT)}, timeout=30).stdout
     for flag in ("--can", "--robot", "--mode", "--watchdog-ms", "--can-log", "--fault-drill", "--zenoh-port",
-                 "--drill", "--no-twin", "--approval-wait", "--approval-max-age", "--drive-silence-ms"):
+                 "--drill", "--no-twin", "--approval-wait", "--approval-max-age", "--drive-silence-ms",
+                 "--host-stall-ms"):
         assert flag in out
     out = subprocess.run([sys.executable, "-m", "services.actuator.emulator", "--help"], cwd=ROOT,
                          capture_output=True, text=True, env={"PYTHONPATH": str(ROOT)}, timeout=30).stdout

@@ -133,10 +133,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
                          "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
-    ap.add_argument("--drive-silence-ms", type=float, default=None, metavar="MS",
-                    help="a drive with no TPDO for this long is lost: the drives stop (default 300, a CANopen "
-                         "heartbeat consumer's span; 1000 with the emulated drives of --can virtual, which answer "
-                         "from this process's own threads: a host stall of half a second is not a lost drive)")
+    ap.add_argument("--drive-silence-ms", type=float, default=300.0, metavar="MS",
+                    help="a drive with no TPDO for this long is lost: the drives stop (default %(default)s, a "
+                         "CANopen heartbeat consumer's span). The emulated drives of --can virtual answer from "
+                         "this process's own threads, so every one of them silent at once is this host stalling: "
+                         "counted in the status (host_stalls), and a fault only after --host-stall-ms")
+    ap.add_argument("--host-stall-ms", type=float, default=5000.0, metavar="MS",
+                    help="--can virtual: every emulated drive silent this long means their thread died: the "
+                         "drives stop (default %(default)s)")
     ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
                     help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
                          "(default 0x2310 over-current), to exercise the fault path")
@@ -172,14 +176,14 @@ def main(args: argparse.Namespace) -> int:
     can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
     tap = FrameTap(args.can_log)
     master = DriveMaster(cfg, can_bus, tap, kernel_sync=interface == "socketcan" and not args.no_kernel_sync)
-    # The emulated drives answer SYNC from threads of this process, so a stalled host delays their
-    # TPDOs and its own cycles alike: a fresh-clone CI run under load saw a 485 ms gap while the
-    # cycle thread went on, and the 300 ms of real drives faulted healthy emulated ones.
-    # Real drives keep StreamConfig's own span unless the flag says otherwise.
-    silence_ms = args.drive_silence_ms or (1000.0 if emulator is not None else None)
-    silence = {} if silence_ms is None else {"drive_silence_cycles": max(1, round(silence_ms / 1000.0 / cfg.cycle_s))}
+    # The emulated drives answer SYNC from one thread of this process, and the cycle thread runs on
+    # its own clock: fresh-clone CI runs under load saw every emulated drive silent for 485 ms,
+    # and once for over a second, while the cycles went on. Those drives share our fate, so only
+    # one of them silent while the others answer is a lost drive; all of them silent is a stall.
+    cycles = lambda ms: max(1, round(ms / 1000.0 / cfg.cycle_s))
     scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz,
-                        rt_priority=args.rt_priority, **silence)
+                        rt_priority=args.rt_priority, drive_silence_cycles=cycles(args.drive_silence_ms),
+                        shared_fate_silence_cycles=cycles(args.host_stall_ms) if emulator is not None else 0)
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()

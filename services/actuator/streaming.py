@@ -66,6 +66,12 @@ class StreamConfig:
     # the robot. 25 (0.1 s) faulted healthy emulated drives whose thread the 2-core test machine
     # starved while the learner started up.
     drive_silence_cycles: int = 75
+    # Drives that answer from this process's own threads (the emulator of --can virtual) share
+    # its fate: a stall of the process silences all of them at once, while the cycle thread,
+    # woken by its own clock, goes on counting. Every drive silent together is then this host
+    # stalling, not a lost drive: counted and reported, and a fault only after this many cycles
+    # (their thread died). 0: real drives, where every drive silent at once is a lost bus.
+    shared_fate_silence_cycles: int = 0
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
     rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
     late_s: float = 0.001           # a cycle later than this counts as late
@@ -162,10 +168,15 @@ class CycleClock:
 
 class DriveWatch:
     """The drives' own faults, decided once per cycle: an EMCY, a FAULT statusword, or a drive
-    silent (no TPDO) for `silence_cycles` of our cycles."""
+    silent (no TPDO) for `silence_cycles` of our cycles. With `shared_fate_cycles`, every drive
+    silent at once is a host stall (`host_stalls`, the longest in `host_stall_max_cycles`) until
+    it lasts that long."""
 
-    def __init__(self, cfg: RobotConfig, silence_cycles: int):
-        self.cfg, self.silence_cycles = cfg, silence_cycles
+    def __init__(self, cfg: RobotConfig, silence_cycles: int, shared_fate_cycles: int = 0):
+        self.cfg, self.silence_cycles, self.shared_fate_cycles = cfg, silence_cycles, shared_fate_cycles
+        self.host_stalls = 0
+        self.host_stall_max_cycles = 0
+        self._stalled = False
         n = len(cfg.joints)
         self._index = {j.node_id: i for i, j in enumerate(cfg.joints)}
         self.statuswords = [0] * n
@@ -192,7 +203,27 @@ class DriveWatch:
                 self._tpdo_count[i], self._tpdo_age[i] = count, 0
             else:
                 self._tpdo_age[i] += 1
-            if self._tpdo_age[i] > self.silence_cycles:
+        # A stall can catch the drives' thread mid-sweep, after it answered a SYNC for some drives
+        # and not yet for the rest: those few are a cycle fresher. So a silent drive is lost only
+        # while another answered within the last half span; if none did, all are stalled together.
+        oldest, freshest = max(self._tpdo_age), min(self._tpdo_age)
+        if self.shared_fate_cycles and oldest > self.silence_cycles and freshest > self.silence_cycles // 2:
+            if not self._stalled:
+                self._stalled = True
+                self.host_stalls += 1
+            self.host_stall_max_cycles = max(self.host_stall_max_cycles, oldest)
+            if freshest > self.shared_fate_cycles:
+                return (f"every drive silent: no TPDO for {self.shared_fate_cycles} cycles (the emulated "
+                        f"drives' thread in this process stopped answering)")
+            return None
+        if self._stalled:
+            # The stall is over: the drives' answers to its backlog arrive one by one, so the
+            # rest count their silence from now (one lost for good is caught that much later).
+            self._stalled = False
+            self._tpdo_age = [0] * len(self._tpdo_age)
+        for i, age in enumerate(self._tpdo_age):
+            if age > self.silence_cycles:
+                j = self.cfg.joints[i]
                 return f"drive {j.node_id} ({j.name}) silent: no TPDO for {self.silence_cycles} cycles"
         return None
 
@@ -387,7 +418,7 @@ class ActuatorCore:
         self._lock = threading.Lock()          # guards everything other threads hand in
         self.player = PlanPlayer(cfg)
         self.mirror = MirrorFollower(cfg.cycle_s)
-        self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles)
+        self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles, self.scfg.shared_fate_silence_cycles)
         self.clock = CycleClock(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
         self.tracking = Tracking(self.n)
         self.actual = np.zeros(self.n)
@@ -706,6 +737,7 @@ class ActuatorCore:
             plan_to_first_setpoint_ms=p.first_setpoint_ms, watchdog_holds=m.holds,
             samples_rejected=m.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
+            host_stalls=d.host_stalls, host_stall_max_ms=d.host_stall_max_cycles * self.cfg.cycle_s * 1000.0,
             sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest,
             gate=self.gate.label if self.gate is not None else "", plans_waiting=self.gate.waiting if self.gate else 0)
         self.clock.fill(st)
