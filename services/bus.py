@@ -299,6 +299,7 @@ class Bus:
         self._publishers: dict[str, TypedPublisher] = {}
         self._entities: list = []
         self._drains: list[threading.Thread] = []   # one per typed subscription
+        self._typed: list[zenoh.Subscriber] = []     # the typed subscriptions, undeclared first on close
         self._token = session.liveliness().declare_token(f"{topics.ALIVE}/{service}")
         self._log_pub: TypedPublisher | None = None
         self._reject_log_at: dict[str, float] = {}
@@ -322,14 +323,26 @@ class Bus:
             self._token.undeclare()
         except Exception:  # session may already be tearing down
             pass
-        self.session.close()
-        # Closing ends every drain thread's recv(); let them return before the interpreter exits.
-        # A daemon thread still inside zenoh's recv() at exit is killed by a forced unwind that
-        # the Rust frames refuse ("FATAL: exception not rethrown", SIGABRT).
+        # The typed subscriptions first: undeclaring one ends its drain thread's recv(), and the
+        # thread is joined while the session is still open. Closed first, a handler still running
+        # published into a closed session ("session closed" tracebacks on every Ctrl-C), and a
+        # drain thread that outlived the session met the interpreter's exit (the sim died of
+        # SIGSEGV once in 20 loaded runs). A daemon thread still inside zenoh's recv() at exit is
+        # killed by a forced unwind that the Rust frames refuse ("FATAL: exception not rethrown").
         me = threading.current_thread()
+        for sub in self._typed:
+            try:
+                sub.undeclare()
+            except Exception:  # the session may already be tearing down
+                pass
+        deadline = time.monotonic() + 2.0
         for t in self._drains:
             if t is not me:
-                t.join(2.0)
+                t.join(max(0.0, deadline - time.monotonic()))
+        self.session.close()
+        for t in self._drains:   # any handler that was still blocked when the deadline passed
+            if t is not me:
+                t.join(1.0)
 
     # publishing
     def publisher(self, key: str) -> TypedPublisher:
@@ -360,6 +373,7 @@ class Bus:
                              name=f"{self.service} {keyexpr}", daemon=True)
         t.start()
         self._drains.append(t)
+        self._typed.append(sub)
         self._entities.append(sub)
         return sub
 

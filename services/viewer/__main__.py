@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import gc
 import logging
 import os
 import queue
@@ -180,6 +181,11 @@ def run(args: argparse.Namespace) -> int:
         bus.subscribe_raw(keyexpr, on_sample)
         status_pub = bus.publisher(topics.VIEWER_STATUS)
         print(f"viewer: listening on {keyexpr} -> {where}", flush=True)
+        # What start-up built (Rerun, MuJoCo, the models: ~150k objects) lives as long as we do:
+        # out of the collector's sight, a full collection scans only what came since. Scanned, each
+        # one held the GIL for 100-370 ms under load, and zenoh's threads waited for it to hand in
+        # samples; the exit's final collections over them ran into the 4-s stop limit.
+        gc.freeze()
         started = time.monotonic()
         next_status, next_flush = started, started + cfg.flush_s
         lag_ms, backlog = 0.0, 0
@@ -236,6 +242,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"viewer: drew {c['received']} messages ({c['rejected']} rejected, {c['undrawable']} undrawable, "
           f"{c['gaps']} gaps, {c['dropped']} dropped) -> {where}", flush=True)
     rr.disconnect()
+    gc.freeze()   # and what came since: the interpreter's exit need not collect what dies with it
     return 0
 
 
