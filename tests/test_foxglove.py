@@ -316,11 +316,30 @@ def test_every_registered_stream_is_advertised_and_decodes_as_sent(start_service
             ch = wait_until(lambda: client.advertised(key), 20, f"the advertisement of {key}")
             assert ch["schemaName"] == type(msg).DESCRIPTOR.full_name, (key, ch["schemaName"])
         client.subscribe(*first)
-        for key, pub in pubs.items():
-            pub.put(first[key], stamp_ns=STAMP0 + 1)
+        sent = {key: msg.SerializeToString(deterministic=True) for key, msg in first.items()}
+        # on its own status key the bridge's heartbeats come through too: ours is one of them
+        arrived = lambda key: [m for _, m in client.got(key) if m.SerializeToString(deterministic=True) == sent[key]]
+        missing = set(first)
+
+        def all_through() -> bool:
+            """The protocol acknowledges no subscribe, and a server drops what a channel carries before
+            it acts on one: a loaded fresh-clone run lost tsc/audit/status that way. Put what has not
+            come through again, every call, until it does."""
+            missing.difference_update([key for key in missing if arrived(key)])
+            if not missing:
+                return True
+            with client.lock:
+                subscribed = set(client.subscriptions.values())
+            readvertised = [key for key in missing if client.advertised(key)["id"] not in subscribed]
+            if readvertised:   # a channel advertised anew has a new id: a client subscribes again
+                client.subscribe(*readvertised)
+            for key in sorted(missing):
+                pubs[key].put(first[key], stamp_ns=STAMP0 + 1)
+            return False
+
+        try:
+            wait_until(all_through, 30, "every message through the WebSocket, decoded", interval=0.5)
+        except AssertionError as e:
+            raise AssertionError(f"{e}; never came through: {sorted(missing)}") from None
         for key, msg in first.items():
-            # on its own status key the bridge's heartbeats come through too: ours is one of them
-            sent = msg.SerializeToString(deterministic=True)
-            got = wait_until(lambda: [m for _, m in client.got(key) if m.SerializeToString(deterministic=True) == sent],
-                             20, f"the message sent on {key}, through the WebSocket, decoded")
-            assert type(got[0]) is not type(msg), "decoded with the advertised schema, not the registry's class"
+            assert type(arrived(key)[0]) is not type(msg), "decoded with the advertised schema, not the registry's class"
