@@ -36,6 +36,21 @@ def wait_matched(publisher, timeout: float = 20.0) -> None:
     assert publisher.wait_matched(timeout), f"no subscriber matched {publisher.key} within {timeout} s"
 
 
+def assert_report_regenerates(ref: Path, tmp_path: Path, module: list[str]) -> None:
+    """A reference run committed under recordings/reference/: its report.md is exactly what `python -m
+    MODULE --report-only` writes from the rest of the run directory, and it carries no checkpoint (what a
+    user compares against without rerunning must be small, and must be what the code reports)."""
+    import shutil
+    out = tmp_path / ref.name
+    shutil.copytree(ref, out, ignore=shutil.ignore_patterns("report.md"))
+    p = subprocess.run([sys.executable, "-m", *module, "--report-only", "--out", str(out)], cwd=ROOT,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg"),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert (out / "report.md").read_text() == (ref / "report.md").read_text(), f"{ref}: report.md is stale"
+    assert not list(ref.rglob("*.pt")), f"{ref} holds a checkpoint"
+
+
 @pytest.fixture
 def zenoh_port() -> int:
     return free_port()

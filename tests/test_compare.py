@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from services.learner import compare
+from conftest import assert_report_regenerates
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,24 +107,16 @@ def test_paired_statistics_pair_by_seed():
 def test_the_committed_reference_report_regenerates_from_its_summary(tmp_path):
     """recordings/reference/compare-*: what a user compares against without rerunning; its report.md is
     exactly what --report-only writes from its summary.json."""
-    import shutil
     refs = sorted((ROOT / "recordings" / "reference").glob("compare-*/summary.json"))
     assert refs, "no reference compare run under recordings/reference/"
     for summary in refs:
-        out = tmp_path / summary.parent.name
-        out.mkdir()
-        shutil.copy(summary, out / "summary.json")
-        p = subprocess.run([sys.executable, "-m", "services.learner.compare", "--report-only", "--out", str(out)],
-                           cwd=ROOT, capture_output=True, text=True, timeout=60)
-        assert p.returncode == 0, p.stderr
-        assert (out / "report.md").read_text() == (summary.parent / "report.md").read_text(), summary.parent
+        assert_report_regenerates(summary.parent, tmp_path, ["services.learner.compare"])
         data = json.loads(summary.read_text())
         assert len(data["seeds"]) >= 10 and data["table"] and data["comparisons"]
         assert (summary.parent / data["figure"]).exists() and (summary.parent / "agents.csv").exists()
-        # every agent's every episode is there, and no checkpoint
+        # every agent's every episode is there
         eps = list(csv.DictReader((summary.parent / "episodes.csv").open()))
         assert len(eps) == data["agents"] * data["episodes"]
-        assert not list(summary.parent.rglob("*.pt"))
 
 
 def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best_cell(tmp_path):

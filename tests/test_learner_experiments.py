@@ -194,19 +194,11 @@ def test_the_committed_sweep_reference_regenerates_from_its_summary(tmp_path):
     its report.md is exactly what --report-only writes from its summary, config and figures, and
     episodes.csv holds every agent's every episode."""
     import csv
-    import shutil
+    from conftest import assert_report_regenerates
     ref = ROOT / "recordings" / "reference" / "sweep-500ep"
-    out = tmp_path / "sweep"
-    shutil.copytree(ref, out)
-    (out / "report.md").unlink()
-    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "sweep", "--report-only", "--out", str(out)],
-                       cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg"),
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
-    assert (out / "report.md").read_text() == (ref / "report.md").read_text()
+    assert_report_regenerates(ref, tmp_path, ["services.learner.experiments", "sweep"])
     summary = json.loads((ref / "summary.json").read_text())
     groups = {v: len(summary["variants"][v]["seeds"]) for v in ("tsc", "vanilla")}
     assert groups == {"tsc": 17, "vanilla": 17}
     eps = list(csv.DictReader((ref / "episodes.csv").open()))
     assert len(eps) == 34 * 500
-    assert not (ref / "checkpoint.pt").exists()

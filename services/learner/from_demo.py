@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from services.learner.ddpg import Batch, BatchedDDPG, StackedAdam, to_device, to_host
+from services.learner.ddpg import Batch, BatchedDDPG, Replay, StackedAdam, to_device, to_host
 from twin.demo import Demo
 from twin.tsc import resolve_demo
 
@@ -87,41 +87,30 @@ def demo_transitions(env: gym.Env, demo: Demo | str, seed: int = 0) -> DemoTrans
 
 # ---- the demo memory, one per agent --------------------------------------------------------------
 
-class DemoReplay:
-    """Per-agent demonstration memories, never overwritten, in one (N, D, ...) tensor set on `device`
-    (D: the longest demo). An agent without a demo has size 0 and draws nothing."""
+class DemoReplay(Replay):
+    """Per-agent demonstration memories: a Replay (N, D rows, D: the longest demo) filled once and never
+    overwritten; its sample is Replay's with one batch size for all. An agent without a demo has size 0
+    and draws nothing."""
 
     def __init__(self, rngs: list[np.random.Generator], demos: list[DemoTransitions | None], reward_scale: float,
                  obs_dim: int, act_dim: int, device: torch.device | str = "cpu"):
-        n, dmax = len(rngs), max([len(d) for d in demos if d is not None] or [1])
-        self.rngs, self.device = rngs, torch.device(device)
-        self.size = np.array([0 if d is None else len(d) for d in demos], dtype=np.int64)
-        arrays = {"obs": np.zeros((n, dmax, obs_dim)), "act": np.zeros((n, dmax, act_dim)),
-                  "rew": np.zeros((n, dmax, 1)), "next_obs": np.zeros((n, dmax, obs_dim)), "done": np.zeros((n, dmax, 1))}
+        super().__init__(rngs, max([len(d) for d in demos if d is not None] or [1]), obs_dim, act_dim, device)
         for i, d in enumerate(demos):
             if d is None:
                 continue
             k = len(d)
-            arrays["obs"][i, :k], arrays["act"][i, :k], arrays["next_obs"][i, :k] = d.obs, d.act, d.next_obs
-            arrays["rew"][i, :k, 0], arrays["done"][i, :k, 0] = d.rew * reward_scale, d.done
-        for k, v in arrays.items():         # float64 -> float32 rounds as the ring buffer's rows do
-            setattr(self, k, to_device(v, self.device))
+            # Replay's row (obs | act | rew | next_obs | done), rounded to float32 as Replay.add rounds
+            rows = np.concatenate([d.obs, d.act, (d.rew * reward_scale)[:, None], d.next_obs,
+                                   np.asarray(d.done, dtype=np.float64)[:, None]], axis=1, dtype=np.float32)
+            self.rows[i, :k] = to_device(rows, self.device)
+            self.size[i], self.ptr[i] = k, k % self.capacity
 
     def sample(self, batch_size: int, agents: np.ndarray) -> Batch:
         """batch_size uniform draws per agent of the mask that has a demo; weight 1/batch_size there,
         0 elsewhere (an agent outside the mask, or without a demo, draws nothing)."""
-        n = len(self.rngs)
-        index = np.zeros((n, batch_size), dtype=np.int64)
-        weight = np.zeros((n, batch_size, 1), dtype=np.float32)
-        for i in np.flatnonzero(agents & (self.size > 0)):
-            index[i] = self.rngs[i].integers(0, self.size[i], size=batch_size)
-            weight[i] = 1.0 / batch_size
-        ti = torch.arange(n, device=self.device)[:, None]
-        tx = to_device(index, self.device, torch.int64)
-        return Batch(self.obs[ti, tx], self.act[ti, tx], self.rew[ti, tx], self.next_obs[ti, tx],
-                     self.done[ti, tx], to_device(weight, self.device))
+        return super().sample(np.full(len(self.rngs), batch_size), np.asarray(agents, dtype=bool) & (self.size > 0))
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict:   # the rows come from the demo again: only the draws are state
         return {"rngs": [r.bit_generator.state for r in self.rngs]}
 
     def load_state_dict(self, s: dict) -> None:
