@@ -196,6 +196,33 @@ def test_masked_agent_is_untouched_by_update():
     assert agent.actor_opt.step_count.view(-1).tolist() == [3.0, 0.0]
 
 
+def test_stacked_adams_sqrt_floor_changes_no_bit():
+    """StackedAdam roots max(v, floor) for speed (sqrt of a 0 is slow on the CPU): over moments of every
+    size, 0 and denormals included, and gradients that vanish, the weights are bit for bit Adam's
+    formula with a plain sqrt, from step 1 on (where the bias correction makes the floor weigh most)."""
+    from services.learner.ddpg import StackedAdam
+    gen = torch.Generator().manual_seed(3)
+    mags = torch.logspace(-30, 1, 4000)                # gradients whose squares span 0, denormals, normals
+    g_all = torch.cat([torch.zeros(500), mags * torch.randn(4000, generator=gen)]).view(1, -1).repeat(2, 1)
+    w = torch.randn(2, g_all.shape[1], generator=gen)
+    lr = torch.tensor([1e-3, 1e-4])
+    opt = StackedAdam([w], lr.clone())
+    ref, m, v = w.clone(), torch.zeros_like(w), torch.zeros_like(w)
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    for step in range(1, 301):
+        g = g_all * (0.0 if step > 150 else 1.0)       # then no gradient: v decays through the denormals
+        opt.step([g], torch.ones(2))
+        m.lerp_(g, 1 - b1)
+        v.mul_(b2).addcmul_(g, g, value=1 - b2)
+        t = torch.full((2, 1), float(step))
+        delta = (lr.view(-1, 1) / (1 - b1 ** t)) * m / (v.sqrt() / (1 - b2 ** t).sqrt() + eps)
+        ref -= delta
+        # the steps themselves: a tiny moment's step is far below its weight's ulp
+        assert torch.equal(opt._delta, delta), f"step {step}: {(opt._delta != delta).sum()} steps differ"
+        assert torch.equal(w, ref), f"step {step}: {(w != ref).sum()} weights differ"
+    assert bool((v == 0).any()) and bool(((v > 0) & (v < opt.sqrt_floor)).any())
+
+
 def test_agent_streams_are_independent_and_repeatable():
     a, b = agent_streams(7), agent_streams(7)
     assert a[0].random() == b[0].random() and a[2] == b[2]

@@ -241,6 +241,14 @@ class StackedAdam:
         n = len(lr)
         self.params, self.lr = params, lr.view(-1, 1)
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
+        # torch's CPU sqrt takes ~30x as long on a 0 or a denormal as on a normal float (258 vs 9 us over
+        # a 10-agent critic's 54k moments here), and a moment is 0 wherever a weight never had a gradient
+        # (a dead ReLU's, a constant input's): a 10-agent step spent ~0.24 ms of its ~5 ms there. step()
+        # takes the root of max(v, floor): below the floor sqrt(v) / bc2_sqrt is under a quarter ulp of
+        # eps (ulp(eps) >= eps 2^-24, bc2_sqrt >= sqrt(1 - b2) from step 1 on), so denom rounds to eps
+        # either way. The same bits, at a normal float's speed.
+        self.sqrt_floor = (eps * 2.0 ** -26 * math.sqrt(1.0 - self.b2)) ** 2
+        assert self.sqrt_floor >= torch.finfo(torch.float32).tiny, "eps too small for a normal float floor"
         self.sizes = [p[0].numel() for p in params]
         self.m_flat = torch.zeros(n, sum(self.sizes), device=lr.device)
         self.v_flat = torch.zeros_like(self.m_flat)
@@ -272,7 +280,7 @@ class StackedAdam:
         # 10-agent critic's temporaries were ~0.7 MB each, six per step.
         m.lerp_(g, (1.0 - self.b1) * mask)
         v.mul_(1.0 - (1.0 - self.b2) * mask).addcmul_(torch.mul(g, mask, out=delta), g, value=1.0 - self.b2)
-        torch.sqrt(v, out=denom).div_(bc2_sqrt).add_(self.eps)
+        torch.clamp_min(v, self.sqrt_floor, out=denom).sqrt_().div_(bc2_sqrt).add_(self.eps)
         torch.mul(step_size, m, out=delta).div_(denom)
         torch._foreach_sub_(self.params, self._deltas)
 
