@@ -8,6 +8,7 @@ quick experiment across both, the second node killed mid-run; the run completes 
 from __future__ import annotations
 
 import collections
+import csv
 import importlib.util
 import json
 import os
@@ -57,7 +58,7 @@ def without_wall_times(x):
     """Everything but the clocks (which differ between any two runs, local or not)."""
     if isinstance(x, dict):
         return {k: without_wall_times(v) for k, v in x.items()
-                if k not in ("wall_s", "steps_per_s", "training time")}
+                if k not in ("wall_s", "steps_per_s", "training time", "train_wall_s_batch")}
     if isinstance(x, list):
         return [without_wall_times(v) for v in x]
     return x
@@ -108,6 +109,28 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     assert "IQM" in (grouped / "report.md").read_text()
 
 
+def test_compare_splits_each_learner_into_groups_and_merges_them_back(tmp_path, monkeypatch):
+    """compare on a cluster of 3 CPUs: each learner's 3 agents in 2 groups (2 + 1), never a group of two
+    learners; agents.csv and episodes.csv are the local run's, row for row (to float rounding)."""
+    from services.learner import compare
+    argv = ["--methods", "ddpg+tsc", "td3", "--demos", "oracle", "--seeds", "0", "1", "2", "--episodes", "2",
+            "--max-episode-steps", "20", "--learning-starts", "10", "--hidden", "16", "--out"]
+    assert compare.main(compare.build_parser().parse_args([*argv, str(tmp_path / "local")])) == 0
+    tasks = []
+
+    def here(address, make_groups, run_dir, **kw):
+        return run_groups_here(address, lambda cpus: tasks.extend(make_groups(cpus)) or tasks, run_dir, **kw)
+
+    monkeypatch.setattr(cluster, "run_groups", here)
+    assert compare.main(compare.build_parser().parse_args([*argv, str(tmp_path / "grouped"), "--ray", "here"])) == 0
+    assert [(t.agents, t.cfg.algo, [s.tsc for s in t.specs]) for t in tasks] == \
+        [([0, 1], "ddpg", [True, True]), ([2], "ddpg", [True]), ([3, 4], "td3", [False, False]), ([5], "td3", [False])]
+    for name in ("agents.csv", "episodes.csv"):
+        local, grouped = (list(csv.DictReader((tmp_path / d / name).open())) for d in ("local", "grouped"))
+        assert len(local) == (6 if name == "agents.csv" else 12)
+        assert_close(without_wall_times(grouped), without_wall_times(local), name)
+
+
 def test_a_group_retried_after_a_lost_node_resumes_with_every_episode_once(tmp_path):
     """What Ray's retry meets: the checkpoint the lost attempt wrote mid-episode. The retry carries
     its records over and trains the rest; episodes finished before the checkpoint are the
@@ -135,9 +158,9 @@ def test_a_group_retried_after_a_lost_node_resumes_with_every_episode_once(tmp_p
     merged, per_agent = cluster.merge(cfg, [specs[0]] * 7, [retried])
     assert [r.agent for r in merged.records][:2] == [5, 6] and per_agent[5] is retried.results[0]
     tally = cluster._Tally(merged, progress=False, every_s=10.0)
-    firsts = [tally.episode(cluster._renumbered(r, group.agents), 0) for r in lost.records]
+    firsts = [tally.episode(cluster.renumbered(r, group.agents), 0) for r in lost.records]
     tally.done_before(group.agents, retried.resumed_at)
-    firsts += [tally.episode(cluster._renumbered(rec, group.agents), u) for kind, _, rec, u in told[1:]
+    firsts += [tally.episode(cluster.renumbered(rec, group.agents), u) for kind, _, rec, u in told[1:]
                if kind == "episode"]
     assert len(firsts) == 6 + 4 and firsts.count(False) == 2
     assert sorted(tally.seen) == [(a, e) for a in (5, 6) for e in range(4)]

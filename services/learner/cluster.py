@@ -2,7 +2,7 @@
 
     python -m services.learner.experiments exp2 --quick --ray auto        # the cluster `ray start` made here
     python -m services.learner.experiments exp2 --ray 10.0.0.5:6379 --ray-groups 8
-    python -m services.learner.compare --quick --ray auto                 # one group per learner
+    python -m services.learner.compare --quick --ray auto                 # each learner split into groups
 
 Read top to bottom, a cluster run is:
 
@@ -189,13 +189,14 @@ def merge(cfg: LearnerConfig, specs: list[AgentSpec], results: list[GroupResult]
             m.episode[agent], m.total_steps[agent] = r.episode[local], r.total_steps[local]
             m.updates[agent], m.finished_wall_s[agent] = r.updates[local], r.finished_wall_s[local]
             per_agent[agent] = r.results[local]
-        m.records += [_renumbered(rec, r.agents) for rec in r.records]
+        m.records += [renumbered(rec, r.agents) for rec in r.records]
         m.wall_s = max(m.wall_s, r.wall_s)
     m.records.sort(key=lambda rec: (rec.total_steps, rec.agent))
     return m, per_agent
 
 
-def _renumbered(rec: EpisodeRecord, agents: list[int]) -> EpisodeRecord:
+def renumbered(rec: EpisodeRecord, agents: list[int]) -> EpisodeRecord:
+    """An episode record numbered as the experiment (or the learner) numbers its agents."""
     return EpisodeRecord(**{**rec.__dict__, "agent": agents[rec.agent]})
 
 
@@ -286,7 +287,7 @@ def run_groups(address: str, make_groups: Callable[[int], list[Group]], run_dir:
             for kind, k, *rest in ray.get(inbox.take.remote()):
                 g = by_index[k]
                 if kind == "episode":
-                    rec, updates = _renumbered(rest[0], g.agents), rest[1]
+                    rec, updates = renumbered(rest[0], g.agents), rest[1]
                     tally.episode(rec, updates)
                     if on_episode is not None:
                         on_episode(rec, updates)

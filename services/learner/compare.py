@@ -4,6 +4,7 @@
     python -m services.learner.compare --seeds 0 1 2 3 4 5 6 7 8 9 --episodes 60
     make compare ARGS="--quick"
     make compare ARGS="--quick --ray auto"                             # on a Ray cluster (cluster.py)
+    make compare ARGS="--ray 10.0.0.5:6379 --ray-groups 64"            # 64 groups over the learners
 
 Methods (`METHODS`: learner, reward, demo learning), all on the exp2 twin with one config (exp2.toml):
 
@@ -26,7 +27,8 @@ The protocol. Every episode ends on success (`success_hold_steps`: wheel within 
 l_l + l_r within 4 mm, held 8 steps = 1 s), so steps and time to the goal differ between methods.
 Each method's agents of one learner train together in one batched Trainer, each seed with every
 method (the seed fixes the network init, noise and replay draws of that agent, so a seed is a pair).
-With --ray, each learner's Trainer is one task on a Ray cluster, and agents.csv comes out the same.
+With --ray, each learner's agents split into groups, one Ray task each (as many as the cluster has
+CPUs, or --ray-groups), and agents.csv comes out the same (to float rounding).
 Per agent: success (any episode ended on success), the first successful episode and the env steps
 to it, and of a noise-free rollout on the task's own reward (every method judged by one yardstick):
 final wheel error, l_l + l_r, task-only return (r1 + r2). Paired per seed: each demo method against
@@ -231,28 +233,45 @@ def train_learner(name: str, cfg, group: dict, files: dict, progress: bool) -> t
 
 
 def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, out: Path,
-                     progress: bool, checkpoint_s: float) -> tuple[list[dict], list[dict]]:
-    """Each group's trainer as one Ray task (cluster.py): the rows train_learner would give."""
+                     progress: bool, checkpoint_s: float, n_groups: int = 0) -> tuple[list[dict], list[dict]]:
+    """Each learner's agents in whole groups, one Ray task each (cluster.py): as many groups as the
+    cluster has CPUs (or n_groups), shared out by agent count, at least one per learner. The rows
+    train_learner would give, up to float rounding (an agent computes what it would alone)."""
     from services.learner import cluster
-    parts = {name: learner_group(cfg, g, files) for name, g in groups.items()}
-    first = 0
-    tasks = []
-    for k, (name, (c, specs, envs, demos)) in enumerate(parts.items()):
-        tasks.append(cluster.Group(k, list(range(first, first + len(specs))), c, specs, envs,
-                                   finish=partial(judge, cfg=c, agents=groups[name]["agents"]), make_demos=demos))
-        first += len(specs)
-    results = cluster.run_groups(address, lambda cpus: tasks, out, progress=progress, checkpoint_every_s=checkpoint_s)
+    total = sum(len(g["agents"]) for g in groups.values())
+    parts: list[tuple[str, list[int]]] = []      # (learner, its agents' indices in it), in task order
+
+    def make_tasks(cpus: int) -> list:
+        want, tasks, first = n_groups or cpus, [], 0
+        parts.clear()
+        for name, g in groups.items():
+            for idx in cluster.split(len(g["agents"]), max(1, round(want * len(g["agents"]) / total))):
+                part = {"overrides": g["overrides"], "agents": [g["agents"][i] for i in idx]}
+                c, specs, envs, demos = learner_group(cfg, part, files)
+                tasks.append(cluster.Group(len(tasks), list(range(first, first + len(idx))), c, specs, envs,
+                                           finish=partial(judge, cfg=c, agents=part["agents"]), make_demos=demos))
+                parts.append((name, idx))
+                first += len(idx)
+        return tasks
+
+    results = cluster.run_groups(address, make_tasks, out, progress=progress, checkpoint_every_s=checkpoint_s)
     rows, episodes = [], []
-    for (name, (c, _, _, _)), r in zip(parts.items(), results):
-        rows += agent_rows(name, c, groups[name]["agents"], r.records, r.results, r.wall_s)
-        episodes += episode_rows(c, groups[name]["agents"], r.records)
+    for name, g in groups.items():
+        # the learner's parts back together, its records numbered as its agents
+        mine = [(idx, r) for (learner, idx), r in zip(parts, results) if learner == name]
+        records = [cluster.renumbered(rec, idx) for idx, r in mine for rec in r.records]
+        judged = [res for _, r in mine for res in r.results]
+        c = cfg.replace(**g["overrides"])
+        rows += agent_rows(name, c, g["agents"], records, judged, max(r.wall_s for _, r in mine))
+        episodes += episode_rows(c, g["agents"], records)
     return rows, episodes
 
 
 def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> tuple[list[dict], list[dict]]:
     """Every group, one after another (or on the Ray cluster): (a row per agent, a row per episode)."""
     if args.ray:
-        return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s)
+        return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s,
+                                args.ray_groups)
     rows, episodes = [], []
     for name, g in groups.items():
         print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
@@ -535,7 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tune-seeds", type=int, nargs="+", default=TUNE_SEEDS, help="seeds of the tuning runs "
                     "(default %(default)s: none the comparison uses)")
     ap.add_argument("--tune-episodes", type=int, help="episodes of each tuning run (default: --episodes)")
-    add_ray_args(ap, groups=False)      # on a cluster, each learner's trainer is one group
+    add_ray_args(ap)                    # on a cluster, each learner's agents split into groups
     add_config_args(ap, default_config="exp2")
     return ap
 
