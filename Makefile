@@ -65,7 +65,7 @@ soak: venv ray
 certs: venv
 	$(PY) -m services.security certs $(CERTS_DIR)
 
-bench: venv
+bench: venv ray   # ray: bench/bench_cluster.py times the sweep on Ray nodes
 	$(PY) -m bench
 
 replay: venv

@@ -1,11 +1,14 @@
-"""Service processes for the benches: start one on a port, wait for a line it prints, stop them."""
+"""Service processes for the benches: start one on a port, wait for a line it prints, stop them; and
+Ray nodes as processes of their own (RayNode: the cluster bench and tests/test_cluster.py)."""
 from __future__ import annotations
 
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,3 +47,79 @@ def stop(*procs: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 1
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+RAY = Path(sys.executable).with_name("ray")
+
+
+class RayNode:
+    """`ray start --block` as a process of its own session, 1 CPU: its raylet, agents and workers are
+    its descendants, so kill() ends this node, and only this node (never `ray stop`, which would end
+    every Ray process on the machine). Its temp dir must be short: Ray's socket paths fit 107 bytes."""
+
+    def __init__(self, name: str, tmp: Path, *args: str):
+        from services.bus import free_port
+        self.name, self.log_path = name, Path(tmp) / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+        self.proc = subprocess.Popen(
+            [str(RAY), "start", *args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
+             "--object-store-memory", str(100 * 1024 * 1024), "--temp-dir", str(Path(tmp) / name),
+             "--dashboard-agent-listen-port", str(free_port()), "--disable-usage-stats", "--block"],
+            cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    @classmethod
+    def head(cls, tmp: Path, port: int) -> "RayNode":
+        from services.bus import free_port
+        return cls("head", tmp, "--head", "--port", str(port), "--include-dashboard=false",
+                   "--dashboard-port", str(free_port()), "--ray-client-server-port", str(free_port()))
+
+    @classmethod
+    def worker(cls, name: str, tmp: Path, port: int) -> "RayNode":
+        return cls(name, tmp, "--address", f"127.0.0.1:{port}")
+
+    @staticmethod
+    def temp_dir() -> Path:
+        return Path(tempfile.mkdtemp(prefix="tscray-", dir="/tmp"))
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_started(self, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while "Ray runtime started" not in self.log():
+            if self.proc.poll() is not None:
+                raise AssertionError(f"ray start ({self.name}) exited {self.proc.returncode}:\n{self.log()[-3000:]}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for the Ray {self.name} node")
+            time.sleep(0.2)
+
+    def kill(self) -> list:
+        """SIGKILL the node's whole tree (what losing the machine looks like); returns what was killed."""
+        import psutil
+        try:
+            procs = [psutil.Process(self.proc.pid), *psutil.Process(self.proc.pid).children(recursive=True)]
+        except psutil.NoSuchProcess:
+            procs = []
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        for p in procs:
+            try:
+                p.kill()
+            except psutil.NoSuchProcess:
+                pass
+        psutil.wait_procs(procs, timeout=15)
+        self.proc.wait(15)
+        self._log.close()
+        return procs
+
+
+def alive_process(p) -> bool:
+    """A psutil.Process still running (a zombie is not)."""
+    import psutil
+    try:
+        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False

@@ -29,6 +29,7 @@ FIGURES = {
                "tls_refused_forbidden_puts"},
     "foxglove": {"rates", "max_forwarded_msgs_per_s_under_one_core", "cpu_ratio_vs_bare_subscriber"},
     "gate": {"verify", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
+    "cluster": {"best_s", "groups", "ray_overhead_s", "speedup_2_nodes_over_1", "speedup_2_nodes_over_local"},
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",
             "rtt_ratio_typed_over_raw", "throughput_ratio_typed_over_raw"},
     "learner": {"update", "agent_steps_per_s", "batched_speedup", "vec_agent_steps_per_s", "vec_speedup",
@@ -76,12 +77,14 @@ def bad_leaves(name: str, figures: dict, root: dict | None = None, path: tuple =
     return out
 
 
-@pytest.mark.parametrize("name", sorted(FIGURES))
+# The cluster bench starts Ray nodes: it needs the [ray] extra, which make soak installs (make test does not).
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.soak, pytest.mark.timeout(600)])
+                                  if n == "cluster" else n for n in sorted(FIGURES)])
 def test_bench_smoke_run_returns_its_figures(name, tmp_path):
     if name == "deploy" and (why := Lab.unavailable()):
         pytest.skip(f"bench deploy needs network namespaces: {why}")
     r = subprocess.run([sys.executable, "-m", "bench", "--smoke", "--out-dir", str(tmp_path), name], cwd=ROOT,
-                       capture_output=True, text=True, timeout=150)
+                       capture_output=True, text=True, timeout=500 if name == "cluster" else 150)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     figures = json.loads((tmp_path / f"{name}.json").read_text())
     missing = FIGURES[name] - set(figures)

@@ -17,12 +17,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
+from bench.processes import RayNode, alive_process
 from conftest import wait_until
 from services.learner import cluster, experiments
 from services.learner.config import load_config
@@ -185,64 +185,7 @@ def test_episodes_reach_the_bus_as_the_viewer_reads_them(bus, zenoh_port, tmp_pa
 
 # ---- on a real Ray cluster (make soak) ----------------------------------------------------------
 
-RAY = Path(sys.executable).with_name("ray")
 ray_missing = importlib.util.find_spec("ray") is None
-
-
-class RayNode:
-    """`ray start --block` as a process of its own session: its raylet, agents and workers are its
-    descendants, so kill() ends this node, and only this node (never `ray stop`, which would end
-    every Ray process on the machine)."""
-
-    def __init__(self, name: str, tmp: Path, *args: str):
-        from services.bus import free_port
-        self.name, self.log_path = name, tmp / f"{name}.log"
-        self._log = open(self.log_path, "wb")
-        env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
-        self.proc = subprocess.Popen(
-            [str(RAY), "start", *args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
-             "--object-store-memory", str(100 * 1024 * 1024), "--temp-dir", str(tmp / name),
-             "--dashboard-agent-listen-port", str(free_port()), "--disable-usage-stats", "--block"],
-            cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def wait_started(self, timeout: float = 120.0) -> None:
-        def up():
-            if self.proc.poll() is not None:
-                raise AssertionError(f"ray start ({self.name}) exited {self.proc.returncode}:\n{self.log()[-3000:]}")
-            return "Ray runtime started" in self.log()
-        wait_until(up, timeout, f"the Ray {self.name} node", interval=0.2)
-
-    def kill(self) -> list:
-        """SIGKILL the node's whole tree (what losing the machine looks like); returns what was killed."""
-        import psutil
-        try:
-            procs = [psutil.Process(self.proc.pid), *psutil.Process(self.proc.pid).children(recursive=True)]
-        except psutil.NoSuchProcess:
-            procs = []
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        for p in procs:
-            try:
-                p.kill()
-            except psutil.NoSuchProcess:
-                pass
-        psutil.wait_procs(procs, timeout=15)
-        self.proc.wait(15)
-        self._log.close()
-        return procs
-
-
-def _alive(p) -> bool:
-    import psutil
-    try:
-        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return False
 
 
 @pytest.fixture
@@ -250,22 +193,21 @@ def ray_cluster():
     """A head and a second node on this machine, 1 CPU each, fresh ports, temp dirs of their own
     (short: Ray's socket paths must fit 107 bytes); everything they started is killed afterwards."""
     from services.bus import free_port
-    tmp = Path(tempfile.mkdtemp(prefix="tscray-", dir="/tmp"))
+    tmp = RayNode.temp_dir()
     port = free_port()
     nodes = {}
     seen: list = []
     try:
-        nodes["head"] = RayNode("head", tmp, "--head", "--port", str(port), "--include-dashboard=false",
-                                "--dashboard-port", str(free_port()), "--ray-client-server-port", str(free_port()))
+        nodes["head"] = RayNode.head(tmp, port)
         nodes["head"].wait_started()
-        nodes["worker"] = RayNode("worker", tmp, "--address", f"127.0.0.1:{port}")
+        nodes["worker"] = RayNode.worker("worker", tmp, port)
         nodes["worker"].wait_started()
         yield f"127.0.0.1:{port}", nodes, seen, tmp
     finally:
         for node in nodes.values():
             if node.proc.returncode is None:
                 seen += node.kill()
-        alive = [p for p in seen if _alive(p)]
+        alive = [p for p in seen if alive_process(p)]
         shutil.rmtree(tmp, ignore_errors=True)
         assert not alive, f"Ray processes left running: {[p.pid for p in alive]}"
 

@@ -477,7 +477,11 @@ def plot_benefit(summary: dict, out: Path) -> str:
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("demonstration error against the oracle (deg)")
     ax.set_ylabel("task return gained over no demo (paired)")
-    ax.legend(fontsize=8, ncol=2)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, ncol=2)
+    else:   # e.g. --methods ddpg+tsc,td3: no demo method ran beside its learner without a demo
+        ax.text(0.5, 0.5, "no demo method ran beside its learner without a demo", ha="center",
+                transform=ax.transAxes, fontsize=9, color="grey")
     fig.tight_layout()
     name = "tsc_benefit_vs_demo_error.png"
     fig.savefig(out / name, dpi=100)
