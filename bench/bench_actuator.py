@@ -130,7 +130,7 @@ def main(quick: bool = False) -> dict:
     bus = Bus.open("bench-actuator", make_config(port=free_port()))
     emu = DriveEmulator(cfg, can.Bus(interface="virtual", channel=channel))
     master = DriveMaster(cfg, can.Bus(interface="virtual", channel=channel), FrameTap())
-    core = ActuatorCore(cfg, master, _Quiet(BusSink(bus, cfg.joint_names, f"virtual:{channel}")))
+    core = ActuatorCore(cfg, master, _Quiet(BusSink(bus, cfg.joint_names, f"virtual:{channel}")), in_process=emu)
     core.start()
     # normal priority (what make up runs), and SCHED_FIFO 10 for both sides where permitted
     variants = [("", 0)] + ([("rt_", 10)] if rt_allowed() else [])

@@ -97,14 +97,14 @@ class RecSink:
 
 
 class Rig:
-    def __init__(self, mode="plan", forward=None, watchdog_s=0.05, **stream):
+    def __init__(self, mode="plan", forward=None, watchdog_s=0.05, paced=True, **stream):
         self.channel = f"test-{uuid.uuid4().hex[:8]}"
         self.emu = DriveEmulator(CFG, can.Bus(interface="virtual", channel=self.channel))
         self.sniffer = Sniffer(self.channel)
         self.master = DriveMaster(CFG, can.Bus(interface="virtual", channel=self.channel), FrameTap())
         self.sink = RecSink(forward)
         self.core = ActuatorCore(CFG, self.master, self.sink, StreamConfig(mode=mode, watchdog_s=watchdog_s, **stream),
-                                 f"virtual:{self.channel}")
+                                 f"virtual:{self.channel}", in_process=self.emu if paced else None)
         self.core.start()
 
     def close(self):
@@ -640,6 +640,53 @@ def test_every_emulated_drive_silent_at_once_is_a_host_stall_not_a_lost_drive(an
         st = rig.sink.wait(lambda s: s.mode == "fault", since=0)
         assert st.reason == f"drive 4 (r_shoulder_pitch) silent: no TPDO for {StreamConfig.drive_silence_cycles} cycles"
         assert not any(s.mode == "fault" for s in rig.sink.statuses if s.host_stalls == 0)
+    finally:
+        rig.close()
+
+
+@contextlib.contextmanager
+def emulator_slowed(emu: DriveEmulator, per_drive_s: float):
+    """The emulated drives' thread slower than the cycle, as a starved host leaves it: each
+    drive's answer to a SYNC takes `per_drive_s` longer (a sleep: the time other threads take)."""
+    def slow(on_sync):
+        def slower(dt):
+            time.sleep(per_drive_s)
+            on_sync(dt)
+        return slower
+    for d in emu.drives.values():
+        d.on_sync = slow(d.on_sync)
+    try:
+        yield
+    finally:
+        for d in emu.drives.values():
+            del d.on_sync   # the class's method again
+
+
+@pytest.mark.parametrize("paced", [True, False], ids=["paced", "unpaced"])
+def test_in_process_drives_slower_than_the_cycle_hold_its_sync_back(paced):
+    """Emulated drives that need ~7 ms a SYNC against a 4 ms cycle: the cycle waits for them, so
+    the feedback is never more than a few SYNCs old, the waits counted (drive_waits); without
+    that pacing the same drives fall ever further behind (what e-stopped a make up on a slow
+    machine: 1,700 SYNCs behind, the twin's watch comparing seconds-old positions)."""
+    rig = Rig(paced=paced, shared_fate_silence_cycles=1250)
+    try:
+        rig.core.submit_plan(sine_plan(seconds=6.0))
+        rig.sink.wait(lambda s: s.mode == "plan")
+        owed = []
+        with emulator_slowed(rig.emu, 0.001):
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                owed.append(rig.emu.owed(rig.master.syncs_sent, rig.master.tpdos_received()))
+                time.sleep(0.02)
+        if not paced:
+            assert max(owed) > 50, max(owed)
+            return
+        # owed_syncs_max and the SYNC sent after the check, mostly; a scheduling hiccup of the
+        # drives' thread longer than owed_stall_s lets a few more through, and they catch up
+        assert np.median(owed) <= StreamConfig.owed_syncs_max + 1 and max(owed) <= 20, sorted(owed)[-10:]
+        st = rig.sink.wait(lambda s: s.drive_waits > 50, since=0)
+        assert st.mode == "plan" and st.host_stalls == 0, (st.mode, st.reason, st.host_stalls)
+        assert st.drive_wait_max_ms <= StreamConfig.owed_wait_max_s * 1000 + 20, st.drive_wait_max_ms
     finally:
         rig.close()
 

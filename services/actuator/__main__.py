@@ -188,7 +188,8 @@ def main(args: argparse.Namespace) -> int:
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
         gate = PlanGate(required=not args.no_twin, wait_s=args.approval_wait, max_age_s=args.approval_max_age)
-        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, gate)
+        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, gate,
+                            in_process=emulator)
 
         def decide(decisions):
             for d in decisions:

@@ -47,6 +47,7 @@ class EmulatedDrive:
         self.silent = False    # drill: the drive stops sending TPDOs
         self._last_cw = 0
         self._tpdos: list = []
+        self.tpdos_sent = 0
         self._lock = threading.RLock()
         self._cache: dict[tuple[int, int], object] = {}
         self.node.add_write_callback(self._on_write)
@@ -207,6 +208,7 @@ class EmulatedDrive:
                         if var.length:
                             var.set_data(self.node.get_data(var.index, var.subindex))
                     tpdo.transmit()
+                    self.tpdos_sent += 1
 
 
 class DriveEmulator:
@@ -225,6 +227,7 @@ class DriveEmulator:
             self.network.subscribe(0, d.on_nmt)   # after the node's own NMT handler
             self.drives[j.node_id] = d
         self._last_sync: float | None = None
+        self.syncs_answered = 0   # SYNCs every drive has answered (an in-process master paces itself by it)
         self.network.subscribe(0x80, self._on_sync)
         self.network.connect()
 
@@ -233,6 +236,16 @@ class DriveEmulator:
         # emulated drive is a discrete plant, so a late SYNC can't make it jump.
         for d in self.drives.values():
             d.on_sync(self.cfg.cycle_s)
+        self.syncs_answered += 1
+
+    def owed(self, syncs_sent: int, tpdos_received: int) -> float:
+        """SYNCs these drives still owe a master in this process that has sent `syncs_sent` and
+        taken in `tpdos_received` TPDOs: ones this thread has not answered yet, or answers the
+        master's receive thread has not taken in yet (per drive). Totals, so a drive that fell
+        silent or stopped by NMT owes nothing: DriveWatch deals with it."""
+        unanswered = syncs_sent - self.syncs_answered
+        untaken = (sum(d.tpdos_sent for d in self.drives.values()) - tpdos_received) / len(self.drives)
+        return max(unanswered, untaken)
 
     def drive(self, joint: str) -> EmulatedDrive:
         return self.drives[next(j.node_id for j in self.cfg.joints if j.name == joint)]

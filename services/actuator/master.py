@@ -136,6 +136,7 @@ class DriveMaster:
             t.add_callback(lambda m, i=i: self._on_tpdo(i, m))
         # With a kernel-timed SYNC the cycle loop runs off the SYNC's loopback copy.
         self.sync_count = 0
+        self.syncs_sent = 0       # SYNCs this process sent (not the kernel broadcast manager's)
         self._sync_stamp = 0.0
         self._sync_seen = threading.Event()
         if kernel_sync:
@@ -249,6 +250,7 @@ class DriveMaster:
     def send_sync(self) -> None:
         if not self.kernel_sync:
             self.network.send_message(0x80, b"")
+            self.syncs_sent += 1
 
     def send_targets(self, targets: list[int]) -> None:
         # RPDO1 is [controlword u16][target i32] (mapped that way in configure); packing the
@@ -268,6 +270,10 @@ class DriveMaster:
         set-point the position belongs to even when the host falls behind."""
         fb = list(self._fb)
         return [f[1] for f in fb], [f[2] for f in fb], [f[0] for f in fb]
+
+    def tpdos_received(self) -> int:
+        """TPDOs received so far, all drives together."""
+        return sum(f[0] for f in self._fb)
 
     def states(self) -> list[str]:
         return [n.state for n in self.nodes]

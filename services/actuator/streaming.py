@@ -72,6 +72,17 @@ class StreamConfig:
     # stalling, not a lost drive: counted and reported, and a fault only after this many cycles
     # (their thread died). 0: real drives, where every drive silent at once is a lost bus.
     shared_fate_silence_cycles: int = 0
+    # Those drives also answer each SYNC in turn on a thread that competes with the cycle thread
+    # for this process's CPU and GIL. A fresh-clone CI run on a slow machine saw them fall up to
+    # 1,700 SYNCs (7 s) behind a cycle that kept its own clock: the feedback the twin's watch
+    # compared was seconds old, and it e-stopped a healthy plan. So the cycle thread waits before
+    # its SYNC while they owe more than `owed_syncs_max` (at most `owed_wait_max_s` a cycle, and
+    # only while they answer at all: none for `owed_stall_s` is a stall, DriveWatch's business).
+    # A starved host then shows as late cycles (counted: drive_waits), not as stale feedback.
+    # Real drives answer on the wire within the cycle: nothing to wait for.
+    owed_syncs_max: int = 2
+    owed_wait_max_s: float = 0.05
+    owed_stall_s: float = 0.03     # longer than this host's usual 5-20 ms scheduling hiccups
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
     rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
     late_s: float = 0.001           # a cycle later than this counts as late
@@ -111,6 +122,8 @@ class CycleClock:
         self.late_cycles = 0
         self.deadline_misses = 0
         self.last_late = 0.0
+        self.waits = 0              # cycles that waited for in-process drives to catch up
+        self.wait_max_s = 0.0
         self.trace: list[tuple[float, float]] | None = None   # the bench sets a list: (start, lateness) per cycle
 
     def account(self, start: float, late: float) -> None:
@@ -124,16 +137,20 @@ class CycleClock:
         if late > self.period_s:
             self.deadline_misses += 1
 
-    def run(self, stop: threading.Event, cycle) -> None:
+    def run(self, stop: threading.Event, cycle, ready=None, wait_max_s: float = 0.0) -> None:
         """Call cycle(t) once per period until `stop`, t = time.monotonic() of the instant its
         lateness was measured (the cycle's decisions, e.g. the watchdog's, are as of that instant).
-        A cycle later than a whole period re-anchors the schedule: no burst of catch-up cycles."""
+        A cycle later than a whole period re-anchors the schedule: no burst of catch-up cycles.
+        With `ready`, a due cycle first waits (up to wait_max_s, sleeping: the GIL goes to the
+        threads it waits for) until ready() is true; the wait counts in its lateness."""
         period = self.period_s
         next_t = time.perf_counter()
         while not stop.is_set():
             delay = next_t - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
+            if ready is not None and not ready():
+                self._wait(stop, ready, wait_max_s)
             now, wall = time.perf_counter(), time.monotonic()
             late = now - next_t
             self.account(now, late)
@@ -141,6 +158,13 @@ class CycleClock:
                 next_t += int(late // period) * period
             cycle(wall)
             next_t += period
+
+    def _wait(self, stop: threading.Event, ready, wait_max_s: float) -> None:
+        t = time.perf_counter()
+        self.waits += 1
+        while not stop.is_set() and time.perf_counter() - t < wait_max_s and not ready():
+            time.sleep(0.0002)
+        self.wait_max_s = max(self.wait_max_s, time.perf_counter() - t)
 
     def run_on_kernel_sync(self, stop: threading.Event, master: DriveMaster, cycle, say) -> None:
         """SocketCAN: the broadcast manager sends SYNC; each cycle runs when its loopback copy
@@ -160,6 +184,7 @@ class CycleClock:
     def fill(self, st: tsc.ActuatorStatus) -> None:
         lat = self._lateness[:min(self.cycles, len(self._lateness))]
         st.cycles, st.late_cycles, st.deadline_misses = self.cycles, self.late_cycles, self.deadline_misses
+        st.drive_waits, st.drive_wait_max_ms = self.waits, self.wait_max_s * 1000.0
         if len(lat):
             st.lateness_median_us = float(np.median(lat) * 1e6)
             st.lateness_p99_us = float(np.percentile(lat, 99) * 1e6)
@@ -406,8 +431,10 @@ class ActuatorCore:
     """The actuator minus the bus: feed it plans, samples and e-stops; it drives the master."""
 
     def __init__(self, cfg: RobotConfig, master: DriveMaster, sink: Sink, scfg: StreamConfig | None = None,
-                 interface: str = "virtual", gate=None):
+                 interface: str = "virtual", gate=None, in_process=None):
         self.cfg, self.master, self.sink = cfg, master, sink
+        self.in_process = in_process           # emulated drives in this process (emulator.DriveEmulator)
+        self._progress, self._progress_t = -1, 0.0
         self.gate = gate                       # the plan gate (gate.PlanGate) in front of submit_plan: its label
         self.scfg = scfg or StreamConfig()
         self.interface = interface
@@ -566,8 +593,26 @@ class ActuatorCore:
                                                "running at normal priority")
         if self.master.kernel_sync:
             self.clock.run_on_kernel_sync(self._stop, self.master, self._guarded_cycle, self.sink.say)
+        elif self.in_process is not None:
+            self.clock.run(self._stop, self._guarded_cycle, self._drives_caught_up, self.scfg.owed_wait_max_s)
         else:
             self.clock.run(self._stop, self._guarded_cycle)
+
+    def _drives_caught_up(self) -> bool:
+        """In-process drives (StreamConfig.owed_syncs_max): owing at most that many SYNCs, or not
+        answering at all any more (then there is nothing to wait for). Never raises: it runs
+        outside the guarded cycle, on the thread that must keep the SYNC going."""
+        try:
+            received = self.master.tpdos_received()
+            if self.in_process.owed(self.master.syncs_sent, received) <= self.scfg.owed_syncs_max:
+                return True
+            progress = self.in_process.syncs_answered + received
+        except Exception:   # noqa: BLE001 (pacing is a courtesy to the drives; the cycle decides)
+            return True
+        now = time.perf_counter()
+        if progress != self._progress:
+            self._progress, self._progress_t = progress, now
+        return now - self._progress_t > self.scfg.owed_stall_s
 
     def _guarded_cycle(self, now: float) -> None:
         try:

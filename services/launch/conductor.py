@@ -242,6 +242,9 @@ def main(args: argparse.Namespace) -> int:
                     f"(tolerance {math.degrees(seen.watch.tolerance_rad):.1f})")
             summary["drive_tracking_error_max_deg"] = f"{math.degrees(done.tracking_error_max_rad):.3f}"
             summary["drive_deadline_misses"] = f"{done.deadline_misses} of {done.cycles} cycles"
+            if done.drive_waits or done.host_stalls:   # emulated drives that this host starved
+                summary["drive_waits"] = (f"{done.drive_waits} cycles waited for the emulated drives (longest "
+                                          f"{done.drive_wait_max_ms:.0f} ms); {done.host_stalls} host stalls")
             # The actuator measures candidate arrival -> the plan's first set-point on CAN (the
             # twin's verification included); the conductor saw the candidate arrive too.
             summary["plan_to_first_setpoint_ms"] = f"{done.plan_to_first_setpoint_ms:.0f}"
