@@ -144,6 +144,7 @@ def test_up_finishes_with_a_summary(up_run):
     assert scan(recording(up_run)).metadata["tsc.recording"]["plan_gate"] == "twin"
     print(f"e2e: drive deadline misses {fields['drive_deadline_misses']}, training {fields['training_time_s']} s")
     assert "launch: all processes stopped cleanly" in log
+    assert "to receive the summary" not in log   # the recorder and the viewer confirmed it in time
     assert not up_run["leftovers"], up_run["leftovers"]
 
 

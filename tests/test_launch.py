@@ -331,3 +331,38 @@ def test_a_following_host_exits_with_the_runs_result(start_service, bus, result,
     pub.put(tsc.RunSummary(fields={"result": result}))
     assert f.proc.wait(20) == rc, f.output()
     assert f"conductor: the run ended: {result}" in f.output()
+
+
+def test_the_conductor_ends_only_once_the_recorder_and_the_viewer_hold_its_summary(start_service, bus, tmp_path,
+                                                                                   capsys):
+    """The set stops when the conductor returns: it waits for the recorder's and the viewer's
+    status to count the summary (a fixed 0.5 s lost it to a niced viewer with a backlog), and
+    says so, and stops anyway, when one of them never does."""
+    import threading
+
+    from services.launch import conductor
+    xdg = {"XDG_CONFIG_HOME": str(tmp_path / "xdg-config"), "XDG_DATA_HOME": str(tmp_path / "xdg-data")}
+    rec = start_service("services.recorder", "--out", str(tmp_path / "run.mcap"))
+    viewer = start_service("services.viewer", "--save", str(tmp_path / "gone.rrd"), env=xdg)
+    seen, never = conductor.Seen(), threading.Event()
+    conductor.subscribe_all(bus, seen)
+    seen.wait(lambda s: s.recorder is not None and s.viewer is not None, 60, "both statuses", never)
+    assert viewer.stop() == 0                      # it reported during the run, and is gone now
+    args = conductor.build_parser().parse_args(["--summary-timeout", "3"])
+    t = time.monotonic()
+    conductor.publish_summary(bus, seen, {"result": "ok"}, args, t, never)
+    assert 3.0 <= time.monotonic() - t < 10
+    assert "timed out after 3 s waiting for the recorder and the viewer to receive the summary; stopping anyway" \
+        in capsys.readouterr().out
+    assert seen.recorder.counters["run_summaries"] == 1
+
+    viewer = start_service("services.viewer", "--save", str(tmp_path / "live.rrd"), env=xdg)
+    old = seen.viewer
+    seen.wait(lambda s: s.viewer is not old and s.viewer.counters["run_summaries"] == 0, 60, "the new viewer", never)
+    args = conductor.build_parser().parse_args(["--summary-timeout", "60"])
+    t = time.monotonic()
+    conductor.publish_summary(bus, seen, {"result": "ok"}, args, t, never)
+    assert time.monotonic() - t < 30, "the viewer's confirmation came late"
+    assert seen.viewer.counters["run_summaries"] == 1
+    assert "stopping anyway" not in capsys.readouterr().out
+    assert viewer.stop() == 0

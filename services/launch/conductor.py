@@ -47,6 +47,7 @@ class Seen:
     actuator: tsc.ActuatorStatus | None = None
     actuator_done: tsc.ActuatorStatus | None = None
     recorder: tsc.ServiceStatus | None = None
+    viewer: tsc.ServiceStatus | None = None
     can_frames: int = 0
 
     def update(self, **kw) -> None:
@@ -93,6 +94,7 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
 
     bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
     bus.subscribe(topics.RECORDER_STATUS, lambda m, _: seen.update(recorder=m))
+    bus.subscribe(topics.VIEWER_STATUS, lambda m, _: seen.update(viewer=m))
 
     def on_frames(m, _):
         seen.can_frames += len(m.frames)
@@ -118,7 +120,8 @@ def needed_services() -> list[str]:
     return sorted(used - {"any"})
 
 
-def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argparse.Namespace, t_start: float) -> None:
+def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argparse.Namespace, t_start: float,
+                    stop: threading.Event) -> None:
     if seen.recorder is not None:
         summary["frames_recorded"] = str(seen.recorder.counters.get("written", 0))
         summary["recording_gaps"] = str(seen.recorder.counters.get("gaps", 0))
@@ -131,7 +134,15 @@ def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argpars
     for k, v in summary.items():
         print(f"  {k:32s} {v}", flush=True)
     print("======================================================", flush=True)
-    time.sleep(0.5)  # let the recorder receive the summary before everyone is stopped
+    # Everyone is stopped once the conductor exits: first the recorder and the viewer (those that
+    # reported during the run) must say they hold the summary (their status's run_summaries). A
+    # fixed 0.5 s was not enough for a niced viewer working through its backlog.
+    holders = [name for name in ("recorder", "viewer") if getattr(seen, name) is not None]
+    try:
+        seen.wait(lambda s: all(getattr(s, n).counters.get("run_summaries", 0) >= 1 for n in holders),
+                  args.summary_timeout, f"the {' and the '.join(holders)} to receive the summary", stop)
+    except StageFailed as e:
+        print(f"conductor: {e}; stopping anyway", flush=True)
 
 
 def follow(args: argparse.Namespace) -> int:
@@ -256,11 +267,11 @@ def main(args: argparse.Namespace) -> int:
             stage(f"FAILED: {e}")
             summary["result"] = f"FAILED: {e}"
             if not stop.is_set():
-                publish_summary(bus, seen, summary, args, t_start)
+                publish_summary(bus, seen, summary, args, t_start, stop)
             return 1 if not stop.is_set() else 130
         summary["result"] = "ok"
         time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
-        publish_summary(bus, seen, summary, args, t_start)
+        publish_summary(bus, seen, summary, args, t_start, stop)
     return 0
 
 
@@ -272,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-timeout", type=float, default=1800.0, help="seconds the learner may train")
     ap.add_argument("--verdict-timeout", type=float, default=30.0, help="seconds the twin may take to verify the plan")
     ap.add_argument("--stream-timeout", type=float, default=120.0, help="seconds the drives may take")
+    ap.add_argument("--summary-timeout", type=float, default=30.0,
+                    help="seconds the recorder and the viewer may take to confirm they hold the run summary")
     ap.add_argument("--mcap", default="", help="the recording's path, for the summary")
     ap.add_argument("--rrd", default="", help="the viewer's .rrd path, for the summary")
     ap.add_argument("--follow", action="store_true",

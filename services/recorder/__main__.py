@@ -189,13 +189,18 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
         drain = bus.raw_drain(cfg.topics, cfg.queue_capacity)
         excluded = [zenoh.KeyExpr(e) for e in cfg.exclude]
 
+        summaries = [0]   # run summaries received: the conductor waits for this before everyone stops
+
         def write(key: str, payload: bytes, attachment, t_ns: int) -> None:
+            if key == topics.RUN_SUMMARY:
+                summaries[0] += 1
             if excluded and any(e.includes(zenoh.KeyExpr(key)) for e in excluded):
                 return
             sink.write(key, payload, attachment, t_ns)
 
         status_pub = bus.publisher(topics.RECORDER_STATUS)
         last_flush = last_status = time.monotonic()
+        said = [0]        # run summaries the last status reported
         print(f"recorder: recording {', '.join(cfg.topics)} to {sink.files[-1]}", flush=True)
         while True:
             got = drain.take(write)
@@ -204,13 +209,13 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
                 sink.flush()
                 sink.maybe_split()
                 last_flush = now
-            if now - last_status >= 1.0:
-                last_status = now
+            if now - last_status >= 1.0 or summaries[0] != said[0]:   # a summary: say so at once
+                last_status, said[0] = now, summaries[0]
                 st = tsc.ServiceStatus(service="recorder", state="recording", message=str(sink.files[-1]))
                 st.counters.update({"written": sink.written, "gaps": sum(sink.gaps.gaps.values()),
                                     "rejected": sum(sink.rejected.values()), "files": len(sink.files),
                                     "unregistered": sum(sink.unregistered.values()),
-                                    "channels": len(sink.gaps.received)})
+                                    "channels": len(sink.gaps.received), "run_summaries": summaries[0]})
                 status_pub.put(st)
             if stop.is_set():
                 break

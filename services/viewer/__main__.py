@@ -188,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
         gc.freeze()
         started = time.monotonic()
         next_status, next_flush = started, started + cfg.flush_s
-        lag_ms, backlog = 0.0, 0
+        lag_ms, backlog, summaries_said = 0.0, 0, 0
         while not shutdown.is_set():
             # Wake at least every 0.1 s, so a signal, a flush or a heartbeat is never late.
             until = min(next_flush, next_status, time.monotonic() + 0.1)
@@ -215,11 +215,16 @@ def run(args: argparse.Namespace) -> int:
             if now >= next_flush:
                 next_flush = now + cfg.flush_s
                 rec.flush()
+            if rec.received[topics.RUN_SUMMARY] != summaries_said:
+                # The conductor waits for this before everyone is stopped: the summary is drawn
+                # into the .rrd once flushed, which the stop does.
+                summaries_said, next_status = rec.received[topics.RUN_SUMMARY], now
             if now >= next_status:
                 next_status = now + 1.0
                 extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "lag ms": f"{lag_ms:.1f}"}
                 rec.draw_status(time.time_ns(), extra)
-                counters = {k: int(v) for k, v in rec.counters().items()} | {"backlog": backlog}
+                counters = {k: int(v) for k, v in rec.counters().items()} | {
+                    "backlog": backlog, "run_summaries": rec.received[topics.RUN_SUMMARY]}
                 status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
                                                  message=f"-> {where}; lag {lag_ms:.1f} ms"))
             if cfg.duration and now - started >= cfg.duration:
