@@ -365,4 +365,4 @@ def test_the_conductor_ends_only_once_the_recorder_and_the_viewer_hold_its_summa
     assert time.monotonic() - t < 30, "the viewer's confirmation came late"
     assert seen.viewer.counters["run_summaries"] == 1
     assert "stopping anyway" not in capsys.readouterr().out
-    assert viewer.stop() == 0
+    assert viewer.stop() == 0 and rec.stop() == 0
