@@ -200,7 +200,7 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
 
         status_pub = bus.publisher(topics.RECORDER_STATUS)
         last_flush = last_status = time.monotonic()
-        said = [0]        # run summaries the last status reported
+        said = 0          # run summaries the last status reported
         print(f"recorder: recording {', '.join(cfg.topics)} to {sink.files[-1]}", flush=True)
         while True:
             got = drain.take(write)
@@ -209,8 +209,8 @@ def record(sink: McapSink, cfg: RecorderConfig, zconf: zenoh.Config) -> None:
                 sink.flush()
                 sink.maybe_split()
                 last_flush = now
-            if now - last_status >= 1.0 or summaries[0] != said[0]:   # a summary: say so at once
-                last_status, said[0] = now, summaries[0]
+            if now - last_status >= 1.0 or summaries[0] != said:   # a summary: say so at once
+                last_status, said = now, summaries[0]
                 st = tsc.ServiceStatus(service="recorder", state="recording", message=str(sink.files[-1]))
                 st.counters.update({"written": sink.written, "gaps": sum(sink.gaps.gaps.values()),
                                     "rejected": sum(sink.rejected.values()), "files": len(sink.files),
