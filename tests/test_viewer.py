@@ -214,7 +214,7 @@ def test_help_explains_every_flag():
                          cwd=Path(__file__).resolve().parent.parent, timeout=60).stdout
     for flag in ("--mcap", "--prefix", "--model", "--save", "--serve", "--spawn", "--web-port", "--grpc-port",
                  "--pose-hz", "--flush-s", "--duration", "--exit-on-summary", "--zenoh-port", "--recording-id",
-                 "--nice", "--stop-timeout-s", "--max-backlog"):
+                 "--nice", "--stop-timeout-s", "--max-lag-s", "--max-backlog"):
         assert flag in out, flag
 
 
@@ -567,6 +567,37 @@ def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus,
     assert row["received"] + row["dropped"] == n and row["gaps"] == 0, row
     counts = viewer_output(p)
     assert counts["dropped"] == sum(r["dropped"] for r in status_rows(out).values()) and counts["gaps"] == 0
+    assert "fell behind, dropped" in p.output()
+    assert rrd.verify(out)[0]
+
+
+def test_a_live_viewer_behind_sheds_late_periodic_samples_and_draws_every_event(start_service, bus, tmp_path):
+    """--max-lag-s: a periodic sample that waited longer than that for its turn is shed unread and
+    counted (the next one supersedes it), while every event is drawn however late. With a lag bound
+    of 1 microsecond every status sample comes too late; the episodes among them must all be drawn."""
+    out = tmp_path / "late.rrd"
+    statuses = heard(bus, "tsc/viewer/status")
+    p = start_service("services.viewer", *LIVE, "--save", str(out), "--model", "none", "--max-lag-s", "1e-6",
+                      "--exit-on-summary")
+    wait_until(lambda: statuses, 60, "the viewer's first tsc/viewer/status")
+    flood, episodes, summary = (bus.publisher(k) for k in ("tsc/shelf/status", "tsc/learner/episode",
+                                                            "tsc/run/summary"))
+    for pub in (flood, episodes, summary):
+        wait_matched(pub)
+    n, every = 2000, 100
+    for i in range(n):
+        flood.put(tsc.ShelfStatus(frames_good=i))
+        if i % every == 0:
+            episodes.put(tsc.LearnerEpisode(run="late", agent=0, episode=i // every, episode_return=float(i)))
+    summary.put(tsc.RunSummary(fields={"sent": str(n)}))
+    assert wait_exit(p) == 0, p.output()
+    rows = status_rows(out)
+    assert rows["tsc/learner/episode"] == {"received": n // every, "gaps": 0, "rejected": 0, "dropped": 0}, rows
+    assert rows["tsc/run/summary"]["received"] == 1, rows
+    shed = rows["tsc/shelf/status"]
+    assert shed["dropped"] > 0 and shed["received"] + shed["dropped"] == n and shed["gaps"] == 0, rows
+    # Its own status, periodic too, may be shed as well: the total is every row's.
+    assert viewer_output(p)["dropped"] == sum(r["dropped"] for r in rows.values())
     assert "fell behind, dropped" in p.output()
     assert rrd.verify(out)[0]
 

@@ -23,6 +23,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 
 import rerun as rr
@@ -54,6 +55,7 @@ class ViewerConfig:
     flush_s: float | None = None      # live: seconds between column flushes; None: 0.25 watched, 2 saved
     batch: int = 5000                 # offline: messages between column flushes
     max_batch: int = 20000            # live: most messages drawn between two flushes
+    max_lag_s: float = 5.0            # live: a periodic sample this late when its turn comes is shed, counted
     max_backlog: int = 200000         # live: queue length past which the oldest are dropped, counted
     duration: float = 0.0             # live: stop after this many seconds; 0: until a signal
     stop_timeout_s: float = 4.0       # live: longest drain + flush + close after a signal
@@ -129,6 +131,17 @@ def run_offline(cfg: ViewerConfig, rec: TwinRecording) -> ReadStats:
     return stats
 
 
+@lru_cache(maxsize=4096)
+def sheddable(key: str) -> bool:
+    """A sample of a periodic stream (joints, frames, statuses): the next one supersedes it, so a
+    viewer behind may shed it. Events (a demo, a plan, a verdict, an episode, an e-stop, a log line,
+    the run summary) say something no later sample repeats: drawn however late."""
+    try:
+        return topics.topic(key).rate_hz is not None
+    except topics.UnknownTopic:   # drawn, that is rejected and counted
+        return False
+
+
 def main(args: argparse.Namespace) -> int:
     """0 when done; 130 when an offline conversion was interrupted (what was drawn is saved)."""
     try:
@@ -189,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
         started = time.monotonic()
         next_status, next_flush = started, started + cfg.flush_s
         lag_ms, backlog, summaries_said = 0.0, 0, 0
+        max_lag_ns, dropped_said, next_warning = int(cfg.max_lag_s * 1e9), 0, started
         while not shutdown.is_set():
             # Wake at least every 0.1 s, so a signal, a flush or a heartbeat is never late.
             until = min(next_flush, next_status, time.monotonic() + 0.1)
@@ -201,17 +215,32 @@ def run(args: argparse.Namespace) -> int:
                     key, payload, seq, stamp, recv = inbox.get(timeout=wait)
                 except queue.Empty:
                     break
+                late_ns = time.time_ns() - recv
+                if max_lag_ns and late_ns > max_lag_ns and sheddable(key):
+                    # Starved (niced on a busy host): a live view seconds old misleads, and drawing
+                    # every stale sample keeps it so for good. Shedding costs no decode, so the
+                    # viewer catches up to the last --max-lag-s; the MCAP keeps everything.
+                    rec.drop(key, seq)
+                    continue
                 rec.ingest(key, payload, Meta(key, seq, stamp, recv))
-                lag_ms = (time.time_ns() - recv) / 1e6
+                lag_ms = late_ns / 1e6
                 handled += 1
             backlog = inbox.qsize()
             if backlog > cfg.max_backlog:
-                # Falling behind for good: shed the oldest rather than grow without bound, and say so.
+                # Memory's bound, for a viewer that gets no time at all: the oldest go, events drawn.
                 for _ in range(backlog - cfg.max_backlog):
-                    key, _payload, seq, _stamp, _recv = inbox.get_nowait()
-                    rec.drop(key, seq)
-                log.warning("viewer: fell behind, dropped %d queued messages so far", sum(rec.dropped.values()))
+                    key, payload, seq, stamp, recv = inbox.get_nowait()
+                    if sheddable(key):
+                        rec.drop(key, seq)
+                    else:
+                        rec.ingest(key, payload, Meta(key, seq, stamp, recv))
             now = time.monotonic()
+            dropped = sum(rec.dropped.values())
+            if dropped != dropped_said and now >= next_warning:
+                log.warning("viewer: fell behind, dropped %d queued messages so far (periodic samples over "
+                            "%.1f s late or past a backlog of %d; events are all drawn)",
+                            dropped, cfg.max_lag_s, cfg.max_backlog)
+                dropped_said, next_warning = dropped, now + 5.0
             if now >= next_flush:
                 next_flush = now + cfg.flush_s
                 rec.flush()
@@ -288,8 +317,15 @@ def build_parser() -> argparse.ArgumentParser:
                       help="offline: messages between column flushes (default %(default)s)")
     tune.add_argument("--max-batch", type=int, default=ViewerConfig.max_batch,
                       help="live: most messages drawn between two flushes (default %(default)s)")
+    tune.add_argument("--max-lag-s", type=float, default=ViewerConfig.max_lag_s,
+                      help="live: a sample of a periodic stream (joints, CAN frames, statuses) that waited longer "
+                           "than this for its turn is shed unread and counted as dropped, so a starved viewer "
+                           "stays this close to now; events (demos, plans, episodes, e-stops, logs, the run "
+                           "summary) are always drawn; the recorder's MCAP has everything (0: never shed; "
+                           "default %(default)s)")
     tune.add_argument("--max-backlog", type=int, default=ViewerConfig.max_backlog,
-                      help="live: queued messages beyond which the oldest are dropped and counted (default %(default)s)")
+                      help="live: queued messages beyond which the oldest periodic samples are dropped and "
+                           "counted (default %(default)s)")
     tune.add_argument("--duration", type=float, default=ViewerConfig.duration,
                       help="live: stop after this many seconds (default 0: until Ctrl-C / SIGTERM)")
     tune.add_argument("--stop-timeout-s", type=float, default=ViewerConfig.stop_timeout_s,
