@@ -295,9 +295,15 @@ def test_replaying_the_recording_gives_the_same_entities(up_run, tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.viewer", "--mcap", str(path), "--save", str(rrd)], cwd=ROOT,
                        env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    live = set(inspect.entities(next(up_run["out"].glob("*.rrd"))))
-    offline = set(inspect.entities(rrd))
-    assert live == offline, sorted(live ^ offline)[:20]
+    live_rrd = next(up_run["out"].glob("*.rrd"))
+    live, offline = set(inspect.entities(live_rrd)), set(inspect.entities(rrd))
+    assert live <= offline, sorted(live - offline)[:20]
+    # A live viewer behind sheds periodic samples (--max-lag-s) but keeps each stream's first and
+    # one a second (--keep-every-s): only a plot line whose every sample came while it was behind
+    # may be missing from it, never an event's, a panel or a body, and only if it said it dropped.
+    dropped = {k: r["dropped"] for k, r in inspect.viewer_table(live_rrd).items() if r["dropped"]}
+    missing = sorted(offline - live)
+    assert not missing or (dropped and all(e.startswith("/plots/") for e in missing)), (missing, dropped)
 
 
 def test_ctrl_c_at_any_moment_stops_within_5_s(tmp_path, zenoh_port):

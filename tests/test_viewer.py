@@ -23,7 +23,7 @@ from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.viewer import inspect as rrd
 from services.viewer.geometry import Kinematics, from_mujoco, from_scene_update, load_models
-from services.viewer.recording import STATUS_TABLE_HEADER, Rejected, decode
+from services.viewer.recording import Rejected, decode
 from bench.synthetic import MJCF, Run, scene_update, write_mcap, write_model
 from twin import bhr
 from twin.recording import read_messages, scan
@@ -214,7 +214,7 @@ def test_help_explains_every_flag():
                          cwd=Path(__file__).resolve().parent.parent, timeout=60).stdout
     for flag in ("--mcap", "--prefix", "--model", "--save", "--serve", "--spawn", "--web-port", "--grpc-port",
                  "--pose-hz", "--flush-s", "--duration", "--exit-on-summary", "--zenoh-port", "--recording-id",
-                 "--nice", "--stop-timeout-s", "--max-lag-s", "--max-backlog"):
+                 "--nice", "--stop-timeout-s", "--max-lag-s", "--keep-every-s", "--max-backlog"):
         assert flag in out, flag
 
 
@@ -227,18 +227,6 @@ def viewer_output(p) -> dict[str, int]:
     for value, name in re.findall(r"(\d+) (rejected|undrawable|gaps|dropped)", line):
         counts[name] = int(value)
     return counts
-
-
-def status_rows(rrd_path: Path) -> dict[str, dict[str, int]]:
-    """The per-key table of the last /status/viewer panel drawn into an .rrd."""
-    text = rrd.rows(rrd_path, "/status/viewer", "TextDocument:text")[-1][1][0]
-    header = [h.strip() for h in STATUS_TABLE_HEADER.strip("|").split("|")]
-    out = {}
-    for line in text.splitlines():
-        m = re.match(r"^\| `([^`]+)` \|(.*)\|$", line)
-        if m:
-            out[m.group(1)] = dict(zip(header[1:], map(int, m.group(2).split("|"))))
-    return out
 
 
 def recorded(mcap: Path, key: str) -> list[tuple[int, object]]:
@@ -535,13 +523,13 @@ def test_gaps_are_counted_exactly_by_the_recorder_and_the_viewer(start_service, 
     assert viewer.stop() == 0, viewer.output()
     assert recorder.stop() == 0, recorder.output()
     assert viewer_output(viewer)["gaps"] == len(MISSING)
-    assert status_rows(live)["tsc/shelf/status"]["gaps"] == len(MISSING)
+    assert rrd.viewer_table(live)["tsc/shelf/status"]["gaps"] == len(MISSING)
     stats = scan(mcap)
     assert stats.metadata["tsc.gaps"]["tsc/shelf/status"] == str(len(MISSING))
     p = start_service("services.viewer", "--mcap", str(mcap), "--save", str(offline), "--model", "none")
     assert wait_exit(p) == 0, p.output()
     assert viewer_output(p)["gaps"] == len(MISSING)
-    assert status_rows(offline)["tsc/shelf/status"] == {"received": len(sent), "gaps": len(MISSING),
+    assert rrd.viewer_table(offline)["tsc/shelf/status"] == {"received": len(sent), "gaps": len(MISSING),
                                                          "rejected": 0, "dropped": 0}
 
 
@@ -562,11 +550,11 @@ def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus,
         flood.put(tsc.ShelfStatus(frames_good=i))
     summary.put(tsc.RunSummary(fields={"sent": str(n)}))   # the newest message is never the one shed
     assert wait_exit(p) == 0, p.output()
-    row = status_rows(out)["tsc/shelf/status"]
+    row = rrd.viewer_table(out)["tsc/shelf/status"]
     assert row["dropped"] > 0, row
     assert row["received"] + row["dropped"] == n and row["gaps"] == 0, row
     counts = viewer_output(p)
-    assert counts["dropped"] == sum(r["dropped"] for r in status_rows(out).values()) and counts["gaps"] == 0
+    assert counts["dropped"] == sum(r["dropped"] for r in rrd.viewer_table(out).values()) and counts["gaps"] == 0
     assert "fell behind, dropped" in p.output()
     assert rrd.verify(out)[0]
 
@@ -574,28 +562,46 @@ def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus,
 def test_a_live_viewer_behind_sheds_late_periodic_samples_and_draws_every_event(start_service, bus, tmp_path):
     """--max-lag-s: a periodic sample that waited longer than that for its turn is shed unread and
     counted (the next one supersedes it), while every event is drawn however late. With a lag bound
-    of 1 microsecond every status sample comes too late; the episodes among them must all be drawn."""
+    of 1 microsecond every sample comes too late; the episodes among them must all be drawn, and
+    --keep-every-s keeps every periodic stream on screen: its first sample, one a second after, and
+    the first of each twin mode (the plan check's few among the mirror's many)."""
+    from services.viewer import blueprint as bp
     out = tmp_path / "late.rrd"
     statuses = heard(bus, "tsc/viewer/status")
     p = start_service("services.viewer", *LIVE, "--save", str(out), "--model", "none", "--max-lag-s", "1e-6",
                       "--exit-on-summary")
     wait_until(lambda: statuses, 60, "the viewer's first tsc/viewer/status")
-    flood, episodes, summary = (bus.publisher(k) for k in ("tsc/shelf/status", "tsc/learner/episode",
-                                                            "tsc/run/summary"))
-    for pub in (flood, episodes, summary):
+    flood, episodes, task, gate, summary = (bus.publisher(k) for k in (
+        "tsc/shelf/status", "tsc/learner/episode", "tsc/twin/task", "tsc/twin/gate", "tsc/run/summary"))
+    for pub in (flood, episodes, task, gate, summary):
         wait_matched(pub)
     n, every = 2000, 100
     for i in range(n):
         flood.put(tsc.ShelfStatus(frames_good=i))
         if i % every == 0:
             episodes.put(tsc.LearnerEpisode(run="late", agent=0, episode=i // every, episode_return=float(i)))
+        if i % 10 == 0:
+            task.put(tsc.TwinTask(mode="mirror", step=i))
+    for i in range(3):
+        task.put(tsc.TwinTask(mode="verified", step=i))
+    sparse, spacing = 6, 0.4   # a rare stream: 2 s of it, one sample drawn per second at least
+    for i in range(sparse):
+        gate.put(tsc.MirrorGate(open=True, rejected=i))
+        time.sleep(spacing)
     summary.put(tsc.RunSummary(fields={"sent": str(n)}))
     assert wait_exit(p) == 0, p.output()
-    rows = status_rows(out)
+    rows = rrd.viewer_table(out)
     assert rows["tsc/learner/episode"] == {"received": n // every, "gaps": 0, "rejected": 0, "dropped": 0}, rows
     assert rows["tsc/run/summary"]["received"] == 1, rows
     shed = rows["tsc/shelf/status"]
     assert shed["dropped"] > 0 and shed["received"] + shed["dropped"] == n and shed["gaps"] == 0, rows
+    assert shed["received"] >= 1, rows
+    twin = rows["tsc/twin/task"]
+    assert twin["received"] >= 2 and twin["dropped"] > 0 and twin["received"] + twin["dropped"] == n // 10 + 3, rows
+    rare = rows["tsc/twin/gate"]
+    assert rare["received"] >= 2 and rare["dropped"] >= 1 and rare["received"] + rare["dropped"] == sparse, rows
+    drawn = set(rrd.entities(out))
+    assert {bp.task_series(bp.WHEEL, "mirror"), bp.task_series(bp.WHEEL, "verified")} <= drawn, sorted(drawn)
     # Its own status, periodic too, may be shed as well: the total is every row's.
     assert viewer_output(p)["dropped"] == sum(r["dropped"] for r in rows.values())
     assert "fell behind, dropped" in p.output()

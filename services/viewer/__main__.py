@@ -56,6 +56,7 @@ class ViewerConfig:
     batch: int = 5000                 # offline: messages between column flushes
     max_batch: int = 20000            # live: most messages drawn between two flushes
     max_lag_s: float = 5.0            # live: a periodic sample this late when its turn comes is shed, counted
+    keep_every_s: float = 1.0         # live, behind: each periodic stream still draws one sample this often
     max_backlog: int = 200000         # live: queue length past which the oldest are dropped, counted
     duration: float = 0.0             # live: stop after this many seconds; 0: until a signal
     stop_timeout_s: float = 4.0       # live: longest drain + flush + close after a signal
@@ -203,6 +204,23 @@ def run(args: argparse.Namespace) -> int:
         next_status, next_flush = started, started + cfg.flush_s
         lag_ms, backlog, summaries_said = 0.0, 0, 0
         max_lag_ns, dropped_said, next_warning = int(cfg.max_lag_s * 1e9), 0, started
+        keep_ns, kept_at = int(cfg.keep_every_s * 1e9), {}   # stream -> receive time of its last late sample drawn
+
+        def draw_late(key: str, payload: bytes, recv: int) -> bool:
+            """Behind: is this sample drawn anyway? An event always. A periodic stream's sample once per
+            --keep-every-s of its arrivals (and its first): each stream stays on screen, thinned,
+            instead of a 250-Hz one crowding a rare one (the twin's plan check, one agent) out."""
+            if not sheddable(key):
+                return True
+            if not keep_ns:
+                return False
+            stream = rec.stream_of(key, payload)
+            last = kept_at.get(stream)
+            if last is not None and recv - last < keep_ns:
+                return False
+            kept_at[stream] = recv
+            return True
+
         while not shutdown.is_set():
             # Wake at least every 0.1 s, so a signal, a flush or a heartbeat is never late.
             until = min(next_flush, next_status, time.monotonic() + 0.1)
@@ -216,9 +234,9 @@ def run(args: argparse.Namespace) -> int:
                 except queue.Empty:
                     break
                 late_ns = time.time_ns() - recv
-                if max_lag_ns and late_ns > max_lag_ns and sheddable(key):
+                if max_lag_ns and late_ns > max_lag_ns and not draw_late(key, payload, recv):
                     # Starved (niced on a busy host): a live view seconds old misleads, and drawing
-                    # every stale sample keeps it so for good. Shedding costs no decode, so the
+                    # every stale sample keeps it so for good. Shedding costs no drawing, so the
                     # viewer catches up to the last --max-lag-s; the MCAP keeps everything.
                     rec.drop(key, seq)
                     continue
@@ -230,10 +248,10 @@ def run(args: argparse.Namespace) -> int:
                 # Memory's bound, for a viewer that gets no time at all: the oldest go, events drawn.
                 for _ in range(backlog - cfg.max_backlog):
                     key, payload, seq, stamp, recv = inbox.get_nowait()
-                    if sheddable(key):
-                        rec.drop(key, seq)
-                    else:
+                    if draw_late(key, payload, recv):
                         rec.ingest(key, payload, Meta(key, seq, stamp, recv))
+                    else:
+                        rec.drop(key, seq)
             now = time.monotonic()
             dropped = sum(rec.dropped.values())
             if dropped != dropped_said and now >= next_warning:
@@ -323,6 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "stays this close to now; events (demos, plans, episodes, e-stops, logs, the run "
                            "summary) are always drawn; the recorder's MCAP has everything (0: never shed; "
                            "default %(default)s)")
+    tune.add_argument("--keep-every-s", type=float, default=ViewerConfig.keep_every_s,
+                      help="live, behind: each periodic stream (each key; each twin mode and each agent of "
+                           "the twin's task and the learner's steps) still draws its first late sample and one "
+                           "every this many seconds of its arrivals, so no stream vanishes from the view "
+                           "(0: shed them all; default %(default)s)")
     tune.add_argument("--max-backlog", type=int, default=ViewerConfig.max_backlog,
                       help="live: queued messages beyond which the oldest periodic samples are dropped and "
                            "counted (default %(default)s)")

@@ -106,6 +106,20 @@ def rows(path: str | Path, entity: str, component: str, index: str = "wall_time"
     return sorted(out, key=lambda r: r[0])
 
 
+def viewer_table(path: str | Path) -> dict[str, dict[str, int]]:
+    """The per-key counts (received, gaps, rejected, dropped) of the last /status/viewer panel drawn."""
+    from services.viewer.recording import STATUS_TABLE_HEADER
+
+    text = rows(path, "/status/viewer", "TextDocument:text")[-1][1][0]
+    header = [h.strip() for h in STATUS_TABLE_HEADER.strip("|").split("|")]
+    out = {}
+    for line in text.splitlines():
+        m = re.match(r"^\| `([^`]+)` \|(.*)\|$", line)
+        if m:
+            out[m.group(1)] = dict(zip(header[1:], map(int, m.group(2).split("|"))))
+    return out
+
+
 def static(path: str | Path, entity: str, component: str) -> list:
     """The static value(s) of `component` on `entity` (e.g. a series' `SeriesLines:names`)."""
     out = []

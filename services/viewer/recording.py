@@ -249,6 +249,22 @@ class TwinRecording:
         """One message of a recording (twin/recording.py) read back."""
         return self.ingest(m.key, m.data, Meta(m.key, m.sequence, m.publish_time, m.log_time), m.schema_name)
 
+    # Keys whose messages the drawing splits into series of their own by a field (the twin's three
+    # worlds by mode, the agents of a batch): a viewer behind keeps each of those on screen, as it
+    # keeps each key (stream_of).
+    SPLIT_BY = {topics.TWIN_TASK: (tsc.TwinTask, "mode"), topics.LEARNER_STEP: (tsc.LearnerStep, "agent")}
+
+    def stream_of(self, key: str, payload: bytes) -> str:
+        """The series a message feeds: its key, or key#field for a key the drawing splits."""
+        split = self.SPLIT_BY.get(topics.strip_prefix(key))
+        if split is None:
+            return key
+        cls, field = split
+        try:
+            return f"{key}#{getattr(cls.FromString(payload), field)}"
+        except Exception:   # malformed: ingest rejects and counts it, if it is drawn at all
+            return key
+
     def drop(self, key: str, seq: int) -> None:
         """Count a message shed unread (live, behind): it reached us, so it is no gap on the bus."""
         bare = topics.strip_prefix(key)
