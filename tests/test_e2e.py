@@ -301,7 +301,7 @@ def test_replaying_the_recording_gives_the_same_entities(up_run, tmp_path):
     # A live viewer behind sheds periodic samples (--max-lag-s) but keeps each stream's first and
     # one a second (--keep-every-s): only a plot line whose every sample came while it was behind
     # may be missing from it, never an event's, a panel or a body, and only if it said it dropped.
-    dropped = {k: r["dropped"] for k, r in inspect.viewer_table(live_rrd).items() if r["dropped"]}
+    dropped = {key: row["dropped"] for key, row in inspect.viewer_table(live_rrd).items() if row["dropped"]}
     missing = sorted(offline - live)
     assert not missing or (dropped and all(e.startswith("/plots/") for e in missing)), (missing, dropped)
 

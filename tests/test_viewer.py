@@ -530,7 +530,7 @@ def test_gaps_are_counted_exactly_by_the_recorder_and_the_viewer(start_service, 
     assert wait_exit(p) == 0, p.output()
     assert viewer_output(p)["gaps"] == len(MISSING)
     assert rrd.viewer_table(offline)["tsc/shelf/status"] == {"received": len(sent), "gaps": len(MISSING),
-                                                         "rejected": 0, "dropped": 0}
+                                                             "rejected": 0, "dropped": 0}
 
 
 def test_live_viewer_behind_drops_the_oldest_and_counts_them(start_service, bus, tmp_path):

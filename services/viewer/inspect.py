@@ -6,7 +6,8 @@
 Reads the file with the `rerun` CLI next to this Python (`rerun rrd verify`, `rerun rrd print`), so
 it checks exactly what the Rerun viewer would load. The end-to-end test of `make up` uses
 `check()`; the viewer's own tests use it too, and read drawn values back with `rows()` and
-`static()` (Rerun's own chunk reader, `rerun.chunk.RrdReader`).
+`static()` (Rerun's own chunk reader, `rerun.chunk.RrdReader`), and the viewer's per-key counts
+(received, gaps, rejected, dropped) with `viewer_table()`.
 """
 from __future__ import annotations
 
