@@ -18,6 +18,7 @@ from services.learner.config import LearnerConfig
 from services.learner.train import AgentSpec, Trainer, make_env
 from twin.demo import Demo, load_csv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.trajectory import smooth_chatter
 
 ROOT = Path(__file__).resolve().parent.parent
 # Upper bounds, not sleeps: start-up of a torch + MuJoCo + zenoh process took over 90 s at load 29 on
@@ -121,7 +122,11 @@ def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path)
     assert best != 0, "seeds 0, 1, 2 were picked so that the best actor is not the first one"
     assert summary["best_agent"] == best and summary["best_seed"] == best
     assert plan.source == f"learner-take_7:seed{best}" and f"seed {best}" in out
-    np.testing.assert_array_equal([p.positions_rad for p in plan.points[1:]], rollouts[best]["joints_rad"])
+    # from the start pose, its chatter taken out (twin.trajectory.smooth_chatter; the ends kept)
+    path = np.vstack([list(plan.points[0].positions_rad), rollouts[best]["joints_rad"]])
+    np.testing.assert_array_equal([p.positions_rad for p in plan.points], smooth_chatter(path))
+    assert summary["plan_smoothed_max_deg"] == pytest.approx(np.degrees(np.abs(smooth_chatter(path) - path).max()))
+    assert f"smoothed, at most {summary['plan_smoothed_max_deg']:.2f} deg off the rollout" in out
     # and the untrained figures are the untrained actors' (a fresh Trainer starts from them)
     assert summary["untrained_return"] == [r["return"] for r in trainer_from_checkpoint(ck).evaluate()]
     assert summary["untrained_plan_return"] == summary["untrained_return"][best]

@@ -373,3 +373,34 @@ def test_a_plan_too_fast_for_the_drives_is_stretched_until_they_keep_every_limit
     good = demo_plan("good")
     before = [p.t_s for p in good.points]
     assert keep_drive_limits(good, CFG) == 1.0 and [p.t_s for p in good.points] == before
+
+
+def test_the_learner_takes_an_actors_chatter_out_of_its_plan_and_keeps_its_ends():
+    """A DDPG actor can learn to flip its action every step, and its rollout then zigzags by a degree
+    or two every 0.125 s (one `make up` of ~20 did: stretched x5.3 to the drives' limits, 131 s, over
+    the task's 120 s, and the twin refused it). The learner's plan_message takes the zigzag out
+    (twin.trajectory.smooth_chatter) and keeps the path, its start pose and its end pose, so the plan
+    plays at the rollout's tempo and the twin approves it; --raw-plan's smooth=False keeps the zigzag."""
+    from services.learner.__main__ import keep_drive_limits, plan_message
+
+    gate = PlanGate(CFG, TASK, BHRConfig())
+    path = np.array([list(p.positions_rad) for p in demo_plan("calm", 25.0, 201).points])
+    zigzag = path.copy()
+    zigzag[1:-1, 1] += np.radians(0.9) * (-1.0) ** np.arange(len(path) - 2)   # l_shoulder_roll, as in that run
+    rollout = {"joints_rad": zigzag[1:].tolist()}                               # the env's joints after each step
+
+    raw = plan_message(rollout, "raw", "test", 0.125, zigzag[0], smooth=False)
+    assert np.array_equal([list(p.positions_rad) for p in raw.points], zigzag)
+    assert keep_drive_limits(raw, CFG) > 2.0, "the zigzag alone asks over 4x the drives' acceleration"
+
+    plan = plan_message(rollout, "smooth", "test", 0.125, zigzag[0])
+    q = np.array([list(p.positions_rad) for p in plan.points])
+    assert [p.t_s for p in plan.points] == pytest.approx(0.125 * np.arange(len(path)))
+    assert np.array_equal(q[0], zigzag[0]) and np.array_equal(q[-1], zigzag[-1])
+    # Off the demo's own path (what is left of the zigzag and what smoothing did to the path, together):
+    # hundredths of a degree, and a quarter of the zigzag beside each kept end, where one neighbour is still.
+    off = np.degrees(np.abs(q - path).max(axis=1))
+    assert off[2:-2].max() < 0.05 and off.max() <= 0.9 / 4 + 1e-9, off
+    assert keep_drive_limits(plan, CFG) == 1.0
+    v = gate.verify(plan).verdict
+    assert v.approved, list(v.reasons)

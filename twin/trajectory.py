@@ -12,6 +12,11 @@ And the one retiming of a plan to the drives' limits (`stretch_for_limits`), whi
 applies before it publishes: a plan is its path in time, and played k times slower the same path
 asks 1/k of the velocity and 1/k^2 of the acceleration (MoveIt's time parameterization does this
 per segment; one uniform stretch keeps the learner's even period and is enough here).
+
+Before that stretch, the learner takes the chatter out of its rollout (`smooth_chatter`): a DDPG
+actor can learn to flip its action every step, and the path then zigzags by a degree or two every
+0.125 s. The drives could only play that ~5x slower (seen in one `make up` of ~20: a 131 s plan,
+over the task's 120 s, that the twin rightly refused), though the zigzag does nothing for the task.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ PEAK_ACCELERATION = 5.7735       # |a|max * T^2 / d  (10 / sqrt(3))
 # at the drives' cycle, so a stretched plan's finite-difference peaks shift by a little more.
 STRETCH_MARGIN = 1.002
 MAX_STRETCH = 10.0               # a plan that needs more is no plan the drives should play slowly
+SMOOTHING_KERNEL = (0.25, 0.5, 0.25)   # binomial [1, 2, 1] / 4: gain cos^2(pi f / fs), 0 at the step-to-step flip
 
 
 def minimum_jerk(u) -> np.ndarray:
@@ -62,6 +68,21 @@ def resample(plan: ValidPlan, base: np.ndarray, dt: float) -> np.ndarray:
         last = out[-1].copy()
         last[plan.joint_index] = plan.positions[-1]
         out = np.vstack([out, last])
+    return out
+
+
+def smooth_chatter(positions) -> np.ndarray:
+    """(points, joints) path with each interior point replaced by SMOOTHING_KERNEL over it and its
+    two neighbours; the first and last points are kept (the start pose and the pose the task ends in).
+
+    Zero-phase, so nothing shifts in time. At the learner's 8 Hz steps its gain is 0 at 4 Hz (a
+    point-to-point zigzag vanishes), 0.5 at 2 Hz and 0.96 at 0.5 Hz: the second-long motions a
+    task is made of pass nearly untouched. The twin verifies the smoothed plan, as any other."""
+    q = np.asarray(positions, dtype=float)
+    out = q.copy()
+    if len(q) > 2:
+        a, b, c = SMOOTHING_KERNEL
+        out[1:-1] = a * q[:-2] + b * q[1:-1] + c * q[2:]
     return out
 
 

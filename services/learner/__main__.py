@@ -7,7 +7,9 @@
 For each demonstration it trains (exp2 config, task steer_left_30 unless --task), publishing
 tsc/learner/step (decimated) and tsc/learner/episode, then rolls out the trained actor without
 noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/candidate, saved to
-recordings/plans/<name>.plan.pb. The plan is stretched in time, where it must be, until the
+recordings/plans/<name>.plan.pb. The chatter an actor can learn (its action flipping every step) is
+taken out first (twin.trajectory.smooth_chatter, a zero-phase [1, 2, 1]/4 pass; --raw-plan skips
+it), and the plan is stretched in time, where it must be, until the
 set-points the drives will play keep the robot config's velocity and acceleration limits
 (twin.trajectory.stretch_for_limits; --robot names the config, the one the twin's gate checks).
 A demonstration that does not load is counted, logged and skipped; the service keeps waiting.
@@ -43,7 +45,7 @@ from twin import robot_config
 from twin.paths import RECORDINGS_DIR
 from twin.plan_check import validate_plan
 from twin.robot import BHR_JOINTS
-from twin.trajectory import stretch_for_limits
+from twin.trajectory import smooth_chatter, stretch_for_limits
 
 PLAN_DIR = RECORDINGS_DIR / "plans"
 RUN_DIR = RECORDINGS_DIR / "runs" / "learner"
@@ -65,16 +67,25 @@ def safe_name(name: str) -> str:
 
 
 def plan_message(rollout: dict, name: str, source: str, period_s: float,
-                 start_rad: np.ndarray | None = None) -> tsc.Trajectory:
-    """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step."""
+                 start_rad: np.ndarray | None = None, smooth: bool = True) -> tsc.Trajectory:
+    """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step,
+    with the chatter taken out (twin.trajectory.smooth_chatter) unless `smooth` is False."""
     traj = tsc.Trajectory(name=name, source=source, joint_names=list(BHR_JOINTS), period_s=period_s)
-    joints = list(rollout["joints_rad"])
+    joints = np.asarray(rollout["joints_rad"], dtype=float).reshape(-1, len(BHR_JOINTS))
     if start_rad is not None:
-        joints = [list(map(float, start_rad))] + joints
+        joints = np.vstack([np.asarray(start_rad, dtype=float), joints])
+    if smooth:
+        joints = smooth_chatter(joints)
     offset = 0 if start_rad is not None else 1
     for k, q in enumerate(joints):
-        traj.points.add(t_s=(k + offset) * period_s, positions_rad=[float(v) for v in q])
+        traj.points.add(t_s=(k + offset) * period_s, positions_rad=q.tolist())
     return traj
+
+
+def path_change_deg(before: tsc.Trajectory, after: tsc.Trajectory) -> float:
+    """The most any joint of `after` is off `before` at any point, in degrees (the smoothing's mark)."""
+    a, b = ([list(p.positions_rad) for p in t.points] for t in (before, after))
+    return float(np.degrees(np.max(np.abs(np.subtract(a, b))))) if a else 0.0
 
 
 def keep_drive_limits(traj: tsc.Trajectory, robot: robot_config.RobotConfig) -> float:
@@ -168,16 +179,18 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
     env = envs[best].unwrapped
     period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
     start = getattr(env, "start_joints_rad", None)
-    traj = plan_message(rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
-                        None if start is None else np.asarray(start))
+    plan_args = (rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
+                 None if start is None else np.asarray(start))
+    traj = plan_message(*plan_args, smooth=not args.raw_plan)
     if len(traj.points) == 0:
         bus.log(logging.ERROR, f"env {cfg.env_id} reported no joints_rad; no plan for {demo.name}")
         return None
+    smoothed_deg = path_change_deg(plan_message(*plan_args, smooth=False), traj)
     stretch = keep_drive_limits(traj, robot)
     path = save_plan(traj, Path(args.plan_dir))
     final = rollouts[best]["final"]
     summary = {"demo": demo.name, "run": run, "plan": str(path), "plan_points": len(traj.points),
-               "plan_period_s": traj.period_s, "plan_stretch": stretch,
+               "plan_period_s": traj.period_s, "plan_stretch": stretch, "plan_smoothed_max_deg": smoothed_deg,
                "episodes": trainer.episode.tolist(), "env_steps": trainer.total_steps.tolist(),
                "updates": trainer.updates.tolist(), "seeds": [s.seed for s in specs],
                "best_agent": best, "best_seed": specs[best].seed,
@@ -190,7 +203,8 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
     tmp.replace(run_dir / "summary.json")
     bus.publisher(topics.PLAN_CANDIDATE).put(traj)
     tempo = f", stretched x{stretch:.3f} to keep the drives' limits" if stretch != 1.0 else ""
-    print(f"learner: plan published {traj.name} ({len(traj.points)} points, {traj.period_s:g} s apart{tempo}, seed "
+    shape = "raw rollout" if args.raw_plan else f"smoothed, at most {smoothed_deg:.2f} deg off the rollout"
+    print(f"learner: plan published {traj.name} ({len(traj.points)} points, {shape}, {traj.period_s:g} s apart{tempo}, seed "
           f"{specs[best].seed}, return {rollouts[best]['return']:.2f} (untrained {untrained[best]['return']:.2f}), "
           f"{int(trainer.updates[best])} updates, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "
           f"palms {final.get('palm_dist_m', float('nan')):.3f} m) -> {path}", flush=True)
@@ -261,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
                     help="robot config whose velocity and acceleration limits the plan's tempo keeps "
                          "(default %(default)s; the sim's --robot, which the twin's gate checks)")
+    ap.add_argument("--raw-plan", action="store_true",
+                    help="publish the rollout as it is, without taking the chatter out (twin.trajectory.smooth_chatter); "
+                         "still stretched to the drives' limits")
     ap.add_argument("--plan-dir", default=str(PLAN_DIR), help="where plans are saved (default %(default)s)")
     ap.add_argument("--run-dir", default=str(RUN_DIR), help="checkpoints and demo copies (default %(default)s)")
     ap.add_argument("--step-every", type=int, default=20, help="publish tsc/learner/step every N env steps")
