@@ -826,6 +826,26 @@ def test_a_flood_of_plans_never_steps_a_target_past_the_limits(rig):
     assert all(len(wire[n]) >= len(targets[n]) - 13 for n in IDS)
 
 
+def test_a_point_on_a_limit_to_within_one_encoder_count_is_not_out_of_range():
+    """The actuator counts (and warns of) points past a joint limit as the twin's gate judges them:
+    past it by more than one encoder count. The float32 env's 1e-7 rad past -5 deg is on the limit."""
+    from services.actuator.safety import validate_plan
+    from twin.plan_gate import beyond_limits
+
+    def at(offsets_rad):
+        t = tsc.Trajectory(name="edge", joint_names=list(CFG.joint_names))
+        for k, off in enumerate(offsets_rad):
+            t.points.add(t_s=0.125 * k, positions_rad=(CFG.lo + off).tolist())
+        return t
+
+    on = [0.0, -1e-7, -0.5 * CFG.count_rad]
+    past = [-2 * CFG.count_rad, -1e-3]
+    assert validate_plan(at(on), CFG).out_of_range_points == 0
+    assert validate_plan(at(on + past), CFG).out_of_range_points == 2
+    q = np.array([CFG.lo + off for off in on + past])
+    assert beyond_limits(q, CFG).any(axis=1).tolist() == [False] * 3 + [True] * 2
+
+
 def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
     """twin.plan_check is the one rule: the actuator and the twin's gate (its "structure" check)
     give the same verdict, word for word, on each plan; a subset of the joints is valid for both."""
