@@ -16,6 +16,8 @@ FOXGLOVE ?=
 # Several hosts: make up HOSTS=deploy/lab.json5 HOST=robot (services/launch/deploy.py).
 HOSTS ?=
 HOST ?=
+# make test JUNIT=PREFIX: JUnit XML of each phase (PREFIX-parallel.xml, PREFIX-alone.xml).
+JUNIT ?=
 # Mutual TLS and the registry's access control on one host: TLS=1 (identities in CERTS_DIR) or TLS=DIR.
 TLS ?=
 CERTS_DIR ?= recordings/certs
@@ -53,8 +55,16 @@ mirror: venv
 	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" HOSTS="$(HOSTS)" HOST="$(HOST)" TLS_DIR="$(TLS_DIR)" \
 	  FOXGLOVE="$(FOXGLOVE)" $(PY) -m services.launch mirror
 
+# Two phases, each run whatever the other did: the `parallel` modules two at a time (one per core),
+# then the rest alone (tests/conftest.py: PARALLEL_MODULES says which and why). JUNIT=PREFIX writes
+# PREFIX-parallel.xml and PREFIX-alone.xml for a CI to collect.
 test: venv vulkan
-	$(PY) -m pytest -q --durations=10 tests
+	@rc=0; \
+	$(PY) -m pytest -q --durations=5 -n 2 --dist loadfile -m "parallel and not soak" \
+	  $(if $(JUNIT),--junitxml=$(JUNIT)-parallel.xml) tests || rc=$$?; \
+	$(PY) -m pytest -q --durations=10 -m "not parallel and not soak" \
+	  $(if $(JUNIT),--junitxml=$(JUNIT)-alone.xml) tests || rc=$$?; \
+	exit $$rc
 
 # The long soaks (pytest marker `soak`, which make test leaves out): e.g. 1,000 shelf unplugs, a Ray
 # cluster losing a node mid-experiment (tests/test_cluster.py, hence the [ray] extra).

@@ -15,6 +15,29 @@ sys.path.insert(0, str(ROOT))
 
 from services.bus import Bus, free_port, make_config  # noqa: E402
 
+# `make test` runs the suite in two phases: first these modules two at a time (pytest-xdist, one per
+# core, a module on one worker), then every other module alone, one test after another. Here only
+# what no neighbour can make fail: computation and training, lock-step services, smoke runs that
+# assert no speed. Whatever asserts timing (a drive cycle, a watchdog, a viewer shedding, a
+# real-time replay, a whole `make up`) or holds a fixed resource (netns, Ray) stays off the list,
+# and a new module is off it until someone has looped it beside a busy neighbour. The list halves
+# the ~6 min these modules take alone to ~3.5 (BENCHMARKS.md: the suite).
+PARALLEL_MODULES = {
+    "test_bench",                # --smoke runs: each figure finite, no speed asserted
+    "test_compare", "test_learner_experiments", "test_learner_ddpg", "test_learner_td3_sac",
+    "test_learner_device", "test_from_demo", "test_tsc", "test_vec_bhr", "test_protocol",
+    "test_demo_variants", "test_twin", "test_house", "test_shelf_protocol",
+    "test_deploy",               # what is not soak here reads a file; the namespace lab is in make soak
+    "test_sim", "test_learner_service", "test_learner_remote",   # lock-step: waits, never times
+}
+
+
+@pytest.hookimpl(tryfirst=True)     # before `-m` selects: the marker must be on the items by then
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__ in PARALLEL_MODULES:
+            item.add_marker(pytest.mark.parallel)
+
 
 def wait_until(predicate, timeout: float = 20.0, what: str = "condition", interval: float = 0.02):
     """Poll `predicate()` until it is truthy and return its value; fail naming `what` after `timeout` s.
