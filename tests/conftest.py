@@ -20,7 +20,7 @@ from services.bus import Bus, free_port, make_config  # noqa: E402
 # what no neighbour can make fail: computation and training, lock-step services, smoke runs that
 # assert no speed. Whatever asserts timing (a drive cycle, a watchdog, a viewer shedding, a
 # real-time replay, a whole `make up`) or holds a fixed resource (netns, Ray) stays off the list,
-# and a new module is off it until someone has looped it beside a busy neighbour. The list halves
+# and a new module is off it until someone has looped it beside a busy neighbour. The list cuts
 # the ~6 min these modules take alone to ~3.5 (BENCHMARKS.md: the suite).
 PARALLEL_MODULES = {
     "test_bench",                # --smoke runs: each figure finite, no speed asserted

@@ -66,26 +66,25 @@ def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "demo"
 
 
+def rollout_path(rollout: dict, start_rad: np.ndarray | None = None) -> np.ndarray:
+    """(points, joints) of a deterministic rollout: the start pose, where known, then the env's
+    joints after each step."""
+    joints = np.asarray(rollout["joints_rad"], dtype=float).reshape(-1, len(BHR_JOINTS))
+    return joints if start_rad is None else np.vstack([np.asarray(start_rad, dtype=float), joints])
+
+
 def plan_message(rollout: dict, name: str, source: str, period_s: float,
                  start_rad: np.ndarray | None = None, smooth: bool = True) -> tsc.Trajectory:
     """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step,
     with the chatter taken out (twin.trajectory.smooth_chatter) unless `smooth` is False."""
     traj = tsc.Trajectory(name=name, source=source, joint_names=list(BHR_JOINTS), period_s=period_s)
-    joints = np.asarray(rollout["joints_rad"], dtype=float).reshape(-1, len(BHR_JOINTS))
-    if start_rad is not None:
-        joints = np.vstack([np.asarray(start_rad, dtype=float), joints])
+    joints = rollout_path(rollout, start_rad)
     if smooth:
         joints = smooth_chatter(joints)
     offset = 0 if start_rad is not None else 1
     for k, q in enumerate(joints):
         traj.points.add(t_s=(k + offset) * period_s, positions_rad=q.tolist())
     return traj
-
-
-def path_change_deg(before: tsc.Trajectory, after: tsc.Trajectory) -> float:
-    """The most any joint of `after` is off `before` at any point, in degrees (the smoothing's mark)."""
-    a, b = ([list(p.positions_rad) for p in t.points] for t in (before, after))
-    return float(np.degrees(np.max(np.abs(np.subtract(a, b))))) if a else 0.0
 
 
 def keep_drive_limits(traj: tsc.Trajectory, robot: robot_config.RobotConfig) -> float:
@@ -179,13 +178,15 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
     env = envs[best].unwrapped
     period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
     start = getattr(env, "start_joints_rad", None)
-    plan_args = (rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
-                 None if start is None else np.asarray(start))
-    traj = plan_message(*plan_args, smooth=not args.raw_plan)
+    start = None if start is None else np.asarray(start)
+    traj = plan_message(rollouts[best], f"{safe_name(demo.name)}", f"{run}:seed{specs[best].seed}", period,
+                        start, smooth=not args.raw_plan)
     if len(traj.points) == 0:
         bus.log(logging.ERROR, f"env {cfg.env_id} reported no joints_rad; no plan for {demo.name}")
         return None
-    smoothed_deg = path_change_deg(plan_message(*plan_args, smooth=False), traj)
+    # the smoothing's mark, before the stretch changes the times (it never changes the positions)
+    raw = rollout_path(rollouts[best], start)
+    smoothed_deg = float(np.degrees(np.abs(np.array([p.positions_rad for p in traj.points]) - raw).max()))
     stretch = keep_drive_limits(traj, robot)
     path = save_plan(traj, Path(args.plan_dir))
     final = rollouts[best]["final"]
