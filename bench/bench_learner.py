@@ -5,7 +5,8 @@
 Baselines are measured in the same process: the update cost is a ratio to a textbook
 nn.Linear + torch.optim.Adam DDPG update of the same size (bench/reference_ddpg.py); the
 batched throughput is a ratio to one agent in the same loop, both with each agent's env stepped
-in turn and with all agents' twins in one call (cfg.vec_env, twin.vec_bhr; on 1 and 2 threads),
+in turn and with all agents' twins in one call (cfg.vec_env, twin.vec_bhr; on 1 and 2 threads,
+beside the update on a second thread and, for comparison, stepped before it),
 and the env part is also timed alone, per agent-step, each way. Whole `make exp1` / `make exp2`
 times are read from the newest full runs' summary.json under recordings/runs/ (not rerun here).
 
@@ -66,16 +67,20 @@ def update_cost(cfg, n_updates: int) -> dict:
     return {"ours_s": ours, "bare_torch_s": bare, "ratio": ours / bare}
 
 
-def throughput(cfg, n_agents: int, steps: int, vec: bool = False, threads: int = 2) -> float:
-    """Agent-steps per second of the full loop (env step + act + store + update) on exp2; vec: the
-    agents' twins stepped in one call (cfg.vec_env) on `threads` threads."""
-    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=50, episodes=10_000, vec_env=vec,
-                    vec_threads=threads)
+def throughput(cfg, n_agents: int, steps: int, vec: bool = False, threads: int = 2, overlap: bool = True,
+               learning_starts: int | None = None) -> float:
+    """Agent-steps per second of the full loop (env step + act + store + update) on exp2, from its first
+    update on: a warm-up of learning_starts steps (exp2's own, 1,000, unless given) fills the memories,
+    as a run's first steps do. vec: the agents' twins stepped in one call (cfg.vec_env) on `threads`
+    threads, beside the update on a second thread (overlap, cfg.vec_overlap) or before it."""
+    starts = cfg.learning_starts if learning_starts is None else learning_starts
+    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=starts, episodes=10_000, vec_env=vec,
+                    vec_threads=threads, vec_overlap=overlap)
     specs = agent_specs(c, ("tsc",))
     tr = Trainer(c, specs, [make_env(c, True) for _ in specs])
-    tr.run(max_steps=60)                          # warm-up: past learning_starts, updates running
+    tr.run(max_steps=starts + 10)                 # warm-up: past learning_starts, updates running
     t = time.perf_counter()
-    tr.run(max_steps=60 + steps)
+    tr.run(max_steps=starts + 10 + steps)
     return n_agents * steps / (time.perf_counter() - t)
 
 
@@ -121,14 +126,19 @@ def main(quick: bool = False) -> dict:
     upd = update_cost(cfg, 20 if quick == "smoke" else 200 if quick else 2000)
     res["update"] = upd
     steps = 40 if quick == "smoke" else 300 if quick else 2000
-    sps = {n: throughput(cfg, n, steps) for n in (1, 4, 10)}
+    starts = 50 if quick == "smoke" else None      # smoke: a short warm-up, not exp2's 1,000 steps
+    sps = {n: throughput(cfg, n, steps, learning_starts=starts) for n in (1, 4, 10)}
     res["agent_steps_per_s"] = sps
     res["batched_speedup"] = {n: sps[n] / sps[1] for n in sps}
-    # The same loop with the vectorised twin, in this process right after the per-env figures.
-    vsps = {"1": throughput(cfg, 1, steps, vec=True), "10": throughput(cfg, 10, steps, vec=True),
-            "10_1_thread": throughput(cfg, 10, steps, vec=True, threads=1)}
+    # The same loop with the vectorised twin, in this process right after the per-env figures: its
+    # step beside the update (the default), on 1 thread, and before the update as without overlap.
+    vsps = {"1": throughput(cfg, 1, steps, vec=True, learning_starts=starts),
+            "10": throughput(cfg, 10, steps, vec=True, learning_starts=starts),
+            "10_1_thread": throughput(cfg, 10, steps, vec=True, threads=1, learning_starts=starts),
+            "10_no_overlap": throughput(cfg, 10, steps, vec=True, overlap=False, learning_starts=starts)}
     res["vec_agent_steps_per_s"] = vsps
-    res["vec_speedup"] = {"10_vs_vec_1": vsps["10"] / vsps["1"], "10_vs_per_env_1": vsps["10"] / sps[1]}
+    res["vec_speedup"] = {"10_vs_vec_1": vsps["10"] / vsps["1"], "10_vs_per_env_1": vsps["10"] / sps[1],
+                          "10_no_overlap_vs_per_env_1": vsps["10_no_overlap"] / sps[1]}
     env_steps = 20 if quick == "smoke" else 200 if quick else 1000
     res["env_us_per_agent_step"] = {
         f"{way}_{n}": env_cost(cfg, n, env_steps, vec=way != "per_env", threads=th) * 1e6
@@ -157,7 +167,7 @@ def main(quick: bool = False) -> dict:
         print(f"{'agent-steps/s, %2d batched agent(s) on BHRSteer (full loop)' % n:58s} {sps[n]:12.0f} "
               f"{sps[1]:12.0f} {sps[n] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if n == 10 else ""))
     for key, label in (("1", " 1 agent,  2 threads"), ("10", "10 agents, 2 threads"),
-                       ("10_1_thread", "10 agents, 1 thread ")):
+                       ("10_1_thread", "10 agents, 1 thread "), ("10_no_overlap", "10, stepped first ")):
         print(f"{'  vectorised twin, ' + label + ' (vs per-env 1)':58s} {vsps[key]:12.0f} "
               f"{sps[1]:12.0f} {vsps[key] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if key == "10" else ""))
     print(f"{'  vectorised twin, 10 agents vs its 1 agent':58s} {vsps['10']:12.0f} {vsps['1']:12.0f} "

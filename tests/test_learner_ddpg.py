@@ -119,6 +119,35 @@ def test_replay_masked_agent_draws_nothing():
     assert rngs[1].bit_generator.state == before
 
 
+def test_a_draw_made_before_the_add_is_the_draw_sample_makes_after_it():
+    """The Trainer draws a turn's mini-batch indices before the step it stores (to update while the
+    twin steps): those must be sample()'s own draws after that add, before and after the ring wraps,
+    and next_slot_readers must name exactly the agents that drew the slot the add writes."""
+    def filled(k):
+        rp = Replay([np.random.default_rng(7), np.random.default_rng(8)], 12, 1, 1)
+        for t in range(k):
+            rp.add(np.array([True, t % 3 > 0]), np.full((2, 1), t), np.zeros((2, 1)), np.zeros(2),
+                   np.zeros((2, 1)), np.zeros(2))
+        return rp
+    bs, both = np.array([6, 3]), np.array([True, True])
+    seen = np.zeros(2, dtype=int)
+    for k in (1, 2, 5, 11, 12, 13, 30):                       # from nearly empty to wrapped twice
+        early, late = filled(k), filled(k)
+        index = early.draw(bs, both, early.next_sizes(both))
+        readers = early.next_slot_readers(index, bs, both)
+        slots = early.ptr.copy()
+        late.add(both, np.full((2, 1), 99.0), np.zeros((2, 1)), np.zeros(2), np.zeros((2, 1)), np.zeros(2))
+        batch = late.sample(bs, both)
+        early.add(both, np.full((2, 1), 99.0), np.zeros((2, 1)), np.zeros(2), np.zeros((2, 1)), np.zeros(2))
+        assert torch.equal(early.gather(index, bs, both).obs, batch.obs), k
+        for i in range(2):
+            reads_new = bool((batch.obs[i, :bs[i], 0] == 99.0).any())   # the row that add wrote
+            assert readers[i] == reads_new == (slots[i] in index[i, :bs[i]].tolist()), (k, i)
+            seen[i] += readers[i]
+        assert not early.next_slot_readers(index, bs, np.array([False, False])).any()
+    assert seen.all()                                          # both answers were met
+
+
 # ---- updates -----------------------------------------------------------------------------------
 
 def test_critic_target_is_eq3():

@@ -20,7 +20,7 @@ from services.learner.config import load_config
 from services.learner.train import AgentSpec, Trainer, env_kwargs
 from twin.contract import step_info
 from twin.task import load_task
-from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, vectorisable
+from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, VecInfos, vectorisable
 
 BHR = "tsc/BHRSteer-v0"
 
@@ -217,6 +217,71 @@ def test_trainer_with_the_vectorised_twin_equals_solo_envs():
         if isinstance(a[k], torch.Tensor):
             assert torch.equal(a[k], b[k]), k
     assert solo.evaluate() == vec.evaluate()
+
+
+def same(a, b) -> bool:
+    """Bit for bit, through the dicts and lists of a state_dict (tensors, arrays, generator states)."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+def test_the_twin_stepped_beside_the_update_changes_no_bit():
+    """cfg.vec_overlap (the default) steps the vectorised twin on a second thread while the update
+    runs, and first, before the update, the agents whose mini-batch reads the row being written.
+    Against the same agents on solo envs and on the twin stepped before every update: the same
+    episodes, callbacks, weights, Adam moments, replay memory and generators, bit for bit. Both
+    kinds of turn happen (a small memory makes reads of the newest row common)."""
+    cfg = load_config("exp2", seeds=[0], episodes=3, max_episode_steps=60, learning_starts=30, hidden=32,
+                      batch_size=16, memory_capacity=90)
+    kinds = ["tsc", "vanilla", "pbrs", "success", "tsc"]
+    (solo, vec), (steps_solo, steps_vec) = trainer_pair(cfg, kinds)
+    (_, first), (_, steps_first) = trainer_pair(cfg.replace(vec_overlap=False), kinds)
+    turns = {"beside": 0, "some first": 0}
+    readers = vec.replay.next_slot_readers
+
+    def count(index, batch_sizes, agents):
+        out = readers(index, batch_sizes, agents)
+        turns["some first" if out.any() else "beside"] += 1
+        return out
+    vec.replay.next_slot_readers = count
+    for t in (solo, vec, first):
+        t.run()
+    assert turns["beside"] > 20 and turns["some first"] > 20, turns
+    assert records(solo) == records(vec) == records(first) and len(solo.records) == 3 * len(kinds)
+    assert steps_solo == steps_vec == steps_first and steps_solo
+    for other in (vec, first):
+        assert (other.updates == solo.updates).all() and solo.updates.min() > 50
+        assert same(solo.agent.state_dict(), other.agent.state_dict())
+        assert same(solo.replay.state_dict(), other.replay.state_dict())
+        assert np.array_equal(solo.noise.x, other.noise.x)
+    assert vec._step_thread is None                            # the thread ends with the run
+    assert solo.evaluate() == vec.evaluate()
+
+
+def test_infos_of_a_turn_stepped_in_two_parts_join_into_one():
+    agents = AGENTS[:4]
+    whole = VecBHR([make(kw, lim) for kw, lim, _ in agents], nthread=1)
+    parts = VecBHR([make(kw, lim) for kw, lim, _ in agents], nthread=1)
+    for i in range(4):
+        whole.reset(i, seed=i)
+        parts.reset(i, seed=i)
+    a = actions(4, 1)[0]
+    *_, infos = whole.step(a)
+    first = np.array([False, True, False, True])
+    o1, *_, i1 = parts.step(a, first)
+    o2, *_, i2 = parts.step(a, ~first)
+    joined = VecInfos.join([i2, i1])
+    assert np.array_equal(joined.terms, infos.terms) and np.array_equal(o2, whole._obs)
+    assert [step_info(joined[i]) for i in range(4)] == [step_info(infos[i]) for i in range(4)]
+    with pytest.raises(ValueError, match="two of the parts"):
+        VecInfos.join([i1, i1])
 
 
 def test_vec_env_falls_back_for_other_envs():

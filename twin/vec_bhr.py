@@ -134,6 +134,19 @@ class VecInfos:
             self.terms[ids] = terms
         self._made: dict[int, dict] = {}
 
+    @classmethod
+    def join(cls, parts: list["VecInfos"]) -> "VecInfos":
+        """The infos of steps of one VecBHR on disjoint masks (one turn stepped in parts) as one."""
+        if len(parts) == 1:
+            return parts[0]
+        ids = np.concatenate([p.ids for p in parts])
+        order = np.argsort(ids, kind="stable")
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError("VecInfos.join: an agent stepped in two of the parts")
+        rows = [np.concatenate([getattr(p, f) for p in parts])[order]
+                for f in ("_t", "_joints", "_theta", "_wheel", "_dist", "_terms")]
+        return cls(parts[0]._vec, ids[order], *rows)
+
     def term_dict(self, i: int, values: np.ndarray) -> dict[str, float]:
         """Agent i's terms as its StepInfo names them, from a row over TERMS (e.g. an episode's sums)."""
         return {k: float(v) for k, v, has in zip(TERMS, values.tolist(), self._vec.has_term[i]) if has}

@@ -138,6 +138,7 @@ class Replay:
         self.ptr = np.zeros(n, dtype=np.int64)
         self.size = np.zeros(n, dtype=np.int64)
         self._weights: dict[bytes, torch.Tensor] = {}   # sample()'s weights, per mask of agents
+        self._agent_rows = torch.arange(n, device=self.device)[:, None]   # gather()'s first index
 
     def add(self, agents: np.ndarray, obs, act, rew, next_obs, done) -> None:
         """Store one transition for each agent in the boolean mask `agents` (arrays are (N, ...))."""
@@ -160,22 +161,42 @@ class Replay:
         batch sizes still share one matmul; agents outside the mask draw nothing (their rng
         does not advance) and get all-zero weights.
         """
-        n, bmax = len(self.rngs), int(np.max(batch_sizes))
-        index = np.zeros((n, bmax), dtype=np.int64)
-        draw = np.flatnonzero(agents)
-        for i in draw:
-            index[i, :batch_sizes[i]] = self.rngs[i].integers(0, self.size[i], size=int(batch_sizes[i]))
+        return self.gather(self.draw(batch_sizes, agents), batch_sizes, agents)
+
+    def next_sizes(self, agents: np.ndarray) -> np.ndarray:
+        """Each agent's memory size once add() has stored a transition for the agents in the mask."""
+        return np.where(agents, np.minimum(self.size + 1, self.capacity), self.size)
+
+    def draw(self, batch_sizes: np.ndarray, agents: np.ndarray, sizes: np.ndarray | None = None) -> np.ndarray:
+        """sample()'s indices, (N, max batch) with zero padding, drawn from [0, sizes[i]) (default: the
+        memory's size now). Drawn with next_sizes() before a step's add(), they are the very indices
+        that sample() would draw after it (the agents' replay generators serve nothing else)."""
+        sizes = self.size if sizes is None else sizes
+        index = np.zeros((len(self.rngs), int(np.max(batch_sizes))), dtype=np.int64)
+        for i in np.flatnonzero(agents):
+            index[i, :batch_sizes[i]] = self.rngs[i].integers(0, sizes[i], size=int(batch_sizes[i]))
+        return index
+
+    def next_slot_readers(self, index: np.ndarray, batch_sizes: np.ndarray, agents: np.ndarray) -> np.ndarray:
+        """(N,) bool: the agents of the mask whose draw()n rows include the one their next add() writes
+        (slot ptr[i]: the newest transition, or the oldest, which it overwrites). Their mini-batches
+        must wait for that add; the others' can be gathered before it."""
+        drawn = np.arange(index.shape[1]) < np.asarray(batch_sizes)[:, None]
+        return ((index == self.ptr[:, None]) & drawn).any(axis=1) & np.asarray(agents, dtype=bool)
+
+    def gather(self, index: np.ndarray, batch_sizes: np.ndarray, agents: np.ndarray) -> "Batch":
+        """The mini-batch at draw()'s index: one gather on the device, and the rows' weights."""
+        n, bmax = index.shape
         key = np.asarray(agents, dtype=bool).tobytes() + np.asarray(batch_sizes).tobytes()
         weight = self._weights.get(key)
         if weight is None:   # a handful of masks over a run (agents start, finish)
             if len(self._weights) >= 16:
                 self._weights.clear()   # bounded: a run whose agents end one by one sees up to 2N masks
             w = np.zeros((n, bmax, 1), dtype=np.float32)
-            for i in draw:
+            for i in np.flatnonzero(agents):
                 w[i, :batch_sizes[i]] = 1.0 / int(batch_sizes[i])
             weight = self._weights[key] = to_device(w, self.device)
-        ti = torch.arange(n, device=self.device)[:, None]
-        rows = self.rows[ti, to_device(index, self.device, torch.int64)]
+        rows = self.rows[self._agent_rows, to_device(index, self.device, torch.int64)]
         return Batch(*rows.split(self.widths, dim=2), weight)
 
     def state_dict(self) -> dict:

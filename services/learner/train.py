@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -36,7 +37,7 @@ from services.learner.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo
 from twin.envs import is_twin_env  # importing twin.envs registers the twin's gymnasium ids
 from twin.remote import RemoteEnv
-from twin.vec_bhr import TERMS, NotVectorisable, VecBHR
+from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, VecInfos
 
 log = logging.getLogger("tsc.learner")
 
@@ -245,6 +246,7 @@ class Trainer:
         self.cfg, self.specs, self.envs = cfg, specs, envs
         # The vectorised twin that steps these envs in one call, or None: each env steps in turn.
         self.vec = vec_env
+        self._step_thread: ThreadPoolExecutor | None = None
         if vec_env is None and cfg.vec_env:
             try:
                 self.vec = VecBHR(envs, cfg.vec_threads)
@@ -368,6 +370,20 @@ class Trainer:
             action = action.astype(np.float32).astype(np.float64)
             next_obs, rew, term = obs.copy(), np.zeros(n), np.zeros(n, dtype=bool)
             ended = np.zeros(n, dtype=bool)
+            # Who updates after this step, and the rows their mini-batches will hold, are known before
+            # the step: an agent updates once past learning_starts, and its replay generator draws from
+            # the memory's size after this step's add (Replay.draw with next_sizes).
+            ready = active & (self.total_steps + 1 >= cfg.learning_starts) & (self.replay.next_sizes(active) >= 1)
+            index = self.replay.draw(self.batch_sizes, ready, self.replay.next_sizes(active)) if ready.any() else None
+            # With the vectorised twin, the step of the agents whose mini-batches do not read the row it is
+            # about to write runs on a second thread (MuJoCo's C, without the GIL) while this one updates;
+            # the others (a draw of that row: ~32 / memory size per agent) step first. The same arithmetic
+            # in the same order per agent, so the same bits (tests/test_vec_bhr.py).
+            first = active
+            if vec is not None and cfg.vec_overlap and index is not None:
+                first = self.replay.next_slot_readers(index, self.batch_sizes, ready)
+            later = active & ~first
+            parts, stepping = [], None
             if vec is None:
                 for i in np.flatnonzero(active):
                     o, r, te, tr, info = self.envs[i].step(action[i])
@@ -375,25 +391,29 @@ class Trainer:
                     for k, v in reward_terms(info).items():
                         ep_terms[i][k] = ep_terms[i].get(k, 0.0) + float(v)
                     last_info[i] = info
-            else:
-                # every active agent's twin in one call; the same sums, per term in an array
-                o, r, te, tr, last_info = vec.step(action, active)
-                next_obs[active], rew[active], term[active] = o[active], r[active], te[active]
-                ended = active & (te | tr)
-                term_sums[active] += last_info.terms[active]
-            self.replay.add(active, obs, action, rew * cfg.reward_scale, next_obs, term)
-            ep_ret[active] += rew[active]
-            ep_len[active] += 1
-            self.total_steps[active] += 1
-            self.global_step += 1
-            ready = active & (self.total_steps >= cfg.learning_starts) & (self.replay.size >= 1)
-            if ready.any():
-                batch = self.replay.sample(self.batch_sizes, ready)
+            elif first.any():
+                parts.append(self._vec_step(vec, action, first, next_obs, rew, term, ended, term_sums))
+            if first.any():
+                self.replay.add(first, obs, action, rew * cfg.reward_scale, next_obs, term)
+            if later.any():
+                # the step and its add() there; this thread touches none of their arrays until result()
+                stepping = self._stepper().submit(self._vec_step_and_add, vec, obs, action, later, next_obs,
+                                                  rew, term, ended, term_sums)
+            if index is not None:
+                batch = self.replay.gather(index, self.batch_sizes, ready)
                 if cfg.demo_learning == "fd":
                     closs, aloss = self.agent.update(batch, ready, demo=self.demos.sample(cfg.demo_batch_size, ready))
                 else:
                     closs, aloss = self.agent.update(batch, ready)
                 self.updates[ready] += 1
+            if stepping is not None:
+                parts.append(stepping.result())
+            if vec is not None:
+                last_info = VecInfos.join(parts)
+            ep_ret[active] += rew[active]
+            ep_len[active] += 1
+            self.total_steps[active] += 1
+            self.global_step += 1
             obs = next_obs
             if self.on_step is not None and self.global_step % self.step_every == 0:
                 for i in np.flatnonzero(active):
@@ -430,6 +450,9 @@ class Trainer:
                 self.save(checkpoint)
                 last_ckpt = time.perf_counter()
         self.wall_s = time.perf_counter() - t_run
+        if self._step_thread is not None:
+            self._step_thread.shutdown()
+            self._step_thread = None
         if bar is not None:
             bar.close()
         if checkpoint:
@@ -442,6 +465,30 @@ class Trainer:
     def _reset(self, i: int, seed: int) -> np.ndarray:
         """Agent i's first observation of a new episode (through the vectorised twin if there is one)."""
         return (self.envs[i].reset(seed=seed) if self.vec is None else self.vec.reset(i, seed=seed))[0]
+
+    @staticmethod
+    def _vec_step(vec: VecBHR, action, agents, next_obs, rew, term, ended, term_sums) -> VecInfos:
+        """The vectorised twin's step of the agents in the mask, into their rows of the loop's arrays
+        (the per-term sums as an array); returns its VecInfos."""
+        o, r, te, tr, infos = vec.step(action, agents)
+        next_obs[agents], rew[agents], term[agents] = o[agents], r[agents], te[agents]
+        ended[agents] = (te | tr)[agents]
+        term_sums[agents] += infos.terms[agents]
+        return infos
+
+    def _vec_step_and_add(self, vec: VecBHR, obs, action, agents, next_obs, rew, term, ended,
+                          term_sums) -> VecInfos:
+        """_vec_step, then those agents' transitions into the replay: the second thread's part of a
+        turn (cfg.vec_overlap). The update meanwhile reads a gathered copy, none of these rows."""
+        infos = self._vec_step(vec, action, agents, next_obs, rew, term, ended, term_sums)
+        self.replay.add(agents, obs, action, rew * self.cfg.reward_scale, next_obs, term)
+        return infos
+
+    def _stepper(self):
+        """The thread the vectorised twin steps on while the update runs (cfg.vec_overlap)."""
+        if self._step_thread is None:
+            self._step_thread = ThreadPoolExecutor(1, thread_name_prefix="vec-twin")
+        return self._step_thread
 
     # ---- the plan: deterministic rollouts ----------------------------------------------------
     def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:
