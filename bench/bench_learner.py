@@ -132,10 +132,13 @@ def main(quick: bool = False) -> dict:
     res["batched_speedup"] = {n: sps[n] / sps[1] for n in sps}
     # The same loop with the vectorised twin, in this process right after the per-env figures: its
     # step beside the update (the default), on 1 thread, and before the update as without overlap.
-    vsps = {"1": throughput(cfg, 1, steps, vec=True, learning_starts=starts),
-            "10": throughput(cfg, 10, steps, vec=True, learning_starts=starts),
-            "10_1_thread": throughput(cfg, 10, steps, vec=True, threads=1, learning_starts=starts),
-            "10_no_overlap": throughput(cfg, 10, steps, vec=True, overlap=False, learning_starts=starts)}
+    # "10" is exp2.toml's own setting (1 thread: the update has the other core).
+    th = cfg.vec_threads
+    vsps = {"1": throughput(cfg, 1, steps, vec=True, threads=th, learning_starts=starts),
+            "10": throughput(cfg, 10, steps, vec=True, threads=th, learning_starts=starts),
+            "10_2_threads": throughput(cfg, 10, steps, vec=True, threads=2, learning_starts=starts),
+            "10_no_overlap": throughput(cfg, 10, steps, vec=True, threads=th, overlap=False,
+                                        learning_starts=starts)}
     res["vec_agent_steps_per_s"] = vsps
     res["vec_speedup"] = {"10_vs_vec_1": vsps["10"] / vsps["1"], "10_vs_per_env_1": vsps["10"] / sps[1],
                           "10_no_overlap_vs_per_env_1": vsps["10_no_overlap"] / sps[1]}
@@ -166,8 +169,8 @@ def main(quick: bool = False) -> dict:
     for n in (1, 4, 10):
         print(f"{'agent-steps/s, %2d batched agent(s) on BHRSteer (full loop)' % n:58s} {sps[n]:12.0f} "
               f"{sps[1]:12.0f} {sps[n] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if n == 10 else ""))
-    for key, label in (("1", " 1 agent,  2 threads"), ("10", "10 agents, 2 threads"),
-                       ("10_1_thread", "10 agents, 1 thread "), ("10_no_overlap", "10, stepped first ")):
+    for key, label in (("1", f" 1 agent,  {th} thread(s)"), ("10", f"10 agents, {th} thread(s)"),
+                       ("10_2_threads", "10 agents, 2 threads"), ("10_no_overlap", "10, stepped first ")):
         print(f"{'  vectorised twin, ' + label + ' (vs per-env 1)':58s} {vsps[key]:12.0f} "
               f"{sps[1]:12.0f} {vsps[key] / sps[1]:7.2f}  " + ("10 agents >= 5 x one" if key == "10" else ""))
     print(f"{'  vectorised twin, 10 agents vs its 1 agent':58s} {vsps['10']:12.0f} {vsps['1']:12.0f} "
@@ -190,5 +193,30 @@ def main(quick: bool = False) -> dict:
     return res
 
 
+def overlap_rounds(rounds: int = 3, steps: int = 600) -> list[dict]:
+    """The vectorised twin beside the update against it stepped first, in interleaved rounds (this
+    VM's pace drifts by minutes, so only same-round ratios mean anything): agent-steps/s of one
+    per-env agent, and of 10 vectorised agents stepped first and beside (1 thread, exp2.toml's),
+    and beside on 2 threads."""
+    torch.set_num_threads(1)
+    cfg = load_config("exp2", device=DEVICE)
+    out = []
+    for r in range(rounds):
+        row = {"1_per_env": throughput(cfg, 1, steps),
+               "10_first": throughput(cfg, 10, steps, vec=True, threads=1, overlap=False),
+               "10_beside": throughput(cfg, 10, steps, vec=True, threads=1),
+               "10_beside_2_threads": throughput(cfg, 10, steps, vec=True, threads=2)}
+        out.append(row)
+        one = row["1_per_env"]
+        print(f"round {r + 1}: 1 per-env {one:.0f} | " + " | ".join(
+            f"{k} {v:.0f} ({v / one:.2f}x)" for k, v in row.items() if k != "1_per_env"), flush=True)
+    return out
+
+
 if __name__ == "__main__":
-    main(quick=True)
+    import argparse
+    ap = argparse.ArgumentParser(description="learner bench; --overlap-rounds: only the interleaved "
+                                             "beside-vs-first comparison")
+    ap.add_argument("--overlap-rounds", type=int, default=0, metavar="N")
+    a = ap.parse_args()
+    overlap_rounds(a.overlap_rounds) if a.overlap_rounds else main(quick=True)
