@@ -122,7 +122,7 @@ def test_bc_pretraining_makes_the_actor_play_the_demo_and_leaves_other_agents_al
     x = torch.as_tensor(d.obs, dtype=torch.float32)[None].expand(2, -1, -1)
     err = ((agent.pi(agent.actor, x)[0] - torch.as_tensor(d.act, dtype=torch.float32)) /
            float(env.action_space.high[0])).abs().mean()
-    assert float(err) < 0.1
+    assert float(err.detach()) < 0.1
     for p, f in zip(agent.actor, before):
         assert torch.equal(p[1].detach(), f)
     assert torch.equal(agent.actor_target[0][0], agent.actor[0][0].detach())

@@ -191,6 +191,21 @@ def test_an_identity_that_cannot_join_says_why(pki, tmp_path):
     assert "Traceback" not in out.stderr
 
 
+def test_the_console_waits_for_the_actuator_not_for_any_subscriber(pki, start_service, zenoh_port):
+    """The audit subscribes to the stop keys too, so with only the audit on the bus a stop's publisher
+    matches: the console must still say that no actuator hears it, and send nothing (a console that
+    met the audit before its link to the actuator was up once sent its stop to the audit alone)."""
+    site = pki / "site"
+    audit = start_service("services.audit", "--tls", str(site))
+    audit.wait_for_output("audit: watching", timeout=60)
+    out = subprocess.run([sys.executable, "-m", "services.operator", "estop", "--tls", str(site), "--wait", "3",
+                          "--zenoh-port", str(zenoh_port)], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "operator: no status from the actuator on tsc/actuator/status within 3 s" in out.stderr, out.stderr
+    assert "sent" not in out.stdout
+
+
 def test_only_an_operator_releases_and_the_audit_names_who_tried(pki, start_service, zenoh_port):
     """Actuator, audit and the operator console as real processes over TLS: the viewer may stop the
     drives but not release them, the operator may; the audit counts the one refused release exactly."""
