@@ -210,10 +210,13 @@ def test_only_an_operator_releases_and_the_audit_names_who_tried(pki, start_serv
     """Actuator, audit and the operator console as real processes over TLS: the viewer may stop the
     drives but not release them, the operator may; the audit counts the one refused release exactly."""
     site = pki / "site"
-    act = start_service("services.actuator", "--no-twin", "--tls", str(site))
+    # The audit first, so that it holds the bus's meeting port and every console meets it before the
+    # actuator: the console sends once it hears the actuator, and a refusal that reached only the
+    # actuator (a console whose link to the audit was not up yet) is refused there but not audited.
     audit = start_service("services.audit", "--tls", str(site))
-    act.wait_for_output("actuator: drives operation enabled", timeout=90)
     audit.wait_for_output("audit: watching", timeout=60)
+    act = start_service("services.actuator", "--no-twin", "--tls", str(site))
+    act.wait_for_output("actuator: drives operation enabled", timeout=90)
 
     def console(command: str, *extra: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "services.operator", command, "--tls", str(site), "--wait", "5",
