@@ -111,8 +111,8 @@ class LearnerConfig:
                               "MuJoCo's batch of one model, the rest numpy over the agents), bit-identical to "
                               "stepping each env; other envs are stepped one by one as without it")
     vec_overlap: bool = _f(True, "vec_env: step the twin on a second thread while the learner updates (the update "
-                                 "reads only rows stored before the step; a turn whose mini-batch reads the row "
-                                 "being written waits for it), bit-identical to stepping first")
+                                 "reads only rows stored before the step; an agent whose mini-batch reads the row "
+                                 "being written steps first), bit-identical to stepping first")
     vec_threads: int = _f(2, "threads the vectorised twin (vec_env) steps its worlds on, the caller's included "
                              "(at most this machine's CPUs and the number of agents)")
     device: str = _f("cpu", "where the learner's tensors live (weights, targets, Adam moments, replay memory, "

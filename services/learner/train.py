@@ -373,8 +373,9 @@ class Trainer:
             # Who updates after this step, and the rows their mini-batches will hold, are known before
             # the step: an agent updates once past learning_starts, and its replay generator draws from
             # the memory's size after this step's add (Replay.draw with next_sizes).
-            ready = active & (self.total_steps + 1 >= cfg.learning_starts) & (self.replay.next_sizes(active) >= 1)
-            index = self.replay.draw(self.batch_sizes, ready, self.replay.next_sizes(active)) if ready.any() else None
+            ready = active & (self.total_steps + 1 >= cfg.learning_starts)
+            index = (self.replay.draw(self.batch_sizes, ready, self.replay.next_sizes(active))
+                     if ready.any() else None)
             # With the vectorised twin, the step of the agents whose mini-batches do not read the row it is
             # about to write runs on a second thread (MuJoCo's C, without the GIL) while this one updates;
             # the others (a draw of that row: ~32 / memory size per agent) step first. The same arithmetic

@@ -55,8 +55,8 @@ def main(args: argparse.Namespace) -> int:
             if not sent.is_set():
                 sent.set()
                 print(f"operator: {args.command} sent on {key}: {args.reason}", flush=True)
-            left = deadline - time.monotonic()
-            if confirmed.wait(max(0.0, min(left, RESEND_S if engage else left))):
+            left = max(0.0, deadline - time.monotonic())
+            if confirmed.wait(min(left, RESEND_S) if engage else left):
                 break
             if time.monotonic() >= deadline:
                 # The actuator's status says whether it took effect: a release from an identity
