@@ -58,7 +58,7 @@ def without_wall_times(x):
     """Everything but the clocks (which differ between any two runs, local or not)."""
     if isinstance(x, dict):
         return {k: without_wall_times(v) for k, v in x.items()
-                if k not in ("wall_s", "steps_per_s", "training time", "train_wall_s_batch")}
+                if k not in ("wall_s", "steps_per_s", "training time", "train_wall_s_batch", "trainers")}
     if isinstance(x, list):
         return [without_wall_times(v) for v in x]
     return x
@@ -105,6 +105,9 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     s_g, s_l = (json.loads((d / "summary.json").read_text()) for d in (grouped, local))
     assert_close(without_wall_times(s_g), without_wall_times(s_l), "summary.json")
     assert s_g["variants"]["tsc"]["seeds"][0]["wall_s"] > 0
+    assert (s_g["trainers"], s_l["trainers"]) == (3, 1)     # three clocks, and the report says so
+    assert "3 Ray groups ran side by side" in (grouped / "report.md").read_text()
+    assert "the batch's shared clock" in (local / "report.md").read_text()
     assert sorted(p.name for p in grouped.glob("fig*.png")) == sorted(p.name for p in local.glob("fig*.png"))
     assert "IQM" in (grouped / "report.md").read_text()
 

@@ -168,6 +168,7 @@ class Merged:
     updates: np.ndarray = None
     finished_wall_s: np.ndarray = None
     wall_s: float = 0.0
+    trainers: int = 1          # the groups merged: batched trainers that ran side by side, each on its own clock
 
     def __post_init__(self):
         n = len(self.specs)
@@ -191,6 +192,7 @@ def merge(cfg: LearnerConfig, specs: list[AgentSpec], results: list[GroupResult]
             per_agent[agent] = r.results[local]
         m.records += [renumbered(rec, r.agents) for rec in r.records]
         m.wall_s = max(m.wall_s, r.wall_s)
+    m.trainers = len(results)
     m.records.sort(key=lambda rec: (rec.total_steps, rec.agent))
     return m, per_agent
 

@@ -61,7 +61,8 @@ def plot(name: str, cfg: LearnerConfig, trainer: Trainer, rollouts: list[dict], 
             ax.bar(xs, tot, width=0.4, color=colors[v], label=labels[v])
             ax.axhline(tot.mean(), color=colors[v], linestyle=":")
         ax.set_xlabel("run (seed)")
-        ax.set_ylabel("training wall time, s (batched: shared clock)")
+        ax.set_ylabel("training wall time, s (batched: " +
+                      ("shared clock)" if getattr(trainer, "trainers", 1) == 1 else "each Ray group's clock)"))
         ax.legend(fontsize=8)
         save(fig, fname, title)
 

@@ -34,9 +34,13 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         for label, r in s["comparison"]["pct"].items():
             lines.append(f"| {label} | {_f(r['paper_pct'], '{:+.2f}%')} | {_f(r['ours_pct'], '{:+.2f}%')} | "
                          f"{_f(r['tsc_mean'])} | {_f(r['vanilla_mean'])} |")
+        trainers = s.get("trainers", 1)
+        clock = ("the batch's shared clock (all agents step together, so it tracks steps rather than a separate "
+                 "run's time)" if trainers == 1 else
+                 f"its group's clock ({trainers} Ray groups ran side by side, one CPU each, and a group's agents "
+                 f"step together; agents of different groups are timed on different clocks)")
         lines += ["", "Rewards are each variant's own reward (TSC's includes r_p, as in the paper); steps are "
-                  "total env steps of training; training time is when the agent finished, on the batch's shared "
-                  "clock (all agents step together, so it tracks steps rather than a separate run's time).", ""]
+                  f"total env steps of training; training time is when the agent finished, on {clock}.", ""]
     lines += ["## Robust statistics over seeds (rliable definitions)", "",
               "IQM = interquartile mean with a 95% percentile-bootstrap interval; P(TSC > vanilla) is the "
               "probability of improvement (Mann-Whitney), with a 95% bootstrap interval. With this few seeds the "
@@ -113,7 +117,7 @@ def shortfalls(name: str, s: dict) -> list[str]:
         steps = s["comparison"]["pct"].get("steps")
         if steps and steps["ours_pct"] == 0:
             out.append("- Steps and training time cannot differ here: our exp2 episodes always run 200 steps "
-                       "(the env never ends one early), and all agents train on one shared clock.")
+                       "(the env never ends one early), and the agents of a batch train on one shared clock.")
     if name == "sweep":
         sens = s["sensitivity"]
         frac = sens["tsc"]["episodes_tsc_lower_std"]

@@ -106,7 +106,9 @@ def summarize(name: str, cfg: LearnerConfig, trainer: Trainer, rollouts: list[di
     total_steps = np.nansum(steps, axis=1)
     out: dict = {"experiment": name, "episodes": cfg.episodes, "agents": len(trainer.specs),
                  "wall_s": wall, "env_steps": int(trainer.total_steps.sum()),
-                 "steps_per_s": float(trainer.total_steps.sum() / max(wall, 1e-9)), "variants": {}}
+                 "steps_per_s": float(trainer.total_steps.sum() / max(wall, 1e-9)),
+                 # 1: one batched Trainer, one clock; more: Ray groups (cluster.Merged), a clock each
+                 "trainers": int(getattr(trainer, "trainers", 1)), "variants": {}}
     for variant in VARIANTS:
         idx = [i for i, s in enumerate(trainer.specs) if s.label == variant]
         seeds = []
