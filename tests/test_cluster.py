@@ -106,7 +106,8 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     assert_close(without_wall_times(s_g), without_wall_times(s_l), "summary.json")
     assert s_g["variants"]["tsc"]["seeds"][0]["wall_s"] > 0
     assert (s_g["trainers"], s_l["trainers"]) == (3, 1)     # three clocks, and the report says so
-    assert "3 Ray groups ran side by side" in (grouped / "report.md").read_text()
+    assert "in 3 batched groups on a Ray cluster" in (grouped / "report.md").read_text()
+    assert "its group's clock (3 Ray groups" in (grouped / "report.md").read_text()
     assert "the batch's shared clock" in (local / "report.md").read_text()
     assert sorted(p.name for p in grouped.glob("fig*.png")) == sorted(p.name for p in local.glob("fig*.png"))
     assert "IQM" in (grouped / "report.md").read_text()

@@ -75,6 +75,13 @@ def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
     for f in figs:
         assert (out / f).stat().st_size > 5000, f
         assert f in report
+    if experiment == "exp1":
+        # the trained policies' track points, and Figures 26-27 as numbers
+        assert all(0 <= s["policy_points_reached"] <= 50 for v in ("tsc", "vanilla")
+                   for s in summary["variants"][v]["seeds"])
+        sens = summary["sensitivity"]["tsc"]
+        assert len(sens["std_steps_per_episode"]) == n_ep and 0 <= sens["episodes_tsc_lower_std_steps"] <= 1
+        assert "## Spread across seeds (Figures 26-27)" in report and "| policy points |" in report
     if experiment == "exp2":
         assert "acceptance" in summary and summary["acceptance"]["seeds"] == 2
         rollouts = json.loads((out / "rollouts.json").read_text())
@@ -187,6 +194,20 @@ def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port,
     from conftest import wait_until
     wait_until(lambda: statuses and statuses[-1].counters.get("steps", 0) >= 80, 60, "the sim's step counter")
     assert statuses[-1].counters["steps"] == 80
+
+
+def test_the_committed_exp1_reference_regenerates_from_its_summary(tmp_path):
+    """recordings/reference/exp1-300ep, the full Table 2 schedule (a 2-group Ray run): its report.md is
+    what --report-only writes from its summary, and episodes.csv holds each agent's 300 episodes once."""
+    import csv
+    from conftest import assert_report_regenerates
+    ref = ROOT / "recordings" / "reference" / "exp1-300ep"
+    assert_report_regenerates(ref, tmp_path, ["services.learner.experiments", "exp1"])
+    summary = json.loads((ref / "summary.json").read_text())
+    assert summary["episodes"] == 300 and summary["trainers"] == 2
+    eps = list(csv.DictReader((ref / "episodes.csv").open()))
+    assert sorted((int(r["agent"]), int(r["episode"])) for r in eps) == [(a, e) for a in range(10) for e in range(300)]
+    assert sum(int(r["steps"]) for r in eps) == summary["env_steps"]
 
 
 def test_the_committed_sweep_reference_regenerates_from_its_summary(tmp_path):

@@ -20,8 +20,10 @@ def _f(x, fmt="{:.3g}") -> str:
 
 def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path) -> str:
     algo = cfg.algo.upper()
+    trainers = s.get("trainers", 1)
+    how = "at once (batched)" if trainers == 1 else f"in {trainers} batched groups on a Ray cluster"
     lines = [f"# {name}: vanilla {algo} vs {algo} with TSC on the twin", "",
-             f"{s['agents']} agents trained at once (batched), {cfg.episodes} episodes each, env `{cfg.env_id}` "
+             f"{s['agents']} agents trained {how}, {cfg.episodes} episodes each, env `{cfg.env_id}` "
              f"task `{cfg.task or '-'}`; {s['env_steps']} env steps (each with an update after "
              f"{cfg.learning_starts}) in {s['wall_s']:.0f} s ({s['steps_per_s']:.0f} agent-steps/s).", ""]
     full = {"exp1": 300, "exp2": 500, "sweep": 500}[name]
@@ -34,11 +36,10 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         for label, r in s["comparison"]["pct"].items():
             lines.append(f"| {label} | {_f(r['paper_pct'], '{:+.2f}%')} | {_f(r['ours_pct'], '{:+.2f}%')} | "
                          f"{_f(r['tsc_mean'])} | {_f(r['vanilla_mean'])} |")
-        trainers = s.get("trainers", 1)
         clock = ("the batch's shared clock (all agents step together, so it tracks steps rather than a separate "
                  "run's time)" if trainers == 1 else
-                 f"its group's clock ({trainers} Ray groups ran side by side, one CPU each, and a group's agents "
-                 f"step together; agents of different groups are timed on different clocks)")
+                 f"its group's clock ({trainers} Ray groups, each a batched trainer on one CPU: a group's agents "
+                 f"step together, and agents of different groups are timed on different clocks)")
         lines += ["", "Rewards are each variant's own reward (TSC's includes r_p, as in the paper); steps are "
                   f"total env steps of training; training time is when the agent finished, on {clock}.", ""]
     lines += ["## Robust statistics over seeds (rliable definitions)", "",
@@ -52,8 +53,8 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
                      f"{p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}] |")
     lines.append("")
     lines += ["## Per seed", "", "| variant | seed | group | final return | task return | steps | wall s | policy return"
-              + (" | wheel deg | l_l+l_r m |" if name != "exp1" else " |"),
-              "|---|---|---|---|---|---|---|---" + ("|---|---|" if name != "exp1" else "|")]
+              + (" | wheel deg | l_l+l_r m |" if name != "exp1" else " | policy points |"),
+              "|---|---|---|---|---|---|---|---|---" + ("|---|" if name != "exp1" else "|")]
     for variant in VARIANTS:
         for r in s["variants"][variant]["seeds"]:
             row = (f"| {variant} | {r['seed']} | {r['group'] or '-'} | {_f(r['final_return'])} | "
@@ -61,7 +62,7 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
             if name != "exp1":
                 row += f" | {_f(r.get('final_wheel_deg'), '{:.1f}')} | {_f(r.get('final_palm_dist_m'), '{:.3f}')} |"
             else:
-                row += " |"
+                row += f" | {_f(r.get('policy_points_reached'), '{:.0f}')} |"
             lines.append(row)
     lines.append("")
     if name == "exp2":
@@ -87,6 +88,17 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         lines += ["", f"TSC's spread across groups is the smaller one in "
                   f"{100 * sens['tsc']['episodes_tsc_lower_std']:.0f}% of episodes (the paper: 'most of the time').",
                   ""]
+    if name == "exp1":
+        sens = s["sensitivity"]
+        lines += ["## Spread across seeds (Figures 26-27)", "",
+                  "| variant | mean std of avg reward | mean std of steps | std of final avg reward |", "|---|---|---|---|"]
+        for v in VARIANTS:
+            lines.append(f"| {v} | {_f(sens[v]['avg_std_mean_reward'])} | {_f(sens[v]['avg_std_steps'])} | "
+                         f"{_f(sens[v]['final_std_mean_reward'])} |")
+        lines += ["", f"TSC's spread across seeds is the smaller one in "
+                  f"{100 * sens['tsc']['episodes_tsc_lower_std']:.0f}% of episodes for the average reward and "
+                  f"{100 * sens['tsc']['episodes_tsc_lower_std_steps']:.0f}% for the steps (the paper's Figures "
+                  f"26-27: smaller with TSC).", ""]
     lines += ["## Where we fall short of the paper", ""] + shortfalls(name, s) + [""]
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(lines)
@@ -118,6 +130,12 @@ def shortfalls(name: str, s: dict) -> list[str]:
         if steps and steps["ours_pct"] == 0:
             out.append("- Steps and training time cannot differ here: our exp2 episodes always run 200 steps "
                        "(the env never ends one early), and the agents of a batch train on one shared clock.")
+    if name == "exp1":
+        sens = s["sensitivity"]["tsc"]
+        for what, key in (("average reward", "episodes_tsc_lower_std"), ("steps", "episodes_tsc_lower_std_steps")):
+            if sens[key] < 0.5:
+                out.append(f"- Spread across seeds: TSC's {what} varies less than vanilla's in only "
+                           f"{100 * sens[key]:.0f}% of episodes; the paper's Figures 26-27 find it smaller.")
     if name == "sweep":
         sens = s["sensitivity"]
         frac = sens["tsc"]["episodes_tsc_lower_std"]

@@ -126,6 +126,8 @@ def summarize(name: str, cfg: LearnerConfig, trainer: Trainer, rollouts: list[di
                 row["final_wheel_deg"] = fin["wheel_deg"]
             if "palm_dist_m" in fin:
                 row["final_palm_dist_m"] = fin["palm_dist_m"]
+            if "points_reached" in fin:
+                row["policy_points_reached"] = fin["points_reached"]      # exp1: of the track's 50
             if s.group:
                 row.update(lr=s.actor_lr, gamma=s.gamma, batch_size=s.batch_size)
             seeds.append(row)
@@ -133,7 +135,7 @@ def summarize(name: str, cfg: LearnerConfig, trainer: Trainer, rollouts: list[di
     out["comparison"] = compare(name, out["variants"])
     if name == "exp2":
         out["acceptance"] = exp2_acceptance(out["variants"]["tsc"]["seeds"])
-    if name == "sweep":
+    if name in ("sweep", "exp1"):
         out["sensitivity"] = sensitivity(trainer)
     return out
 
@@ -170,7 +172,8 @@ def exp2_acceptance(tsc_rows: list[dict], target_deg: float = 30.0, tol_deg: flo
             "met": bool(sum(ok) >= min(3, len(ok)) and len(ok) > 0)}
 
 def sensitivity(trainer: Trainer) -> dict:
-    """Std across Table 5 groups per episode (Figures 33-34) and its averages, per variant."""
+    """Std across a variant's agents per episode, and its averages: across Table 5's groups for the
+    sweep (Figures 33-34), across seeds for exp1 (Figures 26-27 plot its square)."""
     mean, steps = curves(trainer, "mean"), curves(trainer, "steps")
     out = {}
     for variant in VARIANTS:
@@ -180,7 +183,7 @@ def sensitivity(trainer: Trainer) -> dict:
                         "avg_std_mean_reward": float(np.nanmean(sd_r)), "avg_std_steps": float(np.nanmean(sd_s)),
                         "final_std_mean_reward": float(np.nanstd(final_window(mean[idx]))),
                         "episodes_tsc_lower_std": None}
-    lower = np.nanstd(mean[[i for i, s in enumerate(trainer.specs) if s.label == "tsc"]], axis=0) < \
-        np.nanstd(mean[[i for i, s in enumerate(trainer.specs) if s.label == "vanilla"]], axis=0)
-    out["tsc"]["episodes_tsc_lower_std"] = float(lower.mean())
+    sd = {v: (out[v]["std_mean_reward_per_episode"], out[v]["std_steps_per_episode"]) for v in VARIANTS}
+    out["tsc"]["episodes_tsc_lower_std"] = float(np.mean(np.less(sd["tsc"][0], sd["vanilla"][0])))
+    out["tsc"]["episodes_tsc_lower_std_steps"] = float(np.mean(np.less(sd["tsc"][1], sd["vanilla"][1])))
     return out
