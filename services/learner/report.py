@@ -88,7 +88,7 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         lines += ["", f"TSC's spread across groups is the smaller one in "
                   f"{100 * sens['tsc']['episodes_tsc_lower_std']:.0f}% of episodes (the paper: 'most of the time').",
                   ""]
-    if name == "exp1":
+    if name == "exp1" and "sensitivity" in s:       # (a summary written before it had none)
         sens = s["sensitivity"]
         lines += ["## Spread across seeds (Figures 26-27)", "",
                   "| variant | mean std of avg reward | mean std of steps | std of final avg reward |", "|---|---|---|---|"]
@@ -130,7 +130,7 @@ def shortfalls(name: str, s: dict) -> list[str]:
         if steps and steps["ours_pct"] == 0:
             out.append("- Steps and training time cannot differ here: our exp2 episodes always run 200 steps "
                        "(the env never ends one early), and the agents of a batch train on one shared clock.")
-    if name == "exp1":
+    if name == "exp1" and "sensitivity" in s:
         sens = s["sensitivity"]["tsc"]
         for what, key in (("average reward", "episodes_tsc_lower_std"), ("steps", "episodes_tsc_lower_std_steps")):
             if sens[key] < 0.5:
