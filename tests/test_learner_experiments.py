@@ -162,7 +162,11 @@ def test_experiment_resume_continues_from_checkpoint(tmp_path):
     experiments.run_experiment("exp2", cfg, tmp_path, progress=False)
     first = experiments.read_episodes_csv(tmp_path / "episodes.csv")
     assert len(first) == 2
+    started = json.loads((tmp_path / "config.json").read_text())["argv"]
     s = experiments.run_experiment("exp2", cfg.replace(episodes=2), tmp_path, progress=False, resume=True)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["config"]["episodes"] == 2                              # the config it now ran with,
+    assert config["argv"] == started and config["resumed_argv"] == [sys.argv]   # and how it began
     rows = experiments.read_episodes_csv(tmp_path / "episodes.csv")
     assert len(rows) == 4 and sorted(int(r["episode"]) for r in rows) == [0, 0, 1, 1]
     assert rows[:2] == first                                  # the first episodes were kept, not rerun

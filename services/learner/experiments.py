@@ -64,8 +64,8 @@ def run_experiment(name: str, cfg: LearnerConfig, out: Path, remote_sim: bool = 
     specs = agent_specs(cfg, VARIANTS, groups)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"experiment": name, "config": cfg.to_dict(),
-                                                 "agents": [asdict(s) for s in specs], "argv": sys.argv,
-                                                 "remote_sim": remote_sim}, indent=1))
+                                                 "agents": [asdict(s) for s in specs], "remote_sim": remote_sim,
+                                                 **command_history(out / "config.json", resume)}, indent=1))
     on_episode = episode_publisher(bus, out.name, specs) if publish else None
     if ray:
         trainer, rollouts, wall = train_on_cluster(cfg, specs, out, ray, ray_groups, ray_checkpoint_s, resume,
@@ -81,6 +81,15 @@ def run_experiment(name: str, cfg: LearnerConfig, out: Path, remote_sim: bool = 
     figures = plot(name, cfg, trainer, rollouts, out)
     (out / "report.md").write_text(report(name, cfg, summary, figures, out))
     return summary
+
+def command_history(config_json: Path, resume: bool) -> dict:
+    """config.json's argv: the command that started the run, and, once resumed, the commands that
+    continued it (resumed_argv), so a resumed run still says how it began."""
+    if resume and config_json.exists():
+        before = json.loads(config_json.read_text())
+        if "argv" in before:
+            return {"argv": before["argv"], "resumed_argv": [*before.get("resumed_argv", []), sys.argv]}
+    return {"argv": sys.argv}
 
 def train_here(name: str, cfg: LearnerConfig, specs: list[AgentSpec], out: Path, remote_sim: bool, bus,
                resume: bool, progress: bool, on_episode) -> tuple[Trainer, list[dict], float]:
