@@ -76,11 +76,7 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
         lines += [f"Vanilla {algo} meets the same criterion in {van_ok} of {len(van)} seeds.", ""]
     if name == "sweep":
         sens = s["sensitivity"]
-        lines += ["## Sensitivity to hyperparameters (Table 5, Figures 33-34)", "",
-                  "| variant | mean std of avg reward | mean std of steps | std of final avg reward |", "|---|---|---|---|"]
-        for v in VARIANTS:
-            lines.append(f"| {v} | {_f(sens[v]['avg_std_mean_reward'])} | {_f(sens[v]['avg_std_steps'])} | "
-                         f"{_f(sens[v]['final_std_mean_reward'])} |")
+        lines += ["## Sensitivity to hyperparameters (Table 5, Figures 33-34)", ""] + spread_table(sens)
         counts = {v: exp2_acceptance(s["variants"][v]["seeds"])["passed_seeds"] for v in VARIANTS}
         lines += ["", f"Trained policies that turn the wheel to 30 +- 2 deg with l_l + l_r < 3 cm: TSC in "
                   f"{counts['tsc']} of 17 groups, vanilla in {counts['vanilla']} of 17 (a sensitivity figure "
@@ -90,11 +86,7 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
                   ""]
     if name == "exp1" and "sensitivity" in s:       # (a summary written before it had none)
         sens = s["sensitivity"]
-        lines += ["## Spread across seeds (Figures 26-27)", "",
-                  "| variant | mean std of avg reward | mean std of steps | std of final avg reward |", "|---|---|---|---|"]
-        for v in VARIANTS:
-            lines.append(f"| {v} | {_f(sens[v]['avg_std_mean_reward'])} | {_f(sens[v]['avg_std_steps'])} | "
-                         f"{_f(sens[v]['final_std_mean_reward'])} |")
+        lines += ["## Spread across seeds (Figures 26-27)", ""] + spread_table(sens)
         lines += ["", f"TSC's spread across seeds is the smaller one in "
                   f"{100 * sens['tsc']['episodes_tsc_lower_std']:.0f}% of episodes for the average reward and "
                   f"{100 * sens['tsc']['episodes_tsc_lower_std_steps']:.0f}% for the steps (the paper's Figures "
@@ -102,6 +94,12 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
     lines += ["## Where we fall short of the paper", ""] + shortfalls(name, s) + [""]
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(lines)
+
+def spread_table(sens: dict) -> list[str]:
+    """stats.sensitivity's averages as a table, a row per variant (the sweep's groups, exp1's seeds)."""
+    return (["| variant | mean std of avg reward | mean std of steps | std of final avg reward |", "|---|---|---|---|"]
+            + [f"| {v} | {_f(sens[v]['avg_std_mean_reward'])} | {_f(sens[v]['avg_std_steps'])} | "
+               f"{_f(sens[v]['final_std_mean_reward'])} |" for v in VARIANTS])
 
 def shortfalls(name: str, s: dict) -> list[str]:
     out = []
