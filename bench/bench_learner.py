@@ -7,8 +7,13 @@ nn.Linear + torch.optim.Adam DDPG update of the same size (bench/reference_ddpg.
 batched throughput is a ratio to one agent in the same loop, both with each agent's env stepped
 in turn and with all agents' twins in one call (cfg.vec_env, twin.vec_bhr; on 1 and 2 threads,
 beside the update on a second thread and, for comparison, stepped before it),
-and the env part is also timed alone, per agent-step, each way. Whole `make exp1` / `make exp2`
-times are read from the newest full runs' summary.json under recordings/runs/ (not rerun here).
+and the env part is also timed alone, per agent-step, each way. The headline 10-vs-1 figure is
+taken in interleaved chunks (interleaved(): each way's trainer runs a few hundred steps in turn
+with the 1-agent one, and each chunk's ratio is against the 1-agent chunk beside it), since this
+VM's pace drifts within minutes. Whole `make exp1` / `make exp2` times are read from the newest
+full runs' summary.json under recordings/runs/ (not rerun here).
+
+    python -m bench.bench_learner --chunks 12      # only the interleaved 10-vs-1 figure
 
     LEARNER_DEVICE=cuda python -m bench learner    # the same figures with the learner on a GPU
 
@@ -142,6 +147,9 @@ def main(quick: bool = False) -> dict:
     res["vec_agent_steps_per_s"] = vsps
     res["vec_speedup"] = {"10_vs_vec_1": vsps["10"] / vsps["1"], "10_vs_per_env_1": vsps["10"] / sps[1],
                           "10_no_overlap_vs_per_env_1": vsps["10_no_overlap"] / sps[1]}
+    # The headline 10-vs-1 figure, in interleaved chunks (this VM's pace drifts: see interleaved()).
+    inter = interleaved(2, 20, learning_starts=50) if quick == "smoke" else interleaved(8 if quick else 16)
+    res["interleaved"] = {k: v for k, v in inter.items() if k not in ("rates", "ratios")}   # per chunk: printed
     env_steps = 20 if quick == "smoke" else 200 if quick else 1000
     res["env_us_per_agent_step"] = {
         f"{way}_{n}": env_cost(cfg, n, env_steps, vec=way != "per_env", threads=th) * 1e6
@@ -181,6 +189,7 @@ def main(quick: bool = False) -> dict:
             v, solo = env[f"{way}_{n}"], env[f"per_env_{n}"]
             print(f"{'env alone, us/agent-step, %2d env(s), vec %s vs solo' % (n, label):58s} "
                   f"{v:12.1f} {solo:12.1f} {v / solo:7.2f}")
+    print_interleaved(inter)
     paper = 6.7 * 3600
     tag = "measured" if res["exp2_run_measured"] else "extrapolated from 1-agent rate"
     print(f"{'one exp2 run, 100k steps + updates, s (' + tag + ')':58s} {res['exp2_run_s']:12.0f} "
@@ -191,6 +200,63 @@ def main(quick: bool = False) -> dict:
               f"{(f'{v:12.0f}' if v is not None else '    not run')} {target:12d} "
               f"{(f'{v / target:7.2f}' if v is not None else '      -')}  < {target // 60} min")
     return res
+
+
+def exp2_trainer(cfg, n_agents: int, vec: bool, **kw) -> Trainer:
+    """A TSC trainer of n exp2 agents, warmed past its learning_starts (exp2's 1,000 unless kw gives
+    one: its memories filled, the updates running); kw: vec_overlap, vec_process, vec_threads."""
+    c = cfg.replace(seeds=list(range(n_agents)), episodes=10_000, vec_env=vec, **kw)
+    specs = agent_specs(c, ("tsc",))
+    tr = Trainer(c, specs, [make_env(c, True) for _ in specs])
+    tr.run(max_steps=c.learning_starts + 10)
+    return tr
+
+
+# The ways of stepping 10 agents that interleaved() compares with one agent on its solo env.
+WAYS = {"10 in a child process": dict(vec_overlap=True, vec_process=True),
+        "10 on a thread": dict(vec_overlap=True, vec_process=False),
+        "10 stepped first": dict(vec_overlap=False)}
+
+
+def interleaved(chunks: int = 12, chunk: int = 300, ways: dict | None = None,
+                learning_starts: int | None = None) -> dict:
+    """10 vectorised agents against 1 per-env agent, in chunks taken in turn: each trainer is built
+    and warmed once, then runs `chunk` steps at a time, one trainer after the other, `chunks` times.
+    This VM's pace drifts by 10-25 % within minutes, so a single run of each reads the drift as
+    much as the code; here each chunk's ratio is against the 1-agent chunk just before it, and the
+    figure is the median. Returns agent-steps/s per chunk and the ratios."""
+    torch.set_num_threads(1)
+    cfg = load_config("exp2", device=DEVICE)
+    ways = WAYS if ways is None else ways
+    if learning_starts is not None:
+        cfg = cfg.replace(learning_starts=learning_starts)
+    trainers = {"1 per-env": exp2_trainer(cfg, 1, False)}
+    trainers.update({name: exp2_trainer(cfg, 10, True, **kw) for name, kw in ways.items()})
+    rates: dict[str, list[float]] = {k: [] for k in trainers}
+    for _ in range(chunks):
+        for name, tr in trainers.items():
+            start = int(tr.total_steps.max())
+            t = time.perf_counter()
+            tr.run(max_steps=start + chunk)
+            rates[name].append(len(tr.specs) * chunk / (time.perf_counter() - t))
+    for tr in trainers.values():
+        if tr.vec is not None and hasattr(tr.vec, "close"):
+            tr.vec.close()
+    one = np.array(rates["1 per-env"])
+    ratios = {k: (np.array(v) / one).tolist() for k, v in rates.items() if k != "1 per-env"}
+    return {"chunk": chunk, "chunks": chunks, "rates": rates, "ratios": ratios,
+            "median_ratio": {k: float(np.median(v)) for k, v in ratios.items()},
+            "min_ratio": {k: float(np.min(v)) for k, v in ratios.items()},
+            "median_rate": {k: float(np.median(v)) for k, v in rates.items()}}
+
+
+def print_interleaved(res: dict) -> None:
+    print(f"10 vectorised agents vs 1 per-env agent, {res['chunks']} interleaved chunks of {res['chunk']} "
+          f"steps (median, [lowest chunk]); target >= 5x:")
+    print(f"  1 per-env agent: {res['median_rate']['1 per-env']:.0f} agent-steps/s")
+    for k, r in res["median_ratio"].items():
+        print(f"  {k:24s} {res['median_rate'][k]:6.0f} agent-steps/s  {r:.2f}x  [{res['min_ratio'][k]:.2f}x]  "
+              f"chunks: {' '.join(f'{x:.2f}' for x in res['ratios'][k])}")
 
 
 def overlap_rounds(rounds: int = 3, steps: int = 600) -> list[dict]:
@@ -218,5 +284,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description="learner bench; --overlap-rounds: only the interleaved "
                                              "beside-vs-first comparison")
     ap.add_argument("--overlap-rounds", type=int, default=0, metavar="N")
+    ap.add_argument("--chunks", type=int, default=0, metavar="N",
+                    help="only the 10-vs-1 figure: N interleaved chunks of each way (see interleaved())")
     a = ap.parse_args()
-    overlap_rounds(a.overlap_rounds) if a.overlap_rounds else main(quick=True)
+    if a.chunks:
+        print_interleaved(interleaved(a.chunks))
+    else:
+        overlap_rounds(a.overlap_rounds) if a.overlap_rounds else main(quick=True)

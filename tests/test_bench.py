@@ -33,7 +33,7 @@ FIGURES = {
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",
             "rtt_ratio_typed_over_raw", "throughput_ratio_typed_over_raw"},
     "learner": {"update", "agent_steps_per_s", "batched_speedup", "vec_agent_steps_per_s", "vec_speedup",
-                "env_us_per_agent_step", "exp2_run_s"},
+                "env_us_per_agent_step", "exp2_run_s", "interleaved"},
     "recorder": {"recorder_recorded", "recorder_lost", "recorder_in_order_no_gaps", "recorder_msgs_per_s",
                  "cpu_ratio_vs_bare_subscriber", "readback_ratio"},
     "shelf": {"baseline", "service", "unplug_soak", "ratio_raw_median_vs_baseline", "frames_lost", "target_met"},

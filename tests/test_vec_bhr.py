@@ -21,6 +21,7 @@ from services.learner.train import AgentSpec, Trainer, env_kwargs
 from twin.contract import step_info
 from twin.task import load_task
 from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, VecInfos, vectorisable
+from twin.vec_process import VecProcess
 
 BHR = "tsc/BHRSteer-v0"
 
@@ -243,6 +244,8 @@ def test_the_twin_stepped_beside_the_update_changes_no_bit():
     kinds = ["tsc", "vanilla", "pbrs", "success", "tsc"]
     (solo, vec), (steps_solo, steps_vec) = trainer_pair(cfg, kinds)
     (_, first), (_, steps_first) = trainer_pair(cfg.replace(vec_overlap=False), kinds)
+    (_, thread), (_, steps_thread) = trainer_pair(cfg.replace(vec_process=False), kinds)
+    assert isinstance(vec.vec, VecProcess) and type(thread.vec) is VecBHR and type(first.vec) is VecBHR
     turns = {"beside": 0, "some first": 0}
     readers = vec.replay.next_slot_readers
 
@@ -251,18 +254,19 @@ def test_the_twin_stepped_beside_the_update_changes_no_bit():
         turns["some first" if out.any() else "beside"] += 1
         return out
     vec.replay.next_slot_readers = count
-    for t in (solo, vec, first):
+    for t in (solo, vec, first, thread):
         t.run()
     assert turns["beside"] > 20 and turns["some first"] > 20, turns
-    assert records(solo) == records(vec) == records(first) and len(solo.records) == 3 * len(kinds)
-    assert steps_solo == steps_vec == steps_first and steps_solo
-    for other in (vec, first):
+    assert records(solo) == records(vec) == records(first) == records(thread)
+    assert len(solo.records) == 3 * len(kinds)
+    assert steps_solo == steps_vec == steps_first == steps_thread and steps_solo
+    for other in (vec, first, thread):
         assert (other.updates == solo.updates).all() and solo.updates.min() > 50
         assert same(solo.agent.state_dict(), other.agent.state_dict())
         assert same(solo.replay.state_dict(), other.replay.state_dict())
         assert np.array_equal(solo.noise.x, other.noise.x)
-    assert vec._step_thread is None                            # the thread ends with the run
-    assert solo.evaluate() == vec.evaluate()
+    assert thread._step_thread is None and vec._step_thread is None   # the thread ends with the run
+    assert solo.evaluate() == vec.evaluate() == thread.evaluate()
 
 
 def test_infos_of_a_turn_stepped_in_two_parts_join_into_one():

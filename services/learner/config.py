@@ -113,6 +113,9 @@ class LearnerConfig:
     vec_overlap: bool = _f(True, "vec_env: step the twin on a second thread while the learner updates (the update "
                                  "reads only rows stored before the step; an agent whose mini-batch reads the row "
                                  "being written steps first), bit-identical to stepping first")
+    vec_process: bool = _f(True, "vec_env with vec_overlap: step the twin in a child process of its own "
+                                 "(twin.vec_process, forked: the learner's thread and the twin's numpy then share "
+                                 "no GIL), bit-identical to stepping it on a thread of this one")
     vec_threads: int = _f(2, "threads the vectorised twin (vec_env) steps its worlds on, the caller's included "
                              "(at most this machine's CPUs and the number of agents)")
     device: str = _f("cpu", "where the learner's tensors live (weights, targets, Adam moments, replay memory, "

@@ -84,10 +84,14 @@ class OUNoise:
 
     def sample(self, agents: np.ndarray | None = None) -> np.ndarray:
         """Advance the processes of `agents` (default all) one step; returns all N states."""
-        idx = range(len(self.rngs)) if agents is None else np.flatnonzero(agents)
-        for i in idx:
-            dw = self.rngs[i].standard_normal(self.act_dim) * math.sqrt(self.dt)
-            self.x[i] += self.theta * (self.mu - self.x[i]) * self.dt + self.sigma[i] * dw
+        idx = np.arange(len(self.rngs)) if agents is None else np.flatnonzero(agents)
+        if len(idx):
+            # each agent's draw from its own generator; then the update for all of them at once, the
+            # same elementwise float64 operations in the same order as agent by agent (the same bits)
+            dw = np.stack([self.rngs[i].standard_normal(self.act_dim) for i in idx]) * math.sqrt(self.dt)
+            x = self.x[idx]
+            x += self.theta * (self.mu - x) * self.dt + self.sigma[idx, None] * dw
+            self.x[idx] = x
         return self.x.copy()
 
     def stationary_std(self) -> np.ndarray:
@@ -110,9 +114,9 @@ class GaussianNoise:
         """Nothing to forget between episodes: each draw is independent of the last."""
 
     def sample(self, agents: np.ndarray | None = None) -> np.ndarray:
-        idx = range(len(self.rngs)) if agents is None else np.flatnonzero(agents)
-        for i in idx:
-            self.x[i] = self.sigma[i] * self.rngs[i].standard_normal(self.act_dim)
+        idx = np.arange(len(self.rngs)) if agents is None else np.flatnonzero(agents)
+        if len(idx):      # each agent's draw from its own generator, scaled for all at once (the same bits)
+            self.x[idx] = self.sigma[idx, None] * np.stack([self.rngs[i].standard_normal(self.act_dim) for i in idx])
         return self.x.copy()
 
 
@@ -242,7 +246,13 @@ def mlp(params: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
     """
     w1, b1, w2, b2 = params
     h_t = torch.relu(torch.baddbmm(b1.transpose(1, 2), w1.transpose(1, 2), x.transpose(1, 2)))
-    return torch.baddbmm(b2.transpose(1, 2), w2.transpose(1, 2), h_t).transpose(1, 2)
+    out_t = torch.baddbmm(b2.transpose(1, 2), w2.transpose(1, 2), h_t)
+    if out_t.shape[1] == 1:
+        # A critic's (N, 1, B) as (N, B, 1): the same memory, and its gradient comes back in the
+        # layout MKL's batched matmul is quick with (through a transpose's, the backward's outer
+        # product w2 g took ~3x as long: 10 agents' update 1.22 -> 1.14 ms).
+        return out_t.view(out_t.shape[0], out_t.shape[2], 1)
+    return out_t.transpose(1, 2)
 
 
 class StackedAdam:

@@ -38,6 +38,7 @@ from twin.contract import INFO_KEY, StepInfo
 from twin.envs import is_twin_env  # importing twin.envs registers the twin's gymnasium ids
 from twin.remote import RemoteEnv
 from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, VecInfos
+from twin.vec_process import VecProcess
 
 log = logging.getLogger("tsc.learner")
 
@@ -231,6 +232,17 @@ class Progress:
             self.bar.close()
 
 
+class _Stepped:
+    """A VecProcess step under way, with what to do with its result: result() waits for the child,
+    then applies the step to the loop's arrays and stores its transitions (a Future's interface)."""
+
+    def __init__(self, pending, finish, *args):
+        self._pending, self._finish, self._args = pending, finish, args
+
+    def result(self) -> VecInfos:
+        return self._finish(self._pending.result(), *self._args)
+
+
 class Trainer:
     def __init__(self, cfg: LearnerConfig, specs: list[AgentSpec], envs: list[gym.Env],
                  on_step: Callable[[int, int, float, dict, float, float], None] | None = None,
@@ -249,7 +261,9 @@ class Trainer:
         self._step_thread: ThreadPoolExecutor | None = None
         if vec_env is None and cfg.vec_env:
             try:
-                self.vec = VecBHR(envs, cfg.vec_threads)
+                # With the overlap, in a child process of its own (cfg.vec_process): see twin/vec_process.py.
+                twin = VecProcess if cfg.vec_overlap and cfg.vec_process else VecBHR
+                self.vec = twin(envs, cfg.vec_threads)
             except NotVectorisable as e:
                 log.info("vec_env: %s; stepping each env in turn", e)
         if self.vec is not None and (len(self.vec.envs) != len(envs)
@@ -397,9 +411,14 @@ class Trainer:
             if first.any():
                 self.replay.add(first, obs, action, rew * cfg.reward_scale, next_obs, term)
             if later.any():
-                # the step and its add() there; this thread touches none of their arrays until result()
-                stepping = self._stepper().submit(self._vec_step_and_add, vec, obs, action, later, next_obs,
-                                                  rew, term, ended, term_sums)
+                # the step and its add() beside the update; this thread touches none of their arrays until
+                # result(). A VecProcess steps in its child, and its add() comes here after the update.
+                if isinstance(vec, VecProcess):
+                    stepping = _Stepped(vec.step_async(action, later), self._vec_apply_and_add, obs, action,
+                                        later, next_obs, rew, term, ended, term_sums)
+                else:
+                    stepping = self._stepper().submit(self._vec_step_and_add, vec, obs, action, later, next_obs,
+                                                      rew, term, ended, term_sums)
             if index is not None:
                 batch = self.replay.gather(index, self.batch_sizes, ready)
                 if cfg.demo_learning == "fd":
@@ -471,7 +490,12 @@ class Trainer:
     def _vec_step(vec: VecBHR, action, agents, next_obs, rew, term, ended, term_sums) -> VecInfos:
         """The vectorised twin's step of the agents in the mask, into their rows of the loop's arrays
         (the per-term sums as an array); returns its VecInfos."""
-        o, r, te, tr, infos = vec.step(action, agents)
+        return Trainer._vec_apply(vec.step(action, agents), agents, next_obs, rew, term, ended, term_sums)
+
+    @staticmethod
+    def _vec_apply(out, agents, next_obs, rew, term, ended, term_sums) -> VecInfos:
+        """A vectorised step's result (VecBHR.step's tuple) into the agents' rows of the loop's arrays."""
+        o, r, te, tr, infos = out
         next_obs[agents], rew[agents], term[agents] = o[agents], r[agents], te[agents]
         ended[agents] = (te | tr)[agents]
         term_sums[agents] += infos.terms[agents]
@@ -481,7 +505,11 @@ class Trainer:
                           term_sums) -> VecInfos:
         """_vec_step, then those agents' transitions into the replay: the second thread's part of a
         turn (cfg.vec_overlap). The update meanwhile reads a gathered copy, none of these rows."""
-        infos = self._vec_step(vec, action, agents, next_obs, rew, term, ended, term_sums)
+        return self._vec_apply_and_add(vec.step(action, agents), obs, action, agents, next_obs, rew, term,
+                                       ended, term_sums)
+
+    def _vec_apply_and_add(self, out, obs, action, agents, next_obs, rew, term, ended, term_sums) -> VecInfos:
+        infos = self._vec_apply(out, agents, next_obs, rew, term, ended, term_sums)
         self.replay.add(agents, obs, action, rew * self.cfg.reward_scale, next_obs, term)
         return infos
 
