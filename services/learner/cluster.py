@@ -31,9 +31,10 @@ Ray is imported here only, and only once a cluster run starts: the local path do
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NoReturn
 
 import numpy as np
 
@@ -246,12 +247,28 @@ def _say(text: str) -> None:
 def connect(address: str) -> int:
     """ray.init on the cluster at `address` ("auto": the one `ray start` made on this machine);
     returns its CPUs. Workers get this repository on their path: every node needs the checkout and
-    its environment at the same path (as they have here, or from a shared filesystem)."""
-    import ray
+    its environment at the same path (as they have here, or from a shared filesystem).
+
+    No Ray installed, no cluster at `address` or an address Ray cannot read ends the command with one
+    line, exit 2 (as argparse's refusals and config_from_args's do), not a traceback."""
+    try:
+        import ray
+    except ModuleNotFoundError:
+        _refuse(f"--ray {address}: Ray is not installed here (it is an extra: make ray, or pip install -e '.[ray]')")
     env = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)}
     env.update({k: os.environ[k] for k in ("MUJOCO_GL", "TSC_ZENOH_PORT") if k in os.environ})
-    ray.init(address=address, runtime_env={"env_vars": env}, logging_level="warning", log_to_driver=True)
+    try:
+        ray.init(address=address, runtime_env={"env_vars": env}, logging_level="warning", log_to_driver=True)
+    except (ConnectionError, ValueError) as e:   # no cluster there; "Invalid address format"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        hint = " (start one with `ray start --head`, or give its head's host:port)" if address == "auto" else ""
+        _refuse(f"--ray {address}: no Ray cluster to join{hint}: {first}")
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
+def _refuse(line: str) -> NoReturn:
+    print(f"cluster: {line}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
 
 
 def run_groups(address: str, make_groups: Callable[[int], list[Group]], run_dir: Path, resume: bool = False,
