@@ -1,14 +1,17 @@
 """The vectorised twin (twin.vec_bhr.VecBHR) in a child process of its own: the same calls, the same bits.
 
 The batched learner steps the twin on a second thread while it updates (cfg.vec_overlap). MuJoCo's
-physics runs there without the GIL, but the rest of a VecBHR step is numpy and Python over small arrays
-(about half of its ~0.85 ms at 10 agents), and while it runs the learner's thread waits for the GIL
-between its torch calls: at 10 agents a turn took ~2.1 ms where the update alone takes ~1.2 ms.
-VecProcess runs the VecBHR in a forked child instead, so the two share no interpreter:
+physics runs there without the GIL, but the rest of a VecBHR step is numpy and Python over small
+arrays (about half of its ~0.85 ms at 10 agents), and while it runs the learner's thread waits for
+the GIL between its torch calls: at 10 agents the update took 1.65-1.73 ms in the loop against
+1.2 ms alone. VecProcess runs the VecBHR in a forked child instead, so the two share no interpreter
+(BENCHMARKS.md, learner):
 
-    vec = VecProcess(envs, nthread=1)     # forks on first use; envs are the trainer's solo envs
+    vec = VecProcess(envs, nthread=1)     # forks now; envs are the trainer's solo envs
     obs_i, info_i = vec.reset(i, seed=s)
     obs, reward, terminated, truncated, infos = vec.step(actions, mask)   # as VecBHR.step
+    pending = vec.step_async(actions, mask)     # the child steps while this process goes on ...
+    obs, reward, terminated, truncated, infos = pending.result()          # ... and this waits for it
     vec.close()
 
 A step is one message each way on a pipe (the actions and mask there; the arrays of the result and
@@ -18,13 +21,16 @@ by pickling. The parent's own envs stay as they were at the fork: the child's co
 that reset and step, and VecBHR already leaves a solo env at its reset between resets.
 
 What crosses back is what VecBHR computed, as arrays: every agent gets the same bits as with the
-VecBHR in this process (tests/test_vec_bhr.py). An error in the child (a NaN action, a step before a
-reset) is raised here as the same exception type; a child that dies raises ChildProcessError, and
-the child exits when this process does (its end of the pipe closes), and not before Ctrl-C's
-SIGINT, which a terminal sends to the whole process group, has let this process finish.
+VecBHR in this process (tests/test_vec_process.py, tests/test_vec_bhr.py). An error in the child (a
+NaN action, a step before a reset) is raised here as the same exception type, and the child goes on;
+a child that dies raises ChildProcessError. The child ignores Ctrl-C's SIGINT (a terminal sends it
+to the whole process group, and this process may still checkpoint and evaluate through the child),
+and ends with this process: at exit it is told to close, and if this process is killed its end of
+the pipe closes.
 
-Use it only where fork is safe for the envs: nothing of theirs may need a thread or a socket of
-this process (the learner service's envs publish on the bus; the experiments' do not).
+Fork copies this process whole, threads aside: the child runs only MuJoCo and numpy over its envs,
+which must not need a thread or a socket of this process. BHRSteer envs made in-process need
+neither; the remote sim's envs (RemoteEnv, over the bus) are not vectorisable in the first place.
 """
 from __future__ import annotations
 
@@ -57,7 +63,7 @@ def _serve(envs, nthread: int | None, conn, parent_end) -> None:
     try:
         vec = VecBHR(envs, nthread)
     except Exception as e:             # NotVectorisable and the like: the parent raises it
-        conn.send(("error", e))
+        _send_error(conn, e)
         return
     conn.send(("ok", {"n": vec.n, "period_s": vec.period_s, "target_deg": vec.target_deg,
                       "has_term": vec.has_term, "nthread": vec.nthread}))
@@ -80,9 +86,17 @@ def _serve(envs, nthread: int | None, conn, parent_end) -> None:
             else:
                 raise ValueError(f"VecProcess: unknown call {op!r}")
         except Exception as e:
-            conn.send(("error", e))
+            _send_error(conn, e)
             continue
         conn.send(("ok", out))
+
+
+def _send_error(conn, e: Exception) -> None:
+    """The exception itself, or (one that does not pickle) a RuntimeError with its type and text."""
+    try:
+        conn.send(("error", e))
+    except Exception:
+        conn.send(("error", RuntimeError(f"in the vectorised twin's process: {type(e).__name__}: {e}")))
 
 
 class PendingStep:
