@@ -181,3 +181,32 @@ def _children(pid: int) -> list[int]:
             except (OSError, IndexError, ValueError):
                 pass
     return out
+
+
+def test_a_resumed_compare_ends_where_a_straight_one_does(tmp_path, capsys):
+    """--resume: a compare of 1 episode, resumed to 2, gives the straight 2-episode run's agents.csv
+    and episodes.csv (but for the training clock), its learners loaded from <out>/learners/; a run
+    resumed once it had finished trains nothing more and is judged alike; config.json keeps the
+    first command and lists the resumed ones."""
+    common = ["--methods", "ddpg+tsc", "td3", "--demos", "oracle", "--seeds", "0", "1", "--max-episode-steps", "20",
+              "--learning-starts", "10", "--hidden", "16"]
+
+    def run(out, *extra):
+        assert compare.main(compare.build_parser().parse_args([*common, "--out", str(out), *extra])) == 0
+        rows = [{k: v for k, v in r.items() if k != "train_wall_s_batch"}
+                for r in csv.DictReader((out / "agents.csv").open())]
+        return rows, list(csv.DictReader((out / "episodes.csv").open()))
+
+    straight = run(tmp_path / "straight", "--episodes", "2")
+    run(tmp_path / "resumed", "--episodes", "1")
+    assert sorted(p.name for p in (tmp_path / "resumed" / "learners").iterdir()) == ["ddpg.pt", "td3.pt"]
+    capsys.readouterr()
+    resumed = run(tmp_path / "resumed", "--episodes", "2", "--resume")
+    said = capsys.readouterr().out
+    assert "compare: ddpg: resumed" in said and "compare: td3: resumed" in said and "at episodes [1, 1]" in said
+    assert resumed == straight and len(straight[1]) == 2 * 2 * 2
+    again = run(tmp_path / "resumed", "--episodes", "2", "--resume")
+    assert capsys.readouterr().out.count("at episodes [2, 2]") == 2
+    assert again == straight
+    config = json.loads((tmp_path / "resumed" / "config.json").read_text())
+    assert "--resume" not in config["argv"] and len(config["resumed_argv"]) == 2

@@ -51,6 +51,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import signal
 import sys
 import time
@@ -62,6 +63,7 @@ import numpy as np
 
 from services.learner.cluster import add_ray_args
 from services.learner.config import add_config_args, config_from_args
+from services.learner.experiments import command_history
 from services.learner.from_demo import demo_transitions
 from services.learner.stats import prob_improvement
 from services.learner.train import AgentSpec, Trainer, env_kwargs
@@ -221,19 +223,31 @@ def learner_demos(cfg, agents: list[dict], files: dict) -> list:
             for a in agents]
 
 
-def train_learner(name: str, cfg, group: dict, files: dict, progress: bool) -> tuple[list[dict], list[dict]]:
-    """One batched Trainer for every agent of one group: a row per agent, a row per episode."""
+def checkpoint_path(out: Path, name: str) -> Path:
+    """<out>/learners/<name>.pt: a learner's checkpoint (its name has spaces and '=' in it)."""
+    return out / "learners" / (re.sub(r"[^A-Za-z0-9_.=+-]+", "_", name) + ".pt")
+
+
+def train_learner(name: str, cfg, group: dict, files: dict, progress: bool, checkpoint: Path,
+                  resume: bool = False) -> tuple[list[dict], list[dict]]:
+    """One batched Trainer for every agent of one group: a row per agent, a row per episode. It
+    checkpoints every 2 minutes and at the end; resume: it goes on from its checkpoint (one that
+    finished trains no further, and is judged again as it was)."""
     cfg, specs, envs, demos = learner_group(cfg, group, files)
     trainer = Trainer(cfg, specs, envs(), demos=demos() if demos else None)
-    t0 = time.perf_counter()
-    trainer.run(progress=progress)
-    wall = time.perf_counter() - t0
-    return (agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]), wall),
+    if resume and checkpoint.exists():
+        trainer.load(checkpoint)
+        print(f"compare: {name}: resumed {checkpoint} at episodes {trainer.episode.tolist()}", flush=True)
+    trainer.run(progress=progress, checkpoint=checkpoint, checkpoint_every_s=120)
+    # the trainer's own clock: a resumed learner's time includes its earlier sessions
+    return (agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]),
+                       trainer.wall_s),
             episode_rows(cfg, group["agents"], trainer.records))
 
 
 def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, out: Path,
-                     progress: bool, checkpoint_s: float, n_groups: int = 0) -> tuple[list[dict], list[dict]]:
+                     progress: bool, checkpoint_s: float, n_groups: int = 0,
+                     resume: bool = False) -> tuple[list[dict], list[dict]]:
     """Each learner's agents in whole groups, one Ray task each (cluster.py): as many groups as the
     cluster has CPUs (or n_groups), shared out by agent count, at least one per learner. The rows
     train_learner would give, up to float rounding (an agent computes what it would alone)."""
@@ -254,7 +268,8 @@ def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, ou
                 first += len(idx)
         return tasks
 
-    results = cluster.run_groups(address, make_tasks, out, progress=progress, checkpoint_every_s=checkpoint_s)
+    results = cluster.run_groups(address, make_tasks, out, resume=resume, progress=progress,
+                                 checkpoint_every_s=checkpoint_s)
     rows, episodes = [], []
     for name, g in groups.items():
         # the learner's parts back together, its records numbered as its agents
@@ -271,11 +286,11 @@ def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> tup
     """Every group, one after another (or on the Ray cluster): (a row per agent, a row per episode)."""
     if args.ray:
         return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s,
-                                args.ray_groups)
+                                args.ray_groups, resume=args.resume)
     rows, episodes = [], []
     for name, g in groups.items():
         print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
-        mine, eps = train_learner(name, cfg, g, files, args.progress)
+        mine, eps = train_learner(name, cfg, g, files, args.progress, checkpoint_path(out, name), args.resume)
         rows += mine
         episodes += eps
     return rows, episodes
@@ -517,7 +532,8 @@ def main(args: argparse.Namespace) -> int:
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "methods": methods, "demos": demos,
                                                  "success_hold_steps": SUCCESS_HOLD_STEPS, "groups": groups,
                                                  "demo_files": {k: str(v) for k, v in files.items()},
-                                                 "argv": sys.argv}, indent=1, default=str))
+                                                 **command_history(out / "config.json", args.resume)},
+                                                indent=1, default=str))
     t0 = time.perf_counter()
     rows, episodes = train_all(args, cfg, groups, files, out)
     wall = time.perf_counter() - t0
@@ -552,6 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--takes", help="folder of shelf takes (bench/shelf_takes.py) to reuse; default <out>/takes")
     ap.add_argument("--out", help="run folder (default recordings/runs/compare-<UTC stamp>)")
     ap.add_argument("--report-only", action="store_true", help="rewrite <out>/report.md from its summary.json")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from the learners' checkpoints in <out>/learners/ (every 2 min and at the end; "
+                         "with --ray, <out>/groups/), tuning included: give the same --out and arguments")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False, help="progress bar")
     ap.add_argument("--tune", action="store_true", help="spend the tuning budget first (TUNE_GRID on --tune-seeds), "
                                                         "then run each method with its best cell")
