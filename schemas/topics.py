@@ -173,6 +173,12 @@ OFF_BUS = (
 # People, not processes: identities the registry names that no launcher starts (a console's user).
 PEOPLE = ("operator",)
 
+# Tools a person runs against the bus, which no launcher starts either: identities with rules of their
+# own. The replay may put only under REPLAY_ROOT (`--prefix replay`): on a secured bus a recording must
+# not pass for the live producers (services/security.py).
+TOOLS = ("replay",)
+REPLAY_ROOT = "replay"
+
 # Services that take every stream (`tsc/**`) and so are no one topic's listed consumer.
 TAKES_EVERYTHING = ("recorder", "viewer")
 
@@ -202,7 +208,7 @@ def services_named() -> list[str]:
         named.update(dict.fromkeys((s.server, *s.clients)))
     named.update(dict.fromkeys(TAKES_EVERYTHING))
     named.pop("any", None)
-    for name in (*PEOPLE, *OPTIONAL):
+    for name in (*PEOPLE, *OPTIONAL, *TOOLS):
         named.pop(name, None)
     return sorted(named)
 

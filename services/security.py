@@ -29,8 +29,9 @@ EVERYONE = "any"        # the registry's producer for keys anyone may put (e-sto
 
 
 def identities() -> list[str]:
-    """Every identity the registry knows: its services (the optional ones too), and the people at consoles."""
-    return topics.services_named() + list(topics.OPTIONAL) + list(topics.PEOPLE)
+    """Every identity the registry knows: its services (the optional ones too), the people at consoles,
+    and the tools a person runs (the replay)."""
+    return topics.services_named() + list(topics.OPTIONAL) + list(topics.PEOPLE) + list(topics.TOOLS)
 
 
 # ---- certificates ------------------------------------------------------------------------
@@ -173,6 +174,9 @@ def access_control() -> dict:
             continue
         writers = everyone if t.producer == EVERYONE else [t.producer]
         allow(f"put {t.key}", ["put", "delete"], [t.key], writers)
+    # The replay's own root, and nothing else: a recording replayed beside the live system
+    # (`--prefix replay`) is read as what it is, never as the robot's sensors or a plan.
+    allow(f"put {topics.REPLAY_ROOT}/**", ["put", "delete"], [f"{topics.REPLAY_ROOT}/**"], ["replay"])
     for s in topics.SERVICES:
         allow(f"serve {s.key}", ["declare_queryable", "reply"], [s.key], [s.server])
         allow(f"query {s.key}", ["query"], [s.key], list(s.clients))
@@ -180,9 +184,10 @@ def access_control() -> dict:
         allow(f"ask {s.key}", ["query"], [s.key], [s.server], flow="egress")
     for name in everyone:  # a liveliness token says "I am <name>": only <name> may hold it
         allow(f"alive {name}", ["liveliness_token"], [f"{topics.ALIVE}/{name}"], [name])
-    # `tsc/**` does not reach the verbatim `@alive` chunk: the liveliness keys are named as well.
+    # `tsc/**` does not reach the verbatim `@alive` chunk: the liveliness keys are named as well, and
+    # so is the replay's root, whose streams anyone may watch as they may watch the live ones.
     allow("observe", ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"],
-          [topics.ALL, f"{topics.ALIVE}/**"], everyone)
+          [topics.ALL, f"{topics.REPLAY_ROOT}/**", f"{topics.ALIVE}/**"], everyone)
     rules.append({"id": "egress", "messages": ["put", "delete", "declare_subscriber", "reply",
                                                "declare_queryable", "liveliness_token", "liveliness_query",
                                                "declare_liveliness_subscriber"],

@@ -187,19 +187,30 @@ def test_episodes_reach_the_bus_as_the_viewer_reads_them(bus, zenoh_port, tmp_pa
     assert [m.updates for m in got] == [11, 11, 31, 31] and got[0].reward_terms["r3"] != 0
 
 
+# Runs a module as `python -m` would, with `import ray` failing as it does where Ray is not installed.
+WITHOUT_RAY = "import runpy, sys; sys.modules['ray'] = None; sys.argv[0] = sys.argv[1]; del sys.argv[1]; " \
+              "runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)"
+
+
+@pytest.mark.parametrize("ray_here", [True, False], ids=["ray as installed", "ray missing"])
 @pytest.mark.parametrize("command", [["services.learner.experiments", "exp2"], ["services.learner.compare"]])
-def test_no_cluster_to_join_is_one_line_and_exit_2(command, tmp_path):
-    """--ray at an address Ray cannot read (or with Ray not installed, as under make test): one line
-    naming the flag, exit 2, no traceback. TMPDIR: so that no cluster `ray start` left on this
-    machine is found."""
+def test_no_cluster_to_join_is_one_line_and_exit_2(command, ray_here, tmp_path):
+    """--ray at an address Ray cannot read, or with Ray not installed: one line naming the flag, exit 2,
+    no traceback, nothing trained. (Where Ray is not installed, as under make test, both cases are the
+    second.) TMPDIR: so that no cluster `ray start` left on this machine is found."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp_path), RAY_TMPDIR=str(tmp_path))
-    r = subprocess.run([sys.executable, "-m", *command, "--quick", "--no-progress", "--out", str(tmp_path / "run"),
+    run = ["-m", command[0]] if ray_here else ["-c", WITHOUT_RAY, command[0]]
+    r = subprocess.run([sys.executable, *run, *command[1:], "--quick", "--no-progress", "--out", str(tmp_path / "run"),
                         "--ray", "here"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
     line = r.stderr.strip().splitlines()[-1]
-    assert line.startswith("cluster: --ray here: ") and ("Invalid address" in line or "not installed" in line), line
+    missing = ray_missing or not ray_here
+    want = "Ray is not installed here" if missing else "no Ray cluster to join: Invalid address format: here"
+    assert line.startswith("cluster: --ray here: ") and want in line, line
     assert not (tmp_path / "run" / "summary.json").exists()
+    if missing and command[0].endswith("compare"):
+        assert "taking" not in r.stdout      # refused before the shelf takes
 
 
 # ---- on a real Ray cluster (make soak) ----------------------------------------------------------

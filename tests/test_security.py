@@ -238,3 +238,46 @@ def test_only_an_operator_releases_and_the_audit_names_who_tried(pki, start_serv
         wait_until(lambda: audits, 10, "the audit's status")
     denials = [(d.identity, d.action, d.key, d.count) for d in audits[-1].denials if d.key == topics.ESTOP_RELEASE]
     assert denials == [("viewer", "Put", topics.ESTOP_RELEASE, 1)], audits[-1]
+
+
+def test_the_replay_plays_under_its_root_on_a_tls_bus_and_nowhere_else(pki, tmp_path):
+    """The replay's identity may put under replay/ alone. As a real process with --tls and
+    --prefix replay its messages arrive; its puts of a live key are dropped where they arrive (the
+    shelf's own status after them is the marker); and without the prefix it says so, exit 2,
+    before it joins (every message would be refused)."""
+    from test_foundation import published, write_recording
+    site, port = pki / "site", free_port()
+    path = tmp_path / "r.mcap"
+    write_recording(path, 30)
+    replay = [sys.executable, "-m", "services.replay", str(path), "--zenoh-port", str(port), "--tls", str(site),
+              "--delay", "30"]
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    with open_as(site, "viewer", port) as viewer:
+        got: list[str] = []
+        sub = viewer.session.declare_subscriber(f"{topics.REPLAY_ROOT}/**", lambda s: got.append(str(s.key_expr)))
+        r = subprocess.run([*replay, "--prefix", topics.REPLAY_ROOT], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=90)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        n = published(r.stdout)
+        wait_until(lambda: len(got) >= n, 30, f"{n} replayed messages through TLS and the rules")
+        assert n == 30 and {k for k in got} == {f"replay/{k}" for k in
+                                                ("tsc/shelf/status", "tsc/twin/task", "tsc/learner/episode")}
+        sub.undeclare()
+
+        status: list[int] = []
+        viewer.subscribe(topics.SHELF_STATUS, lambda m, meta: status.append(m.frames_good))
+        with open_as(site, "replay", port) as rp:
+            pub = rp.publisher(topics.SHELF_STATUS)
+            assert pub.wait_matched(10)
+            for _ in range(5):
+                pub.put(tsc.ShelfStatus(frames_good=666))
+        with open_as(site, "shelf", port) as shelf:
+            pub = shelf.publisher(topics.SHELF_STATUS)
+            assert pub.wait_matched(10)
+            pub.put(tsc.ShelfStatus(frames_good=1))
+            wait_until(lambda: status, 10, "the shelf's own status")
+        assert status == [1]
+
+    r = subprocess.run(replay, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert "replay: on a TLS bus the identity 'replay' may put only under replay/ (no --prefix)" in r.stderr

@@ -251,10 +251,8 @@ def connect(address: str) -> int:
 
     No Ray installed, no cluster at `address` or an address Ray cannot read ends the command with one
     line, exit 2 (as argparse's refusals and config_from_args's do), not a traceback."""
-    try:
-        import ray
-    except ModuleNotFoundError:
-        _refuse(f"--ray {address}: Ray is not installed here (it is an extra: make ray, or pip install -e '.[ray]')")
+    require_ray(address)
+    import ray
     env = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)}
     env.update({k: os.environ[k] for k in ("MUJOCO_GL", "TSC_ZENOH_PORT") if k in os.environ})
     try:
@@ -264,6 +262,15 @@ def connect(address: str) -> int:
         hint = " (start one with `ray start --head`, or give its head's host:port)" if address == "auto" else ""
         _refuse(f"--ray {address}: no Ray cluster to join{hint}: {first}")
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
+def require_ray(address: str) -> None:
+    """Ray importable, or the command ends in one line, exit 2: what a --ray command checks before
+    it spends anything (compare's shelf takes, say)."""
+    try:
+        import ray  # noqa: F401
+    except ModuleNotFoundError:
+        _refuse(f"--ray {address}: Ray is not installed here (it is an extra: make ray, or pip install -e '.[ray]')")
 
 
 def _refuse(line: str) -> NoReturn:
@@ -279,9 +286,9 @@ def run_groups(address: str, make_groups: Callable[[int], list[Group]], run_dir:
     on_episode(rec, updates) sees every episode as it finishes, numbered as in the experiment (an
     episode a lost node had finished after its last checkpoint comes again when its group redoes it;
     the records returned have it once). Results come back in group order."""
+    cpus = connect(address)              # first: without Ray (or a cluster) it ends the command, in one line
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-    cpus = connect(address)
     try:
         groups = make_groups(cpus)
         ckpt_dir = Path(run_dir).resolve() / "groups"

@@ -522,6 +522,9 @@ def main(args: argparse.Namespace) -> int:
     if unknown:
         print(f"compare: no method {', '.join(unknown)} (there are {', '.join(METHODS)})", file=sys.stderr)
         return 2
+    if args.ray:
+        from services.learner import cluster
+        cluster.require_ray(args.ray)
     out = Path(args.out) if args.out else RUNS_DIR / f"compare{'-quick' if args.quick else ''}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
     out.mkdir(parents=True, exist_ok=True)
     files = demo_files(demos, Path(args.takes) if args.takes else out / "takes")

@@ -127,6 +127,21 @@ def wait_matched(publishers: dict[str, TypedPublisher | None], timeout: float, s
     return []
 
 
+def prefix_refused(args: argparse.Namespace) -> str | None:
+    """Why this replay would lose every message, or None. On a TLS bus the identity `replay` may put
+    only under `replay/` (services/security.py): its puts of the live keys would all be refused where
+    they arrive, so it says so before it starts. Another --identity plays by that identity's rules."""
+    if not getattr(args, "tls", None) or (args.identity or "replay") != "replay":
+        return None
+    root = topics.REPLAY_ROOT
+    if args.prefix.strip("/") == root or args.prefix.strip("/").startswith(root + "/"):
+        return None
+    given = f"--prefix {args.prefix!r}" if args.prefix else "no --prefix"
+    return (f"on a TLS bus the identity 'replay' may put only under {root}/ ({given}): the live keys are "
+            f"their producers' alone. Play with --prefix {root}, or as another identity (--identity NAME) "
+            f"whose keys these are")
+
+
 def main(args: argparse.Namespace) -> int:
     setup_logging("replay", args.verbose)
     paths = [Path(p) for p in args.files]
@@ -137,6 +152,9 @@ def main(args: argparse.Namespace) -> int:
     if args.info:
         print_info(paths)
         return 0
+    if why := prefix_refused(args):
+        print(f"replay: {why}", file=sys.stderr)
+        return 2
     include = [zenoh.KeyExpr(t) for t in args.topics]
     exclude = [zenoh.KeyExpr(t) for t in args.exclude]
     with Bus.open("replay", config_from_args(args)) as bus:
