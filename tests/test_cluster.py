@@ -126,6 +126,7 @@ def test_compare_splits_each_learner_into_groups_and_merges_them_back(tmp_path, 
         return run_groups_here(address, lambda cpus: tasks.extend(make_groups(cpus)) or tasks, run_dir, **kw)
 
     monkeypatch.setattr(cluster, "run_groups", here)
+    monkeypatch.setattr(cluster, "require_ray", lambda address: None)   # the groups run here, Ray or not
     assert compare.main(compare.build_parser().parse_args([*argv, str(tmp_path / "grouped"), "--ray", "here"])) == 0
     assert [(t.agents, t.cfg.algo, [s.tsc for s in t.specs]) for t in tasks] == \
         [([0, 1], "ddpg", [True, True]), ([2], "ddpg", [True]), ([3, 4], "td3", [False, False]), ([5], "td3", [False])]
