@@ -79,11 +79,7 @@ def throughput(cfg, n_agents: int, steps: int, vec: bool = False, threads: int =
     as a run's first steps do. vec: the agents' twins stepped in one call (cfg.vec_env) on `threads`
     threads, beside the update on a second thread (overlap, cfg.vec_overlap) or before it."""
     starts = cfg.learning_starts if learning_starts is None else learning_starts
-    c = cfg.replace(seeds=list(range(n_agents)), learning_starts=starts, episodes=10_000, vec_env=vec,
-                    vec_threads=threads, vec_overlap=overlap)
-    specs = agent_specs(c, ("tsc",))
-    tr = Trainer(c, specs, [make_env(c, True) for _ in specs])
-    tr.run(max_steps=starts + 10)                 # warm-up: past learning_starts, updates running
+    tr = exp2_trainer(cfg.replace(learning_starts=starts), n_agents, vec, vec_threads=threads, vec_overlap=overlap)
     t = time.perf_counter()
     tr.run(max_steps=starts + 10 + steps)
     return n_agents * steps / (time.perf_counter() - t)
@@ -240,7 +236,7 @@ def interleaved(chunks: int = 12, chunk: int = 300, ways: dict | None = None,
             tr.run(max_steps=start + chunk)
             rates[name].append(len(tr.specs) * chunk / (time.perf_counter() - t))
     for tr in trainers.values():
-        if tr.vec is not None and hasattr(tr.vec, "close"):
+        if tr.vec is not None:
             tr.vec.close()
     one = np.array(rates["1 per-env"])
     ratios = {k: (np.array(v) / one).tolist() for k, v in rates.items() if k != "1 per-env"}
