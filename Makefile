@@ -96,17 +96,17 @@ vulkan:
 	  mesa-vulkan-drivers >/dev/null 2>&1 || echo "make: no Vulkan driver (apt-get install mesa-vulkan-drivers): screenshots skip"
 
 exp1: venv $(RAY_IF_ASKED)
-	$(PY) -m services.learner.experiments exp1 $(ARGS)
+	$(PY) -m experiments exp1 $(ARGS)
 
 exp2: venv $(RAY_IF_ASKED)
-	$(PY) -m services.learner.experiments exp2 $(ARGS)
+	$(PY) -m experiments exp2 $(ARGS)
 
 sweep: venv $(RAY_IF_ASKED)
-	$(PY) -m services.learner.experiments sweep $(ARGS)
+	$(PY) -m experiments sweep $(ARGS)
 
 # TSC against the alternatives (methods x demonstrations x 10 seeds): make compare ARGS=--quick
 compare: venv $(RAY_IF_ASKED)
-	$(PY) -m services.learner.compare $(ARGS)
+	$(PY) -m experiments.compare $(ARGS)
 
 clean:
 	rm -rf .venv .pytest_cache

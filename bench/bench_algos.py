@@ -18,8 +18,8 @@ import time
 import numpy as np
 import torch
 
-from services.learner.config import load_config
-from services.learner.train import Trainer, agent_specs, make_env
+from learning.config import load_config
+from learning.train import Trainer, agent_specs, make_env
 
 ALGOS = ("ddpg", "td3", "sac")
 REFERENCE = -200.0              # Pendulum-v1 solved (RL Zoo figures in the docstring)

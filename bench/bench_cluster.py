@@ -34,9 +34,9 @@ LEVELS = {
 
 
 def timed_sweep(args: list[str], out: Path, ray: str | None = None) -> tuple[float, int]:
-    """Seconds of `python -m services.learner.experiments sweep ARGS --out OUT [--ray ADDRESS]`, and
+    """Seconds of `python -m experiments sweep ARGS --out OUT [--ray ADDRESS]`, and
     the groups it trained in (the driver's "N agents in G groups" line; 0: local)."""
-    cmd = [sys.executable, "-m", "services.learner.experiments", "sweep", *args, "--no-progress", "--out", str(out)]
+    cmd = [sys.executable, "-m", "experiments", "sweep", *args, "--no-progress", "--out", str(out)]
     if ray:
         cmd += ["--ray", ray]
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg", RAY_USAGE_STATS_ENABLED="0")

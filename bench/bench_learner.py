@@ -29,10 +29,10 @@ import time
 import numpy as np
 import torch
 
-from services.learner.config import load_config, resolve_device
-from services.learner.ddpg import AgentParams, BatchedDDPG, Replay
+from learning.config import load_config, resolve_device
+from learning.ddpg import AgentParams, BatchedDDPG, Replay
 from bench.reference_ddpg import PlainDDPG
-from services.learner.train import Trainer, agent_specs, make_env
+from learning.train import Trainer, agent_specs, make_env
 from twin.paths import RECORDINGS_DIR
 from twin.vec_bhr import VecBHR
 

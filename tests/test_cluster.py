@@ -1,4 +1,4 @@
-"""Experiments on a Ray cluster (services/learner/cluster.py).
+"""Experiments on a Ray cluster (experiments/cluster.py).
 
 Without Ray (make test): the split into groups; grouped training merged back gives the local run
 directory; a group retried after its node was lost resumes from its checkpoint with every episode
@@ -24,9 +24,9 @@ import pytest
 
 from bench.processes import RayNode, alive_process
 from conftest import wait_until
-from services.learner import cluster, experiments
-from services.learner.config import load_config
-from services.learner.train import Trainer
+from experiments import cluster, experiments
+from learning.config import load_config
+from learning.train import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -116,7 +116,7 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
 def test_compare_splits_each_learner_into_groups_and_merges_them_back(tmp_path, monkeypatch):
     """compare on a cluster of 3 CPUs: each learner's 3 agents in 2 groups (2 + 1), never a group of two
     learners; agents.csv and episodes.csv are the local run's, row for row (to float rounding)."""
-    from services.learner import compare
+    from experiments import compare
     argv = ["--methods", "ddpg+tsc", "td3", "--demos", "oracle", "--seeds", "0", "1", "2", "--episodes", "2",
             "--max-episode-steps", "20", "--learning-starts", "10", "--hidden", "16", "--out"]
     assert compare.main(compare.build_parser().parse_args([*argv, str(tmp_path / "local")])) == 0
@@ -194,7 +194,7 @@ WITHOUT_RAY = "import runpy, sys; sys.modules['ray'] = None; sys.argv[0] = sys.a
 
 
 @pytest.mark.parametrize("ray_here", [True, False], ids=["ray as installed", "ray missing"])
-@pytest.mark.parametrize("command", [["services.learner.experiments", "exp2"], ["services.learner.compare"]])
+@pytest.mark.parametrize("command", [["experiments", "exp2"], ["experiments.compare"]])
 def test_no_cluster_to_join_is_one_line_and_exit_2(command, ray_here, tmp_path):
     """--ray at an address Ray cannot read, or with Ray not installed: one line naming the flag, exit 2,
     no traceback, nothing trained. (Where Ray is not installed, as under make test, both cases are the
@@ -255,7 +255,7 @@ def test_cluster_run_survives_losing_a_worker_node(ray_cluster, bus, zenoh_port,
     out = tmp_path / "ray"
     log = open(tmp_path / "driver.log", "wb")
     driver = subprocess.Popen(
-        [sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", "--no-progress", "--out", str(out),
+        [sys.executable, "-m", "experiments", "exp2", "--quick", "--no-progress", "--out", str(out),
          "--ray", address, "--ray-checkpoint-s", "1", "--bus", "--zenoh-port", str(zenoh_port)],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg", RAY_USAGE_STATS_ENABLED="0"),
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.learner import compare
+from experiments import compare
 from conftest import assert_report_regenerates
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("compare")
-    p = subprocess.run([sys.executable, "-m", "services.learner.compare", "--quick", "--out", str(out)],
+    p = subprocess.run([sys.executable, "-m", "experiments.compare", "--quick", "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
     return out
@@ -60,7 +60,7 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
         assert (r["ended_on_success"] == "True") == (int(r["steps"]) < 200)
         assert math.isfinite(float(r["task_return"])) and float(r["task_return"]) < 0
     # the paper's four exp2 figures beside ours, measured the same way (ddpg+tsc on the oracle vs ddpg)
-    from services.learner.stats import PAPER, pct_change
+    from experiments.stats import PAPER, pct_change
     paper = summary["paper"]
     assert paper["paper_pct"] == PAPER["exp2"] and set(paper["ours_pct"]) == set(PAPER["exp2"])
     tsc = [r for r in rows if r["method"] == "ddpg+tsc" and r["demo"] == "oracle"]
@@ -84,7 +84,7 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
 def test_the_report_regenerates_from_its_summary(quick_run, tmp_path):
     before = (quick_run / "report.md").read_text()
     (quick_run / "report.md").write_text("stale")
-    p = subprocess.run([sys.executable, "-m", "services.learner.compare", "--report-only", "--out", str(quick_run)],
+    p = subprocess.run([sys.executable, "-m", "experiments.compare", "--report-only", "--out", str(quick_run)],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     assert (quick_run / "report.md").read_text() == before
@@ -110,7 +110,7 @@ def test_the_committed_reference_report_regenerates_from_its_summary(tmp_path):
     refs = sorted((ROOT / "recordings" / "reference").glob("compare-*/summary.json"))
     assert refs, "no reference compare run under recordings/reference/"
     for summary in refs:
-        assert_report_regenerates(summary.parent, tmp_path, ["services.learner.compare"])
+        assert_report_regenerates(summary.parent, tmp_path, ["experiments.compare"])
         data = json.loads(summary.read_text())
         assert len(data["seeds"]) >= 10 and data["table"] and data["comparisons"]
         assert (summary.parent / data["figure"]).exists() and (summary.parent / "agents.csv").exists()
@@ -150,7 +150,7 @@ def test_a_killed_compare_leaves_no_shelf_take_running(tmp_path):
     import os
     import signal
     import time
-    p = subprocess.Popen([sys.executable, "-m", "services.learner.compare", "--quick", "--out", str(tmp_path)],
+    p = subprocess.Popen([sys.executable, "-m", "experiments.compare", "--quick", "--out", str(tmp_path)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         assert "through the shelf path" in p.stdout.readline()

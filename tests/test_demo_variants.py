@@ -1,5 +1,5 @@
 """Demonstrations as they really come (twin/demo_variants.py), and taken through the real shelf path
-(bench/shelf_takes.py: emulator -> pty -> shelf service -> take over a real bus)."""
+(experiments/shelf_takes.py: emulator -> pty -> shelf service -> take over a real bus)."""
 from __future__ import annotations
 
 import json
@@ -71,7 +71,7 @@ def test_takes_through_the_shelf_path_carry_the_shelfs_own_errors(tmp_path):
     over a real bus: the takes are measured (noise, filter lag, the take's own timing) so even the
     oracle's is off, and the offset one is off by about its 3 deg more."""
     out = tmp_path / "takes"
-    p = subprocess.run([sys.executable, "-m", "bench.shelf_takes", "--out", str(out), "--only", "oracle", "offset"],
+    p = subprocess.run([sys.executable, "-m", "experiments.shelf_takes", "--out", str(out), "--only", "oracle", "offset"],
                        cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
     report = json.loads((out / "takes.json").read_text())

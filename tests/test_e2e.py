@@ -156,8 +156,8 @@ def learner_summary(up_run) -> tuple[dict, Path]:
 
 
 def test_training_happened_and_the_plan_beats_the_untrained_actor(up_run):
-    from services.learner.config import LearnerConfig
-    from services.learner.train import AgentSpec, Trainer, make_env
+    from learning.config import LearnerConfig
+    from learning.train import AgentSpec, Trainer, make_env
     s, run_dir = learner_summary(up_run)
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
     cfg = LearnerConfig(**ckpt["cfg"])

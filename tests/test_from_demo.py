@@ -1,4 +1,4 @@
-"""The demo-using baselines beside TSC (services/learner/from_demo.py): the demo played as transitions,
+"""The demo-using baselines beside TSC (learning/from_demo.py): the demo played as transitions,
 DDPGfD's update against a textbook one, the Q-filter, BC pretraining, and a Trainer that resumes
 bit for bit with a demo memory."""
 from __future__ import annotations
@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from bench.reference_ddpg import PlainDDPG
-from services.learner.config import load_config
-from services.learner.ddpg import AgentParams, Batch, BatchedDDPG
-from services.learner.from_demo import BatchedDDPGfD, DemoReplay, demo_transitions, joined, pretrain_bc
-from services.learner.train import Trainer, agent_specs, config_demo, make_env
+from learning.config import load_config
+from learning.ddpg import AgentParams, Batch, BatchedDDPG
+from learning.from_demo import BatchedDDPGfD, DemoReplay, demo_transitions, joined, pretrain_bc
+from learning.train import Trainer, agent_specs, config_demo, make_env
 from twin.tsc import resolve_demo
 
 torch.set_num_threads(1)

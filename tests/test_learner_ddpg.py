@@ -9,10 +9,10 @@ import pytest
 import scipy.stats
 import torch
 
-from services.learner.config import CONFIG_DIR, add_config_args, config_from_args, load_config
-from services.learner.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
+from learning.config import CONFIG_DIR, add_config_args, config_from_args, load_config
+from learning.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
 from bench.reference_ddpg import PlainDDPG
-from services.learner.train import Trainer, agent_specs, env_kwargs, make_env
+from learning.train import Trainer, agent_specs, env_kwargs, make_env
 
 # Small MLPs: one thread is fastest, and two threads on a loaded 2-core box spin each other out.
 torch.set_num_threads(1)
@@ -30,7 +30,7 @@ def random_batch(agent: BatchedDDPG, n: int, b: int, seed: int = 0):
     rew = torch.randn(n, b, 1, generator=g)
     nxt = torch.randn(n, b, agent.obs_dim, generator=g)
     done = (torch.rand(n, b, 1, generator=g) < 0.1).float()
-    from services.learner.ddpg import Batch
+    from learning.ddpg import Batch
     return Batch(obs, act, rew, nxt, done, torch.full((n, b, 1), 1.0 / b))
 
 
@@ -229,7 +229,7 @@ def test_stacked_adams_sqrt_floor_changes_no_bit():
     """StackedAdam roots max(v, floor) for speed (sqrt of a 0 is slow on the CPU): over moments of every
     size, 0 and denormals included, and gradients that vanish, the weights are bit for bit Adam's
     formula with a plain sqrt, from step 1 on (where the bias correction makes the floor weigh most)."""
-    from services.learner.ddpg import StackedAdam
+    from learning.ddpg import StackedAdam
     gen = torch.Generator().manual_seed(3)
     mags = torch.logspace(-30, 1, 4000)                # gradients whose squares span 0, denormals, normals
     g_all = torch.cat([torch.zeros(500), mags * torch.randn(4000, generator=gen)]).view(1, -1).repeat(2, 1)

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import torch
 
-from services.learner.config import (DeviceUnavailable, add_config_args, config_from_args, load_config,
+from learning.config import (DeviceUnavailable, add_config_args, config_from_args, load_config,
                                      resolve_device)
-from services.learner.ddpg import Batch
-from services.learner.train import Trainer, agent_specs, make_env
+from learning.ddpg import Batch
+from learning.train import Trainer, agent_specs, make_env
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,7 +69,7 @@ def test_a_config_that_cannot_stand_is_one_line_and_exit_2(capsys):
             config_from_args(_parse(*argv))
         err = capsys.readouterr().err
         assert e.value.code == 2 and err.count("\n") == 1 and err.startswith("learner: "), (argv, err)
-    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", "--device", "gpu",
+    p = subprocess.run([sys.executable, "-m", "experiments", "exp2", "--quick", "--device", "gpu",
                         "--out", str(ROOT / "recordings" / "runs" / "never")], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
@@ -89,7 +89,7 @@ def test_cuda_is_refused_in_one_line_where_absent(capsys, tmp_path):
     with pytest.raises(DeviceUnavailable):                             # a Trainer asked directly refuses too
         trainer(pendulum(device="cuda"))
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--quick", "--device", "cuda",
+    p = subprocess.run([sys.executable, "-m", "experiments", "exp2", "--quick", "--device", "cuda",
                         "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     assert p.stdout == "" and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr

@@ -17,9 +17,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_make_level(experiment: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
-    """What `make <experiment> ARGS=...` runs: python -m services.learner.experiments <experiment> ..."""
+    """What `make <experiment> ARGS=...` runs: python -m experiments <experiment> ..."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
-    return subprocess.run([sys.executable, "-m", "services.learner.experiments", experiment, "--quick",
+    return subprocess.run([sys.executable, "-m", "experiments", experiment, "--quick",
                            "--no-progress", "--out", str(out), *extra],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
 
@@ -95,14 +95,14 @@ def check_report_only(out: Path, summary: dict) -> None:
     (out / "summary.json").write_text(json.dumps(summary))
     untouched = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"}
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
-    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only",
+    p = subprocess.run([sys.executable, "-m", "experiments", "exp2", "--report-only",
                         "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]
     assert f"exp2: rewrote {out}/report.md" in p.stdout
     report = (out / "report.md").read_text()
     assert "| tsc | 1 | - | -1.23e+04 |" in report and "fig32_policy.png" in report
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "report.md"} == untouched
-    p = subprocess.run([sys.executable, "-m", "services.learner.experiments", "exp2", "--report-only"],
+    p = subprocess.run([sys.executable, "-m", "experiments", "exp2", "--report-only"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode != 0 and "--report-only needs --out RUN_DIR" in p.stderr
 
@@ -157,7 +157,7 @@ def test_statistics_follow_rliable_definitions():
 
 @pytest.mark.timeout(200)
 def test_experiment_resume_continues_from_checkpoint(tmp_path):
-    from services.learner.config import load_config
+    from learning.config import load_config
     cfg = load_config("exp2", episodes=1, seeds=[0], max_episode_steps=20, learning_starts=10, hidden=16)
     experiments.run_experiment("exp2", cfg, tmp_path, progress=False)
     first = experiments.read_episodes_csv(tmp_path / "episodes.csv")
@@ -206,7 +206,7 @@ def test_the_committed_exp1_reference_regenerates_from_its_summary(tmp_path):
     import csv
     from conftest import assert_report_regenerates
     ref = ROOT / "recordings" / "reference" / "exp1-300ep"
-    assert_report_regenerates(ref, tmp_path, ["services.learner.experiments", "exp1"])
+    assert_report_regenerates(ref, tmp_path, ["experiments", "exp1"])
     summary = json.loads((ref / "summary.json").read_text())
     assert summary["episodes"] == 300 and summary["trainers"] == 2
     eps = list(csv.DictReader((ref / "episodes.csv").open()))
@@ -221,7 +221,7 @@ def test_the_committed_sweep_reference_regenerates_from_its_summary(tmp_path):
     import csv
     from conftest import assert_report_regenerates
     ref = ROOT / "recordings" / "reference" / "sweep-500ep"
-    assert_report_regenerates(ref, tmp_path, ["services.learner.experiments", "sweep"])
+    assert_report_regenerates(ref, tmp_path, ["experiments", "sweep"])
     summary = json.loads((ref / "summary.json").read_text())
     groups = {v: len(summary["variants"][v]["seeds"]) for v in ("tsc", "vanilla")}
     assert groups == {"tsc": 17, "vanilla": 17}

@@ -11,8 +11,8 @@ from conftest import wait_matched, wait_until
 
 SLOW = 240   # upper bound for a process start-up on the loaded 2-core machine (returns as soon as seen)
 
-from services.learner.config import load_config
-from services.learner.train import Trainer, agent_specs, make_env
+from learning.config import load_config
+from learning.train import Trainer, agent_specs, make_env
 
 
 @pytest.mark.timeout(600)

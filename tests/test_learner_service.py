@@ -14,8 +14,8 @@ import torch
 
 from conftest import wait_matched, wait_until
 from schemas.gen import tsc_pb2 as tsc
-from services.learner.config import LearnerConfig
-from services.learner.train import AgentSpec, Trainer, make_env
+from learning.config import LearnerConfig
+from learning.train import AgentSpec, Trainer, make_env
 from twin.demo import Demo, load_csv
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
 from twin.trajectory import smooth_chatter
@@ -173,7 +173,7 @@ def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_pa
 def test_service_learns_from_the_demo_it_was_given_with_ddpgfd(start_service, tmp_path):
     """--demo-learning fd: the demo the service got (here --demo-file) is played into the demo memory,
     and every update after learning_starts drew from it (its stream moved by exactly that many draws)."""
-    from services.learner.from_demo import agent_demo_rng
+    from learning.from_demo import agent_demo_rng
     demo_file = steer_demo("fd_take").save(tmp_path / "fd_take.demo.pb")
     runs = tmp_path / "runs"
     svc = start_service("services.learner", "--demo-file", str(demo_file), "--once", "--max-episode-steps", "40",

@@ -15,11 +15,11 @@ import torch
 from torch import nn
 from torch.distributions import AffineTransform, Normal, TanhTransform
 
-from services.learner.config import add_config_args, config_from_args, load_config
-from services.learner.ddpg import AgentParams, GaussianNoise, Replay, agent_streams, agent_update_rng
-from services.learner.sac import BatchedSAC
-from services.learner.td3 import BatchedTD3
-from services.learner.train import Trainer, agent_specs, make_env
+from learning.config import add_config_args, config_from_args, load_config
+from learning.ddpg import AgentParams, GaussianNoise, Replay, agent_streams, agent_update_rng
+from learning.sac import BatchedSAC
+from learning.td3 import BatchedTD3
+from learning.train import Trainer, agent_specs, make_env
 
 torch.set_num_threads(1)
 
@@ -434,8 +434,8 @@ def test_algo_flag_and_config_checks():
         load_config("pendulum", algo="ddpg", exploration="policy")
     # the service and the experiment runners take it from their command lines
     from services.learner.__main__ import build_parser as service_parser
-    from services.learner.config import config_from_args as from_args
-    from services.learner.experiments import build_parser as experiments_parser
+    from learning.config import config_from_args as from_args
+    from experiments.paper import build_parser as experiments_parser
     assert from_args(service_parser().parse_args(["--algo", "sac"])).algo == "sac"
     assert from_args(experiments_parser().parse_args(["exp2", "--algo", "td3", "--config", "exp2"])).algo == "td3"
 

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 import twin.envs  # noqa: F401  (registers tsc/BHRSteer-v0)
-from services.learner.config import load_config
-from services.learner.train import AgentSpec, Trainer, env_kwargs
+from learning.config import load_config
+from learning.train import AgentSpec, Trainer, env_kwargs
 from twin.contract import step_info
 from twin.task import load_task
 from twin.vec_bhr import TERMS, NotVectorisable, VecBHR, VecInfos, vectorisable

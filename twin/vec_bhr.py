@@ -1,6 +1,6 @@
 """Experiment 2's twin for a batch of agents: N BHRSteer envs stepped in one call.
 
-The batched learner (services.learner.train.Trainer) steps each agent's env in turn. On exp2 one
+The batched learner (learning.train.Trainer) steps each agent's env in turn. On exp2 one
 step is 25 MuJoCo substeps (0.125 s control period / 0.005 s timestep), about 0.16 ms here, plus
 about 0.25 ms of Python: the wheel-follows-palms rule, observation, rewards, the TSC or PBRS
 wrapper, the StepInfo and gymnasium's wrappers, once per agent. VecBHR takes N solo envs and

@@ -1,5 +1,7 @@
-"""The learner: DDPG (or TD3, SAC: --algo), vanilla and with the TSC reward, many agents at once (issues #5, #14).
+"""The learner service: a thin process over the learning library (learning/). It trains on each
+demonstration that arrives on the bus and publishes the plan (issues #5, #14).
 
-    python -m services.learner                      # service: train on each tsc/demo/*, publish a plan
-    python -m services.learner.experiments exp2     # the paper's comparisons (make exp1|exp2|sweep)
+    python -m services.learner          # train on each tsc/demo/*, publish a plan
+
+The paper's experiments and the comparison live on the floor above (experiments/: make exp1|exp2|sweep|compare).
 """

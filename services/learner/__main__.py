@@ -37,9 +37,9 @@ import numpy as np
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
-from services.learner.config import LearnerConfig, add_config_args, config_from_args as learner_config
-from services.learner.from_demo import demo_transitions
-from services.learner.train import EpisodeRecord, Trainer, agent_specs, make_env
+from learning.config import LearnerConfig, add_config_args, config_from_args as learner_config
+from learning.from_demo import demo_transitions
+from learning.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin.demo import Demo, load as load_demo
 from twin import robot_config
 from twin.paths import RECORDINGS_DIR

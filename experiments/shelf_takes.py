@@ -1,7 +1,7 @@
 """Demonstrations captured through the real shelf path, one take per twin.demo_variants motion.
 
-    python -m bench.shelf_takes --out recordings/demos/variants            # every variant
-    python -m bench.shelf_takes --out DIR --only oracle offset --seed 3
+    python -m experiments.shelf_takes --out recordings/demos/variants            # every variant
+    python -m experiments.shelf_takes --out DIR --only oracle offset --seed 3
 
 Each variant's motion (a CSV of joint angles) is played by the shelf emulator (`--trajectory`: the
 board's own model turns it into 12-bit A/D counts, with its sensor noise, vibration and zero
@@ -118,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m bench.shelf_takes", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m experiments.shelf_takes", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "recordings" / "demos" / "variants"),
                     help="folder for the motions, takes and takes.json (default %(default)s)")

@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from services.learner.config import LearnerConfig
-from services.learner.stats import VARIANTS, curves
-from services.learner.train import Trainer
+from learning.config import LearnerConfig
+from experiments.stats import VARIANTS, curves
+from learning.train import Trainer
 
 
 def _band(ax, a: np.ndarray, label: str, color: str) -> None:

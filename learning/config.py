@@ -181,7 +181,7 @@ def _bool(text: str) -> bool:
 def add_config_args(parser: argparse.ArgumentParser, default_config: str = "exp2") -> None:
     g = parser.add_argument_group("learner and env (defaults: the --config file; each flag overrides it)")
     g.add_argument("--config", default=default_config,
-                   help="config name in services/learner/configs/ or a .toml path (default %(default)s)")
+                   help="config name in learning/configs/ or a .toml path (default %(default)s)")
     for f in dataclasses.fields(LearnerConfig):
         flag = "--" + f.name.replace("_", "-")
         kind = f.type if isinstance(f.type, str) else f.type.__name__

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.learner.ddpg import (AgentParams, Batch, GaussianNoise, OUNoise, StackedAdam, _linear_init,
+from learning.ddpg import (AgentParams, Batch, GaussianNoise, OUNoise, StackedAdam, _linear_init,
                                    agent_streams, agent_update_rng, mlp, normal_rows, to_device, to_host)
 
 

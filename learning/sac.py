@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from services.learner.ddpg import (AgentParams, Batch, GaussianNoise, StackedAdam, _linear_init, agent_streams,
+from learning.ddpg import (AgentParams, Batch, GaussianNoise, StackedAdam, _linear_init, agent_streams,
                                    agent_update_rng, mlp, normal_rows, to_device, to_host)
 
 # log sigma is clamped to this range: the original SAC code's bounds (keeps sigma away from 0 and

@@ -1,8 +1,8 @@
 """The paper's experiments on the twin: vanilla DDPG against DDPG with TSC, and Table 5's sweep.
 
-    python -m services.learner.experiments exp1 [--quick] [--seeds 0 1 2 3 4 5] [--episodes N] [--out DIR]
-    python -m services.learner.experiments exp2 ...
-    python -m services.learner.experiments sweep ...
+    python -m experiments exp1 [--quick] [--seeds 0 1 2 3 4 5] [--episodes N] [--out DIR]
+    python -m experiments exp2 ...
+    python -m experiments sweep ...
 
 (`make exp1|exp2|sweep ARGS=...`). All agents of an experiment (variants x seeds, or variants x
 17 groups for the sweep) train at once in one batched Trainer; with `--ray auto|ADDRESS` they train
@@ -28,12 +28,12 @@ from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 
-from services.learner.cluster import CHECKPOINT_EVERY_S, add_ray_args
-from services.learner.config import CONFIG_DIR, LearnerConfig, add_config_args, config_from_args
-from services.learner.plots import plot
-from services.learner.report import report, rewrite_report
-from services.learner.stats import VARIANTS, summarize
-from services.learner.train import AgentSpec, EpisodeRecord, Trainer, agent_specs, make_env
+from experiments.cluster import CHECKPOINT_EVERY_S, add_ray_args
+from learning.config import CONFIG_DIR, LearnerConfig, add_config_args, config_from_args
+from experiments.plots import plot
+from experiments.report import report, rewrite_report
+from experiments.stats import VARIANTS, summarize
+from learning.train import AgentSpec, EpisodeRecord, Trainer, agent_specs, make_env
 from twin.paths import RECORDINGS_DIR
 
 RUNS_DIR = RECORDINGS_DIR / "runs"
@@ -110,7 +110,7 @@ def train_on_cluster(cfg: LearnerConfig, specs: list[AgentSpec], out: Path, addr
                      checkpoint_s: float, resume: bool, progress: bool, on_episode):
     """The agents in groups on a Ray cluster (cluster.py); their records and rollouts merged back
     into the experiment's agent order, as one Trainer would have them."""
-    from services.learner import cluster
+    from experiments import cluster
 
     def make_groups(cpus: int) -> list[cluster.Group]:
         return [cluster.Group(k, idx, cfg, [specs[i] for i in idx],
@@ -199,7 +199,7 @@ def main(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from services.bus import add_bus_args
-    ap = argparse.ArgumentParser(prog="python -m services.learner.experiments", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("experiment", choices=("exp1", "exp2", "sweep"),
                     help="exp1: planar arm (Table 2); exp2: steering wheel (Table 4); sweep: Table 5 on exp2")

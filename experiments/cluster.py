@@ -1,8 +1,8 @@
 """An experiment's agents on a Ray cluster: whole agents in groups, one batched Trainer per group.
 
-    python -m services.learner.experiments exp2 --quick --ray auto        # the cluster `ray start` made here
-    python -m services.learner.experiments exp2 --ray 10.0.0.5:6379 --ray-groups 8
-    python -m services.learner.compare --quick --ray auto                 # each learner split into groups
+    python -m experiments exp2 --quick --ray auto        # the cluster `ray start` made here
+    python -m experiments exp2 --ray 10.0.0.5:6379 --ray-groups 8
+    python -m experiments.compare --quick --ray auto                 # each learner split into groups
 
 Read top to bottom, a cluster run is:
 
@@ -38,8 +38,8 @@ from typing import Callable, NoReturn
 
 import numpy as np
 
-from services.learner.config import LearnerConfig
-from services.learner.train import AgentSpec, EpisodeRecord, Progress, Trainer
+from learning.config import LearnerConfig
+from learning.train import AgentSpec, EpisodeRecord, Progress, Trainer
 
 ROOT = Path(__file__).resolve().parents[2]
 # A lost node costs its group one retry; three survive a few losses without hiding a task that keeps

@@ -1,7 +1,7 @@
 """Does TSC beat the real alternatives? exp2, methods x demonstrations x seeds, paired by seed.
 
-    python -m services.learner.compare --quick                       # a minute: the machinery
-    python -m services.learner.compare --seeds 0 1 2 3 4 5 6 7 8 9 --episodes 60
+    python -m experiments.compare --quick                       # a minute: the machinery
+    python -m experiments.compare --seeds 0 1 2 3 4 5 6 7 8 9 --episodes 60
     make compare ARGS="--quick"
     make compare ARGS="--quick --ray auto"                             # on a Ray cluster (cluster.py)
     make compare ARGS="--ray 10.0.0.5:6379 --ray-groups 64"            # 64 groups over the learners
@@ -20,7 +20,7 @@ Methods (`METHODS`: learner, reward, demo learning), all on the exp2 twin with o
 
 Demonstrations (`--demos`): `oracle` (the shipped IK solution, twin/demos/steer_left_30.csv) and
 `shelf:<variant>`, a take of a twin.demo_variants motion through the real shelf path
-(bench/shelf_takes.py: emulator, pty, shelf service, Kalman filter, a take over a bus), made once
+(experiments/shelf_takes.py: emulator, pty, shelf service, Kalman filter, a take over a bus), made once
 into <out>/takes/ (or read from --takes DIR). A method without a demonstration runs once, not per demo.
 
 The protocol. Every episode ends on success (`success_hold_steps`: wheel within 0.5 deg of 30 and
@@ -61,12 +61,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from services.learner.cluster import add_ray_args
-from services.learner.config import add_config_args, config_from_args
-from services.learner.experiments import command_history
-from services.learner.from_demo import demo_transitions
-from services.learner.stats import prob_improvement
-from services.learner.train import AgentSpec, Trainer, env_kwargs
+from experiments.cluster import add_ray_args
+from learning.config import add_config_args, config_from_args
+from experiments.paper import command_history
+from learning.from_demo import demo_transitions
+from experiments.stats import prob_improvement
+from learning.train import AgentSpec, Trainer, env_kwargs
 from twin.contract import step_info
 from twin.paths import RECORDINGS_DIR
 
@@ -115,7 +115,7 @@ def demo_files(demos: list[str], takes_dir: Path) -> dict[str, Path | None]:
     wanted = [d.split(":", 1)[1] for d in demos if d.startswith("shelf:")]
     missing = [v for v in wanted if not (takes_dir / f"{v}.demo.pb").exists()]
     if missing:
-        from bench import shelf_takes
+        from experiments import shelf_takes
         print(f"compare: taking {', '.join(missing)} through the shelf path into {takes_dir}", flush=True)
         rc = shelf_takes.main(shelf_takes.build_parser().parse_args(["--out", str(takes_dir), "--only", *missing]))
         if rc:
@@ -251,7 +251,7 @@ def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, ou
     """Each learner's agents in whole groups, one Ray task each (cluster.py): as many groups as the
     cluster has CPUs (or n_groups), shared out by agent count, at least one per learner. The rows
     train_learner would give, up to float rounding (an agent computes what it would alone)."""
-    from services.learner import cluster
+    from experiments import cluster
     total = sum(len(g["agents"]) for g in groups.values())
     parts: list[tuple[str, list[int]]] = []      # (learner, its agents' indices in it), in task order
 
@@ -417,7 +417,7 @@ def beside_the_paper(rows: list[dict], demo: str = "oracle") -> dict:
     our runs: ddpg+tsc on `demo` against ddpg, mean over seeds at the end of training, in percent
     (rewards: each method's own, as the paper compares them; steps: per episode; training time: the
     env steps the schedule took, since every agent of a batch shares one clock)."""
-    from services.learner.stats import PAPER, pct_change
+    from experiments.stats import PAPER, pct_change
     tsc = [r for r in rows if r["method"] == "ddpg+tsc" and r["demo"] == demo]
     van = [r for r in rows if r["method"] == "ddpg"]
     if not tsc or not van:
@@ -523,7 +523,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"compare: no method {', '.join(unknown)} (there are {', '.join(METHODS)})", file=sys.stderr)
         return 2
     if args.ray:
-        from services.learner import cluster
+        from experiments import cluster
         cluster.require_ray(args.ray)
     out = Path(args.out) if args.out else RUNS_DIR / f"compare{'-quick' if args.quick else ''}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
     out.mkdir(parents=True, exist_ok=True)
@@ -563,12 +563,12 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m services.learner.compare", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny budget (about a minute): the machinery, not the science")
     ap.add_argument("--methods", nargs="+", metavar="METHOD", help=f"default: all ({', '.join(METHODS)})")
     ap.add_argument("--demos", nargs="+", metavar="DEMO", help=f"default: {' '.join(DEMOS)}")
-    ap.add_argument("--takes", help="folder of shelf takes (bench/shelf_takes.py) to reuse; default <out>/takes")
+    ap.add_argument("--takes", help="folder of shelf takes (experiments/shelf_takes.py) to reuse; default <out>/takes")
     ap.add_argument("--out", help="run folder (default recordings/runs/compare-<UTC stamp>)")
     ap.add_argument("--report-only", action="store_true", help="rewrite <out>/report.md from its summary.json")
     ap.add_argument("--resume", action="store_true",

@@ -7,8 +7,8 @@ import json
 import math
 from pathlib import Path
 
-from services.learner.config import LearnerConfig
-from services.learner.stats import PAPER, TASK_TERMS, VARIANTS, exp2_acceptance
+from learning.config import LearnerConfig
+from experiments.stats import PAPER, TASK_TERMS, VARIANTS, exp2_acceptance
 
 
 def _f(x, fmt="{:.3g}") -> str:

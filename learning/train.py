@@ -28,12 +28,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from services.learner.config import EXPLORATION, LearnerConfig, resolve_device
-from services.learner.ddpg import AgentParams, BatchedDDPG, GaussianNoise, OUNoise, Replay, agent_streams
-from services.learner.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
+from learning.config import EXPLORATION, LearnerConfig, resolve_device
+from learning.ddpg import AgentParams, BatchedDDPG, GaussianNoise, OUNoise, Replay, agent_streams
+from learning.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
                                         demo_transitions, pretrain_bc)
-from services.learner.sac import BatchedSAC
-from services.learner.td3 import BatchedTD3
+from learning.sac import BatchedSAC
+from learning.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo
 from twin.envs import is_twin_env  # importing twin.envs registers the twin's gymnasium ids
 from twin.remote import RemoteEnv

@@ -1,7 +1,7 @@
 """Learning from the demonstration other than through TSC's reward: the two baselines of issue #14.
 
 Both use the very demonstration TSC shapes its reward with, so "TSC against X" compares ways of
-using one demo, not "a demo against none" (services/learner/compare.py runs them side by side).
+using one demo, not "a demo against none" (experiments/compare.py runs them side by side).
 
   fd  DDPGfD-style (Vecerik et al. 2017; Nair et al. 2018, "Overcoming exploration in RL with
       demonstrations"). The demo is played through the agent's own env as transitions
@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from services.learner.ddpg import Batch, BatchedDDPG, Replay, StackedAdam, to_device, to_host
+from learning.ddpg import Batch, BatchedDDPG, Replay, StackedAdam, to_device, to_host
 from twin.demo import Demo
 from twin.tsc import resolve_demo
 

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import scipy.stats
 
-from services.learner.config import LearnerConfig
-from services.learner.train import Trainer
+from learning.config import LearnerConfig
+from learning.train import Trainer
 
 VARIANTS = ("tsc", "vanilla")
 
