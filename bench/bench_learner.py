@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 from learning.config import load_config, resolve_device
-from learning.ddpg import AgentParams, BatchedDDPG, Replay
+from learning.batched import AgentParams, Replay
+from learning.ddpg import BatchedDDPG
 from bench.reference_ddpg import PlainDDPG
 from learning.train import Trainer, agent_specs, make_env
 from twin.paths import RECORDINGS_DIR

@@ -19,7 +19,7 @@ Read top to bottom, a cluster run is:
   merge()        the groups' records and results in the agents' original order: a Trainer-like view that
                  stats, plots and the report read exactly as they read a local Trainer
 
-Every agent computes what it would alone (the batched framework's promise, ddpg.py), so the group an
+Every agent computes what it would alone (the batched framework's promise, learning/batched.py), so the group an
 agent trains in changes its numbers by float rounding at most (a batch of another size may round a
 matmul differently; 2 + 2 agents against 4 on exp2 come out bit for bit), and the merged run
 directory is a local run's.

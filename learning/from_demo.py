@@ -29,7 +29,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from learning.ddpg import Batch, BatchedDDPG, Replay, StackedAdam, to_device, to_host
+from learning.batched import Batch, Replay, StackedAdam, to_device, to_host
+
+from learning.ddpg import BatchedDDPG
 from twin.demo import Demo
 from twin.tsc import resolve_demo
 

@@ -9,7 +9,7 @@ that policy, the actor the reparameterised policy objective J_pi (section 4.2), 
 tuned so that the policy's entropy stays near a target, -act_dim (section 5, eq. 18). Two
 critics and the smaller of their values, as TD3 does, come from section 6.
 
-The batching is ddpg.py's (agent axis, baddbmm, StackedAdam with a mask, padded batches), the two
+The batching is batched.py's (agent axis, baddbmm, StackedAdam with a mask, padded batches), the two
 critics of all agents one stack of 2N as in td3.py. Every sample u = mu + sigma * eps takes its
 eps from the agent's own generator: training actions from its exploration stream (agent_streams'
 first), update samples from its update stream (agent_update_rng), so agent i computes what it
@@ -23,52 +23,43 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from learning.ddpg import (AgentParams, Batch, GaussianNoise, StackedAdam, _linear_init, agent_streams,
-                                   agent_update_rng, mlp, normal_rows, to_device, to_host)
+from learning.algorithm import BatchedAlgorithm, mlp_init
+from learning.batched import (AgentParams, Batch, GaussianNoise, StackedAdam, agent_update_rng, mlp, normal_rows,
+                              to_device, to_host)
 
 # log sigma is clamped to this range: the original SAC code's bounds (keeps sigma away from 0 and
 # from blowing up while the critics are still wrong).
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
-class BatchedSAC:
+class BatchedSAC(BatchedAlgorithm):
     """N SAC agents: a squashed Gaussian actor, two critics with targets, a temperature each."""
+
+    NETWORKS = ("actor", "critic", "critic_target")                       # no actor target in SAC
+    OPTIMISERS = ("actor_opt", "critic_opt", "alpha_opt")
+    TARGETS = (("critic_target", "critic"),)
 
     def __init__(self, obs_dim: int, act_dim: int, act_low: np.ndarray, act_high: np.ndarray,
                  hidden: int, hp: AgentParams, noise: GaussianNoise | None = None,
                  alpha: float = 1.0, autotune: bool = True, device: torch.device | str = "cpu"):
-        self.n, self.obs_dim, self.act_dim, self.hp = len(hp.seeds), obs_dim, act_dim, hp
-        self.device = dev = torch.device(device)                  # every tensor's (ddpg.py's docstring)
         # Standard normal eps of the training actions (GaussianNoise with sigma 1): SAC explores by
         # sampling its own policy; how widely is alpha's business, not a noise schedule.
-        self.noise = noise
-        low, high = np.asarray(act_low, dtype=np.float32), np.asarray(act_high, dtype=np.float32)
-        self.act_scale = to_device((high - low) / 2, dev).view(1, 1, -1)
-        self.act_offset = to_device((high + low) / 2, dev).view(1, 1, -1)
+        super().__init__(obs_dim, act_dim, act_low, act_high, hp, noise, device)
+        dev = self.device
         self.log_act_scale = self.act_scale.log()
 
         # Init per agent from its own torch seed: actor (mean and log sigma heads side by side in
-        # one output layer), then critic 1, then critic 2; on the CPU, then moved to the device.
-        gens = [torch.Generator().manual_seed(agent_streams(s)[2]) for s in hp.seeds]
-        self.actor = [p.to(dev) for p in (*_linear_init(gens, obs_dim, hidden),
-                                          *_linear_init(gens, hidden, 2 * act_dim))]
-        q1 = [*_linear_init(gens, obs_dim + act_dim, hidden), *_linear_init(gens, hidden, 1)]
-        q2 = [*_linear_init(gens, obs_dim + act_dim, hidden), *_linear_init(gens, hidden, 1)]
-        self.critic = [torch.cat([a, b]).to(dev) for a, b in zip(q1, q2)]  # (2N, ...), as in td3.py
-        for p in self.actor + self.critic:
-            p.requires_grad_(True)
-        self.critic_target = [p.detach().clone() for p in self.critic]     # no actor target in SAC
-        critic_lr = to_device(hp.critic_lr, dev)
-        self.actor_opt = StackedAdam(self.actor, to_device(hp.actor_lr, dev))
-        self.critic_opt = StackedAdam(self.critic, torch.cat([critic_lr, critic_lr]))
-        self.gamma = to_device(hp.gamma, dev).view(-1, 1, 1)
-        self.tau = to_device(hp.tau, dev).view(-1, 1, 1)
+        # one output layer), then critic 1, then critic 2 (one stack of 2N, as in td3.py).
+        gens = self.init_generators()
+        actor = mlp_init(gens, obs_dim, hidden, 2 * act_dim)
+        q1, q2 = mlp_init(gens, obs_dim + act_dim, hidden, 1), mlp_init(gens, obs_dim + act_dim, hidden, 1)
+        self._networks(actor, [torch.cat([a, b]) for a, b in zip(q1, q2)])
         # The temperature is learned as log alpha (alpha stays positive), with the critic's rate
         # (as CleanRL and softlearning do); fixed at `alpha` when autotune is off.
         self.autotune = autotune
         self.target_entropy = -float(act_dim)                              # section 5: H_bar = -dim(A)
         self.log_alpha = torch.full((self.n, 1, 1), math.log(alpha), device=dev, requires_grad=True)
-        self.alpha_opt = StackedAdam([self.log_alpha], critic_lr)
+        self.alpha_opt = StackedAdam([self.log_alpha], to_device(hp.critic_lr, dev))
         self.rngs = [agent_update_rng(s) for s in hp.seeds]                  # eps of the update samples
 
     @property
@@ -154,32 +145,9 @@ class BatchedSAC:
         self.soft_update(m)
         return to_host(critic_loss), to_host(actor_loss)
 
-    @torch.no_grad()
-    def soft_update(self, mask: torch.Tensor) -> None:
-        """psi'_k <- tau psi_k + (1 - tau) psi'_k for both critics (Algorithm 1); the mask's agents only."""
-        w = self.tau * mask.view(-1, 1, 1)
-        w2 = torch.cat([w, w])
-        for t, p in zip(self.critic_target, self.critic):
-            t.lerp_(p.detach(), w2)
-
-    # one agent out of the stack (plans, checks)
-    def agent_actor(self, i: int) -> list[torch.Tensor]:
-        return [p[i:i + 1].detach().clone() for p in self.actor]
-
-    def state_dict(self) -> dict:
-        return {"actor": [p.detach() for p in self.actor], "critic": [p.detach() for p in self.critic],
-                "critic_target": self.critic_target, "log_alpha": self.log_alpha.detach(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "alpha_opt": self.alpha_opt.state_dict(), "rngs": [r.bit_generator.state for r in self.rngs]}
+    def extra_state(self) -> dict:
+        return {"log_alpha": self.log_alpha.detach()}
 
     @torch.no_grad()
-    def load_state_dict(self, s: dict) -> None:
-        for name in ("actor", "critic", "critic_target"):
-            for dst, src in zip(getattr(self, name), s[name]):
-                dst.copy_(src)
+    def load_extra_state(self, s: dict) -> None:
         self.log_alpha.copy_(s["log_alpha"])
-        self.actor_opt.load_state_dict(s["actor_opt"])
-        self.critic_opt.load_state_dict(s["critic_opt"])
-        self.alpha_opt.load_state_dict(s["alpha_opt"])
-        for r, st in zip(self.rngs, s["rngs"]):
-            r.bit_generator.state = st

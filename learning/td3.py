@@ -7,10 +7,10 @@ TD3 is DDPG with three changes, each against the critic's overestimation and var
   3. target policy smoothing (section 5.3): the target action gets clipped Gaussian noise, so the
      target averages Q over a small neighbourhood of the action instead of exploiting a sharp peak.
 
-The batching is ddpg.py's: a leading agent axis on every tensor, one torch.baddbmm per layer, the
+The batching is batched.py's, the shared pieces algorithm.py's: a leading agent axis on every tensor, one torch.baddbmm per layer, the
 per-agent StackedAdam with an update mask, padded per-agent batches. The two critics of all agents
 are one stack of 2N critics (critic k of agent i at index k*N + i), so both run in one matmul.
-Agent i draws its target smoothing noise from its own generator (ddpg.agent_update_rng) and keeps
+Agent i draws its target smoothing noise from its own generator (batched.agent_update_rng) and keeps
 its own update count, so it computes what it would alone (tests/test_learner_td3_sac.py).
 """
 from __future__ import annotations
@@ -18,72 +18,43 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from learning.ddpg import (AgentParams, Batch, GaussianNoise, OUNoise, StackedAdam, _linear_init,
-                                   agent_streams, agent_update_rng, mlp, normal_rows, to_device, to_host)
+from learning.algorithm import DeterministicActor, mlp_init
+from learning.batched import (AgentParams, Batch, GaussianNoise, OUNoise, agent_update_rng, mlp, normal_rows, to_device,
+                              to_host)
 
 
-class BatchedTD3:
+class BatchedTD3(DeterministicActor):
     """N TD3 agents: one actor and two critics each, all with targets, one hidden layer each."""
 
     def __init__(self, obs_dim: int, act_dim: int, act_low: np.ndarray, act_high: np.ndarray,
                  hidden: int, hp: AgentParams, noise: OUNoise | GaussianNoise | None = None,
                  policy_delay: int = 2, target_noise: float = 0.2, target_noise_clip: float = 0.5,
                  device: torch.device | str = "cpu"):
-        self.n, self.obs_dim, self.act_dim, self.hp = len(hp.seeds), obs_dim, act_dim, hp
-        self.device = dev = torch.device(device)                  # every tensor's (ddpg.py's docstring)
-        self.noise = noise                          # exploration: N(0, 0.1) of the bound (section 6.1)
-        self.bound = (np.asarray(act_high, dtype=np.float64) - np.asarray(act_low, dtype=np.float64)) / 2
+        # exploration: N(0, 0.1) of the bound (section 6.1)
+        super().__init__(obs_dim, act_dim, act_low, act_high, hp, noise, device)
+        dev = self.device
         self.policy_delay = int(policy_delay)
         # The smoothing noise std and clip are in units of the action bound (the paper's 0.2 and 0.5
         # are for MuJoCo's [-1, 1] actions), so they mean the same on Pendulum's [-2, 2].
         self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
         low, high = np.asarray(act_low, dtype=np.float32), np.asarray(act_high, dtype=np.float32)
-        self.act_scale = to_device((high - low) / 2, dev).view(1, 1, -1)
-        self.act_offset = to_device((high + low) / 2, dev).view(1, 1, -1)
         self.act_low, self.act_high = to_device(low, dev).view(1, 1, -1), to_device(high, dev).view(1, 1, -1)
 
-        # Init per agent from its own torch seed: actor, then critic 1, then critic 2 (on the CPU, then moved).
-        gens = [torch.Generator().manual_seed(agent_streams(s)[2]) for s in hp.seeds]
-        self.actor = [p.to(dev) for p in (*_linear_init(gens, obs_dim, hidden), *_linear_init(gens, hidden, act_dim))]
-        q1 = [*_linear_init(gens, obs_dim + act_dim, hidden), *_linear_init(gens, hidden, 1)]
-        q2 = [*_linear_init(gens, obs_dim + act_dim, hidden), *_linear_init(gens, hidden, 1)]
-        self.critic = [torch.cat([a, b]).to(dev) for a, b in zip(q1, q2)]  # (2N, ...)
-        for p in self.actor + self.critic:
-            p.requires_grad_(True)
-        self.actor_target = [p.detach().clone() for p in self.actor]
-        self.critic_target = [p.detach().clone() for p in self.critic]
-        critic_lr = to_device(hp.critic_lr, dev)
-        self.actor_opt = StackedAdam(self.actor, to_device(hp.actor_lr, dev))
-        self.critic_opt = StackedAdam(self.critic, torch.cat([critic_lr, critic_lr]))   # both critics, one Adam
-        self.gamma = to_device(hp.gamma, dev).view(-1, 1, 1)
-        self.tau = to_device(hp.tau, dev).view(-1, 1, 1)
+        # Init per agent from its own torch seed: actor, then critic 1, then critic 2, the two
+        # critics of all agents one stack of 2N.
+        gens = self.init_generators()
+        actor = mlp_init(gens, obs_dim, hidden, act_dim)
+        q1, q2 = mlp_init(gens, obs_dim + act_dim, hidden, 1), mlp_init(gens, obs_dim + act_dim, hidden, 1)
+        self._networks(actor, [torch.cat([a, b]) for a, b in zip(q1, q2)])
         self.rngs = [agent_update_rng(s) for s in hp.seeds]                  # target smoothing noise
         self.critic_updates = np.zeros(self.n, dtype=np.int64)             # per agent: when its actor moves
         self.actor_loss = np.zeros(self.n, dtype=np.float32)               # last one, for the metrics
 
-    # policy and the twin values
-    def pi(self, params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(mlp(params, obs)) * self.act_scale + self.act_offset
-
+    # the twin values
     def q(self, params: list[torch.Tensor], obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Both critics of every agent in one batched matmul: (2, N, B, 1), [0] is Q1, [1] is Q2."""
         x = torch.cat([obs, act], dim=-1)
         return mlp(params, x.repeat(2, 1, 1)).view(2, *x.shape[:2], 1)
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions pi(s) for all agents: obs (N, obs_dim) -> (N, act_dim)."""
-        x = to_device(obs, self.device).view(self.n, 1, -1)
-        return to_host(self.pi(self.actor, x)[:, 0]).astype(np.float64)
-
-    def explore(self, obs: np.ndarray, agents: np.ndarray) -> np.ndarray:
-        """Training actions pi(s) + eps (Algorithm 1: a ~ pi(s) + eps, eps ~ N(0, sigma)), unclipped."""
-        return self.act(obs) + self.noise.sample(agents) * self.bound
-
-    def end_episode(self, i: int, decay: float, floor: float) -> None:
-        """As DDPG: the noise scale follows the config's schedule (constant on pendulum.toml)."""
-        self.noise.sigma[i] = max(floor, self.noise.sigma[i] * decay)
-        self.noise.reset(i)
 
     # learning
     def critic_target_value(self, batch: Batch, mask: np.ndarray) -> torch.Tensor:
@@ -131,34 +102,8 @@ class BatchedTD3:
             self.actor_loss[turn] = to_host(actor_loss)[turn]
         return to_host(critic_loss), self.actor_loss.copy()
 
-    @torch.no_grad()
-    def soft_update(self, mask: torch.Tensor) -> None:
-        """theta'_k <- tau theta_k + (1 - tau) theta'_k, phi' <- tau phi + (1 - tau) phi' (Algorithm 1)."""
-        w = self.tau * mask.view(-1, 1, 1)
-        for t, p in zip(self.actor_target, self.actor):
-            t.lerp_(p.detach(), w)
-        w2 = torch.cat([w, w])
-        for t, p in zip(self.critic_target, self.critic):
-            t.lerp_(p.detach(), w2)
+    def extra_state(self) -> dict:
+        return {"critic_updates": self.critic_updates, "actor_loss": self.actor_loss}
 
-    # one agent out of the stack (plans, checks)
-    def agent_actor(self, i: int) -> list[torch.Tensor]:
-        return [p[i:i + 1].detach().clone() for p in self.actor]
-
-    def state_dict(self) -> dict:
-        return {"actor": [p.detach() for p in self.actor], "critic": [p.detach() for p in self.critic],
-                "actor_target": self.actor_target, "critic_target": self.critic_target,
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "critic_updates": self.critic_updates, "actor_loss": self.actor_loss,
-                "rngs": [r.bit_generator.state for r in self.rngs]}
-
-    @torch.no_grad()
-    def load_state_dict(self, s: dict) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target"):
-            for dst, src in zip(getattr(self, name), s[name]):
-                dst.copy_(src)
-        self.actor_opt.load_state_dict(s["actor_opt"])
-        self.critic_opt.load_state_dict(s["critic_opt"])
+    def load_extra_state(self, s: dict) -> None:
         self.critic_updates[:], self.actor_loss[:] = s["critic_updates"], s["actor_loss"]
-        for r, st in zip(self.rngs, s["rngs"]):
-            r.bit_generator.state = st

@@ -7,8 +7,8 @@
     plans = trainer.evaluate()                                # deterministic rollouts of the actors
 
 The loop never asks which kind of env it has: anything with gymnasium's reset/step works, nor
-which learner it drives (cfg.algo): each has act / explore / end_episode / update (see
-BatchedDDPG). The TSC reward lives in the env, so every learner trains with or without it.
+which learner it drives (cfg.algo): each is a learning.algorithm.BatchedAlgorithm (act / explore /
+end_episode / update / state_dict). The TSC reward lives in the env, so every learner trains with or without it.
 With cfg.vec_env (or a twin.vec_bhr.VecBHR given) exp2's envs are stepped in one call per loop
 turn instead of one after another, bit-identically; any other env is stepped one by one.
 All agents step once per loop turn and each updates once per own step after `learning_starts`,
@@ -29,7 +29,9 @@ import numpy as np
 import torch
 
 from learning.config import EXPLORATION, LearnerConfig, resolve_device
-from learning.ddpg import AgentParams, BatchedDDPG, GaussianNoise, OUNoise, Replay, agent_streams
+from learning.algorithm import BatchedAlgorithm
+from learning.batched import AgentParams, GaussianNoise, OUNoise, Replay, agent_streams
+from learning.ddpg import BatchedDDPG
 from learning.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
                                         demo_transitions, pretrain_bc)
 from learning.sac import BatchedSAC
@@ -106,7 +108,7 @@ def make_env(cfg: LearnerConfig, tsc: bool, bus=None, demo=None) -> gym.Env:
 
 
 def make_learner(cfg: LearnerConfig, obs_dim: int, act_dim: int, low: np.ndarray, high: np.ndarray,
-                 hp: AgentParams, noise_rngs: list[np.random.Generator]) -> BatchedDDPG | BatchedTD3 | BatchedSAC:
+                 hp: AgentParams, noise_rngs: list[np.random.Generator]) -> BatchedAlgorithm:
     """The batched learner of cfg.algo with its exploration noise on each agent's noise stream, its
     tensors on cfg.device (the noise processes are numpy, on the host)."""
     device = resolve_device(cfg.device)
@@ -286,7 +288,7 @@ class Trainer:
         self.noise = self.agent.noise         # the exploration process: its state goes into checkpoints
         # cfg.device: the learner's tensors and the replay memory live there; the loop itself (envs,
         # observations, actions, counters) is numpy on the host, and crosses only in the learner's
-        # act/explore/update and the replay's add/sample (ddpg.to_device / ddpg.to_host).
+        # act/explore/update and the replay's add/sample (batched.to_device / batched.to_host).
         self.device = self.agent.device
         self.replay = Replay([s[1] for s in streams], cfg.memory_capacity, obs_dim, act_dim, self.device)
         self.batch_sizes = hp.batch_size

@@ -25,10 +25,11 @@ from services.bus import Bus, free_port, make_config  # noqa: E402
 PARALLEL_MODULES = {
     "test_bench",                # --smoke runs: each figure finite, no speed asserted
     "test_compare", "test_learner_experiments", "test_learner_ddpg", "test_learner_td3_sac",
-    "test_learner_device", "test_from_demo", "test_tsc", "test_vec_bhr", "test_protocol",
+    "test_learner_device", "test_algorithms", "test_from_demo", "test_tsc", "test_vec_bhr", "test_protocol",
     "test_demo_variants", "test_twin", "test_house", "test_shelf_protocol",
     "test_deploy",               # what is not soak here reads a file; the namespace lab is in make soak
     "test_sim", "test_learner_service", "test_learner_remote",   # lock-step: waits, never times
+    "test_docs",                 # reads markdown files, starts nothing
 }
 
 

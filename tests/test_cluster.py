@@ -85,7 +85,7 @@ def assert_close(a, b, where: str = "") -> None:
 def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     """4 agents in 3 groups (2 + 1 + 1) give the local run's episodes.csv (rows in the same order),
     rollouts.json and summary.json. Equal up to float rounding, not bit for bit: each agent computes
-    what it would alone "up to float summation order" (ddpg.py), and a batch of one agent takes
+    what it would alone "up to float summation order" (learning/batched.py), and a batch of one agent takes
     another matmul kernel than a batch of four (here the first episodes differ in the 11th digit)."""
     cfg = load_config("exp2", episodes=2, seeds=[0, 1], max_episode_steps=30, learning_starts=10, hidden=16)
     had_ray = "ray" in sys.modules

@@ -9,7 +9,8 @@ import torch
 
 from bench.reference_ddpg import PlainDDPG
 from learning.config import load_config
-from learning.ddpg import AgentParams, Batch, BatchedDDPG
+from learning.batched import AgentParams, Batch
+from learning.ddpg import BatchedDDPG
 from learning.from_demo import BatchedDDPGfD, DemoReplay, demo_transitions, joined, pretrain_bc
 from learning.train import Trainer, agent_specs, config_demo, make_env
 from twin.tsc import resolve_demo

@@ -10,7 +10,8 @@ import scipy.stats
 import torch
 
 from learning.config import CONFIG_DIR, add_config_args, config_from_args, load_config
-from learning.ddpg import AgentParams, BatchedDDPG, OUNoise, Replay, agent_streams
+from learning.batched import AgentParams, OUNoise, Replay, agent_streams
+from learning.ddpg import BatchedDDPG
 from bench.reference_ddpg import PlainDDPG
 from learning.train import Trainer, agent_specs, env_kwargs, make_env
 
@@ -30,7 +31,7 @@ def random_batch(agent: BatchedDDPG, n: int, b: int, seed: int = 0):
     rew = torch.randn(n, b, 1, generator=g)
     nxt = torch.randn(n, b, agent.obs_dim, generator=g)
     done = (torch.rand(n, b, 1, generator=g) < 0.1).float()
-    from learning.ddpg import Batch
+    from learning.batched import Batch
     return Batch(obs, act, rew, nxt, done, torch.full((n, b, 1), 1.0 / b))
 
 
@@ -229,7 +230,7 @@ def test_stacked_adams_sqrt_floor_changes_no_bit():
     """StackedAdam roots max(v, floor) for speed (sqrt of a 0 is slow on the CPU): over moments of every
     size, 0 and denormals included, and gradients that vanish, the weights are bit for bit Adam's
     formula with a plain sqrt, from step 1 on (where the bias correction makes the floor weigh most)."""
-    from learning.ddpg import StackedAdam
+    from learning.batched import StackedAdam
     gen = torch.Generator().manual_seed(3)
     mags = torch.logspace(-30, 1, 4000)                # gradients whose squares span 0, denormals, normals
     g_all = torch.cat([torch.zeros(500), mags * torch.randn(4000, generator=gen)]).view(1, -1).repeat(2, 1)
@@ -260,43 +261,7 @@ def test_agent_streams_are_independent_and_repeatable():
 
 # ---- many agents at once ---------------------------------------------------------------------
 
-def test_batched_agents_match_single_agents_over_300_updates():
-    """Agents with different seeds, lr, gamma, tau and batch sizes, updated together on their own
-    replay memories, end where each ends alone: same weights within float tolerance after 300."""
-    seeds, lrs, gammas, taus, batches = [3, 11, 4], [1e-3, 5e-3, 1e-3], [0.9, 0.6, 0.8], [0.01, 0.001, 0.05], [32, 16, 64]
-    obs_dim, act_dim, hidden = 5, 2, 32
-
-    def setup(idx):
-        hp = AgentParams([seeds[i] for i in idx], np.array([lrs[i] for i in idx]), np.array([lrs[i] for i in idx]),
-                         np.array([gammas[i] for i in idx]), np.array([taus[i] for i in idx]),
-                         np.array([batches[i] for i in idx]))
-        agent = BatchedDDPG(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), hidden, hp)
-        replay = Replay([agent_streams(seeds[i])[1] for i in idx], 500, obs_dim, act_dim)
-        data = [np.random.default_rng(100 + i) for i in idx]          # each agent's own transitions
-        return agent, replay, data, hp.batch_size
-
-    def feed(replay, data, n):
-        mask = np.ones(n, dtype=bool)
-        rows = [(g.normal(size=obs_dim), g.uniform(-1, 1, act_dim), g.normal(), g.normal(size=obs_dim),
-                 float(g.random() < 0.05)) for g in data]
-        replay.add(mask, *(np.array([r[k] for r in rows]) for k in range(5)))
-
-    together, rp, data, bs = setup([0, 1, 2])
-    solo = [setup([i]) for i in range(3)]
-    for step in range(340):
-        feed(rp, data, 3)
-        for a, r, d, b in solo:
-            feed(r, d, 1)
-        if step >= 40:
-            together.update(rp.sample(bs, np.ones(3, dtype=bool)), np.ones(3, dtype=bool))
-            for a, r, d, b in solo:
-                a.update(r.sample(b, np.ones(1, dtype=bool)), np.ones(1, dtype=bool))
-    for i, (a, _, _, _) in enumerate(solo):
-        for p_b, p_a in zip(together.actor + together.critic + together.actor_target,
-                            a.actor + a.critic + a.actor_target):
-            assert torch.allclose(p_b[i], p_a[0], atol=1e-5), f"agent {i} drifted from its solo run"
-    assert not torch.allclose(together.actor[0][0], together.actor[0][2])
-
+# Batched agents == solo agents in open loop: tests/test_algorithms.py, for every algorithm.
 
 def test_batched_trainer_matches_solo_trainer_on_pendulum():
     """The same in the closed loop (env -> act -> replay -> update) on Pendulum, ~150 updates each.
@@ -346,8 +311,9 @@ def _learning_state(t: Trainer) -> dict:
     return out
 
 
-def test_resume_after_two_episodes_equals_three_straight(tmp_path):
-    """2 episodes, checkpoint, a fresh process-like Trainer resumes for 1 more == 3 episodes straight,
+def test_resume_on_the_twin_after_two_episodes_equals_three_straight(tmp_path):
+    """On the twin (exp2, the TSC reward's terms in every record; tests/test_algorithms.py resumes
+    each algorithm on Pendulum): 2 episodes, checkpoint, a fresh process-like Trainer resumes for 1 more == 3 episodes straight,
     bit for bit: every tensor of the learning state, both rng streams and every episode's return."""
     cfg = load_config("exp2", episodes=3, seeds=[0, 1], max_episode_steps=30, learning_starts=20, hidden=16)
 

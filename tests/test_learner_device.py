@@ -18,7 +18,7 @@ import torch
 
 from learning.config import (DeviceUnavailable, add_config_args, config_from_args, load_config,
                                      resolve_device)
-from learning.ddpg import Batch
+from learning.batched import Batch
 from learning.train import Trainer, agent_specs, make_env
 
 torch.set_num_threads(1)
@@ -113,7 +113,7 @@ def held_tensors(obj, path: str, seen: set | None = None) -> dict[str, torch.Ten
         items = [(f"{path}[{i}]", v) for i, v in enumerate(obj)]
     elif isinstance(obj, dict):
         items = [(f"{path}.{k}", v) for k, v in obj.items()]
-    elif type(obj).__module__.startswith("services.learner") and hasattr(obj, "__dict__"):
+    elif type(obj).__module__.startswith("learning.") and hasattr(obj, "__dict__"):
         items = [(f"{path}.{k}", v) for k, v in vars(obj).items()]
     out: dict[str, torch.Tensor] = {}
     for p, v in items:

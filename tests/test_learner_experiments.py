@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.learner import experiments, stats
+from experiments import paper, stats
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,7 +60,7 @@ def test_experiment_smoke_both_variants(tmp_path, experiment, extra):
             assert row["policy_return"] == pytest.approx(ro["return"])
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["experiment"] == experiment and len(cfg["agents"]) == 4
-    rows = experiments.read_episodes_csv(out / "episodes.csv")
+    rows = paper.read_episodes_csv(out / "episodes.csv")
     n_ep = int(extra[1])
     assert len(rows) == 4 * n_ep
     assert {r["label"] for r in rows} == {"tsc", "vanilla"}
@@ -159,15 +159,15 @@ def test_statistics_follow_rliable_definitions():
 def test_experiment_resume_continues_from_checkpoint(tmp_path):
     from learning.config import load_config
     cfg = load_config("exp2", episodes=1, seeds=[0], max_episode_steps=20, learning_starts=10, hidden=16)
-    experiments.run_experiment("exp2", cfg, tmp_path, progress=False)
-    first = experiments.read_episodes_csv(tmp_path / "episodes.csv")
+    paper.run_experiment("exp2", cfg, tmp_path, progress=False)
+    first = paper.read_episodes_csv(tmp_path / "episodes.csv")
     assert len(first) == 2
     started = json.loads((tmp_path / "config.json").read_text())["argv"]
-    s = experiments.run_experiment("exp2", cfg.replace(episodes=2), tmp_path, progress=False, resume=True)
+    s = paper.run_experiment("exp2", cfg.replace(episodes=2), tmp_path, progress=False, resume=True)
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["config"]["episodes"] == 2                              # the config it now ran with,
     assert config["argv"] == started and config["resumed_argv"] == [sys.argv]   # and how it began
-    rows = experiments.read_episodes_csv(tmp_path / "episodes.csv")
+    rows = paper.read_episodes_csv(tmp_path / "episodes.csv")
     assert len(rows) == 4 and sorted(int(r["episode"]) for r in rows) == [0, 0, 1, 1]
     assert rows[:2] == first                                  # the first episodes were kept, not rerun
     assert s["variants"]["tsc"]["seeds"][0]["steps"] == 40
@@ -184,12 +184,12 @@ def test_experiment_remote_sim_equals_in_process(bus, start_service, zenoh_port,
             "--hidden", "16")
     # the in-process run through the same CLI, in this process (no second interpreter start-up)
     args = ["exp2", "--quick", "--no-progress", "--out", str(tmp_path / "local"), *tiny]
-    assert experiments.main(experiments.build_parser().parse_args(args)) == 0
+    assert paper.main(paper.build_parser().parse_args(args)) == 0
     remote = run_make_level("exp2", tmp_path / "remote", *tiny, "--remote-sim", "--zenoh-port", str(zenoh_port))
     assert remote.returncode == 0, remote.stderr[-3000:]
     assert json.loads((tmp_path / "remote" / "config.json").read_text())["remote_sim"] is True
-    rows_l = experiments.read_episodes_csv(tmp_path / "local" / "episodes.csv")
-    rows_r = experiments.read_episodes_csv(tmp_path / "remote" / "episodes.csv")
+    rows_l = paper.read_episodes_csv(tmp_path / "local" / "episodes.csv")
+    rows_r = paper.read_episodes_csv(tmp_path / "remote" / "episodes.csv")
     assert len(rows_l) == len(rows_r) == 2
     for a, b in zip(rows_l, rows_r):
         assert (a["label"], a["episode"], a["steps"]) == (b["label"], b["episode"], b["steps"])

@@ -1,8 +1,9 @@
 """TD3 and SAC in the batched framework, checked the way DDPG is (tests/test_learner_ddpg.py):
 one batched update against a textbook single-agent torch implementation written here (nn.Linear,
-torch.optim.Adam, torch.distributions), masked agents untouched, batched agents equal to solo
-agents, each algorithm's own mechanism (TD3's delayed actor, SAC's temperature), and the Trainer
-with --algo td3 / sac: with and without TSC, resumed bit for bit."""
+torch.optim.Adam, torch.distributions), masked agents untouched, each algorithm's own mechanism
+(TD3's delayed actor, SAC's temperature), and the Trainer with --algo td3 / sac with and without
+TSC. Batched agents equal to solo agents, and resuming bit for bit, are every algorithm's promise:
+tests/test_algorithms.py checks them for all three."""
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,7 @@ from torch import nn
 from torch.distributions import AffineTransform, Normal, TanhTransform
 
 from learning.config import add_config_args, config_from_args, load_config
-from learning.ddpg import AgentParams, GaussianNoise, Replay, agent_streams, agent_update_rng
+from learning.batched import AgentParams, GaussianNoise, Replay, agent_streams, agent_update_rng
 from learning.sac import BatchedSAC
 from learning.td3 import BatchedTD3
 from learning.train import Trainer, agent_specs, make_env
@@ -340,25 +341,7 @@ def test_masked_agent_is_untouched(algo):
 
 # ---- (c) batched agents == solo agents ---------------------------------------------------------
 
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_batched_agents_match_single_agents_over_100_updates(algo):
-    """Agents with different seeds and hyperparameters, updated together on their own memories, end
-    where each ends alone (same weights within float tolerance after 100 updates)."""
-    together, (rp, data) = make(algo), replay_for(range(3), 40)
-    solo = [(make(algo, [i]), *replay_for([i], 40)) for i in range(3)]
-    for _ in range(100):
-        feed(rp, data)
-        together.update(rp.sample(hp(range(3)).batch_size, np.ones(3, dtype=bool)), np.ones(3, dtype=bool))
-        for i, (a, r, d) in enumerate(solo):
-            feed(r, d)
-            a.update(r.sample(hp([i]).batch_size, np.ones(1, dtype=bool)), np.ones(1, dtype=bool))
-    for i, (a, _, _) in enumerate(solo):
-        mine, alone = _agent_slice(together, i), _agent_slice(a, 0)
-        for (k, v), (k2, w) in zip(mine.items(), alone.items()):
-            if isinstance(v, torch.Tensor):
-                assert torch.allclose(v, w, atol=1e-5), f"{algo} agent {i}: {k} drifted from its solo run"
-        assert together.rngs[i].bit_generator.state == a.rngs[0].bit_generator.state
-    assert not torch.allclose(together.actor[0][0], together.actor[0][2])
+# (c) batched agents == solo agents: tests/test_algorithms.py, for every algorithm
 
 
 # ---- (d) each algorithm's own mechanism -------------------------------------------------------
@@ -457,44 +440,4 @@ def test_any_algo_trains_with_and_without_tsc_on_the_twin(algo):
     assert trainer.updates.tolist() == [11, 11]
 
 
-def _trainer_state(t: Trainer) -> dict:
-    """Everything a resumed run must carry on with, by path: learner, memories, noise, counters."""
-    return {**_flat(t.agent.state_dict(), "agent"), **_flat(t.replay.state_dict(), "replay"),
-            "noise.x": t.noise.x, "noise.sigma": t.noise.sigma,
-            **{f"noise.rngs[{j}]": r.bit_generator.state for j, r in enumerate(t.noise.rngs)},
-            "episode": t.episode, "total_steps": t.total_steps, "updates": t.updates}
-
-
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_trainer_resume_equals_a_straight_run(tmp_path, algo):
-    """Pendulum, 2 agents, 3 episodes of 60 steps (131 updates each): 2 episodes, checkpoint, a fresh
-    Trainer resumes for the third == 3 straight, bit for bit; and a checkpoint of another algo is refused."""
-    cfg = load_config("pendulum", algo=algo, episodes=3, seeds=[0, 1], max_episode_steps=60, learning_starts=50,
-                      hidden=16, batch_size=16)
-
-    def trainer(c):
-        return Trainer(c, agent_specs(c), [make_env(c, True) for _ in c.seeds])
-
-    straight = trainer(cfg)
-    straight.run()
-    first = trainer(cfg.replace(episodes=2))
-    first.run(checkpoint=tmp_path / "run.pt")
-    resumed = trainer(cfg)
-    resumed.load(tmp_path / "run.pt")
-    assert resumed.episode.tolist() == [2, 2]
-    resumed.run()
-    assert straight.updates.tolist() == [131, 131]
-    a, b = _trainer_state(straight), _trainer_state(resumed)
-    assert a.keys() == b.keys() and any(".rngs[" in k for k in a if k.startswith("agent"))
-    for k in a:
-        x, y = a[k], b[k]
-        same = torch.equal(x, y) if isinstance(x, torch.Tensor) else np.array_equal(x, y) \
-            if isinstance(x, np.ndarray) else x == y
-        assert same, f"{algo}: {k} differs after resume"
-    assert [r.episode_return for r in straight.records] == [r.episode_return for r in resumed.records]
-    fresh = trainer(cfg.replace(episodes=1))
-    fresh.run()
-    assert not torch.equal(fresh.agent.actor[0], straight.agent.actor[0])     # resuming was not a no-op
-    other = cfg.replace(algo="ddpg" if algo == "sac" else "sac")
-    with pytest.raises(ValueError, match=f"made by {algo}"):
-        trainer(other).load(tmp_path / "run.pt")
+# The Trainer resumed == a straight run: tests/test_algorithms.py, for every algorithm.

@@ -1,0 +1,188 @@
+"""What every algorithm promises (learning/algorithm.py), checked the same way for each of DDPG, TD3
+and SAC: batched agents equal agents run alone, a resumed Trainer equals a straight run bit for
+bit, and the checkpoint holds exactly the state the algorithm declares. Each algorithm's own
+mechanism (its update against a textbook implementation) stays in test_learner_ddpg.py and
+test_learner_td3_sac.py."""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from learning.algorithm import BatchedAlgorithm
+from learning.batched import AgentParams, GaussianNoise, OUNoise, Replay, agent_streams
+from learning.config import load_config
+from learning.ddpg import BatchedDDPG
+from learning.sac import BatchedSAC
+from learning.td3 import BatchedTD3
+from learning.train import Trainer, agent_specs, make_env
+
+torch.set_num_threads(1)
+
+ALGOS = {"ddpg": BatchedDDPG, "td3": BatchedTD3, "sac": BatchedSAC}
+# Three agents that differ in everything per-agent: seed, learning rates, discount, tau, batch size.
+SEEDS, LRS, GAMMAS, TAUS, BATCHES = [3, 11, 4], [1e-3, 5e-3, 2e-3], [0.9, 0.6, 0.99], [0.01, 0.05, 0.005], [32, 16, 24]
+OBS, ACT, HID = 3, 2, 16
+LOW, HIGH = np.array([-2.0, -1.0]), np.array([2.0, 3.0])        # asymmetric: scale and offset both matter
+
+
+def hp(idx) -> AgentParams:
+    pick = lambda v, dt=float: np.array([v[i] for i in idx], dtype=dt)  # noqa: E731
+    return AgentParams([SEEDS[i] for i in idx], pick(LRS), pick(LRS) * 2, pick(GAMMAS), pick(TAUS),
+                       pick(BATCHES, np.int64))
+
+
+def make(algo: str, idx=(0, 1, 2)) -> BatchedAlgorithm:
+    rngs = [agent_streams(SEEDS[i])[0] for i in idx]
+    noise = OUNoise(rngs, ACT) if algo == "ddpg" else GaussianNoise(rngs, ACT, 0.1 if algo == "td3" else 1.0)
+    return ALGOS[algo](OBS, ACT, LOW, HIGH, HID, hp(idx), noise)
+
+
+def memory(idx) -> tuple[Replay, list[np.random.Generator]]:
+    """Per-agent replay memories, each fed from the agent's own data stream (seed 100 + i)."""
+    return Replay([agent_streams(SEEDS[i])[1] for i in idx], 500, OBS, ACT), [np.random.default_rng(100 + i) for i in idx]
+
+
+def feed(rp: Replay, data: list[np.random.Generator]) -> None:
+    rows = [(g.normal(size=OBS), g.uniform(LOW, HIGH), g.normal(), g.normal(size=OBS), float(g.random() < 0.05))
+            for g in data]
+    rp.add(np.ones(len(data), dtype=bool), *(np.array([r[k] for r in rows]) for k in range(5)))
+
+
+def flat(state, prefix="") -> dict:
+    """Every tensor, array and rng state of a (nested) state dict, by path."""
+    out = {}
+    if isinstance(state, dict) and "bit_generator" in state:
+        return {prefix: state}
+    if isinstance(state, dict):
+        for k, v in state.items():
+            out.update(flat(v, f"{prefix}.{k}"))
+    elif isinstance(state, (list, tuple)):
+        for j, v in enumerate(state):
+            out.update(flat(v, f"{prefix}[{j}]"))
+    else:
+        out[prefix] = state
+    return out
+
+
+def agent_slice(agent: BatchedAlgorithm, i: int) -> dict:
+    """Agent i's own part of the learner's state: its rows of every stacked tensor (k rows where k
+    networks are stacked, as TD3's and SAC's two critics), its counters, its update rng."""
+    n, out = agent.n, {}
+    for k, v in flat(agent.state_dict()).items():
+        if isinstance(v, torch.Tensor) and v.dim() > 0:
+            out[k] = v[i::n].clone() if v.shape[0] % n == 0 else v.clone()
+        elif isinstance(v, np.ndarray):
+            out[k] = v[i].copy()
+        elif ".rngs[" in k:
+            if k.endswith(f".rngs[{i}]"):
+                out[k.replace(f"[{i}]", "[0]")] = copy.deepcopy(v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def same(x, y) -> bool:
+    if isinstance(x, torch.Tensor):
+        return torch.equal(x, y)
+    return np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
+
+
+# ---- batched agents == solo agents --------------------------------------------------------------
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_batched_agents_match_single_agents_over_200_updates(algo):
+    """Agents with different seeds and hyperparameters, updated together on their own memories, end
+    where each ends alone: every network, target and Adam moment within float tolerance after 200
+    updates, and the update generators (TD3, SAC) in the same state."""
+    together, (rp, data) = make(algo), memory(range(3))
+    solo = [(make(algo, [i]), *memory([i])) for i in range(3)]
+    for step in range(240):
+        feed(rp, data)
+        for _, r, d in solo:
+            feed(r, d)
+        if step >= 40:
+            together.update(rp.sample(hp(range(3)).batch_size, np.ones(3, dtype=bool)), np.ones(3, dtype=bool))
+            for i, (a, r, _) in enumerate(solo):
+                a.update(r.sample(hp([i]).batch_size, np.ones(1, dtype=bool)), np.ones(1, dtype=bool))
+    for i, (a, _, _) in enumerate(solo):
+        mine, alone = agent_slice(together, i), agent_slice(a, 0)
+        assert mine.keys() == alone.keys()
+        for k, v in mine.items():
+            if isinstance(v, torch.Tensor) and v.is_floating_point() or np.issubdtype(type(v), np.floating):
+                close = torch.allclose(v, alone[k], atol=1e-5) if isinstance(v, torch.Tensor) \
+                    else np.isclose(v, alone[k], rtol=1e-4, atol=1e-5)
+                assert close, f"{algo} agent {i}: {k} drifted from its solo run"
+            else:
+                assert same(v, alone[k]), f"{algo} agent {i}: {k} differs from its solo run"
+    assert not torch.allclose(together.actor[0][0], together.actor[0][2])
+
+
+# ---- the checkpoint ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_the_checkpoint_holds_what_the_algorithm_declares(algo):
+    """state_dict() has each declared network, optimiser and the update generators where the
+    algorithm draws in its updates; load_state_dict() of one agent stack into a fresh one makes it
+    act and update alike."""
+    a, (rp, data) = make(algo), memory(range(3))
+    for _ in range(60):
+        feed(rp, data)
+        a.update(rp.sample(hp(range(3)).batch_size, np.ones(3, dtype=bool)), np.ones(3, dtype=bool))
+    s = a.state_dict()
+    assert set(a.NETWORKS) | set(a.OPTIMISERS) <= s.keys()
+    assert ("rngs" in s) == (algo != "ddpg")
+    b = make(algo)
+    b.load_state_dict(copy.deepcopy(s))
+    assert all(same(x, y) for x, y in zip(flat(a.state_dict()).values(), flat(b.state_dict()).values()))
+    obs = np.random.default_rng(0).normal(size=(3, OBS))
+    assert np.array_equal(a.act(obs), b.act(obs))
+    batch = rp.sample(hp(range(3)).batch_size, np.ones(3, dtype=bool))
+    la, lb = a.update(batch, np.ones(3, dtype=bool)), b.update(batch, np.ones(3, dtype=bool))
+    assert np.array_equal(la[0], lb[0]) and np.array_equal(la[1], lb[1])
+    assert not torch.equal(make(algo).actor[0], b.actor[0])        # the loading did it, not the seeds
+
+
+# ---- a resumed Trainer == a straight one ---------------------------------------------------------
+
+def trainer_state(t: Trainer) -> dict:
+    """Everything a resumed run must carry on with, by path: learner, memories, noise, counters."""
+    return {**flat(t.agent.state_dict(), "agent"), **flat(t.replay.state_dict(), "replay"),
+            "noise.x": t.noise.x, "noise.sigma": t.noise.sigma,
+            **{f"noise.rngs[{j}]": r.bit_generator.state for j, r in enumerate(t.noise.rngs)},
+            "episode": t.episode, "total_steps": t.total_steps, "updates": t.updates}
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_trainer_resume_equals_a_straight_run(tmp_path, algo):
+    """Pendulum, 2 agents, 3 episodes of 60 steps (131 updates each): 2 episodes, checkpoint, a fresh
+    Trainer resumes for the third == 3 straight, bit for bit; and a checkpoint of another algo is refused."""
+    cfg = load_config("pendulum", algo=algo, episodes=3, seeds=[0, 1], max_episode_steps=60, learning_starts=50,
+                      hidden=16, batch_size=16)
+
+    def trainer(c):
+        return Trainer(c, agent_specs(c), [make_env(c, True) for _ in c.seeds])
+
+    straight = trainer(cfg)
+    straight.run()
+    first = trainer(cfg.replace(episodes=2))
+    first.run(checkpoint=tmp_path / "run.pt")
+    resumed = trainer(cfg)
+    resumed.load(tmp_path / "run.pt")
+    assert resumed.episode.tolist() == [2, 2]
+    resumed.run()
+    assert straight.updates.tolist() == [131, 131]
+    a, b = trainer_state(straight), trainer_state(resumed)
+    assert a.keys() == b.keys()
+    assert any(".rngs[" in k for k in a if k.startswith("agent")) == (algo != "ddpg")
+    for k in a:
+        assert same(a[k], b[k]), f"{algo}: {k} differs after resume"
+    assert [r.episode_return for r in straight.records] == [r.episode_return for r in resumed.records]
+    fresh = trainer(cfg.replace(episodes=1))
+    fresh.run()
+    assert not torch.equal(fresh.agent.actor[0], straight.agent.actor[0])     # resuming was not a no-op
+    other = cfg.replace(algo="ddpg" if algo == "sac" else "sac")
+    with pytest.raises(ValueError, match=f"made by {algo}"):
+        trainer(other).load(tmp_path / "run.pt")
