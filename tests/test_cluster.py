@@ -24,7 +24,7 @@ import pytest
 
 from bench.processes import RayNode, alive_process
 from conftest import wait_until
-from experiments import cluster, experiments
+from experiments import cluster, paper
 from learning.config import load_config
 from learning.train import Trainer
 
@@ -89,14 +89,14 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     another matmul kernel than a batch of four (here the first episodes differ in the 11th digit)."""
     cfg = load_config("exp2", episodes=2, seeds=[0, 1], max_episode_steps=30, learning_starts=10, hidden=16)
     had_ray = "ray" in sys.modules
-    experiments.run_experiment("exp2", cfg, tmp_path / "local", progress=False)
+    paper.run_experiment("exp2", cfg, tmp_path / "local", progress=False)
     assert had_ray or "ray" not in sys.modules, "the local path imported ray"
     monkeypatch.setattr(cluster, "run_groups", run_groups_here)
-    experiments.run_experiment("exp2", cfg, tmp_path / "grouped", progress=False, ray="here")
+    paper.run_experiment("exp2", cfg, tmp_path / "grouped", progress=False, ray="here")
     local, grouped = tmp_path / "local", tmp_path / "grouped"
     assert sorted((grouped / "groups").iterdir()) == [grouped / "groups" / f"group-{k}.pt" for k in range(3)]
-    rows_l = experiments.read_episodes_csv(local / "episodes.csv")
-    rows_g = experiments.read_episodes_csv(grouped / "episodes.csv")
+    rows_l = paper.read_episodes_csv(local / "episodes.csv")
+    rows_g = paper.read_episodes_csv(grouped / "episodes.csv")
     assert len(rows_l) == 8
     assert [(r["agent"], r["episode"], r["steps"], r["total_steps"]) for r in rows_g] == \
         [(r["agent"], r["episode"], r["steps"], r["total_steps"]) for r in rows_l]
@@ -141,8 +141,8 @@ def test_a_group_retried_after_a_lost_node_resumes_with_every_episode_once(tmp_p
     its records over and trains the rest; episodes finished before the checkpoint are the
     uninterrupted run's, and no (agent, episode) appears twice, in the records or on the progress."""
     cfg = load_config("exp2", episodes=4, seeds=[0, 1], max_episode_steps=20, learning_starts=10, hidden=16)
-    specs = experiments.agent_specs(cfg, ("tsc",))
-    group = cluster.Group(0, [5, 6], cfg, specs, lambda: experiments.experiment_envs(cfg, [True, True]))
+    specs = paper.agent_specs(cfg, ("tsc",))
+    group = cluster.Group(0, [5, 6], cfg, specs, lambda: paper.experiment_envs(cfg, [True, True]))
     straight = cluster.train(group, str(tmp_path / "straight.pt"), 60.0, lambda item: None)
     assert straight.resumed_at is None
     # the lost attempt: its last checkpoint half-way through episode 2, then it finished episode 2
@@ -179,9 +179,9 @@ def test_episodes_reach_the_bus_as_the_viewer_reads_them(bus, zenoh_port, tmp_pa
     args = ["exp2", "--quick", "--no-progress", "--out", str(tmp_path / "run"), "--episodes", "2", "--seeds", "0",
             "--max-episode-steps", "20", "--learning-starts", "10", "--hidden", "16", "--bus",
             "--zenoh-port", str(zenoh_port)]
-    assert experiments.main(experiments.build_parser().parse_args(args)) == 0
+    assert paper.main(paper.build_parser().parse_args(args)) == 0
     wait_until(lambda: len(got) == 4, 10, "4 episodes on the bus")
-    rows = experiments.read_episodes_csv(tmp_path / "run" / "episodes.csv")
+    rows = paper.read_episodes_csv(tmp_path / "run" / "episodes.csv")
     assert [(m.run, m.agent, m.episode, m.variant, m.seed) for m in got] == \
         [("run", int(r["agent"]), int(r["episode"]), r["label"], 0) for r in rows]
     assert [m.episode_return for m in got] == [float(r["episode_return"]) for r in rows]
@@ -283,7 +283,7 @@ def test_cluster_run_survives_losing_a_worker_node(ray_cluster, bus, zenoh_port,
     k = int(resumed[0][3])
     assert 0 < k < 15, out_text[-3000:]                               # it was lost mid-run, after a checkpoint
     # every agent's episodes exactly once, and the report of a local run
-    rows = experiments.read_episodes_csv(out / "episodes.csv")
+    rows = paper.read_episodes_csv(out / "episodes.csv")
     assert collections.Counter((int(r["agent"]), int(r["episode"])) for r in rows) == \
         {(a, e): 1 for a in range(4) for e in range(15)}
     summary = json.loads((out / "summary.json").read_text())
@@ -294,9 +294,9 @@ def test_cluster_run_survives_losing_a_worker_node(ray_cluster, bus, zenoh_port,
     # what survived is what an uninterrupted local run computes: the other group's episodes all, the
     # lost group's up to its checkpoint (what came after was trained again from there)
     local = tmp_path / "local"
-    assert experiments.main(experiments.build_parser().parse_args(
+    assert paper.main(paper.build_parser().parse_args(
         ["exp2", "--quick", "--no-progress", "--out", str(local)])) == 0
-    rows_l = experiments.read_episodes_csv(local / "episodes.csv")
+    rows_l = paper.read_episodes_csv(local / "episodes.csv")
     # (to float rounding: batches of 2 and of 4 agents may round alike or not, see the test above)
     kept = lambda rs: sorted([{k_: v for k_, v in r.items() if k_ != "wall_s"} for r in rs  # noqa: E731
                               if int(r["agent"]) not in lost_agents or int(r["episode"]) < k],
