@@ -266,7 +266,7 @@ def message_types() -> dict[str, type[Message]]:
 
 
 def markdown_table() -> str:
-    """The README's topic table is generated from here (tests check it is up to date)."""
+    """The topic table of docs/bus.md is generated from here (tests check it is up to date)."""
     rows = ["| key | type | rate | QoS | producer | consumers | what |", "|---|---|---|---|---|---|---|"]
     for t in TOPICS:
         rate = f"{t.rate_hz:g} Hz" if t.rate_hz else "event"
@@ -300,20 +300,51 @@ def picture() -> str:
     return "\n".join(lines)
 
 
-def update_readme(path: str) -> None:
-    """Rewrite the README's generated sections (`python -m schemas.topics --readme README.md`)."""
+# The generated sections and the page each lives in (paths from the repository root).
+GENERATED_IN = {"picture": "README.md", "topics": "docs/bus.md"}
+REGENERATE = "python -m schemas.topics --write"
+
+
+def update_readme(path: str) -> list[str]:
+    """Rewrite the generated sections a markdown file holds (`picture`, `topics`), and return their
+    names; the rest of the file is left as it is. `python -m schemas.topics --readme PATH`."""
     import re
     text = open(path).read()
+    done = []
     for name, body in (("topics", markdown_table()), ("picture", f"```\n{picture()}\n```")):
-        begin = f"<!-- SECTION:{name} (generated: python -m schemas.topics --readme README.md) -->"
+        begin = f"<!-- SECTION:{name} (generated: {REGENERATE}) -->"
         pattern = re.compile(rf"<!-- SECTION:{name}[^>]*-->.*?<!-- /SECTION:{name} -->", re.S)
-        text = pattern.sub(lambda _: f"{begin}\n{body}\n<!-- /SECTION:{name} -->", text, count=1)
+        text, n = pattern.subn(lambda _: f"{begin}\n{body}\n<!-- /SECTION:{name} -->", text, count=1)
+        done += [name] * n
     open(path, "w").write(text)
+    return done
+
+
+def write_docs(root: str | None = None) -> list[str]:
+    """Regenerate every generated section where it lives (GENERATED_IN): the README's picture and
+    docs/bus.md's topic table. Returns what is missing (a page without its section), empty if none."""
+    import os
+    root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    missing = []
+    for page in dict.fromkeys(GENERATED_IN.values()):
+        done = update_readme(os.path.join(root, page))
+        missing += [f"{page} has no SECTION:{name}" for name, p in GENERATED_IN.items()
+                    if p == page and name not in done]
+    return missing
 
 
 if __name__ == "__main__":
     import sys
     if len(sys.argv) == 3 and sys.argv[1] == "--readme":
         update_readme(sys.argv[2])
+    elif sys.argv[1:] == ["--write"]:
+        problems = write_docs()
+        for line in problems:
+            print(f"schemas.topics: {line} (add its <!-- SECTION:... --> markers)", file=sys.stderr)
+        sys.exit(1 if problems else 0)
+    elif len(sys.argv) > 1:
+        print("usage: python -m schemas.topics [--write | --readme PATH]  (no argument: print both)",
+              file=sys.stderr)
+        sys.exit(2)
     else:
         print(picture(), markdown_table(), sep="\n\n")

@@ -48,9 +48,9 @@ def test_registry_lookup_and_prefix():
     assert len(keys) == len(set(keys)), "duplicate key in the registry"
 
 
-def test_readme_topic_table_matches_registry():
-    readme = (ROOT / "README.md").read_text()
-    assert topics.markdown_table() in readme, "README topic table is stale: run `python -m schemas.topics --readme README.md`"
+def test_topic_table_in_docs_matches_registry():
+    page = (ROOT / "docs" / "bus.md").read_text()
+    assert topics.markdown_table() in page, f"docs/bus.md's topic table is stale: run `{topics.REGENERATE}`"
 
 
 # ---- bus ------------------------------------------------------------------------------------

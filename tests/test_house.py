@@ -76,7 +76,7 @@ def test_the_key_literal_check_can_fail(tmp_path):
 def test_readme_picture_is_generated_from_the_registry():
     from schemas import topics
     readme = (ROOT / "README.md").read_text()
-    assert topics.picture() in readme, "README picture is stale: run `python -m schemas.topics --readme README.md`"
+    assert topics.picture() in readme, f"README.md's picture is stale: run `{topics.REGENERATE}`"
 
 
 def test_every_producer_consumer_and_client_is_a_service():
