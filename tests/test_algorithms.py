@@ -90,6 +90,32 @@ def same(x, y) -> bool:
     return np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
 
 
+# ---- a masked agent is untouched -----------------------------------------------------------------
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_a_masked_agent_is_untouched(algo):
+    """Updates and exploration of the others leave a masked agent's every tensor, counter, Adam
+    step, update generator and exploration stream as they were."""
+    agent, (rp, data) = make(algo), memory(range(3))
+    for _ in range(120):
+        feed(rp, data)
+    mask = np.array([True, False, True])
+    before = [agent_slice(agent, i) for i in range(3)]
+    noise_state = agent.noise.rngs[1].bit_generator.state
+    for _ in range(4):
+        agent.update(rp.sample(hp(range(3)).batch_size, mask), mask)
+        agent.explore(np.zeros((3, OBS)), mask)
+    after = [agent_slice(agent, i) for i in range(3)]
+    assert before[1].keys() == after[1].keys()
+    for k, v in before[1].items():
+        assert same(v, after[1][k]), f"{algo}: masked agent's {k} changed"
+    assert agent.noise.rngs[1].bit_generator.state == noise_state             # its exploration stream too
+    assert not torch.equal(before[0][".actor[0]"], after[0][".actor[0]"])   # the others did learn
+    if algo != "ddpg":
+        assert before[2][".rngs[0]"] != after[2][".rngs[0]"]               # (agent 2's, renamed by agent_slice)
+    assert agent.critic_opt.step_count.view(-1).tolist() == [4.0, 0.0, 4.0] * (agent.critic[0].shape[0] // 3)
+
+
 # ---- batched agents == solo agents --------------------------------------------------------------
 
 @pytest.mark.parametrize("algo", ALGOS)

@@ -215,15 +215,7 @@ def test_batched_update_matches_textbook_torch_ddpg():
     assert torch.allclose(agent.critic_target[0][0], plain.critic_target[0].weight.T, atol=1e-4)
 
 
-def test_masked_agent_is_untouched_by_update():
-    agent = make_agent(n=2)
-    batch = random_batch(agent, 2, 16)
-    frozen = [p[1].detach().clone() for p in agent.actor + agent.critic + agent.actor_target]
-    for _ in range(3):
-        agent.update(batch, np.array([True, False]))
-    for p, f in zip(agent.actor + agent.critic + agent.actor_target, frozen):
-        assert torch.equal(p[1].detach(), f)
-    assert agent.actor_opt.step_count.view(-1).tolist() == [3.0, 0.0]
+# A masked agent is untouched by an update: tests/test_algorithms.py, for every algorithm.
 
 
 def test_stacked_adams_sqrt_floor_changes_no_bit():

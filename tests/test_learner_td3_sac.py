@@ -282,66 +282,8 @@ def test_batched_update_matches_textbook_single_agent(algo):
     assert (agent.critic_updates == 2).all() if algo == "td3" else agent.alpha[0] != 1.0
 
 
-# ---- (b) a masked agent is untouched ------------------------------------------------------------
-
-def _flat(state, prefix="") -> dict:
-    """Every tensor, array and rng state of a (nested) state dict, by path."""
-    out = {}
-    if isinstance(state, dict) and "bit_generator" in state:
-        return {prefix: state}
-    if isinstance(state, dict):
-        for k, v in state.items():
-            out.update(_flat(v, f"{prefix}.{k}"))
-    elif isinstance(state, (list, tuple)):
-        for j, v in enumerate(state):
-            out.update(_flat(v, f"{prefix}[{j}]"))
-    else:
-        out[prefix] = state
-    return out
-
-
-def _agent_slice(agent, i: int) -> dict:
-    """Agent i's own part of the learner's state: its rows of every stacked tensor, its counters, its rng."""
-    n, out = agent.n, {}
-    for k, v in _flat(agent.state_dict()).items():
-        if isinstance(v, torch.Tensor):
-            rows = [i, n + i] if v.shape[0] == 2 * n else [i]
-            out[k] = v[rows].clone()
-        elif isinstance(v, np.ndarray):
-            out[k] = v[i].copy()
-        elif ".rngs[" in k:
-            if k.endswith(f".rngs[{i}]"):
-                out[k] = copy.deepcopy(v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_masked_agent_is_untouched(algo):
-    agent = make(algo, noise=GaussianNoise([np.random.default_rng(i) for i in range(3)], ACT, 1.0))
-    rp, _ = replay_for(range(3))
-    mask = np.array([True, False, True])
-    before = [_agent_slice(agent, i) for i in range(3)]
-    noise_state = agent.noise.rngs[1].bit_generator.state
-    for _ in range(4):
-        agent.update(rp.sample(hp(range(3)).batch_size, mask), mask)
-        agent.explore(np.zeros((3, OBS)), mask)
-    after = [_agent_slice(agent, i) for i in range(3)]
-    for k, v in before[1].items():
-        w = after[1][k]
-        same = torch.equal(v, w) if isinstance(v, torch.Tensor) else np.array_equal(v, w) \
-            if isinstance(v, np.ndarray) else v == w
-        assert same, f"{algo}: masked agent's {k} changed"
-    assert agent.noise.rngs[1].bit_generator.state == noise_state             # its exploration stream too
-    assert not torch.equal(before[0][".actor[0]"], after[0][".actor[0]"])   # the others did learn
-    assert before[2][".rngs[2]"] != after[2][".rngs[2]"]
-    assert agent.critic_opt.step_count.view(-1).tolist() == [4.0, 0.0, 4.0] * 2
-
-
-# ---- (c) batched agents == solo agents ---------------------------------------------------------
-
-# (c) batched agents == solo agents: tests/test_algorithms.py, for every algorithm
+# (b) a masked agent is untouched, (c) batched agents == solo agents: tests/test_algorithms.py, for
+# every algorithm.
 
 
 # ---- (d) each algorithm's own mechanism -------------------------------------------------------
