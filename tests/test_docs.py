@@ -1,4 +1,4 @@
-"""The documentation holds together: every relative link in README.md, docs/**/*.md and
+"""The documentation holds together: every relative link in README.md, BENCHMARKS.md, docs/**/*.md and
 services/shelf/PROTOCOL.md points at a file of the repository, every `#anchor` names a heading of its
 target (GitHub's slugs), the README stays a README (at most 300 lines), and no line runs past 200
 characters (a generated table's rows aside: a markdown table row cannot wrap).
@@ -29,8 +29,9 @@ EXTERNAL = re.compile(r"^[a-z][a-z0-9+.-]*:", re.I)   # https:, mailto:, ...
 
 
 def doc_files(root: Path = ROOT, protocol: bool = True) -> list[Path]:
-    """README.md and docs/**/*.md, and (for the links) services/shelf/PROTOCOL.md."""
-    files = [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+    """README.md, BENCHMARKS.md and docs/**/*.md, and (for the links) services/shelf/PROTOCOL.md."""
+    files = [root / "README.md", root / "BENCHMARKS.md", *sorted((root / "docs").rglob("*.md"))]
+    files = [f for f in files if f.exists()]
     extra = root / "services" / "shelf" / "PROTOCOL.md"
     return files + ([extra] if protocol and extra.exists() else [])
 
