@@ -113,11 +113,17 @@ def wait_alive(bus: Bus, services: list[str], timeout: float, stop: threading.Ev
         time.sleep(0.3)
 
 
+# Consumed, as the registry says, but not waited for: the viewer's status is read only when there is
+# a viewer (make up --no-viewer runs without one; publish_summary waits only for those that reported),
+# and the run's summary is the conductor's own, read by its followers (--follow) on other hosts.
+NOT_WAITED_FOR = ("viewer", NAME)
+
+
 def needed_services() -> list[str]:
     """The services whose streams or queryables the conductor uses, as the registry says."""
-    used = {t.producer for t in topics.TOPICS if "launch" in t.consumers}
-    used |= {s.server for s in topics.SERVICES if "launch" in s.clients}
-    return sorted(used - {"any"})
+    used = {t.producer for t in topics.TOPICS if NAME in t.consumers}
+    used |= {s.server for s in topics.SERVICES if NAME in s.clients}
+    return sorted(used - {"any", *NOT_WAITED_FOR})
 
 
 def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argparse.Namespace, t_start: float,
