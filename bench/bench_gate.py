@@ -34,7 +34,7 @@ from services.bus import Bus, free_port, make_config
 from twin import robot_config
 from twin.bhr import BHRConfig
 from twin.demo import load_csv
-from twin.plan_gate import PlanGate
+from twin.plan_verifier import PlanVerifier
 from twin.robot import BHR_JOINTS
 from twin.task import load_task
 
@@ -51,11 +51,11 @@ def up_plan(points: int = 201, period_s: float = 0.125) -> tsc.Trajectory:
 
 
 def verification(repeats: int) -> dict:
-    gate = PlanGate(robot_config.load(), load_task("steer_left_30"), BHRConfig())
+    verifier = PlanVerifier(robot_config.load(), load_task("steer_left_30"), BHRConfig())
     plan = up_plan()
     t = np.array([p.t_s for p in plan.points])
     q = np.array([list(p.positions_rad) for p in plan.points])
-    w = gate.world
+    w = verifier.world
 
     def bare():
         w.reset()
@@ -66,7 +66,7 @@ def verification(repeats: int) -> dict:
     verify_s, bare_s = [], []
     for _ in range(repeats):   # alternated, so a change of load hits both
         t0 = time.perf_counter()
-        v = gate.verify(plan).verdict
+        v = verifier.verify(plan).verdict
         verify_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         bare()

@@ -830,7 +830,7 @@ def test_a_point_on_a_limit_to_within_one_encoder_count_is_not_out_of_range():
     """The actuator counts (and warns of) points past a joint limit as the twin's gate judges them:
     past it by more than one encoder count. The float32 env's 1e-7 rad past -5 deg is on the limit."""
     from services.actuator.safety import validate_plan
-    from twin.plan_gate import beyond_limits
+    from twin.plan_verifier import beyond_limits
 
     def at(offsets_rad):
         t = tsc.Trajectory(name="edge", joint_names=list(CFG.joint_names))
@@ -851,10 +851,10 @@ def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
     give the same verdict, word for word, on each plan; a subset of the joints is valid for both."""
     from services.actuator.safety import validate_plan, validate_sample
     from twin.bhr import BHRConfig
-    from twin.plan_gate import PlanGate
+    from twin.plan_verifier import PlanVerifier
     from twin.task import load_task
 
-    gate = PlanGate(CFG, load_task("steer_left_30"), BHRConfig())
+    verifier = PlanVerifier(CFG, load_task("steer_left_30"), BHRConfig())
 
     def tr(names, points):
         t = tsc.Trajectory(name="p", joint_names=names)
@@ -885,7 +885,7 @@ def test_actuator_and_sim_judge_plans_and_samples_by_one_rule():
         except PlanRejected as e:
             actuator = str(e)
         verdicts[why] = actuator
-        structure = next(c for c in gate.verify(plan).verdict.checks if c.check == "structure")
+        structure = next(c for c in verifier.verify(plan).verdict.checks if c.check == "structure")
         assert list(structure.reasons) == ([] if actuator is None else [actuator]), why
     assert [w for w, v in verdicts.items() if v is None] == ["all six", "a subset", "one point"]
 
@@ -903,13 +903,13 @@ def test_the_twin_verifies_a_subset_plan_with_the_other_joints_held():
     """The gate's servoed twin under the shared rule: the joints a plan does not name stay at the
     twin's start pose, the named ones end where the plan does."""
     from twin.bhr import BHRConfig
-    from twin.plan_gate import PlanGate
+    from twin.plan_verifier import PlanVerifier
     from twin.task import load_task
 
     plan = tsc.Trajectory(name="elbows", joint_names=["r_elbow_pitch", "l_elbow_pitch"])
     for k in range(9):
         plan.points.add(t_s=0.125 * k, positions_rad=[math.radians(2.5 * k), math.radians(5.0 * k)])
-    checked = PlanGate(CFG, load_task("steer_left_30"), BHRConfig()).verify(plan)
+    checked = PlanVerifier(CFG, load_task("steer_left_30"), BHRConfig()).verify(plan)
     assert len(checked.verdict.verified.points) == 9
     assert next(c for c in checked.verdict.checks if c.check == "joint_limits").passed
     q = np.degrees(checked.path[-1])

@@ -85,7 +85,7 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     rec = start_service("services.recorder", "--out", str(mcap_path), "--topics", "tsc/can/frames",
                         "tsc/actuator/status")
     rec.wait_for_output("recorder: recording")
-    # Drives only, no twin: what is tested here is playback, e-stop and logging (the gate: test_plan_gate.py).
+    # Drives only, no twin: what is tested here is playback, e-stop and logging (the gate: test_plan_verifier.py).
     act = start_service("services.actuator", "--can-log", str(log_path), "--no-twin")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))

@@ -221,7 +221,7 @@ from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args
 sys.path.insert(0, "tests")
-from test_plan_gate import demo_plan
+from test_plan_verifier import demo_plan
 parser = argparse.ArgumentParser()
 add_bus_args(parser)
 args = parser.parse_args([])            # the host's bus settings, from the deployment's environment

@@ -1,7 +1,7 @@
 """The one place set-points are made safe: `SetpointGuard` turns any desired pose into the next
 set-point a drive may be sent. The actuator sends every set-point through it (services/actuator/
 safety.py); the twin's gate runs it over a plan to see how far the drives would leave the plan
-where the plan asks more than their limits (twin/plan_gate.py), so both judge by the same code.
+where the plan asks more than their limits (twin/plan_verifier.py), so both judge by the same code.
 
 Guarantees on what it returns, per joint and per cycle:
   * position within [min_rad, max_rad] (Table 3 for BHR),

@@ -8,7 +8,7 @@ A new motion ("turn the wheel 45° right", another exp1 arc) is a new file, not 
      "tsc":     {"lambda": 20.0, "eta": [1,1,1,1,1,1], "error": "abs", "eps": 0.1},
      "episode": {"steps": 200, "control_period_s": 0.125, "max_step_deg": 2.0},
      "demo":    {"csv": "steer_left_30.csv"},                 # or {"path": "x.demo.pb"} / {"bspline": true, ...}
-     "success": {"wheel_tol_deg": 5, "palm_along_m": 0.08},   # optional: the plan gate's criteria (twin/plan_gate.py)
+     "success": {"wheel_tol_deg": 5, "palm_along_m": 0.08},   # optional: the plan gate's criteria (twin/plan_verifier.py)
      "world_config": {...}}                                   # optional overrides of BHRConfig / PlanarConfig
 
 `task=` accepts a name from twin/tasks/ or a path to such a file. Relative demo paths resolve
@@ -39,7 +39,7 @@ class Task:
     episode: dict                                # limits: steps / max_steps_per_point, max_step_deg, ...
     demo: dict                                   # where the default demonstration comes from
     world_config: dict = field(default_factory=dict)
-    success: dict = field(default_factory=dict)  # what the twin's plan gate demands (twin/plan_gate.py)
+    success: dict = field(default_factory=dict)  # what the twin's plan gate demands (twin/plan_verifier.py)
     doc: str = ""
     path: Path | None = None
 

@@ -21,7 +21,7 @@ def validate_plan(traj: tsc.Trajectory, cfg: RobotConfig) -> ValidPlan:
     """The house's one plan rule (twin.plan_check) against this robot config's joints and limits.
 
     A point within one encoder count of a limit is on it, as the drive sees it, and is not counted
-    as out of range (the twin's gate judges the same way: twin.plan_gate.beyond_limits). The
+    as out of range (the twin's gate judges the same way: twin.plan_verifier.beyond_limits). The
     learner's float32 env lands plans ~1e-7 rad past a limit, and each `make up` warned of "70
     points outside the joint limits, clamped" for a plan the twin had found inside them."""
     return plan_check.validate_plan(traj, cfg.joint_names, cfg.lo - cfg.count_rad, cfg.hi + cfg.count_rad)

@@ -7,7 +7,7 @@ planner and the drives, in one process.
 Lock-step (like V-REP's synchronous mode): queryables tsc/sim/reset (tsc.SimResetRequest ->
 SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per client session;
 twin/remote.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows tsc/shelf/joints.
-Gate: every tsc/plan/candidate is verified flat out (twin/plan_gate.py: limits of the robot
+Gate: every tsc/plan/candidate is verified flat out (twin/plan_verifier.py: limits of the robot
 config, drive velocity and acceleration, contacts, the task's success criteria) and answered on
 tsc/plan/verdict; the actuator plays only what is approved. Watch: while the drives play, the
 twin predicts their positions from the set-points and e-stops them on a divergence. All publish
@@ -26,12 +26,12 @@ from collections import Counter
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
-from services.sim.server import ExecutionWatch, LockStep, Mirror, PlanVerifier, TwinPublisher
+from services.sim.server import ExecutionWatch, LockStep, Mirror, TwinPublisher, VerdictService
 from twin import bhr as bhr_world
 from twin import robot_config
 from twin.bhr import BHRWorld
 from twin.envs import _config
-from twin.plan_gate import PlanGate
+from twin.plan_verifier import PlanVerifier
 from twin.task import available, load_task
 
 
@@ -55,8 +55,8 @@ def main(args: argparse.Namespace) -> int:
             bus.subscribe(topics.SHELF_JOINTS, mirror.on_joints)
         plans = watch = None
         if not args.no_plan:
-            gate = PlanGate(robot, task, world_config, valid_for_s=args.approval_valid_s)
-            plans = PlanVerifier(bus, out, gate, counters)
+            verifier = PlanVerifier(robot, task, world_config, valid_for_s=args.approval_valid_s)
+            plans = VerdictService(bus, out, verifier, counters)
             watch = ExecutionWatch(bus, out, BHRWorld(world_config), task, robot, plans.approved, counters,
                                    math.radians(args.watch_tolerance_deg))
             bus.subscribe(topics.ACTUATOR_STATUS, watch.on_status)

@@ -33,7 +33,7 @@ from twin.demo import Demo
 from twin.envs import BHR_ID, PLANAR_ID, BHRSteerEnv, PlanarTrackEnv, _config, is_twin_env
 from twin.robot import BHR_JOINTS
 from twin.plan_check import PlanRejected, validate_sample
-from twin.plan_gate import ContactCheck, PlanGate, Verified, beyond_limits
+from twin.plan_verifier import ContactCheck, PlanVerifier, Verified, beyond_limits
 from twin.robot_config import RobotConfig
 from twin.task import Task, TaskError
 
@@ -222,7 +222,7 @@ class Mirror:
     """The twin follows tsc/shelf/joints (kinematically: the shelf is the truth); the wheel follows.
 
     The twin is the gate of mirror mode too: a pose outside the robot config's limits, or one in
-    which the arms touch (twin.plan_gate.ContactCheck), is not forwarded on tsc/twin/joints (the
+    which the arms touch (twin.plan_verifier.ContactCheck), is not forwarded on tsc/twin/joints (the
     actuator follows that topic), and tsc/twin/gate says why, so the drives hold with the reason.
     Every pose that passes is forwarded at once (at the shelf's rate: one sample of delay at most
     on the way to the drives); tf and task go out at the publish rate.
@@ -313,12 +313,12 @@ class Mirror:
 
 # ---- the plan gate ----------------------------------------------------------------------
 
-class PlanVerifier:
-    """Verifies each tsc/plan/candidate flat out (twin.plan_gate) and publishes the verdict on
+class VerdictService:
+    """Verifies each tsc/plan/candidate flat out (twin.plan_verifier) and publishes the verdict on
     tsc/plan/verdict; the twin's final state of the plan goes out on tsc/twin/task ("verified")."""
 
-    def __init__(self, bus: Bus, out: TwinPublisher, gate: PlanGate, counters: Counter):
-        self.bus, self.out, self.gate, self.counters = bus, out, gate, counters
+    def __init__(self, bus: Bus, out: TwinPublisher, verifier: PlanVerifier, counters: Counter):
+        self.bus, self.out, self.verifier, self.counters = bus, out, verifier, counters
         self.verdicts = bus.publisher(topics.PLAN_VERDICT)
         self.approved: OrderedDict[str, Verified] = OrderedDict()   # digest -> what the twin saw
         self._queue: list[tsc.Trajectory] = []
@@ -352,7 +352,7 @@ class PlanVerifier:
                 self.counters["plan_errors"] += 1
 
     def verify(self, traj: tsc.Trajectory) -> tsc.PlanVerdict:
-        checked = self.gate.verify(traj)
+        checked = self.verifier.verify(traj)
         v = checked.verdict
         self.counters["plans_checked"] += 1
         if v.approved:
@@ -363,8 +363,8 @@ class PlanVerifier:
         else:
             self.counters["plans_rejected"] += 1
         self.verdicts.put(v)
-        w = self.gate.world   # left at the plan's end by the verification
-        done = bhr_task_msg(w, self.gate.task, "verified", plan_name=v.plan_name, plan_points=len(traj.points),
+        w = self.verifier.world   # left at the plan's end by the verification
+        done = bhr_task_msg(w, self.verifier.task, "verified", plan_name=v.plan_name, plan_points=len(traj.points),
                             max_palm_dist_m=v.max_palm_dist_m, step=max(len(traj.points) - 1, 0),
                             sim_time_s=v.plan_duration_s)
         done.wheel_final_error_rad = done.wheel_rad - done.wheel_target_rad

@@ -1,13 +1,13 @@
 """The twin's verdict on a candidate plan: the gate between a planner and the drives.
 
-`PlanGate.verify` runs every check, flat out (not at playback speed), and reports each one, so a
+`PlanVerifier.verify` runs every check, flat out (not at playback speed), and reports each one, so a
 rejection names every reason, not only the first:
 
   structure     twin.plan_check.validate_plan: joint names, point sizes, finite values, increasing times
   timing        at least two points, no gap between points over `max_point_gap_s`, a duration
                 within the task's `success.max_duration_s`
   joint_limits  every point inside the robot config's limits (Table 3 for BHR). The actuator would
-                clamp such a point; the gate does not pass a plan that needs clamping.
+                clamp such a point; the verifier does not pass a plan that needs clamping.
   drive_limits  the set-points the actuator will send (twin.trajectory.resample at the drives'
                 cycle, the same PCHIP) within every drive's max_vel and max_acc, or, where they
                 ask for more, followed by the drives (the actuator's own SetpointGuard) within
@@ -131,7 +131,7 @@ class Verified:
     path: np.ndarray
 
 
-class PlanGate:
+class PlanVerifier:
     """Verifies candidates against one robot config and one task, in its own MuJoCo world."""
 
     def __init__(self, robot: RobotConfig, task: Task, world_config: bhr_world.BHRConfig, valid_for_s: float = 60.0):

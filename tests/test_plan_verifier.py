@@ -21,7 +21,7 @@ from schemas.gen import tsc_pb2 as tsc
 from twin import robot_config
 from twin.demo import load_csv
 from twin.plan_check import plan_digest
-from twin.plan_gate import PlanGate
+from twin.plan_verifier import PlanVerifier
 from twin.robot import BHR_JOINTS
 from twin.bhr import BHRConfig
 from twin.task import load_task
@@ -211,7 +211,7 @@ def test_a_self_collision_is_rejected(rig, tmp_path):
     assert any("arm-body" in why and "chest" in why for why in contacts.reasons), list(contacts.reasons)
     r.statuses.wait(lambda s: s.plans_rejected == 1, "the actuator to refuse it")
     assert r.can.targets() == start
-    shipped = PlanGate(CFG, TASK, BHRConfig()).verify(hug).verdict
+    shipped = PlanVerifier(CFG, TASK, BHRConfig()).verify(hug).verdict
     assert next(c for c in shipped.checks if c.check == "contacts").passed
 
 
@@ -322,11 +322,11 @@ def test_a_blocked_joint_ends_the_run_with_the_twins_reason(bus, start_service, 
 def test_a_sharp_stop_the_drives_follow_closely_passes_a_path_they_cannot_follow_does_not():
     """A learned plan that runs into a joint limit stops there sharply: its set-points ask more than
     the drives' acceleration for a few milliseconds, and the actuator's own guard (played by the
-    gate) leaves the plan by a fraction of a degree: approved. Ten times as fast: rejected."""
+    verifier) leaves the plan by a fraction of a degree: approved. Ten times as fast: rejected."""
     from twin.trajectory import resample
     from twin.plan_check import validate_plan as rule
 
-    gate = PlanGate(CFG, TASK, BHRConfig())
+    verifier = PlanVerifier(CFG, TASK, BHRConfig())
     demo = demo_plan("sharp")
     q = np.array([list(p.positions_rad) for p in demo.points])
     roll = np.concatenate([[0.0, -2.5], np.full(len(q) - 2, -5.0)])    # 20 deg/s into the -5 deg limit: ~600 deg/s²
@@ -335,29 +335,29 @@ def test_a_sharp_stop_the_drives_follow_closely_passes_a_path_they_cannot_follow
     sp = resample(rule(sharp, CFG.joint_names), np.zeros(6), CFG.cycle_s)
     acc = np.abs(np.diff(sp[:, 4], 2)) / CFG.cycle_s ** 2
     assert acc.max() > CFG.joints[4].max_acc, "the test plan must ask more than the drive's acceleration"
-    v = gate.verify(sharp).verdict
+    v = verifier.verify(sharp).verdict
     assert next(c for c in v.checks if c.check == "drive_limits").passed, list(v.reasons)
-    assert 0 < gate.last_follow_error_rad < math.radians(1.0)
+    assert 0 < verifier.last_follow_error_rad < math.radians(1.0)
     fast = plan_of("fast", [p.t_s / 10 for p in demo.points], q)
-    reasons = next(c for c in gate.verify(fast).verdict.checks if c.check == "drive_limits").reasons
+    reasons = next(c for c in verifier.verify(fast).verdict.checks if c.check == "drive_limits").reasons
     assert any("the drives would leave the plan by" in r for r in reasons), list(reasons)
 
 
 def test_a_plan_too_fast_for_the_drives_is_stretched_until_they_keep_every_limit():
     """The learner's retiming (twin.trajectory.stretch_for_limits, applied by keep_drive_limits before
     a plan is published): a path the drives can't follow at its tempo is played just slow enough that
-    its set-points keep every velocity and acceleration limit, and the gate then passes its
+    its set-points keep every velocity and acceleration limit, and the verifier then passes its
     drive_limits with nothing for the guard to do. A plan already within them keeps its times."""
     from services.learner.__main__ import keep_drive_limits
     from twin.plan_check import validate_plan as rule
     from twin.trajectory import limit_ratios, resample
 
-    gate = PlanGate(CFG, TASK, BHRConfig())
+    verifier = PlanVerifier(CFG, TASK, BHRConfig())
     demo = demo_plan("sharp")
     q = np.array([list(p.positions_rad) for p in demo.points])
     q[:, 4] = np.radians(np.concatenate([[0.0, -2.5], np.full(len(q) - 2, -5.0)]))
     fast = plan_of("fast", [p.t_s / 4 for p in demo.points], q)
-    assert not next(c for c in gate.verify(fast).verdict.checks if c.check == "drive_limits").passed
+    assert not next(c for c in verifier.verify(fast).verdict.checks if c.check == "drive_limits").passed
     duration = fast.points[-1].t_s
     k = keep_drive_limits(fast, CFG)
     # 20 deg/s into the limit at a quarter of the time asks ~10,000 deg/s^2 of 500: about sqrt(20) slower
@@ -367,9 +367,9 @@ def test_a_plan_too_fast_for_the_drives_is_stretched_until_they_keep_every_limit
     rv, ra = limit_ratios(sp, CFG.cycle_s, CFG.vmax, CFG.amax)
     assert rv.max() <= 1.0 and ra.max() <= 1.0, (rv.max(), ra.max())
     assert ra.max() > 0.97, "the least stretch, not any: the worst cycle sits near the limit"
-    v = gate.verify(fast).verdict
+    v = verifier.verify(fast).verdict
     assert next(c for c in v.checks if c.check == "drive_limits").passed, list(v.reasons)
-    assert gate.last_follow_error_rad == 0.0
+    assert verifier.last_follow_error_rad == 0.0
     good = demo_plan("good")
     before = [p.t_s for p in good.points]
     assert keep_drive_limits(good, CFG) == 1.0 and [p.t_s for p in good.points] == before
@@ -383,7 +383,7 @@ def test_the_learner_takes_an_actors_chatter_out_of_its_plan_and_keeps_its_ends(
     plays at the rollout's tempo and the twin approves it; --raw-plan's smooth=False keeps the zigzag."""
     from services.learner.__main__ import keep_drive_limits, plan_message
 
-    gate = PlanGate(CFG, TASK, BHRConfig())
+    verifier = PlanVerifier(CFG, TASK, BHRConfig())
     path = np.array([list(p.positions_rad) for p in demo_plan("calm", 25.0, 201).points])
     zigzag = path.copy()
     zigzag[1:-1, 1] += np.radians(0.9) * (-1.0) ** np.arange(len(path) - 2)   # l_shoulder_roll, as in that run
@@ -402,5 +402,5 @@ def test_the_learner_takes_an_actors_chatter_out_of_its_plan_and_keeps_its_ends(
     off = np.degrees(np.abs(q - path).max(axis=1))
     assert off[2:-2].max() < 0.05 and off.max() <= 0.9 / 4 + 1e-9, off
     assert keep_drive_limits(plan, CFG) == 1.0
-    v = gate.verify(plan).verdict
+    v = verifier.verify(plan).verdict
     assert v.approved, list(v.reasons)
