@@ -136,9 +136,15 @@ def _service_name() -> str:
     """The identity of `python -m services.<name>[.<module>]`: the service's folder, <name>.
 
     The conductor (services/launch/conductor.py) is the launcher's, the drive emulator the actuator's,
-    the take CLI the shelf's, the experiments the learner's.
+    the take CLI the shelf's. The experiments (`python -m experiments`, experiments/*.py) are the
+    learner's: they train as it does, query the lock-step sim and publish tsc/learner/episode.
     """
     main = Path(sys.argv[0]).resolve()
+    try:
+        if main.relative_to(Path(__file__).resolve().parent.parent).parts[0] == "experiments":
+            return "learner"
+    except (ValueError, IndexError):   # not a file of this repository (python -c, an installed script)
+        pass
     parts = main.parts
     if "services" in parts[:-1]:
         i = len(parts) - 1 - parts[::-1].index("services")

@@ -191,6 +191,19 @@ def test_an_identity_that_cannot_join_says_why(pki, tmp_path):
     assert "Traceback" not in out.stderr
 
 
+def test_the_experiments_join_as_the_learner(tmp_path):
+    """The experiments train, query the lock-step sim and publish tsc/learner/episode as the learner
+    does, so their identity is the learner's (services/bus.py _service_name), not their folder's: with
+    only the shelf's certificate they say the learner's is missing."""
+    lonely = tmp_path / "lonely"
+    security.make_certs(lonely, ["shelf"])
+    out = subprocess.run([sys.executable, "-m", "experiments", "exp2", "--quick", "--remote-sim", "--out", str(tmp_path / "run"),
+                          "--zenoh-port", str(free_port()), "--tls", str(lonely)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"learner: cannot join the bus: identity 'learner': no certificate at {lonely}/learner.pem" in out.stderr
+
+
 def test_the_console_waits_for_the_actuator_not_for_any_subscriber(pki, start_service, zenoh_port):
     """The audit subscribes to the stop keys too, so with only the audit on the bus a stop's publisher
     matches: the console must still say that no actuator hears it, and send nothing (a console that
