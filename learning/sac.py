@@ -13,7 +13,7 @@ The batching is batched.py's (agent axis, baddbmm, StackedAdam with a mask, padd
 critics of all agents one stack of 2N as in td3.py. Every sample u = mu + sigma * eps takes its
 eps from the agent's own generator: training actions from its exploration stream (agent_streams'
 first), update samples from its update stream (agent_update_rng), so agent i computes what it
-would alone (tests/test_learner_td3_sac.py).
+would alone (tests/test_algorithms.py).
 """
 from __future__ import annotations
 

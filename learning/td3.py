@@ -11,7 +11,7 @@ The batching is batched.py's, the shared pieces algorithm.py's: a leading agent 
 per-agent StackedAdam with an update mask, padded per-agent batches. The two critics of all agents
 are one stack of 2N critics (critic k of agent i at index k*N + i), so both run in one matmul.
 Agent i draws its target smoothing noise from its own generator (batched.agent_update_rng) and keeps
-its own update count, so it computes what it would alone (tests/test_learner_td3_sac.py).
+its own update count, so it computes what it would alone (tests/test_algorithms.py).
 """
 from __future__ import annotations
 
