@@ -6,7 +6,7 @@ statusword and actual position back from the drives' TPDOs. Every set-point goes
 safety guard (joint limits, velocity and acceleration limits); plans with NaN/inf, times that
 don't increase or unknown joints are rejected before anything moves.
 
-The twin is the gate (gate.py): a candidate on tsc/plan/candidate plays only once the sim's
+The twin is the gate (approval.py): a candidate on tsc/plan/candidate plays only once the sim's
 verdict on tsc/plan/verdict approves its content digest; a rejection is refused with the twin's
 reasons, a candidate without a verdict within --approval-wait s is refused. --no-twin plays
 every valid candidate, and says so in the status. While a plan plays, the twin watches the
@@ -40,7 +40,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator.emulator import DriveEmulator, parse_can
-from services.actuator.gate import PlanGate
+from services.actuator.approval import ApprovalMatcher
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
@@ -187,8 +187,8 @@ def main(args: argparse.Namespace) -> int:
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
-        gate = PlanGate(required=not args.no_twin, wait_s=args.approval_wait, max_age_s=args.approval_max_age)
-        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, gate,
+        approvals = ApprovalMatcher(required=not args.no_twin, wait_s=args.approval_wait, max_age_s=args.approval_max_age)
+        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals,
                             in_process=emulator)
 
         def decide(decisions):
@@ -206,10 +206,10 @@ def main(args: argparse.Namespace) -> int:
                 core.check_plan(msg)   # malformed: refused at once, it waits for no verdict
             except PlanRejected:
                 return
-            decide(gate.candidate(msg, meta.recv_ns))
+            decide(approvals.candidate(msg, meta.recv_ns))
 
         def on_verdict(msg, meta):
-            decide(gate.verdict(msg))
+            decide(approvals.verdict(msg))
 
         def on_joints(msg, meta):
             try:
@@ -253,7 +253,7 @@ def main(args: argparse.Namespace) -> int:
         t_enabled = time.monotonic()
         try:
             while not shutdown.wait(0.01):
-                decide(gate.expire())
+                decide(approvals.expire())
                 if drill and emulator and time.monotonic() - t_enabled >= drill[1]:
                     emulator.drives[drill[0]].fault(drill[2])
                     drill = None

@@ -431,11 +431,11 @@ class ActuatorCore:
     """The actuator minus the bus: feed it plans, samples and e-stops; it drives the master."""
 
     def __init__(self, cfg: RobotConfig, master: DriveMaster, sink: Sink, scfg: StreamConfig | None = None,
-                 interface: str = "virtual", gate=None, in_process=None):
+                 interface: str = "virtual", approvals=None, in_process=None):
         self.cfg, self.master, self.sink = cfg, master, sink
         self.in_process = in_process           # emulated drives in this process (emulator.DriveEmulator)
         self._progress, self._progress_t = -1, 0.0
-        self.gate = gate                       # the plan gate (gate.PlanGate) in front of submit_plan: its label
+        self.approvals = approvals             # the twin's approvals (approval.ApprovalMatcher) in front of submit_plan: its label
         self.scfg = scfg or StreamConfig()
         self.interface = interface
         self.n = len(cfg.joints)
@@ -512,7 +512,7 @@ class ActuatorCore:
 
     # ---- inputs (any thread) -------------------------------------------------------------
     def refuse(self, why: str) -> None:
-        """A plan that must not play for a reason outside the core (the plan gate): counted, reported."""
+        """A plan that must not play for a reason outside the core (the ApprovalMatcher's): counted, reported."""
         with self._lock:
             self.player.reject(why)
             self._status_now = True
@@ -534,7 +534,7 @@ class ActuatorCore:
 
     def submit_plan(self, traj: tsc.Trajectory, arrival_ns: int | None = None, digest: str = "") -> None:
         """Validate and queue a plan; raises PlanRejected (counted, reported) if it must not play.
-        Whoever calls this has decided the plan may play (the plan gate, in the service)."""
+        Whoever calls this has decided the plan may play (the ApprovalMatcher, in the service)."""
         arrival_ns = arrival_ns or time.time_ns()
         try:
             valid = self._valid(traj)
@@ -784,7 +784,8 @@ class ActuatorCore:
             frames_received=self.master.tap.received, estop=self.mode == "estop",
             host_stalls=d.host_stalls, host_stall_max_ms=d.host_stall_max_cycles * self.cfg.cycle_s * 1000.0,
             sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest,
-            gate=self.gate.label if self.gate is not None else "", plans_waiting=self.gate.waiting if self.gate else 0)
+            gate=self.approvals.label if self.approvals is not None else "",
+            plans_waiting=self.approvals.waiting if self.approvals else 0)
         self.clock.fill(st)
         for i, j in enumerate(self.cfg.joints):
             sw = d.statuswords[i]

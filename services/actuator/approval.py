@@ -1,5 +1,7 @@
 """The actuator's side of the plan gate: a candidate plays only with the twin's approval of its digest.
 
+`ApprovalMatcher` matches each candidate with its verdict:
+
     candidate (tsc/plan/candidate)   named by twin.plan_check.plan_digest; waits up to `wait_s`
     verdict   (tsc/plan/verdict)     approved, naming that digest, issued at most valid_for_s ago
                                      (and at most `max_age_s`): the plan goes to the drives;
@@ -34,7 +36,9 @@ class Decision:
     refused: str = ""     # empty: play it
 
 
-class PlanGate:
+class ApprovalMatcher:
+    """Candidates and verdicts kept by digest until they meet: each meeting (or a wait that ran out) is a Decision."""
+
     def __init__(self, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0, clock=time.time_ns):
         self.required, self.wait_s, self.max_age_s, self.clock = required, wait_s, max_age_s, clock
         self._lock = threading.Lock()
