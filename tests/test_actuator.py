@@ -915,3 +915,38 @@ def test_the_twin_verifies_a_subset_plan_with_the_other_joints_held():
     q = np.degrees(checked.path[-1])
     np.testing.assert_allclose(q[[0, 1, 3, 4]], 0.0, atol=0.2)       # held at the start pose (servoed)
     np.testing.assert_allclose(q[[2, 5]], [40.0, 20.0], atol=1.0)    # l_elbow, r_elbow followed
+
+
+def test_an_approval_for_another_robot_config_is_refused_naming_both():
+    """The real matcher: a verdict names the robot config the twin judged the plan against, and one
+    for another config is refused (its limits are not these drives'), whichever of candidate and
+    verdict comes first, approved or not; the same verdict for this config plays."""
+    from services.actuator.approval import ApprovalMatcher
+    from twin.plan_check import plan_digest
+
+    traj = tsc.Trajectory(name="wave", joint_names=["l_shoulder_pitch"])
+    traj.points.add(t_s=0.0, positions_rad=[0.0])
+    traj.points.add(t_s=1.0, positions_rad=[0.1])
+
+    def verdict(robot: str, approved: bool = True) -> tsc.PlanVerdict:
+        return tsc.PlanVerdict(plan_name="wave", plan_sha256=plan_digest(traj), robot=robot, approved=approved,
+                               reasons=[] if approved else ["joint_limits: too far"], valid_for_s=60.0,
+                               issued_unix_ns=time.time_ns())
+
+    for first in ("candidate", "verdict"):
+        for v in (verdict("BHR-6 arms, another lab"), verdict("BHR-6 arms, another lab", approved=False),
+                  verdict("")):
+            matcher = ApprovalMatcher(CFG.name)
+            if first == "candidate":
+                assert matcher.candidate(traj, time.time_ns()) == []
+                [d] = matcher.verdict(v)
+            else:
+                assert matcher.verdict(v) == []
+                [d] = matcher.candidate(traj, time.time_ns())
+            said = "approved" if v.approved else "rejected"
+            assert d.refused == (f"plan wave: the twin {said} it for robot config {v.robot!r}, this actuator "
+                                 f"drives {CFG.name!r}; give the sim and the actuator the same --robot"), d.refused
+        matcher = ApprovalMatcher(CFG.name)
+        matcher.candidate(traj, time.time_ns())
+        [d] = matcher.verdict(verdict(CFG.name))
+        assert d.refused == "" and d.digest == plan_digest(traj)

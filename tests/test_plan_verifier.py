@@ -194,6 +194,28 @@ def test_a_plan_without_the_twins_approval_is_refused(rig):
     assert r.can.targets() == start, "an unapproved plan moved a drive"
 
 
+def test_an_approval_for_another_robot_config_is_refused(rig, tmp_path):
+    """The sim runs another robot config than the actuator (the same joints and limits under another
+    name): the twin approves the plan for its config, and the actuator refuses that approval, counted
+    and reported naming both configs; nothing moves."""
+    other = json.loads(robot_config.DEFAULT_ROBOT.read_text())
+    other["name"] = "BHR-6 arms, another lab"
+    other["eds"] = str((robot_config.DEFAULT_ROBOT.parent / other["eds"]).resolve())
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    r = rig.start(sim_args=("--robot", str(tmp_path / "other.json")))
+    start = r.can.targets()
+    r.plans.put(demo_plan("good"))
+    v = r.verdicts.wait(lambda v: v.plan_name == "good", "the verdict")
+    assert v.approved and v.robot == other["name"], (v.robot, list(v.reasons))
+    st = r.statuses.wait(lambda s: s.plans_rejected == 1, "the actuator to refuse the approval")
+    why = f"plan good: the twin approved it for robot config {other['name']!r}, this actuator drives {CFG.name!r}"
+    assert why in st.last_rejection and st.mode == "idle" and st.plans_waiting == 0, st
+    r.act.wait_for_output(f"actuator: refused {why}")
+    n = r.can.count()
+    wait_until(lambda: r.can.count() > n + 6 * 25, WAIT_S, "0.1 s more of CAN frames")
+    assert r.can.targets() == start, "an approval for another robot config moved a drive"
+
+
 def test_a_self_collision_is_rejected(rig, tmp_path):
     """A wider chest box (a robot whose limits do not keep its arms off its body): the twin sees
     the upper arms inside it; the same plan in the shipped world touches nothing."""

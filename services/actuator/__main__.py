@@ -7,10 +7,11 @@ safety guard (joint limits, velocity and acceleration limits); plans with NaN/in
 don't increase or unknown joints are rejected before anything moves.
 
 The twin is the gate (approval.py): a candidate on tsc/plan/candidate plays only once the sim's
-verdict on tsc/plan/verdict approves its content digest; a rejection is refused with the twin's
-reasons, a candidate without a verdict within --approval-wait s is refused. --no-twin plays
-every valid candidate, and says so in the status. While a plan plays, the twin watches the
-drives' feedback and sends tsc/actuator/estop when they diverge from its prediction.
+verdict on tsc/plan/verdict approves its content digest for this --robot config; a rejection is
+refused with the twin's reasons, one on another robot config with the names of both configs,
+and a candidate without a verdict within --approval-wait s is refused too. --no-twin plays every
+valid candidate, and says so in the status. While a plan plays, the twin watches the drives'
+feedback and sends tsc/actuator/estop when they diverge from its prediction.
 
   in:  tsc/plan/candidate + tsc/plan/verdict (plan mode), tsc/twin/joints + tsc/twin/gate
        (mirror mode), tsc/actuator/estop
@@ -187,7 +188,8 @@ def main(args: argparse.Namespace) -> int:
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
-        approvals = ApprovalMatcher(required=not args.no_twin, wait_s=args.approval_wait, max_age_s=args.approval_max_age)
+        approvals = ApprovalMatcher(cfg.name, required=not args.no_twin, wait_s=args.approval_wait,
+                                    max_age_s=args.approval_max_age)
         core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals,
                             in_process=emulator)
 

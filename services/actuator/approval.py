@@ -3,12 +3,15 @@
 `ApprovalMatcher` matches each candidate with its verdict:
 
     candidate (tsc/plan/candidate)   named by twin.plan_check.plan_digest; waits up to `wait_s`
-    verdict   (tsc/plan/verdict)     approved, naming that digest, issued at most valid_for_s ago
-                                     (and at most `max_age_s`): the plan goes to the drives;
-                                     rejected: refused with every reason the twin gave
+    verdict   (tsc/plan/verdict)     approved, naming that digest and this actuator's robot config,
+                                     issued at most valid_for_s ago (and at most `max_age_s`): the
+                                     plan goes to the drives; rejected: refused with every reason
+                                     the twin gave
 
 A copy of an approved plan changed anywhere has another digest, so no approval. A stale approval
-(a recording replayed onto the bus, say) is refused by its issue time. Verdicts and candidates come
+(a recording replayed onto the bus, say) is refused by its issue time. A verdict on another robot
+config (a sim started with another --robot) is refused naming both configs: its limits are not
+this robot's, so neither its approval nor its reasons say anything about these drives. Verdicts and candidates come
 from two publishers with no order between them, so a verdict may arrive first: both are kept by
 digest until they meet or expire. `required=False` (`--no-twin`) plays every valid candidate at
 once, and the actuator's status, the run summary and the recording say so.
@@ -39,8 +42,10 @@ class Decision:
 class ApprovalMatcher:
     """Candidates and verdicts kept by digest until they meet: each meeting (or a wait that ran out) is a Decision."""
 
-    def __init__(self, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0, clock=time.time_ns):
-        self.required, self.wait_s, self.max_age_s, self.clock = required, wait_s, max_age_s, clock
+    def __init__(self, robot: str, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0,
+                 clock=time.time_ns):
+        """robot: the name of the robot config these drives run (RobotConfig.name), which a verdict must name."""
+        self.robot, self.required, self.wait_s, self.max_age_s, self.clock = robot, required, wait_s, max_age_s, clock
         self._lock = threading.Lock()
         self._waiting: OrderedDict[str, tuple[tsc.Trajectory, int]] = OrderedDict()
         self._verdicts: OrderedDict[str, tsc.PlanVerdict] = OrderedDict()
@@ -88,6 +93,11 @@ class ApprovalMatcher:
                                   f"(digest {d[:12]}; is the sim running its plan check?)") for d, t, a in late]
 
     def _decide(self, traj: tsc.Trajectory, digest: str, arrival_ns: int, v: tsc.PlanVerdict) -> Decision:
+        if v.robot != self.robot:   # first: another robot's limits make its reasons no reasons here either
+            said = "approved" if v.approved else "rejected"
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin {said} it for robot config "
+                                                      f"{v.robot!r}, this actuator drives {self.robot!r}; "
+                                                      "give the sim and the actuator the same --robot")
         if not v.approved:
             why = "; ".join(v.reasons) or "no reason given"
             return Decision(traj, digest, arrival_ns, f"plan {traj.name}: rejected by the twin: {why}")
