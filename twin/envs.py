@@ -39,7 +39,7 @@ seeded Gaussian noise to the start pose (both envs).
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import dataclass, fields
 
 import gymnasium as gym
 import mujoco
@@ -283,16 +283,31 @@ class PlanarTrackEnv(_Renderable, gym.Env):
 
 # ---- factories behind the registered ids --------------------------------------------------
 
-def _tsc_wrap(env, task: Task, demo, n_samples, joint_names, tsc_lambda, tsc_eta, tsc_eps, alias, default_demo):
-    """TSCReward around an env; λ, η and ε given here override the task file's tsc section."""
-    d = resolve_demo(demo if demo is not None else default_demo(), joint_names)
-    cfg = task.tsc
-    eps = float(tsc_eps if tsc_eps is not None else cfg.get("eps", 0.1))
+@dataclass(frozen=True)
+class TSCConfig:
+    """The TSC term of one env as its make kwargs ask for it, built once per env: `_tsc_wrap` reads it.
+
+    lam, eta and eps given here override the task file's tsc section (None keeps the task's)."""
+    task: Task
+    n_samples: int                  # the demo resampled to the env's steps (exp2) or track points (exp1)
+    joint_names: tuple[str, ...]    # the env's joints, in its order: the demo is restricted to them
+    demo: object = None             # a twin.demo.Demo, a .demo.pb or a .csv path; None: default_demo(task)
+    lam: float | None = None
+    eta: object = None              # one weight per joint
+    eps: float | None = None
+    alias: str | None = None        # a second name for r_p in the reward terms ("r3": the BHR env's)
+
+
+def _tsc_wrap(env, cfg: TSCConfig) -> TSCReward:
+    """TSCReward around an env, from the task's tsc section and cfg's overrides."""
+    d = resolve_demo(cfg.demo if cfg.demo is not None else default_demo(cfg.task), cfg.joint_names)
+    section = cfg.task.tsc
+    eps = float(cfg.eps if cfg.eps is not None else section.get("eps", 0.1))
     if eps <= 0:
         raise ValueError(f"tsc_eps must be > 0 (it guards ln against a zero error), got {eps}")
-    return TSCReward(env, d, n_samples, tsc_lambda if tsc_lambda is not None else cfg["lambda"],
-                     tsc_eta if tsc_eta is not None else cfg.get("eta", [1.0] * len(joint_names)),
-                     cfg["error"], eps, alias)
+    return TSCReward(env, d, cfg.n_samples, cfg.lam if cfg.lam is not None else section["lambda"],
+                     cfg.eta if cfg.eta is not None else section.get("eta", [1.0] * len(cfg.joint_names)),
+                     section["error"], eps, cfg.alias)
 
 
 def default_demo(task: Task):
@@ -313,18 +328,17 @@ def default_demo(task: Task):
 def make_bhr(task="steer_left_30", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, tsc_eps=None,
              render_mode=None, shaping=None, shaping_gamma=0.99, success_hold_steps=None):
     env = BHRSteerEnv(task, render_mode, success_hold_steps)
+    cfg = TSCConfig(env.task, env.steps, tuple(env.joint_names), demo, tsc_lambda, tsc_eta, tsc_eps, alias="r3")
     if shaping == "pbrs":
         if tsc:
             raise ValueError("shaping='pbrs' is instead of the TSC term, not beside it: give tsc=False")
-        t = _tsc_wrap(env, env.task, demo, env.steps, env.joint_names, tsc_lambda, tsc_eta, tsc_eps, None,
-                      lambda: default_demo(env.task))
+        t = _tsc_wrap(env, cfg)   # never stepped (so its alias does nothing): its demo, λ, η and ε are Φ's
         return PotentialShaping(env, t.demo, env.steps, t.lam, t.eta, t.error, t.eps, shaping_gamma)
     if shaping is not None:
         raise ValueError(f"shaping {shaping!r}: None or 'pbrs'")
     if not tsc:
         return env
-    return _tsc_wrap(env, env.task, demo, env.steps, env.joint_names, tsc_lambda, tsc_eta, tsc_eps, "r3",
-                     lambda: default_demo(env.task))
+    return _tsc_wrap(env, cfg)
 
 
 def make_planar(task="exp1_arc", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, tsc_eps=None,
@@ -332,8 +346,7 @@ def make_planar(task="exp1_arc", tsc=False, demo=None, tsc_lambda=None, tsc_eta=
     env = PlanarTrackEnv(task, render_mode)
     if not tsc:
         return env
-    return _tsc_wrap(env, env.task, demo, env.K, env.joint_names, tsc_lambda, tsc_eta, tsc_eps, None,
-                     lambda: default_demo(env.task))
+    return _tsc_wrap(env, TSCConfig(env.task, env.K, tuple(env.joint_names), demo, tsc_lambda, tsc_eta, tsc_eps))
 
 
 def register() -> None:
