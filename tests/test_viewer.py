@@ -145,7 +145,7 @@ def test_every_registered_stream_is_drawn_and_synthesised():
     handlers = TwinRecording().handlers
     synthesised = {topics.topic(k).key for k, _, _ in Run(seconds=1.0).messages()}
     for t in topics.TOPICS:
-        assert t.key in handlers or t.msg is tsc.ServiceStatus, f"{t.key}: no drawing in services/viewer/recording.py"
+        assert t.key in handlers or t.msg is tsc.ServiceStatus, f"{t.key}: no view draws it (services/viewer/recording.py)"
         assert t.key in synthesised or t.key == "tsc/viewer/status", f"{t.key}: not in bench/synthetic.py"
 
 
@@ -165,7 +165,7 @@ def test_each_copy_is_posed_by_the_model_that_knows_its_joints():
             msg.joints.add(name=n, position=0.1)
         assert rec.ingest("tsc/shelf/joints", msg.SerializeToString(), Meta("tsc/shelf/joints", -1, 1, 1))
         rec.flush()
-        assert rec._layers["ghost"].kin.path == model
+        assert rec.robot.layers["ghost"].kin.path == model
     task = tsc.TwinTask(fingertip_x=0.1, fingertip_y=0.2, target_x=0.1, target_y=0.21, track_point=2)
     assert rec.ingest("tsc/twin/task", task.SerializeToString(), Meta("tsc/twin/task", -1, 2, 2))
     assert rec.counters()["undrawable"] == 0
@@ -176,7 +176,8 @@ def test_a_silent_twin_source_gets_its_line_broken_not_drawn_across(tmp_path):
     after it) instead of a straight line across the silence; a source that keeps going gets no NaN."""
     import rerun as rr
     from services.bus import Meta
-    from services.viewer.recording import TASK_GAP_NS, TwinRecording
+    from services.viewer.recording import TwinRecording
+    from services.viewer.views import TASK_GAP_NS
     out = tmp_path / "gap.rrd"
     stream = rr.RecordingStream("test_viewer_gap")
     stream.save(str(out))

@@ -10,8 +10,8 @@ Phases (demonstration, training, verification, playback) are marked on `/logs/ph
 time panel shows them as events on every timeline.
 
 One colour per role (`ROLES`) in every view, 3D copies and plots alike. Entity paths are built
-only by the functions below, so the blueprint, the logger (`services/viewer/recording.py`) and the
-checks (`services/viewer/inspect.py`) agree.
+only by the functions below, so the blueprint, the views that draw (`services/viewer/views.py`) and
+the checks (`services/viewer/inspect.py`) agree.
 """
 from __future__ import annotations
 

@@ -1,11 +1,10 @@
 """Bus messages -> Rerun. The same code serves the live bus and an MCAP file.
 
-`TwinRecording.ingest(key, payload, meta)` decodes one payload by its registered key, draws it, and
-counts it. High-rate numbers (shelf 200 Hz, drives 250 Hz) are buffered per entity and sent as
-columns (`rr.send_columns`) at each `flush()`: one Arrow batch instead of hundreds of `rr.log`
-calls, which is what keeps the viewer ahead of every stream of `make up` on 2 cores. 3D poses are
-decimated to `pose_hz` per copy of the robot (on message time, so a file and a live run give the
-same frames); the last pose is always drawn.
+`TwinRecording.ingest(key, payload, meta)` decodes one payload by its registered key, counts it,
+and hands it to the views that draw its key (services/viewer/views.py: the robot, the shelf, the
+twin, the learner, the plan, the drives, the services' status). High-rate numbers are buffered
+and sent as columns at each `flush()`, 3D poses decimated to `pose_hz` per copy of the robot
+(views.py says how).
 
 Timelines: `wall_time` (the publisher's stamp, or the receive time when there is none) on
 everything, `sim_time` (TwinTask.sim_time_s) on the twin's streams, `episode` on episode returns,
@@ -14,42 +13,23 @@ everything, `sim_time` (TwinTask.sim_time_s) on the twin's streams, `episode` on
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from typing import Callable
 
-import numpy as np
 import rerun as rr
-from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf.message import DecodeError, Message
-from scipy.spatial.transform import Rotation
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import GapCounter, Meta
 from services.viewer import blueprint as bp
-from services.viewer.geometry import Geom, Kinematics, Style, body_pose, from_mujoco, from_scene_update, log_geoms
+from services.viewer.geometry import Kinematics
+from services.viewer.views import (Canvas, DrivesView, LearnerView, PlanView, RobotView, ShelfView, StatusView,
+                                   TwinView)
 from twin.recording import RecordedMessage
-from twin.robot import BHR_JOINTS, TABLE3_LIMITS_DEG
 
 log = logging.getLogger("tsc.viewer")
-
-# Each overlay a few millimetres larger than the twin and than each other: where two copies
-# coincide (the ghost while the twin mirrors it, command vs actual at rest) their surfaces would
-# otherwise lie in one plane and flicker (z-fighting).
-GHOST_STYLE = Style(alpha=70, tint=bp.color("shelf"), grow_m=0.002)
-COMMAND_STYLE = Style(alpha=110, tint=bp.color("command"), grow_m=0.004)
-ACTUAL_STYLE = Style(alpha=200, tint=bp.color("actual"), grow_m=0.006)
-LIMITS_EVERY_NS = 1_000_000_000   # joint limits drawn beside each joint's series once a second
-TASK_GAP_NS = 1_000_000_000       # a twin source silent longer than this gets its plot line broken
-# Phases of a run, as the viewer sees them begin (`/logs/phases`).
-PHASE_DEMONSTRATION, PHASE_TRAINING, PHASE_VERIFICATION, PHASE_PLAYBACK = (
-    "demonstration", "training", "verification", "playback")
-# foxglove.Log level -> Rerun's TextLog level (the bus's logging -> foxglove map is services.bus.FOXGLOVE_LEVEL)
-_RERUN_LEVEL = {Log.UNKNOWN: "INFO", Log.DEBUG: "DEBUG", Log.INFO: "INFO", Log.WARNING: "WARN", Log.ERROR: "ERROR",
-                Log.FATAL: "CRITICAL"}
-
 
 STATUS_TABLE_HEADER = "| key | received | gaps | rejected | dropped |"   # /status/viewer, per key
 
@@ -73,99 +53,13 @@ def decode(key: str, payload: bytes, schema_name: str | None = None) -> tuple[to
         raise Rejected(f"{key}: payload does not decode as {msg_type.DESCRIPTOR.full_name}: {e}") from e
 
 
-@dataclass
-class _Series:
-    names: tuple[str, ...]
-    sim: bool
-    wall_ns: list[int] = field(default_factory=list)
-    sim_s: list[float] = field(default_factory=list)
-    values: list[list[float]] = field(default_factory=list)
-
-
-class SeriesBuffer:
-    """Rows of scalars per entity, sent as columns on flush."""
-
-    def __init__(self) -> None:
-        self._series: dict[str, _Series] = {}
-        self._named: set[str] = set()
-        self.rows_sent = 0
-
-    def add(self, entity: str, names: tuple[str, ...], wall_ns: int, values, sim_s: float | None = None,
-            colors: list | None = None) -> None:
-        s = self._series.get(entity)
-        if s is not None and (s.names != names or s.sim != (sim_s is not None)):
-            self.flush_one(entity)  # the layout changed (another joint set): send what we have first
-            s = None
-        if s is None:
-            s = self._series[entity] = _Series(names, sim_s is not None)
-        if entity not in self._named:
-            self._named.add(entity)
-            rr.log(entity, rr.SeriesLines(names=list(names), colors=colors), static=True)
-        s.wall_ns.append(wall_ns)
-        if sim_s is not None:
-            s.sim_s.append(sim_s)
-        s.values.append(values)
-
-    def flush_one(self, entity: str) -> None:
-        s = self._series.pop(entity, None)
-        if s is None or not s.values:
-            return
-        indexes = [rr.TimeColumn("wall_time", timestamp=np.asarray(s.wall_ns, dtype="datetime64[ns]"))]
-        if s.sim:
-            indexes.append(rr.TimeColumn("sim_time", duration=np.asarray(s.sim_s, dtype=float)))
-        values = np.asarray(s.values, dtype=float).reshape(len(s.values), -1)
-        rr.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=values))
-        self.rows_sent += len(s.values)
-
-    def flush(self) -> None:
-        for entity in list(self._series):
-            self.flush_one(entity)
-
-    def pending(self) -> int:
-        return sum(len(s.values) for s in self._series.values())
-
-
-@dataclass
-class _PoseLayer:
-    root: str
-    style: Style
-    last_drawn_ns: int = -(1 << 62)
-    pending: tuple | None = None     # (wall_ns, names, positions) not yet drawn
-    drawn_geometry: bool = False
-    kin: Kinematics | None = None    # the model this copy is posed with
-    geom_paths: set[str] = field(default_factory=set)
-
-
-class _Every:
-    """Due once per `period_ns` of the stamps it is asked about."""
-
-    def __init__(self, period_ns: int):
-        self.period_ns, self.last = period_ns, -(1 << 62)
-
-    def due(self, stamp_ns: int) -> bool:
-        if stamp_ns - self.last >= self.period_ns:
-            self.last = stamp_ns
-            return True
-        return False
-
-
-def twin_doing(msg: tsc.TwinTask) -> str:
-    """What the twin is doing now, in words, from the mode of its latest TwinTask."""
-    plan = f"plan `{msg.plan_name}`" if msg.plan_name else "a plan"
-    return {
-        "mirror": "**mirroring** the demonstrator (the shelf's poses, through the gate)",
-        "verified": f"**verified** {plan}: {msg.plan_points} points played flat out",
-        "watch": f"**watching** the drives play {plan} (sample {msg.step})",
-        "lockstep": f"**stepping the learner's env** in lock-step (episode {msg.episode}, step {msg.step})",
-    }.get(msg.mode, f"mode **{msg.mode or '-'}**")
-
-
 def _wall(meta: Meta) -> int:
     return meta.stamp_ns if meta.stamp_ns > 0 else meta.recv_ns
 
 
 class TwinRecording:
-    """Draws tsc-twin's streams into the current Rerun recording."""
+    """Draws tsc-twin's streams into the current Rerun recording: decodes, counts, and routes each
+    key to its views."""
 
     def __init__(self, kinematics: list[Kinematics] | None = None, pose_hz: float = 30.0,
                  draw_model: bool = False) -> None:
@@ -173,66 +67,46 @@ class TwinRecording:
         joints (the BHR model for exp2, the planar arm for exp1). draw_model: draw the twin from the
         first model until the sim's SceneUpdate arrives (for recordings without a scene)."""
         self.kins = list(kinematics or [])
-        self.pose_period_ns = int(1e9 / pose_hz) if pose_hz > 0 else 0
-        self.series = SeriesBuffer()
+        self.canvas = Canvas()
+        self.series = self.canvas.series
         self.received: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.failed: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()   # live: shed unread because the viewer fell behind
         self.gaps = GapCounter()                  # lost on the bus (a dropped message is no gap)
         self.last_error = ""
-        self.sim_time_s: float | None = None
         self.first_wall_ns: int | None = None
         self.last_wall_ns = 0
-        self.joints_seen: list[str] = []
-        self._scene_digest: bytes | None = None
-        self._twin_geom_paths: set[str] = set()
-        self._converters: dict[str, object] = {}
-        self._twin_status_ns = -(1 << 62)
-        self._twin_mode = ""
-        self._task_last_ns: dict[str, int] = {}   # TwinTask.mode -> stamp of its latest point
-        self._arm_geoms: dict[int, dict[str, list[Geom]]] = {}
-        self._layers = {
-            "ghost": _PoseLayer(bp.GHOST, GHOST_STYLE),
-            "command": _PoseLayer(bp.DRIVES_COMMAND, COMMAND_STYLE),
-            "actual": _PoseLayer(bp.DRIVES_ACTUAL, ACTUAL_STYLE),
-        }
-        self._tf_layer = _PoseLayer(bp.TWIN, Style())
         self._reject_log_at: dict[str, float] = {}
-        self._verdicts: dict[str, tsc.PlanVerdict] = {}
-        self._playing: int | None = None        # wall ns the plan playing entered "plan" mode
-        self._mirror_gate_open = True
-        self._denials_seen: set[tuple[str, str, str, str]] = set()   # audit refusals already drawn
-        self._handshakes_seen = 0
-        self._executed_every = _Every(20_000_000)   # the executed path at 50 Hz is plenty for a plot
-        self._blueprint_joints: tuple[str, ...] = BHR_JOINTS  # what open_output's blueprint shows
-        self._fingertip = False                  # exp1's fingertip plot shown (a twin reported one)
-        self._limits = dict(TABLE3_LIMITS_DEG)   # joint -> (lo, hi) deg: drawn on the joint plots
-        self._limits_every: dict[str, _Every] = {}
-        self._limits_last: dict[str, int] = {}    # joint -> the stamp of its latest series row
-        self._plans: dict[str, tuple[np.ndarray, list[str], np.ndarray]] = {}   # name -> (t, joints, deg)
-        self._phase: tuple[str, str] | None = None   # (phase, about what) last marked
-        self._training_runs: set[str] = set()
-        self._take_active = False
-        self._returns_named: set[str] = set()
-        self._executed_named: set[str] = set()
-        self.handlers = {
-            topics.SHELF_RAW: self._shelf_raw, topics.SHELF_JOINTS: self._shelf_joints,
-            topics.SHELF_STATUS: self._shelf_status, topics.DEMO: self._demo,
-            topics.TWIN_JOINTS: self._twin_joints, topics.TWIN_TF: self._twin_tf,
-            topics.TWIN_SCENE: self._twin_scene, topics.TWIN_TASK: self._twin_task,
-            topics.LEARNER_STEP: self._learner_step, topics.LEARNER_EPISODE: self._learner_episode,
-            topics.PLAN_CANDIDATE: self._plan, topics.ACTUATOR_COMMAND: self._actuator_command,
-            topics.ACTUATOR_FEEDBACK: self._actuator_feedback, topics.ACTUATOR_STATUS: self._actuator_status,
-            topics.ESTOP: self._estop, topics.ESTOP_RELEASE: self._estop_release, topics.CAN_FRAMES: self._can_frames, topics.LOG: self._log,
-            topics.RUN_SUMMARY: self._run_summary,
-            topics.PLAN_VERDICT: self._verdict, topics.TWIN_WATCH: self._twin_watch,
-            topics.TWIN_GATE: self._twin_gate,
-            topics.AUDIT_STATUS: self._audit,
-            topics.VIEWER_STATUS: lambda msg, meta: None,  # our own heartbeat: drawn locally already
+        self.robot = RobotView(self.canvas, self.kins, pose_hz, draw_model)
+        self.shelf = ShelfView(self.canvas, self.robot)
+        self.twin = TwinView(self.canvas)
+        self.learner = LearnerView(self.canvas)
+        self.plan = PlanView(self.canvas)
+        self.drives = DrivesView(self.canvas)
+        self.status = StatusView(self.canvas)
+        robot, plan = self.robot, self.plan
+        # key -> the views' handlers that draw it, in this order
+        self.handlers: dict[str, tuple[Callable[[Message, Meta], None], ...]] = {
+            topics.SHELF_RAW: (self.shelf.raw,), topics.SHELF_JOINTS: (robot.shelf_joints,),
+            topics.SHELF_STATUS: (self.shelf.status,), topics.DEMO: (self.shelf.demo,),
+            topics.TWIN_JOINTS: (robot.twin_joints,), topics.TWIN_TF: (robot.twin_tf,),
+            topics.TWIN_SCENE: (robot.twin_scene,), topics.TWIN_TASK: (self.twin.task,),
+            topics.TWIN_GATE: (self.twin.mirror_gate,),
+            topics.LEARNER_STEP: (self.learner.step,), topics.LEARNER_EPISODE: (self.learner.episode,),
+            topics.PLAN_CANDIDATE: (plan.candidate,), topics.PLAN_VERDICT: (plan.verdict,),
+            topics.TWIN_WATCH: (plan.watch,),
+            topics.ACTUATOR_COMMAND: (robot.actuator_command,),
+            # the drives' joints and pose, then (while a plan plays) its executed path
+            topics.ACTUATOR_FEEDBACK: (robot.actuator_feedback, plan.actuator_feedback),
+            # a plan's playback begins (or ends) before the drives' panel says so
+            topics.ACTUATOR_STATUS: (plan.actuator_status, self.drives.status),
+            topics.ESTOP: (self.drives.estop,), topics.ESTOP_RELEASE: (self.drives.estop_release,),
+            topics.CAN_FRAMES: (self.drives.can_frames,),
+            topics.LOG: (self.status.log,), topics.RUN_SUMMARY: (self.status.run_summary,),
+            topics.AUDIT_STATUS: (self.status.audit,),
+            topics.VIEWER_STATUS: (),  # our own heartbeat: drawn locally already
         }
-        if draw_model and self.kins:
-            self._twin_geom_paths = log_geoms(bp.TWIN, from_mujoco(self.kins[0].model))
 
     # ---- entry points -------------------------------------------------------------------
     def ingest(self, key: str, payload: bytes, meta: Meta, schema_name: str | None = None) -> bool:
@@ -277,13 +151,15 @@ class TwinRecording:
         wall = _wall(meta)
         self.first_wall_ns = wall if self.first_wall_ns is None else min(self.first_wall_ns, wall)
         self.last_wall_ns = max(self.last_wall_ns, wall)
-        handler = self.handlers.get(spec.key) if spec is not None else None
-        if handler is None and spec is not None and spec.msg is tsc.ServiceStatus:
-            handler = self._service_status  # any service's heartbeat (sim, recorder, ...) gets a panel
-        if handler is None:
+        handlers = self.handlers.get(spec.key) if spec is not None else None
+        if handlers is None and spec is not None and spec.msg is tsc.ServiceStatus:
+            handlers = (self.status.service,)  # any service's heartbeat (sim, recorder, ...) gets a panel
+        if handlers is None:
             return True  # registered but not drawn (none today), or decodable by schema only
         try:
-            handler(msg, Meta(key, meta.seq, wall, meta.recv_ns))
+            drawn = Meta(key, meta.seq, wall, meta.recv_ns)
+            for handler in handlers:
+                handler(msg, drawn)
         except Exception as e:  # a malformed message must not stop the viewer
             self.failed[key] += 1
             self._reject(key, f"could not draw: {type(e).__name__}: {e}", count=False)
@@ -292,14 +168,7 @@ class TwinRecording:
         return True
 
     def flush(self) -> None:
-        for joint, wall in self._limits_last.items():   # the limit lines reach each joint's latest data
-            every = self._limits_every[joint]
-            if wall > every.last:
-                every.last = wall
-                self._limits_row(joint, wall)
-        for layer in self._layers.values():
-            self._draw_pending(layer)
-        self._draw_pending_tf()
+        self.robot.flush()   # first: the limit rows it adds go out with the series
         self.series.flush()
 
     def _reject(self, key: str, why: str, count: bool = True) -> None:
@@ -311,455 +180,6 @@ class TwinRecording:
             self._reject_log_at[key] = now
             log.warning("viewer: rejected %s (%s); %d rejected, %d undrawable so far on this key",
                         key, why, self.rejected[key], self.failed[key])
-
-    # ---- helpers ------------------------------------------------------------------------
-    def _at(self, wall_ns: int, sim: bool = False) -> None:
-        rr.reset_time()
-        rr.set_time("wall_time", timestamp=np.datetime64(wall_ns, "ns"))
-        if sim and self.sim_time_s is not None:
-            rr.set_time("sim_time", duration=self.sim_time_s)
-
-    def _joints(self, msg, source: str, wall: int, sim: bool = False) -> tuple[list[str], list[float]]:
-        names = [j.name for j in msg.joints]
-        positions = [j.position for j in msg.joints]
-        for name, q in zip(names, positions):
-            if not math.isfinite(q):
-                raise ValueError(f"joint {name!r} position is {q}")
-        for name, q in zip(names, positions):
-            self.series.add(bp.joint_series(name, source), (source,), wall, [math.degrees(q)],
-                            self.sim_time_s if sim else None, colors=[bp.color(source)])
-            self._joint_limits(name, wall)
-        self._note_joints(names)
-        return names, positions
-
-    def _joint_limits(self, joint: str, wall: int) -> None:
-        """The joint's limits beside its series, a row a second wherever it has data: two flat lines."""
-        if joint not in self._limits:
-            return
-        every = self._limits_every.setdefault(joint, _Every(LIMITS_EVERY_NS))
-        self._limits_last[joint] = wall
-        if every.due(wall):
-            self._limits_row(joint, wall)
-
-    def _limits_row(self, joint: str, wall: int) -> None:
-        self.series.add(bp.joint_series(joint, "limits"), ("min", "max"), wall, list(self._limits[joint]),
-                        colors=[bp.color("limits")] * 2)
-
-    def _mark_phase(self, wall: int, phase: str, about: str, text: str) -> None:
-        """A phase begins: one line on /logs/phases (an event on every timeline), once per (phase, about)."""
-        if self._phase == (phase, about):
-            return
-        self._phase = (phase, about)
-        self._at(wall)
-        rr.log(bp.PHASES, rr.TextLog(f"{phase}: {text}", level="INFO"))
-
-    def _note_joints(self, names) -> None:
-        new = [n for n in names if n not in self.joints_seen]
-        if new:
-            self.joints_seen.extend(new)
-            if not set(self.joints_seen) <= set(self._blueprint_joints):
-                self._blueprint_joints = tuple(self.joints_seen)
-                self._send_blueprint()
-
-    def _send_blueprint(self) -> None:
-        rr.send_blueprint(bp.make_blueprint(self._blueprint_joints, fingertip=self._fingertip),
-                          make_active=True, make_default=True)
-
-    def _arm(self, kin: Kinematics) -> dict[str, list[Geom]]:
-        if id(kin) not in self._arm_geoms:
-            arm = kin.arm_bodies()
-            self._arm_geoms[id(kin)] = {b: g for b, g in from_mujoco(kin.model).items() if b in arm}
-        return self._arm_geoms[id(kin)]
-
-    def _pose_layer(self, name: str, wall: int, names, positions) -> None:
-        layer = self._layers[name]
-        if layer.kin is None or not layer.kin.knows(names):
-            layer.kin = next((k for k in self.kins if k.knows(names)), None)
-            if layer.kin is None:
-                return
-            layer.drawn_geometry = False
-        layer.pending = (wall, list(names), list(positions))
-        if wall - layer.last_drawn_ns >= self.pose_period_ns:
-            self._draw_pending(layer)
-
-    def _draw_pending(self, layer: _PoseLayer) -> None:
-        if layer.pending is None or layer.kin is None:
-            return
-        wall, names, positions = layer.pending
-        layer.pending = None
-        layer.last_drawn_ns = wall
-        arm = self._arm(layer.kin)
-        if not layer.drawn_geometry:
-            layer.geom_paths = log_geoms(layer.root, arm, layer.style, replaces=layer.geom_paths)
-            layer.drawn_geometry = True
-        self._at(wall)
-        for body, (pos, quat) in layer.kin.poses(names, positions).items():
-            if body in arm:
-                rr.log(f"{layer.root}/{bp.part(body)}", body_pose(pos, quat))
-
-    def _draw_pending_tf(self) -> None:
-        layer = self._tf_layer
-        if layer.pending is None:
-            return
-        wall, sim_s, poses = layer.pending
-        layer.pending = None
-        layer.last_drawn_ns = wall
-        rr.reset_time()
-        rr.set_time("wall_time", timestamp=np.datetime64(wall, "ns"))
-        if sim_s is not None:
-            rr.set_time("sim_time", duration=sim_s)
-        for body, (pos, quat) in poses.items():
-            rr.log(f"{bp.TWIN}/{bp.part(body)}", body_pose(pos, quat))
-
-    def _text(self, panel: str, wall: int, markdown: str) -> None:
-        self._at(wall)
-        rr.log(bp.status(panel), rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
-
-    def _event(self, wall: int, text: str, level: str = "INFO") -> None:
-        self._at(wall)
-        rr.log(bp.EVENTS, rr.TextLog(text, level=level))
-
-    # ---- shelf --------------------------------------------------------------------------
-    def _shelf_raw(self, msg, meta: Meta) -> None:
-        counts = list(msg.counts)
-        if not counts:
-            return
-        self.series.add(bp.SHELF_RAW, tuple(f"ch{i}" for i in range(len(counts))), meta.stamp_ns, counts)
-        conv = self._raw_converter(msg.shelf_id)
-        if conv is not None and len(counts) == conv.config.n_channels:
-            # Raw = calibrated but unfiltered: next to the filtered `shelf` series it shows the Kalman filter.
-            rad, valid = conv.robot_rad(counts)
-            for joint, q, ok in zip(conv.config.joint_names, rad, valid):
-                self.series.add(bp.joint_series(joint, "shelf_raw"), ("shelf_raw",), meta.stamp_ns,
-                                [math.degrees(q) if ok else math.nan], colors=[bp.color("shelf_raw")])
-
-    def _raw_converter(self, shelf_id: str):
-        """The shelf's own counts -> robot angle conversion (its config and calibration files), or None."""
-        if shelf_id not in self._converters:
-            conv = None
-            try:
-                from twin.shelf_model import Calibration, Converter, ShelfConfig
-                config = ShelfConfig.load(shelf_id or "default")
-                conv = Converter(config, Calibration.load_or_nominal(config))
-            except (ImportError, OSError, ValueError, KeyError, TypeError) as e:
-                log.info("viewer: no calibration for shelf %r (%s): raw counts only", shelf_id, e)
-            self._converters[shelf_id] = conv
-        return self._converters[shelf_id]
-
-    def _shelf_joints(self, msg, meta: Meta) -> None:
-        names, positions = self._joints(msg, "shelf", meta.stamp_ns)
-        self._pose_layer("ghost", meta.stamp_ns, names, positions)
-
-    def _shelf_status(self, msg, meta: Meta) -> None:
-        self.series.add(bp.SHELF_HEALTH, ("rate_hz", "gaps"), meta.stamp_ns, [msg.rate_hz, float(msg.gaps)])
-        link = "connected" if msg.connected else "**DISCONNECTED**"
-        take = f"recording take `{msg.take_name}`" if msg.take_active else "no take running"
-        if msg.take_active and not self._take_active:
-            self._mark_phase(meta.stamp_ns, PHASE_DEMONSTRATION, msg.take_name,
-                             f"take `{msg.take_name}` recording on shelf `{msg.shelf_id}`")
-        self._take_active = msg.take_active
-        self._text("shelf", meta.stamp_ns, "\n".join([
-            f"### shelf `{msg.shelf_id}` on `{msg.port}`: {link}", "",
-            f"- {msg.rate_hz:.1f} frames/s, {msg.frames_good} good, {msg.gaps} gaps, {msg.reconnects} reconnects",
-            f"- rejected: {msg.frames_bad_crc} bad CRC, {msg.frames_malformed} malformed, "
-            f"{msg.bytes_skipped} bytes skipped, {msg.rejected_samples} samples",
-            f"- outage {msg.outage_s:.2f} s; {take}",
-            f"- last error: {msg.last_error or '-'}"]))
-
-    def _demo(self, msg, meta: Meta) -> None:
-        names = list(msg.joint_names)
-        self._note_joints(names)
-        if msg.samples:
-            t = np.array([s.t_s for s in msg.samples], dtype=float)
-            q = np.degrees(np.array([list(s.positions_rad) for s in msg.samples], dtype=float))
-            # On wall_time as it happened: the take ended when it was announced.
-            wall = np.asarray(meta.stamp_ns - np.round((t[-1] - t) * 1e9).astype(np.int64), dtype="datetime64[ns]")
-            for j, name in enumerate(names):
-                entity = f"/plots/demo/{bp.part(msg.name or 'take')}/{bp.part(name)}"
-                rr.log(entity, rr.SeriesLines(names=[name]), static=True)
-                rr.send_columns(entity, indexes=[rr.TimeColumn("demo_time", duration=t),
-                                                 rr.TimeColumn("wall_time", timestamp=wall)],
-                                columns=rr.Scalars.columns(scalars=q[:, j]))
-        duration = msg.samples[-1].t_s - msg.samples[0].t_s if msg.samples else 0.0
-        self._event(meta.stamp_ns, f"demonstration take {msg.name!r} captured: {len(msg.samples)} samples, "
-                                   f"{duration:.2f} s, from {msg.source or '?'}, saved to {msg.path or '-'}")
-
-    # ---- twin ---------------------------------------------------------------------------
-    def _twin_joints(self, msg, meta: Meta) -> None:
-        self._joints(msg, "twin", meta.stamp_ns, sim=True)
-
-    def _twin_tf(self, msg, meta: Meta) -> None:
-        poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for tf in msg.transforms:
-            pos = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
-            quat = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
-            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))) or np.linalg.norm(quat) == 0:
-                raise ValueError(f"transform of {tf.child_frame_id!r} is not finite")
-            quat = quat / np.linalg.norm(quat)
-            parent = tf.parent_frame_id
-            if parent and parent != "world" and parent in poses:
-                # Chained frames: compose into the world frame, the viewer draws every body flat.
-                ppos, pquat = poses[parent]
-                r = Rotation.from_quat(pquat)
-                pos, quat = ppos + r.apply(pos), (r * Rotation.from_quat(quat)).as_quat()
-            poses[tf.child_frame_id] = (pos, quat)
-        self._tf_layer.pending = (meta.stamp_ns, self.sim_time_s, poses)
-        if meta.stamp_ns - self._tf_layer.last_drawn_ns >= self.pose_period_ns:
-            self._draw_pending_tf()
-
-    def _twin_scene(self, msg, meta: Meta) -> None:
-        # The sim repeats its scene every few seconds for late joiners, freshly stamped: draw it once.
-        bare = type(msg)()
-        bare.CopyFrom(msg)
-        for ent in bare.entities:
-            ent.ClearField("timestamp")
-        digest = bare.SerializeToString(deterministic=True)
-        if digest == self._scene_digest:
-            return
-        self._scene_digest = digest
-        # Replaces the previous scene, or the drawing from --model made before the first scene.
-        self._twin_geom_paths = log_geoms(bp.TWIN, from_scene_update(msg), replaces=self._twin_geom_paths)
-
-    def _twin_task(self, msg, meta: Meta) -> None:
-        self.sim_time_s = msg.sim_time_s
-        wall, sim = meta.stamp_ns, msg.sim_time_s
-        # One series per twin: the mirror, the plan check and the watch are separate MuJoCo worlds
-        # whose wheels stand at different angles at the same moment.
-        source = msg.mode or "twin"
-        rgb = bp.TWIN_SOURCES.get(source, bp.color("twin"))
-        series = ((bp.task_series(bp.WHEEL, source), (f"wheel ({source})",), [rgb], [math.degrees(msg.wheel_rad)]),
-                  (bp.task_series(bp.PALMS, source), (f"l_l ({source})", f"l_r ({source})"),
-                   [rgb, [int(c * 0.6) for c in rgb]], [msg.palm_dist_left_m, msg.palm_dist_right_m]))
-        last = self._task_last_ns.get(source)
-        for entity, names, colors, values in series:
-            if last is not None and wall - last > TASK_GAP_NS:
-                # This twin was silent (the mirror pauses while the drives play): a NaN row ends its
-                # line there, so the plot draws no straight line through time it has no data for.
-                self.series.add(entity, names, last + 1, [math.nan] * len(values), sim, colors=colors)
-            self.series.add(entity, names, wall, values, sim, colors=colors)
-        self._task_last_ns[source] = wall
-        self.series.add(bp.task_series(bp.WHEEL, "target"), ("target",), wall,
-                        [math.degrees(msg.wheel_target_rad)], sim, colors=[bp.color("target")])
-        if msg.fingertip_x or msg.fingertip_y or msg.target_x or msg.target_y:
-            if not self._fingertip:
-                self._fingertip = True
-                self._send_blueprint()
-            self.series.add(bp.FINGERTIP, ("x", "y", "target x", "target y"), wall,
-                            [msg.fingertip_x, msg.fingertip_y, msg.target_x, msg.target_y], sim)
-            # exp1's arm moves in the z = 0 plane of the world: show C and T_i in the 3D view too.
-            self._at(wall, sim=True)
-            rr.log(bp.TASK_POINTS, rr.Points3D([[msg.fingertip_x, msg.fingertip_y, 0.0], [msg.target_x, msg.target_y, 0.0]],
-                                               colors=[[255, 80, 80], [40, 200, 40]], radii=[0.008, 0.012],
-                                               labels=["C", f"T{msg.track_point}"]))
-        for term, value in sorted(msg.reward_terms.items()):
-            self.series.add(bp.reward_series("twin", term), (term,), wall, [value], sim)
-        if wall - self._twin_status_ns >= 500_000_000 or msg.mode != self._twin_mode:
-            self._twin_status_ns, self._twin_mode = wall, msg.mode
-            plan = (f"- plan `{msg.plan_name}`: {msg.plan_points} points played, {msg.clamped_points} clamped, "
-                    f"worst l_l + l_r {msg.max_palm_dist_m:.4f} m, final wheel error "
-                    f"{math.degrees(msg.wheel_final_error_rad):.2f} deg") if msg.plan_name else "- no plan"
-            self._text("twin", wall, "\n".join([
-                f"### twin `{msg.task}`: {twin_doing(msg)}", "",
-                f"- mode **{msg.mode or '-'}**, episode {msg.episode} step {msg.step}, sim time {msg.sim_time_s:.3f} s",
-                f"- wheel {math.degrees(msg.wheel_rad):.2f} deg (target {math.degrees(msg.wheel_target_rad):.2f}), "
-                f"l_l {msg.palm_dist_left_m:.4f} m, l_r {msg.palm_dist_right_m:.4f} m", plan,
-                "- reward terms: " + (", ".join(f"{k} {v:.4f}" for k, v in sorted(msg.reward_terms.items())) or "-")]))
-
-    # ---- learner ------------------------------------------------------------------------
-    def _learner_step(self, msg, meta: Meta) -> None:
-        origin = f"learner/a{msg.agent}"
-        wall = meta.stamp_ns
-        who = bp.agent_label(msg.variant, msg.seed if msg.HasField("seed") else None, msg.agent)
-        if msg.run not in self._training_runs:
-            self._training_runs.add(msg.run)
-            self._mark_phase(wall, PHASE_TRAINING, msg.run, f"{msg.run or 'a run'} trains ({who} first)")
-        self.series.add(bp.reward_series(origin, "R"), (f"R {who}",), wall, [msg.reward])
-        for term, value in sorted(msg.reward_terms.items()):
-            self.series.add(bp.reward_series(origin, term), (f"{term} {who}",), wall, [value])
-        self.series.add(f"{bp.LEARNER_LOSS}/a{msg.agent}", (f"critic {who}", f"actor {who}"), wall,
-                        [msg.critic_loss, msg.actor_loss])
-
-    def _learner_episode(self, msg, meta: Meta) -> None:
-        wall = meta.stamp_ns
-        self._at(wall)
-        rr.set_time("episode", sequence=int(msg.episode))
-        entity = f"{bp.EPISODE_RETURN}/a{msg.agent}"
-        who = bp.agent_label(msg.variant, msg.seed if msg.HasField("seed") else None, msg.agent)
-        if entity not in self._returns_named:
-            self._returns_named.add(entity)
-            rr.log(entity, rr.SeriesLines(names=[who]), static=True)
-        rr.log(entity, rr.Scalars([msg.episode_return]))
-        self._event(wall, f"{msg.run or 'run'} {who} episode {msg.episode}: return "
-                          f"{msg.episode_return:.3f}, {msg.steps} steps, final wheel {msg.final_wheel_deg:.1f} deg, "
-                          f"palm distance {msg.final_palm_dist_m:.4f} m")
-
-    def _plan(self, msg, meta: Meta) -> None:
-        names = list(msg.joint_names)
-        if msg.points:
-            t = np.array([p.t_s for p in msg.points], dtype=float)
-            q = np.degrees(np.array([list(p.positions_rad) for p in msg.points], dtype=float))
-            if q.shape[1] != len(names):
-                raise ValueError(f"plan {msg.name!r}: {q.shape[1]} positions for {len(names)} joints")
-            for j, name in enumerate(names):
-                entity = f"{bp.PLAN_CANDIDATE}/{bp.part(name)}"
-                rr.log(entity, rr.SeriesLines(names=[f"{name} candidate"], colors=[bp.color("command")]), static=True)
-                rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
-                                columns=rr.Scalars.columns(scalars=q[:, j]))
-            self._plans[msg.name] = (t, names, q)
-            while len(self._plans) > 8:
-                self._plans.pop(next(iter(self._plans)))
-        self._mark_phase(meta.stamp_ns, PHASE_VERIFICATION, msg.name, f"plan `{msg.name}` goes to the twin")
-        self._event(meta.stamp_ns, f"plan {msg.name!r} from {msg.source or '?'}: {len(msg.points)} points over "
-                                   f"{(msg.points[-1].t_s if msg.points else 0):.2f} s for {', '.join(names)}")
-
-    def _verdict(self, msg, meta: Meta) -> None:
-        """The twin's verdict: its panel, an event, and the path it verified on plan_time, beside
-        the candidate and (from the drives' feedback once it plays) the executed one."""
-        self._verdicts[msg.plan_sha256] = msg
-        v = msg.verified
-        if v.points:
-            t = np.array([p.t_s for p in v.points], dtype=float)
-            q = np.degrees(np.array([list(p.positions_rad) for p in v.points], dtype=float))
-            for j, name in enumerate(v.joint_names):
-                entity = f"{bp.PLAN_VERIFIED}/{bp.part(name)}"
-                rr.log(entity, rr.SeriesLines(names=[f"{name} verified (twin)"], widths=[2.0],
-                                              colors=[bp.TWIN_SOURCES["verified"]]), static=True)
-                rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
-                                columns=rr.Scalars.columns(scalars=q[:, j]))
-        head = (f"### plan `{msg.plan_name}`: **{'APPROVED' if msg.approved else 'REJECTED'}** by the twin\n\n"
-                f"- digest `{msg.plan_sha256[:16]}`, {msg.plan_duration_s:.1f} s verified in "
-                f"{msg.verify_s * 1000:.0f} ms against robot `{msg.robot}`, task `{msg.task}`\n"
-                f"- final wheel {math.degrees(msg.final_wheel_rad):.2f} deg (target "
-                f"{math.degrees(msg.wheel_target_rad):g}), worst l_l + l_r {msg.max_palm_dist_m * 1000:.1f} mm\n\n"
-                "| check | result |\n|---|---|\n")
-        rows = [f"| {c.check} | {'ok' if c.passed else '**' + '; '.join(c.reasons) + '**'} |" for c in msg.checks]
-        self._text("gate", meta.stamp_ns, head + "\n".join(rows))
-        self._event(meta.stamp_ns, f"twin {'approved' if msg.approved else 'REJECTED'} plan {msg.plan_name!r}"
-                                   + ("" if msg.approved else ": " + "; ".join(msg.reasons)),
-                    "INFO" if msg.approved else "WARN")
-
-    def _twin_watch(self, msg, meta: Meta) -> None:
-        wall = msg.feedback_unix_ns or meta.stamp_ns
-        if msg.divergence_rad:
-            self.series.add(bp.WATCH_DIVERGENCE, ("largest", "tolerance"), wall,
-                            [math.degrees(max(msg.divergence_rad)), math.degrees(msg.tolerance_rad)])
-        if msg.state == "diverged":
-            self._event(wall, msg.reason, "ERROR")
-
-    def _twin_gate(self, msg, meta: Meta) -> None:
-        """Mirror mode's gate: an event each time it closes or opens."""
-        if msg.open != self._mirror_gate_open:
-            self._mirror_gate_open = msg.open
-            self._event(meta.stamp_ns, "mirror: poses pass the twin again" if msg.open else
-                        f"mirror: the twin holds the drives: {msg.reason}", "INFO" if msg.open else "WARN")
-
-    # ---- actuator -----------------------------------------------------------------------
-    def _executed(self, names, positions, stamp_ns: int) -> None:
-        """While a plan plays: the drives' actual positions on plan_time too, beside what was verified."""
-        if self._playing is None:
-            return
-        t = (stamp_ns - self._playing) / 1e9
-        for name, q in zip(names, positions):
-            entity = f"{bp.PLAN_EXECUTED}/{bp.part(name)}"
-            if entity not in self._executed_named:
-                self._executed_named.add(entity)
-                rr.log(entity, rr.SeriesLines(names=[f"{name} executed"], colors=[bp.color("actual")]), static=True)
-            rr.set_time("plan_time", duration=t)
-            rr.log(entity, rr.Scalars(math.degrees(q)))
-
-    def _plan_on_wall_time(self, name: str, start_ns: int) -> None:
-        """The candidate on wall_time too, from the moment the drives begin it: beside what they did
-        at that moment (the executed path and the joint plots), on the default timeline."""
-        if name not in self._plans:
-            return
-        t, names, q = self._plans[name]
-        wall = np.asarray(start_ns + np.round(t * 1e9).astype(np.int64), dtype="datetime64[ns]")
-        for j, joint in enumerate(names):
-            rr.send_columns(f"{bp.PLAN_CANDIDATE}/{bp.part(joint)}", indexes=[rr.TimeColumn("wall_time", timestamp=wall)],
-                            columns=rr.Scalars.columns(scalars=q[:, j]))
-
-    def _actuator_command(self, msg, meta: Meta) -> None:
-        names, positions = self._joints(msg, "command", meta.stamp_ns)
-        self._pose_layer("command", meta.stamp_ns, names, positions)
-
-    def _actuator_feedback(self, msg, meta: Meta) -> None:
-        names, positions = self._joints(msg, "actual", meta.stamp_ns)
-        self._pose_layer("actual", meta.stamp_ns, names, positions)
-        if self._playing is not None and self._executed_every.due(meta.stamp_ns):
-            self._at(meta.stamp_ns)
-            self._executed(names, positions, meta.stamp_ns)
-
-    def _actuator_status(self, msg, meta: Meta) -> None:
-        wall = meta.stamp_ns
-        if msg.mode == "plan" and self._playing is None:
-            self._playing = wall          # plan_time 0 of the executed path: the plan proper, after the ramp
-            self._mark_phase(wall, PHASE_PLAYBACK, msg.plan, f"the drives play plan `{msg.plan}`")
-            self._plan_on_wall_time(msg.plan, wall)
-        elif msg.mode != "plan":
-            self._playing = None
-        self.series.add(bp.ACTUATOR_LATENESS, ("median", "p99"), wall, [msg.lateness_median_us, msg.lateness_p99_us])
-        self.series.add(bp.ACTUATOR_MISSES, ("late cycles", "deadline misses"), wall,
-                        [float(msg.late_cycles), float(msg.deadline_misses)])
-        self.series.add(bp.TRACKING_ERROR, ("max",), wall, [math.degrees(msg.tracking_error_max_rad)])
-        rows = ["| node | joint | state | fault | position (deg) | following error (deg) |",
-                "|---|---|---|---|---|---|"]
-        for d in msg.drives:
-            fault = f"**0x{d.error_code:04X}** {d.error_text}" if d.fault else "-"
-            rows.append(f"| {d.node_id} | {d.joint} | {d.state} | {fault} "
-                        f"| {math.degrees(d.position_rad):.2f} | {math.degrees(d.following_error_rad):.3f} |")
-        estop = " **E-STOP ENGAGED**" if msg.estop else ""
-        self._text("actuator", wall, "\n".join([
-            f"### drives on `{msg.interface}`: mode **{msg.mode}**{estop}" + (f" ({msg.reason})" if msg.reason else ""), "",
-            f"- {msg.cycles} cycles of {1e3 * msg.sync_period_s:g} ms, {msg.late_cycles} late (>1 ms), "
-            f"**{msg.deadline_misses} deadline misses**, lateness median {msg.lateness_median_us:.0f} us, "
-            f"p99 {msg.lateness_p99_us:.0f} us, max {msg.lateness_max_us:.0f} us",
-            f"- plan `{msg.plan or '-'}`: {msg.plans_done} done, {msg.plans_rejected} rejected "
-            f"({msg.last_rejection or '-'}); plan to first set-point {msg.plan_to_first_setpoint_ms:.1f} ms",
-            f"- set-points clamped {msg.setpoints_clamped}, mirror samples rejected {msg.samples_rejected}, "
-            f"watchdog holds {msg.watchdog_holds}; max tracking error {math.degrees(msg.tracking_error_max_rad):.3f} deg",
-            f"- CAN frames sent {msg.frames_sent}, received {msg.frames_received}", "",
-            *rows]))
-
-    def _estop(self, msg, meta: Meta) -> None:
-        if msg.engage:   # a release on this key is refused by the actuator, so it is none here either
-            self._event(meta.stamp_ns, f"E-STOP ENGAGED: {msg.reason}", "ERROR")
-
-    def _audit(self, msg, meta: Meta) -> None:
-        """Each new refusal once, as an event: who tried what, where (the counts are in the status)."""
-        for d in msg.denials:
-            k = (d.identity, d.action, d.key, d.via)
-            if k not in self._denials_seen:
-                self._denials_seen.add(k)
-                self._event(meta.stamp_ns, f"access control refused {d.identity!r}: {d.action} on {d.key} "
-                                           f"(via {d.via})", "WARN")
-        if msg.handshakes_refused > self._handshakes_seen:
-            self._handshakes_seen = msg.handshakes_refused
-            self._event(meta.stamp_ns, f"TLS handshake refused ({msg.handshakes_refused} so far): "
-                                       f"{msg.last_handshake_error}", "WARN")
-
-    def _estop_release(self, msg, meta: Meta) -> None:
-        self._event(meta.stamp_ns, f"e-stop released by an operator: {msg.reason}", "WARN")
-
-    def _can_frames(self, msg, meta: Meta) -> None:
-        rx = sum(1 for f in msg.frames if f.is_rx)
-        self.series.add(bp.CAN_FRAMES, ("tx", "rx"), meta.stamp_ns, [len(msg.frames) - rx, rx])
-
-    # ---- everyone -----------------------------------------------------------------------
-    def _log(self, msg, meta: Meta) -> None:
-        wall = msg.timestamp.ToNanoseconds() if msg.HasField("timestamp") else meta.stamp_ns
-        self._at(wall or meta.stamp_ns)
-        rr.log(f"/logs/{bp.part(msg.name or meta.key.rsplit('/', 1)[-1])}",
-               rr.TextLog(msg.message, level=_RERUN_LEVEL.get(int(msg.level), "INFO")))
-
-    def _service_status(self, msg, meta: Meta) -> None:
-        service = msg.service or meta.key.split("/")[1]
-        counters = "\n".join(f"- {k}: {v}" for k, v in sorted(msg.counters.items()))
-        self._text(bp.part(service), meta.stamp_ns, f"### {service}: {msg.state}\n\n{msg.message}\n\n{counters}")
-
-    def _run_summary(self, msg, meta: Meta) -> None:
-        rows = "\n".join(f"| {k} | {v} |" for k, v in sorted(msg.fields.items()))
-        self._text("run", meta.stamp_ns, f"### run summary\n\n| field | value |\n|---|---|\n{rows}")
-        self._event(meta.stamp_ns, "run finished: " + ", ".join(f"{k}={v}" for k, v in sorted(msg.fields.items())))
 
     # ---- the viewer's own status --------------------------------------------------------
     def counters(self) -> dict[str, int]:
@@ -789,4 +209,4 @@ class TwinRecording:
         rr.log(bp.KEY, rr.TextDocument(bp.key_markdown(), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def draw_status(self, wall_ns: int, extra: dict[str, object] | None = None) -> None:
-        self._text("viewer", wall_ns, self.status_markdown(extra))
+        self.canvas.text("viewer", wall_ns, self.status_markdown(extra))
