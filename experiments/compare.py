@@ -137,7 +137,7 @@ def demo_errors(files: dict[str, Path | None]) -> dict[str, float]:
     oracle = demo_variants.oracle()
     out = {}
     for name, path in files.items():
-        d = demo_format.load_csv(path) if path.suffix == ".csv" else demo_format.load(path)
+        d = demo_format.load_any(path)
         out[name] = demo_variants.demo_error_deg(d, oracle)
     return out
 

@@ -32,8 +32,7 @@ import torch
 from learning.batched import Batch, Replay, StackedAdam, to_device, to_host
 
 from learning.ddpg import BatchedDDPG
-from twin.demo import Demo
-from twin.tsc import resolve_demo
+from twin.demo import Demo, resolve_demo
 
 def agent_demo_rng(seed: int) -> np.random.Generator:
     """A fifth stream of the agent, for its demo-memory draws: SeedSequence children are numbered,

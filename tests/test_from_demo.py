@@ -13,7 +13,7 @@ from learning.batched import AgentParams, Batch
 from learning.ddpg import BatchedDDPG
 from learning.from_demo import BatchedDDPGfD, DemoReplay, demo_transitions, joined, pretrain_bc
 from learning.train import Trainer, agent_specs, config_demo, make_env
-from twin.tsc import resolve_demo
+from twin.demo import resolve_demo
 
 torch.set_num_threads(1)
 

@@ -3,7 +3,9 @@
 A demonstration is a `tsc.Demonstration` protobuf (schemas/proto/tsc.proto) saved as
 `recordings/demos/<name>.demo.pb`. Shelf takes and generated demos (the exp1 B-spline arc)
 alike are written and read only through this module, and the TSC reward resamples it to
-the env's steps or track points. Angles are radians in robot joint convention.
+the env's steps or track points. Angles are radians in robot joint convention. A file is read
+by `load` (.demo.pb), `load_csv` (degrees) or `load_any` (either, by its suffix); `resolve_demo`
+gives an env its demonstration (a Demo or a file) restricted to the env's joints.
 """
 from __future__ import annotations
 
@@ -141,3 +143,20 @@ def save_csv(demo: Demo, path: Path | str, decimals: int = 4) -> Path:
     out += [",".join([f"{t:.4f}", *(f"{v:.{decimals}f}" for v in row)]) for t, row in zip(demo.t_s, deg)]
     path.write_text("\n".join(out) + "\n")
     return path
+
+
+# Either file, by its suffix.
+
+def load_any(path: Path | str) -> Demo:
+    """A .csv (load_csv, degrees) or any other file as a tsc.Demonstration (load)."""
+    path = Path(path)
+    return load_csv(path) if path.suffix == ".csv" else load(path)
+
+
+def resolve_demo(spec, joint_names: list[str]) -> Demo:
+    """A Demo from a Demo, a .demo.pb path or a .csv path (degrees), restricted to joint_names."""
+    d = spec if isinstance(spec, Demo) else load_any(spec)
+    try:
+        return d.select(list(joint_names))
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"demo {d.name!r} has joints {d.joint_names}, this env needs {list(joint_names)}") from e

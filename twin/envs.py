@@ -49,8 +49,9 @@ from gymnasium import spaces
 from twin import bhr, planar, rewards
 from twin.contract import StepInfo, make_info
 from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.demo import resolve_demo
 from twin.task import Task, load_task
-from twin.tsc import PotentialShaping, TSCReward, resolve_demo
+from twin.tsc import PotentialShaping, TSCReward
 
 # Gymnasium ids in the namespace "tsc" (env ids, not bus keys).
 GYM_NAMESPACE = "tsc"

@@ -23,12 +23,10 @@ not. It reports F as "F" in the reward terms.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
-from twin import demo as demo_format
 from twin.contract import step_info
 from twin.demo import Demo
 
@@ -59,19 +57,6 @@ def tsc_reward_batch(theta_rad: np.ndarray, demo_rad: np.ndarray, eta: np.ndarra
         total = total + p[:, j]
     mean = total / p.shape[1]
     return np.array([-lm * math.log(max(ep, m)) for lm, ep, m in zip(lam.tolist(), eps.tolist(), mean.tolist())])
-
-
-def resolve_demo(spec, joint_names: list[str]) -> Demo:
-    """A Demo from a Demo, a .demo.pb path or a .csv path (degrees), restricted to joint_names."""
-    if isinstance(spec, Demo):
-        d = spec
-    else:
-        p = Path(spec)
-        d = demo_format.load_csv(p) if p.suffix == ".csv" else demo_format.load(p)
-    try:
-        return d.select(list(joint_names))
-    except (KeyError, ValueError) as e:
-        raise ValueError(f"demo {d.name!r} has joints {d.joint_names}, this env needs {list(joint_names)}") from e
 
 
 class TSCReward(gym.Wrapper):
