@@ -62,7 +62,7 @@ def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
     svc.wait_for_output("learner: plan published remote_take", timeout=SLOW)
     assert svc.proc.wait(timeout=60) == 0
     wait_until(lambda: plans, 10, "the plan on tsc/plan/candidate")
-    # 0.125 s apart, or stretched just enough to keep the drives' limits (services/learner: keep_drive_limits)
+    # 0.125 s apart, or stretched just enough to keep the drives' limits (learning/plan.py: keep_drive_limits)
     summary = json.loads((tmp_path / "runs" / "remote_take" / "summary.json").read_text())
     assert summary["plan_stretch"] >= 1.0
     assert len(plans[0].points) == 31 and plans[0].period_s == pytest.approx(0.125 * summary["plan_stretch"])

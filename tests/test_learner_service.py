@@ -79,7 +79,7 @@ def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path)
     plan = plans.wait(1)[0]
     assert svc.proc.wait(timeout=60) == 0        # --once
     assert list(plan.joint_names) == list(BHR_JOINTS)
-    # 0.125 s apart, or stretched just enough to keep the drives' limits (keep_drive_limits)
+    # 0.125 s apart, or stretched just enough to keep the drives' limits (learning/plan.py: keep_drive_limits)
     stretch = json.loads((runs / "take_7" / "summary.json").read_text())["plan_stretch"]
     assert stretch >= 1.0 and plan.period_s == pytest.approx(0.125 * stretch)
     assert len(plan.points) == 41                 # start pose + 40 steps

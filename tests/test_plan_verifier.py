@@ -370,7 +370,7 @@ def test_a_plan_too_fast_for_the_drives_is_stretched_until_they_keep_every_limit
     a plan is published): a path the drives can't follow at its tempo is played just slow enough that
     its set-points keep every velocity and acceleration limit, and the verifier then passes its
     drive_limits with nothing for the guard to do. A plan already within them keeps its times."""
-    from services.learner.__main__ import keep_drive_limits
+    from learning.plan import keep_drive_limits
     from twin.plan_check import validate_plan as rule
     from twin.trajectory import limit_ratios, resample
 
@@ -403,7 +403,7 @@ def test_the_learner_takes_an_actors_chatter_out_of_its_plan_and_keeps_its_ends(
     the task's 120 s, and the twin refused it). The learner's plan_message takes the zigzag out
     (twin.trajectory.smooth_chatter) and keeps the path, its start pose and its end pose, so the plan
     plays at the rollout's tempo and the twin approves it; --raw-plan's smooth=False keeps the zigzag."""
-    from services.learner.__main__ import keep_drive_limits, plan_message
+    from learning.plan import keep_drive_limits, plan_message
 
     verifier = PlanVerifier(CFG, TASK, BHRConfig())
     path = np.array([list(p.positions_rad) for p in demo_plan("calm", 25.0, 201).points])

@@ -39,13 +39,11 @@ from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from learning.config import LearnerConfig, add_config_args, config_from_args as learner_config
 from learning.from_demo import demo_transitions
+from learning.plan import best_agent, keep_drive_limits, plan_message, rollout_path
 from learning.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin.demo import Demo, load as load_demo
 from twin import robot_config
 from twin.paths import RECORDINGS_DIR
-from twin.plan_check import validate_plan
-from twin.robot import BHR_JOINTS
-from twin.trajectory import smooth_chatter, stretch_for_limits
 
 PLAN_DIR = RECORDINGS_DIR / "plans"
 RUN_DIR = RECORDINGS_DIR / "runs" / "learner"
@@ -66,41 +64,6 @@ def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "demo"
 
 
-def rollout_path(rollout: dict, start_rad: np.ndarray | None = None) -> np.ndarray:
-    """(points, joints) of a deterministic rollout: the start pose, where known, then the env's
-    joints after each step."""
-    joints = np.asarray(rollout["joints_rad"], dtype=float).reshape(-1, len(BHR_JOINTS))
-    return joints if start_rad is None else np.vstack([np.asarray(start_rad, dtype=float), joints])
-
-
-def plan_message(rollout: dict, name: str, source: str, period_s: float,
-                 start_rad: np.ndarray | None = None, smooth: bool = True) -> tsc.Trajectory:
-    """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step,
-    with the chatter taken out (twin.trajectory.smooth_chatter) unless `smooth` is False."""
-    traj = tsc.Trajectory(name=name, source=source, joint_names=list(BHR_JOINTS), period_s=period_s)
-    joints = rollout_path(rollout, start_rad)
-    if smooth:
-        joints = smooth_chatter(joints)
-    offset = 0 if start_rad is not None else 1
-    for k, q in enumerate(joints):
-        traj.points.add(t_s=(k + offset) * period_s, positions_rad=q.tolist())
-    return traj
-
-
-def keep_drive_limits(traj: tsc.Trajectory, robot: robot_config.RobotConfig) -> float:
-    """Stretches the plan's times (and period) in place by the least factor >= 1 for which the
-    drives' set-points keep their limits; returns the factor. The path is the policy's; only its
-    tempo changes, so a twin that approves the path approves it played this much slower."""
-    plan = validate_plan(traj, robot.joint_names)
-    base = np.zeros(len(robot.joint_names))
-    k = stretch_for_limits(plan, base, robot.cycle_s, robot.vmax, robot.amax)
-    if k != 1.0:
-        for p in traj.points:
-            p.t_s *= k
-        traj.period_s *= k
-    return k
-
-
 def save_plan(traj: tsc.Trajectory, plan_dir: Path) -> Path:
     plan_dir.mkdir(parents=True, exist_ok=True)
     path = plan_dir / f"{safe_name(traj.name)}{PLAN_SUFFIX}"
@@ -109,11 +72,6 @@ def save_plan(traj: tsc.Trajectory, plan_dir: Path) -> Path:
     tmp.write_bytes(traj.SerializeToString())
     tmp.replace(path)
     return path
-
-
-def best_agent(rollouts: list[dict]) -> int:
-    """The plan is the actor whose noise-free rollout earned the most (first on ties)."""
-    return int(np.argmax([r["return"] for r in rollouts]))
 
 
 def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig, demo: Demo, demo_path: Path,
