@@ -30,7 +30,6 @@ import numpy as np
 import torch
 
 from learning.batched import Batch, Replay, StackedAdam, to_device, to_host
-
 from learning.ddpg import BatchedDDPG
 from twin.demo import Demo, resolve_demo
 

@@ -366,3 +366,36 @@ def test_the_conductor_ends_only_once_the_recorder_and_the_viewer_hold_its_summa
     assert seen.viewer.counters["run_summaries"] == 1
     assert "stopping anyway" not in capsys.readouterr().out
     assert viewer.stop() == 0 and rec.stop() == 0
+
+
+def test_the_conductor_hears_the_actuator_refuse_an_approved_plan(bus, zenoh_port):
+    """After the twin approves, the actuator may still refuse (a stale approval, another robot
+    config): the conductor reads that from the actuator's status, where a refusal counted since the
+    plan arrived names it, and ends the stage with the reason instead of waiting out the stream
+    timeout. An older refusal, or one naming another plan, is not this plan's."""
+    import threading
+
+    from schemas.gen import tsc_pb2 as tsc
+    from services.bus import Bus, make_config
+    from services.launch import conductor
+    seen, never = conductor.Seen(), threading.Event()
+    with Bus.open("launch", make_config(zenoh_port)) as me:
+        conductor.subscribe_all(me, seen)
+        status, plans = bus.publisher(topics.ACTUATOR_STATUS), bus.publisher(topics.PLAN_CANDIDATE)
+        wait_matched(status)
+        wait_matched(plans)
+        status.put(tsc.ActuatorStatus(plans_rejected=3, last_rejection="plan p: rejected by the twin: old news"))
+        seen.wait(lambda s: s.actuator is not None, 10, "the first status", never)
+        plan = tsc.Trajectory(name="p", joint_names=["a"])
+        plan.points.add(t_s=0.0, positions_rad=[0.0])
+        plans.put(plan)
+        seen.wait(lambda s: s.plan is not None, 10, "the plan", never)
+        assert seen.rejected_at_plan == 3 and not seen.actuator_refused
+        status.put(tsc.ActuatorStatus(plans_rejected=3, last_rejection="plan p: rejected by the twin: old news"))
+        status.put(tsc.ActuatorStatus(plans_rejected=4, last_rejection="plan p2: no verdict from the twin"))
+        seen.wait(lambda s: s.actuator.plans_rejected == 4, 10, "another plan's refusal", never)
+        assert not seen.actuator_refused
+        why = "plan p: the twin approved it for robot config 'bhr-old', this actuator drives 'bhr'"
+        status.put(tsc.ActuatorStatus(plans_rejected=5, last_rejection=why))
+        seen.wait(lambda s: s.actuator.plans_rejected == 5, 10, "the refusal", never)
+        assert seen.actuator_refused == why

@@ -46,6 +46,10 @@ class Seen:
     watch: tsc.TwinWatch | None = None
     actuator: tsc.ActuatorStatus | None = None
     actuator_done: tsc.ActuatorStatus | None = None
+    # The actuator's refusal of the plan (after the twin approved it: a stale approval, another robot
+    # config), from its status: refusals counted since the plan arrived whose text names it.
+    actuator_refused: str = ""
+    rejected_at_plan: int = 0
     recorder: tsc.ServiceStatus | None = None
     viewer: tsc.ServiceStatus | None = None
     can_frames: int = 0
@@ -77,7 +81,9 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
 
     bus.subscribe(topics.LEARNER_EPISODE, on_episode)
     bus.subscribe(topics.PLAN_CANDIDATE,
-                  lambda m, _: seen.update(plan=m, plan_sha256=plan_digest(m), plan_at=time.monotonic()))
+                  lambda m, _: seen.update(plan=m, plan_sha256=plan_digest(m), plan_at=time.monotonic(),
+                                           actuator_refused="",
+                                           rejected_at_plan=seen.actuator.plans_rejected if seen.actuator else 0))
 
     def on_verdict(m, _):
         if seen.plan is not None and m.plan_sha256 == seen.plan_sha256:
@@ -91,6 +97,9 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
         seen.update(actuator=m)
         if m.mode == "done" and seen.plan is not None and m.plan_sha256 == seen.plan_sha256:
             seen.update(actuator_done=m)
+        if (seen.plan is not None and m.plans_rejected > seen.rejected_at_plan
+                and m.last_rejection.startswith(f"plan {seen.plan.name}:")):
+            seen.update(actuator_refused=m.last_rejection)
 
     bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
     bus.subscribe(topics.RECORDER_STATUS, lambda m, _: seen.update(recorder=m))
@@ -241,11 +250,15 @@ def main(args: argparse.Namespace) -> int:
 
             def finished_or_stopped(s):
                 a = s.actuator
-                return s.actuator_done is not None or (
+                return s.actuator_done is not None or bool(s.actuator_refused) or (
                     a is not None and a.plan_sha256 == digest and a.mode in ("estop", "fault"))
 
             seen.wait(finished_or_stopped, args.stream_timeout,
                       f"the actuator to finish the plan ({topics.ACTUATOR_STATUS} mode done)", stop)
+            if seen.actuator_refused and seen.actuator_done is None:
+                summary["plan_gate"] = f"refused by the actuator: {seen.actuator_refused}"
+                raise StageFailed(f"the actuator refused plan {plan.name!r} the twin approved; no drive moved: "
+                                  f"{seen.actuator_refused}")
             if seen.actuator_done is None:
                 a = seen.actuator
                 summary["plan_gate"] = a.gate
