@@ -84,18 +84,22 @@ class BatchedAlgorithm(ABC):
 
     def per_row(self, per_agent: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
         """A per-agent value (N, ...) repeated for each of the k networks a (k*N, ...) stack holds."""
-        return torch.cat([per_agent] * (stack.shape[0] // self.n))
+        k = stack.shape[0] // self.n
+        return per_agent if k == 1 else torch.cat([per_agent] * k)
 
     @torch.no_grad()
     def soft_update(self, mask: torch.Tensor) -> None:
         """theta' <- tau theta + (1 - tau) theta' for the agents in the mask, every TARGETS pair."""
         w = self.tau * mask.view(-1, 1, 1)
+        stacked = {}                                  # w for each stack height, made once per update
         targets, online, weights = [], [], []
         for target, name in self.TARGETS:
             for t, p in zip(getattr(self, target), getattr(self, name)):
                 targets.append(t)
                 online.append(p.detach())
-                weights.append(self.per_row(w, p))
+                if p.shape[0] not in stacked:
+                    stacked[p.shape[0]] = self.per_row(w, p)
+                weights.append(stacked[p.shape[0]])
         torch._foreach_lerp_(targets, online, weights)
 
     def agent_actor(self, i: int) -> list[torch.Tensor]:
