@@ -30,6 +30,7 @@ PARALLEL_MODULES = {
     "test_deploy",               # what is not soak here reads a file; the namespace lab is in make soak
     "test_sim", "test_learner_service", "test_learner_remote",   # lock-step: waits, never times
     "test_docs",                 # reads markdown files, starts nothing
+    "test_teach",                # plays takes in MuJoCo, in process
 }
 
 
