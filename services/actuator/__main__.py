@@ -133,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
-                         "robot, with PREEMPT_RT and an isolated CPU (see README); default 0: normal priority")
+                         "robot, with PREEMPT_RT and an isolated CPU (see docs/services/actuator.md); default 0: normal priority")
     ap.add_argument("--drive-silence-ms", type=float, default=300.0, metavar="MS",
                     help="a drive with no TPDO for this long is lost: the drives stop (default %(default)s, a "
                          "CANopen heartbeat consumer's span). The emulated drives of --can virtual answer from "
