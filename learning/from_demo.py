@@ -31,7 +31,9 @@ import torch
 
 from learning.batched import Batch, Replay, StackedAdam, to_device, to_host
 from learning.ddpg import BatchedDDPG
-from twin.demo import Demo, resolve_demo
+from twin.demo import Demo
+from twin.envs import follow_demo
+
 
 def agent_demo_rng(seed: int) -> np.random.Generator:
     """A fifth stream of the agent, for its demo-memory draws: SeedSequence children are numbered,
@@ -56,30 +58,15 @@ class DemoTransitions:
 
 
 def demo_transitions(env: gym.Env, demo: Demo | str, seed: int = 0) -> DemoTransitions:
-    """Play `demo` through a BHR twin env as its own actions: at step t the increment from the angle
-    commanded so far to the demo's sample for that step (the sample TSC compares it with), clipped to
-    the action bound (eq. 7), so the env follows the demo as closely as its actions allow. One
-    episode, until the env ends it; the env's reward is whatever that env gives (the agent's own)."""
+    """`demo` played through a BHR twin env as its own actions (twin.envs.follow_demo), as
+    transitions: one episode, until the env ends it; the env's reward is whatever that env gives
+    (the agent's own)."""
     from twin.contract import step_info
-    base = env.unwrapped
-    if not hasattr(base, "theta_cmd") or not hasattr(base, "joint_names"):
-        raise TypeError(f"{type(base).__name__}: demo transitions need a BHR twin env (tsc/BHRSteer-v0), "
-                        f"whose actions are joint increments and which starts in the zero pose")
-    reference = resolve_demo(demo, base.joint_names).resample(base.steps)     # (steps, joints) rad
-    bound = float(env.action_space.high[0])
-    obs, _ = env.reset(seed=seed)
     rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next_obs", "done")}
     info: dict = {}
-    for t in range(len(reference)):
-        a = np.clip(reference[t] - base.theta_cmd, -bound, bound)
-        # at the float32 precision the replay stores and the actor computes in, as the Trainer plays its own
-        a = a.astype(np.float32).astype(np.float64)
-        nxt, r, term, trunc, info = env.step(a)
+    for obs, a, r, nxt, term, _, info in follow_demo(env, demo, seed):
         for k, v in (("obs", obs), ("act", a), ("rew", r), ("next_obs", nxt), ("done", float(term))):
             rows[k].append(np.ravel(v))
-        obs = nxt
-        if term or trunc:
-            break
     si = step_info(info)
     o, a, r, o2, d = (np.asarray(rows[k], dtype=np.float64) for k in rows)
     return DemoTransitions(o, a, r[:, 0], o2, d[:, 0], final_info={} if si is None else si.figures())

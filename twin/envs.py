@@ -311,6 +311,31 @@ def _tsc_wrap(env, cfg: TSCConfig) -> TSCReward:
                      section["error"], eps, cfg.alias)
 
 
+def follow_demo(env: gym.Env, demo, seed: int = 0):
+    """Play a demonstration through a BHR twin env as the env's own actions, one step at a time:
+    yields (obs, action, reward, next_obs, terminated, truncated, info) until the demo or the episode
+    ends. At step t the action is the increment from the angle commanded so far to the demo's sample
+    for that step (the sample TSC compares it with), clipped to the action bound (eq. 7), so the env
+    follows the demo as closely as its actions allow. The increments are rounded to float32, the
+    precision the learners' replay stores and their actors compute in, so a played demo is what a
+    learner could have played. Both the demo memory (learning/from_demo.py) and the task a take
+    teaches (twin/teach.py) come from this one playback."""
+    base = env.unwrapped
+    if not hasattr(base, "theta_cmd") or not hasattr(base, "joint_names"):
+        raise TypeError(f"{type(base).__name__}: following a demo needs a BHR twin env ({BHR_ID}), "
+                        f"whose actions are joint increments and which starts in the zero pose")
+    reference = resolve_demo(demo, base.joint_names).resample(base.steps)     # (steps, joints) rad
+    bound = float(env.action_space.high[0])
+    obs, _ = env.reset(seed=seed)
+    for t in range(len(reference)):
+        a = np.clip(reference[t] - base.theta_cmd, -bound, bound).astype(np.float32).astype(np.float64)
+        nxt, r, term, trunc, info = env.step(a)
+        yield obs, a, r, nxt, term, trunc, info
+        obs = nxt
+        if term or trunc:
+            return
+
+
 def default_demo(task: Task):
     """The task's own demonstration: a CSV/pb file, or (exp1) the seeded noisy B-spline."""
     spec = task.demo

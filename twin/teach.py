@@ -23,8 +23,6 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from twin.demo import Demo, resolve_demo
 from twin.plan_verifier import SUCCESS_DEFAULTS
 from twin.task import Task, load_task
@@ -49,7 +47,7 @@ class Outcome:
 
 def play(demo: Demo | str, template: str | Task = "steer_left_30") -> Outcome:
     """The take played through the template's BHR twin, from the zero pose."""
-    from twin.envs import BHRSteerEnv   # here: the envs import MuJoCo models, the task code need not
+    from twin.envs import BHRSteerEnv, follow_demo   # here: the envs import MuJoCo models, the task code need not
     env = BHRSteerEnv(template)
     reference = resolve_demo(demo, env.joint_names).resample(env.steps)     # (steps, joints) rad
     world = env.world
@@ -61,11 +59,9 @@ def play(demo: Demo | str, template: str | Task = "steer_left_30") -> Outcome:
             beyond.append(f"{name} at {low:.1f} deg (limit {lo:g})")
         if high > hi + LIMIT_SLACK_DEG:
             beyond.append(f"{name} at {high:.1f} deg (limit {hi:g})")
-    env.reset(seed=0)
-    for t in range(len(reference)):
-        env.step(np.clip(reference[t] - env.theta_cmd, -env.max_step, env.max_step))
+    steps = sum(1 for _ in follow_demo(env, demo))
     left, right = world.palm_distances()
-    return Outcome(math.degrees(world.wheel), (float(left), float(right)), tuple(beyond), len(reference))
+    return Outcome(math.degrees(world.wheel), (float(left), float(right)), tuple(beyond), steps)
 
 
 def task_from_demo(demo: Demo | str, template: str | Task = "steer_left_30", name: str | None = None) -> Task:
