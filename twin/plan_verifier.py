@@ -49,6 +49,11 @@ SUCCESS_DEFAULTS = {
     "palm_end_m": 0.03,       # each palm this close to its grip at the end
     "max_duration_s": 120.0,  # a plan longer than this is no plan of this task
 }
+
+
+def success_criteria(task: Task) -> dict:
+    """The criteria the gate holds a plan of `task` to: its "success" section over SUCCESS_DEFAULTS."""
+    return {**SUCCESS_DEFAULTS, **task.success}
 FOLLOW_WINDOW_S = 0.5         # the guard is played this long either side of a cycle over a limit
 FOLLOW_TOLERANCE_DEG = 1.0    # how far the drives, under their limits, may leave the plan they were sent
 MAX_POINT_GAP_S = 1.0         # points further apart leave the interpolation to guess what happens between
@@ -140,7 +145,7 @@ class PlanVerifier:
         self.robot, self.task, self.valid_for_s = robot, task, valid_for_s
         self.world = BHRWorld(world_config)
         self.contacts = ContactCheck(self.world.model)
-        self.success = {**SUCCESS_DEFAULTS, **task.success}
+        self.success = success_criteria(task)
         self.lo, self.hi, self.vmax, self.amax = robot.lo, robot.hi, robot.vmax, robot.amax
         self.follow_tolerance_rad = math.radians(FOLLOW_TOLERANCE_DEG)
         self.last_follow_error_rad = 0.0   # of the last verify: how far the drives would leave the plan

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 from twin.demo import Demo, resolve_demo
-from twin.plan_verifier import SUCCESS_DEFAULTS
+from twin.plan_verifier import success_criteria
 from twin.task import Task, load_task
 
 # A joint of the take this far past its limit is still the twin's to follow (the shelf's calibration
@@ -70,7 +70,7 @@ def task_from_demo(demo: Demo | str, template: str | Task = "steer_left_30", nam
     base = load_task(template)
     if base.world != "bhr":
         raise TakeRefused(f"template {base.name!r} is a {base.world!r} task: only BHR takes define a task yet")
-    success = {**SUCCESS_DEFAULTS, **base.success}
+    success = success_criteria(base)
     out = play(demo, base)
     label = demo.name if isinstance(demo, Demo) else str(demo)
     if out.beyond_limits:
