@@ -28,12 +28,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from learning.config import EXPLORATION, LearnerConfig, resolve_device
 from learning.algorithm import BatchedAlgorithm
+from learning.config import EXPLORATION, LearnerConfig, resolve_device
 from learning.batched import AgentParams, GaussianNoise, OUNoise, Replay, agent_streams
 from learning.ddpg import BatchedDDPG
 from learning.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
-                                        demo_transitions, pretrain_bc)
+                                demo_transitions, pretrain_bc)
 from learning.sac import BatchedSAC
 from learning.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from learning.config import (DeviceUnavailable, add_config_args, config_from_args, load_config,
-                                     resolve_device)
+                             resolve_device)
 from learning.batched import Batch
 from learning.train import Trainer, agent_specs, make_env
 
