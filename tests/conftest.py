@@ -41,6 +41,19 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.parallel)
 
 
+def straight_and_loaded(cfg, trainer, checkpoint):
+    """The resume tests' two runs: `trainer(cfg)` run straight through cfg.episodes, and a fresh
+    `trainer(cfg)` loaded from the checkpoint of a run one episode shorter, not yet run (the caller
+    runs it, after any check of the loaded state). Returns (straight, loaded)."""
+    straight = trainer(cfg)
+    straight.run()
+    trainer(cfg.replace(episodes=cfg.episodes - 1)).run(checkpoint=checkpoint)
+    loaded = trainer(cfg)
+    loaded.load(checkpoint)
+    assert (loaded.episode == cfg.episodes - 1).all(), loaded.episode
+    return straight, loaded
+
+
 def wait_until(predicate, timeout: float = 20.0, what: str = "condition", interval: float = 0.02):
     """Poll `predicate()` until it is truthy and return its value; fail naming `what` after `timeout` s.
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import straight_and_loaded
 from learning.algorithm import BatchedAlgorithm
 from learning.batched import AgentParams, GaussianNoise, OUNoise, Replay, agent_streams
 from learning.config import load_config
@@ -191,13 +192,7 @@ def test_trainer_resume_equals_a_straight_run(tmp_path, algo):
     def trainer(c):
         return Trainer(c, agent_specs(c), [make_env(c, True) for _ in c.seeds])
 
-    straight = trainer(cfg)
-    straight.run()
-    first = trainer(cfg.replace(episodes=2))
-    first.run(checkpoint=tmp_path / "run.pt")
-    resumed = trainer(cfg)
-    resumed.load(tmp_path / "run.pt")
-    assert resumed.episode.tolist() == [2, 2]
+    straight, resumed = straight_and_loaded(cfg, trainer, tmp_path / "run.pt")
     resumed.run()
     assert straight.updates.tolist() == [131, 131]
     a, b = trainer_state(straight), trainer_state(resumed)

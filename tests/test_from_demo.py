@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from bench.reference_ddpg import PlainDDPG
+from conftest import straight_and_loaded
 from learning.config import load_config
 from learning.batched import AgentParams, Batch
 from learning.ddpg import BatchedDDPG
@@ -139,12 +140,7 @@ def test_trainer_with_a_demo_memory_resumes_bit_for_bit(tmp_path, kind):
     def trainer(c):
         return Trainer(c, agent_specs(c, ("vanilla",)), [make_env(c, False) for _ in c.seeds])
 
-    straight = trainer(cfg)
-    straight.run()
-    first = trainer(cfg.replace(episodes=2))
-    first.run(checkpoint=tmp_path / "run.pt")
-    resumed = trainer(cfg)
-    resumed.load(tmp_path / "run.pt")
+    straight, resumed = straight_and_loaded(cfg, trainer, tmp_path / "run.pt")
     resumed.run()
     for a, b in zip(straight.agent.actor + straight.agent.critic, resumed.agent.actor + resumed.agent.critic):
         assert torch.equal(a, b)

@@ -9,6 +9,7 @@ import pytest
 import scipy.stats
 import torch
 
+from conftest import straight_and_loaded
 from learning.config import CONFIG_DIR, add_config_args, config_from_args, load_config
 from learning.batched import AgentParams, OUNoise, Replay, agent_streams
 from learning.ddpg import BatchedDDPG
@@ -312,13 +313,8 @@ def test_resume_on_the_twin_after_two_episodes_equals_three_straight(tmp_path):
     def trainer(c):
         return Trainer(c, agent_specs(c), [make_env(c, True) for _ in c.seeds])
 
-    straight = trainer(cfg)
-    straight.run()
-    first = trainer(cfg.replace(episodes=2))
-    first.run(checkpoint=tmp_path / "run.pt")
-    resumed = trainer(cfg)
-    resumed.load(tmp_path / "run.pt")
-    assert resumed.episode.tolist() == [2, 2] and len(resumed.records) == 4
+    straight, resumed = straight_and_loaded(cfg, trainer, tmp_path / "run.pt")
+    assert len(resumed.records) == 4
     resumed.run()
     assert straight.updates.tolist() == [71, 71]          # 90 steps, an update at each of steps 20..90
     a, b = _learning_state(straight), _learning_state(resumed)
