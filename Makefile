@@ -23,7 +23,7 @@ TLS ?=
 CERTS_DIR ?= recordings/certs
 TLS_DIR = $(if $(filter 1 yes on true,$(TLS)),$(CERTS_DIR),$(TLS))
 
-.PHONY: venv ray up mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare clean
+.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -50,6 +50,11 @@ schemas: venv
 up: venv
 	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" NO_TWIN="$(NO_TWIN)" HOSTS="$(HOSTS)" HOST="$(HOST)" \
 	  TLS_DIR="$(TLS_DIR)" FOXGLOVE="$(FOXGLOVE)" $(PY) -m services.launch up
+
+# A lab session: make up's first take and skill, then it stays up (tsc teach / tsc perform) until Ctrl-C.
+lab: venv
+	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" NO_TWIN="$(NO_TWIN)" HOSTS="$(HOSTS)" HOST="$(HOST)" \
+	  TLS_DIR="$(TLS_DIR)" FOXGLOVE="$(FOXGLOVE)" $(PY) -m services.launch lab
 
 mirror: venv
 	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" HOSTS="$(HOSTS)" HOST="$(HOST)" TLS_DIR="$(TLS_DIR)" \

@@ -106,6 +106,26 @@ class BatchedAlgorithm(ABC):
         """Agent i's actor out of the stack, as a stack of one (plans, checks)."""
         return [p[i:i + 1].detach().clone() for p in self.actor]
 
+    def agent_networks(self, i: int) -> dict[str, list[torch.Tensor]]:
+        """Agent i's networks (every NETWORKS stack, online and target), on the CPU: a stack of k
+        networks per agent keeps its k rows (j*N + i), so TD3's and SAC's twin critics come along."""
+        return {name: [p[i::self.n].detach().cpu().clone() for p in getattr(self, name)] for name in self.NETWORKS}
+
+    @torch.no_grad()
+    def start_all_from(self, nets: dict[str, list[torch.Tensor]]) -> None:
+        """Every agent starts from the same networks (agent_networks of a trained one): a warm start.
+        The optimisers, exploration and replay stay as they are: only where learning starts moves."""
+        for name in self.NETWORKS:
+            mine, theirs = getattr(self, name), nets.get(name)
+            if theirs is None or len(theirs) != len(mine):
+                raise ValueError(f"warm start: {name} has {len(mine)} tensors here, {0 if theirs is None else len(theirs)} given")
+            for dst, src in zip(mine, theirs):
+                k = dst.shape[0] // self.n
+                if src.shape[0] != k or src.shape[1:] != dst.shape[1:]:
+                    raise ValueError(f"warm start: {name} tensor {tuple(src.shape)} does not fit {tuple(dst.shape)} "
+                                     f"({self.n} agents)")
+                dst.copy_(src.to(dst.device).unsqueeze(1).expand(k, self.n, *src.shape[1:]).reshape(dst.shape))
+
     def state_dict(self) -> dict:
         s = {name: [p.detach() for p in getattr(self, name)] for name in self.NETWORKS}
         s.update({name: getattr(self, name).state_dict() for name in self.OPTIMISERS})

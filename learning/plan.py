@@ -57,3 +57,55 @@ def keep_drive_limits(traj: tsc.Trajectory, robot: robot_config.RobotConfig) -> 
 def best_agent(rollouts: list[dict]) -> int:
     """The plan is the actor whose noise-free rollout earned the most (first on ties)."""
     return int(np.argmax([r["return"] for r in rollouts]))
+
+
+class GateCheck:
+    """The acceptance test training stops on (issue #29, point 5): each agent's noise-free rollout,
+    made into the plan the service would publish (smoothed, stretched to the drives' limits), through
+    the twin's own gate (twin.plan_verifier.PlanVerifier: limits, drives, contacts, the task's success
+    criteria). Called by Trainer.run(accept=...): agents mask -> passed mask. The rollouts and verdicts
+    of the last call are kept, so the plan of a passing agent is at hand without another rollout.
+
+    `envs` are the check's own, one per agent (the training envs are in the middle of episodes)."""
+
+    def __init__(self, trainer, envs: list, verifier, robot: robot_config.RobotConfig, name: str = "check",
+                 skill: tsc.SkillRef | None = None, smooth: bool = True):
+        self.trainer, self.envs, self.verifier, self.robot = trainer, envs, verifier, robot
+        self.name, self.skill, self.smooth = name, skill, smooth
+        env = envs[0].unwrapped
+        self.period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
+        start = getattr(env, "start_joints_rad", None)
+        self.start = None if start is None else np.asarray(start)
+        self.rollouts: list[dict] = []
+        self.plans: dict[int, tsc.Trajectory] = {}
+        self.verdicts: dict[int, tsc.PlanVerdict] = {}
+        self.checks = 0
+        self.check_s = 0.0
+
+    def plan_of(self, rollout: dict, agent: int) -> tsc.Trajectory:
+        traj = plan_message(rollout, self.name, f"{self.name}:seed{self.trainer.specs[agent].seed}",
+                            self.period, self.start, smooth=self.smooth)
+        if self.skill is not None:
+            traj.skill.CopyFrom(self.skill)
+        keep_drive_limits(traj, self.robot)
+        return traj
+
+    def __call__(self, agents: np.ndarray) -> np.ndarray:
+        import time
+        t0 = time.perf_counter()
+        self.rollouts = self.trainer.evaluate(envs=self.envs, agents=agents)
+        passed = np.zeros(len(agents), dtype=bool)
+        self.plans, self.verdicts = {}, {}
+        for i in np.flatnonzero(agents):
+            traj = self.plan_of(self.rollouts[i], int(i))
+            v = self.verifier.verify(traj).verdict
+            self.plans[int(i)], self.verdicts[int(i)] = traj, v
+            passed[i] = v.approved
+        self.checks += 1
+        self.check_s += time.perf_counter() - t0
+        return passed
+
+    def best_passing(self) -> int | None:
+        """Of the agents that passed at the last check, the one whose rollout earned the most."""
+        ok = [i for i, v in self.verdicts.items() if v.approved]
+        return max(ok, key=lambda i: self.rollouts[i]["return"]) if ok else None

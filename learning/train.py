@@ -350,13 +350,46 @@ class Trainer:
         if self.demos is not None and s.get("demos"):
             self.demos.load_state_dict(s["demos"])
 
+    # ---- a trained policy, kept and started from (the skill library) ------------------------
+    def save_policy(self, path: Path | str, agent: int) -> None:
+        """Agent `agent`'s networks alone, the file a skill keeps (policy.pt) and a warm start reads."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {"algo": self.cfg.algo, "obs_dim": self.replay.obs.shape[2], "act_dim": self.replay.act.shape[2],
+                 "seed": self.specs[agent].seed, "networks": self.agent.agent_networks(agent)}
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+    def warm_start(self, path: Path | str) -> None:
+        """Every agent starts from a kept policy (save_policy's file) instead of its seeded init;
+        ValueError when it was made by another algorithm or for other observations or actions."""
+        s = torch.load(Path(path), weights_only=False, map_location="cpu")
+        dims = (self.replay.obs.shape[2], self.replay.act.shape[2])
+        if s.get("algo") != self.cfg.algo or (s.get("obs_dim"), s.get("act_dim")) != dims:
+            raise ValueError(f"{path}: a {s.get('algo')} policy for {s.get('obs_dim')} observations and "
+                             f"{s.get('act_dim')} actions, not {self.cfg.algo} for {dims[0]} and {dims[1]}")
+        self.agent.start_all_from(s["networks"])
+
     # ---- training ------------------------------------------------------------------------
     def run(self, progress: bool = False, checkpoint: Path | str | None = None,
             checkpoint_every_s: float = 60.0, should_stop: Callable[[], bool] | None = None,
-            max_steps: int = 0, progress_every_s: float = 10.0) -> list[EpisodeRecord]:
-        """Train until every agent has done cfg.episodes episodes (or max_steps env steps each)."""
+            max_steps: int = 0, progress_every_s: float = 10.0,
+            accept: Callable[[np.ndarray], np.ndarray] | None = None, accept_every_steps: int = 0,
+            accept_stops: str = "any") -> list[EpisodeRecord]:
+        """Train until every agent has done cfg.episodes episodes (or max_steps env steps each).
+
+        accept(agents) -> passed: every `accept_every_steps` env steps, which of the agents in the
+        mask pass the task's acceptance (learning.plan.GateCheck: a noise-free rollout through the
+        twin's own gate). The step count of each agent's first pass is kept in `passed_at_step`
+        (-1: never). accept_stops "any": training ends at the first pass (the service: one plan,
+        soonest); "each": an agent that passed stops, the rest go on (time to skill per seed)."""
         cfg, n = self.cfg, len(self.specs)
         active = self.episode < cfg.episodes
+        if accept_stops not in ("any", "each"):
+            raise ValueError(f"accept_stops must be 'any' or 'each', not {accept_stops!r}")
+        self.passed_at_step = np.full(n, -1, dtype=np.int64)
+        self.passed_at_s = np.full(n, np.nan)
         obs = np.zeros((n, self.replay.obs.shape[2]))
         ep_start = np.zeros(n)
         ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=np.int64)
@@ -466,6 +499,16 @@ class Trainer:
                 if bar is not None:
                     bar.episode(rec)
             self.wall_s = time.perf_counter() - t_run
+            if accept is not None and accept_every_steps and self.global_step % accept_every_steps == 0:
+                passed = np.asarray(accept(active.copy()), dtype=bool) & active
+                first = passed & (self.passed_at_step < 0)
+                self.passed_at_step[first] = self.total_steps[first]
+                self.passed_at_s[first] = time.perf_counter() - t_run
+                if passed.any():
+                    if accept_stops == "any":
+                        break
+                    active &= ~passed
+                    self.finished_wall_s[passed] = time.perf_counter() - t_run
             if bar is not None:
                 bar.tick()
             if checkpoint and time.perf_counter() - last_ckpt > checkpoint_every_s:
@@ -522,18 +565,33 @@ class Trainer:
         return self._step_thread
 
     # ---- the plan: deterministic rollouts ----------------------------------------------------
-    def evaluate(self, seed_offset: int = 10_000_000) -> list[dict]:
-        """One noise-free episode of every agent's actor; per step joints, task figures, rewards."""
+    def evaluate(self, seed_offset: int = 10_000_000, envs: list[gym.Env] | None = None,
+                 agents: np.ndarray | None = None) -> list[dict]:
+        """One noise-free episode of every agent's actor; per step joints, task figures, rewards.
+
+        envs: other envs than the training ones, one per agent (an evaluation in the middle of
+        training must not reset the episodes under way); agents: only these (the others' entries
+        are empty rollouts)."""
         n = len(self.specs)
-        obs = np.stack([np.ravel(self._reset(i, self.specs[i].seed + seed_offset)) for i in range(n)])
+        running = np.ones(n, dtype=bool) if agents is None else np.asarray(agents, dtype=bool).copy()
+        own = envs is None
+        envs = self.envs if own else envs
+        vec = self.vec if own else None
+
+        def reset(i: int) -> np.ndarray:
+            seed = self.specs[i].seed + seed_offset
+            return np.ravel((self._reset(i, seed) if own else envs[i].reset(seed=seed))[0])
+
+        obs = np.zeros((n, self.replay.obs.shape[2]))
+        for i in np.flatnonzero(running):
+            obs[i] = reset(i)
         out = [{"rewards": [], "actions": [], "joints_rad": [], "info": []} for _ in range(n)]
-        running = np.ones(n, dtype=bool)
         while running.any():
             action = self.agent.act(obs)
-            if self.vec is None:
-                steps = ((i, *self.envs[i].step(action[i])) for i in np.flatnonzero(running))
+            if vec is None:
+                steps = ((i, *envs[i].step(action[i])) for i in np.flatnonzero(running))
             else:
-                o_, r_, te_, tr_, infos = self.vec.step(action, running)
+                o_, r_, te_, tr_, infos = vec.step(action, running)
                 steps = ((i, o_[i], r_[i], te_[i], tr_[i], infos[i]) for i in np.flatnonzero(running))
             for i, o, r, te, tr, info in steps:
                 obs[i] = np.ravel(o)

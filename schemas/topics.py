@@ -60,6 +60,7 @@ FOXGLOVE_STATUS = "tsc/foxglove/status"
 SIM_RESET = "tsc/sim/reset"
 SIM_STEP = "tsc/sim/step"
 SHELF_TAKE = "tsc/shelf/take"
+SKILL_REQUEST = "tsc/skill/request"
 
 
 def demo_key(take: str) -> str:
@@ -117,7 +118,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic(TWIN_TASK, tsc.TwinTask, 8.0, True, "sim", "wheel angle, palm distances, fingertip, reward terms"),
     Topic(PLAN_VERDICT, tsc.PlanVerdict, None, True, "sim",
           "the twin's verdict on a candidate (by content digest): approved, or every reason it is not",
-          consumers=("actuator", "launch")),
+          consumers=("actuator", "launch", "learner")),
     Topic(TWIN_WATCH, tsc.TwinWatch, 50.0, True, "sim",
           "while the drives play: the twin's predicted positions against the drives' feedback",
           consumers=("launch",)),
@@ -195,7 +196,10 @@ SERVICES: tuple[Service, ...] = (
     Service(SIM_STEP, tsc.SimStepRequest, tsc.SimStepReply, "sim", "lock-step: one control step",
             clients=("learner",)),
     Service(SHELF_TAKE, tsc.TakeRequest, tsc.TakeReply, "shelf", "start/stop/status of a demonstration take",
-            clients=("launch", "shelf")),
+            clients=("launch", "shelf", "operator")),
+    Service(SKILL_REQUEST, tsc.SkillRequest, tsc.SkillReply, "learner",
+            "the skill library of a lab session: list, show, perform (one skill or a composed motion, "
+            "verified again by the twin), delete", clients=("operator",)),
 )
 
 

@@ -460,6 +460,27 @@ class Bus:
             raise RuntimeError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         raise TimeoutError(f"{key}: no reply within {timeout} s (is the {spec.server} service running?)")
 
+    def call_until(self, key: str, request: Message, timeout: float = 10.0) -> Message:
+        """`call`, retried until `timeout` s while nobody has answered.
+
+        Right after opening, the session may not have met the service yet: the get then returns at
+        once with no reply (TimeoutError). A service too busy to answer in time shows as zenoh's own
+        "Timeout" error reply; both are retried. Any other error reply is the service's: raised.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                return self.call(key, request, timeout=max(0.5, left))
+            except TimeoutError:
+                pass
+            except RuntimeError as e:
+                if not str(e).endswith(": Timeout"):
+                    raise
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"{key}: no reply within {timeout} s")
+            time.sleep(0.1)
+
     def querier(self, key: str, timeout: float = 5.0) -> "Querier":
         return Querier(self, key, timeout)
 

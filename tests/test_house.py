@@ -103,7 +103,7 @@ BUS_CALLS = {
     "subscribe": "consumes", "subscribe_raw": "consumes", "raw_drain": "consumes", "declare_subscriber": "consumes",
     "publisher": "produces", "publish": "produces", "declare_publisher": "produces", "put": "produces",
     "serve": "serves", "declare_queryable": "serves",
-    "call": "queries", "querier": "queries", "declare_querier": "queries", "get": "queries",
+    "call": "queries", "call_until": "queries", "querier": "queries", "declare_querier": "queries", "get": "queries",
     "watch_alive": "alive", "alive": "alive", "declare_token": "alive",
 }
 # services.bus's classes built directly (the replay's TypedPublisher): the key is the second argument.
@@ -450,6 +450,9 @@ def test_the_registry_says_what_the_code_does():
     other way round: the README's picture, the conductor's wait and the access control follow."""
     from schemas import topics
     uses = {name: service_uses(folder) for name, folder in service_folders().items()}
+    # The console's queries (tsc teach, perform, forget) are a person's: it joins as the operator for them.
+    uses["operator"] = uses.get("operator", []) + [u for u in uses["tsc"] if u.role == "queries"]
+    uses["tsc"] = [u for u in uses["tsc"] if u.role != "queries"]
     problems = registry_drift(uses, topics)
     assert not problems, ("schemas/topics.py and the services' code disagree (fix the registry, then "
                           "regenerate the docs' sections with `python -m schemas.topics`):\n" + "\n".join(problems))

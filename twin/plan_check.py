@@ -52,6 +52,11 @@ def plan_digest(traj: tsc.Trajectory) -> str:
     """Hex SHA-256 of what a plan makes the robot do: its name, joint names, and every time and
     position as IEEE-754 float64 (little-endian), in order. Not of the protobuf bytes, whose
     encoding is not canonical across implementations; `source`, `path` and `period_s` move nothing.
+
+    A plan that performs a skill (`skill` set) adds every field of it, after the points: the twin
+    verifies it against the skill's target, so the label is part of what it approved, and each
+    performance (its `request_id`) is a candidate of its own that needs a verdict of its own. A plan
+    without one hashes as it always did.
     """
     h = hashlib.sha256(b"tsc-plan-v1\0")
     for text in (traj.name, *traj.joint_names):
@@ -59,6 +64,11 @@ def plan_digest(traj: tsc.Trajectory) -> str:
     h.update(struct.pack("<Q", len(traj.points)))
     for p in traj.points:
         h.update(struct.pack(f"<Id{len(p.positions_rad)}d", len(p.positions_rad), p.t_s, *p.positions_rad))
+    if traj.HasField("skill"):
+        s = traj.skill
+        h.update(b"skill\0" + struct.pack("<dQ", s.wheel_target_deg, len(s.parts)))
+        for text in (s.name, s.origin, s.template, *s.parts, s.request_id):
+            h.update(text.encode() + b"\0")
     return h.hexdigest()
 
 

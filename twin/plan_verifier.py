@@ -25,6 +25,7 @@ plan's first point is the actuator's business: it is limited there, not checked 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ from twin.plan_check import PlanRejected, ValidPlan, plan_digest, validate_plan
 from twin.robot import BHR_JOINTS
 from twin.robot_config import RobotConfig
 from twin.setpoint_guard import SetpointGuard
-from twin.task import Task
+from twin.task import Task, TaskError, load_task
 from twin.trajectory import limit_ratios, resample
 
 # Defaults of a task's "success" section (twin/tasks/*.json may set each).
@@ -150,13 +151,40 @@ class PlanVerifier:
         self.follow_tolerance_rad = math.radians(FOLLOW_TOLERANCE_DEG)
         self.last_follow_error_rad = 0.0   # of the last verify: how far the drives would leave the plan
 
+    def task_of(self, traj: tsc.Trajectory) -> Task:
+        """The task a candidate is held to: the verifier's own, or, for a plan that performs a skill,
+        the skill's template task (shipped, so its criteria are this twin's, not the sender's) with
+        the skill's target. Raises TaskError for a skill that names no task this twin can check."""
+        if not traj.HasField("skill"):
+            return self.task
+        s = traj.skill
+        base = load_task(s.template) if s.template else self.task
+        if base.world != "bhr":
+            raise TaskError(f"skill {s.name!r}: template {base.name!r} is a {base.world!r} task, not BHR's")
+        limit = math.degrees(self.world.cfg.wheel_limit_rad) if hasattr(self.world.cfg, "wheel_limit_rad") else 90.0
+        if not math.isfinite(s.wheel_target_deg) or abs(s.wheel_target_deg) > limit:
+            raise TaskError(f"skill {s.name!r}: wheel target {s.wheel_target_deg} deg is not within +-{limit:g} deg")
+        return dataclasses.replace(base, name=s.name, target={**base.target, "wheel_deg": s.wheel_target_deg})
+
     def verify(self, traj: tsc.Trajectory) -> Verified:
         t0 = time.perf_counter()
         v = tsc.PlanVerdict(plan_name=traj.name, plan_sha256=plan_digest(traj), task=self.task.name,
-                            robot=self.robot.name, valid_for_s=self.valid_for_s,
-                            wheel_target_rad=math.radians(float(self.task.target["wheel_deg"])))
+                            robot=self.robot.name, valid_for_s=self.valid_for_s)
+        if traj.HasField("skill"):
+            v.skill.CopyFrom(traj.skill)
         path = np.zeros((0, len(BHR_JOINTS)))
         try:
+            task = self.task_of(traj)
+        except TaskError as e:
+            self._add(v, "task", [str(e)])
+            task = None
+        else:
+            v.task = task.name
+            v.wheel_target_rad = math.radians(float(task.target["wheel_deg"]))
+            self.success = success_criteria(task)
+        try:
+            if task is None:
+                raise PlanRejected("not checked: no task to hold it to")
             plan = validate_plan(traj, self.robot.joint_names)
         except PlanRejected as e:
             self._add(v, "structure", [str(e)])

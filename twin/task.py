@@ -53,32 +53,60 @@ class Task:
         raise TaskError(f"task {self.name!r}: demo file {rel} not found in {DEMO_CSV_DIR}")
 
 
+    def to_dict(self) -> dict:
+        """The task file's sections: `load_task` of its JSON gives this task again (less the path)."""
+        out = {"name": self.name, "doc": self.doc, "world": self.world, "target": self.target,
+               "reward": self.reward, "tsc": self.tsc, "episode": self.episode, "demo": self.demo}
+        if self.world_config:
+            out["world_config"] = self.world_config
+        if self.success:
+            out["success"] = self.success
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
 def available() -> list[str]:
     return sorted(p.stem for p in TASK_DIR.glob("*.json"))
 
 
 def load_task(task: str | Path | Task) -> Task:
+    """A Task from a shipped name, a task file's path, or the task's JSON itself (`Task.to_json`:
+    a task taught by a take travels that way to a sim on another host, which has no file of it)."""
     if isinstance(task, Task):
         return task
-    p = Path(task)
-    if not p.suffix:
-        p = TASK_DIR / f"{task}.json"
-    if not p.exists():
-        raise TaskError(f"unknown task {task!r}; shipped tasks: {', '.join(available())}")
-    try:
-        raw = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise TaskError(f"{p}: not valid JSON ({e})") from e
+    if isinstance(task, str) and task.lstrip().startswith("{"):
+        p = None
+        try:
+            raw = json.loads(task)
+        except json.JSONDecodeError as e:
+            raise TaskError(f"task JSON does not parse ({e})") from e
+        if not isinstance(raw, dict):
+            raise TaskError("task JSON must be an object of the task file's sections")
+    else:
+        p = Path(task)
+        if not p.suffix:
+            p = TASK_DIR / f"{task}.json"
+        if not p.exists():
+            raise TaskError(f"unknown task {task!r}; shipped tasks: {', '.join(available())}")
+        try:
+            raw = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise TaskError(f"{p}: not valid JSON ({e})") from e
+        if not isinstance(raw, dict):
+            raise TaskError(f"{p}: must hold one JSON object")
+    p_label = p or f"task {raw.get('name', '?')!r}"
     missing = [k for k in ("name", "world", "target", "reward", "tsc", "episode", "demo") if k not in raw]
     if missing:
-        raise TaskError(f"{p}: missing section(s) {', '.join(missing)}")
+        raise TaskError(f"{p_label}: missing section(s) {', '.join(missing)}")
     if raw["world"] not in WORLDS:
-        raise TaskError(f"{p}: world must be one of {WORLDS}, not {raw['world']!r}")
+        raise TaskError(f"{p_label}: world must be one of {WORLDS}, not {raw['world']!r}")
     tsc = raw["tsc"]
     if tsc.get("error") not in ("abs", "square"):
-        raise TaskError(f"{p}: tsc.error must be 'abs' (eq. 6b) or 'square' (eq. 6a)")
+        raise TaskError(f"{p_label}: tsc.error must be 'abs' (eq. 6b) or 'square' (eq. 6a)")
     if float(tsc.get("eps", 0)) <= 0:
-        raise TaskError(f"{p}: tsc.eps must be > 0 (it guards ln against a zero error)")
+        raise TaskError(f"{p_label}: tsc.eps must be > 0 (it guards ln against a zero error)")
     return Task(name=raw["name"], world=raw["world"], target=raw["target"], reward=raw["reward"], tsc=tsc,
                 episode=raw["episode"], demo=raw["demo"], world_config=raw.get("world_config", {}),
                 success=raw.get("success", {}), doc=raw.get("doc", ""), path=p)

@@ -362,20 +362,94 @@ class TrajectoryPoint(_message.Message):
     def __init__(self, t_s: _Optional[float] = ..., positions_rad: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Trajectory(_message.Message):
-    __slots__ = ("name", "source", "joint_names", "points", "period_s", "path")
+    __slots__ = ("name", "source", "joint_names", "points", "period_s", "path", "skill")
     NAME_FIELD_NUMBER: _ClassVar[int]
     SOURCE_FIELD_NUMBER: _ClassVar[int]
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     PERIOD_S_FIELD_NUMBER: _ClassVar[int]
     PATH_FIELD_NUMBER: _ClassVar[int]
+    SKILL_FIELD_NUMBER: _ClassVar[int]
     name: str
     source: str
     joint_names: _containers.RepeatedScalarFieldContainer[str]
     points: _containers.RepeatedCompositeFieldContainer[TrajectoryPoint]
     period_s: float
     path: str
-    def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., points: _Optional[_Iterable[_Union[TrajectoryPoint, _Mapping]]] = ..., period_s: _Optional[float] = ..., path: _Optional[str] = ...) -> None: ...
+    skill: SkillRef
+    def __init__(self, name: _Optional[str] = ..., source: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., points: _Optional[_Iterable[_Union[TrajectoryPoint, _Mapping]]] = ..., period_s: _Optional[float] = ..., path: _Optional[str] = ..., skill: _Optional[_Union[SkillRef, _Mapping]] = ...) -> None: ...
+
+class SkillRef(_message.Message):
+    __slots__ = ("name", "origin", "wheel_target_deg", "template", "parts", "request_id")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_TARGET_DEG_FIELD_NUMBER: _ClassVar[int]
+    TEMPLATE_FIELD_NUMBER: _ClassVar[int]
+    PARTS_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    origin: str
+    wheel_target_deg: float
+    template: str
+    parts: _containers.RepeatedScalarFieldContainer[str]
+    request_id: str
+    def __init__(self, name: _Optional[str] = ..., origin: _Optional[str] = ..., wheel_target_deg: _Optional[float] = ..., template: _Optional[str] = ..., parts: _Optional[_Iterable[str]] = ..., request_id: _Optional[str] = ...) -> None: ...
+
+class SkillRequest(_message.Message):
+    __slots__ = ("command", "names", "wait_s")
+    class Command(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        LIST: _ClassVar[SkillRequest.Command]
+        SHOW: _ClassVar[SkillRequest.Command]
+        PERFORM: _ClassVar[SkillRequest.Command]
+        DELETE: _ClassVar[SkillRequest.Command]
+    LIST: SkillRequest.Command
+    SHOW: SkillRequest.Command
+    PERFORM: SkillRequest.Command
+    DELETE: SkillRequest.Command
+    COMMAND_FIELD_NUMBER: _ClassVar[int]
+    NAMES_FIELD_NUMBER: _ClassVar[int]
+    WAIT_S_FIELD_NUMBER: _ClassVar[int]
+    command: SkillRequest.Command
+    names: _containers.RepeatedScalarFieldContainer[str]
+    wait_s: float
+    def __init__(self, command: _Optional[_Union[SkillRequest.Command, str]] = ..., names: _Optional[_Iterable[str]] = ..., wait_s: _Optional[float] = ...) -> None: ...
+
+class SkillInfo(_message.Message):
+    __slots__ = ("name", "origin", "wheel_target_deg", "approved", "verdict", "plan_sha256", "plan_duration_s", "time_to_skill_s", "folder")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_FIELD_NUMBER: _ClassVar[int]
+    WHEEL_TARGET_DEG_FIELD_NUMBER: _ClassVar[int]
+    APPROVED_FIELD_NUMBER: _ClassVar[int]
+    VERDICT_FIELD_NUMBER: _ClassVar[int]
+    PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
+    PLAN_DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    TIME_TO_SKILL_S_FIELD_NUMBER: _ClassVar[int]
+    FOLDER_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    origin: str
+    wheel_target_deg: float
+    approved: bool
+    verdict: str
+    plan_sha256: str
+    plan_duration_s: float
+    time_to_skill_s: float
+    folder: str
+    def __init__(self, name: _Optional[str] = ..., origin: _Optional[str] = ..., wheel_target_deg: _Optional[float] = ..., approved: _Optional[bool] = ..., verdict: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plan_duration_s: _Optional[float] = ..., time_to_skill_s: _Optional[float] = ..., folder: _Optional[str] = ...) -> None: ...
+
+class SkillReply(_message.Message):
+    __slots__ = ("ok", "message", "skills", "plan_sha256", "verdict")
+    OK_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    SKILLS_FIELD_NUMBER: _ClassVar[int]
+    PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
+    VERDICT_FIELD_NUMBER: _ClassVar[int]
+    ok: bool
+    message: str
+    skills: _containers.RepeatedCompositeFieldContainer[SkillInfo]
+    plan_sha256: str
+    verdict: PlanVerdict
+    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., skills: _Optional[_Iterable[_Union[SkillInfo, _Mapping]]] = ..., plan_sha256: _Optional[str] = ..., verdict: _Optional[_Union[PlanVerdict, _Mapping]] = ...) -> None: ...
 
 class PlanCheck(_message.Message):
     __slots__ = ("check", "passed", "reasons")
@@ -388,7 +462,7 @@ class PlanCheck(_message.Message):
     def __init__(self, check: _Optional[str] = ..., passed: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class PlanVerdict(_message.Message):
-    __slots__ = ("plan_name", "plan_sha256", "approved", "reasons", "checks", "issued_unix_ns", "valid_for_s", "verify_s", "plan_duration_s", "task", "robot", "final_wheel_rad", "wheel_target_rad", "max_palm_dist_m", "final_palm_dist_left_m", "final_palm_dist_right_m", "verified")
+    __slots__ = ("plan_name", "plan_sha256", "approved", "reasons", "checks", "issued_unix_ns", "valid_for_s", "verify_s", "plan_duration_s", "task", "robot", "final_wheel_rad", "wheel_target_rad", "max_palm_dist_m", "final_palm_dist_left_m", "final_palm_dist_right_m", "verified", "skill")
     PLAN_NAME_FIELD_NUMBER: _ClassVar[int]
     PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
     APPROVED_FIELD_NUMBER: _ClassVar[int]
@@ -406,6 +480,7 @@ class PlanVerdict(_message.Message):
     FINAL_PALM_DIST_LEFT_M_FIELD_NUMBER: _ClassVar[int]
     FINAL_PALM_DIST_RIGHT_M_FIELD_NUMBER: _ClassVar[int]
     VERIFIED_FIELD_NUMBER: _ClassVar[int]
+    SKILL_FIELD_NUMBER: _ClassVar[int]
     plan_name: str
     plan_sha256: str
     approved: bool
@@ -423,7 +498,8 @@ class PlanVerdict(_message.Message):
     final_palm_dist_left_m: float
     final_palm_dist_right_m: float
     verified: Trajectory
-    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., approved: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ..., checks: _Optional[_Iterable[_Union[PlanCheck, _Mapping]]] = ..., issued_unix_ns: _Optional[int] = ..., valid_for_s: _Optional[float] = ..., verify_s: _Optional[float] = ..., plan_duration_s: _Optional[float] = ..., task: _Optional[str] = ..., robot: _Optional[str] = ..., final_wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., max_palm_dist_m: _Optional[float] = ..., final_palm_dist_left_m: _Optional[float] = ..., final_palm_dist_right_m: _Optional[float] = ..., verified: _Optional[_Union[Trajectory, _Mapping]] = ...) -> None: ...
+    skill: SkillRef
+    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., approved: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ..., checks: _Optional[_Iterable[_Union[PlanCheck, _Mapping]]] = ..., issued_unix_ns: _Optional[int] = ..., valid_for_s: _Optional[float] = ..., verify_s: _Optional[float] = ..., plan_duration_s: _Optional[float] = ..., task: _Optional[str] = ..., robot: _Optional[str] = ..., final_wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., max_palm_dist_m: _Optional[float] = ..., final_palm_dist_left_m: _Optional[float] = ..., final_palm_dist_right_m: _Optional[float] = ..., verified: _Optional[_Union[Trajectory, _Mapping]] = ..., skill: _Optional[_Union[SkillRef, _Mapping]] = ...) -> None: ...
 
 class TwinWatch(_message.Message):
     __slots__ = ("plan_name", "plan_sha256", "state", "feedback_unix_ns", "predicted_rad", "actual_rad", "divergence_rad", "tolerance_rad", "max_divergence_rad", "reason", "samples")
@@ -486,7 +562,7 @@ class DriveStatus(_message.Message):
     def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ..., error_text: _Optional[str] = ..., following_error_max_rad: _Optional[float] = ...) -> None: ...
 
 class ActuatorStatus(_message.Message):
-    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms")
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms", "skill")
     INTERFACE_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DRIVES_FIELD_NUMBER: _ClassVar[int]
@@ -517,6 +593,7 @@ class ActuatorStatus(_message.Message):
     HOST_STALL_MAX_MS_FIELD_NUMBER: _ClassVar[int]
     DRIVE_WAITS_FIELD_NUMBER: _ClassVar[int]
     DRIVE_WAIT_MAX_MS_FIELD_NUMBER: _ClassVar[int]
+    SKILL_FIELD_NUMBER: _ClassVar[int]
     interface: str
     mode: str
     drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
@@ -547,7 +624,8 @@ class ActuatorStatus(_message.Message):
     host_stall_max_ms: float
     drive_waits: int
     drive_wait_max_ms: float
-    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ...) -> None: ...
+    skill: str
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ..., skill: _Optional[str] = ...) -> None: ...
 
 class EStop(_message.Message):
     __slots__ = ("engage", "reason")

@@ -264,20 +264,21 @@ class PlanPlayer:
 
     def __init__(self, cfg: RobotConfig):
         self.cfg = cfg
-        self._pending: tuple[ValidPlan, np.ndarray, int, str] | None = None
+        self._pending: tuple[ValidPlan, np.ndarray, int, str, str] | None = None
         self._ramp: np.ndarray | None = None
         self._points: np.ndarray | None = None
         self._k = 0                        # next row of whichever is playing
         self.name = ""
         self.digest = ""                   # plan_digest of the plan playing or last played
+        self.skill = ""                    # the skill it performs (its SkillRef's name; "" for none)
         self.first_pending_ns = 0          # arrival stamp of a plan not yet on CAN
         self.first_setpoint_ms = 0.0
         self.done = 0
         self.rejected = 0
         self.last_rejection = ""
 
-    def offer(self, valid: ValidPlan, points: np.ndarray, arrival_ns: int, digest: str = "") -> None:
-        self._pending = (valid, points, arrival_ns, digest)   # a newer plan replaces one not yet begun
+    def offer(self, valid: ValidPlan, points: np.ndarray, arrival_ns: int, digest: str = "", skill: str = "") -> None:
+        self._pending = (valid, points, arrival_ns, digest, skill)   # a newer plan replaces one not yet begun
 
     def drop_pending(self) -> None:
         self._pending = None
@@ -286,7 +287,7 @@ class PlanPlayer:
         """Start the plan waiting, if any (pre-empting the one playing); its name."""
         if self._pending is None:
             return None
-        valid, points, arrival, self.digest = self._pending
+        valid, points, arrival, self.digest, self.skill = self._pending
         self._pending = None
         self._ramp = plan_mod.ramp(pos, points[0], self.cfg)
         self._points, self._k = points, 0
@@ -550,7 +551,7 @@ class ActuatorCore:
             self.sink.say(logging.WARNING, f"actuator: rejected {e}")
             raise
         with self._lock:
-            self.player.offer(valid, points, arrival_ns, digest)
+            self.player.offer(valid, points, arrival_ns, digest, traj.skill.name)
         if valid.out_of_range_points:
             self.sink.say(logging.WARNING, f"actuator: plan {valid.name}: {valid.out_of_range_points} points "
                                            "outside the joint limits, clamped")
@@ -783,7 +784,7 @@ class ActuatorCore:
             samples_rejected=m.samples_rejected, frames_sent=self.master.tap.sent,
             frames_received=self.master.tap.received, estop=self.mode == "estop",
             host_stalls=d.host_stalls, host_stall_max_ms=d.host_stall_max_cycles * self.cfg.cycle_s * 1000.0,
-            sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest,
+            sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest, skill=p.skill,
             gate=self.approvals.label if self.approvals is not None else "",
             plans_waiting=self.approvals.waiting if self.approvals else 0)
         self.clock.fill(st)

@@ -224,11 +224,15 @@ def emulated_drives(args: argparse.Namespace) -> bool:
     return not args.can or args.can.split(":")[0] == "virtual"
 
 
+# The modes the conductor runs: up (one take, one plan, the summary) and lab (the same, then it stays up).
+CONDUCTED = ("up", "lab")
+
+
 def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     rec_dir = Path(args.out_dir)
     mcap = rec_dir / f"{stamp}.mcap"
     rec_args = ["--out", str(mcap)]
-    if mode == "up":
+    if mode in CONDUCTED:
         rec_args += ["--meta", f"plan_gate={'off (--no-twin)' if args.no_twin else 'twin'}"]
     procs = [Proc("recorder", "services.recorder", rec_args)]
     if mode == "record":
@@ -252,9 +256,10 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
         act_args += ["--no-twin"]
     if args.rt_priority > 0 and not emulated_drives(args):
         act_args += ["--rt-priority", str(args.rt_priority)]
-    if mode == "up":
+    if mode in CONDUCTED:
         # Not --once: a service that exits ends the whole set; the conductor decides when we're done.
-        learner_args = ["--plan-dir", str(rec_dir / "plans"), "--run-dir", str(rec_dir / "runs" / f"up-{stamp}")]
+        learner_args = ["--plan-dir", str(rec_dir / "plans"), "--run-dir", str(rec_dir / "runs" / f"up-{stamp}"),
+                        "--skills", str(rec_dir / "skills")]
         if args.budget:   # else the learner's own default (services/learner), named once there
             learner_args += ["--budget-steps", str(args.budget)]
         procs.append(Proc("learner", "services.learner", learner_args, nice=args.nice))
@@ -265,11 +270,11 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
         # niced as the viewer is: it takes every stream too, and the drives' cycle comes first
         procs.append(Proc("foxglove", "services.foxglove", [] if args.foxglove == "on" else ["--ws-port", args.foxglove],
                           nice=args.nice))
-    if mode == "up":
+    if mode in CONDUCTED:
         procs.append(Proc("conductor", "services.launch.conductor",
                           ["--mcap", str(mcap), "--rrd", "" if args.no_viewer else str(rec_dir / f"{stamp}.rrd"),
                            "--take-duration", str(args.take_duration), "--up-timeout", str(args.up_timeout),
-                           "--train-timeout", str(args.train_timeout)]))
+                           "--train-timeout", str(args.train_timeout)] + (["--lab"] if mode == "lab" else [])))
     return procs
 
 
@@ -293,7 +298,7 @@ def host_share(procs: list[Proc], args: argparse.Namespace, deployment: deploy.D
     summary instead, so every host's `make up` ends with the run."""
     host = deployment.host(args.host)
     share = [p for p in procs if p.service in host.services]
-    if args.mode == "up" and deploy.CONDUCTOR not in host.services:
+    if args.mode in CONDUCTED and deploy.CONDUCTOR not in host.services:
         share.append(Proc("follow", "services.launch.conductor", ["--follow"]))
     return share
 
@@ -378,7 +383,7 @@ def main(args: argparse.Namespace) -> int:
             f"{n} did not stop within {honcho.manager.KILL_WAIT} s of SIGTERM and was killed" if n in late
             else f"{n} exited with code {c}" for n, c in failed.items()), file=sys.stderr, flush=True)
         return 1
-    if args.mode == "up" and "conductor" in codes and codes["conductor"] != 0:
+    if args.mode in CONDUCTED and "conductor" in codes and codes["conductor"] != 0:
         print("launch: the run was interrupted before it finished", file=sys.stderr)
         return 130 if manager.returncode == 130 else 1
     print("launch: all processes stopped cleanly", flush=True)
@@ -386,7 +391,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def mode_has_actuator(mode: str) -> bool:
-    return mode in ("up", "mirror")
+    return mode in (*CONDUCTED, "mirror")
 
 
 def foxglove_setting(text: str) -> str:
@@ -410,7 +415,8 @@ def _env_int(name: str) -> int | None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m services.launch", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["up", "mirror", "record"], help="which service set to run")
+    ap.add_argument("mode", choices=["up", "lab", "mirror", "record"],
+                    help="which service set to run (lab: up, staying up as a lab session until Ctrl-C)")
     ap.add_argument("--shelf-port", default=os.environ.get("SHELF_PORT", ""),
                     help="serial port of a real shelf (env SHELF_PORT); empty: start the emulator")
     ap.add_argument("--can", default=os.environ.get("CAN", ""),

@@ -289,9 +289,79 @@ def main(args: argparse.Namespace) -> int:
                 publish_summary(bus, seen, summary, args, t_start, stop)
             return 1 if not stop.is_set() else 130
         summary["result"] = "ok"
+        if args.lab:
+            lab_session(bus, seen, summary, stage, stop)
         time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
         publish_summary(bus, seen, summary, args, t_start, stop)
     return 0
+
+
+@dataclass
+class Play:
+    """One plan the drives played (or refused) in a lab session."""
+    skill: str
+    plan: str
+    digest: str
+    result: str = "waiting for the twin"
+    first_setpoint_ms: float = math.nan
+
+
+def lab_session(bus: Bus, seen: Seen, summary: dict[str, str], stage, stop: threading.Event) -> None:
+    """`make lab`: after the first take's skill has played, the session stays up until Ctrl-C. Every
+    later candidate (a new take's plan, `tsc perform`) is followed to its end, one line per stage,
+    and the summary lists every play by skill."""
+    plays: list[Play] = []
+    by_digest: dict[str, Play] = {}
+    first = seen.actuator_done
+    if first is not None:
+        plays.append(Play(first.skill or first.plan, first.plan, first.plan_sha256, "played",
+                          first.plan_to_first_setpoint_ms))
+        by_digest[first.plan_sha256] = plays[-1]
+    lock = threading.Lock()
+
+    def on_plan(m: tsc.Trajectory, _):
+        d = plan_digest(m)
+        with lock:
+            if d in by_digest:
+                return
+            by_digest[d] = play = Play(m.skill.name or m.name, m.name, d)
+            plays.append(play)
+        stage(f"candidate {play.skill!r} ({d[:12]}, {len(m.points)} points): the twin verifies it")
+
+    def on_verdict(v: tsc.PlanVerdict, _):
+        with lock:
+            play = by_digest.get(v.plan_sha256)
+        if play is None:
+            return
+        play.result = "approved" if v.approved else "REJECTED: " + "; ".join(v.reasons)
+        stage(f"the twin {'approved' if v.approved else 'rejected'} {play.skill!r} in {v.verify_s * 1000:.0f} ms"
+              + ("" if v.approved else ": " + "; ".join(v.reasons) + "; nothing moves"))
+
+    def on_actuator(st: tsc.ActuatorStatus, _):
+        with lock:
+            play = by_digest.get(st.plan_sha256)
+        if play is None or play.result in ("played",) or play.result.startswith("stopped"):
+            return
+        if st.mode == "done":
+            play.result, play.first_setpoint_ms = "played", st.plan_to_first_setpoint_ms
+            stage(f"{play.skill!r} played: first set-point {st.plan_to_first_setpoint_ms:.0f} ms after the candidate, "
+                  f"{st.plans_done} plays so far")
+        elif st.mode in ("estop", "fault"):
+            play.result = f"stopped ({st.mode}: {st.reason})"
+            stage(f"the drives stopped during {play.skill!r}: {st.reason}")
+
+    bus.subscribe(topics.PLAN_CANDIDATE, on_plan)
+    bus.subscribe(topics.PLAN_VERDICT, on_verdict)
+    bus.subscribe(topics.ACTUATOR_STATUS, on_actuator)
+    stage("lab session: teach with `tsc teach NAME`, list with `tsc skills`, perform with `tsc perform NAME ...`; "
+          "Ctrl-C ends it")
+    stop.wait()
+    with lock:
+        done = [p for p in plays if p.result == "played"]
+        summary["plays"] = f"{len(done)} of {len(plays)} candidates"
+        for k, p in enumerate(plays, 1):
+            ms = f", first set-point {p.first_setpoint_ms:.0f} ms" if math.isfinite(p.first_setpoint_ms) else ""
+            summary[f"play_{k}"] = f"{p.skill} ({p.digest[:12]}): {p.result}{ms}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -306,6 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds the recorder and the viewer may take to confirm they hold the run summary")
     ap.add_argument("--mcap", default="", help="the recording's path, for the summary")
     ap.add_argument("--rrd", default="", help="the viewer's .rrd path, for the summary")
+    ap.add_argument("--lab", action="store_true",
+                    help="a lab session (make lab): after the first take's skill, stay up until Ctrl-C, following "
+                         "every further take and `tsc perform`")
     ap.add_argument("--follow", action="store_true",
                     help="another host conducts: wait for the run's summary on the bus, then exit")
     ap.add_argument("-v", "--verbose", action="store_true")

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
@@ -21,25 +20,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def call(bus: Bus, req: tsc.TakeRequest, timeout: float) -> tsc.TakeReply:
-    """The service's reply, retried until `timeout` s while nobody has answered.
-
-    Right after opening, the session may not have met the service yet: the get then returns at
-    once with no reply (TimeoutError). A service too busy to answer in time shows as zenoh's own
-    "Timeout" error reply; both are retried. Any other error reply is the service's: raised.
-    """
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        try:
-            return bus.call(topics.SHELF_TAKE, req, timeout=max(0.5, left))
-        except TimeoutError:
-            pass
-        except RuntimeError as e:
-            if not str(e).endswith(": Timeout"):
-                raise
-        if time.monotonic() >= deadline:
-            raise TimeoutError(f"{topics.SHELF_TAKE}: no reply within {timeout} s")
-        time.sleep(0.1)
+    """The service's reply, retried until `timeout` s while nobody has answered (Bus.call_until)."""
+    return bus.call_until(topics.SHELF_TAKE, req, timeout)
 
 
 def main(args: argparse.Namespace) -> int:

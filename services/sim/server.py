@@ -364,13 +364,18 @@ class VerdictService:
             self.counters["plans_rejected"] += 1
         self.verdicts.put(v)
         w = self.verifier.world   # left at the plan's end by the verification
-        done = bhr_task_msg(w, self.verifier.task, "verified", plan_name=v.plan_name, plan_points=len(traj.points),
+        try:
+            task = self.verifier.task_of(traj)   # a skill's plan: its own target
+        except TaskError:
+            task = self.verifier.task
+        done = bhr_task_msg(w, task, "verified", plan_name=v.plan_name, plan_points=len(traj.points),
                             max_palm_dist_m=v.max_palm_dist_m, step=max(len(traj.points) - 1, 0),
                             sim_time_s=v.plan_duration_s)
         done.wheel_final_error_rad = done.wheel_rad - done.wheel_target_rad
         self.out.publish(w.model, w.data, BHR_JOINTS, w.joints, done, joints=False)
-        head = (f"plan {v.plan_name!r} ({v.plan_sha256[:12]}, {len(traj.points)} points, {v.plan_duration_s:.1f} s) "
-                f"verified in {v.verify_s * 1000:.0f} ms: ")
+        skill = f", skill {v.skill.name}" if v.skill.name else ""
+        head = (f"plan {v.plan_name!r} ({v.plan_sha256[:12]}, {len(traj.points)} points, {v.plan_duration_s:.1f} s"
+                f"{skill}) verified in {v.verify_s * 1000:.0f} ms: ")
         if v.approved:
             self.bus.log(logging.INFO, head + f"APPROVED: wheel {math.degrees(v.final_wheel_rad):.2f} deg (target "
                                               f"{math.degrees(v.wheel_target_rad):g}), worst l_l+l_r "

@@ -6,6 +6,10 @@
     tsc nodes [--timeout S]                  # liveliness tokens (tsc/@alive/*) and the peers behind them
     tsc pub KEY JSON [--rate HZ] [--count N] [--wait S]
     tsc info FILE.mcap                       # duration, channels, counts, rates, gaps, metadata, truncation
+    tsc skills [NAME] [--dir DIR] [--json]   # the skill library, read from its folder (no bus needed)
+    tsc teach NAME --duration S              # a take at the shelf; the learner teaches a skill from it
+    tsc perform NAME [NAME ...] [--wait S]   # the twin verifies the skill (several: one composed motion)
+    tsc forget NAME                          # delete a skill from a running lab session's library
 
 KEY is a registered key (`tsc/shelf/joints`) or a key expression (`tsc/demo/*`, `tsc/twin/**`);
 each message is decoded with the registry's protobuf type for its key. `echo` prints protobuf text
@@ -39,7 +43,9 @@ from google.protobuf.message import DecodeError
 
 from schemas import topics
 from services import security
+from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, unpack_attachment
+from twin.skills import FILES, SKILL_DIR, SkillError, SkillLibrary
 
 PROG = "tsc"
 POLL_S = 0.1     # the main thread wakes this often, so Ctrl-C and --duration act at once
@@ -440,6 +446,120 @@ def cmd_pub(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- skills ------------------------------------------------------------------------------
+
+def skill_rows(infos) -> str:
+    rows = [["skill", "target", "verdict", "plan", "time to skill", "origin"]]
+    for i in infos:
+        verdict = "approved" if i.approved else (i.verdict or "-")
+        ttl = f"{i.time_to_skill_s:.1f} s" if i.time_to_skill_s else "-"
+        rows.append([i.name, f"{i.wheel_target_deg:+.1f} deg", verdict[:60], f"{i.plan_duration_s:.1f} s", ttl, i.origin])
+    return table(rows)
+
+
+def cmd_skills(args: argparse.Namespace) -> int:
+    """Offline: the library's folder, read as it is (another lab's copy reads the same)."""
+    library = SkillLibrary(args.dir)
+    if args.name:
+        try:
+            skill = library.get(args.name)
+        except SkillError as e:
+            say(f"skills: {e}")
+            return 1
+        rec = skill.record()
+        if args.json:
+            print(json.dumps(rec, indent=1))
+            return 0
+        for k in ("name", "origin", "wheel_target_deg", "template", "approved", "verdict", "plan_sha256",
+                  "plan_duration_s", "time_to_skill_s"):
+            print(f"{k:18s} {rec[k]}")
+        for k, v in rec["training"].items():
+            print(f"training.{k:9s} {v}")
+        prov = rec["provenance"]
+        print(f"{'commit':18s} {prov.get('commit', '-')}")
+        print(f"{'seeds':18s} {prov.get('seeds', '-')}")
+        print(f"{'folder':18s} {skill.folder}")
+        for what, fname in FILES.items():
+            p = skill.folder / fname
+            print(f"  {fname:16s} {'%d bytes' % p.stat().st_size if p.exists() else 'missing'}")
+        return 0
+    skills, bad = library.skills()
+    for line in bad:
+        say(f"skills: {line}")
+    if args.json:
+        print(json.dumps([s.record() for s in skills], indent=1))
+    elif skills:
+        print(skill_rows(s.info() for s in skills))
+    else:
+        say(f"skills: no skills in {library.root}")
+    return 0
+
+
+def as_operator(args: argparse.Namespace) -> argparse.Namespace:
+    """Teaching and performing are a person's acts: the console joins as the operator unless told
+    otherwise (the access control gives the operator those rights, schemas/topics.py)."""
+    args.identity = args.identity or security.OPERATOR
+    return args
+
+
+def skill_call(args: argparse.Namespace, req: tsc.SkillRequest, timeout: float) -> tsc.SkillReply | None:
+    with open_bus(as_operator(args)) as bus:
+        try:
+            return bus.call_until(topics.SKILL_REQUEST, req, timeout)
+        except TimeoutError:
+            say(f"{args.command}: no learner answered on {topics.SKILL_REQUEST} within {timeout:g} s "
+                "(is a lab session up? make lab)")
+        except RuntimeError as e:
+            say(f"{args.command}: the learner failed: {one_line(e)}")
+    return None
+
+
+def cmd_perform(args: argparse.Namespace) -> int:
+    """0: approved, the drives play it; 1: refused (the reason printed); 2: nobody answered."""
+    t0 = time.perf_counter()
+    reply = skill_call(args, tsc.SkillRequest(command=tsc.SkillRequest.PERFORM, names=args.names, wait_s=args.wait),
+                       args.wait + 10.0)
+    if reply is None:
+        return 2
+    print(f"{'performing' if reply.ok else 'refused'}: {reply.message} "
+          f"[{(time.perf_counter() - t0) * 1000:.0f} ms]", flush=True)
+    return 0 if reply.ok else 1
+
+
+def cmd_forget(args: argparse.Namespace) -> int:
+    reply = skill_call(args, tsc.SkillRequest(command=tsc.SkillRequest.DELETE, names=[args.name]), 10.0)
+    if reply is None:
+        return 2
+    print(reply.message)
+    return 0 if reply.ok else 1
+
+
+def cmd_teach(args: argparse.Namespace) -> int:
+    """A take of --duration seconds at the shelf (START, wait, STOP over tsc/shelf/take); the learner
+    that hears it on tsc/demo/NAME teaches the skill, and `tsc skills` shows it once kept."""
+    with open_bus(as_operator(args)) as bus:
+        stop = bus.install_signal_handlers()
+        try:
+            reply = bus.call_until(topics.SHELF_TAKE, tsc.TakeRequest(command=tsc.TakeRequest.START, name=args.name), 10.0)
+            if not reply.ok:
+                say(f"teach: the shelf refused the take: {reply.message}")
+                return 1
+            say(f"teach: take {args.name!r} recording for {args.duration:g} s: demonstrate now")
+            stop.wait(args.duration)
+            reply = bus.call_until(topics.SHELF_TAKE, tsc.TakeRequest(command=tsc.TakeRequest.STOP, name=args.name), 10.0)
+        except TimeoutError:
+            say(f"teach: no shelf answered on {topics.SHELF_TAKE} (is a lab session up? make lab)")
+            return 2
+        except RuntimeError as e:
+            say(f"teach: the shelf failed: {one_line(e)}")
+            return 2
+    if not reply.ok:
+        say(f"teach: the shelf could not save the take: {reply.message}")
+        return 1
+    print(f"take {args.name} saved: {reply.path} ({reply.samples} samples); the learner teaches from it")
+    return 0
+
+
 # ---- info --------------------------------------------------------------------------------
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -555,6 +675,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("info", cmd_info, "what a recording holds (like ros2 bag info)")
     p.add_argument("file", metavar="FILE.mcap")
+
+    p = command("skills", cmd_skills, "the skill library, read from its folder: list, or show one (no bus needed)")
+    p.add_argument("name", nargs="?", metavar="NAME", help="show this skill in full")
+    p.add_argument("--dir", default=str(SKILL_DIR), help="the library's folder (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="the skill records as JSON")
+
+    p = command("teach", cmd_teach, "take a demonstration at the shelf; the learner teaches a skill from it")
+    p.add_argument("name", metavar="NAME", help="the take's name (the skill's name comes from what it did)")
+    p.add_argument("--duration", type=float, default=8.0, metavar="S", help="seconds of take (default %(default)s)")
+
+    p = command("perform", cmd_perform,
+                "perform skills on a running lab session: the twin verifies them again, then the drives play "
+                "(several names: one composed motion; back:NAME is NAME played backwards)")
+    p.add_argument("names", nargs="+", metavar="NAME")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+                   help="seconds to wait for the twin's verdict (default %(default)s)")
+
+    p = command("forget", cmd_forget, "delete a skill from a running lab session's library")
+    p.add_argument("name", metavar="NAME")
     return ap
 
 
