@@ -23,7 +23,7 @@ TLS ?=
 CERTS_DIR ?= recordings/certs
 TLS_DIR = $(if $(filter 1 yes on true,$(TLS)),$(CERTS_DIR),$(TLS))
 
-.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare clean
+.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare multitask clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -112,6 +112,11 @@ sweep: venv $(RAY_IF_ASKED)
 # TSC against the alternatives (methods x demonstrations x 10 seeds): make compare ARGS=--quick
 compare: venv $(RAY_IF_ASKED)
 	$(PY) -m experiments.compare $(ARGS)
+
+# Many tasks taught from takes (six turns through the shelf path, four arms each, skills composed):
+# make multitask (15-30 min on 2 cores), ARGS="--smoke --out /tmp/mt" in about a minute
+multitask: venv
+	$(PY) -m experiments.multitask $(ARGS)
 
 clean:
 	rm -rf .venv .pytest_cache

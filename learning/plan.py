@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from learning.train import scalar_info, twin_info
 from schemas.gen import tsc_pb2 as tsc
 from twin import robot_config
 from twin.plan_check import validate_plan
+from twin.envs import follow_demo
 from twin.robot import BHR_JOINTS
 from twin.trajectory import smooth_chatter, stretch_for_limits
 
@@ -109,3 +111,19 @@ class GateCheck:
         """Of the agents that passed at the last check, the one whose rollout earned the most."""
         ok = [i for i, v in self.verdicts.items() if v.approved]
         return max(ok, key=lambda i: self.rollouts[i]["return"]) if ok else None
+
+
+def take_rollout(env, demo) -> dict:
+    """The take itself as a rollout, open loop (twin.envs.follow_demo): the trivial planner every
+    learned plan is measured against, and `--plan-from take` in the learner service. The same dict
+    Trainer.evaluate gives per agent (joints_rad, rewards, return, final)."""
+    out = {"rewards": [], "actions": [], "joints_rad": [], "info": []}
+    for _, action, reward, _, _, _, info in follow_demo(env, demo):
+        out["rewards"].append(float(reward))
+        out["actions"].append(np.asarray(action).tolist())
+        out["joints_rad"].append(list(twin_info(info).joints_rad))
+        out["info"].append(scalar_info(info))
+    out["return"] = float(np.sum(out["rewards"]))
+    out["steps"] = len(out["rewards"])
+    out["final"] = out["info"][-1] if out["info"] else {}
+    return out

@@ -207,3 +207,62 @@ def test_trainer_resume_equals_a_straight_run(tmp_path, algo):
     other = cfg.replace(algo="ddpg" if algo == "sac" else "sac")
     with pytest.raises(ValueError, match=f"made by {algo}"):
         trainer(other).load(tmp_path / "run.pt")
+
+
+# ---- a kept policy and the acceptance training stops on (issue #29, point 5) --------------------
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_a_kept_policy_warm_starts_every_agent(tmp_path, algo):
+    """save_policy keeps one agent's networks (a twin critic's two rows too); warm_start gives them to
+    every agent of another trainer: each then acts as the kept agent did, where before it did not. A
+    policy of another algorithm or for other dimensions is refused."""
+    cfg = load_config("pendulum", algo=algo, episodes=1, seeds=[0, 1], max_episode_steps=60, learning_starts=30,
+                      hidden=16, vec_env=False)
+    first = Trainer(cfg, agent_specs(cfg), [make_env(cfg, False) for _ in range(2)])
+    first.run()
+    first.save_policy(tmp_path / "policy.pt", agent=1)
+    cfg3 = cfg.replace(seeds=[5, 6, 7])
+    other = Trainer(cfg3, agent_specs(cfg3), [make_env(cfg3, False) for _ in range(3)])
+    obs = np.random.default_rng(0).normal(size=(3, 3))
+    kept = first.agent.act(np.stack([obs[0]] * 2))[1]
+    assert not np.allclose(other.agent.act(obs)[0], kept)
+    other.warm_start(tmp_path / "policy.pt")
+    same = first.agent.act(np.stack([obs[k] for k in (0, 0)]))[1], first.agent.act(np.stack([obs[k] for k in (2, 2)]))[1]
+    acts = other.agent.act(obs)
+    np.testing.assert_allclose(acts[0], same[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(acts[2], same[1], rtol=1e-6, atol=1e-6)
+    for name in other.agent.NETWORKS:                  # targets and every critic row, not only the actor
+        for mine, theirs in zip(getattr(other.agent, name), first.agent.agent_networks(1)[name]):
+            for i in range(3):
+                torch.testing.assert_close(mine[i::3].cpu(), theirs)
+    wrong = "td3" if algo != "td3" else "sac"
+    cfgw = cfg.replace(algo=wrong)
+    with pytest.raises(ValueError, match=f"a {algo} policy"):
+        Trainer(cfgw, agent_specs(cfgw), [make_env(cfgw, False) for _ in range(2)]).warm_start(tmp_path / "policy.pt")
+
+
+def test_training_stops_on_acceptance_any_or_each():
+    """accept is asked every accept_every_steps steps with the agents still training; "any": the first
+    pass ends the run; "each": a passing agent stops and the others go on to the budget. The step of
+    each agent's first pass is kept (-1: never)."""
+    cfg = load_config("pendulum", episodes=10, seeds=[0, 1, 2], max_episode_steps=50, learning_starts=30,
+                      hidden=16, vec_env=False)
+    asked = []
+
+    def accept(agents):        # agent 1 passes from the third check on, agent 2 from the fifth
+        asked.append(agents.copy())
+        k = len(asked)
+        return np.array([False, k >= 3, k >= 5])
+
+    tr = Trainer(cfg, agent_specs(cfg), [make_env(cfg, False) for _ in range(3)])
+    tr.run(accept=accept, accept_every_steps=20, accept_stops="any")
+    assert len(asked) == 3 and tr.passed_at_step.tolist() == [-1, 60, -1]
+    assert (tr.total_steps == 60).all()
+    asked.clear()
+    tr = Trainer(cfg, agent_specs(cfg), [make_env(cfg, False) for _ in range(3)])
+    tr.run(accept=accept, accept_every_steps=20, accept_stops="each", max_steps=200)
+    assert tr.passed_at_step.tolist() == [-1, 60, 100]
+    assert tr.total_steps.tolist() == [200, 60, 100]
+    assert asked[3].tolist() == [True, False, True]     # a stopped agent is not asked again
+    with pytest.raises(ValueError, match="accept_stops"):
+        tr.run(accept=accept, accept_every_steps=20, accept_stops="all")

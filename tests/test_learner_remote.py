@@ -54,7 +54,7 @@ def test_service_plans_over_remote_sim(bus, start_service, tmp_path):
     bus.subscribe("tsc/plan/candidate", lambda msg, meta: plans.append(msg))
     svc = start_service("services.learner", "--once", "--remote-sim", "--budget-steps", "60",
                         "--max-episode-steps", "30", "--learning-starts", "20", "--hidden", "16", "--no-progress",
-                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"), "--skills", str(tmp_path / "skills"))
     svc.wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
     pub = bus.publisher("tsc/demo/remote_take")
     wait_matched(pub, SLOW)

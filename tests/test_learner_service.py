@@ -63,7 +63,7 @@ def test_service_trains_on_demo_and_publishes_plan(bus, start_service, tmp_path)
     steps = Collector(bus, "tsc/learner/step")
     runs = tmp_path / "runs"
     svc = start_service("services.learner", "--once", *TINY, "--seeds", "0", "1", "2",
-                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs))
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs), "--skills", str(tmp_path / "skills"))
     svc.wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
     # first a demonstration of the wrong robot: counted, logged, skipped
     bad = Demo("wrong_robot", list(PLANAR_JOINTS), [0.0, 1.0], [[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]])
@@ -140,7 +140,7 @@ def test_service_demo_file_and_resume_equal_a_straight_run(start_service, tmp_pa
     demo_file = steer_demo("file_take").save(tmp_path / "file_take.demo.pb")
     runs, plans = tmp_path / "runs", tmp_path / "plans"
     common = ("--demo-file", str(demo_file), "--once", "--max-episode-steps", "40", "--learning-starts", "20",
-              "--hidden", "32", "--no-progress", "--plan-dir", str(plans), "--run-dir", str(runs))
+              "--hidden", "32", "--no-progress", "--plan-dir", str(plans), "--run-dir", str(runs), "--skills", str(tmp_path / "skills"))
     first = start_service("services.learner", *common, "--budget-steps", "80")
     first.wait_for_output("learner: plan published file_take", timeout=SLOW)
     assert first.proc.wait(timeout=60) == 0
@@ -178,7 +178,7 @@ def test_service_learns_from_the_demo_it_was_given_with_ddpgfd(start_service, tm
     runs = tmp_path / "runs"
     svc = start_service("services.learner", "--demo-file", str(demo_file), "--once", "--max-episode-steps", "40",
                         "--learning-starts", "20", "--hidden", "32", "--no-progress", "--budget-steps", "80",
-                        "--demo-learning", "fd", "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs))
+                        "--demo-learning", "fd", "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(runs), "--skills", str(tmp_path / "skills"))
     svc.wait_for_output("learner: plan published fd_take", timeout=SLOW)
     assert svc.proc.wait(timeout=60) == 0
     ckpt = checkpoint(runs / "fd_take")
@@ -197,7 +197,7 @@ def test_service_progress_lines_arrive_while_it_trains(start_service, tmp_path):
     svc = start_service("services.learner", "--demo-file", str(demo_file), "--budget-steps", "1000000",
                         "--max-episode-steps", "40", "--learning-starts", "20", "--hidden", "16",
                         "--progress", "--progress-every-s", "0.3", "--checkpoint-every-s", "3600",
-                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"))
+                        "--plan-dir", str(tmp_path / "plans"), "--run-dir", str(tmp_path / "runs"), "--skills", str(tmp_path / "skills"))
     svc.wait_for_output("learner: training on demo 'long_take'", timeout=SLOW)    # start-up is not training
     pattern = re.compile(r"^learner: progress (\d+)/\d+ episodes, (\d+) steps, (\d+) updates, .*$", re.M)
     try:

@@ -65,3 +65,46 @@ def test_the_outcome_is_the_physics_not_the_template():
     a, b = play(take("steer_right_30", 0.5), "steer_left_30"), play(take("steer_right_30", 0.5), "steer_right_30")
     assert a.wheel_deg == pytest.approx(b.wheel_deg) and a.wheel_deg < -10
     assert not a.beyond_limits and max(a.palm_dist_m) < 0.03
+
+
+def test_the_gate_holds_a_skill_to_its_own_target_and_the_trivial_answers_hold():
+    """The twin's gate (PlanVerifier) on plans that carry a skill: the take played open loop passes
+    for the task it taught and fails for the template's own (30 left); a plan that does nothing fails
+    the task; an untrained actor's plans fail (learning.plan.GateCheck, the check training stops on);
+    a skill naming no task this twin knows is rejected, not checked against another."""
+    from learning.config import load_config
+    from learning.plan import GateCheck, keep_drive_limits, plan_message, take_rollout
+    from learning.train import Trainer, agent_specs, make_env
+    from schemas.gen import tsc_pb2 as tsc
+    from twin import bhr, robot_config
+    from twin.envs import BHRSteerEnv
+    from twin.plan_verifier import PlanVerifier
+
+    robot = robot_config.load(str(robot_config.DEFAULT_ROBOT))
+    verifier = PlanVerifier(robot, load_task("steer_left_30"), bhr.BHRConfig())
+    demo = take("steer_right_30", 0.5)
+    task = task_from_demo(demo)
+    ref = tsc.SkillRef(name=task.name, wheel_target_deg=task.target["wheel_deg"], template="steer_left_30")
+    env = BHRSteerEnv(task)
+
+    def plan(rollout, skill=ref):
+        traj = plan_message(rollout, "p", "test", env.control_period_s, env.start_joints_rad)
+        if skill is not None:
+            traj.skill.CopyFrom(skill)
+        keep_drive_limits(traj, robot)
+        return verifier.verify(traj).verdict
+
+    played = take_rollout(BHRSteerEnv(task), demo)
+    assert plan(played).approved, plan(played).reasons
+    v = plan(played, skill=None)            # the same path, held to the sim's own task (30 deg left)
+    assert not v.approved and any("from the target 30" in r for r in v.reasons), v.reasons
+    still = dict(played, joints_rad=[list(np.zeros(6))] * len(played["joints_rad"]))
+    v = plan(still)
+    assert not v.approved and any(r.startswith("task: final wheel") for r in v.reasons), v.reasons
+    v = plan(played, skill=tsc.SkillRef(name="x", wheel_target_deg=-15, template="no_such_template"))
+    assert not v.approved and "unknown task 'no_such_template'" in v.reasons[0], v.reasons
+    cfg = load_config("exp2").replace(task=task.to_json(), seeds=[0, 1], hidden=16, vec_env=False)
+    trainer = Trainer(cfg, agent_specs(cfg), [make_env(cfg, True, None, demo) for _ in range(2)])
+    check = GateCheck(trainer, [make_env(cfg, False, None, demo) for _ in range(2)], verifier, robot, "untrained", ref)
+    assert check(np.array([True, True])).tolist() == [False, False]
+    assert check.best_passing() is None and all(v.reasons for v in check.verdicts.values())

@@ -42,7 +42,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from learning.config import LearnerConfig, add_config_args, config_from_args as learner_config
 from learning.from_demo import demo_transitions
-from learning.plan import GateCheck, best_agent, keep_drive_limits, plan_message, rollout_path
+from learning.plan import GateCheck, best_agent, keep_drive_limits, plan_message, rollout_path, take_rollout
 from learning.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin import bhr as bhr_world
 from twin.demo import Demo, load as load_demo
@@ -108,13 +108,9 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
     template = load_task(args.template)
     task, ref = None, None
     if library is not None:
-        task = task_from_demo(demo, template)     # TakeRefused: the caller keeps the take and says why
-        ref = tsc.SkillRef(name=task.name, origin=f"take:{demo.name} {demo_sha(demo_msg)[:12]}",
-                           wheel_target_deg=float(task.target["wheel_deg"]), template=template.name)
+        task, ref = taught(demo, demo_msg, template, args.template)
         # the task travels as its JSON, to a sim on another host too (twin.task.load_task)
         cfg = cfg.replace(task=task.to_json())
-        print(f"learner: take {demo.name!r} teaches {task.name}: the wheel {task.target['wheel_deg']:+.1f} deg "
-              f"in the twin (template {template.name})", flush=True)
     # The envs get the Demo itself (a remote sim with the reset request); cfg.demo names the copy on
     # disk for the checkpoint's record of what this run trained on.
     cfg = cfg.replace(demo=str(demo_path))
@@ -162,7 +158,7 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
         trainer.load(ckpt)
         print(f"learner: resumed {ckpt} at episode {trainer.episode.tolist()}", flush=True)
     elif library is not None and args.warm_start:
-        warm = library.nearest(ref.wheel_target_deg, template.name, exclude=task.name)
+        warm = library.nearest(ref.wheel_target_deg, ref.template, exclude=task.name)
         if warm is not None:
             try:
                 trainer.warm_start(warm.path("policy"))
@@ -252,6 +248,50 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
           f"{specs[best].seed}, return {rollouts[best]['return']:.2f} (untrained {untrained[best]['return']:.2f}), "
           f"{int(trainer.updates[best])} updates, wheel {final.get('wheel_deg', float('nan')):.1f} deg, "
           f"palms {final.get('palm_dist_m', float('nan')):.3f} m) -> {path}", flush=True)
+    return traj
+
+
+def taught(demo: Demo, demo_msg: tsc.Demonstration | None, template, template_arg: str) -> tuple:
+    """The task a take teaches and the SkillRef its plans carry (the template as the user named it:
+    the twin loads it by that name, or that path); TakeRefused when it teaches none (the caller keeps
+    the take and says why)."""
+    task = task_from_demo(demo, template)
+    ref = tsc.SkillRef(name=task.name, origin=f"take:{demo.name} {demo_sha(demo_msg)[:12]}",
+                       wheel_target_deg=float(task.target["wheel_deg"]), template=str(template_arg))
+    print(f"learner: take {demo.name!r} teaches {task.name}: the wheel {task.target['wheel_deg']:+.1f} deg "
+          f"in the twin (template {template.name})", flush=True)
+    return task, ref
+
+
+def plan_from_take(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig, demo: Demo, args,
+                   library: SkillLibrary, demo_msg: tsc.Demonstration | None, arrived: float) -> tsc.Trajectory:
+    """--plan-from take: no training; the take itself, played open loop in the twin
+    (learning.plan.take_rollout), is the plan and the skill. The trivial planner every learned plan
+    is measured against, and a lab that needs a motion now."""
+    template = load_task(args.template)
+    task, ref = taught(demo, demo_msg, template, args.template)
+    cfg = cfg.replace(task=task.to_json())
+    env = make_env(cfg, False, None, demo)
+    rollout = take_rollout(env, demo)
+    u = env.unwrapped
+    start = getattr(u, "start_joints_rad", None)
+    traj = plan_message(rollout, safe_name(demo.name), f"take:{demo.name}", float(u.control_period_s),
+                        None if start is None else np.asarray(start), smooth=not args.raw_plan)
+    traj.skill.CopyFrom(ref)
+    stretch = keep_drive_limits(traj, robot)
+    path = save_plan(traj, Path(args.plan_dir))
+    elapsed = time.perf_counter() - arrived
+    summary = {"demo": demo.name, "plan": str(path), "plan_points": len(traj.points), "plan_stretch": stretch,
+               "plan_from": "take", "final": rollout["final"], "task": task.name, "time_to_skill_s": elapsed}
+    skill = Skill(name=task.name, folder=library.root, origin=ref.origin, wheel_target_deg=ref.wheel_target_deg,
+                  template=ref.template, verdict="not verified yet", time_to_skill_s=elapsed,
+                  training={"plan_from": "take"}, provenance=provenance(cfg, []), plan_sha256=plan_digest(traj))
+    library.save(skill, task.to_json(), demo_msg or demo.to_proto(), traj, summary)
+    print(f"learner: skill {task.name} kept in {skill.folder} (the take as its plan, no training)", flush=True)
+    bus.publisher(topics.PLAN_CANDIDATE).put(traj)
+    print(f"learner: plan published {traj.name} ({len(traj.points)} points, the take played open loop, "
+          f"{traj.period_s:g} s apart, wheel {rollout['final'].get('wheel_deg', float('nan')):.1f} deg) -> {path}",
+          flush=True)
     return traj
 
 
@@ -385,7 +425,10 @@ def main(args: argparse.Namespace) -> int:
             if demo_path is None:
                 demo_path = demo.save(Path(args.run_dir) / safe_name(demo.name) / f"{safe_name(demo.name)}.demo.pb")
             try:
-                traj = train_on_demo(bus, cfg, robot, demo, demo_path, args, library, msg, arrived)
+                if args.plan_from == "take" and library is not None:
+                    traj = plan_from_take(bus, cfg, robot, demo, args, library, msg, arrived)
+                else:
+                    traj = train_on_demo(bus, cfg, robot, demo, demo_path, args, library, msg, arrived)
             except TakeRefused as e:   # the take teaches no task: kept, with the reason, and nothing trained
                 rejected += 1
                 kept = library.keep_refused(msg if msg.samples else demo.to_proto(str(demo_path)), str(e))
@@ -427,6 +470,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "the rest from --template), training stops once the twin's gate passes, and the result "
                          "is kept as a skill in --skills; config: train the config's --task whatever the take "
                          "did, to the full budget, and keep nothing (the paper's fixed task) (default %(default)s)")
+    ap.add_argument("--plan-from", choices=("policy", "take"), default="policy",
+                    help="policy: train, and the best seed's noise-free rollout is the plan; take: no training, "
+                         "the take played open loop in the twin is the plan (the trivial baseline; with "
+                         "--task-from demo only) (default %(default)s)")
     ap.add_argument("--template", default="steer_left_30",
                     help="the task a take's task takes its rewards, TSC settings, tolerances and episode from "
                          "(default %(default)s)")
