@@ -23,6 +23,7 @@ from conftest import ROOT, wait_matched, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from twin.demo import Demo, load_csv
+from twin.recording import read_messages
 from twin.skills import SkillError, SkillLibrary, compose, reverse
 
 SLOW = 240
@@ -99,7 +100,10 @@ def teach(bus, demo: Demo) -> None:
 def test_lab_session_teaches_two_skills_and_performs_them_a_b_a(bus, zenoh_port, start_service, tmp_path):
     """Teach A (30 deg left) and B (15 deg right), then perform A, B, A from the console: five plays, no
     restart, each named by its skill in the actuator's status; a right take teaches a right turn."""
+    mcap = tmp_path / "lab.mcap"
+    recorder = start_service("services.recorder", "--out", str(mcap))
     sim, act, learner = lab(start_service, tmp_path)
+    recorder.wait_for_output("recording", timeout=SLOW)
     plays = Plays(bus)
     teach(bus, take("steer_left_30.csv", "take_a"))
     learner.wait_for_output("skill steer_left_", timeout=SLOW)
@@ -134,7 +138,23 @@ def test_lab_session_teaches_two_skills_and_performs_them_a_b_a(bus, zenoh_port,
     # a skill that is not there: said, exit 1
     p = console(zenoh_port, "perform", "steer_nowhere_9")
     assert p.returncode == 1 and "no skill" in p.stdout, p.stdout + p.stderr
-    assert "played" not in act.output().split("steer_nowhere_9")[-1]
+    # the recording says which skill each play was: the candidates, the verdicts, the drives' status
+    assert recorder.stop() == 0
+    candidates, verdicts, done, last = [], [], [], 0
+    for m in read_messages(mcap):
+        if m.key not in (topics.PLAN_CANDIDATE, topics.PLAN_VERDICT, topics.ACTUATOR_STATUS):
+            continue
+        msg = topics.topic(m.key).msg.FromString(m.data)
+        if m.key == topics.PLAN_CANDIDATE:
+            candidates.append(msg.skill.name)
+        elif m.key == topics.PLAN_VERDICT:
+            verdicts.append((msg.skill.name, msg.approved))
+        elif msg.mode == "done" and msg.plans_done > last:
+            last = msg.plans_done
+            done.append(msg.skill)
+    assert candidates == [a, b, a, b, a, f"{a}+back:{a}"], candidates
+    assert verdicts == [(n, True) for n in candidates], verdicts
+    assert done == candidates, done
 
 
 @pytest.mark.timeout(900)

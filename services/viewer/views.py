@@ -535,8 +535,9 @@ class PlanView:
             self._plans[msg.name] = (t, names, q)
             while len(self._plans) > 8:
                 self._plans.pop(next(iter(self._plans)))
-        self.canvas.mark_phase(meta.stamp_ns, PHASE_VERIFICATION, msg.name, f"plan `{msg.name}` goes to the twin")
-        self.canvas.event(meta.stamp_ns, f"plan {msg.name!r} from {msg.source or '?'}: {len(msg.points)} points over "
+        skill = f" (skill {msg.skill.name}, from {msg.skill.origin or '?'})" if msg.skill.name else ""
+        self.canvas.mark_phase(meta.stamp_ns, PHASE_VERIFICATION, msg.name, f"plan `{msg.name}`{skill} goes to the twin")
+        self.canvas.event(meta.stamp_ns, f"plan {msg.name!r}{skill} from {msg.source or '?'}: {len(msg.points)} points over "
                                          f"{(msg.points[-1].t_s if msg.points else 0):.2f} s for {', '.join(names)}")
 
     def verdict(self, msg, meta: Meta) -> None:
@@ -553,7 +554,8 @@ class PlanView:
                                               colors=[bp.TWIN_SOURCES["verified"]]), static=True)
                 rr.send_columns(entity, indexes=[rr.TimeColumn("plan_time", duration=t)],
                                 columns=rr.Scalars.columns(scalars=q[:, j]))
-        head = (f"### plan `{msg.plan_name}`: **{'APPROVED' if msg.approved else 'REJECTED'}** by the twin\n\n"
+        skill = f", skill `{msg.skill.name}`" if msg.skill.name else ""
+        head = (f"### plan `{msg.plan_name}`{skill}: **{'APPROVED' if msg.approved else 'REJECTED'}** by the twin\n\n"
                 f"- digest `{msg.plan_sha256[:16]}`, {msg.plan_duration_s:.1f} s verified in "
                 f"{msg.verify_s * 1000:.0f} ms against robot `{msg.robot}`, task `{msg.task}`\n"
                 f"- final wheel {math.degrees(msg.final_wheel_rad):.2f} deg (target "
@@ -561,7 +563,7 @@ class PlanView:
                 "| check | result |\n|---|---|\n")
         rows = [f"| {c.check} | {'ok' if c.passed else '**' + '; '.join(c.reasons) + '**'} |" for c in msg.checks]
         self.canvas.text("gate", meta.stamp_ns, head + "\n".join(rows))
-        self.canvas.event(meta.stamp_ns, f"twin {'approved' if msg.approved else 'REJECTED'} plan {msg.plan_name!r}"
+        self.canvas.event(meta.stamp_ns, f"twin {'approved' if msg.approved else 'REJECTED'} plan {msg.plan_name!r}{skill}"
                                          + ("" if msg.approved else ": " + "; ".join(msg.reasons)),
                           "INFO" if msg.approved else "WARN")
 
@@ -578,7 +580,8 @@ class PlanView:
         wall = meta.stamp_ns
         if msg.mode == "plan" and self._playing is None:
             self._playing = wall
-            self.canvas.mark_phase(wall, PHASE_PLAYBACK, msg.plan, f"the drives play plan `{msg.plan}`")
+            skill = f" (skill {msg.skill})" if msg.skill else ""
+            self.canvas.mark_phase(wall, PHASE_PLAYBACK, msg.plan, f"the drives play plan `{msg.plan}`{skill}")
             self._plan_on_wall_time(msg.plan, wall)
         elif msg.mode != "plan":
             self._playing = None
