@@ -31,6 +31,7 @@ PARALLEL_MODULES = {
     "test_sim", "test_learner_service", "test_learner_remote",   # lock-step: waits, never times
     "test_docs",                 # reads markdown files, starts nothing
     "test_teach",                # plays takes in MuJoCo, in process
+    "test_multitask",            # --smoke: its takes' shelf emulator and service each on a free_port of their own
 }
 
 

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from experiments.multitask import ARMS, ROW_FIELDS
+from twin import demo as demo_format
 from twin.skills import SkillLibrary
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +35,10 @@ def test_smoke_run_writes_every_row_and_refuses_what_it_must(tmp_path):
         t = by_label[lab]
         assert t["refused"] is None and t["task"].startswith(f"steer_{side}_"), t
         assert abs(t["attempts"][-1]["motion_wheel_deg"] - t["target_deg"]) <= 0.5, t    # the bisection
-        assert abs(t["take_wheel_deg"]) > 20 and t["samples"] > 100 and Path(t["demo"]).exists()
+        assert abs(t["take_wheel_deg"]) > 20 and t["samples"] > 100
+        take = demo_format.load(t["demo"])       # taken by the shelf service, not the motion's CSV
+        assert "kalman" in take.filter["model"].lower() and take.calibration["shelf_id"], take.filter
+        assert len(take.t_s) == t["samples"] and take.source != "" and not take.source.startswith("file:")
     control = by_label["take_control_still"]
     assert control["task"] is None and "nothing moved" in control["refused"], control
     tasks = sorted(t["task"] for t in res["takes"] if t["task"])
