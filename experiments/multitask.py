@@ -261,6 +261,7 @@ def arm_row(task_name: str, arm: str, warm_from: str, r: dict) -> dict:
             "median_time_to_skill_s": float(np.median(secs[ok])) if ok.any() else None,
             "median_steps_to_skill": float(np.median(steps[ok])) if ok.any() else None,
             "wall_s": r["wall_s"], "gate_checks": r["gc"].checks, "gate_check_s": r["gc"].check_s,
+            "load_avg_1min": os.getloadavg()[0],      # the machine's load as the arm ended: the seconds' context
             "never_passed_reasons": {str(r["seeds"][i]): v for i, v in r["first"].last_reasons.items() if not ok[i]}}
 
 
@@ -336,18 +337,21 @@ def fmt(x, spec: str = ".1f") -> str:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| task | arm | warm from | success | median time to skill (s) | median steps to skill |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| task | arm | warm from | success | median time to skill (s) | median steps to skill | "
+             "steps to skill per seed | load |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        per_seed = " ".join(str(s) if s >= 0 else "-" for s in r["passed_at_step"])
         lines.append(f"| {r['task']} | {r['arm']} | {r['warm_from'] or '-'} | {r['successes']}/{r['n']} | "
-                     f"{fmt(r['median_time_to_skill_s'])} | {fmt(r['median_steps_to_skill'], '.0f')} |")
+                     f"{fmt(r['median_time_to_skill_s'])} | {fmt(r['median_steps_to_skill'], '.0f')} | {per_seed} | "
+                     f"{fmt(r.get('load_avg_1min'))} |")
     return "\n".join(lines)
 
 
 def readme(res: dict) -> str:
     out = ["# Many tasks taught from takes (experiments/multitask.py)", "",
            f"Commit `{res['commit']}`{' (with local changes)' if res['dirty'] else ''}, "
-           f"{res['wall_s'] / 60:.1f} min on {res['host']}; budget {res['budget_steps']} env steps per seed, "
+           f"{res['wall_s'] / 60:.1f} min on {res['host']} ({res['cpus']} CPUs, load average "
+           f"{res['load_avg_at_start'][0]:.1f} at the start, {res['load_avg_at_end'][0]:.1f} at the end); budget {res['budget_steps']} env steps per seed, "
            f"seeds {res['seeds']}, the gate checked every {res['check_every_steps']} steps; "
            f"`{res['command']}`.", "",
            "Time to skill: the env steps and seconds from the start of training to the seed's first plan the "
@@ -404,6 +408,7 @@ def main(args: argparse.Namespace) -> int:
            "command": " ".join(["python -m experiments.multitask", *sys.argv[1:]]),
            "smoke": smoke, "budget_steps": budget, "seeds": list(seeds), "check_every_steps": CHECK_EVERY_STEPS,
            "take_tries": tries, "template": TEMPLATE, "config": "exp2", "episodes": cfg0.episodes,
+           "cpus": os.cpu_count(), "load_avg_at_start": list(os.getloadavg()),
            "takes": [], "tasks": {}, "rows": [], "compositions": []}
     with tempfile.TemporaryDirectory(prefix="tsc-multitask-") as tmp:
         work = Path(tmp)
@@ -478,6 +483,7 @@ def main(args: argparse.Namespace) -> int:
     if not (left and right):
         print("multitask: compositions need the +30 and -30 skills; not all of them taught here", flush=True)
     res["wall_s"] = time.perf_counter() - t_start
+    res["load_avg_at_end"] = list(os.getloadavg())
     (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
     (out / "README.md").write_text(readme(res))
     print(table(res["rows"]))
