@@ -29,7 +29,8 @@ from twin.recording import read_messages, scan
 
 ROOT = Path(__file__).resolve().parent.parent
 # `make up`'s own budget (the learner's default: 20,000 steps, 100 episodes, 19,001 DDPG updates from
-# the 1,000th step on, ~100 s of training on 2 cores). Since the twin is the gate, a plan must pass the
+# the 1,000th step on, ~100 s of training on 2 cores), of which training uses what it needs to pass the
+# twin's gate (5,000-6,000 steps from scratch, measured). Since the twin is the gate, a plan must pass the
 # task's success criteria for the run to finish: 8,000 steps (40 episodes) beat the untrained actor
 # but left the wheel at 37 deg in one run of three (target 30 +- 5), and the twin rightly refused it.
 BUDGET = os.environ.get("E2E_BUDGET", str(DEFAULT_BUDGET_STEPS))
@@ -162,9 +163,12 @@ def test_training_happened_and_the_plan_beats_the_untrained_actor(up_run):
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
     cfg = LearnerConfig(**ckpt["cfg"])
     best = s["best_agent"]
-    # Updates happened: one per env step from learning_starts on, for the whole budget.
-    assert s["env_steps"][best] == int(BUDGET), s
-    assert s["updates"][best] == int(BUDGET) - cfg.learning_starts + 1 > 0, s
+    # Updates happened: one per env step from learning_starts on, until the twin's gate passed (the
+    # take defines the task, and training stops at the first check that passes) or the budget ended.
+    steps = s["env_steps"][best]
+    assert s["passed_gate"] and s["passed_at_step"][best] == steps <= int(BUDGET), s
+    assert s["updates"][best] == steps - cfg.learning_starts + 1 > 0, s
+    assert s["task"].startswith("steer_left_") and s["time_to_skill_s"] > 0, s
     # The untrained actor is computed here too, from the seed and config the learner trained with, so
     # the baseline in the learner's summary is the actor training started from and nothing else.
     specs = [AgentSpec(**d) for d in ckpt["specs"]]

@@ -135,9 +135,14 @@ def test_lab_session_teaches_two_skills_and_performs_them_a_b_a(bus, zenoh_port,
     # one whose join jumps (A ends turned, B starts from the zero pose) is refused; nothing is sent
     p = console(zenoh_port, "perform", a, b)
     assert p.returncode == 1 and "discontinuous" in p.stdout, p.stdout + p.stderr
-    # a skill that is not there: said, exit 1
+    # a skill that is not there: said, exit 1; one deleted is not there any more
     p = console(zenoh_port, "perform", "steer_nowhere_9")
     assert p.returncode == 1 and "no skill" in p.stdout, p.stdout + p.stderr
+    p = console(zenoh_port, "forget", b)
+    assert p.returncode == 0 and "deleted" in p.stdout, p.stdout + p.stderr
+    assert library.names() == [a]
+    p = console(zenoh_port, "perform", b)
+    assert p.returncode == 1 and f"no skill {b!r}" in p.stdout, p.stdout + p.stderr
     # the recording says which skill each play was: the candidates, the verdicts, the drives' status
     assert recorder.stop() == 0
     candidates, verdicts, done, last = [], [], [], 0

@@ -158,7 +158,7 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
         trainer.load(ckpt)
         print(f"learner: resumed {ckpt} at episode {trainer.episode.tolist()}", flush=True)
     elif library is not None and args.warm_start:
-        warm = library.nearest(ref.wheel_target_deg, ref.template, exclude=task.name)
+        warm = library.nearest(ref.wheel_target_deg, ref.template)    # the same task taught again: itself
         if warm is not None:
             try:
                 trainer.warm_start(warm.path("policy"))
