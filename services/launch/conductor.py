@@ -333,14 +333,20 @@ def lab_session(bus: Bus, seen: Seen, summary: dict[str, str], stage, stop: thre
             play = by_digest.get(v.plan_sha256)
         if play is None:
             return
-        play.result = "approved" if v.approved else "REJECTED: " + "; ".join(v.reasons)
+        if play.result == "waiting for the twin":
+            play.result = "approved" if v.approved else "REJECTED: " + "; ".join(v.reasons)
         stage(f"the twin {'approved' if v.approved else 'rejected'} {play.skill!r} in {v.verify_s * 1000:.0f} ms"
               + ("" if v.approved else ": " + "; ".join(v.reasons) + "; nothing moves"))
 
     def on_actuator(st: tsc.ActuatorStatus, _):
         with lock:
             play = by_digest.get(st.plan_sha256)
-        if play is None or play.result in ("played",) or play.result.startswith("stopped"):
+            if play is not None and st.mode in ("ramp", "plan") and play.result != "playing":
+                for other in plays:        # a new plan pre-empts the one playing (the actuator's rule)
+                    if other is not play and other.result == "playing":
+                        other.result = f"pre-empted by {play.skill}"
+                play.result = "playing"
+        if play is None or play.result in ("played",) or play.result.startswith(("stopped", "pre-empted")):
             return
         if st.mode == "done":
             play.result, play.first_setpoint_ms = "played", st.plan_to_first_setpoint_ms
