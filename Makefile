@@ -53,7 +53,7 @@ up: venv
 
 # A lab session: make up's first take and skill, then it stays up (tsc teach / tsc perform) until Ctrl-C.
 lab: venv
-	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" NO_TWIN="$(NO_TWIN)" HOSTS="$(HOSTS)" HOST="$(HOST)" \
+	SHELF_PORT="$(SHELF_PORT)" CAN="$(CAN)" BUDGET="$(BUDGET)" NO_TWIN="$(NO_TWIN)" HOSTS="$(HOSTS)" HOST="$(HOST)" PLAN_FROM="$(PLAN_FROM)" \
 	  TLS_DIR="$(TLS_DIR)" FOXGLOVE="$(FOXGLOVE)" $(PY) -m services.launch lab
 
 mirror: venv

@@ -248,3 +248,24 @@ def test_compose_joins_skills_and_refuses_a_jump(tmp_path):
     assert one.skill.name == "up" and one.skill.request_id != again.skill.request_id   # each its own candidate
     from twin.plan_check import plan_digest
     assert plan_digest(one) != plan_digest(again)
+
+
+@pytest.mark.timeout(900)
+def test_make_lab_stays_up_performs_and_sums_up_every_play(launch, zenoh_port, tmp_path):
+    """`services.launch lab` (make lab) with the take as its plan: the first take's skill plays, the
+    session stays up, a skill performed from the console plays too, and Ctrl-C ends it with a summary
+    that lists both plays by skill; every process stops cleanly."""
+    run = launch("lab", "--plan-from", "take", "--no-viewer", "--out-dir", str(tmp_path))
+    run.wait_for("lab session: teach with", SLOW)
+    skills = SkillLibrary(tmp_path / "skills").names()
+    assert len(skills) == 1 and skills[0].startswith("steer_left_"), skills
+    p = console(zenoh_port, "perform", skills[0])
+    assert p.returncode == 0, p.stdout + p.stderr
+    run.wait_for(f"'{skills[0]}' played", SLOW)
+    run.interrupt()
+    assert run.wait(60) in (0, 130), run.log[-4000:]
+    out = run.log
+    assert "plays                            2 of 2 candidates" in out, out[-3000:]
+    assert out.count(f"{skills[0]} (") >= 2 and "first set-point" in out, out[-3000:]
+    assert "launch: all processes stopped cleanly" in out, out[-3000:]
+    assert not run.leftovers()

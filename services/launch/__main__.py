@@ -262,6 +262,8 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
                         "--skills", str(rec_dir / "skills")]
         if args.budget:   # else the learner's own default (services/learner), named once there
             learner_args += ["--budget-steps", str(args.budget)]
+        if args.plan_from:
+            learner_args += ["--plan-from", args.plan_from]
         procs.append(Proc("learner", "services.learner", learner_args, nice=args.nice))
     procs.append(Proc("actuator", "services.actuator", act_args))
     if not args.no_viewer:
@@ -424,6 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--budget", type=int, default=_env_int("BUDGET"),
                     help="learner training budget in env steps per agent (env BUDGET); unset: the learner's "
                          "default (python -m services.learner --help)")
+    ap.add_argument("--plan-from", choices=("policy", "take"), default=os.environ.get("PLAN_FROM") or None,
+                    help="what the learner makes a take's plan from (env PLAN_FROM): policy, by training (its "
+                         "default), or take: the take itself played open loop, no training (a motion now)")
     ap.add_argument("--take-duration", type=float, default=float(os.environ.get("TAKE_DURATION") or 8.0),
                     help="seconds of demonstration to capture (env TAKE_DURATION, default %(default)s)")
     ap.add_argument("--up-timeout", type=float, default=90.0,
