@@ -4,8 +4,8 @@ composed motion is one plan or none.
 
 The learner runs with --plan-from take (the take itself, played open loop, is the skill's plan): these
 tests are about teaching, keeping, verifying and playing, not about how fast DDPG learns (that is
-make multitask, and the Trainer tests below with a kept policy). The template's episode is 40 steps
-of 0.125 s, so each play takes 5 s, not the paper's 25.
+make multitask, and the Trainer tests in test_algorithms.py). The template's episode is 16 steps of
+0.125 s, so each play takes 2 s, not the paper's 25.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ DEMOS = ROOT / "twin" / "demos"
 def short_template(tmp_path: Path) -> Path:
     raw = json.loads((ROOT / "twin" / "tasks" / "steer_left_30.json").read_text())
     raw["name"] = "short_turn"
-    raw["episode"] = {**raw["episode"], "steps": 40}
+    raw["episode"] = {**raw["episode"], "steps": 16}
     path = tmp_path / "short_turn.json"
     path.write_text(json.dumps(raw))
     return path
