@@ -68,7 +68,7 @@ from twin import robot_config
 from twin.demo import Demo, load_csv, save_csv
 from twin.paths import RECORDINGS_DIR
 from twin.plan_check import plan_digest
-from twin.plan_verifier import PlanVerifier
+from twin.plan_verifier import PlanVerifier, success_criteria
 from twin.skills import BACK, Skill, SkillError, SkillLibrary, compose
 from twin.task import load_task
 from twin.teach import TakeRefused, play, task_from_demo
@@ -87,8 +87,8 @@ BISECT_TOL_DEG = 0.1          # the scaled motion's wheel angle within this of t
 TAKE_TOL_DEG = 0.5            # a take this close to its target is kept (else taken again, --take-tries)
 CONTROL_SCALE = 0.05          # the control take: 5% of the left motion (~1.5 deg), which must be refused
 ROW_FIELDS = ("task", "arm", "variant", "start", "warm_from", "seeds", "passed", "passed_at_step", "passed_at_s",
-              "steps_trained", "successes", "n", "success_rate", "median_time_to_skill_s",
-              "median_steps_to_skill", "wall_s", "gate_checks", "gate_check_s")
+              "steps_trained", "start_passed", "passed_before_update", "successes", "n", "success_rate",
+              "median_time_to_skill_s", "median_steps_to_skill", "wall_s", "gate_checks", "gate_check_s")
 
 
 def label(target_deg: int) -> str:
@@ -160,7 +160,7 @@ def take_one(target_deg: float, base: Demo, name: str, takes_dir: Path, work: Pa
     path = take.save(takes_dir / f"{name}{demo_format.SUFFIX}")
     rec = {"label": name, "target_deg": target_deg, "attempts": attempts, "take_wheel_deg": out.wheel_deg,
            "palm_dist_m": list(out.palm_dist_m), "beyond_limits": list(out.beyond_limits), "samples": len(take.t_s),
-           "take_s": take.duration_s, "demo": str(path), "task": None, "refused": None}
+           "take_s": take.duration_s, "demo": os.path.relpath(path, takes_dir.parent), "task": None, "refused": None}
     task = None
     try:
         task = task_from_demo(take, TEMPLATE)
@@ -233,13 +233,18 @@ def train_arm(cfg, task, take: Demo, variant: str, warm: Path | None, budget: in
             trainer.warm_start(warm)
         ref = tsc.SkillRef(name=task.name, wheel_target_deg=float(task.target["wheel_deg"]), template=TEMPLATE)
         gc = GateCheck(trainer, check_envs, verifier, robot, task.name, ref)
+        # the policy training starts from, through the gate once before any step: does a warm start
+        # already pass (a neighbour's turn within the gate's tolerance) before it learns anything?
+        start = gc(np.ones(len(specs), dtype=bool))
+        gc.checks, gc.check_s = 0, 0.0
         first = FirstPasses(gc)
         t0 = time.perf_counter()
         trainer.run(max_steps=budget, accept=first, accept_every_steps=CHECK_EVERY_STEPS, accept_stops="each")
         wall = time.perf_counter() - t0
         out = {"trainer": trainer, "first": first, "gc": gc, "ref": ref, "wall_s": wall,
                "passed_at_step": trainer.passed_at_step.tolist(), "passed_at_s": trainer.passed_at_s.tolist(),
-               "steps_trained": trainer.total_steps.tolist(), "seeds": [s.seed for s in specs]}
+               "steps_trained": trainer.total_steps.tolist(), "seeds": [s.seed for s in specs],
+               "start_passed": start.tolist(), "learning_starts": cfg.learning_starts}
         return out
     finally:
         vec = trainer.vec
@@ -256,7 +261,10 @@ def arm_row(task_name: str, arm: str, warm_from: str, r: dict) -> dict:
     return {"task": task_name, "arm": arm, "variant": arm.split("/")[0], "start": arm.split("/")[1],
             "warm_from": warm_from, "seeds": r["seeds"], "passed": ok.tolist(),
             "passed_at_step": steps.tolist(), "passed_at_s": [None if not math.isfinite(x) else x for x in secs],
-            "steps_trained": r["steps_trained"], "successes": int(ok.sum()), "n": len(ok),
+            "steps_trained": r["steps_trained"], "start_passed": r["start_passed"],
+            # passes at a step before the first update (cfg.learning_starts): the starting policy's, not learnt
+            "passed_before_update": int((ok & (steps < r["learning_starts"])).sum()),
+            "successes": int(ok.sum()), "n": len(ok),
             "success_rate": float(ok.mean()) if len(ok) else 0.0,
             "median_time_to_skill_s": float(np.median(secs[ok])) if ok.any() else None,
             "median_steps_to_skill": float(np.median(steps[ok])) if ok.any() else None,
@@ -293,7 +301,8 @@ def keep_skill(library: SkillLibrary, task, take: Demo, r: dict, work: Path, ver
     library.set_verdict(task.name, verdict)
     return {"skill": task.name, "best_seed": trainer.specs[best].seed, "approved": bool(verdict.approved),
             "reasons": list(verdict.reasons), "plan_points": len(plan.points),
-            "plan_duration_s": verdict.plan_duration_s}
+            "plan_duration_s": verdict.plan_duration_s, "final_wheel_deg": math.degrees(verdict.final_wheel_rad),
+            "target_wheel_deg": ref.wheel_target_deg}
 
 
 def nearest_other(name: str, targets: dict[str, float], have: set[str]) -> str | None:
@@ -338,12 +347,12 @@ def fmt(x, spec: str = ".1f") -> str:
 
 def table(rows: list[dict]) -> str:
     lines = ["| task | arm | warm from | success | median time to skill (s) | median steps to skill | "
-             "steps to skill per seed | load |", "|---|---|---|---|---|---|---|---|"]
+             "steps to skill per seed | passed before training | load |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         per_seed = " ".join(str(s) if s >= 0 else "-" for s in r["passed_at_step"])
         lines.append(f"| {r['task']} | {r['arm']} | {r['warm_from'] or '-'} | {r['successes']}/{r['n']} | "
                      f"{fmt(r['median_time_to_skill_s'])} | {fmt(r['median_steps_to_skill'], '.0f')} | {per_seed} | "
-                     f"{fmt(r.get('load_avg_1min'))} |")
+                     f"{sum(r['start_passed'])}/{r['n']} | {fmt(r.get('load_avg_1min'))} |")
     return "\n".join(lines)
 
 
@@ -351,13 +360,23 @@ def readme(res: dict) -> str:
     out = ["# Many tasks taught from takes (experiments/multitask.py)", "",
            f"Commit `{res['commit']}`{' (with local changes)' if res['dirty'] else ''}, "
            f"{res['wall_s'] / 60:.1f} min on {res['host']} ({res['cpus']} CPUs, load average "
-           f"{res['load_avg_at_start'][0]:.1f} at the start, {res['load_avg_at_end'][0]:.1f} at the end); budget {res['budget_steps']} env steps per seed, "
+           f"{res['load_avg_at_start'][0]:.1f} at the start, {res['load_avg_at_end'][0]:.1f} at the end); "
+           f"budget {res['budget_steps']} env steps per seed, "
            f"seeds {res['seeds']}, the gate checked every {res['check_every_steps']} steps; "
            f"`{res['command']}`.", "",
            "Time to skill: the env steps and seconds from the start of training to the seed's first plan the "
            "twin's gate approves (the seeds train batched, so the seconds are the batch's). Medians are over "
            "the seeds that passed; a seed that never passed within the budget is counted in the success column "
-           "only.", "", "## Training", "", table(res["rows"]), "", "## Takes", "",
+           "only. *Passed before training*: the seeds whose starting policy (a warm start's: the neighbour's "
+           "skill) already passed this task's gate, checked once before the first step. *Load*: the 1-minute "
+           "load average as the arm ended (the seconds are wall time on a shared machine; the steps are not).",
+           "", "## Training", "", table(res["rows"]), ""]
+    early = [r for r in res["rows"] if r["passed_before_update"]]
+    if early:
+        out += ["Passes before the first update (step < learning_starts): the starting policy passed, nothing "
+                "was learnt: " + "; ".join(f"{r['task']} {r['arm']} from {r['warm_from'] or 'scratch'} "
+                                          f"({r['passed_before_update']}/{r['n']})" for r in early) + ".", ""]
+    out += ["## Takes", "",
            "| take | target | motion scale | motion's wheel | take's wheel | tries | task |",
            "|---|---|---|---|---|---|---|"]
     for t in res["takes"]:
@@ -366,12 +385,15 @@ def readme(res: dict) -> str:
                    f"{t['take_wheel_deg']:+.2f} | {len(t['attempts'])} | "
                    f"{t['task'] or 'refused: ' + (t['refused'] or '')} |")
     out += ["", "## Sanity checks (the same gate)", "",
-            "| task | target | take replayed open loop | zero-motion plan | skill kept |", "|---|---|---|---|---|"]
+            "| task | target | take replayed open loop | zero-motion plan | skill kept (the gate allows "
+            f"{res['wheel_tol_deg']:g} deg) |", "|---|---|---|---|---|"]
     for name, t in res["tasks"].items():
         s, k = t["sanity"], t.get("skill") or {}
         ol = "approved" if s["open_loop"]["approved"] else "rejected: " + "; ".join(s["open_loop"]["reasons"])
         zm = "approved" if s["zero_motion"]["approved"] else "rejected"
-        kept = ("approved" if k.get("approved") else "not approved") + f" (seed {k.get('best_seed')})" if k else "-"
+        turn = k.get("final_wheel_deg", math.nan)
+        kept = (("approved" if k.get("approved") else "not approved")
+                + f" (seed {k.get('best_seed')}, its plan turns the wheel {turn:+.1f} deg)" if k else "-")
         out.append(f"| {name} | {t['target_deg']:+.1f} | {ol} | {zm} | {kept} |")
     out += ["", "## Compositions (twin.skills.compose, then the gate)", "",
             "| parts | expected | outcome | reason |", "|---|---|---|---|"]
@@ -408,6 +430,8 @@ def main(args: argparse.Namespace) -> int:
            "command": " ".join(["python -m experiments.multitask", *sys.argv[1:]]),
            "smoke": smoke, "budget_steps": budget, "seeds": list(seeds), "check_every_steps": CHECK_EVERY_STEPS,
            "take_tries": tries, "template": TEMPLATE, "config": "exp2", "episodes": cfg0.episodes,
+           "learning_starts": cfg0.learning_starts,
+           "wheel_tol_deg": success_criteria(load_task(TEMPLATE))["wheel_tol_deg"],
            "cpus": os.cpu_count(), "load_avg_at_start": list(os.getloadavg()),
            "takes": [], "tasks": {}, "rows": [], "compositions": []}
     with tempfile.TemporaryDirectory(prefix="tsc-multitask-") as tmp:

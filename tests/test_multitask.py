@@ -36,7 +36,7 @@ def test_smoke_run_writes_every_row_and_refuses_what_it_must(tmp_path):
         assert t["refused"] is None and t["task"].startswith(f"steer_{side}_"), t
         assert abs(t["attempts"][-1]["motion_wheel_deg"] - t["target_deg"]) <= 0.5, t    # the bisection
         assert abs(t["take_wheel_deg"]) > 20 and t["samples"] > 100
-        take = demo_format.load(t["demo"])       # taken by the shelf service, not the motion's CSV
+        take = demo_format.load(out / t["demo"])     # taken by the shelf service, not the motion's CSV
         assert "kalman" in take.filter["model"].lower() and take.calibration["shelf_id"], take.filter
         assert len(take.t_s) == t["samples"] and take.source != "" and not take.source.startswith("file:")
     control = by_label["take_control_still"]
@@ -53,6 +53,9 @@ def test_smoke_run_writes_every_row_and_refuses_what_it_must(tmp_path):
         assert [s is not None for s in r["passed_at_s"]] == r["passed"]
         assert r["successes"] == sum(r["passed"]) and r["success_rate"] == r["successes"] / 2
         assert all(0 < s <= 800 for s in r["steps_trained"]) and r["gate_checks"] >= 1
+        assert len(r["start_passed"]) == 2 and r["passed_before_update"] <= r["successes"]
+        if r["start"] == "scratch":
+            assert not any(r["start_passed"]), r         # an untrained actor does not pass the gate
         other = next(t for t in tasks if t != r["task"])
         assert r["warm_from"] == (other if r["start"] == "warm" else "")
     readme = (out / "README.md").read_text()
