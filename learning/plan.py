@@ -10,6 +10,8 @@ ever changes the plan's tempo and takes out the chatter, never where it goes:
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from learning.train import scalar_info, twin_info
@@ -93,7 +95,6 @@ class GateCheck:
         return traj
 
     def __call__(self, agents: np.ndarray) -> np.ndarray:
-        import time
         t0 = time.perf_counter()
         self.rollouts = self.trainer.evaluate(envs=self.envs, agents=agents)
         passed = np.zeros(len(agents), dtype=bool)

@@ -4,10 +4,15 @@
     python -m services.learner                          # wait for demos, one plan per demo
     python -m services.learner --once --budget-steps 4000 --remote-sim
 
-For each demonstration it trains (exp2 config, task steer_left_30 unless --task), publishing
-tsc/learner/step (decimated) and tsc/learner/episode, then rolls out the trained actor without
-noise and publishes that joint trajectory as tsc.Trajectory on tsc/plan/candidate, saved to
-recordings/plans/<name>.plan.pb. The chatter an actor can learn (its action flipping every step) is
+Each take defines its task (twin.teach: the wheel angle its arms reached in the twin, the rest from
+--template; --task-from config trains the config's --task instead). A take that teaches nothing is
+refused with the reason and kept in <skills>/_refused/. Training (exp2 config) starts from the kept
+skill nearest in target, publishes tsc/learner/step (decimated) and tsc/learner/episode, and stops
+once a seed's noise-free plan passes the twin's own gate (checked every --check-every-steps), or at
+the budget. That plan goes out as tsc.Trajectory on tsc/plan/candidate, carrying its SkillRef, saved
+to recordings/plans/<name>.plan.pb and kept with the skill in --skills (recordings/skills/<task>/).
+tsc/skill/request (list, show, perform, delete) serves the library: `tsc perform NAME` re-verifies
+and plays a kept skill, several names one composed motion. The chatter an actor can learn (its action flipping every step) is
 taken out first (twin.trajectory.smooth_chatter, a zero-phase [1, 2, 1]/4 pass; --raw-plan skips
 it), and the plan is stretched in time, where it must be, until the
 set-points the drives will play keep the robot config's velocity and acceleration limits
