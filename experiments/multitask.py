@@ -471,6 +471,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"multitask: {name}: the take open loop {'passes' if s['open_loop']['approved'] else 'FAILS'} the "
                   f"gate, a zero-motion plan {'PASSES' if s['zero_motion']['approved'] else 'fails'}", flush=True)
             for arm in ("tsc/scratch", "vanilla/scratch"):
+                if arm not in args.arms:
+                    continue
                 r = train_arm(cfg, task, takes[name], arm.split("/")[0], None, budget, verifier, robot)
                 results[name][arm] = arm_row(name, arm, "", r)
                 print(f"multitask: {name} {arm}: {results[name][arm]['successes']}/{len(seeds)} passed at steps "
@@ -478,11 +480,13 @@ def main(args: argparse.Namespace) -> int:
                 if arm == "tsc/scratch":
                     res["tasks"][name]["skill"] = keep_skill(library, task, takes[name], r, work, verifier, provenance)
                 del r
-        have = {n for n in tasks if library.get(n).path("policy").exists()}
+        have = {n for n in tasks if n in library.names() and library.get(n).path("policy").exists()}
         for name, task in tasks.items():
             cfg = cfg0.replace(task=task.to_json())
             src = nearest_other(name, wheel, have)
             for arm in ("tsc/warm", "vanilla/warm"):
+                if arm not in args.arms:
+                    continue
                 if src is None:
                     print(f"multitask: {name} {arm}: no other task to start from; skipped", flush=True)
                     continue
@@ -523,6 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--budget", type=int, default=0,
                     help=f"env steps per seed and arm (default {BUDGET_STEPS}; --smoke {SMOKE_BUDGET_STEPS})")
     ap.add_argument("--seeds", type=int, nargs="+", help="the seeds (default 0 1 2 3 4; --smoke 0 1)")
+    ap.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS), metavar="ARM",
+                    help=f"which arms to train ({', '.join(ARMS)}; default all); a warm arm needs tsc/scratch")
     ap.add_argument("--only", nargs="+", metavar="TASK",
                     help=f"these targets only, by name ({', '.join(label(t) for t in TARGETS_DEG)})")
     ap.add_argument("--take-tries", type=int, default=None,
