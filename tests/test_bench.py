@@ -28,6 +28,8 @@ FIGURES = {
                "throughput_ratio_tls_over_tcp", "rejoin_s", "rejoin_cut_s", "rejoin_cuts_dropped",
                "tls_refused_forbidden_puts"},
     "foxglove": {"rates", "max_forwarded_msgs_per_s_under_one_core", "cpu_ratio_vs_bare_subscriber"},
+    "skills": {"perform_to_first_setpoint_ms_median", "direct_to_first_setpoint_ms_median", "verify_ms_median",
+               "perform_over_direct"},
     "gate": {"verify", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
     "cluster": {"best_s", "groups", "ray_overhead_s", "speedup_2_nodes_over_1", "speedup_2_nodes_over_local"},
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",

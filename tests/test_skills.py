@@ -170,8 +170,6 @@ def test_an_out_of_reach_take_is_refused_and_kept(bus, start_service, tmp_path):
                             "--skills", str(tmp_path / "skills"), "--plan-dir", str(tmp_path / "plans"),
                             "--run-dir", str(tmp_path / "runs"), "--no-progress")
     learner.wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
-    plans = []
-    bus.subscribe(topics.PLAN_CANDIDATE, lambda m, _: plans.append(m))
     teach(bus, take("steer_left_30.csv", "too_far", 3.0))
     out = learner.wait_for_output("the take is kept in", timeout=SLOW)
     assert "out of reach" in out and "1 rejected so far" in out, out[-2000:]
@@ -179,8 +177,9 @@ def test_an_out_of_reach_take_is_refused_and_kept(bus, start_service, tmp_path):
     assert (kept / "demo.demo.pb").exists() and "out of reach" in (kept / "refusal.txt").read_text()
     assert tsc.Demonstration.FromString((kept / "demo.demo.pb").read_bytes()).name == "too_far"
     teach(bus, take("steer_left_30.csv", "fine"))
-    learner.wait_for_output("plan published fine", timeout=SLOW)
-    assert [p.name for p in plans] == ["fine"]
+    out = learner.wait_for_output("plan published fine", timeout=SLOW)
+    assert "plan published too_far" not in out
+    assert sorted(p.name for p in (tmp_path / "plans").iterdir()) == ["fine.plan.pb"]
     assert SkillLibrary(tmp_path / "skills").names() == ["steer_left_30"]     # the refused take is no skill
 
 
