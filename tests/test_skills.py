@@ -16,7 +16,6 @@ import sys
 import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from conftest import ROOT, wait_matched, wait_until
