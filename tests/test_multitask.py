@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from experiments.multitask import ARMS, ROW_FIELDS
 from twin import demo as demo_format
 from twin.skills import SkillLibrary
@@ -18,6 +20,8 @@ from twin.skills import SkillLibrary
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# 50-110 s of takes through the shelf path and training: make soak's, so make test keeps under 15 min.
+@pytest.mark.soak
 def test_smoke_run_writes_every_row_and_refuses_what_it_must(tmp_path):
     out = tmp_path / "mt"
     env = dict(os.environ, PYTHONPATH=str(ROOT))

@@ -248,6 +248,9 @@ def test_compose_joins_skills_and_refuses_a_jump(tmp_path):
     assert plan_digest(one) != plan_digest(again)
 
 
+# A whole launch (two 25 s plays): make soak's, so make test keeps under 15 min; the lab's pieces are
+# tested above as processes of their own.
+@pytest.mark.soak
 @pytest.mark.timeout(900)
 def test_make_lab_stays_up_performs_and_sums_up_every_play(launch, zenoh_port, tmp_path):
     """`services.launch lab` (make lab) with the take as its plan: the first take's skill plays, the
