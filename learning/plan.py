@@ -30,6 +30,15 @@ def rollout_path(rollout: dict, start_rad: np.ndarray | None = None) -> np.ndarr
     return joints if start_rad is None else np.vstack([np.asarray(start_rad, dtype=float), joints])
 
 
+def plan_timing(env) -> tuple[float, np.ndarray | None]:
+    """(seconds between plan points, the start pose or None) of the env a rollout ran in: its control
+    period (gymnasium's dt, else exp2's 0.125 s), and its start joints where it has them."""
+    u = env.unwrapped
+    period = float(getattr(u, "control_period_s", None) or getattr(u, "dt", None) or 0.125)
+    start = getattr(u, "start_joints_rad", None)
+    return period, None if start is None else np.asarray(start)
+
+
 def plan_message(rollout: dict, name: str, source: str, period_s: float,
                  start_rad: np.ndarray | None = None, smooth: bool = True) -> tsc.Trajectory:
     """tsc.Trajectory of a deterministic rollout: the start pose at t=0, then one point per step,
@@ -76,10 +85,7 @@ class GateCheck:
                  skill: tsc.SkillRef | None = None, smooth: bool = True):
         self.trainer, self.envs, self.verifier, self.robot = trainer, envs, verifier, robot
         self.name, self.skill, self.smooth = name, skill, smooth
-        env = envs[0].unwrapped
-        self.period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
-        start = getattr(env, "start_joints_rad", None)
-        self.start = None if start is None else np.asarray(start)
+        self.period, self.start = plan_timing(envs[0])
         self.rollouts: list[dict] = []
         self.plans: dict[int, tsc.Trajectory] = {}
         self.verdicts: dict[int, tsc.PlanVerdict] = {}

@@ -250,14 +250,15 @@ def compose(library: SkillLibrary, names: list[str], join_tol_deg: float = JOIN_
     if not names:
         raise SkillError("nothing to perform: name at least one skill")
     parts: list[tuple[str, tsc.Trajectory, float]] = []
+    skills: list[Skill] = []          # each part's skill, read once
     for n in names:
         back = n.startswith(BACK)
         skill = library.get(n[len(BACK):] if back else n)
+        skills.append(skill)
         plan = skill.plan()
         parts.append((n, reverse(plan) if back else plan, -skill.wheel_target_deg if back else skill.wheel_target_deg))
     if len(parts) == 1 and not names[0].startswith(BACK):
-        skill = library.get(names[0])
-        return performance(parts[0][1], skill.ref())
+        return performance(parts[0][1], skills[0].ref())
     first = parts[0][1]
     out = tsc.Trajectory(name="+".join(names), source="compose", joint_names=list(first.joint_names),
                          period_s=first.period_s)
@@ -282,8 +283,6 @@ def compose(library: SkillLibrary, names: list[str], join_tol_deg: float = JOIN_
                 continue   # the join itself: the previous part's last point
             out.points.add(t_s=p.t_s + offset, positions_rad=list(p.positions_rad))
         end_t, end_q = out.points[-1].t_s, np.asarray(out.points[-1].positions_rad)
-    origins = [library.get(n[len(BACK):] if n.startswith(BACK) else n).origin for n in names]
-    ref = tsc.SkillRef(name=out.name, origin=" | ".join(dict.fromkeys(origins)),
-                       wheel_target_deg=round(sum(w for _, _, w in parts), 3),
-                       template=library.get(names[0].removeprefix(BACK)).template, parts=names)
+    ref = tsc.SkillRef(name=out.name, origin=" | ".join(dict.fromkeys(s.origin for s in skills)),
+                       wheel_target_deg=round(sum(w for _, _, w in parts), 3), template=skills[0].template, parts=names)
     return performance(out, ref)

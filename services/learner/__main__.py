@@ -47,7 +47,8 @@ from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from learning.config import LearnerConfig, add_config_args, config_from_args as learner_config
 from learning.from_demo import demo_transitions
-from learning.plan import GateCheck, best_agent, keep_drive_limits, plan_message, rollout_path, take_rollout
+from learning.plan import (GateCheck, best_agent, keep_drive_limits, plan_message, plan_timing, rollout_path,
+                           take_rollout)
 from learning.train import EpisodeRecord, Trainer, agent_specs, make_env
 from twin import bhr as bhr_world
 from twin.demo import Demo, load as load_demo
@@ -189,10 +190,7 @@ def train_on_demo(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig,
         return None
     passed = check.best_passing() if check is not None else None
     time_to_skill = (time.perf_counter() - arrived) if passed is not None else math.nan
-    env = envs[0].unwrapped
-    period = float(getattr(env, "control_period_s", None) or getattr(env, "dt", None) or 0.125)
-    start = getattr(env, "start_joints_rad", None)
-    start = None if start is None else np.asarray(start)
+    period, start = plan_timing(envs[0])
     if passed is not None:
         best, rollouts = passed, check.rollouts
         traj = check.plans[best]
@@ -278,10 +276,8 @@ def plan_from_take(bus: Bus, cfg: LearnerConfig, robot: robot_config.RobotConfig
     cfg = cfg.replace(task=task.to_json())
     env = make_env(cfg, False, None, demo)
     rollout = take_rollout(env, demo)
-    u = env.unwrapped
-    start = getattr(u, "start_joints_rad", None)
-    traj = plan_message(rollout, safe_name(demo.name), f"take:{demo.name}", float(u.control_period_s),
-                        None if start is None else np.asarray(start), smooth=not args.raw_plan)
+    period, start = plan_timing(env)
+    traj = plan_message(rollout, safe_name(demo.name), f"take:{demo.name}", period, start, smooth=not args.raw_plan)
     traj.skill.CopyFrom(ref)
     stretch = keep_drive_limits(traj, robot)
     path = save_plan(traj, Path(args.plan_dir))
