@@ -59,7 +59,7 @@ import numpy as np
 
 from experiments import shelf_takes
 from learning.config import load_config
-from learning.plan import GateCheck, keep_drive_limits, plan_message
+from learning.plan import GateCheck, keep_drive_limits, plan_message, plan_timing
 from learning.train import Trainer, agent_specs, make_env, twin_info
 from schemas.gen import tsc_pb2 as tsc
 from twin import bhr as bhr_world
@@ -198,9 +198,7 @@ class FirstPasses:
 
 def path_plan(joints: np.ndarray, env, name: str, ref: tsc.SkillRef, robot) -> tsc.Trajectory:
     """A joint path (one row per env step) shaped into a plan as GateCheck.plan_of shapes a rollout."""
-    base = env.unwrapped
-    traj = plan_message({"joints_rad": np.asarray(joints).tolist()}, name, f"multitask:{name}",
-                        float(base.control_period_s), np.asarray(base.start_joints_rad))
+    traj = plan_message({"joints_rad": np.asarray(joints).tolist()}, name, f"multitask:{name}", *plan_timing(env))
     traj.skill.CopyFrom(ref)
     keep_drive_limits(traj, robot)
     return traj
