@@ -84,6 +84,9 @@ class Group:
     finish: Callable[[Trainer], list] | None = None  # per-agent results after training; None: Trainer.evaluate
     # with cfg.demo_learning: each agent's played demo (from_demo.py), on the node; None: the config's demo
     make_demos: Callable[[], list] | None = None
+    # (trainer, state file) -> an evaluator (experiments.evaluation.Evaluator): it evaluates during
+    # training (Trainer.run's accept, early stopping on success) and its finish() is the group's results
+    make_evaluator: Callable | None = None
 
 
 @dataclass
@@ -131,13 +134,18 @@ def train(group: Group, checkpoint: str, checkpoint_every_s: float, tell: Callab
 
     trainer = Trainer(group.cfg, group.specs, group.make_envs(), on_episode=on_episode,
                       demos=group.make_demos() if group.make_demos else None)
+    ev = group.make_evaluator(trainer, Path(checkpoint).with_suffix(".eval.json")) if group.make_evaluator else None
     resumed = None
     if Path(checkpoint).exists():
         trainer.load(checkpoint)
         resumed = trainer.episode.tolist()
+        if ev is not None:
+            ev.load()
+    elif ev is not None and ev.state is not None:
+        ev.state.unlink(missing_ok=True)       # rows of a try that left no checkpoint: it starts over
     tell(("started", group.index, node, resumed))
-    trainer.run(checkpoint=checkpoint, checkpoint_every_s=checkpoint_every_s)
-    results = (group.finish or Trainer.evaluate)(trainer)
+    trainer.run(checkpoint=checkpoint, checkpoint_every_s=checkpoint_every_s, **(ev.run_kwargs() if ev else {}))
+    results = ev.finish() if ev is not None else (group.finish or Trainer.evaluate)(trainer)
     return GroupResult(group.index, group.agents, trainer.records, results, trainer.episode, trainer.total_steps,
                        trainer.updates, trainer.finished_wall_s, trainer.wall_s, resumed, node)
 

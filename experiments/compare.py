@@ -65,9 +65,9 @@ from experiments.cluster import add_ray_args
 from learning.config import add_config_args, config_from_args
 from experiments.paper import command_history
 from learning.from_demo import demo_transitions
+from experiments.evaluation import CRITERIA, Evaluator, Protocol, actor_policy, rollouts
 from experiments.stats import prob_improvement
 from learning.train import AgentSpec, Trainer, env_kwargs
-from twin.contract import step_info
 from twin.paths import RECORDINGS_DIR
 
 RUNS_DIR = RECORDINGS_DIR / "runs"
@@ -76,16 +76,26 @@ RUNS_DIR = RECORDINGS_DIR / "runs"
 METHODS = {"ddpg": ("ddpg", "task", ""), "ddpg+tsc": ("ddpg", "tsc", ""), "ddpg+pbrs": ("ddpg", "pbrs", ""),
            "ddpg+fd": ("ddpg", "task", "fd"), "ddpg+bc": ("ddpg", "task", "bc"),
            "td3": ("td3", "task", ""), "td3+tsc": ("td3", "tsc", ""), "sac": ("sac", "task", ""),
-           "sac+tsc": ("sac", "tsc", "")}
+           "sac+tsc": ("sac", "tsc", ""), "rlpd": ("rlpd", "task", "")}
+# The baselines that bound the problem (experiments/baselines.py): name -> whether it uses the demo.
+# zero, replay and track do not train; bc is the BC actor with no RL after it.
+BASELINES = {"zero": False, "replay": True, "track": True, "bc": True}
 # The other ways of using the same demo, each set against TSC on the same learner (DDPG)
-DEMO_BASELINES = ("ddpg+pbrs", "ddpg+fd", "ddpg+bc")
+DEMO_BASELINES = ("ddpg+pbrs", "ddpg+fd", "ddpg+bc", "rlpd")
+# What the paired comparisons compare: success (paper-like, at any evaluation) and the balanced return
+COMPARED = ("ever_paper", "balanced_return")
 DEMOS = ("oracle", "shelf:oracle", "shelf:offset", "shelf:fast", "shelf:kinematics", "shelf:angle25")
 SUCCESS_HOLD_STEPS = 8          # 1 s at the 0.125 s control period
 # The full default: 10 seeds (paired statistics need them), 60 episodes each (success usually comes
 # within 30 with TSC); --episodes / --seeds override. QUICK: the machinery in about a minute.
-FULL = dict(episodes=60, seeds=list(range(10)))
-QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100, bc_pretrain_steps=200)
-QUICK_METHODS = ("ddpg", "ddpg+tsc", "ddpg+pbrs", "ddpg+fd", "ddpg+bc", "td3+tsc", "sac+tsc")
+# success_is_terminal false: an episode still ends on success, but its value bootstraps through it
+# (learning/config.py says why: r2 and TSC's r3 are positive near the goal).
+FULL = dict(episodes=100, seeds=list(range(10)), success_is_terminal=False)
+QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100, bc_pretrain_steps=200, success_is_terminal=False)
+# Takes per shelf variant, each by the emulator with another seed (its noise, vibration, zero offsets);
+# seed s of every method trains on take s % n, so a seed is paired across methods on one take.
+TAKES = {"full": 5, "quick": 1}
+QUICK_METHODS = ("ddpg", "ddpg+tsc", "ddpg+pbrs", "ddpg+fd", "ddpg+bc", "td3+tsc", "sac+tsc", "rlpd")
 QUICK_DEMOS = ("oracle", "shelf:offset")
 # The tuning budget: the same grid for every method, reward scale x the learner's own exploration knob
 NOISE_FIELD = {"ddpg": "ou_sigma", "td3": "exploration_std", "sac": "sac_alpha"}
@@ -95,8 +105,15 @@ TUNE_SEEDS = [100, 101, 102]
 
 
 def uses_demo(method: str) -> bool:
-    _, reward, learning = METHODS[method]
-    return reward != "task" or bool(learning)
+    if method in BASELINES:
+        return BASELINES[method]
+    algo, reward, learning = METHODS[method]
+    return reward != "task" or bool(learning) or algo == "rlpd"
+
+
+def needs_demo_memory(cfg) -> bool:
+    """fd, bc and RLPD learn from the demo's transitions (from_demo.py's DemoReplay)."""
+    return bool(cfg.demo_learning) or cfg.algo == "rlpd"
 
 
 def tune_cells(method: str) -> list[dict]:
@@ -107,39 +124,56 @@ def tune_cells(method: str) -> list[dict]:
 
 # ---- demonstrations --------------------------------------------------------------------------
 
-def demo_files(demos: list[str], takes_dir: Path) -> dict[str, Path | None]:
-    """demo name -> file (None: the task's own oracle CSV); shelf takes are made once, then reused."""
+def take_dirs(takes_dir: Path, n_takes: int) -> list[Path]:
+    """Where take k of every variant lies: <takes>/ itself for one take (the layout of older runs),
+    <takes>/seed-k/ (the emulator's seed k) for several."""
+    return [takes_dir] if n_takes == 1 else [takes_dir / f"seed-{k}" for k in range(n_takes)]
+
+
+def demo_files(demos: list[str], takes_dir: Path, n_takes: int = 1) -> dict[str, list[Path]]:
+    """demo name -> its takes (the oracle: the task's own CSV, once); shelf takes are made once, then reused."""
     from twin import demo_variants
     from twin.task import load_task
-    out: dict[str, Path | None] = {}
+    out: dict[str, list[Path]] = {}
     wanted = [d.split(":", 1)[1] for d in demos if d.startswith("shelf:")]
-    missing = [v for v in wanted if not (takes_dir / f"{v}.demo.pb").exists()]
-    if missing:
-        from experiments import shelf_takes
-        print(f"compare: taking {', '.join(missing)} through the shelf path into {takes_dir}", flush=True)
-        rc = shelf_takes.main(shelf_takes.build_parser().parse_args(["--out", str(takes_dir), "--only", *missing]))
-        if rc:
-            raise SystemExit(f"compare: the shelf takes failed ({rc})")
+    for k, folder in enumerate(take_dirs(takes_dir, n_takes)):
+        missing = [v for v in wanted if not (folder / f"{v}.demo.pb").exists()]
+        if missing:
+            from experiments import shelf_takes
+            print(f"compare: taking {', '.join(missing)} through the shelf path into {folder}", flush=True)
+            rc = shelf_takes.main(shelf_takes.build_parser().parse_args(
+                ["--out", str(folder), "--only", *missing, "--seed", str(k)]))
+            if rc:
+                raise SystemExit(f"compare: the shelf takes failed ({rc})")
     for d in demos:
         if d == "oracle":
-            out[d] = load_task("steer_left_30").demo_path("csv")
+            out[d] = [load_task("steer_left_30").demo_path("csv")]
         elif d.startswith("shelf:") and d.split(":", 1)[1] in demo_variants.variants():
-            out[d] = takes_dir / f"{d.split(':', 1)[1]}.demo.pb"
+            out[d] = [f / f"{d.split(':', 1)[1]}.demo.pb" for f in take_dirs(takes_dir, n_takes)]
         else:
             raise SystemExit(f"compare: unknown demo {d!r} (oracle, or shelf:<{'|'.join(demo_variants.variants())}>)")
     return out
 
 
-def demo_errors(files: dict[str, Path | None]) -> dict[str, float]:
-    """Each demo's mean joint error (deg) against the oracle motion, as TSC compares them."""
+def demo_file(files: dict[str, list[Path]], demo: str | None, seed: int) -> Path | None:
+    """The take seed `seed` trains on: take seed % n of the demo (None: no demo)."""
+    if not demo:
+        return None
+    takes = files[demo]
+    return takes[seed % len(takes)]
+
+
+def demo_errors(files: dict[str, list[Path]]) -> dict[str, float]:
+    """Each demo's mean joint error (deg) against the oracle motion, as TSC compares them, over its takes."""
+    return {name: float(np.mean(v)) for name, v in take_errors(files).items()}
+
+
+def take_errors(files: dict[str, list[Path]]) -> dict[str, list[float]]:
     from twin import demo as demo_format
     from twin import demo_variants
     oracle = demo_variants.oracle()
-    out = {}
-    for name, path in files.items():
-        d = demo_format.load_any(path)
-        out[name] = demo_variants.demo_error_deg(d, oracle)
-    return out
+    return {name: [demo_variants.demo_error_deg(demo_format.load_any(p), oracle) for p in paths]
+            for name, paths in files.items()}
 
 
 # ---- agents and envs ---------------------------------------------------------------------------
@@ -162,11 +196,12 @@ def plan_agents(methods: list[str], demos: list[str], seeds: list[int],
     return out
 
 
-def make_env(cfg, reward: str, demo_file: Path | None, task_only: bool = False) -> gym.Env:
-    """One agent's exp2 env: the task's reward, + TSC, or + PBRS; ends on success. task_only: the
-    yardstick every method is judged on (the task's own reward, the same success rule)."""
+def make_env(cfg, reward: str, demo_file: Path | None, task_only: bool = False,
+             success_hold: int = SUCCESS_HOLD_STEPS) -> gym.Env:
+    """One agent's exp2 env: the task's reward, + TSC, or + PBRS; ends on success (held `success_hold`
+    steps; 0: never). task_only: the yardstick every method is judged on (the task's own reward)."""
     kw = env_kwargs(cfg, reward == "tsc" and not task_only, None)
-    kw["success_hold_steps"] = SUCCESS_HOLD_STEPS
+    kw["success_hold_steps"] = success_hold
     kw.pop("demo", None)
     if not task_only and reward in ("tsc", "pbrs"):
         kw["demo"] = str(demo_file)
@@ -178,28 +213,16 @@ def make_env(cfg, reward: str, demo_file: Path | None, task_only: bool = False) 
     return env
 
 
-def judge(trainer: Trainer, cfg, agents: list[dict], seed_offset: int = 10_000_000) -> list[dict]:
-    """A noise-free rollout of every actor on the task's own reward: final wheel error, palms, task return."""
-    envs = [make_env(cfg, a["reward"], None, task_only=True) for a in agents]
-    obs = np.stack([np.ravel(e.reset(seed=a["seed"] + seed_offset)[0]) for e, a in zip(envs, agents)])
-    out = [{"task_return": 0.0, "steps": 0, "ended_on_success": False} for _ in agents]
-    running = np.ones(len(agents), dtype=bool)
-    last = [None] * len(agents)
-    while running.any():
-        action = trainer.agent.act(obs)
-        for i in np.flatnonzero(running):
-            o, r, te, tr, info = envs[i].step(action[i])
-            obs[i] = np.ravel(o)
-            out[i]["task_return"] += float(r)
-            out[i]["steps"] += 1
-            last[i] = step_info(info)
-            if te or tr:
-                running[i] = False
-                out[i]["ended_on_success"] = bool(te)
-    for o, si in zip(out, last):
-        o["final_wheel_error_deg"] = abs(si.wheel_deg - si.target_wheel_deg)
-        o["final_palm_dist_m"] = si.palm_dist_m
-    return out
+def eval_envs(cfg, agents: list[dict]) -> list[gym.Env]:
+    """The yardstick's envs, one per agent: the task's own reward, never ending on success (the protocol
+    counts success itself, at both criteria: experiments/evaluation.py)."""
+    return [make_env(cfg, a["reward"], None, task_only=True, success_hold=0) for a in agents]
+
+
+def make_evaluator(cfg, agents: list[dict], protocol: Protocol, trainer: Trainer,
+                   state: Path | None = None) -> Evaluator:
+    """The protocol's evaluator of one learner's agents (Trainer.run's accept; cluster.Group's)."""
+    return Evaluator(trainer, protocol, eval_envs(cfg, agents), state=state)
 
 
 def learner_group(cfg, group: dict, files: dict):
@@ -209,18 +232,19 @@ def learner_group(cfg, group: dict, files: dict):
     specs = [AgentSpec(seed=a["seed"], tsc=a["reward"] == "tsc", label=f"{a['method']}@{a['demo'] or '-'}",
                        actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
                        batch_size=cfg.batch_size) for a in agents]
-    demos = partial(learner_demos, cfg, agents, files) if cfg.demo_learning else None
+    demos = partial(learner_demos, cfg, agents, files) if needs_demo_memory(cfg) else None
     return cfg, specs, partial(learner_envs, cfg, agents, files), demos
 
 
 def learner_envs(cfg, agents: list[dict], files: dict) -> list[gym.Env]:
-    return [make_env(cfg, a["reward"], files.get(a["demo"])) for a in agents]
+    return [make_env(cfg, a["reward"], demo_file(files, a["demo"], a["seed"])) for a in agents]
 
 
 def learner_demos(cfg, agents: list[dict], files: dict) -> list:
-    """fd / bc: each agent's demo played through an env like its own (the task's reward, ending on success)."""
-    return [demo_transitions(make_env(cfg, a["reward"], None), str(files[a["demo"]]), seed=20_000_000 + a["seed"])
-            for a in agents]
+    """fd / bc / rlpd: each agent's demo played through an env like its own (the task's reward, ending on
+    success)."""
+    return [demo_transitions(make_env(cfg, a["reward"], None), str(demo_file(files, a["demo"], a["seed"])),
+                             seed=20_000_000 + a["seed"]) for a in agents]
 
 
 def checkpoint_path(out: Path, name: str) -> Path:
@@ -229,24 +253,28 @@ def checkpoint_path(out: Path, name: str) -> Path:
 
 
 def train_learner(name: str, cfg, group: dict, files: dict, progress: bool, checkpoint: Path,
-                  resume: bool = False) -> tuple[list[dict], list[dict]]:
-    """One batched Trainer for every agent of one group: a row per agent, a row per episode. It
-    checkpoints every 2 minutes and at the end; resume: it goes on from its checkpoint (one that
-    finished trains no further, and is judged again as it was)."""
+                  protocol: Protocol, resume: bool = False) -> tuple[list[dict], list[dict]]:
+    """One batched Trainer for every agent of one group, evaluated by the protocol as it trains (an agent
+    that succeeds stops): a row per agent, a row per episode, a row per evaluation. It checkpoints every
+    2 minutes and at the end (the evaluations beside it); resume: it goes on from its checkpoint (one
+    that finished trains no further, and is judged again as it was)."""
     cfg, specs, envs, demos = learner_group(cfg, group, files)
     trainer = Trainer(cfg, specs, envs(), demos=demos() if demos else None)
+    ev = make_evaluator(cfg, group["agents"], protocol, trainer, state=checkpoint.with_suffix(".eval.json"))
     if resume and checkpoint.exists():
         trainer.load(checkpoint)
+        ev.load()
         print(f"compare: {name}: resumed {checkpoint} at episodes {trainer.episode.tolist()}", flush=True)
-    trainer.run(progress=progress, checkpoint=checkpoint, checkpoint_every_s=120)
+    else:
+        ev.state.unlink(missing_ok=True)
+    trainer.run(progress=progress, checkpoint=checkpoint, checkpoint_every_s=120, **ev.run_kwargs())
     # the trainer's own clock: a resumed learner's time includes its earlier sessions
-    return (agent_rows(name, cfg, group["agents"], trainer.records, judge(trainer, cfg, group["agents"]),
-                       trainer.wall_s),
+    return (agent_rows(name, cfg, group["agents"], trainer.records, ev.finish(), trainer.wall_s),
             episode_rows(cfg, group["agents"], trainer.records))
 
 
 def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, out: Path,
-                     progress: bool, checkpoint_s: float, n_groups: int = 0,
+                     progress: bool, checkpoint_s: float, protocol: Protocol, n_groups: int = 0,
                      resume: bool = False) -> tuple[list[dict], list[dict]]:
     """Each learner's agents in whole groups, one Ray task each (cluster.py): as many groups as the
     cluster has CPUs (or n_groups), shared out by agent count, at least one per learner. The rows
@@ -263,7 +291,8 @@ def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, ou
                 part = {"overrides": g["overrides"], "agents": [g["agents"][i] for i in idx]}
                 c, specs, envs, demos = learner_group(cfg, part, files)
                 tasks.append(cluster.Group(len(tasks), list(range(first, first + len(idx))), c, specs, envs,
-                                           finish=partial(judge, cfg=c, agents=part["agents"]), make_demos=demos))
+                                           make_demos=demos,
+                                           make_evaluator=partial(make_evaluator, c, part["agents"], protocol)))
                 parts.append((name, idx))
                 first += len(idx)
         return tasks
@@ -286,11 +315,12 @@ def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> tup
     """Every group, one after another (or on the Ray cluster): (a row per agent, a row per episode)."""
     if args.ray:
         return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s,
-                                args.ray_groups, resume=args.resume)
+                                protocol_of(args), args.ray_groups, resume=args.resume)
     rows, episodes = [], []
     for name, g in groups.items():
         print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
-        mine, eps = train_learner(name, cfg, g, files, args.progress, checkpoint_path(out, name), args.resume)
+        mine, eps = train_learner(name, cfg, g, files, args.progress, checkpoint_path(out, name), protocol_of(args),
+                                  args.resume)
         rows += mine
         episodes += eps
     return rows, episodes
@@ -319,8 +349,11 @@ def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dic
         for k, cell in enumerate(tune_cells(m)):
             mine = [r for r in rows if r["method"] == m and r["cell"] == k]
             cells.append({"settings": cell, "task_return_mean": float(np.mean([r["task_return"] for r in mine])),
-                          "success_rate": float(np.mean([r["success"] for r in mine]))})
-        best = max(cells, key=lambda x: x["task_return_mean"])
+                          "balanced_return_mean": float(np.mean([r["balanced_return"] for r in mine])),
+                          "success_rate": float(np.mean([r["ever_paper"] for r in mine])),
+                          "success_rate_strict": float(np.mean([r["ever_strict"] for r in mine]))})
+        # success first (strict, then paper-like), the balanced return between cells that tie on it
+        best = max(cells, key=lambda x: (x["success_rate_strict"], x["success_rate"], x["balanced_return_mean"]))
         result[m] = {"cells": cells, "chosen": best["settings"]}
     return {"demo": demo, "seeds": seeds, "episodes": c.episodes, "methods": result}
 
@@ -339,7 +372,8 @@ def episode_rows(cfg, agents: list[dict], records: list) -> list[dict]:
 
 
 def agent_rows(group: str, cfg, agents: list[dict], records: list, judged: list[dict], wall: float) -> list[dict]:
-    """A row per agent from its training records (numbered as `agents`) and its judged rollout."""
+    """A row per agent from its training records (numbered as `agents`) and its evaluations (the
+    protocol's: evaluation.Evaluator.finish; its per-evaluation rows go to evaluations.csv)."""
     rows = []
     for i, a in enumerate(agents):
         mine = sorted((r for r in records if r.agent == i), key=lambda r: r.episode)
@@ -352,10 +386,56 @@ def agent_rows(group: str, cfg, agents: list[dict], records: list, judged: list[
                      "final_return": float(np.mean([r.episode_return for r in last])),
                      "final_mean_reward": float(np.mean([r.mean_reward for r in last])),
                      "env_steps_total": int(mine[-1].total_steps) if mine else 0,
-                     "success": first is not None, "first_success_episode": first.episode if first else "",
-                     "steps_to_first_success": first.total_steps if first else "",
+                     # a noisy training episode that ended on success: not the measure (the protocol is)
+                     "train_success": first is not None,
+                     "first_train_success_episode": first.episode if first else "",
                      "mean_steps_last_tenth": float(np.mean([r.steps for r in mine[-max(1, len(mine) // 10):]])),
+                     **{f"last_{k}": v for k, v in (mine[-1].diagnostics.items() if mine else ())},
                      "train_wall_s_batch": wall, **judged[i]})
+    return rows
+
+
+def evaluation_rows(rows: list[dict]) -> list[dict]:
+    """evaluations.csv: a row per agent and evaluation (the agents' rows carry them under "evaluations")."""
+    out = []
+    for r in rows:
+        for e in r.get("evaluations", []):
+            out.append({"method": r["method"], "demo": r["demo"], "seed": r["seed"],
+                        **{k: v for k, v in e.items() if k != "agent"}})
+    return out
+
+
+# ---- the baselines -----------------------------------------------------------------------------
+
+def baseline_rows(cfg, names: list[str], demos: list[str], seeds: list[int], files: dict,
+                  protocol: Protocol) -> list[dict]:
+    """zero, replay and track (baselines.py) and bc (the BC actor, no RL), judged by the protocol, a row
+    per (baseline, demo, seed) as a learner's: a seed's take is the one its learners train on, so the
+    rows pair by seed. Nothing trains in RL terms: times to success are 0 where the first look succeeds."""
+    from experiments import baselines
+    from learning.from_demo import pretrain_bc
+    rows = []
+    for name in names:
+        for demo in (demos if BASELINES[name] else [None]):
+            agents = [{"method": name, "reward": "task", "demo": demo, "seed": s} for s in seeds]
+            envs = eval_envs(cfg, agents)
+            t0 = time.perf_counter()
+            if name == "bc":
+                c = cfg.replace(algo="ddpg", demo_learning="bc", exploration="")
+                _, specs, make_envs, make_demos = learner_group(c, {"overrides": {}, "agents": agents}, files)
+                trainer = Trainer(c, specs, make_envs(), demos=make_demos())
+                pretrain_bc(trainer.agent, trainer.demos, c.bc_pretrain_steps, c.batch_size)
+                policy = actor_policy(trainer.agent)
+            else:
+                policy = baselines.policy(name, [demo_file(files, demo, s) for s in seeds])
+            judged = rollouts(policy, envs, protocol)
+            wall = time.perf_counter() - t0
+            for a, j in zip(agents, judged):
+                rows.append({**a, "demo": demo or "", "algo": name, "group": f"baseline {name}", "episodes": 0,
+                             "env_steps_total": 0, "train_wall_s_batch": wall, **j,
+                             **{f"{k}_to_{c}": (0 if j[f"success_{c}"] else math.nan)
+                                for c in CRITERIA for k in ("episodes", "steps", "wall_s")},
+                             **{f"ever_{c}": j[f"success_{c}"] for c in CRITERIA}})
     return rows
 
 
@@ -365,7 +445,8 @@ def paired(rows: list[dict], a: str, b: str, demo: str, key: str, seed: int = 0)
     """Method a against b on one demo (b may be demo-free), paired by seed: mean of a - b per seed,
     a paired bootstrap 95% interval, and P(a > b) (rliable) of the per-seed values."""
     def by_seed(method):
-        return {r["seed"]: r[key] for r in rows if r["method"] == method and (r["demo"] == demo or not uses_demo(method))}
+        return {r["seed"]: float(r[key]) for r in rows
+                if r["method"] == method and (r["demo"] == demo or not uses_demo(method))}
     xa, xb = by_seed(a), by_seed(b)
     seeds = sorted(set(xa) & set(xb))
     if len(seeds) < 2:
@@ -380,35 +461,51 @@ def paired(rows: list[dict], a: str, b: str, demo: str, key: str, seed: int = 0)
 
 
 def comparisons(rows: list[dict], methods: list[str], demos: list[str]) -> list[dict]:
-    """Each demo method against its learner without a demo; TSC against each other way of using the
-    demo (DDPG: PBRS, DDPGfD, BC pretraining)."""
+    """Paired by seed, on success (paper-like, ever reached: a - b is a difference of rates) and on the
+    balanced return: each demo method against its learner without a demo; TSC against each other way
+    of using the demo (PBRS, DDPGfD, BC pretraining, RLPD); every learner against open-loop replay."""
     out = []
-    for demo in demos:
-        for m in methods:
-            algo = METHODS[m][0]
-            if uses_demo(m) and algo in methods:
-                out.append(paired(rows, m, algo, demo, "task_return"))
-        for other in DEMO_BASELINES:
-            if "ddpg+tsc" in methods and other in methods:
-                out.append(paired(rows, "ddpg+tsc", other, demo, "task_return"))
+    have = {r["method"] for r in rows}
+    for key in COMPARED:
+        for demo in demos:
+            for m in methods:
+                if m in METHODS and uses_demo(m) and METHODS[m][0] in have:
+                    out.append(paired(rows, m, METHODS[m][0], demo, key))
+            for other in DEMO_BASELINES:
+                if "ddpg+tsc" in have and other in have:
+                    out.append(paired(rows, "ddpg+tsc", other, demo, key))
+            if "replay" in have:
+                out += [paired(rows, m, "replay", demo, key) for m in methods if m in METHODS and m in have]
     return [c for c in out if c is not None]
 
 
 def table(rows: list[dict], methods: list[str], demos: list[str]) -> list[dict]:
-    """One cell per (method, demo): success rate, first success, final wheel error, palms, task return."""
+    """One cell per (method, demo), baselines first: per criterion the success of the final policy and of
+    any evaluation (rate and 95% Wilson interval), the median time to it in episodes, env steps and
+    training wall time (a run that never succeeded counts as infinitely late; bootstrap interval), and
+    the task figures."""
+    from experiments.stats import median_ci, rate_ci
     cells = []
-    for m in methods:
+    order = [m for m in BASELINES if m in methods] + [m for m in methods if m not in BASELINES]
+    for m in order:
         for demo in (demos if uses_demo(m) else ["-"]):
             mine = [r for r in rows if r["method"] == m and (r["demo"] or "-") == demo]
             if not mine:
                 continue
-            firsts = [r["first_success_episode"] for r in mine if r["success"]]
-            cells.append({"method": m, "demo": demo, "seeds": len(mine),
-                          "success_rate": float(np.mean([r["success"] for r in mine])),
-                          "first_success_episode_median": float(np.median(firsts)) if firsts else math.nan,
-                          "final_wheel_error_deg_median": float(np.median([r["final_wheel_error_deg"] for r in mine])),
-                          "final_palm_dist_mm_median": 1000 * float(np.median([r["final_palm_dist_m"] for r in mine])),
-                          "task_return_mean": float(np.mean([r["task_return"] for r in mine]))})
+            col = lambda k: np.array([float(r[k]) for r in mine])  # noqa: E731
+            cell = {"method": m, "demo": demo, "seeds": len(mine), "baseline": m in BASELINES}
+            for c in CRITERIA:
+                cell[f"success_{c}"] = list(rate_ci(col(f"success_{c}") > 0))
+                cell[f"ever_{c}"] = list(rate_ci(col(f"ever_{c}") > 0))
+                for k in ("episodes", "steps", "wall_s"):
+                    cell[f"{k}_to_{c}"] = list(median_ci(col(f"{k}_to_{c}")))
+            cell.update(task_return_mean=float(col("task_return").mean()),
+                        balanced_return_mean=float(col("balanced_return").mean()),
+                        final_wheel_error_deg_median=float(np.median(col("final_wheel_error_deg"))),
+                        final_palm_dist_mm_median=1000 * float(np.median(col("final_palm_dist_m"))))
+            if "last_alpha" in mine[0]:
+                cell["last_alpha_median"] = float(np.median(col("last_alpha")))
+            cells.append(cell)
     return cells
 
 
@@ -430,7 +527,87 @@ def beside_the_paper(rows: list[dict], demo: str = "oracle") -> dict:
     return {"demo": demo, "paper_pct": PAPER["exp2"], "ours_pct": ours}
 
 
+def _interval(v: list[float], fmt: str = "{:.0f}") -> str:
+    """"x [lo, hi]" with inf as "not reached" (">budget")."""
+    f = lambda x: "n/r" if not math.isfinite(x) else fmt.format(x)  # noqa: E731
+    return f"{f(v[0])} [{f(v[1])}, {f(v[2])}]"
+
+
 def report(summary: dict) -> str:
+    if "protocol" not in summary:          # a run from before the evaluation protocol (issue 30)
+        return report_before_protocol(summary)
+    p = summary["protocol"]
+    crit = p["criteria"]
+    lines = [f"# TSC against the alternatives and the baselines (exp2): up to {summary['episodes']} episodes, "
+             f"{len(summary['seeds'])} seeds", "",
+             f"{summary['agents']} agents, {summary['wall_s']:.0f} s on this machine. Success is the measure: every "
+             f"{p['every_episodes']} episodes' worth of steps each agent's actor is rolled noise-free from {p['starts']} "
+             f"start poses (the zero pose, and {p['start_noise_deg']:g} deg of noise per joint); it succeeds when "
+             f"every start holds the goal {p['hold_steps']} steps. Paper-like: wheel within "
+             f"{crit['paper']['wheel_deg']:g} deg, l_l + l_r within {1000 * crit['paper']['palms_m']:g} mm; strict: "
+             f"{crit['strict']['wheel_deg']:g} deg, {1000 * crit['strict']['palms_m']:g} mm. An agent stops training "
+             f"once it succeeds at '{p['stop_on']}'. Intervals: 95 %, Wilson for rates, bootstrap for medians "
+             f"(n/r: not reached, a run that never succeeded counts as infinitely late). Seed s trains on take "
+             f"s % {summary.get('takes_per_variant', 1)} of a shelf demo.", "",
+             "| method | demo | seeds | success, paper-like | success, strict | episodes to paper-like | "
+             "env steps to paper-like | wall s to paper-like | episodes to strict | task return | balanced return |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in summary["table"]:
+        name = f"*{c['method']}*" if c["baseline"] else c["method"]
+        lines.append(f"| {name} | {c['demo']} | {c['seeds']} | "
+                     f"{_interval([100 * x for x in c['ever_paper']])} % | {_interval([100 * x for x in c['ever_strict']])} % | "
+                     f"{_interval(c['episodes_to_paper'])} | {_interval(c['steps_to_paper'])} | "
+                     f"{_interval(c['wall_s_to_paper'])} | {_interval(c['episodes_to_strict'])} | "
+                     f"{c['task_return_mean']:.0f} | {c['balanced_return_mean']:.0f} |")
+    lines += ["", "*Italics*: the baselines (zero action, the demo replayed open-loop, the demo tracked by a "
+                  "controller in the twin, behaviour cloning alone); they do not train, so their time is 0 where "
+                  "they succeed. Success counts any evaluation; the final policy's success, the final errors and "
+                  "the temperature are in summary.json. Task return: r1 + r2 per rollout (mean over starts); "
+                  f"balanced: r1 + {p['palm_weight']:.1f} r2, so the palms count as much as the wheel.", ""]
+    lines += ["Paired by seed (a - b; success: of the rate, in points; P(a > b) from rliable):", "",
+              "| measure | a | b | demo | seeds | mean a - b | 95 % CI | P(a > b) |", "|---|---|---|---|---|---|---|---|"]
+    for c in summary["comparisons"]:
+        k = 100.0 if c["metric"].startswith("ever_") else 1.0
+        lines.append(f"| {c['metric']} | {c['a']} | {c['b']} | {c['demo']} | {c['seeds']} | {k * c['mean_diff']:.1f} | "
+                     f"[{k * c['ci95'][0]:.1f}, {k * c['ci95'][1]:.1f}] | {c['p_improvement']:.2f} "
+                     f"[{c['p_improvement_ci95'][0]:.2f}, {c['p_improvement_ci95'][1]:.2f}] |")
+    lines += _paper_and_tuning(summary)
+    return "\n".join(lines) + "\n"
+
+
+def _paper_and_tuning(summary: dict) -> list[str]:
+    lines = []
+    paper = summary.get("paper") or {}
+    if paper:
+        lines += ["", f"Beside the paper (section 5.2: DDPG+TSC against DDPG on exp2; ours: ddpg+tsc on the "
+                      f"{paper['demo']} demo against ddpg, the last tenth of training, each method's own reward; "
+                      f"steps per episode; training time as the env steps the schedule took):", "",
+                  "| figure | paper | ours |", "|---|---|---|"]
+        for k, v in paper["paper_pct"].items():
+            lines.append(f"| {k} | {v:+.2f} % | {paper['ours_pct'][k]:+.2f} % |")
+    tuning = summary.get("tuning")
+    if tuning:
+        n_cells = len(next(iter(tuning['methods'].values()))['cells'])
+        lines += ["", f"The tuning budget: every method got the same grid (reward scale x its exploration noise), "
+                      f"seeds {tuning['seeds']}, {tuning['episodes']} episodes, the {tuning['demo']} demo, "
+                      f"best by success (strict, then paper-like), then balanced return; each method ran above "
+                      f"with its cell in bold.", "",
+                  "| method | " + " | ".join(f"cell {k + 1}" for k in range(n_cells)) + " |", "|---|" + "---|" * n_cells]
+        for m, t in tuning["methods"].items():
+            cells = []
+            for c in t["cells"]:
+                text = (", ".join(f"{k} {v}" for k, v in c["settings"].items())
+                        + f": {100 * c['success_rate']:.0f} % / {c.get('balanced_return_mean', c['task_return_mean']):.0f}")
+                cells.append(f"**{text}**" if c["settings"] == t["chosen"] else text)
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    else:
+        lines += ["", "Not tuned: every method ran with exp2's reward scale and noise."]
+    if summary.get("figure"):
+        lines += ["", f"![TSC's benefit against the demonstration's error]({summary['figure']})"]
+    return lines
+
+
+def report_before_protocol(summary: dict) -> str:
     lines = [f"# TSC against the alternatives (exp2): {summary['episodes']} episodes, seeds {summary['seeds']}", "",
              f"{summary['agents']} agents, {summary['wall_s']:.0f} s on this machine. Episodes end once the goal is held "
              f"{SUCCESS_HOLD_STEPS} steps. Judged on the task's own reward (r1 + r2), noise-free.", "",
@@ -482,16 +659,17 @@ def plot_benefit(summary: dict, out: Path) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
-    for method in sorted({c["a"] for c in summary["comparisons"]}, key=lambda m: (not m.endswith("+tsc"), m)):
-        pts = sorted((summary["demo_error_deg"][c["demo"]], c["mean_diff"], *c["ci95"]) for c in summary["comparisons"]
-                     if c["a"] == method and c["b"] == METHODS[method][0])
+    own = [c for c in summary["comparisons"] if c.get("metric", "task_return") in ("task_return", "balanced_return")
+           and c["a"] in METHODS and c["b"] == METHODS[c["a"]][0]]
+    for method in sorted({c["a"] for c in own}, key=lambda m: (not m.endswith("+tsc"), m)):
+        pts = sorted((summary["demo_error_deg"][c["demo"]], c["mean_diff"], *c["ci95"]) for c in own if c["a"] == method)
         if pts:
             x, y, lo, hi = map(np.array, zip(*pts))
             ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o" if method.endswith("+tsc") else "s", capsize=3,
                         ls="-" if method.endswith("+tsc") else "--", label=method)
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("demonstration error against the oracle (deg)")
-    ax.set_ylabel("task return gained over no demo (paired)")
+    ax.set_ylabel("balanced return gained over no demo (paired)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, ncol=2)
     else:   # e.g. --methods ddpg+tsc,td3: no demo method ran beside its learner without a demo
@@ -516,34 +694,44 @@ def main(args: argparse.Namespace) -> int:
         return 0
     given = {k: v for k, v in (QUICK if args.quick else FULL).items() if getattr(args, k, None) is None}
     cfg = config_from_args(args, **given)
-    methods = args.methods or list(QUICK_METHODS if args.quick else METHODS)
+    methods = args.methods or [*BASELINES, *(QUICK_METHODS if args.quick else METHODS)]
     demos = args.demos or list(QUICK_DEMOS if args.quick else DEMOS)
-    unknown = sorted(set(methods) - set(METHODS))
+    unknown = sorted(set(methods) - set(METHODS) - set(BASELINES))
     if unknown:
-        print(f"compare: no method {', '.join(unknown)} (there are {', '.join(METHODS)})", file=sys.stderr)
+        print(f"compare: no method {', '.join(unknown)} (there are {', '.join([*BASELINES, *METHODS])})",
+              file=sys.stderr)
         return 2
+    learners = [m for m in methods if m in METHODS]
     if args.ray:
         from experiments import cluster
         cluster.require_ray(args.ray)
     out = Path(args.out) if args.out else RUNS_DIR / f"compare{'-quick' if args.quick else ''}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
     out.mkdir(parents=True, exist_ok=True)
-    files = demo_files(demos, Path(args.takes) if args.takes else out / "takes")
+    n_takes = args.takes_per_variant or TAKES["quick" if args.quick else "full"]
+    files = demo_files(demos, Path(args.takes) if args.takes else out / "takes", n_takes)
     errors = demo_errors(files)
-    tuning = tune(args, cfg, methods, files, out) if args.tune else None
+    protocol = protocol_of(args)
+    tuning = tune(args, cfg, learners, files, out) if args.tune else None
     settings = {m: t["chosen"] for m, t in tuning["methods"].items()} if tuning else {}
-    groups = plan_agents(methods, demos, list(cfg.seeds), settings)
+    groups = plan_agents(learners, demos, list(cfg.seeds), settings)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "methods": methods, "demos": demos,
                                                  "success_hold_steps": SUCCESS_HOLD_STEPS, "groups": groups,
-                                                 "demo_files": {k: str(v) for k, v in files.items()},
+                                                 "protocol": protocol.to_dict(),
+                                                 "demo_files": {k: [str(p) for p in v] for k, v in files.items()},
                                                  **command_history(out / "config.json", args.resume)},
                                                 indent=1, default=str))
     t0 = time.perf_counter()
-    rows, episodes = train_all(args, cfg, groups, files, out)
+    rows = baseline_rows(cfg, [m for m in methods if m in BASELINES], demos, list(cfg.seeds), files, protocol)
+    learned, episodes = train_all(args, cfg, groups, files, out) if groups else ([], [])
+    rows += learned
     wall = time.perf_counter() - t0
+    write_csv(out / "evaluations.csv", evaluation_rows(rows))
+    rows = [{k: v for k, v in r.items() if k != "evaluations"} for r in rows]
     write_csv(out / "agents.csv", rows)
     write_csv(out / "episodes.csv", episodes)
     summary = {"episodes": cfg.episodes, "seeds": list(cfg.seeds), "agents": len(rows), "wall_s": wall,
                "methods": methods, "demos": demos, "demo_error_deg": {**errors, "-": math.nan},
+               "takes_per_variant": n_takes, "take_error_deg": take_errors(files), "protocol": protocol.to_dict(),
                "table": table(rows, methods, demos), "comparisons": comparisons(rows, methods, demos),
                "paper": beside_the_paper(rows), "tuning": tuning}
     summary["figure"] = plot_benefit(summary, out)
@@ -551,6 +739,12 @@ def main(args: argparse.Namespace) -> int:
     (out / "report.md").write_text(report(summary))
     print(f"compare: {len(rows)} agents x {cfg.episodes} episodes in {wall:.0f} s -> {out}/report.md", flush=True)
     return 0
+
+
+def protocol_of(args: argparse.Namespace) -> Protocol:
+    return Protocol(starts=args.eval_starts, start_noise_deg=args.eval_start_noise, every_episodes=args.eval_every,
+                    episode_steps=getattr(args, "max_episode_steps", None) or 200,
+                    stop_on="" if args.stop_on == "never" else args.stop_on)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -569,6 +763,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--methods", nargs="+", metavar="METHOD", help=f"default: all ({', '.join(METHODS)})")
     ap.add_argument("--demos", nargs="+", metavar="DEMO", help=f"default: {' '.join(DEMOS)}")
     ap.add_argument("--takes", help="folder of shelf takes (experiments/shelf_takes.py) to reuse; default <out>/takes")
+    ap.add_argument("--takes-per-variant", type=int, metavar="N",
+                    help=f"takes of each shelf variant, by emulator seeds 0..N-1, in <takes>/seed-K/ (default "
+                         f"{TAKES['full']}, --quick {TAKES['quick']}; 1: <takes>/ itself); seed s trains on take s % N")
+    g = ap.add_argument_group("the evaluation protocol (experiments/evaluation.py)")
+    g.add_argument("--eval-every", type=int, default=Protocol.every_episodes, metavar="K",
+                   help="evaluate every K episodes' worth of env steps (default %(default)s)")
+    g.add_argument("--eval-starts", type=int, default=Protocol.starts, metavar="M",
+                   help="start poses per evaluation, the zero pose first (default %(default)s)")
+    g.add_argument("--eval-start-noise", type=float, default=Protocol.start_noise_deg, metavar="DEG",
+                   help="per-joint noise of the other starts (default %(default)s)")
+    g.add_argument("--stop-on", choices=(*CRITERIA, "never"), default=Protocol.stop_on,
+                   help="an agent stops training once it succeeds at this criterion (default %(default)s)")
     ap.add_argument("--out", help="run folder (default recordings/runs/compare-<UTC stamp>)")
     ap.add_argument("--report-only", action="store_true", help="rewrite <out>/report.md from its summary.json")
     ap.add_argument("--resume", action="store_true",

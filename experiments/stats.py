@@ -92,6 +92,30 @@ def prob_improvement(x: np.ndarray, y: np.ndarray, seed: int = 0, n_boot: int = 
     boots = ((bx > by) + 0.5 * (bx == by)).mean(axis=(1, 2))
     return point, float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
+def rate_ci(successes: np.ndarray) -> tuple[float, float, float]:
+    """A success rate over runs and its 95% Wilson score interval (scipy.stats.binomtest): unlike a
+    bootstrap, it does not collapse to [0, 0] or [1, 1] when every run of a few failed or succeeded."""
+    x = np.asarray(successes, dtype=bool)
+    if len(x) == 0:
+        return math.nan, math.nan, math.nan
+    ci = scipy.stats.binomtest(int(x.sum()), len(x)).proportion_ci(0.95, method="wilson")
+    return float(x.mean()), float(ci.low), float(ci.high)
+
+
+def median_ci(times: np.ndarray, seed: int = 0, n_boot: int = 2000) -> tuple[float, float, float]:
+    """The median time to success over runs, a run that never succeeded counting as infinitely late
+    (NaN in, inf inside: a censored time, so the median is "not reached" once half the runs failed),
+    with a 95% percentile-bootstrap interval of the same statistic (inf where it is not reached)."""
+    t = np.where(np.isnan(np.asarray(times, dtype=float)), np.inf, np.asarray(times, dtype=float))
+    if len(t) == 0:
+        return math.nan, math.nan, math.nan
+    point = float(np.median(t))
+    rng = np.random.default_rng(seed)
+    boots = np.sort(np.median(t[rng.integers(0, len(t), (n_boot, len(t)))], axis=1))
+    lo, hi = boots[int(0.025 * (n_boot - 1))], boots[int(math.ceil(0.975 * (n_boot - 1)))]
+    return point, float(lo), float(hi)
+
+
 def pct_change(tsc: float, vanilla: float) -> float:
     """TSC against vanilla in percent; negative figures (rewards) count an increase as positive."""
     return float("nan") if vanilla == 0 else 100.0 * (tsc - vanilla) / abs(vanilla)
