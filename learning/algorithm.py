@@ -8,6 +8,7 @@ ever calls the methods `BatchedAlgorithm` declares:
     end_episode(i, decay, floor)  between agent i's episodes (DDPG's noise schedule, say)
     update(batch, mask)           one update of the agents in `mask` -> per-agent (critic, actor) loss
     agent_actor(i)                agent i's actor weights, out of the stack (plans, checks)
+    diagnostics(i)                agent i's own figures for the episode records (SAC's alpha), {} here
     state_dict() / load_state_dict(s)   everything a resumed run needs, bit for bit
 
 and reads `n`, `noise` (the exploration process, whose state goes into the Trainer's checkpoint),
@@ -152,6 +153,11 @@ class BatchedAlgorithm(ABC):
 
     def load_extra_state(self, s: dict) -> None:
         pass
+
+    def diagnostics(self, i: int) -> dict[str, float]:
+        """Agent i's figures of the algorithm's own state, recorded at each of its episode ends
+        (EpisodeRecord.diagnostics): SAC's temperature and entropy, say. No figures ({}) by default."""
+        return {}
 
     # ---- what each algorithm writes ----------------------------------------------------------
 

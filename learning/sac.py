@@ -9,6 +9,15 @@ that policy, the actor the reparameterised policy objective J_pi (section 4.2), 
 tuned so that the policy's entropy stays near a target, -act_dim (section 5, eq. 18). Two
 critics and the smaller of their values, as TD3 does, come from section 6.
 
+log pi, and so the entropy and the temperature's loss, is that of the normalised action tanh(u)
+in [-1, 1], not of the env action scale tanh(u) + offset (Stable-Baselines3's convention). In env
+units the entropy of every policy is shifted by sum_j log scale_j, and the target -act_dim is then
+unreachable for small bounds: BHRSteer's 0.0349 rad on 6 joints caps the entropy at
+6 ln(0.0698) = -16, alpha rose at every update without end and its bonus swamped the reward. In
+[-1, 1] the cap is act_dim ln 2 for every bound, above the target. The shift is a constant per
+agent: at a given alpha the actor's gradient is the same either way (the soft values move by a
+constant); what differs is the entropy alpha is tuned towards, now one any bound can reach.
+
 The batching is batched.py's (agent axis, baddbmm, StackedAdam with a mask, padded batches), the two
 critics of all agents one stack of 2N as in td3.py. Every sample u = mu + sigma * eps takes its
 eps from the agent's own generator: training actions from its exploration stream (agent_streams'
@@ -46,7 +55,6 @@ class BatchedSAC(BatchedAlgorithm):
         # sampling its own policy; how widely is alpha's business, not a noise schedule.
         super().__init__(obs_dim, act_dim, act_low, act_high, hp, noise, device)
         dev = self.device
-        self.log_act_scale = self.act_scale.log()
 
         # Init per agent from its own torch seed: actor (mean and log sigma heads side by side in
         # one output layer), then critic 1, then critic 2 (one stack of 2N, as in td3.py).
@@ -61,19 +69,28 @@ class BatchedSAC(BatchedAlgorithm):
         self.log_alpha = torch.full((self.n, 1, 1), math.log(alpha), device=dev, requires_grad=True)
         self.alpha_opt = StackedAdam([self.log_alpha], to_device(hp.critic_lr, dev))
         self.rngs = [agent_update_rng(s) for s in hp.seeds]                  # eps of the update samples
+        # Each agent's entropy -E[log pi] (normalised space) as its last update measured it; NaN before
+        # its first. A diagnostic only (diagnostics()); kept in the checkpoint so a resumed run reports alike.
+        self.entropy = torch.full((self.n,), float("nan"), device=dev)
 
     @property
     def alpha(self) -> np.ndarray:
         return to_host(self.log_alpha.detach().exp().view(-1))
 
+    def diagnostics(self, i: int) -> dict[str, float]:
+        """Agent i's temperature alpha and its policy's entropy (normalised action space, last update's)."""
+        return {"alpha": float(self.alpha[i]), "entropy": float(self.entropy[i])}
+
     # policy and the twin soft values
     def policy(self, params: list[torch.Tensor], obs: torch.Tensor, eps: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterised sample a = f(eps; s) (section 4.2) and its log-likelihood log pi(a|s), (N, B, 1).
+        """Reparameterised sample a = f(eps; s) (section 4.2) and its log-likelihood, (N, B, 1).
 
-        u = mu(s) + sigma(s) eps, a = scale tanh(u) + offset; the change of variables of the
-        "Enforcing Action Bounds" appendix:
-        log pi(a|s) = log N(u; mu, sigma) - sum_j log(scale_j (1 - tanh(u_j)^2)).
+        u = mu(s) + sigma(s) eps, a = scale tanh(u) + offset. The log-likelihood is that of the
+        normalised action tanh(u) in [-1, 1] (the module docstring says why), the change of
+        variables of the "Enforcing Action Bounds" appendix without the scale:
+        log pi(tanh(u)|s) = log N(u; mu, sigma) - sum_j log(1 - tanh(u_j)^2).
+        The env action's own density would be this minus sum_j log scale_j.
         """
         mean, log_std = mlp(params, obs).chunk(2, dim=-1)
         log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
@@ -81,7 +98,7 @@ class BatchedSAC(BatchedAlgorithm):
         # log N(u; mu, sigma) per dimension, written with (u - mu) / sigma = eps
         log_n = -0.5 * eps.square() - log_std - 0.5 * math.log(2 * math.pi)
         # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)): exact, and finite where tanh(u) rounds to 1
-        log_jac = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u)) + self.log_act_scale
+        log_jac = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
         return torch.tanh(u) * self.act_scale + self.act_offset, (log_n - log_jac).sum(dim=-1, keepdim=True)
 
     def q(self, params: list[torch.Tensor], obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -138,6 +155,9 @@ class BatchedSAC(BatchedAlgorithm):
 
         # Temperature (eq. 18): J(alpha) = E[-alpha (log pi(a|s) + H_bar)]; alpha grows while the
         # policy's entropy -E[log pi] is below the target H_bar, shrinks while above.
+        with torch.no_grad():
+            h = -(batch.weight * logp).sum(dim=(1, 2))                          # (N,) this batch's entropy
+            self.entropy.copy_(torch.where(m > 0, h, self.entropy))
         if self.autotune:
             alpha_loss = (batch.weight * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum()
             grads = torch.autograd.grad(alpha_loss, [self.log_alpha])
@@ -146,8 +166,10 @@ class BatchedSAC(BatchedAlgorithm):
         return to_host(critic_loss), to_host(actor_loss)
 
     def extra_state(self) -> dict:
-        return {"log_alpha": self.log_alpha.detach()}
+        return {"log_alpha": self.log_alpha.detach(), "entropy": self.entropy.clone()}
 
     @torch.no_grad()
     def load_extra_state(self, s: dict) -> None:
         self.log_alpha.copy_(s["log_alpha"])
+        if "entropy" in s:                                # checkpoints from before it was kept have none
+            self.entropy.copy_(s["entropy"])

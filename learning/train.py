@@ -151,6 +151,7 @@ class EpisodeRecord:
     total_steps: int           # agent's env steps so far
     reward_terms: dict = field(default_factory=dict)   # per-episode sums of StepInfo.reward_terms
     final_info: dict = field(default_factory=dict)     # scalar task figures at the last step
+    diagnostics: dict = field(default_factory=dict)    # the algorithm's figures at the episode end (SAC's alpha)
 
     @property
     def mean_reward(self) -> float:
@@ -483,7 +484,8 @@ class Trainer:
                                     group=self.specs[i].group, episode=int(self.episode[i]),
                                     episode_return=float(ep_ret[i]), steps=int(ep_len[i]),
                                     wall_s=now - ep_start[i], total_steps=int(self.total_steps[i]),
-                                    reward_terms=ep_terms[i], final_info=scalar_info(last_info[i]))
+                                    reward_terms=ep_terms[i], final_info=scalar_info(last_info[i]),
+                                    diagnostics=self.agent.diagnostics(i))
                 self.records.append(rec)
                 if self.on_episode is not None:
                     self.on_episode(rec)

@@ -86,8 +86,9 @@ def agent_slice(agent: BatchedAlgorithm, i: int) -> dict:
 
 
 def same(x, y) -> bool:
-    if isinstance(x, torch.Tensor):
-        return torch.equal(x, y)
+    if isinstance(x, torch.Tensor):   # NaN equals NaN here (SAC's entropy of an agent not yet updated)
+        return torch.equal(x, y) or (x.is_floating_point() and torch.equal(x.isnan(), y.isnan())
+                                     and torch.equal(x.nan_to_num(), y.nan_to_num()))
     return np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
 
 
@@ -266,3 +267,44 @@ def test_training_stops_on_acceptance_any_or_each():
     assert asked[3].tolist() == [True, False, True]     # a stopped agent is not asked again
     with pytest.raises(ValueError, match="accept_stops"):
         tr.run(accept=accept, accept_every_steps=20, accept_stops="all")
+
+
+# ---- SAC on a small action bound (issue #30, point 1) --------------------------------------------
+
+def test_sac_reaches_its_target_entropy_and_alpha_stays_bounded_on_a_small_action_bound():
+    """exp2's twin (tsc/BHRSteer-v0): 6 joints bounded by 0.0349 rad (2 deg). (a) The entropy the
+    agent's own log pi gives its widest policies (mean 0, log sigma from -1 to 1) is above the target
+    -act_dim = -6: log pi is the normalised action's, at most 6 ln 2 = 4.16. In env units it was
+    6 ln 0.0698 = -16 at most, the target out of reach. (b) 1,500 updates of a TSC and a vanilla
+    agent in the Trainer: alpha falls from its 1.0 (to 0.32), where before it rose at every update
+    (to 8.3, the entropy stuck at -16), and every episode record carries alpha and the entropy."""
+    cfg = load_config("exp2", algo="sac", episodes=100, seeds=[0], max_episode_steps=100, learning_starts=100,
+                      hidden=32, vec_env=False)
+    specs = agent_specs(cfg, ("tsc", "vanilla"))
+    tr = Trainer(cfg, specs, [make_env(cfg, s.tsc) for s in specs])
+    agent = tr.agent
+    assert np.allclose(tr.high, np.deg2rad(2.0)) and agent.target_entropy == -6.0
+
+    obs = torch.zeros(agent.n, 4096, agent.obs_dim)
+    eps = torch.as_tensor(np.random.default_rng(0).standard_normal((agent.n, 4096, agent.act_dim)),
+                          dtype=torch.float32)
+    widest = []
+    with torch.no_grad():
+        for log_std in np.linspace(-1.0, 1.0, 9):
+            params = [p.detach().clone() for p in agent.actor]
+            params[2].zero_()                                   # the output layer: mean 0, log sigma constant
+            params[3].zero_()
+            params[3][..., agent.act_dim:] = log_std
+            widest.append(-agent.policy(params, obs, eps)[1].mean().item())
+    assert max(widest) > agent.target_entropy, widest                 # (a): reachable
+    assert max(widest) < agent.act_dim * np.log(2.0) + 0.05           # and [-1, 1]'s, no wider
+
+    tr.run(max_steps=1600)
+    assert tr.updates.tolist() == [1501, 1501]
+    alphas = agent.alpha
+    assert (alphas < 0.8).all(), alphas                                          # (b): bounded, falling
+    assert (agent.entropy.cpu().numpy() > agent.target_entropy).all()
+    for i in range(agent.n):
+        last = [r for r in tr.records if r.agent == i][-1]
+        assert last.diagnostics["alpha"] == pytest.approx(alphas[i])
+        assert last.diagnostics["entropy"] == pytest.approx(float(agent.entropy[i]))

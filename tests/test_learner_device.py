@@ -142,7 +142,7 @@ def test_every_tensor_of_the_learner_is_on_the_device(algo, device):
             "agent.critic_opt.v[3]", "agent.critic_opt.step_count", "agent.actor_opt.lr", "agent.gamma", "agent.tau",
             "agent.act_scale", "agent.act_offset", "replay.obs", "replay.done", "batch.obs", "batch.weight"]
     must += {"ddpg": ["agent.actor_target[3]"], "td3": ["agent.actor_target[3]", "agent.act_low"],
-             "sac": ["agent.log_alpha", "agent.alpha_opt.m[0]", "agent.log_act_scale"]}[algo]
+             "sac": ["agent.log_alpha", "agent.alpha_opt.m[0]", "agent.entropy"]}[algo]
     assert set(must) <= held.keys(), sorted(set(must) - held.keys())
     wrong = {k: str(v.device) for k, v in held.items() if v.device != want}
     assert not wrong, f"{algo}: tensors off {want}: {wrong}"

@@ -157,7 +157,8 @@ def td3_stacks(agent: BatchedTD3, i: int) -> dict:
 class TextbookSAC:
     """Haarnoja et al. 2018b, Algorithm 1, for one agent: a Gaussian actor with mean and log-std
     heads, tanh-squashed with torch.distributions' Jacobians, twin critics with targets, log alpha
-    with its own Adam (CleanRL's sac_continuous_action.py, with the update order of softlearning)."""
+    with its own Adam (CleanRL's sac_continuous_action.py, with the update order of softlearning); log pi
+    and the entropy in the normalised action space [-1, 1], as Stable-Baselines3 has them."""
 
     def __init__(self, i: int, lr: float, gamma: float, tau: float, alpha: float = 1.0, autotune: bool = True):
         self.trunk, self.mean, self.log_std = nn.Linear(OBS, HID), nn.Linear(HID, ACT), nn.Linear(HID, ACT)
@@ -189,8 +190,8 @@ class TextbookSAC:
         u = mean + log_std.exp() * eps                                 # Normal(mean, std).rsample() with this eps
         y = self.squash(u)
         a = self.to_bounds(y)
-        logp = (Normal(mean, log_std.exp()).log_prob(u) - self.squash.log_abs_det_jacobian(u, y)
-                - self.to_bounds.log_abs_det_jacobian(y, a)).sum(-1, keepdim=True)
+        # log pi of the normalised action y = tanh(u) (Stable-Baselines3's): no to_bounds Jacobian (sac.py says why)
+        logp = (Normal(mean, log_std.exp()).log_prob(u) - self.squash.log_abs_det_jacobian(u, y)).sum(-1, keepdim=True)
         return a, logp
 
     def draw(self, b: int) -> torch.Tensor:
