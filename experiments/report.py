@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from learning.config import LearnerConfig
-from experiments.stats import PAPER, TASK_TERMS, VARIANTS, exp2_acceptance
+from experiments.stats import PAPER, TASK_TERMS, VARIANTS, exp2_acceptance, upgrade_summary
 
 
 def _f(x, fmt="{:.3g}") -> str:
@@ -40,8 +40,10 @@ def report(name: str, cfg: LearnerConfig, s: dict, figures: list[str], out: Path
                  "run's time)" if trainers == 1 else
                  f"its group's clock ({trainers} Ray groups, each a batched trainer on one CPU: a group's agents "
                  f"step together, and agents of different groups are timed on different clocks)")
+        per_episode = all("final_steps" in r for v in s["variants"].values() for r in v["seeds"])
         lines += ["", "Rewards are each variant's own reward (TSC's includes r_p, as in the paper); steps are "
-                  f"total env steps of training; training time is when the agent finished, on {clock}.", ""]
+                  + ("per episode (the last tenth, as the paper's)" if per_episode else "total env steps of training")
+                  + f"; training time is when the agent finished, on {clock}.", ""]
     lines += ["## Robust statistics over seeds (rliable definitions)", "",
               "IQM = interquartile mean with a 95% percentile-bootstrap interval; P(TSC > vanilla) is the "
               "probability of improvement (Mann-Whitney), with a 95% bootstrap interval. With this few seeds the "
@@ -151,5 +153,7 @@ def rewrite_report(name: str, out: Path) -> None:
     """report.md again from a finished run's config.json, summary.json and figures (no training)."""
     cfg = LearnerConfig(**json.loads((out / "config.json").read_text())["config"])
     summary = json.loads((out / "summary.json").read_text())
+    if (out / "episodes.csv").exists() and upgrade_summary(name, summary, out / "episodes.csv"):
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
     figures = sorted(p.name for p in out.glob("fig*.png"))
     (out / "report.md").write_text(report(name, cfg, summary, figures, out))

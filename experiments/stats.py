@@ -143,6 +143,8 @@ def summarize(name: str, cfg: LearnerConfig, trainer: Trainer, rollouts: list[di
                    "final_mean_reward": float(final_window(mean[i:i + 1])[0]),
                    "final_task_return": float(final_window(task[i:i + 1])[0]),
                    "final_episode_steps": float(steps[i, -1]), "steps": int(total_steps[i]),
+                   # steps per episode over the last tenth: the paper's "steps" figure is per episode
+                   "final_steps": float(final_window(steps[i:i + 1])[0]),
                    "wall_s": float(trainer.finished_wall_s[i] or wall),
                    "policy_return": ro["return"], "policy_steps": ro["steps"]}
             fin = ro["final"]
@@ -167,8 +169,11 @@ def compare(name: str, variants: dict) -> dict:
     """Ours beside the paper's percentage changes, plus IQM/CI and probability of improvement."""
     t, v = variants["tsc"]["seeds"], variants["vanilla"]["seeds"]
     col = lambda rows, k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
+    # steps: per episode (the last tenth), as the paper's Figures 24 and 31 count them; runs summarised
+    # before final_steps existed fall back to the total (upgrade_summary adds it from episodes.csv)
     figures = {"average reward": "final_mean_reward", "total reward": "final_return",
-               "steps": "steps", "training time": "wall_s"}
+               "steps": "final_steps" if all("final_steps" in r for r in t + v) else "steps",
+               "training time": "wall_s"}
     rows = {}
     for label, key in figures.items():
         if name != "exp2" and label == "total reward":
@@ -186,6 +191,24 @@ def compare(name: str, variants: dict) -> dict:
         tsc_iqm, van_iqm = iqm_ci(col(t, key)), iqm_ci(col(v, key))
         stats[label] = {"tsc_iqm": tsc_iqm, "vanilla_iqm": van_iqm, "p_improvement": prob_improvement(a, b)}
     return {"pct": rows, "stats": stats}
+
+def upgrade_summary(name: str, summary: dict, episodes_csv) -> bool:
+    """A summary written before "final_steps" existed gets it from its run's episodes.csv (steps per
+    episode over the last tenth, per agent) and its comparison again; True if anything changed."""
+    import csv
+    rows = [r for v in summary["variants"].values() for r in v["seeds"]]
+    if all("final_steps" in r for r in rows):
+        return False
+    steps: dict[tuple, list] = {}
+    for e in csv.DictReader(open(episodes_csv)):
+        steps.setdefault((e["label"], int(e["seed"]), int(e["group"])), []).append((int(e["episode"]), int(e["steps"])))
+    for variant, v in summary["variants"].items():
+        for r in v["seeds"]:
+            mine = np.array([s for _, s in sorted(steps[(variant, r["seed"], r["group"])])], dtype=float)
+            r["final_steps"] = float(final_window(mine[None])[0])
+    summary["comparison"] = compare(name, summary["variants"])
+    return True
+
 
 def exp2_acceptance(tsc_rows: list[dict], target_deg: float = 30.0, tol_deg: float = 2.0,
                     max_dist_m: float = 0.03) -> dict:
