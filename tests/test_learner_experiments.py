@@ -227,3 +227,17 @@ def test_the_committed_sweep_reference_regenerates_from_its_summary(tmp_path):
     assert groups == {"tsc": 17, "vanilla": 17}
     eps = list(csv.DictReader((ref / "episodes.csv").open()))
     assert len(eps) == 34 * 500
+
+
+def test_the_committed_exp2_reference_regenerates_from_its_summary(tmp_path):
+    """recordings/reference/exp2-500ep, the full Table 4 schedule (4 + 4 seeds x 500 episodes) the
+    README quotes: its report.md is what --report-only writes, and episodes.csv holds every episode."""
+    import csv
+    from conftest import assert_report_regenerates
+    ref = ROOT / "recordings" / "reference" / "exp2-500ep"
+    assert_report_regenerates(ref, tmp_path, ["experiments", "exp2"])
+    summary = json.loads((ref / "summary.json").read_text())
+    assert summary["episodes"] == 500 and {v: len(summary["variants"][v]["seeds"]) for v in ("tsc", "vanilla")} == \
+        {"tsc": 4, "vanilla": 4}
+    eps = list(csv.DictReader((ref / "episodes.csv").open()))
+    assert len(eps) == 8 * 500 and sum(int(r["steps"]) for r in eps) == summary["env_steps"]
