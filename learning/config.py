@@ -15,11 +15,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-# The learners of the batched framework (ddpg.py, td3.py, sac.py), and how each explores by default:
+# The learners of the batched framework (ddpg.py, td3.py, sac.py, rlpd.py), and how each explores by default:
 # DDPG with OU noise (the paper's eq. 5), TD3 with Gaussian noise (Fujimoto et al. 2018, section 6.1),
-# SAC by sampling its own stochastic policy.
-ALGOS = ("ddpg", "td3", "sac")
-EXPLORATION = {"ddpg": "ou", "td3": "gaussian", "sac": "policy"}
+# SAC and RLPD (SAC with prior data, Ball et al. 2023) by sampling their own stochastic policy.
+ALGOS = ("ddpg", "td3", "sac", "rlpd")
+EXPLORATION = {"ddpg": "ou", "td3": "gaussian", "sac": "policy", "rlpd": "policy"}
+# Gradient updates per env step past learning_starts when cfg.utd_ratio is 0: one, except RLPD's, whose
+# sample efficiency is many (Ball et al. 2023 section 4.3: 20 there; 10 here, which keeps a CPU run of
+# 10 agents at exp2's sizes affordable).
+UTD_RATIO = {"rlpd": 10}
 DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
 
 
@@ -55,9 +59,11 @@ def _f(default, help: str, choices: tuple | None = None):
 
 @dataclass
 class LearnerConfig:
-    """The learner (DDPG as in the paper's section 3.3, Algorithm 1; or TD3, SAC) and the env it trains on."""
-    algo: str = _f("ddpg", "learner: ddpg (the paper's), td3 (Fujimoto et al. 2018) or sac (Haarnoja et al. 2018); "
-                           "the TSC reward shapes any of them", choices=ALGOS)
+    """The learner (DDPG as in the paper's section 3.3, Algorithm 1; or TD3, SAC, RLPD) and the env it trains on."""
+    algo: str = _f("ddpg", "learner: ddpg (the paper's), td3 (Fujimoto et al. 2018), sac (Haarnoja et al. 2018) or "
+                           "rlpd (Ball et al. 2023: sac with a LayerNorm critic ensemble, a high UTD and every batch "
+                           "half from the demo memory, see rlpd.py); the TSC reward shapes any of them",
+                   choices=ALGOS)
     env_id: str = _f("tsc/BHRSteer-v0", "gymnasium id of the env (twin.envs registers tsc/*)")
     task: str = _f("steer_left_30", "task passed to the env (empty: the env's default)")
     tsc: bool = _f(True, "shape the reward with the demonstration (TSC, eq. 6); false is the vanilla learner")
@@ -71,7 +77,10 @@ class LearnerConfig:
     tau: float = _f(0.001, "soft replacement of the target networks")
     batch_size: int = _f(32, "transitions per update")
     memory_capacity: int = _f(15000, "replay memory size (oldest transitions are overwritten)")
-    learning_starts: int = _f(1000, "env steps collected before the first update; then one update per step")
+    learning_starts: int = _f(1000, "env steps collected before the first update; then utd_ratio updates per step")
+    utd_ratio: int = _f(0, "update-to-data ratio: gradient updates per env step past learning_starts, each on a "
+                           "fresh batch; 0: the algo's own (rlpd 10, the others 1). rlpd's actor and temperature "
+                           "move once per env step whatever it is (its critics utd_ratio times)")
     tsc_lambda: float | None = _f(None, "TSC reward weight lambda (eq. 6); unset: the task file's tsc.lambda")
     tsc_eta: list | None = _f(None, "TSC per-joint weights eta (eq. 6, one per joint); unset: the task file's tsc.eta")
     tsc_eps: float | None = _f(None, "TSC floor epsilon of the mean error inside ln (eq. 6, deg or deg^2); "
@@ -94,17 +103,28 @@ class LearnerConfig:
     target_noise: float = _f(0.2, "td3: std of the target policy smoothing noise, a fraction of the action bound "
                                   "(section 5.3)")
     target_noise_clip: float = _f(0.5, "td3: the smoothing noise is clipped to +-this fraction of the action bound")
-    sac_alpha: float = _f(1.0, "sac: entropy temperature alpha at the start (fixed there if sac_autotune is false)")
-    sac_autotune: bool = _f(True, "sac: tune alpha towards the target entropy -act_dim (Haarnoja et al. 2018b, "
+    sac_alpha: float = _f(1.0, "sac, rlpd: entropy temperature alpha at the start (fixed there if sac_autotune is "
+                               "false)")
+    sac_autotune: bool = _f(True, "sac, rlpd: tune alpha towards SAC's target entropy (Haarnoja et al. 2018b, "
                                   "section 5)")
+    critic_ensemble: int = _f(10, "rlpd: critics per agent, LayerNorm'd; the Bellman target takes the smaller of a "
+                                  "random 2 of their targets, the actor their mean (Ball et al. 2023 section 4.3)")
     demo_learning: str = _f("", "learn from the demonstration besides (or instead of) TSC's reward: fd (DDPGfD-style: "
                                 "the demo's transitions in a memory of their own, joining every batch, plus a "
                                 "Q-filtered behaviour-cloning loss) or bc (behaviour-cloning pretraining, then the "
-                                "learner as usual); ddpg only, see from_demo.py", choices=("", "fd", "bc"))
-    demo_batch_size: int = _f(8, "fd: demo transitions drawn into every update, on top of batch_size")
+                                "learner as usual); ddpg only, see from_demo.py (rlpd has a demo memory of its "
+                                "own, without this)", choices=("", "fd", "bc"))
+    demo_batch_size: int = _f(8, "fd: demo transitions drawn into every update, on top of batch_size (rlpd draws "
+                                 "batch_size of them: half of every batch)")
     bc_weight: float = _f(1.0, "fd: weight of the Q-filtered behaviour-cloning loss (per demo row, ||pi(s) - a||^2 "
                                "in units of the action bound)")
     bc_pretrain_steps: int = _f(2000, "bc: actor Adam steps on the demo's actions before the first env step")
+    success_is_terminal: bool = _f(True, "an episode the env ends on success (exp2's success_hold_steps) is stored "
+                                         "as terminal, so the value stops there; false: it is stored as not "
+                                         "terminal and the value bootstraps through it, since a step reward "
+                                         "that is positive near the goal (r2, TSC's r3) would otherwise make "
+                                         "hovering just outside the tolerance pay more than arriving "
+                                         "(experiments.compare's protocol; these envs end on nothing else)")
     seeds: list = _f([0], "one agent per seed (all trained at once, batched)")
     torch_threads: int = _f(1, "torch intra-op threads (1 is fastest for these small MLPs)")
     vec_env: bool = _f(False, "exp2 (tsc/BHRSteer-v0 envs): step all agents' twins in one call (twin.vec_bhr: "
@@ -126,12 +146,18 @@ class LearnerConfig:
         if self.algo not in ALGOS:
             raise ValueError(f"algo {self.algo!r}: not one of {', '.join(ALGOS)}")
         kind = self.exploration_kind
-        if (kind == "policy") != (self.algo == "sac"):
-            raise ValueError(f"exploration {kind!r} does not go with algo {self.algo!r}: sac explores by sampling "
-                             f"its policy ('policy'), ddpg and td3 add noise ('ou' or 'gaussian')")
+        if (kind == "policy") != (EXPLORATION[self.algo] == "policy"):
+            raise ValueError(f"exploration {kind!r} does not go with algo {self.algo!r}: sac and rlpd explore by "
+                             f"sampling their policy ('policy'), ddpg and td3 add noise ('ou' or 'gaussian')")
         if self.demo_learning and self.algo != "ddpg":
             raise ValueError(f"demo_learning {self.demo_learning!r} is built for ddpg (DDPGfD, BC then DDPG), "
-                             f"not {self.algo}")
+                             f"not {self.algo}" + (" (rlpd learns from the demo memory without it)"
+                                                   if self.algo == "rlpd" else ""))
+        if self.utd_ratio < 0:
+            raise ValueError(f"utd_ratio {self.utd_ratio}: must be >= 1, or 0 for the algo's own")
+        if self.algo == "rlpd" and self.critic_ensemble < 2:
+            raise ValueError(f"critic_ensemble {self.critic_ensemble}: rlpd's target takes the smaller of 2 of them, "
+                             f"so it needs at least 2")
         # Only the form here: whether this machine has the device is resolve_device's business, so a
         # config (or checkpoint) written on a GPU machine still reads on another.
         if not re.fullmatch(r"cpu|auto|cuda(:\d+)?", self.device):
@@ -141,6 +167,19 @@ class LearnerConfig:
     def exploration_kind(self) -> str:
         """The exploration noise in effect: the field, or the algo's own when it is empty."""
         return self.exploration or EXPLORATION.get(self.algo, "")
+
+    @property
+    def updates_per_step(self) -> int:
+        """The UTD ratio in effect: the field, or the algo's own when it is 0."""
+        return self.utd_ratio or UTD_RATIO.get(self.algo, 1)
+
+    @property
+    def demo_memory(self) -> bool:
+        """Whether the Trainer builds the demo memory (from_demo.DemoReplay of each agent's played demo):
+        for fd and bc (demo_learning), and for rlpd, whose every batch is half demo (rlpd.py). rlpd is an
+        algo of its own, not a demo_learning mode, because its demo use is not an add-on to another
+        learner's update but the learner itself (fd and bc wrap ddpg)."""
+        return bool(self.demo_learning) or self.algo == "rlpd"
 
     @property
     def n_agents(self) -> int:

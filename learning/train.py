@@ -1,4 +1,4 @@
-"""The training loop: N batched agents (DDPG, TD3 or SAC), each on its own env (in-process or remote sim).
+"""The training loop: N batched agents (DDPG, TD3, SAC or RLPD), each on its own env (in-process or remote sim).
 
     specs = agent_specs(cfg, variants=("tsc", "vanilla"))     # one agent per (variant, seed)
     envs = [make_env(cfg, s.tsc) for s in specs]              # or make_env(..., bus=bus): lock-step sim
@@ -11,8 +11,9 @@ which learner it drives (cfg.algo): each is a learning.algorithm.BatchedAlgorith
 end_episode / update / state_dict). The TSC reward lives in the env, so every learner trains with or without it.
 With cfg.vec_env (or a twin.vec_bhr.VecBHR given) exp2's envs are stepped in one call per loop
 turn instead of one after another, bit-identically; any other env is stepped one by one.
-All agents step once per loop turn and each updates once per own step after `learning_starts`,
-so an agent's history does not depend on which others share the batch.
+All agents step once per loop turn and each updates cfg.updates_per_step times per own step after
+`learning_starts` (once, RLPD's 10: the UTD ratio), so an agent's history does not depend on which
+others share the batch.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ from learning.batched import AgentParams, GaussianNoise, OUNoise, Replay, agent_
 from learning.ddpg import BatchedDDPG
 from learning.from_demo import (BatchedDDPGfD, DemoReplay, DemoTransitions, agent_demo_rng,
                                 demo_transitions, pretrain_bc)
+from learning.rlpd import BatchedRLPD, demo_half
 from learning.sac import BatchedSAC
 from learning.td3 import BatchedTD3
 from twin.contract import INFO_KEY, StepInfo
@@ -126,6 +128,11 @@ def make_learner(cfg: LearnerConfig, obs_dim: int, act_dim: int, low: np.ndarray
     if cfg.algo == "sac":
         return BatchedSAC(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, alpha=cfg.sac_alpha,
                           autotune=cfg.sac_autotune, device=device)
+    if cfg.algo == "rlpd":
+        # the actor once per env step: the last of the step's updates_per_step critic updates (rlpd.py)
+        return BatchedRLPD(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, alpha=cfg.sac_alpha,
+                           autotune=cfg.sac_autotune, ensemble=cfg.critic_ensemble,
+                           actor_every=cfg.updates_per_step, device=device)
     if cfg.demo_learning == "fd":
         return BatchedDDPGfD(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, device=device, bc_weight=cfg.bc_weight)
     return BatchedDDPG(obs_dim, act_dim, low, high, cfg.hidden, hp, noise, device=device)
@@ -252,7 +259,8 @@ class Trainer:
                  on_episode: Callable[[EpisodeRecord], None] | None = None,
                  step_every: int = 20, demos: list[DemoTransitions | None] | None = None,
                  vec_env: VecBHR | None = None):
-        """demos: with cfg.demo_learning, each agent's played demonstration (None: that agent has none);
+        """demos: with a demo memory (cfg.demo_memory: demo_learning fd or bc, or algo rlpd), each agent's
+        played demonstration (None: that agent has none);
         left out, every agent's demo is config_demo(cfg) played through its own env. vec_env: a
         twin.vec_bhr.VecBHR over `envs` (or cfg.vec_env makes one where the envs allow)."""
         if len(specs) != len(envs):
@@ -293,10 +301,11 @@ class Trainer:
         self.device = self.agent.device
         self.replay = Replay([s[1] for s in streams], cfg.memory_capacity, obs_dim, act_dim, self.device)
         self.batch_sizes = hp.batch_size
-        # from_demo.py: the demo memory (fd: joins every update; bc: the pretraining's data)
+        # from_demo.py: the demo memory (fd: joins every update; bc: the pretraining's data; rlpd: half of
+        # every batch)
         self.demos: DemoReplay | None = None
         self.bc_done = False
-        if cfg.demo_learning:
+        if cfg.demo_memory:
             if demos is None:
                 demos = [demo_transitions(e, config_demo(cfg), seed=20_000_000 + s.seed) for e, s in zip(envs, specs)]
             if len(demos) != n:
@@ -408,6 +417,7 @@ class Trainer:
             self.bc_done = True
         bar = Progress(self, progress_every_s) if progress else None
         last_ckpt = time.perf_counter()
+        utd = cfg.updates_per_step
         closs = aloss = np.zeros(n)
         while active.any():
             if should_stop is not None and should_stop():
@@ -445,7 +455,7 @@ class Trainer:
             elif first.any():
                 parts.append(self._vec_step(vec, action, first, next_obs, rew, term, ended, term_sums))
             if first.any():
-                self.replay.add(first, obs, action, rew * cfg.reward_scale, next_obs, term)
+                self.replay.add(first, obs, action, rew * cfg.reward_scale, next_obs, self._done(term))
             if later.any():
                 # the step and its add() beside the update; this thread touches none of their arrays until
                 # result(). A VecProcess steps in its child, and its add() comes here after the update.
@@ -456,14 +466,15 @@ class Trainer:
                     stepping = self._stepper().submit(self._vec_step_and_add, vec, obs, action, later, next_obs,
                                                       rew, term, ended, term_sums)
             if index is not None:
-                batch = self.replay.gather(index, self.batch_sizes, ready)
-                if cfg.demo_learning == "fd":
-                    closs, aloss = self.agent.update(batch, ready, demo=self.demos.sample(cfg.demo_batch_size, ready))
-                else:
-                    closs, aloss = self.agent.update(batch, ready)
-                self.updates[ready] += 1
+                closs, aloss = self._update(self.replay.gather(index, self.batch_sizes, ready), ready)
             if stepping is not None:
                 parts.append(stepping.result())
+            if index is not None:
+                # A UTD ratio above 1 (RLPD, Ball et al. 2023 section 4.3): the step's other updates, each on
+                # fresh draws. They come after the step's add on any path (vec_overlap's included), so the
+                # memory and the draws are the same bits whichever way the twin was stepped.
+                for _ in range(utd - 1):
+                    closs, aloss = self._update(self.replay.sample(self.batch_sizes, ready), ready)
             if vec is not None:
                 last_info = VecInfos.join(parts)
             ep_ret[active] += rew[active]
@@ -526,6 +537,25 @@ class Trainer:
             self.save(checkpoint)
         return self.records
 
+    def _update(self, batch, ready: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One update of the agents in `ready` on their online `batch`, with the demo rows the learner
+        takes: rlpd's demo half (as many demo rows as online ones, rlpd.demo_half), fd's demo_batch_size.
+        Counts it in self.updates; returns the per-agent (critic, actor) losses."""
+        cfg = self.cfg
+        if cfg.algo == "rlpd":
+            out = self.agent.update(batch, ready, demo=demo_half(self.demos, self.batch_sizes, ready))
+        elif cfg.demo_learning == "fd":
+            out = self.agent.update(batch, ready, demo=self.demos.sample(cfg.demo_batch_size, ready))
+        else:
+            out = self.agent.update(batch, ready)
+        self.updates[ready] += 1
+        return out
+
+    def _done(self, term: np.ndarray) -> np.ndarray:
+        """The replay's done flags of a step's terminations: none where success does not end the value
+        (cfg.success_is_terminal false), so Q(s, a) at the goal is what staying there is worth."""
+        return term if self.cfg.success_is_terminal else np.zeros_like(term)
+
     def _episode_seed(self, i: int) -> int:
         return int(self.specs[i].seed * 100003 + self.episode[i])
 
@@ -557,7 +587,7 @@ class Trainer:
 
     def _vec_apply_and_add(self, out, obs, action, agents, next_obs, rew, term, ended, term_sums) -> VecInfos:
         infos = self._vec_apply(out, agents, next_obs, rew, term, ended, term_sums)
-        self.replay.add(agents, obs, action, rew * self.cfg.reward_scale, next_obs, term)
+        self.replay.add(agents, obs, action, rew * self.cfg.reward_scale, next_obs, self._done(term))
         return infos
 
     def _stepper(self):
