@@ -17,33 +17,46 @@ Methods (`METHODS`: learner, reward, demo learning), all on the exp2 twin with o
                               Q-filtered behaviour-cloning loss; the task's own reward (from_demo.py)
   ddpg+bc                     behaviour-cloning pretraining on those transitions, then DDPG on the
                               task's own reward (from_demo.py)
+  rlpd                        RLPD (Ball et al. 2023, learning/rlpd.py): SAC with a LayerNorm critic
+                              ensemble, a high update-to-data ratio and every batch half from that
+                              same demo memory; the task's own reward
+
+Baselines (`BASELINES`, experiments/baselines.py), judged alike: zero action, the demo replayed
+open-loop, the demo tracked by a controller in the twin, and behaviour cloning alone (no RL).
 
 Demonstrations (`--demos`): `oracle` (the shipped IK solution, twin/demos/steer_left_30.csv) and
-`shelf:<variant>`, a take of a twin.demo_variants motion through the real shelf path
+`shelf:<variant>`, takes of a twin.demo_variants motion through the real shelf path
 (experiments/shelf_takes.py: emulator, pty, shelf service, Kalman filter, a take over a bus), made once
-into <out>/takes/ (or read from --takes DIR). A method without a demonstration runs once, not per demo.
+into <out>/takes/seed-K/ by emulator seeds 0..N-1 (`--takes-per-variant`, 5) or read from --takes DIR;
+seed s trains on take s % N. `shelf:oracle` is the control: the oracle's own motion through the shelf,
+so the shelf path's effect is seen apart from the demonstrator's. A method without a demo runs once.
 
-The protocol. Every episode ends on success (`success_hold_steps`: wheel within 0.5 deg of 30 and
-l_l + l_r within 4 mm, held 8 steps = 1 s), so steps and time to the goal differ between methods.
-Each method's agents of one learner train together in one batched Trainer, each seed with every
-method (the seed fixes the network init, noise and replay draws of that agent, so a seed is a pair).
-With --ray, each learner's agents split into groups, one Ray task each (as many as the cluster has
-CPUs, or --ray-groups), and agents.csv comes out the same (to float rounding).
-Per agent: success (any episode ended on success), the first successful episode and the env steps
-to it, and of a noise-free rollout on the task's own reward (every method judged by one yardstick):
-final wheel error, l_l + l_r, task-only return (r1 + r2). Paired per seed: each demo method against
-its learner without a demo, and TSC against PBRS, as the mean paired difference with a paired
-bootstrap 95% interval, and rliable's probability of improvement.
+The protocol (experiments/evaluation.py): success is the measure. Every `--eval-every` episodes' worth
+of env steps, each agent's actor is rolled noise-free from 5 start poses; it succeeds when every start
+holds the goal 1 s, paper-like (2 deg, 30 mm) or strict (0.5 deg, 4 mm), and it stops training once it
+succeeds at `--stop-on`. Time to success in episodes, env steps and training wall time; intervals over
+the seeds (Wilson for rates, bootstrap for medians, a run that never succeeds counting as infinitely
+late). Training episodes end on success too (`success_hold_steps` 8, strict), but the value bootstraps
+through it (cfg.success_is_terminal false: r2 and TSC's r3 are positive near the goal, so a terminal
+success would make hovering outside the tolerance pay). Each method's agents of one learner train
+together in one batched Trainer, each seed with every method (the seed fixes the network init, noise
+and replay draws of that agent, and its take, so a seed is a pair). With --ray, each learner's agents
+split into groups, one Ray task each (as many as the cluster has CPUs, or --ray-groups), and
+agents.csv comes out the same (to float rounding). Paired per seed: each demo method against its
+learner without a demo, TSC against each other way of using the demo, every learner against the
+replay, on success and on the balanced return (r1 + 14.5 r2: the palms weighted to count), as the
+mean paired difference with a paired bootstrap 95% interval and rliable's probability of improvement.
 
 The tuning budget (`--tune`): before the comparison, every method gets the same small grid, its
 reward scale x its exploration noise (`TUNE_GRID`: OU sigma for DDPG, the Gaussian std for TD3,
-the initial temperature for SAC), on seeds the comparison does not use (`--tune-seeds`) and the
-oracle demo, judged as the comparison judges (mean task return); each method then runs with its
-best cell, and report.md shows the whole grid. Without --tune every method gets exp2's settings.
+the initial temperature for SAC and RLPD), on seeds the comparison does not use (`--tune-seeds`) and
+the oracle demo, judged as the comparison judges (success, then balanced return); each method then
+runs with its best cell, and report.md shows the whole grid. Without --tune every method gets exp2's
+settings.
 
 Writes <out>/: config.json, agents.csv (one row per agent), episodes.csv (one row per training
-episode), summary.json, report.md (the method x demo table, the paired comparisons, the tuning
-grid) and tsc_benefit_vs_demo_error.png.
+episode), evaluations.csv (one row per agent and evaluation), summary.json, report.md (the success
+table, the paired comparisons, the tuning grid) and tsc_benefit_vs_demo_error.png.
 """
 from __future__ import annotations
 
@@ -91,14 +104,15 @@ SUCCESS_HOLD_STEPS = 8          # 1 s at the 0.125 s control period
 # success_is_terminal false: an episode still ends on success, but its value bootstraps through it
 # (learning/config.py says why: r2 and TSC's r3 are positive near the goal).
 FULL = dict(episodes=100, seeds=list(range(10)), success_is_terminal=False)
-QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100, bc_pretrain_steps=200, success_is_terminal=False)
+QUICK = dict(episodes=3, seeds=[0, 1], learning_starts=100, bc_pretrain_steps=200, success_is_terminal=False,
+             critic_ensemble=2)
 # Takes per shelf variant, each by the emulator with another seed (its noise, vibration, zero offsets);
 # seed s of every method trains on take s % n, so a seed is paired across methods on one take.
 TAKES = {"full": 5, "quick": 1}
 QUICK_METHODS = ("ddpg", "ddpg+tsc", "ddpg+pbrs", "ddpg+fd", "ddpg+bc", "td3+tsc", "sac+tsc", "rlpd")
 QUICK_DEMOS = ("oracle", "shelf:offset")
 # The tuning budget: the same grid for every method, reward scale x the learner's own exploration knob
-NOISE_FIELD = {"ddpg": "ou_sigma", "td3": "exploration_std", "sac": "sac_alpha"}
+NOISE_FIELD = {"ddpg": "ou_sigma", "td3": "exploration_std", "sac": "sac_alpha", "rlpd": "sac_alpha"}
 TUNE_GRID = {"reward_scale": (0.01, 0.1), "noise": {"ou_sigma": (0.1, 0.3), "exploration_std": (0.1, 0.3),
                                                     "sac_alpha": (0.2, 1.0)}}
 TUNE_SEEDS = [100, 101, 102]
@@ -113,7 +127,7 @@ def uses_demo(method: str) -> bool:
 
 def needs_demo_memory(cfg) -> bool:
     """fd, bc and RLPD learn from the demo's transitions (from_demo.py's DemoReplay)."""
-    return bool(cfg.demo_learning) or cfg.algo == "rlpd"
+    return cfg.demo_memory
 
 
 def tune_cells(method: str) -> list[dict]:
@@ -713,6 +727,8 @@ def main(args: argparse.Namespace) -> int:
     protocol = protocol_of(args)
     tuning = tune(args, cfg, learners, files, out) if args.tune else None
     settings = {m: t["chosen"] for m, t in tuning["methods"].items()} if tuning else {}
+    for m, over in method_settings(args.set, learners).items():
+        settings[m] = {**settings.get(m, {}), **over}
     groups = plan_agents(learners, demos, list(cfg.seeds), settings)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "methods": methods, "demos": demos,
                                                  "success_hold_steps": SUCCESS_HOLD_STEPS, "groups": groups,
@@ -741,6 +757,26 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def method_settings(items: list[str] | None, methods: list[str]) -> dict[str, dict]:
+    """--set METHOD:FIELD=VALUE (repeatable): a config field of one method's learner, e.g. a budget of its
+    own (rlpd:episodes=30) or its size (rlpd:critic_ensemble=2); the value typed as the field is."""
+    import dataclasses
+    from learning.config import LearnerConfig
+    fields = {f.name: f for f in dataclasses.fields(LearnerConfig)}
+    out: dict[str, dict] = {}
+    for item in items or []:
+        m = re.fullmatch(r"([^:]+):([a-z_]+)=(.+)", item)
+        if not m or m.group(1) not in methods or m.group(2) not in fields:
+            raise SystemExit(f"compare: --set {item!r}: want METHOD:FIELD=VALUE, METHOD one of {', '.join(methods)} "
+                             f"and FIELD a learner config field")
+        kind = str(fields[m.group(2)].type)
+        raw = m.group(3)
+        value = (int(raw) if kind == "int" else float(raw) if kind == "float"
+                 else raw.lower() in ("1", "true", "yes") if kind == "bool" else raw)
+        out.setdefault(m.group(1), {})[m.group(2)] = value
+    return out
+
+
 def protocol_of(args: argparse.Namespace) -> Protocol:
     return Protocol(starts=args.eval_starts, start_noise_deg=args.eval_start_noise, every_episodes=args.eval_every,
                     episode_steps=getattr(args, "max_episode_steps", None) or 200,
@@ -763,6 +799,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--methods", nargs="+", metavar="METHOD", help=f"default: all ({', '.join(METHODS)})")
     ap.add_argument("--demos", nargs="+", metavar="DEMO", help=f"default: {' '.join(DEMOS)}")
     ap.add_argument("--takes", help="folder of shelf takes (experiments/shelf_takes.py) to reuse; default <out>/takes")
+    ap.add_argument("--set", action="append", metavar="METHOD:FIELD=VALUE",
+                    help="one method's learner config field, e.g. rlpd:episodes=30 (repeatable; after --tune's cell)")
     ap.add_argument("--takes-per-variant", type=int, metavar="N",
                     help=f"takes of each shelf variant, by emulator seeds 0..N-1, in <takes>/seed-K/ (default "
                          f"{TAKES['full']}, --quick {TAKES['quick']}; 1: <takes>/ itself); seed s trains on take s % N")

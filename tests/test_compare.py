@@ -32,15 +32,18 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
     rows = list(csv.DictReader((out / "agents.csv").open()))
     summary = json.loads((out / "summary.json").read_text())
     # every method with a demo once per demo, the demo-free ones once; every seed in every cell
-    want = {(m, d, s) for m in compare.QUICK_METHODS for d in (compare.QUICK_DEMOS if compare.uses_demo(m)
-                                                                 else [""]) for s in compare.QUICK["seeds"]}
+    methods = [*compare.BASELINES, *compare.QUICK_METHODS]
+    want = {(m, d, s) for m in methods for d in (compare.QUICK_DEMOS if compare.uses_demo(m)
+                                                 else [""]) for s in compare.QUICK["seeds"]}
     assert {(r["method"], r["demo"], int(r["seed"])) for r in rows} == want
-    assert all(int(r["episodes"]) == compare.QUICK["episodes"] for r in rows)
+    learners = [r for r in rows if r["method"] in compare.METHODS]
+    assert all(int(r["episodes"]) == compare.QUICK["episodes"] for r in learners)
+    assert all(int(r["episodes"]) == 0 for r in rows if r["method"] in compare.BASELINES)
     # episodes.csv: every training episode of every agent, once, and the agents' figures come from them
     eps = list(csv.DictReader((out / "episodes.csv").open()))
-    assert len(eps) == len(rows) * compare.QUICK["episodes"]
+    assert len(eps) == len(learners) * compare.QUICK["episodes"]
     assert len({(e["method"], e["demo"], e["seed"], e["episode"]) for e in eps}) == len(eps)
-    for r in rows:
+    for r in learners:
         mine = [e for e in eps if (e["method"], e["demo"], e["seed"]) == (r["method"], r["demo"], r["seed"])]
         assert int(r["env_steps_total"]) == sum(int(e["steps"]) for e in mine) == int(mine[-1]["total_steps"])
         assert float(r["final_return"]) == pytest.approx(float(mine[-1]["return"]))    # the last tenth of 3: 1
@@ -51,14 +54,22 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
     for cell in summary["table"]:
         mine = [r for r in rows if r["method"] == cell["method"] and (r["demo"] or "-") == cell["demo"]]
         assert cell["seeds"] == len(mine) == len(compare.QUICK["seeds"])
-        assert cell["success_rate"] == np.mean([r["success"] == "True" for r in mine])
+        for c in ("paper", "strict"):
+            assert cell[f"ever_{c}"][0] == np.mean([r[f"ever_{c}"] == "True" for r in mine])
+            assert cell[f"ever_{c}"][1] <= cell[f"ever_{c}"][0] <= cell[f"ever_{c}"][2]
         assert cell["task_return_mean"] == pytest.approx(np.mean([float(r["task_return"]) for r in mine]))
+        assert cell["balanced_return_mean"] == pytest.approx(np.mean([float(r["balanced_return"]) for r in mine]))
         assert cell["final_wheel_error_deg_median"] == pytest.approx(
             np.median([float(r["final_wheel_error_deg"]) for r in mine]))
-    # judged on the task's own reward: an untrained-ish actor's rollout ends on success or after 200 steps
+    # the trivial answers, judged by the same protocol: zero action never succeeds, the oracle replayed
+    # open-loop does at once (it is the twin's own IK solution); a learner is placed against both
+    cells = {(c["method"], c["demo"]): c for c in summary["table"]}
+    assert cells[("zero", "-")]["ever_paper"][0] == 0.0
+    assert cells[("replay", "oracle")]["ever_strict"][0] == 1.0 and cells[("replay", "oracle")]["episodes_to_strict"][0] == 0
     for r in rows:
-        assert (r["ended_on_success"] == "True") == (int(r["steps"]) < 200)
         assert math.isfinite(float(r["task_return"])) and float(r["task_return"]) < 0
+    # evaluations.csv: the protocol's looks during training (none in 3 episodes of an every-10 protocol)
+    assert (out / "evaluations.csv").exists() and summary["protocol"]["starts"] == 5
     # the paper's four exp2 figures beside ours, measured the same way (ddpg+tsc on the oracle vs ddpg)
     from experiments.stats import PAPER, pct_change
     paper = summary["paper"]
@@ -75,7 +86,7 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
         assert {("ddpg+tsc", other, d) for d in compare.QUICK_DEMOS} <= pairs
         assert {(other, "ddpg", d) for d in compare.QUICK_DEMOS} <= pairs
     report = (out / "report.md").read_text()
-    assert "Not tuned" in report
+    assert "Not tuned" in report and "| *replay* | oracle |" in report
     assert "Beside the paper" in report and "| total reward | +18.74 % |" in report
     assert report.count("\n| ddpg+tsc | ") >= 2 and "Paired by seed" in report
     assert (out / summary["figure"]).stat().st_size > 1000
@@ -135,7 +146,8 @@ def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best
     for m, t in tuning["methods"].items():
         assert [c["settings"] for c in t["cells"]] == compare.tune_cells(m) and len(t["cells"]) == 4
         assert all(math.isfinite(c["task_return_mean"]) for c in t["cells"])
-        assert t["chosen"] == max(t["cells"], key=lambda c: c["task_return_mean"])["settings"]
+        best = max(t["cells"], key=lambda c: (c["success_rate_strict"], c["success_rate"], c["balanced_return_mean"]))
+        assert t["chosen"] == best["settings"]
         (group,) = {r["group"] for r in rows if r["method"] == m}
         assert all(f"{k}={v}" in group.split() for k, v in t["chosen"].items()), group
     # the grids differ between cells, so the returns do (a grid that changed nothing would tie)
