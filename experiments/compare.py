@@ -562,7 +562,10 @@ def report(summary: dict) -> str:
              f"{crit['strict']['wheel_deg']:g} deg, {1000 * crit['strict']['palms_m']:g} mm. An agent stops training "
              f"once it succeeds at '{p['stop_on']}'. Intervals: 95 %, Wilson for rates, bootstrap for medians "
              f"(n/r: not reached, a run that never succeeded counts as infinitely late). Seed s trains on take "
-             f"s % {summary.get('takes_per_variant', 1)} of a shelf demo.", "",
+             f"s % {summary.get('takes_per_variant', 1)} of a shelf demo."
+             + ("" if not summary.get("settings") else " Per-method settings: " + "; ".join(
+                 f"{m} " + ", ".join(f"{k} {v}" for k, v in sorted(o.items())) for m, o in summary["settings"].items())
+                + "."), "",
              "| method | demo | seeds | success, paper-like | success, strict | episodes to paper-like | "
              "env steps to paper-like | wall s to paper-like | episodes to strict | task return | balanced return |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -749,7 +752,7 @@ def main(args: argparse.Namespace) -> int:
                "methods": methods, "demos": demos, "demo_error_deg": {**errors, "-": math.nan},
                "takes_per_variant": n_takes, "take_error_deg": take_errors(files), "protocol": protocol.to_dict(),
                "table": table(rows, methods, demos), "comparisons": comparisons(rows, methods, demos),
-               "paper": beside_the_paper(rows), "tuning": tuning}
+               "paper": beside_the_paper(rows), "tuning": tuning, "settings": settings}
     summary["figure"] = plot_benefit(summary, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "report.md").write_text(report(summary))
