@@ -41,7 +41,7 @@ import numpy as np
 from learning.config import LearnerConfig
 from learning.train import AgentSpec, EpisodeRecord, Progress, Trainer
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]              # the repository (this file is experiments/cluster.py)
 # A lost node costs its group one retry; three survive a few losses without hiding a task that keeps
 # dying. Exceptions raised by the training itself are not retried: they would fail again alike.
 MAX_RETRIES = 3

@@ -113,6 +113,12 @@ def test_groups_merged_back_give_the_local_run_directory(tmp_path, monkeypatch):
     assert "IQM" in (grouped / "report.md").read_text()
 
 
+def test_ray_workers_import_this_checkout():
+    """The PYTHONPATH a Ray worker gets is this repository's root (it was the folder above it once the
+    module moved up a level, so workers imported whatever checkout the venv's editable install named)."""
+    assert cluster.ROOT == ROOT and (cluster.ROOT / "experiments" / "cluster.py").exists()
+
+
 def test_compare_splits_each_learner_into_groups_and_merges_them_back(tmp_path, monkeypatch):
     """compare on a cluster of 3 CPUs: each learner's 3 agents in 2 groups (2 + 1), never a group of two
     learners; agents.csv and episodes.csv are the local run's, row for row (to float rounding)."""
