@@ -10,9 +10,14 @@ ratio; return difference). The reference is Pendulum-v1 "solved", a mean return 
 better: the SB3 RL Zoo's agents reach -196 +- 119 (TD3), -176 +- 102 (SAC) and -190 +- 113 (DDPG)
 in 20k steps, with two hidden layers of 400 and 300 units and gamma 0.98 (Hugging Face sb3/*-Pendulum-v1
 model cards); our learners have the paper's one hidden layer.
+
+Beside it, `update_cost`: one update of each learner at exp2's sizes (10 agents, obs 10, act 6,
+hidden 300, batch 32; RLPD with as many demo rows), in ms and as a ratio to SAC's, RLPD with 2 and 10
+critics (an env step of RLPD costs its UTD ratio, 10, of these): what the comparison's budget buys.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -62,6 +67,46 @@ def run_algo(algo: str, level: dict, episodes: int) -> dict:
             "reached_reference": bool(final.mean() >= REFERENCE)}
 
 
+def update_cost(rounds: int = 20) -> dict:
+    """ms per update at exp2's sizes, each learner timed in turn on the same random batch, best of 3."""
+    from learning.batched import AgentParams, Batch, OUNoise
+    from learning.ddpg import BatchedDDPG
+    from learning.rlpd import BatchedRLPD
+    from learning.sac import BatchedSAC
+    n, b, obs, act = 10, 32, 10, 6
+    hp = AgentParams(list(range(n)), np.full(n, 1e-3), np.full(n, 1e-3), np.full(n, 0.9), np.full(n, 1e-3),
+                     np.full(n, b, dtype=np.int64))
+    lo, hi = -np.full(act, 0.0349), np.full(act, 0.0349)
+    g = torch.Generator().manual_seed(0)
+
+    def batch() -> Batch:
+        r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+        return Batch(r(n, b, obs), 0.03 * r(n, b, act), r(n, b, 1), r(n, b, obs), torch.zeros(n, b, 1),
+                     torch.full((n, b, 1), 1.0 / b))
+    mask = np.ones(n, dtype=bool)
+    learners = {
+        "ddpg": (BatchedDDPG(obs, act, lo, hi, 300, hp, OUNoise([np.random.default_rng(i) for i in range(n)], act,
+                                                              0.15, 0.3, 1.0)), {}),
+        "sac": (BatchedSAC(obs, act, lo, hi, 300, hp), {}),
+        "rlpd_e2": (BatchedRLPD(obs, act, lo, hi, 300, hp, ensemble=2), {"demo": batch()}),
+        "rlpd_e10": (BatchedRLPD(obs, act, lo, hi, 300, hp, ensemble=10), {"demo": batch()}),
+    }
+    data = batch()
+    out = {}
+    for name, (agent, kw) in learners.items():
+        agent.update(data, mask, **kw)                       # warm-up
+        best = math.inf
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range(rounds):
+                agent.update(data, mask, **kw)
+            best = min(best, (time.perf_counter() - t) / rounds)
+        out[f"{name}_ms"] = 1000 * best
+    for name in learners:
+        out[f"{name}_x_sac"] = out[f"{name}_ms"] / out["sac_ms"]
+    return out
+
+
 def main(quick: bool | str = False) -> dict:
     torch.set_num_threads(1)
     level = LEVELS[quick]
@@ -73,6 +118,7 @@ def main(quick: bool | str = False) -> dict:
     for algo in ALGOS:
         res[algo]["wall_ratio_vs_ddpg"] = res[algo]["wall_s"] / res["ddpg"]["wall_s"]
         res[algo]["return_minus_ddpg"] = res[algo]["final_return"] - res["ddpg"]["final_return"]
+    res["update_cost"] = update_cost(3 if quick == "smoke" else 20)
 
     print(f"Pendulum-v1, {level['steps']} env steps per agent, {len(level['seeds'])} seeds batched per algo, "
           f"hidden {level['hidden']}, batch {level['batch_size']}, {episodes} eval episodes per agent")
@@ -84,6 +130,9 @@ def main(quick: bool | str = False) -> dict:
         print(f"{algo:6s} {r['final_return']:13.1f} {seeds} "
               f"{r['untrained_return']:10.1f} {r['return_minus_ddpg']:+8.1f} {r['wall_s']:7.0f} "
               f"{r['wall_ratio_vs_ddpg']:7.2f}  {'reached' if r['reached_reference'] else 'NOT reached'}")
+    u = res["update_cost"]
+    print("one update at exp2's sizes (10 agents), ms and x SAC: " + ", ".join(
+        f"{k} {u[k + '_ms']:.1f} ({u[k + '_x_sac']:.2f}x)" for k in ("ddpg", "sac", "rlpd_e2", "rlpd_e10")))
     return res
 
 

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # The figures BENCHMARKS.md reports from each bench (a bench may return more).
 FIGURES = {
-    "algos": {"budget_steps", "reference_return", "ddpg", "td3", "sac"},
+    "algos": {"budget_steps", "reference_return", "ddpg", "td3", "sac", "update_cost"},
     "actuator": {"bare", "actuator", "ratio", "frames_sent", "frames_received", "target_median_err_under_50us",
                  "target_late_share_within_1_5x"},
     "deploy": {"rtt_tcp_us", "rtt_tls_us", "rtt_ratio_tls_over_tcp", "throughput_tcp_msgs_s", "throughput_tls_msgs_s",
