@@ -23,7 +23,7 @@ TLS ?=
 CERTS_DIR ?= recordings/certs
 TLS_DIR = $(if $(filter 1 yes on true,$(TLS)),$(CERTS_DIR),$(TLS))
 
-.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare multitask clean
+.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare sensitivity multitask clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -112,6 +112,10 @@ sweep: venv $(RAY_IF_ASKED)
 # TSC against the alternatives (methods x demonstrations x 10 seeds): make compare ARGS=--quick
 compare: venv $(RAY_IF_ASKED)
 	$(PY) -m experiments.compare $(ARGS)
+
+# Sensitivity on success: Table 5's groups with and without TSC, and TSC's lambda x eta x eps grid
+sensitivity: venv $(RAY_IF_ASKED)
+	$(PY) -m experiments.sensitivity $(ARGS)
 
 # Many tasks taught from takes (six turns through the shelf path, four arms each, skills composed):
 # make multitask (15-30 min on 2 cores), ARGS="--smoke --out /tmp/mt" in about a minute
