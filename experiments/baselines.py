@@ -35,8 +35,9 @@ def zero_policy() -> Policy:
     return lambda obs, t, envs: np.zeros((len(envs), envs[0].action_space.shape[0]))
 
 
-def replay_policy(demos: list) -> Policy:
-    """Open-loop: towards the demo's sample t from the angles commanded so far (the env's theta_cmd)."""
+def following(demos: list, rule) -> Policy:
+    """A policy that follows each env's demo: rule(sample t of the demo, the env, its observation) gives
+    the step's action before it is clipped to the bound. Each demo is resampled once, on first use."""
     refs: dict[int, np.ndarray] = {}
 
     def act(obs, t, envs):
@@ -44,27 +45,20 @@ def replay_policy(demos: list) -> Policy:
         for i, env in enumerate(envs):
             if i not in refs:
                 refs[i] = reference(env, demos[i])
-            ref = refs[i][min(t, len(refs[i]) - 1)]
             bound = float(env.action_space.high[0])
-            out[i] = np.clip(ref - env.unwrapped.theta_cmd, -bound, bound)
+            out[i] = np.clip(rule(refs[i][min(t, len(refs[i]) - 1)], env, obs[i]), -bound, bound)
         return out
     return act
+
+
+def replay_policy(demos: list) -> Policy:
+    """Open-loop: towards the demo's sample t from the angles commanded so far (the env's theta_cmd)."""
+    return following(demos, lambda ref, env, obs: ref - env.unwrapped.theta_cmd)
 
 
 def track_policy(demos: list, gain: float = TRACK_GAIN) -> Policy:
     """Closed-loop on the measured joints (the observation's first six entries, clipped to the limits)."""
-    refs: dict[int, np.ndarray] = {}
-
-    def act(obs, t, envs):
-        out = np.zeros((len(envs), envs[0].action_space.shape[0]))
-        for i, env in enumerate(envs):
-            if i not in refs:
-                refs[i] = reference(env, demos[i])
-            ref = refs[i][min(t, len(refs[i]) - 1)]
-            bound = float(env.action_space.high[0])
-            out[i] = np.clip(gain * (ref - obs[i, :len(ref)]), -bound, bound)
-        return out
-    return act
+    return following(demos, lambda ref, env, obs: gain * (ref - obs[:len(ref)]))
 
 
 def policy(name: str, demos: list) -> Policy:
