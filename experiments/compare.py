@@ -381,7 +381,9 @@ def episode_rows(cfg, agents: list[dict], records: list) -> list[dict]:
                      "return": r.episode_return, "steps": r.steps, "total_steps": r.total_steps,
                      "ended_on_success": r.steps < limit,
                      **{f"final_{k}": v for k, v in r.final_info.items()},
-                     **{f"sum_{k}": v for k, v in sorted(r.reward_terms.items())}})
+                     **{f"sum_{k}": v for k, v in sorted(r.reward_terms.items())},
+                     # the learner's own figures at the episode's end: SAC's and RLPD's temperature and entropy
+                     **{k: v for k, v in sorted(getattr(r, "diagnostics", {}).items())}})
     return rows
 
 

@@ -43,6 +43,9 @@ def test_quick_compare_trains_every_cell_and_reports_what_it_measured(quick_run)
     eps = list(csv.DictReader((out / "episodes.csv").open()))
     assert len(eps) == len(learners) * compare.QUICK["episodes"]
     assert len({(e["method"], e["demo"], e["seed"], e["episode"]) for e in eps}) == len(eps)
+    # SAC's and RLPD's temperature over training, episode by episode (the others have none)
+    assert all(float(e["alpha"]) > 0 for e in eps if e["method"] in ("sac+tsc", "rlpd"))
+    assert all(e["alpha"] == "" for e in eps if e["method"] == "ddpg")
     for r in learners:
         mine = [e for e in eps if (e["method"], e["demo"], e["seed"]) == (r["method"], r["demo"], r["seed"])]
         assert int(r["env_steps_total"]) == sum(int(e["steps"]) for e in mine) == int(mine[-1]["total_steps"])
