@@ -485,7 +485,7 @@ def comparisons(rows: list[dict], methods: list[str], demos: list[str]) -> list[
     for key in COMPARED:
         for demo in demos:
             for m in methods:
-                if m in METHODS and uses_demo(m) and METHODS[m][0] in have:
+                if m in METHODS and uses_demo(m) and METHODS[m][0] in have and METHODS[m][0] != m:
                     out.append(paired(rows, m, METHODS[m][0], demo, key))
             for other in DEMO_BASELINES:
                 if "ddpg+tsc" in have and other in have:
@@ -543,6 +543,13 @@ def beside_the_paper(rows: list[dict], demo: str = "oracle") -> dict:
     return {"demo": demo, "paper_pct": PAPER["exp2"], "ours_pct": ours}
 
 
+def _sessions(summary: dict) -> str:
+    """"2021 s", or "2324 s (sessions 2021 + 303: resumed)"."""
+    s = summary.get("wall_s_sessions", [summary["wall_s"]])
+    total = f"{summary['wall_s']:.0f} s"
+    return total if len(s) < 2 else f"{total} (sessions {' + '.join(f'{x:.0f}' for x in s)}: resumed)"
+
+
 def _interval(v: list[float], fmt: str = "{:.0f}") -> str:
     """"x [lo, hi]" with inf as "not reached" (">budget")."""
     f = lambda x: "n/r" if not math.isfinite(x) else fmt.format(x)  # noqa: E731
@@ -556,7 +563,7 @@ def report(summary: dict) -> str:
     crit = p["criteria"]
     lines = [f"# TSC against the alternatives and the baselines (exp2): up to {summary['episodes']} episodes, "
              f"{len(summary['seeds'])} seeds", "",
-             f"{summary['agents']} agents, {summary['wall_s']:.0f} s on this machine. Success is the measure: every "
+             f"{summary['agents']} agents, {_sessions(summary)} on this machine. Success is the measure: every "
              f"{p['every_episodes']} episodes' worth of steps each agent's actor is rolled noise-free from {p['starts']} "
              f"start poses (the zero pose, and {p['start_noise_deg']:g} deg of noise per joint); it succeeds when "
              f"every start holds the goal {p['hold_steps']} steps. Paper-like: wheel within "
@@ -746,11 +753,14 @@ def main(args: argparse.Namespace) -> int:
     learned, episodes = train_all(args, cfg, groups, files, out) if groups else ([], [])
     rows += learned
     wall = time.perf_counter() - t0
+    # a resumed run's time is its sessions' together: the earlier ones from the summary they wrote
+    sessions = [*(earlier_sessions(out) if args.resume else []), wall]
     write_csv(out / "evaluations.csv", evaluation_rows(rows))
     rows = [{k: v for k, v in r.items() if k != "evaluations"} for r in rows]
     write_csv(out / "agents.csv", rows)
     write_csv(out / "episodes.csv", episodes)
-    summary = {"episodes": cfg.episodes, "seeds": list(cfg.seeds), "agents": len(rows), "wall_s": wall,
+    summary = {"episodes": cfg.episodes, "seeds": list(cfg.seeds), "agents": len(rows), "wall_s": sum(sessions),
+               "wall_s_sessions": sessions,
                "methods": methods, "demos": demos, "demo_error_deg": {**errors, "-": math.nan},
                "takes_per_variant": n_takes, "take_error_deg": take_errors(files), "protocol": protocol.to_dict(),
                "table": table(rows, methods, demos), "comparisons": comparisons(rows, methods, demos),
@@ -780,6 +790,15 @@ def method_settings(items: list[str] | None, methods: list[str]) -> dict[str, di
                  else raw.lower() in ("1", "true", "yes") if kind == "bool" else raw)
         out.setdefault(m.group(1), {})[m.group(2)] = value
     return out
+
+
+def earlier_sessions(out: Path) -> list[float]:
+    """The wall time of each session a resumed run had before this one (from its last summary.json)."""
+    path = out / "summary.json"
+    if not path.exists():
+        return []
+    s = json.loads(path.read_text())
+    return list(s.get("wall_s_sessions", [s["wall_s"]]))
 
 
 def protocol_of(args: argparse.Namespace) -> Protocol:

@@ -223,5 +223,8 @@ def test_a_resumed_compare_ends_where_a_straight_one_does(tmp_path, capsys):
     again = run(tmp_path / "resumed", "--episodes", "2", "--resume")
     assert capsys.readouterr().out.count("at episodes [2, 2]") == 2
     assert again == straight
+    # its time is its sessions' together: two before this one, and this one
+    summary = json.loads((tmp_path / "resumed" / "summary.json").read_text())
+    assert len(summary["wall_s_sessions"]) == 3 and summary["wall_s"] == pytest.approx(sum(summary["wall_s_sessions"]))
     config = json.loads((tmp_path / "resumed" / "config.json").read_text())
     assert "--resume" not in config["argv"] and len(config["resumed_argv"]) == 2
