@@ -557,8 +557,6 @@ def _interval(v: list[float], fmt: str = "{:.0f}") -> str:
 
 
 def report(summary: dict) -> str:
-    if "protocol" not in summary:          # a run from before the evaluation protocol (issue 30)
-        return report_before_protocol(summary)
     p = summary["protocol"]
     crit = p["criteria"]
     lines = [f"# TSC against the alternatives and the baselines (exp2): up to {summary['episodes']} episodes, "
@@ -631,51 +629,6 @@ def _paper_and_tuning(summary: dict) -> list[str]:
     if summary.get("figure"):
         lines += ["", f"![TSC's benefit against the demonstration's error]({summary['figure']})"]
     return lines
-
-
-def report_before_protocol(summary: dict) -> str:
-    lines = [f"# TSC against the alternatives (exp2): {summary['episodes']} episodes, seeds {summary['seeds']}", "",
-             f"{summary['agents']} agents, {summary['wall_s']:.0f} s on this machine. Episodes end once the goal is held "
-             f"{SUCCESS_HOLD_STEPS} steps. Judged on the task's own reward (r1 + r2), noise-free.", "",
-             "| method | demo | demo error (deg) | seeds | success | first success (episode, median) | "
-             "final wheel error (deg) | l_l + l_r (mm) | task return |", "|---|---|---|---|---|---|---|---|---|"]
-    for c in summary["table"]:
-        err = summary["demo_error_deg"].get(c["demo"], math.nan)
-        lines.append(f"| {c['method']} | {c['demo']} | {err:.2f} | {c['seeds']} | {100 * c['success_rate']:.0f} % | "
-                     f"{c['first_success_episode_median']:.0f} | {c['final_wheel_error_deg_median']:.2f} | "
-                     f"{c['final_palm_dist_mm_median']:.1f} | {c['task_return_mean']:.1f} |")
-    lines += ["", "Paired by seed (a - b of the task return; P(a > b) from rliable):", "",
-              "| a | b | demo | seeds | mean a - b | 95 % CI | P(a > b) |", "|---|---|---|---|---|---|---|"]
-    for c in summary["comparisons"]:
-        lines.append(f"| {c['a']} | {c['b']} | {c['demo']} | {c['seeds']} | {c['mean_diff']:.1f} | "
-                     f"[{c['ci95'][0]:.1f}, {c['ci95'][1]:.1f}] | {c['p_improvement']:.2f} "
-                     f"[{c['p_improvement_ci95'][0]:.2f}, {c['p_improvement_ci95'][1]:.2f}] |")
-    paper = summary.get("paper") or {}
-    if paper:
-        lines += ["", f"Beside the paper (section 5.2: DDPG+TSC against DDPG on exp2; ours: ddpg+tsc on the "
-                      f"{paper['demo']} demo against ddpg, the last tenth of training, each method's own reward; "
-                      f"training time as the env steps the schedule took):", "",
-                  "| figure | paper | ours |", "|---|---|---|"]
-        for k, v in paper["paper_pct"].items():
-            lines.append(f"| {k} | {v:+.2f} % | {paper['ours_pct'][k]:+.2f} % |")
-    tuning = summary.get("tuning")
-    if tuning:
-        lines += ["", f"The tuning budget: every method got the same grid (reward scale x its exploration noise), "
-                      f"seeds {tuning['seeds']}, {tuning['episodes']} episodes, the {tuning['demo']} demo, "
-                      f"mean task return; each method ran above with its cell in bold.", "",
-                  "| method | " + " | ".join(f"cell {k + 1}" for k in range(len(next(iter(tuning['methods'].values()))['cells'])))
-                  + " |", "|---|" + "---|" * len(next(iter(tuning['methods'].values()))['cells'])]
-        for m, t in tuning["methods"].items():
-            cells = []
-            for c in t["cells"]:
-                text = ", ".join(f"{k} {v}" for k, v in c["settings"].items()) + f": {c['task_return_mean']:.0f}"
-                cells.append(f"**{text}**" if c["settings"] == t["chosen"] else text)
-            lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    else:
-        lines += ["", "Not tuned: every method ran with exp2's reward scale and noise."]
-    if summary.get("figure"):
-        lines += ["", f"![TSC's benefit against the demonstration's error]({summary['figure']})"]
-    return "\n".join(lines) + "\n"
 
 
 def plot_benefit(summary: dict, out: Path) -> str:

@@ -57,12 +57,13 @@ def compare_block(summary: dict) -> list[str]:
         row.append(success_cell(cells[(m, "-")]) if (m, "-") in cells else "")
         row += [success_cell(cells[(m, d)]) if (m, d) in cells else "" for d in demos]
         lines.append("| " + " | ".join(row) + " |")
-    lines += ["", f"{len(summary['seeds'])} seeds per cell, up to {summary['episodes']} episodes; "
-                  f"success: every one of {p['starts']} noise-free starts holds the goal 1 s (paper-like "
+    own = ", ".join(f"{m} {o['episodes']}" for m, o in (summary.get("settings") or {}).items() if "episodes" in o)
+    lines += ["", f"{len(summary['seeds'])} seeds per cell, up to {summary['episodes']} episodes"
+                  + (f" ({own})" if own else "") + "; "
+                  f"all {p['starts']} noise-free starts hold the goal 1 s (paper-like "
                   f"{p['criteria']['paper']['wheel_deg']:g} deg / {1000 * p['criteria']['paper']['palms_m']:g} mm, strict "
-                  f"{p['criteria']['strict']['wheel_deg']:g} deg / {1000 * p['criteria']['strict']['palms_m']:g} mm), "
-                  f"95 % Wilson interval; median episodes to it with a bootstrap interval (n/r: not reached). "
-                  f"*Italics*: baselines that do not learn. {_minutes(summary)} on 2 cores."]
+                  f"{p['criteria']['strict']['wheel_deg']:g} / {1000 * p['criteria']['strict']['palms_m']:g}); 95 % "
+                  f"intervals (n/r: not reached). {_minutes(summary)} on 2 cores."]
     return lines
 
 
@@ -73,14 +74,27 @@ def paper_lines() -> list[str]:
         if not path.exists():
             continue
         pct = json.loads(path.read_text())["comparison"]["pct"]
-        figs = ", ".join(f"{k} {v['ours_pct']:+.1f} % (paper {v['paper_pct']:+.2f} %)" for k, v in pct.items())
-        out.append(f"- {label}, TSC against vanilla DDPG, [{name}](recordings/reference/{name}/report.md): {figs}.")
+        figs = ", ".join(f"{k} {v['ours_pct']:+.1f} % ({v['paper_pct']:+.2f})" for k, v in pct.items())
+        out.append(f"- [{label}](recordings/reference/{name}/report.md), TSC vs DDPG, ours (paper's): {figs}.")
+    return out
+
+
+def wrapped(lines: list[str], width: int = 120) -> list[str]:
+    """Prose lines wrapped (docs keep lines under 200 characters), table rows and blanks as they are."""
+    import textwrap
+    out = []
+    for line in lines:
+        if line.startswith("|") or not line:
+            out.append(line)
+        else:
+            indent = "  " if line.startswith("- ") else ""
+            out += textwrap.wrap(line, width, subsequent_indent=indent, break_on_hyphens=False)
     return out
 
 
 def block(root: Path = REFERENCE) -> str:
     summary = json.loads((root / COMPARE / "summary.json").read_text())
-    lines = [BEGIN, *compare_block(summary), "", *paper_lines(), END]
+    lines = [BEGIN, *wrapped([*compare_block(summary), "", *paper_lines()]), END]
     return "\n".join(lines) + "\n"
 
 

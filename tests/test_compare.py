@@ -128,9 +128,15 @@ def test_the_committed_reference_report_regenerates_from_its_summary(tmp_path):
         data = json.loads(summary.read_text())
         assert len(data["seeds"]) >= 10 and data["table"] and data["comparisons"]
         assert (summary.parent / data["figure"]).exists() and (summary.parent / "agents.csv").exists()
-        # every agent's every episode is there
+        # every learner's every episode is there (an agent that succeeded stopped early; baselines train none)
         eps = list(csv.DictReader((summary.parent / "episodes.csv").open()))
-        assert len(eps) == data["agents"] * data["episodes"]
+        agents = list(csv.DictReader((summary.parent / "agents.csv").open()))
+        count: dict = {}
+        for e in eps:
+            count[(e["method"], e["demo"], e["seed"])] = count.get((e["method"], e["demo"], e["seed"]), 0) + 1
+        assert len(agents) == data["agents"] and len(count) == sum(a["method"] in compare.METHODS for a in agents)
+        for a in agents:
+            assert count.get((a["method"], a["demo"], a["seed"]), 0) == int(a["episodes"])
 
 
 def test_the_tuning_budget_gives_every_method_its_grid_and_runs_it_with_its_best_cell(tmp_path):
