@@ -89,7 +89,14 @@ RUNS_DIR = RECORDINGS_DIR / "runs"
 METHODS = {"ddpg": ("ddpg", "task", ""), "ddpg+tsc": ("ddpg", "tsc", ""), "ddpg+pbrs": ("ddpg", "pbrs", ""),
            "ddpg+fd": ("ddpg", "task", "fd"), "ddpg+bc": ("ddpg", "task", "bc"),
            "td3": ("td3", "task", ""), "td3+tsc": ("td3", "tsc", ""), "sac": ("sac", "task", ""),
-           "sac+tsc": ("sac", "tsc", ""), "rlpd": ("rlpd", "task", "")}
+           "sac+tsc": ("sac", "tsc", ""), "rlpd": ("rlpd", "task", ""),
+           "ddpg+tsc+anneal": ("ddpg", "tsc", ""), "sac+tsc+anneal": ("sac", "tsc", "")}
+# A method's own config beside its learner's: +anneal is TSC whose lambda falls to 0 over the first
+# ANNEAL_EPISODES episodes (twin.tsc.TSCReward), so that the task's reward alone shapes the end of
+# training: does it remove the bias a demo's calibration offset pulls in?
+ANNEAL_EPISODES = 40
+METHOD_SETTINGS = {"ddpg+tsc+anneal": {"tsc_anneal_episodes": ANNEAL_EPISODES},
+                   "sac+tsc+anneal": {"tsc_anneal_episodes": ANNEAL_EPISODES}}
 # The baselines that bound the problem (experiments/baselines.py): name -> whether it uses the demo.
 # zero, replay and track do not train; bc is the BC actor with no RL after it.
 BASELINES = {"zero": False, "replay": True, "track": True, "bc": True}
@@ -200,7 +207,7 @@ def plan_agents(methods: list[str], demos: list[str], seeds: list[int],
     out: dict[str, dict] = {}
     for m in methods:
         algo, reward, learning = METHODS[m]
-        tuned = (settings or {}).get(m, {})
+        tuned = {**METHOD_SETTINGS.get(m, {}), **(settings or {}).get(m, {})}
         over = {"algo": algo, "demo_learning": learning, **tuned}
         name = " ".join([algo + (f"+{learning}" if learning else ""), *(f"{k}={v}" for k, v in sorted(tuned.items()))])
         for demo in (demos if uses_demo(m) else [None]):
@@ -490,6 +497,9 @@ def comparisons(rows: list[dict], methods: list[str], demos: list[str]) -> list[
             for other in DEMO_BASELINES:
                 if "ddpg+tsc" in have and other in have:
                     out.append(paired(rows, "ddpg+tsc", other, demo, key))
+            for m in methods:        # lambda annealed against the same TSC kept on
+                if m.endswith("+anneal") and m in have and m[:-len("+anneal")] in have:
+                    out.append(paired(rows, m, m[:-len("+anneal")], demo, key))
             if "replay" in have:
                 out += [paired(rows, m, "replay", demo, key) for m in methods if m in METHODS and m in have]
     return [c for c in out if c is not None]

@@ -83,6 +83,8 @@ class LearnerConfig:
                            "move once per env step whatever it is (its critics utd_ratio times)")
     tsc_lambda: float | None = _f(None, "TSC reward weight lambda (eq. 6); unset: the task file's tsc.lambda")
     tsc_eta: list | None = _f(None, "TSC per-joint weights eta (eq. 6, one per joint); unset: the task file's tsc.eta")
+    tsc_anneal_episodes: int = _f(0, "TSC lambda falls linearly to 0 over this many episodes (0: never), so the "
+                                     "task's own reward alone shapes the end of training (twin.tsc.TSCReward)")
     tsc_eps: float | None = _f(None, "TSC floor epsilon of the mean error inside ln (eq. 6, deg or deg^2); "
                                      "unset: the task file's tsc.eps")
     reward_scale: float = _f(1.0, "rewards are multiplied by this before they enter the replay memory "

@@ -94,6 +94,8 @@ def env_kwargs(cfg: LearnerConfig, tsc: bool, demo=None) -> dict:
     if tsc:
         kw.update({k: v for k, v in (("tsc_lambda", cfg.tsc_lambda), ("tsc_eta", cfg.tsc_eta),
                                      ("tsc_eps", cfg.tsc_eps)) if v is not None})
+        if cfg.tsc_anneal_episodes:
+            kw["tsc_anneal_episodes"] = cfg.tsc_anneal_episodes
     return kw
 
 

@@ -234,3 +234,20 @@ def test_a_resumed_compare_ends_where_a_straight_one_does(tmp_path, capsys):
     assert len(summary["wall_s_sessions"]) == 3 and summary["wall_s"] == pytest.approx(sum(summary["wall_s_sessions"]))
     config = json.loads((tmp_path / "resumed" / "config.json").read_text())
     assert "--resume" not in config["argv"] and len(config["resumed_argv"]) == 2
+
+
+def test_a_method_with_settings_of_its_own_trains_in_a_group_of_its_own():
+    """ddpg+tsc+anneal is DDPG+TSC with lambda annealed: its agents must not join plain ddpg's batch (whose
+    config has no annealing), and its envs carry the schedule."""
+    groups = compare.plan_agents(["ddpg", "ddpg+tsc", "ddpg+tsc+anneal"], ["oracle"], [0, 1])
+    (anneal,) = [g for g in groups.values() if any(a["method"] == "ddpg+tsc+anneal" for a in g["agents"])]
+    assert anneal["overrides"]["tsc_anneal_episodes"] == compare.ANNEAL_EPISODES
+    assert {a["method"] for a in anneal["agents"]} == {"ddpg+tsc+anneal"}
+    assert all("tsc_anneal_episodes" not in g["overrides"] for g in groups.values() if g is not anneal)
+    from learning.config import load_config
+    cfg = load_config("exp2").replace(**anneal["overrides"])
+    from twin.task import load_task
+    env = compare.make_env(cfg, "tsc", load_task("steer_left_30").demo_path("csv"))
+    while not hasattr(env, "anneal_episodes"):
+        env = env.env
+    assert env.anneal_episodes == compare.ANNEAL_EPISODES

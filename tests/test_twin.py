@@ -357,3 +357,29 @@ def test_shipped_steer_csvs_are_what_make_demos_writes():
     # the right turn mirrors the left one: the arms swap
     left, right = (load_csv(DEMO_CSV_DIR / f"{n}.csv").positions_rad for n in ("steer_left_30", "steer_right_30"))
     np.testing.assert_allclose(right, left[:, [3, 4, 5, 0, 1, 2]], atol=math.radians(1e-3))
+
+
+def test_lambda_annealed_over_episodes_falls_to_zero_and_the_vectoriser_refuses_it():
+    """tsc_anneal_episodes K: the TSC term's lambda is the task's in episode 0, falls linearly, and is 0 from
+    episode K on (r3 then pays nothing), counted by the env's resets; VecBHR, which keeps each agent's
+    lambda fixed, refuses such an env (the Trainer then steps it as it is)."""
+    from twin.vec_bhr import NotVectorisable, VecBHR
+
+    def tsc_of(env):
+        while not isinstance(env, TSCReward):
+            env = env.env
+        return env
+    env = gym.make(BHR_ID, tsc=True, tsc_anneal_episodes=4)
+    lams, r3 = [], []
+    for _ in range(6):
+        env.reset(seed=0)
+        lams.append(tsc_of(env).lam)
+        r3.append(step_info(env.step(np.full(6, 0.01))[4]).reward_terms["r3"])
+    assert lams == pytest.approx([20.0, 15.0, 10.0, 5.0, 0.0, 0.0])
+    assert r3[-1] == 0.0 and r3[0] != 0.0
+    with pytest.raises(NotVectorisable, match="annealed"):
+        VecBHR([gym.make(BHR_ID, tsc=True, tsc_anneal_episodes=4)])
+    kept = gym.make(BHR_ID, tsc=True)
+    for _ in range(3):
+        kept.reset(seed=0)
+    assert tsc_of(kept).lam == 20.0

@@ -297,6 +297,7 @@ class TSCConfig:
     eta: object = None              # one weight per joint
     eps: float | None = None
     alias: str | None = None        # a second name for r_p in the reward terms ("r3": the BHR env's)
+    anneal_episodes: int = 0        # lambda falls to 0 over this many episodes (0: never; TSCReward)
 
 
 def _tsc_wrap(env, cfg: TSCConfig) -> TSCReward:
@@ -308,7 +309,7 @@ def _tsc_wrap(env, cfg: TSCConfig) -> TSCReward:
         raise ValueError(f"tsc_eps must be > 0 (it guards ln against a zero error), got {eps}")
     return TSCReward(env, d, cfg.n_samples, cfg.lam if cfg.lam is not None else section["lambda"],
                      cfg.eta if cfg.eta is not None else section.get("eta", [1.0] * len(cfg.joint_names)),
-                     section["error"], eps, cfg.alias)
+                     section["error"], eps, cfg.alias, cfg.anneal_episodes)
 
 
 def follow_demo(env: gym.Env, demo, seed: int = 0):
@@ -352,9 +353,10 @@ def default_demo(task: Task):
 
 
 def make_bhr(task="steer_left_30", tsc=False, demo=None, tsc_lambda=None, tsc_eta=None, tsc_eps=None,
-             render_mode=None, shaping=None, shaping_gamma=0.99, success_hold_steps=None):
+             render_mode=None, shaping=None, shaping_gamma=0.99, success_hold_steps=None, tsc_anneal_episodes=0):
     env = BHRSteerEnv(task, render_mode, success_hold_steps)
-    cfg = TSCConfig(env.task, env.steps, tuple(env.joint_names), demo, tsc_lambda, tsc_eta, tsc_eps, alias="r3")
+    cfg = TSCConfig(env.task, env.steps, tuple(env.joint_names), demo, tsc_lambda, tsc_eta, tsc_eps, alias="r3",
+                    anneal_episodes=int(tsc_anneal_episodes or 0))
     if shaping == "pbrs":
         if tsc:
             raise ValueError("shaping='pbrs' is instead of the TSC term, not beside it: give tsc=False")

@@ -63,16 +63,32 @@ class TSCReward(gym.Wrapper):
     """Adds the TSC term r_p to a twin env's reward (see module doc)."""
 
     def __init__(self, env: gym.Env, demo: Demo, n_samples: int, lam: float, eta, error: str = "abs",
-                 eps: float = 0.1, alias: str | None = None):
+                 eps: float = 0.1, alias: str | None = None, anneal_episodes: int = 0):
+        """anneal_episodes K > 0: lambda falls linearly from its value in the first episode to 0 at
+        episode K and stays there (lambda_k = lambda (1 - k / K)), counted by this wrapper's resets: the
+        demonstration guides early training, and the task's own reward alone shapes the end, so a
+        demonstration's bias (a calibration offset) cannot pull the final policy off the goal."""
         super().__init__(env)
         if error not in ("abs", "square"):
             raise ValueError("error must be 'abs' (eq. 6b) or 'square' (eq. 6a)")
+        if anneal_episodes < 0:
+            raise ValueError(f"anneal_episodes must be >= 0, got {anneal_episodes}")
+        self.anneal_episodes = int(anneal_episodes)
+        self.episodes_started = 0
+        self.lam0 = float(lam)
         self.demo = demo
         self.reference = demo.resample(n_samples)          # (n_samples, joints) radians
         self.lam, self.error, self.eps, self.alias = float(lam), error, float(eps), alias
         self.eta = np.asarray(eta, dtype=float)
         if self.eta.shape != (self.reference.shape[1],):
             raise ValueError(f"eta needs {self.reference.shape[1]} values, got {self.eta.shape}")
+
+    def reset(self, **kwargs):
+        if self.anneal_episodes:
+            k = self.episodes_started
+            self.lam = self.lam0 * max(0.0, 1.0 - k / self.anneal_episodes)
+        self.episodes_started += 1
+        return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)

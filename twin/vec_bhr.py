@@ -97,6 +97,8 @@ def _take_apart(env: gym.Env) -> _Stack:
             raise NotVectorisable(f"{env}: wrapper {type(layer).__name__} is not one VecBHR reproduces")
     if type(reward) is TSCReward and reward.alias not in (None, "r3", "r_p"):
         raise NotVectorisable(f"{env}: TSC alias {reward.alias!r} (BHRSteer's is r3)")
+    if type(reward) is TSCReward and reward.anneal_episodes:
+        raise NotVectorisable(f"{env}: TSC lambda annealed over episodes (VecBHR keeps each agent's lambda fixed)")
     return _Stack(e, reward, limits)
 
 
