@@ -63,9 +63,13 @@ def cells(quick: bool) -> list[dict]:
 
 
 def plan(cfg, quick: bool) -> list[dict]:
-    return [{**c, "seed": s, "method": "ddpg+tsc" if c["variant"] == "tsc" else "ddpg",
-             "reward": "tsc" if c["variant"] == "tsc" else "task", "demo": "oracle"}
-            for c in cells(quick) for s in cfg.seeds]
+    """Every agent, ordered by batch size: a batched update pads each agent's batch to the largest in its
+    Trainer, so with --ray (contiguous groups) agents of one size train together and a batch of 32 does
+    not pay for Table 5's 256."""
+    agents = [{**c, "seed": s, "method": "ddpg+tsc" if c["variant"] == "tsc" else "ddpg",
+               "reward": "tsc" if c["variant"] == "tsc" else "task", "demo": "oracle"}
+              for c in cells(quick) for s in cfg.seeds]
+    return sorted(agents, key=lambda a: a.get("batch_size", cfg.batch_size))
 
 
 def specs_of(cfg, agents: list[dict]) -> list[AgentSpec]:
