@@ -94,12 +94,26 @@ def run_local(cfg, agents, demo, protocol, out: Path) -> list[dict]:
     return rows_of(cfg, agents, trainer.records, ev.finish(), trainer.wall_s)
 
 
-def run_cluster(address, cfg, agents, demo, protocol, out: Path, n_groups: int) -> list[dict]:
+def by_batch_size(cfg, agents: list[dict], most: int = 40) -> list[list[int]]:
+    """Agent indices in contiguous groups of one batch size each (plan() orders the agents by it), a size
+    of more than `most` agents split further: a Trainer pads every agent's batch to its largest, so the
+    sizes are kept apart (Ray runs as many groups at once as it has CPUs)."""
+    from experiments import cluster
+    sizes = [int(a.get("batch_size", cfg.batch_size)) for a in agents]
+    runs, start = [], 0
+    for i in range(1, len(agents) + 1):
+        if i == len(agents) or sizes[i] != sizes[start]:
+            runs.append(list(range(start, i)))
+            start = i
+    return [[run[j] for j in part] for run in runs for part in cluster.split(len(run), -(-len(run) // most))]
+
+
+def run_cluster(address, cfg, agents, demo, protocol, out: Path) -> list[dict]:
     from experiments import cluster
     parts: list[list[int]] = []
 
     def make_tasks(cpus: int) -> list:
-        parts[:] = cluster.split(len(agents), n_groups or cpus)
+        parts[:] = by_batch_size(cfg, agents)
         return [cluster.Group(k, idx, cfg, specs_of(cfg, [agents[i] for i in idx]),
                               partial(envs_of, cfg, [agents[i] for i in idx], demo),
                               make_evaluator=partial(compare.make_evaluator, cfg, [agents[i] for i in idx], protocol))
@@ -187,7 +201,7 @@ def main(args: argparse.Namespace) -> int:
     if args.ray:
         from experiments import cluster
         cluster.require_ray(args.ray)
-        rows = run_cluster(args.ray, cfg, agents, demo, protocol, out, args.ray_groups)
+        rows = run_cluster(args.ray, cfg, agents, demo, protocol, out)
     else:
         rows = run_local(cfg, agents, demo, protocol, out)
     wall = time.perf_counter() - t0
@@ -213,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval-starts", type=int, default=Protocol.starts, metavar="M")
     ap.add_argument("--stop-on", choices=tuple(CRITERIA), default="paper",
                     help="the success an agent stops at, and the one the summary counts (default %(default)s)")
-    add_ray_args(ap)
+    add_ray_args(ap, groups=False)          # the groups are the batch sizes (by_batch_size)
     add_config_args(ap, default_config="exp2")
     return ap
 

@@ -51,3 +51,14 @@ def test_quick_run_writes_what_it_measured(tmp_path):
     p = subprocess.run([sys.executable, "-m", "experiments.sensitivity", "--report-only", "--out", str(tmp_path)],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and (tmp_path / "report.md").read_text() == report
+
+
+def test_ray_groups_keep_batch_sizes_apart():
+    """Each group holds one batch size (a Trainer pads every agent to its largest), at most 40 agents."""
+    cfg = load_config("exp2", seeds=[0, 1, 2], **{k: v for k, v in sensitivity.FULL.items() if k != "seeds"})
+    agents = sensitivity.plan(cfg, quick=False)
+    groups = sensitivity.by_batch_size(cfg, agents)
+    assert sorted(i for g in groups for i in g) == list(range(len(agents)))
+    for g in groups:
+        assert len({agents[i].get("batch_size", cfg.batch_size) for i in g}) == 1 and len(g) <= 40
+    assert len(groups) == 6            # 16, 32 (78 agents: two), 64, 128, 256
