@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from experiments import sensitivity
 from learning.config import load_config
 
@@ -62,3 +64,15 @@ def test_ray_groups_keep_batch_sizes_apart():
     for g in groups:
         assert len({agents[i].get("batch_size", cfg.batch_size) for i in g}) == 1 and len(g) <= 40
     assert len(groups) == 6            # 16, 32 (78 agents: two), 64, 128, 256
+
+
+def test_the_committed_sensitivity_reference_regenerates_from_its_summary(tmp_path):
+    from conftest import assert_report_regenerates
+    ref = ROOT / "recordings" / "reference" / "sensitivity-50ep"
+    assert_report_regenerates(ref, tmp_path, ["experiments.sensitivity"])
+    summary = json.loads((ref / "summary.json").read_text())
+    assert summary["agents"] == 156 and set(summary["summary"]["grids"]) == {"table5/tsc", "table5/vanilla", "tsc/tsc"}
+    rows = list(csv.DictReader((ref / "agents.csv").open()))
+    g = summary["summary"]["grids"]["table5/tsc"]
+    cells = [c for c in summary["summary"]["cells"] if (c["grid"], c["variant"]) == ("table5", "tsc")]
+    assert g["mean_success"] == pytest.approx(sum(c["success"][0] for c in cells) / len(cells)) and len(rows) == 156
