@@ -176,14 +176,8 @@ class BatchedRLPD(BatchedSAC):
             actor_loss = (batch.weight * (alpha * logp - q_pi)).sum(dim=(1, 2))
             grads = torch.autograd.grad(actor_loss.sum(), self.actor)
             self.actor_opt.step(grads, mt)
-            with torch.no_grad():                       # sac.py's diagnostic: this batch's entropy -E[log pi]
-                h = -(batch.weight * logp).sum(dim=(1, 2))
-                self.entropy.copy_(torch.where(mt > 0, h, self.entropy))
             # Temperature (SAC's eq. 18), on the same samples' log-likelihoods, as RLPD's update_temperature.
-            if self.autotune:
-                alpha_loss = (batch.weight * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum()
-                grads = torch.autograd.grad(alpha_loss, [self.log_alpha])
-                self.alpha_opt.step(grads, mt)
+            self.tune_temperature(batch, logp, mt)
             self.actor_loss[turn] = to_host(actor_loss)[turn]
         return to_host(critic_loss), self.actor_loss.copy()
 

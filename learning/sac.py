@@ -153,8 +153,14 @@ class BatchedSAC(BatchedAlgorithm):
         grads = torch.autograd.grad(actor_loss.sum(), self.actor)
         self.actor_opt.step(grads, m)
 
-        # Temperature (eq. 18): J(alpha) = E[-alpha (log pi(a|s) + H_bar)]; alpha grows while the
-        # policy's entropy -E[log pi] is below the target H_bar, shrinks while above.
+        self.tune_temperature(batch, logp, m)
+        self.soft_update(m)
+        return to_host(critic_loss), to_host(actor_loss)
+
+    def tune_temperature(self, batch: Batch, logp: torch.Tensor, m: torch.Tensor) -> None:
+        """The temperature's step (eq. 18) on the actor's samples, for the agents whose mask m is 1:
+        J(alpha) = E[-alpha (log pi(a|s) + H_bar)]; alpha grows while the policy's entropy -E[log pi] is
+        below the target H_bar, shrinks while above. Records that entropy (diagnostics) first."""
         with torch.no_grad():
             h = -(batch.weight * logp).sum(dim=(1, 2))                          # (N,) this batch's entropy
             self.entropy.copy_(torch.where(m > 0, h, self.entropy))
@@ -162,8 +168,6 @@ class BatchedSAC(BatchedAlgorithm):
             alpha_loss = (batch.weight * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum()
             grads = torch.autograd.grad(alpha_loss, [self.log_alpha])
             self.alpha_opt.step(grads, m)
-        self.soft_update(m)
-        return to_host(critic_loss), to_host(actor_loss)
 
     def extra_state(self) -> dict:
         return {"log_alpha": self.log_alpha.detach(), "entropy": self.entropy.clone()}
