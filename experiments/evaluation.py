@@ -89,13 +89,13 @@ def rollouts(policy: Policy, envs: list[gym.Env], protocol: Protocol, agents: np
     idx = np.flatnonzero(mask)
     out: list[dict] = [{} for _ in range(n)]
     tol = protocol.tolerances()
-    per = {i: {"ok": {c: [] for c in CRITERIA}, "task": [], "balanced": [], "wheel_err": [], "palms": []} for i in idx}
+    per = {i: {"ok": {c: [] for c in tol}, "task": [], "balanced": [], "wheel_err": [], "palms": []} for i in idx}
     for m in range(protocol.starts):
         obs = np.zeros((n, int(np.prod(envs[0].observation_space.shape))))
         for i in idx:
             obs[i] = np.ravel(envs[i].reset(**protocol.reset_args(m))[0])
-        held = {c: np.zeros(n, dtype=np.int64) for c in CRITERIA}
-        ok = {c: np.zeros(n, dtype=bool) for c in CRITERIA}
+        held = {c: np.zeros(n, dtype=np.int64) for c in tol}
+        ok = {c: np.zeros(n, dtype=bool) for c in tol}
         r1 = np.zeros(n)
         r2 = np.zeros(n)
         running = mask.copy()
@@ -111,7 +111,7 @@ def rollouts(policy: Policy, envs: list[gym.Env], protocol: Protocol, agents: np
                 r1[i] += si.reward_terms.get("r1", 0.0)
                 r2[i] += si.reward_terms.get("r2", 0.0)
                 err = abs(si.wheel_deg - si.target_wheel_deg)
-                for c in CRITERIA:
+                for c in tol:
                     held[c][i] = held[c][i] + 1 if within(err, si.palm_dist_m, c, tol) else 0
                     ok[c][i] |= held[c][i] >= HOLD_STEPS
                 if te or tr:
@@ -119,7 +119,7 @@ def rollouts(policy: Policy, envs: list[gym.Env], protocol: Protocol, agents: np
             t += 1
         for i in idx:
             p = per[i]
-            for c in CRITERIA:
+            for c in tol:
                 p["ok"][c].append(bool(ok[c][i]))
             p["task"].append(r1[i] + r2[i])
             p["balanced"].append(r1[i] + PALM_WEIGHT * r2[i])
@@ -127,8 +127,8 @@ def rollouts(policy: Policy, envs: list[gym.Env], protocol: Protocol, agents: np
             p["palms"].append(last[i].palm_dist_m)
     for i in idx:
         p = per[i]
-        out[i] = {**{f"success_rate_{c}": float(np.mean(p["ok"][c])) for c in CRITERIA},
-                  **{f"success_{c}": bool(all(p["ok"][c])) for c in CRITERIA},
+        out[i] = {**{f"success_rate_{c}": float(np.mean(p["ok"][c])) for c in tol},
+                  **{f"success_{c}": bool(all(p["ok"][c])) for c in tol},
                   "task_return": float(np.mean(p["task"])), "balanced_return": float(np.mean(p["balanced"])),
                   "final_wheel_error_deg": float(p["wheel_err"][0]), "final_palm_dist_m": float(p["palms"][0]),
                   "final_wheel_error_deg_worst": float(np.max(p["wheel_err"]))}
@@ -160,9 +160,13 @@ class Evaluator:
         s = json.loads(self.state.read_text())
         self.rows, self.eval_s = s["rows"], float(s["eval_s"])
         for row in self.rows:
-            for c in CRITERIA:
-                if row[f"success_{c}"] and c not in self.first[row["agent"]]:
-                    self.first[row["agent"]][c] = row
+            self._book(row["agent"], row, row)
+
+    def _book(self, i: int, judged: dict, when: dict) -> None:
+        """Agent i's first success at each criterion `judged` passes: `when` (episode, env steps, wall)."""
+        for c in self.protocol.tolerances():
+            if judged[f"success_{c}"] and c not in self.first[i]:
+                self.first[i][c] = when
 
     def run_kwargs(self) -> dict:
         return {"accept": self, "accept_every_steps": self.protocol.every_episodes * self.protocol.episode_steps,
@@ -179,9 +183,7 @@ class Evaluator:
                    "episode": int(tr.episode[i]), "env_steps": int(tr.total_steps[i]),
                    "train_wall_s": max(0.0, tr.wall_s - self.eval_s), **judged[i]}
             self.rows.append(row)
-            for c in CRITERIA:
-                if row[f"success_{c}"] and c not in self.first[i]:
-                    self.first[i][c] = row
+            self._book(i, row, row)
             passed[i] = bool(self.protocol.stop_on) and row[f"success_{self.protocol.stop_on}"]
         if self.state is not None:
             self.state.parent.mkdir(parents=True, exist_ok=True)
@@ -194,13 +196,11 @@ class Evaluator:
         last = rollouts(actor_policy(self.trainer.agent), self.envs, self.protocol)
         out = []
         for i, fin in enumerate(last):
-            for c in CRITERIA:       # an agent that first succeeds at this last look counts it too
-                if fin[f"success_{c}"] and c not in self.first[i]:
-                    self.first[i][c] = {"episode": int(self.trainer.episode[i]),
-                                        "env_steps": int(self.trainer.total_steps[i]),
-                                        "train_wall_s": max(0.0, self.trainer.wall_s - self.eval_s)}
+            # an agent that first succeeds at this last look counts it too
+            self._book(i, fin, {"episode": int(self.trainer.episode[i]), "env_steps": int(self.trainer.total_steps[i]),
+                                "train_wall_s": max(0.0, self.trainer.wall_s - self.eval_s)})
             row = dict(fin)
-            for c in CRITERIA:
+            for c in self.protocol.tolerances():
                 f = self.first[i].get(c)
                 row[f"episodes_to_{c}"] = f["episode"] if f else math.nan
                 row[f"steps_to_{c}"] = f["env_steps"] if f else math.nan
