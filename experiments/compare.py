@@ -132,11 +132,6 @@ def uses_demo(method: str) -> bool:
     return reward != "task" or bool(learning) or algo == "rlpd"
 
 
-def needs_demo_memory(cfg) -> bool:
-    """fd, bc and RLPD learn from the demo's transitions (from_demo.py's DemoReplay)."""
-    return cfg.demo_memory
-
-
 def tune_cells(method: str) -> list[dict]:
     """The method's tuning grid: config overrides, one dict per cell."""
     knob = NOISE_FIELD[METHODS[method][0]]
@@ -253,7 +248,7 @@ def learner_group(cfg, group: dict, files: dict):
     specs = [AgentSpec(seed=a["seed"], tsc=a["reward"] == "tsc", label=f"{a['method']}@{a['demo'] or '-'}",
                        actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
                        batch_size=cfg.batch_size) for a in agents]
-    demos = partial(learner_demos, cfg, agents, files) if needs_demo_memory(cfg) else None
+    demos = partial(learner_demos, cfg, agents, files) if cfg.demo_memory else None
     return cfg, specs, partial(learner_envs, cfg, agents, files), demos
 
 
@@ -332,22 +327,23 @@ def train_on_cluster(address: str, cfg, groups: dict[str, dict], files: dict, ou
     return rows, episodes
 
 
-def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path) -> tuple[list[dict], list[dict]]:
+def train_all(args, cfg, groups: dict[str, dict], files: dict, out: Path,
+              protocol: Protocol) -> tuple[list[dict], list[dict]]:
     """Every group, one after another (or on the Ray cluster): (a row per agent, a row per episode)."""
     if args.ray:
         return train_on_cluster(args.ray, cfg, groups, files, out, args.progress, args.ray_checkpoint_s,
-                                protocol_of(args), args.ray_groups, resume=args.resume)
+                                protocol, args.ray_groups, resume=args.resume)
     rows, episodes = [], []
     for name, g in groups.items():
         print(f"compare: {name}: {len(g['agents'])} agents", flush=True)
-        mine, eps = train_learner(name, cfg, g, files, args.progress, checkpoint_path(out, name), protocol_of(args),
+        mine, eps = train_learner(name, cfg, g, files, args.progress, checkpoint_path(out, name), protocol,
                                   args.resume)
         rows += mine
         episodes += eps
     return rows, episodes
 
 
-def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dict]:
+def tune(args, cfg, methods: list[str], files: dict, out: Path, protocol: Protocol) -> dict[str, dict]:
     """The tuning budget: every method on every cell of its grid (tune_cells), on the tuning seeds and
     the oracle demo (else the first), judged by mean task return; method -> {cells, chosen}."""
     demo = "oracle" if "oracle" in files else next(iter(files))
@@ -363,7 +359,7 @@ def tune(args, cfg, methods: list[str], files: dict, out: Path) -> dict[str, dic
                 groups.setdefault(name, {"overrides": g["overrides"], "agents": []})["agents"] += g["agents"]
     print(f"compare: tuning {len(methods)} methods x {len(tune_cells(methods[0]))} cells x {len(seeds)} seeds "
           f"x {c.episodes} episodes on {demo}", flush=True)
-    rows, _ = train_all(args, c, groups, files, out / "tuning")
+    rows, _ = train_all(args, c, groups, files, out / "tuning", protocol)
     result = {}
     for m in methods:
         cells = []
@@ -700,7 +696,7 @@ def main(args: argparse.Namespace) -> int:
     files = demo_files(demos, Path(args.takes) if args.takes else out / "takes", n_takes)
     errors = demo_errors(files)
     protocol = protocol_of(args)
-    tuning = tune(args, cfg, learners, files, out) if args.tune else None
+    tuning = tune(args, cfg, learners, files, out, protocol) if args.tune else None
     settings = {m: t["chosen"] for m, t in tuning["methods"].items()} if tuning else {}
     for m, over in method_settings(args.set, learners).items():
         settings[m] = {**settings.get(m, {}), **over}
@@ -713,7 +709,7 @@ def main(args: argparse.Namespace) -> int:
                                                 indent=1, default=str))
     t0 = time.perf_counter()
     rows = baseline_rows(cfg, [m for m in methods if m in BASELINES], demos, list(cfg.seeds), files, protocol)
-    learned, episodes = train_all(args, cfg, groups, files, out) if groups else ([], [])
+    learned, episodes = train_all(args, cfg, groups, files, out, protocol) if groups else ([], [])
     rows += learned
     wall = time.perf_counter() - t0
     # a resumed run's time is its sessions' together: the earlier ones from the summary they wrote
@@ -737,9 +733,10 @@ def main(args: argparse.Namespace) -> int:
 
 def method_settings(items: list[str] | None, methods: list[str]) -> dict[str, dict]:
     """--set METHOD:FIELD=VALUE (repeatable): a config field of one method's learner, e.g. a budget of its
-    own (rlpd:episodes=30) or its size (rlpd:critic_ensemble=2); the value typed as the field is."""
+    own (rlpd:episodes=30) or its size (rlpd:critic_ensemble=2); the value parsed as the field's own flag
+    parses it (learning.config.field_parser)."""
     import dataclasses
-    from learning.config import LearnerConfig
+    from learning.config import LearnerConfig, field_parser
     fields = {f.name: f for f in dataclasses.fields(LearnerConfig)}
     out: dict[str, dict] = {}
     for item in items or []:
@@ -747,10 +744,13 @@ def method_settings(items: list[str] | None, methods: list[str]) -> dict[str, di
         if not m or m.group(1) not in methods or m.group(2) not in fields:
             raise SystemExit(f"compare: --set {item!r}: want METHOD:FIELD=VALUE, METHOD one of {', '.join(methods)} "
                              f"and FIELD a learner config field")
-        kind = str(fields[m.group(2)].type)
-        raw = m.group(3)
-        value = (int(raw) if kind == "int" else float(raw) if kind == "float"
-                 else raw.lower() in ("1", "true", "yes") if kind == "bool" else raw)
+        parse = field_parser(fields[m.group(2)])
+        if parse is None:
+            raise SystemExit(f"compare: --set {item!r}: {m.group(2)} takes several values; --set takes one")
+        try:
+            value = parse(m.group(3))
+        except (ValueError, argparse.ArgumentTypeError) as e:
+            raise SystemExit(f"compare: --set {item!r}: {e}") from None
         out.setdefault(m.group(1), {})[m.group(2)] = value
     return out
 

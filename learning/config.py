@@ -219,23 +219,36 @@ def _bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"not a boolean: {text!r}")
 
 
+def field_kind(f: dataclasses.Field) -> str:
+    """A LearnerConfig field's type as a word: int, float, str, bool or list (" | None" dropped)."""
+    kind = f.type if isinstance(f.type, str) else f.type.__name__
+    return kind.replace(" | None", "")
+
+
+def field_parser(f: dataclasses.Field):
+    """The parser of one value of a scalar LearnerConfig field from text (the CLI's, and compare's --set);
+    None for a list field, whose flag takes several values."""
+    kind = field_kind(f)
+    if kind == "list":
+        return None
+    return _bool if kind == "bool" else {"int": int, "float": float, "str": str}[kind]
+
+
 def add_config_args(parser: argparse.ArgumentParser, default_config: str = "exp2") -> None:
     g = parser.add_argument_group("learner and env (defaults: the --config file; each flag overrides it)")
     g.add_argument("--config", default=default_config,
                    help="config name in learning/configs/ or a .toml path (default %(default)s)")
     for f in dataclasses.fields(LearnerConfig):
         flag = "--" + f.name.replace("_", "-")
-        kind = f.type if isinstance(f.type, str) else f.type.__name__
-        kind = kind.replace(" | None", "")
         if f.name == "seeds":
             g.add_argument(flag, type=int, nargs="+", default=None, help=f.metadata["help"])
-        elif kind == "list":
+        elif field_kind(f) == "list":
             g.add_argument(flag, type=float, nargs="+", default=None, help=f.metadata["help"])
-        elif f.type in ("bool", bool):
+        elif field_kind(f) == "bool":
             g.add_argument(flag, type=_bool, default=None, metavar="true|false", help=f.metadata["help"])
         else:
-            g.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], default=None,
-                           choices=f.metadata.get("choices"), help=f.metadata["help"])
+            g.add_argument(flag, type=field_parser(f), default=None, choices=f.metadata.get("choices"),
+                           help=f.metadata["help"])
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> LearnerConfig:

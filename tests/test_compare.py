@@ -251,3 +251,15 @@ def test_a_method_with_settings_of_its_own_trains_in_a_group_of_its_own():
     while not hasattr(env, "anneal_episodes"):
         env = env.env
     assert env.anneal_episodes == compare.ANNEAL_EPISODES
+
+
+def test_set_types_a_method_field_as_its_flag_does_and_refuses_what_it_cannot():
+    """--set METHOD:FIELD=VALUE parses VALUE with the field's own CLI parser (learning.config.field_parser):
+    a bool that is no boolean, a list field, an unknown method are one line each, not a silent value."""
+    assert compare.method_settings(["rlpd:critic_ensemble=2", "sac:sac_autotune=false", "sac:sac_alpha=0.01"],
+                                   ["rlpd", "sac"]) == {"rlpd": {"critic_ensemble": 2},
+                                                        "sac": {"sac_autotune": False, "sac_alpha": 0.01}}
+    for bad, says in (("sac:sac_autotune=maybe", "not a boolean"), ("sac:tsc_eta=1", "several values"),
+                      ("td3:episodes=3", "METHOD one of"), ("sac:episodes=x", "invalid literal")):
+        with pytest.raises(SystemExit, match=says):
+            compare.method_settings([bad], ["sac"])
