@@ -106,7 +106,8 @@ def median_ci(times: np.ndarray, seed: int = 0, n_boot: int = 2000) -> tuple[flo
     """The median time to success over runs, a run that never succeeded counting as infinitely late
     (NaN in, inf inside: a censored time, so the median is "not reached" once half the runs failed),
     with a 95% percentile-bootstrap interval of the same statistic (inf where it is not reached)."""
-    t = np.where(np.isnan(np.asarray(times, dtype=float)), np.inf, np.asarray(times, dtype=float))
+    t = np.asarray(times, dtype=float)
+    t = np.where(np.isnan(t), np.inf, t)
     if len(t) == 0:
         return math.nan, math.nan, math.nan
     point = float(np.median(t))
@@ -200,7 +201,9 @@ def upgrade_summary(name: str, summary: dict, episodes_csv) -> bool:
     if all("final_steps" in r for r in rows):
         return False
     steps: dict[tuple, list] = {}
-    for e in csv.DictReader(open(episodes_csv)):
+    with open(episodes_csv, newline="") as f:
+        episodes = list(csv.DictReader(f))
+    for e in episodes:
         steps.setdefault((e["label"], int(e["seed"]), int(e["group"])), []).append((int(e["episode"]), int(e["steps"])))
     for variant, v in summary["variants"].items():
         for r in v["seeds"]:
