@@ -33,7 +33,7 @@ import numpy as np
 
 from experiments import compare
 from experiments.cluster import add_ray_args
-from experiments.evaluation import CRITERIA, Evaluator, Protocol
+from experiments.evaluation import CRITERIA, Protocol
 from experiments.paper import command_history, table5_groups
 from experiments.stats import median_ci, rate_ci
 from learning.config import add_config_args, config_from_args
