@@ -23,7 +23,7 @@ import numpy as np
 
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator.__main__ import BusSink
-from services.actuator.emulator import DriveEmulator
+from emulators.drives import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.streaming import ActuatorCore, set_fifo_priority, set_realtime_hints
 from services.bus import Bus, make_config, free_port

@@ -87,13 +87,14 @@ def first_setpoint(repeats: int) -> dict:
     resends = 0
     for label, with_twin in (("gate", True), ("no_twin", False)):
         port = free_port()
-        procs = [spawn(["-m", "services.actuator", *([] if with_twin else ["--no-twin"])], port)]
+        procs = [spawn(["-m", "services.actuator", *([] if with_twin else ["--no-twin"])], port),
+                 spawn(["-m", "emulators.drives"], port)]   # the drives, a process of their own
         if with_twin:
             procs.append(spawn(["-m", "services.sim", "--no-mirror"], port))
         try:
             wait_line(procs[0], "actuator: drives operation enabled")
             if with_twin:
-                wait_line(procs[1], "sim: ready")
+                wait_line(procs[2], "sim: ready")
             with Bus.open("bench-gate", make_config(port=port)) as bus:
                 statuses: list = []
                 bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))

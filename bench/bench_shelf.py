@@ -199,7 +199,7 @@ def unplug_soak(tmp: Path, unplugs: int, drain_settle_s: float = 0.0, retry_firs
     t0 = time.monotonic()
     with Bus.open("bench-shelf-soak", make_config(port=port)) as bus:
         bus.subscribe(topics.SHELF_STATUS, lambda m, _: status.append(m))
-        emu = subprocess.run([sys.executable, "-m", "services.shelf.emulator", "--link", str(link), "--burst",
+        emu = subprocess.run([sys.executable, "-m", "emulators.shelf", "--link", str(link), "--burst",
                               "--rate", str(RATE_HZ), "--frames", str(frames_per * (unplugs + 1)),
                               "--vanish-count", str(unplugs), "--vanish-frames", str(frames_per),
                               "--vanish-for", "0.02", "--drop-rate", "0.02", "--corrupt-rate", "0.02",

@@ -50,6 +50,7 @@ def main(quick: bool | str = False) -> dict:
              spawn(["-m", "services.actuator", "--status-hz", "20"], port),
              spawn(["-m", "services.learner", "--plan-from", "take", "--skills", str(tmp / "skills"),
                     "--plan-dir", str(tmp / "plans"), "--run-dir", str(tmp / "runs"), "--no-progress"], port)]
+    procs.append(spawn(["-m", "emulators.drives"], port))   # the drives, a process of their own
     try:
         wait_line(procs[0], "sim: ready", 180)
         wait_line(procs[1], "actuator: drives operation enabled", 180)

@@ -1,7 +1,7 @@
 """A lab of hosts on one machine: Linux network namespaces joined by veth pairs to one switch.
 
     with Lab(["shelf-pc", "trainer", "robot", "intruder"]) as lab:
-        p = lab.spawn("robot", [sys.executable, "-m", "services.actuator"])
+        p = lab.spawn("robot", [sys.executable, "-m", "emulators.drives"])
         lab.cut("trainer")            # the trainer's cable out of the switch (ip link set down)
         lab.mend("trainer")
         lab.shape("trainer", "1mbit")  # tc tbf on the trainer's port
@@ -91,6 +91,10 @@ class Lab:
                 _ip("addr", "add", f"{self.address(h)}/24", "dev", "eth0", ns=ns)
                 _ip("link", "set", "eth0", "up", ns=ns)
                 _ip("link", "set", "lo", "up", ns=ns)
+                # A host's own multicast (its emulated drives' CAN bus, services/canbus.py) stays on
+                # the host: routed to loopback, never out on the lab's switch (and not cut with it).
+                _ip("link", "set", "lo", "multicast", "on", ns=ns)
+                _ip("route", "add", "224.0.0.0/4", "dev", "lo", ns=ns)
         except BaseException:
             self.close()
             raise

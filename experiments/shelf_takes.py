@@ -60,7 +60,7 @@ def capture(motion_csv: Path, name: str, demo_dir: Path, work: Path, seed: int =
     port, link = free_port(), work / f"shelf-{name}"
     duration = demo_format.load_csv(motion_csv).duration_s
     emu_log, svc_log = work / f"{name}-emulator.log", work / f"{name}-shelf.log"
-    emu = _start("services.shelf.emulator", ["--link", str(link), "--trajectory", str(motion_csv), "--at-end", "hold",
+    emu = _start("emulators.shelf", ["--link", str(link), "--trajectory", str(motion_csv), "--at-end", "hold",
                                              "--lead-in", str(LEAD_IN_S), "--seed", str(seed)], port, emu_log)
     svc = None
     try:

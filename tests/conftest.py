@@ -163,6 +163,18 @@ def start_service(zenoh_port, tmp_path):
         p.stop()
 
 
+@pytest.fixture
+def start_drives(start_service):
+    """The emulated drives as a process of their own, as real drives are, on the bus of this test's
+    port (services/canbus.py: udp_multicast, the port from TSC_ZENOH_PORT, as the actuator's
+    default): start_drives(*args) -> ServiceProcess, once they are listening."""
+    def start(*args: str, env: dict | None = None) -> ServiceProcess:
+        p = start_service("emulators.drives", *args, env=env)
+        p.wait_for_output("CiA 402 drives (nodes", timeout=60)
+        return p
+    return start
+
+
 import threading  # noqa: E402  (for LaunchRun, appended below the original fixtures)
 
 

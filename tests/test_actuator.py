@@ -18,7 +18,7 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas.gen import tsc_pb2 as tsc
 from services.actuator.__main__ import BusSink
-from services.actuator.emulator import DriveEmulator
+from emulators.drives import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.safety import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig

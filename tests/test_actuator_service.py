@@ -9,6 +9,7 @@ import time
 from collections import Counter
 
 import can
+import pytest
 from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from mcap.reader import make_reader
@@ -69,14 +70,20 @@ def test_help_explains_every_flag():
                          text=True, env={"PYTHONPATH": str(ROOT)}, timeout=30).stdout
     for flag in ("--can", "--robot", "--mode", "--watchdog-ms", "--can-log", "--fault-drill", "--zenoh-port",
                  "--drill", "--no-twin", "--approval-wait", "--approval-max-age", "--drive-silence-ms",
-                 "--host-stall-ms"):
+                 "--rt-priority", "--cpu", "--bare-loop", "--no-gc-in-slack"):
         assert flag in out
-    out = subprocess.run([sys.executable, "-m", "services.actuator.emulator", "--help"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "emulators.drives", "--help"], cwd=ROOT,
                          capture_output=True, text=True, env={"PYTHONPATH": str(ROOT)}, timeout=30).stdout
-    assert "--can" in out and "virtual" in out
+    assert all(flag in out for flag in ("--can", "--robot", "--rt-priority", "--cpu")) and "udp_multicast" in out
 
 
-def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
+def test_the_actuator_refuses_a_bus_no_drive_can_answer(start_service):
+    act = start_service("services.actuator", "--can", "virtual")
+    act.wait_for_output("reaches only buses inside this process")
+    assert act.proc.wait(30) == 2
+
+
+def test_plan_estop_recording_and_can_log(start_service, start_drives, bus, tmp_path):
     mcap_path, log_path = tmp_path / "run.mcap", tmp_path / "frames.asc"
     statuses = Statuses(bus)
     recorder = Inbox(bus, topics.RECORDER_STATUS)
@@ -86,6 +93,7 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
                         "tsc/actuator/status")
     rec.wait_for_output("recorder: recording")
     # Drives only, no twin: what is tested here is playback, e-stop and logging (the gate: test_plan_verifier.py).
+    start_drives()
     act = start_service("services.actuator", "--can-log", str(log_path), "--no-twin")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
     statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
@@ -146,11 +154,58 @@ def test_plan_estop_recording_and_can_log(start_service, bus, tmp_path):
     assert played.returncode == 0, played.stderr
 
 
-def test_standalone_emulator_runs_as_a_service(start_service, bus):
-    emu = start_service("services.actuator.emulator", "--can", "virtual:standalone")
-    emu.wait_for_output("actuator-emulator: 6 CiA 402 drives (nodes 1, 2, 3, 4, 5, 6) on virtual:standalone", timeout=60)
-    wait_until(lambda: "actuator-emulator" in bus.alive(), 30, "the emulator's liveliness token")
-    assert emu.stop() == 0
+def test_drive_emulator_killed_mid_plan_quick_stops_and_names_the_drives(start_service, start_drives, bus):
+    """The drives are another process: when it dies mid-plan, every drive falls silent at once,
+    and the actuator stops within its silence span (0.3 s) and says which drives went silent."""
+    statuses = Statuses(bus)
+    drives = start_drives()
+    act = start_service("services.actuator", "--no-twin", "--status-hz", "10")
+    act.wait_for_output("actuator: drives operation enabled", timeout=90)
+    plans = bus.publisher(topics.PLAN_CANDIDATE)
+    wait_matched(plans)
+    plans.put(plan("long", seconds=8.0))
+    playing = statuses.wait(lambda s: s.mode == "plan")
+    drives.proc.kill()
+    st = statuses.wait(lambda s: s.mode == "fault")
+    assert "silent: no TPDO for 75 cycles" in st.reason, st.reason
+    assert all(f"{j.node_id} ({j.name})" in st.reason for j in CFG.joints), st.reason
+    # stopped at its silence span (75 cycles), not at the end of the 8 s plan
+    assert st.cycles - playing.cycles < 8.0 / CFG.cycle_s / 2, (playing.cycles, st.cycles)
+    assert "fault: drives 1 (" in act.output()
+    assert act.stop() == 0
+
+
+@pytest.mark.parametrize("how", ["stopped", "killed"])
+def test_actuator_restart_brings_the_drives_back(start_service, start_drives, bus, how):
+    """The drives outlive the actuator, as real ones do: a new actuator takes them through NMT
+    (pre-operational, PDO mapping by SDO, operational) and the CiA 402 state machine again, from
+    the pose the first one left them in, whether it stopped cleanly (a quick stop by SDO) or was
+    killed (the drives still OPERATION ENABLED, holding)."""
+    statuses = Statuses(bus)
+    drives = start_drives()
+    plans = bus.publisher(topics.PLAN_CANDIDATE)
+    first = start_service("services.actuator", "--no-twin", "--status-hz", "10")
+    first.wait_for_output("actuator: drives operation enabled", timeout=90)
+    wait_matched(plans)
+    plans.put(plan("out", seconds=1.0))
+    first.wait_for_output("actuator: plan out finished")
+    left = statuses.wait(lambda s: s.mode == "done")
+    if how == "killed":
+        first.proc.kill()
+        first.proc.wait()
+    else:
+        assert first.stop() == 0
+    with statuses.lock:
+        statuses.items.clear()
+    second = start_service("services.actuator", "--no-twin", "--status-hz", "10")
+    second.wait_for_output("actuator: drives operation enabled", timeout=90)
+    st = statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
+    assert [round(d.position_rad, 3) for d in st.drives] == [round(d.position_rad, 3) for d in left.drives]
+    wait_matched(plans)
+    plans.put(plan("again", seconds=1.0))
+    second.wait_for_output("actuator: plan again finished")
+    assert statuses.wait(lambda s: s.mode == "done").tracking_error_max_rad < math.radians(1.0)
+    assert second.stop() == 0 and drives.proc.poll() is None
 
 
 class Feeder(threading.Thread):
@@ -172,11 +227,12 @@ class Feeder(threading.Thread):
             time.sleep(0.01)
 
 
-def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
+def test_mirror_watchdog_and_liveliness(start_service, start_drives, bus, zenoh_port):
     """The samples come from one session, the source's liveliness token from another: the
     liveliness loss is tested while the stream goes on (so the 50 ms watchdog cannot win the
     race to the hold), and the watchdog while the source stays alive."""
     statuses = Statuses(bus)
+    start_drives()
     act = start_service("services.actuator", "--mode", "mirror", "--mirror-source", "feeder", "--status-hz", "10")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
     source = Bus.open("feeder", make_config(port=zenoh_port))       # holds tsc/@alive/feeder
@@ -208,8 +264,9 @@ def test_mirror_watchdog_and_liveliness(start_service, bus, zenoh_port):
     assert act.stop() == 0
 
 
-def test_fault_drill_stops_every_drive(start_service, bus):
+def test_fault_drill_stops_every_drive(start_service, start_drives, bus):
     statuses = Statuses(bus)
+    start_drives()
     act = start_service("services.actuator", "--fault-drill", "5@0.5:0x4310", "--no-twin")
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
     plans = bus.publisher(topics.PLAN_CANDIDATE)

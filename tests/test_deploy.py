@@ -274,9 +274,10 @@ def test_link_faults_plan_plays_mirror_holds_sessions_rejoin(tmp_path):
             rec = start("robot", "services.recorder", "--out", str(mcap))
             viewer = start("robot", "services.viewer", "--save", str(tmp_path / "robot.rrd"))
             start("robot", "services.sim")
+            start("robot", "emulators.drives")   # the robot's drives, on its own CAN bus (kept through the restart below)
             act = start("robot", "services.actuator")
             link = f"/tmp/tsc-shelf-drill-{port}"
-            start("shelf-pc", "services.shelf.emulator", "--link", link, "--lead-in", "1", "--at-end", "loop")
+            start("shelf-pc", "emulators.shelf", "--link", link, "--lead-in", "1", "--at-end", "loop")
             start("shelf-pc", "services.shelf", "--port", link)
             rec.wait_for_output("recorder: recording", 90)
             act.wait_for_output("actuator: drives operation enabled", 120)

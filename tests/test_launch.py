@@ -203,18 +203,26 @@ def test_budget_is_passed_only_when_set(monkeypatch):
     assert learner.args[learner.args.index("--budget-steps") + 1] == "1234"
 
 
-def test_batch_work_is_niced_and_real_drives_raised():
-    args = build_parser().parse_args(["up"])
+def test_batch_work_is_niced_and_the_drive_cycle_raised():
+    args = build_parser().parse_args(["up", "--zenoh-port", "47001"])
     by_name = {p.name: p for p in service_set("up", args, "s")}
     assert by_name["learner"].command().startswith("exec nice -n 10 ")
     assert by_name["viewer"].command().startswith("exec nice -n 10 ")
-    for name in ("recorder", "shelf", "sim", "actuator", "conductor"):
+    for name in ("recorder", "shelf", "sim", "actuator", "conductor", "drives-emu"):
         assert " nice " not in by_name[name].command()
-    # Emulated drives answer from the actuator's own normal-priority threads: no SCHED_FIFO there.
-    assert "--rt-priority" not in by_name["actuator"].command()
+    # The emulated drives are a process of their own, on this run's bus, as real drives are: the
+    # cycle and they both run SCHED_FIFO, and the bare loop measures beside the cycle.
+    bus = "--can udp_multicast:239.74.163.2,port=47001"
+    assert bus in by_name["drives-emu"].command() and "--rt-priority 40" in by_name["drives-emu"].command()
+    assert bus in by_name["actuator"].command() and "--rt-priority 40" in by_name["actuator"].command()
+    assert "--bare-loop" in by_name["actuator"].command()
+    assert by_name["drives-emu"].service == "actuator"   # placed on the actuator's host in a deployment
     real = build_parser().parse_args(["up", "--can", "socketcan:can0"])
-    actuator = next(p for p in service_set("up", real, "s") if p.name == "actuator")
-    assert "--rt-priority 40" in actuator.command()
+    procs = {p.name: p for p in service_set("up", real, "s")}
+    assert "drives-emu" not in procs and "--can socketcan:can0" in procs["actuator"].command()
+    assert "--rt-priority 40" in procs["actuator"].command()
+    never = build_parser().parse_args(["up", "--rt-priority", "0"])
+    assert not any("--rt-priority" in p.command() for p in service_set("up", never, "s"))
 
 
 def test_fifo_probe_says_no_without_privileges():

@@ -119,6 +119,7 @@ def rig(bus, start_service, tmp_path):
 
         def start(self, sim_args=(), act_args=()):
             self.sim = start_service("services.sim", "--no-mirror", *sim_args) if sim_args is not None else None
+            self.drives = start_service("emulators.drives")   # the drives: a process of their own
             self.act = start_service("services.actuator", *act_args)
             if self.sim is not None:
                 self.sim.wait_for_output("sim: ready", timeout=STARTUP_S)
@@ -268,6 +269,7 @@ def test_mirror_poses_pass_the_same_gate(bus, start_service):
     statuses, gates = Inbox(bus, topics.ACTUATOR_STATUS), Inbox(bus, topics.TWIN_GATE)
     can = CanTargets(bus)
     sim = start_service("services.sim")
+    start_service("emulators.drives")
     act = start_service("services.actuator", "--mode", "mirror")
     sim.wait_for_output("sim: ready", timeout=STARTUP_S)
     act.wait_for_output("actuator: drives operation enabled", timeout=STARTUP_S)
@@ -309,10 +311,11 @@ def conducted_run(bus, start_service, zenoh_port, tmp_path, plan: tsc.Trajectory
     from services.bus import Bus, make_config
 
     link = tmp_path / "shelf-link"
-    start_service("services.shelf.emulator", "--link", str(link), "--lead-in", "0.5", "--at-end", "hold")
+    start_service("emulators.shelf", "--link", str(link), "--lead-in", "0.5", "--at-end", "hold")
     start_service("services.shelf", "--port", str(link), "--demo-dir", str(tmp_path / "demos"))
     start_service("services.recorder", "--out", str(tmp_path / "run.mcap"))
     start_service("services.sim", "--no-mirror")
+    start_service("emulators.drives")
     start_service("services.actuator", *act_args)
     with Bus.open("learner", make_config(port=zenoh_port)) as learner:
         demos = Inbox(learner, topics.DEMO)

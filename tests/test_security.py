@@ -228,6 +228,7 @@ def test_only_an_operator_releases_and_the_audit_names_who_tried(pki, start_serv
     # actuator (a console whose link to the audit was not up yet) is refused there but not audited.
     audit = start_service("services.audit", "--tls", str(site))
     audit.wait_for_output("audit: watching", timeout=60)
+    start_service("emulators.drives")   # on the CAN bus, not the Zenoh bus: no identity needed
     act = start_service("services.actuator", "--no-twin", "--tls", str(site))
     act.wait_for_output("actuator: drives operation enabled", timeout=90)
 

@@ -129,7 +129,7 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
     c = Collector(bus)
     # Calibration is its own test: here the board's zero is the nominal one, so what is scored is
     # noise, vibration and the filter.
-    emu = start_service("services.shelf.emulator",
+    emu = start_service("emulators.shelf",
                         *emulator_args(tmp_path, "--trajectory", str(traj), "--zero-offset-counts", "0", "--seed", "3"))
     # an unattended take, ended by the --max-take guard before its own 30 s are up
     svc = start_service("services.shelf", *service_args(tmp_path, "--take", "unattended", "--take-after", "0.2",
@@ -191,7 +191,7 @@ def test_tracks_ground_truth_and_kalman_beats_raw(tmp_path, start_service, bus):
 
 def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
     c = Collector(bus)
-    emu = start_service("services.shelf.emulator", *emulator_args(
+    emu = start_service("emulators.shelf", *emulator_args(
         tmp_path, "--burst", "--rate", "1000", "--frames", "22000", "--seed", "11",
         "--corrupt-rate", "0.06", "--malformed-rate", "0.06", "--garbage-rate", "0.06", "--drop-rate", "0.06",
         "--dead-spots", "4", "--dead-spot-width-deg", "2.0", "--vanish-count", "12", "--vanish-frames", "1700",
@@ -234,7 +234,7 @@ def test_fault_storm_counters_equal_injected(tmp_path, start_service, bus):
 def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bus):
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
-    start_service("services.shelf.emulator", *emulator_args(
+    start_service("emulators.shelf", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--vanish-every", "1.5", "--vanish-for", "0.8"))
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
@@ -262,7 +262,7 @@ def test_unplug_replug_reconnects_and_reports_outage(tmp_path, start_service, bu
 
 def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):
     c = Collector(bus)
-    start_service("services.shelf.emulator", *emulator_args(tmp_path, "--hold-zero", "30", "--seed", "5"))
+    start_service("emulators.shelf", *emulator_args(tmp_path, "--hold-zero", "30", "--seed", "5"))
     link = tmp_path / "shelf-link"
     wait_until(link.exists, STARTUP_S, "the emulator's link")
     cal_dir = tmp_path / "cal"
@@ -290,7 +290,7 @@ def test_calibrate_zero_pose_within_half_degree(tmp_path, start_service, bus):
 
 def test_calibrate_refuses_if_the_arm_moved(tmp_path, start_service):
     traj = write_trajectory(tmp_path / "move.csv", duration_s=2.0)
-    start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
+    start_service("emulators.shelf", *emulator_args(tmp_path, "--trajectory", str(traj)))
     link = tmp_path / "shelf-link"
     wait_until(link.exists, STARTUP_S, "the emulator's link")
     run = subprocess.run([sys.executable, "-m", "services.shelf", "calibrate", "--port", str(link),
@@ -304,7 +304,7 @@ def test_calibrate_refuses_if_the_arm_moved(tmp_path, start_service):
 def test_take_saved_reloads_and_is_announced(tmp_path, start_service, bus, zenoh_port):
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
-    start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
+    start_service("emulators.shelf", *emulator_args(tmp_path, "--trajectory", str(traj)))
     svc = start_service("services.shelf", *service_args(tmp_path, "--accel-std", "35"))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
@@ -359,7 +359,7 @@ def test_a_take_running_at_ctrl_c_is_saved(tmp_path, start_service, bus):
     STOP's announcement failing on the closing session). Whichever wins, the take is on disk."""
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
-    start_service("services.shelf.emulator", *emulator_args(tmp_path, "--trajectory", str(traj)))
+    start_service("emulators.shelf", *emulator_args(tmp_path, "--trajectory", str(traj)))
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
     c.wait(lambda c: len(c.joints) >= 50, WAIT_S, "joints flowing")
@@ -409,7 +409,7 @@ def test_unplugs_are_all_survived(tmp_path, start_service, bus, unplugs):
     settling) and the service retries after 10 ms, so a cycle takes ~50 ms instead of ~0.28 s."""
     c = Collector(bus)
     per = 15
-    emu = start_service("services.shelf.emulator", *emulator_args(
+    emu = start_service("emulators.shelf", *emulator_args(
         tmp_path, "--burst", "--rate", "1000", "--frames", str(per * (unplugs + 1) + 500), "--seed", "5",
         "--vanish-count", str(unplugs), "--vanish-frames", str(per), "--vanish-for", "0.005",
         "--noise-deg", "0.5"))
@@ -444,7 +444,7 @@ def test_kalman_restarts_after_a_silence(tmp_path, start_service, bus):
     (velocity exactly 0), not a prediction across the gap, and no START was needed (< 1 s)."""
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
-    emu = start_service("services.shelf.emulator", *emulator_args(
+    emu = start_service("emulators.shelf", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--stall-after", "2.0", "--stall-for", "0.7"))
     svc = start_service("services.shelf", *service_args(tmp_path))
     svc.wait_for_output("shelf: connected to", timeout=STARTUP_S)
@@ -481,7 +481,7 @@ def test_start_and_rate_resent_after_a_board_reboot(tmp_path, start_service, bus
     not 65,000 gaps."""
     traj = write_trajectory(tmp_path / "move.csv")
     c = Collector(bus)
-    emu = start_service("services.shelf.emulator", *emulator_args(
+    emu = start_service("emulators.shelf", *emulator_args(
         tmp_path, "--trajectory", str(traj), "--reboot-after", "1.5"))
     svc = start_service("services.shelf", *service_args(tmp_path, "--rate", "100"))
     emu.wait_for_output("shelf emulator: rebooted in place", timeout=STARTUP_S)
@@ -515,7 +515,7 @@ def test_planar_shelf_plays_the_exp1_arc(tmp_path, start_service, bus):
     """The 3-channel planar shelf (exp1's theta_o/a/b): the exp1 arc, played on the emulator's
     own planar board, comes out of `--shelf planar` as the arc itself."""
     c = Collector(bus)
-    emu = start_service("services.shelf.emulator", *emulator_args(
+    emu = start_service("emulators.shelf", *emulator_args(
         tmp_path, "--demo", "exp1-arc", "--zero-offset-counts", "0", "--seed", "2"))
     emu.wait_for_output("service needs --shelf planar", timeout=STARTUP_S)
     svc = start_service("services.shelf", *service_args(tmp_path, "--shelf", "planar"))

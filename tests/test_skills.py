@@ -73,9 +73,11 @@ def console(port: int, *args: str, timeout: float = 60) -> subprocess.CompletedP
 
 
 def lab(start_service, tmp_path: Path, robot: Path | None = None, learner: bool = True):
-    """sim (plan gate), actuator (emulated drives), learner (--plan-from take): a lab session's core."""
+    """sim (plan gate), actuator, learner (--plan-from take): a lab session's core, and the emulated
+    drives (a process of their own, last in the list)."""
     robot_args = ["--robot", str(robot)] if robot else []
     sim = start_service("services.sim", "--no-mirror", *robot_args)
+    drives = start_service("emulators.drives", *robot_args)
     act = start_service("services.actuator", "--status-hz", "10", *robot_args)
     procs = [sim, act]
     if learner:
@@ -86,7 +88,7 @@ def lab(start_service, tmp_path: Path, robot: Path | None = None, learner: bool 
     act.wait_for_output("drives operation enabled", timeout=SLOW)
     if learner:
         procs[2].wait_for_output("learner: waiting for demonstrations", timeout=SLOW)
-    return procs
+    return [*procs, drives]
 
 
 def teach(bus, demo: Demo) -> None:
@@ -101,7 +103,7 @@ def test_lab_session_teaches_two_skills_and_performs_them_a_b_a(bus, zenoh_port,
     restart, each named by its skill in the actuator's status; a right take teaches a right turn."""
     mcap = tmp_path / "lab.mcap"
     recorder = start_service("services.recorder", "--out", str(mcap))
-    sim, act, learner = lab(start_service, tmp_path)
+    sim, act, learner, drives = lab(start_service, tmp_path)
     recorder.wait_for_output("recording", timeout=SLOW)
     plays = Plays(bus)
     teach(bus, take("steer_left_30.csv", "take_a"))
@@ -186,7 +188,7 @@ def test_an_out_of_reach_take_is_refused_and_kept(bus, start_service, tmp_path):
 def test_a_skill_whose_plan_no_longer_passes_the_twin_is_not_played(bus, zenoh_port, start_service, tmp_path):
     """A skill kept under one robot config, performed after the robot changed (the shoulders now pitch
     only +-5 deg; the take pitches the left one 8 deg): the twin verifies it again, rejects it with the reason, and the drives do not move."""
-    sim, act, learner = lab(start_service, tmp_path)
+    sim, act, learner, drives = lab(start_service, tmp_path)
     plays = Plays(bus)
     teach(bus, take("steer_left_30.csv", "take_a"))
     learner.wait_for_output("skill steer_left_", timeout=SLOW)
@@ -195,6 +197,9 @@ def test_a_skill_whose_plan_no_longer_passes_the_twin_is_not_played(bus, zenoh_p
     assert SkillLibrary(tmp_path / "skills").get(a).approved
     sim.stop()
     act.stop()
+    # The robot rebuilt, powered up again at its zero pose (left at 8 deg, the drives would fault
+    # at once on their new +-5 deg position limits: that is not what this test is about).
+    drives.stop()
     raw = json.loads((ROOT / "twin" / "robots" / "bhr.json").read_text())
     raw["eds"] = str((ROOT / "twin" / "robots" / raw["eds"]).resolve())
     for j in raw["joints"]:
@@ -202,7 +207,7 @@ def test_a_skill_whose_plan_no_longer_passes_the_twin_is_not_played(bus, zenoh_p
             j["min_deg"], j["max_deg"] = -5.0, 5.0
     narrow = tmp_path / "bhr_narrow.json"
     narrow.write_text(json.dumps(raw))
-    sim, act = lab(start_service, tmp_path, robot=narrow, learner=False)
+    sim, act, _ = lab(start_service, tmp_path, robot=narrow, learner=False)
     statuses = []
     bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))
     p = console(zenoh_port, "perform", a)

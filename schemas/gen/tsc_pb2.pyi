@@ -562,7 +562,7 @@ class DriveStatus(_message.Message):
     def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ..., error_text: _Optional[str] = ..., following_error_max_rad: _Optional[float] = ...) -> None: ...
 
 class ActuatorStatus(_message.Message):
-    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms", "skill")
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms", "skill", "phases", "bare_cycles", "bare_deadline_misses", "bare_lateness_median_us", "bare_lateness_p99_us", "bare_lateness_max_us", "realtime", "gc_collections", "gc_longest_ms")
     INTERFACE_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DRIVES_FIELD_NUMBER: _ClassVar[int]
@@ -594,6 +594,15 @@ class ActuatorStatus(_message.Message):
     DRIVE_WAITS_FIELD_NUMBER: _ClassVar[int]
     DRIVE_WAIT_MAX_MS_FIELD_NUMBER: _ClassVar[int]
     SKILL_FIELD_NUMBER: _ClassVar[int]
+    PHASES_FIELD_NUMBER: _ClassVar[int]
+    BARE_CYCLES_FIELD_NUMBER: _ClassVar[int]
+    BARE_DEADLINE_MISSES_FIELD_NUMBER: _ClassVar[int]
+    BARE_LATENESS_MEDIAN_US_FIELD_NUMBER: _ClassVar[int]
+    BARE_LATENESS_P99_US_FIELD_NUMBER: _ClassVar[int]
+    BARE_LATENESS_MAX_US_FIELD_NUMBER: _ClassVar[int]
+    REALTIME_FIELD_NUMBER: _ClassVar[int]
+    GC_COLLECTIONS_FIELD_NUMBER: _ClassVar[int]
+    GC_LONGEST_MS_FIELD_NUMBER: _ClassVar[int]
     interface: str
     mode: str
     drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
@@ -625,7 +634,28 @@ class ActuatorStatus(_message.Message):
     drive_waits: int
     drive_wait_max_ms: float
     skill: str
-    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ..., skill: _Optional[str] = ...) -> None: ...
+    phases: _containers.RepeatedCompositeFieldContainer[CyclePhase]
+    bare_cycles: int
+    bare_deadline_misses: int
+    bare_lateness_median_us: float
+    bare_lateness_p99_us: float
+    bare_lateness_max_us: float
+    realtime: str
+    gc_collections: int
+    gc_longest_ms: float
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ..., skill: _Optional[str] = ..., phases: _Optional[_Iterable[_Union[CyclePhase, _Mapping]]] = ..., bare_cycles: _Optional[int] = ..., bare_deadline_misses: _Optional[int] = ..., bare_lateness_median_us: _Optional[float] = ..., bare_lateness_p99_us: _Optional[float] = ..., bare_lateness_max_us: _Optional[float] = ..., realtime: _Optional[str] = ..., gc_collections: _Optional[int] = ..., gc_longest_ms: _Optional[float] = ...) -> None: ...
+
+class CyclePhase(_message.Message):
+    __slots__ = ("name", "median_us", "p99_us", "max_us")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    MEDIAN_US_FIELD_NUMBER: _ClassVar[int]
+    P99_US_FIELD_NUMBER: _ClassVar[int]
+    MAX_US_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    median_us: float
+    p99_us: float
+    max_us: float
+    def __init__(self, name: _Optional[str] = ..., median_us: _Optional[float] = ..., p99_us: _Optional[float] = ..., max_us: _Optional[float] = ...) -> None: ...
 
 class EStop(_message.Message):
     __slots__ = ("engage", "reason")

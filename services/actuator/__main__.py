@@ -17,19 +17,22 @@ feedback and sends tsc/actuator/estop when they diverge from its prediction.
        (mirror mode), tsc/actuator/estop
   out: tsc/actuator/command, tsc/actuator/feedback, tsc/actuator/status, tsc/can/frames
 
-With --can virtual (the default) the drives are emulated in this same process (python-can's
-virtual bus only connects buses of one process); any other interface talks to real drives,
-or to `python -m services.actuator.emulator --can <same interface>` in another process.
+The drives are another process, real or emulated: by default this run's emulated bus
+(python-can udp_multicast on the run's port, services/canbus.py), where `python -m
+emulators.drives` answers as real drives would; --can socketcan:can0 is the real robot.
 
-    python -m services.actuator                               # emulated drives, plan mode
+    python -m emulators.drives & python -m services.actuator  # emulated drives, plan mode
     python -m services.actuator --mode mirror                 # follow the twin live
-    python -m services.actuator --can socketcan:can0          # the real robot
+    python -m services.actuator --can socketcan:can0 --rt-priority 40 --cpu 1   # the real robot
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -40,7 +43,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.actuator.emulator import DriveEmulator, parse_can
+from services import canbus, realtime
 from services.actuator.approval import ApprovalMatcher
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
@@ -113,10 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
                     help="robot config JSON: node id, EDS file and limits per joint (default %(default)s)")
-    ap.add_argument("--can", default="virtual:tsc",
-                    help="python-can INTERFACE[:CHANNEL]: virtual (emulated drives started in this process), "
-                         "socketcan:can0 (real drives; SYNC from the kernel's broadcast manager), or any "
-                         "python-can interface, e.g. pcan:PCAN_USBBUS1 (default %(default)s)")
+    ap.add_argument("--can", default="",
+                    help="the drives' bus, INTERFACE[:CHANNEL][,KEY=VALUE...]: socketcan:can0 (real drives; SYNC "
+                         "from the kernel's broadcast manager), any python-can interface, e.g. "
+                         "pcan:PCAN_USBBUS1,bitrate=1000000; default: this run's emulated bus, " + canbus.RUN_SPEC_HELP)
     ap.add_argument("--bitrate", type=int, default=0,
                     help="CAN bitrate in bit/s for interfaces that set it (SocketCAN: set with `ip link`)")
     ap.add_argument("--mode", choices=("plan", "mirror"), default="plan",
@@ -131,23 +134,25 @@ def build_parser() -> argparse.ArgumentParser:
                          "with `python -m can.player FILE`")
     ap.add_argument("--no-kernel-sync", action="store_true",
                     help="socketcan: send SYNC from the cycle thread instead of the kernel broadcast manager")
-    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="run the cycle thread SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE). For a real "
-                         "robot, with PREEMPT_RT and an isolated CPU (see docs/services/actuator.md); default 0: normal priority")
+    realtime.add_args(ap, "the cycle thread")
+    ap.add_argument("--no-gc-in-slack", action="store_true",
+                    help="leave Python's garbage collector automatic (by default it runs only in a cycle's slack)")
+    ap.add_argument("--bare-loop", action="store_true",
+                    help="also run the bare loop (python -m services.realtime --bare-loop) at the cycle's priority "
+                         "and CPU, and report its figures beside the cycle's in the status")
     ap.add_argument("--drive-silence-ms", type=float, default=300.0, metavar="MS",
                     help="a drive with no TPDO for this long is lost: the drives stop (default %(default)s, a "
-                         "CANopen heartbeat consumer's span). The emulated drives of --can virtual answer from "
-                         "this process's own threads, so every one of them silent at once is this host stalling: "
-                         "counted in the status (host_stalls), and a fault only after --host-stall-ms")
-    ap.add_argument("--host-stall-ms", type=float, default=5000.0, metavar="MS",
-                    help="--can virtual: every emulated drive silent this long means their thread died: the "
-                         "drives stop (default %(default)s)")
+                         "CANopen heartbeat consumer's span)")
+    ap.add_argument("--boot-wait", type=float, default=20.0, metavar="S",
+                    help="how long a drive may take to answer its first SDO (drives powered up with the actuator, "
+                         "or their emulator started beside it, are still booting) (default %(default)s)")
     ap.add_argument("--fault-drill", metavar="NODE@SECONDS[:CODE]",
                     help="emulated drives only: make drive NODE fault SECONDS after enable with EMCY CODE "
-                         "(default 0x2310 over-current), to exercise the fault path")
+                         "(default 0x2310 over-current; written by SDO to the emulator's 0x2001), to exercise "
+                         "the fault path")
     ap.add_argument("--drill", type=parse_plan_drill, metavar="KIND:NODE@SECONDS",
                     help="emulated drives only: SECONDS into the first plan, drive NODE is blocked (block: the "
-                         "joint jams) or stops answering (silence), to exercise the twin's watch")
+                         "joint jams; SDO 0x2002) or stops answering (silence; SDO 0x2003), to exercise the twin's watch")
     ap.add_argument("--no-twin", action="store_true",
                     help="plan mode without the twin's approval: every valid candidate plays (shown in the status, "
                          "the run summary and the recording); for bench work on drives only")
@@ -168,30 +173,44 @@ def main(args: argparse.Namespace) -> int:
     logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)  # we set 0x6060 by SDO on purpose
     set_realtime_hints()
     cfg = robot_config.load(args.robot)
-    interface, channel = parse_can(args.can)
-    bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
-    iface_name = f"{interface}:{channel}"
-    emulator = None
-    if interface == "virtual":
-        emulator = DriveEmulator(cfg, can.Bus(interface="virtual", channel=channel))
-    can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
+    try:
+        spec = canbus.parse_can(args.can or canbus.emulated_spec(args.zenoh_port))
+    except ValueError as e:
+        print(f"actuator: {e}", file=sys.stderr, flush=True)
+        return 2
+    if spec.interface == "virtual":
+        print("actuator: --can virtual reaches only buses inside this process, where no drive answers: run "
+              "`python -m emulators.drives` and leave --can out (this run's emulated bus), or name real drives",
+              file=sys.stderr, flush=True)
+        return 2
+    if (args.fault_drill or args.drill) and not spec.emulated_elsewhere:
+        print(f"actuator: --fault-drill and --drill are for emulated drives only, not {spec}", file=sys.stderr, flush=True)
+        return 2
+    iface_name = str(spec)
+    try:
+        can_bus = canbus.open_bus(spec, **({"bitrate": args.bitrate} if args.bitrate else {}))
+    except (can.CanError, OSError, ValueError) as e:
+        print(f"actuator: cannot open CAN bus {spec}: {e}", file=sys.stderr, flush=True)
+        return 2
+    if args.rt_priority > 0:   # the cycle thread takes its own levers; memory is the process's
+        try:
+            realtime.lock_memory()
+        except OSError as e:
+            print(f"actuator: mlockall refused ({e}); going on without it", flush=True)
     tap = FrameTap(args.can_log)
-    master = DriveMaster(cfg, can_bus, tap, kernel_sync=interface == "socketcan" and not args.no_kernel_sync)
-    # The emulated drives answer SYNC from one thread of this process, and the cycle thread runs on
-    # its own clock: fresh-clone CI runs under load saw every emulated drive silent for 485 ms,
-    # and once for over a second, while the cycles went on. Those drives share our fate, so only
-    # one of them silent while the others answer is a lost drive; all of them silent is a stall.
+    master = DriveMaster(cfg, can_bus, tap, kernel_sync=spec.interface == "socketcan" and not args.no_kernel_sync,
+                         boot_wait_s=args.boot_wait)
     cycles = lambda ms: max(1, round(ms / 1000.0 / cfg.cycle_s))
     scfg = StreamConfig(mode=args.mode, watchdog_s=args.watchdog_ms / 1000.0, status_period_s=1.0 / args.status_hz,
-                        rt_priority=args.rt_priority, drive_silence_cycles=cycles(args.drive_silence_ms),
-                        shared_fate_silence_cycles=cycles(args.host_stall_ms) if emulator is not None else 0)
+                        rt_priority=args.rt_priority, cpus=tuple(args.cpu or ()),
+                        gc_slack_s=0.0 if args.no_gc_in_slack else StreamConfig.gc_slack_s,
+                        drive_silence_cycles=cycles(args.drive_silence_ms))
 
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
         approvals = ApprovalMatcher(cfg.name, required=not args.no_twin, wait_s=args.approval_wait,
                                     max_age_s=args.approval_max_age)
-        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals,
-                            in_process=emulator)
+        core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals)
 
         def decide(decisions):
             for d in decisions:
@@ -244,6 +263,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"actuator: bring-up failed: {e}", file=sys.stderr, flush=True)
             master.close()
             return 2
+        realtime.freeze_gc()   # what start-up built lives as long as we do: never collected again
+        bare = start_bare_loop(core, args) if args.bare_loop else None
         if args.mode == "mirror":
             # The source's liveliness first: once a publisher of the joints has matched us, the
             # watch is in place too, so the source's going away is never missed.
@@ -251,26 +272,57 @@ def main(args: argparse.Namespace) -> int:
             bus.subscribe(topics.TWIN_GATE, lambda msg, meta: core.twin_gate(msg.open, msg.reason))
             bus.subscribe(topics.TWIN_JOINTS, on_joints)
         drill = parse_fault_drill(args.fault_drill) if args.fault_drill else None
-        plan_drill, plan_started = (args.drill if emulator else None), None
+        plan_drill, plan_started = args.drill, None
         t_enabled = time.monotonic()
         try:
             while not shutdown.wait(0.01):
                 decide(approvals.expire())
-                if drill and emulator and time.monotonic() - t_enabled >= drill[1]:
-                    emulator.drives[drill[0]].fault(drill[2])
+                if drill and time.monotonic() - t_enabled >= drill[1]:
+                    run_drill(master, drill[0], 0x2001, drill[2])
                     drill = None
                 if plan_drill:
                     if plan_started is None and core.mode == "plan":
                         plan_started = time.monotonic()
                     if plan_started is not None and time.monotonic() - plan_started >= plan_drill[2]:
                         kind, node, _ = plan_drill
-                        getattr(emulator.drives[node], kind)()
+                        run_drill(master, node, DRILL_OBJECT[kind], 1)
                         plan_drill = None
         finally:
             core.stop()
-            if emulator:
-                emulator.close()
+            if bare is not None:
+                bare.terminate()
     return 0
+
+
+DRILL_OBJECT = {"block": 0x2002, "silence": 0x2003}   # the emulated drive's drill objects (its EDS)
+
+
+def run_drill(master: DriveMaster, node_id: int, index: int, value: int) -> None:
+    """A drill is an SDO write to the emulated drive's manufacturer object, as a bench tool would."""
+    node = next(n for n in master.nodes if n.id == node_id)
+    try:
+        node.sdo[index].raw = value
+    except Exception as e:   # noqa: BLE001 (a drill that did not land is said, never fatal)
+        print(f"actuator: drill 0x{index:04X}={value} on drive {node_id} failed: {e}", flush=True)
+
+
+def start_bare_loop(core: ActuatorCore, args: argparse.Namespace) -> subprocess.Popen:
+    """The bare loop beside the cycle, at its priority and on its CPU; its figures into the status."""
+    cmd = [sys.executable, "-m", "services.realtime", "--bare-loop", "--rt-priority", str(args.rt_priority)]
+    for cpu in args.cpu or ():
+        cmd += ["--cpu", str(cpu)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+
+    def read():
+        for line in proc.stdout:
+            figures = json.loads(line)
+            if "refused" in figures:
+                print(f"actuator: bare loop: {figures['refused']}", flush=True)
+            else:
+                core.bare = figures
+
+    threading.Thread(target=read, name="bare-loop", daemon=True).start()
+    return proc
 
 
 if __name__ == "__main__":

@@ -109,8 +109,10 @@ class DriveFault:
 
 
 class DriveMaster:
-    def __init__(self, cfg: RobotConfig, bus: can.BusABC, tap: FrameTap, kernel_sync: bool = False):
+    def __init__(self, cfg: RobotConfig, bus: can.BusABC, tap: FrameTap, kernel_sync: bool = False,
+                 boot_wait_s: float = 0.0):
         self.cfg = cfg
+        self.boot_wait_s = boot_wait_s
         self.tap = tap
         self.network = TappedNetwork(bus, tap)
         self.kernel_sync = kernel_sync
@@ -147,11 +149,18 @@ class DriveMaster:
         """SDO/NMT part of bring-up; returns the drives' actual positions (counts)."""
         self.network.nmt.state = "PRE-OPERATIONAL"
         actual = []
+        # Drives powered up with us (or their emulator started beside us) may still be booting:
+        # each gets until `boot_wait_s` after the first request to answer its first SDO.
+        deadline = time.monotonic() + self.boot_wait_s
         for j, node in zip(self.cfg.joints, self.nodes):
-            try:
-                node.sdo[0x1000].raw
-            except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
-                raise BringUpError(f"drive {j.node_id} ({j.name}) does not answer SDO: {e}") from e
+            while True:
+                try:
+                    node.sdo[0x1000].raw
+                    break
+                except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
+                    if time.monotonic() >= deadline or isinstance(e, canopen.SdoAbortedError):
+                        raise BringUpError(f"drive {j.node_id} ({j.name}) does not answer SDO: {e}") from e
+                    self.network.nmt.state = "PRE-OPERATIONAL"   # a drive that booted meanwhile missed it
             rpdo, tpdo = node.rpdo[1], node.tpdo[1]
             for m in (rpdo, node.rpdo[2], tpdo, node.tpdo[2]):
                 m.clear()

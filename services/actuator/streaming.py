@@ -11,6 +11,7 @@ One job per room:
   MirrorFollower  mirror mode: the newest valid sample, the source's liveliness, interpolation
   DriveWatch      the drives' faults: EMCY, FAULT statusword, no TPDO (drive silent)
   CycleClock      when cycles run (absolute deadlines or the kernel's SYNC), and how late
+  CycleBreakdown  where each cycle's time goes: feedback, decide, bus write, hand-off
   Tracking        following error (per drive) and tracking error (against the plan)
 
 Timing: each cycle starts at an absolute deadline t0 + k*period; its lateness is measured
@@ -30,7 +31,6 @@ actuator in fault (logged at most once a second); the loop keeps the SYNC going.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import sys
 import threading
@@ -43,6 +43,7 @@ import numpy as np
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import realtime
 from services.actuator import plan as plan_mod
 from services.actuator.cia402 import emcy_text, state_name
 from services.actuator.master import DriveFault, DriveMaster
@@ -84,7 +85,11 @@ class StreamConfig:
     owed_wait_max_s: float = 0.05
     owed_stall_s: float = 0.03     # longer than this host's usual 5-20 ms scheduling hiccups
     lateness_window: int = 15000    # cycles in the rolling lateness statistics (60 s at 250 Hz)
-    rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority (deployments)
+    rt_priority: int = 0            # >0: run the cycle thread SCHED_FIFO at this priority
+    cpus: tuple[int, ...] = ()      # pin the cycle thread to these CPUs (empty: any)
+    # The garbage collector runs in a cycle's slack only, when at least this much is left before the
+    # next deadline (services/realtime.py: SlackCollector); 0: CPython's own automatic collection.
+    gc_slack_s: float = 0.0015
     late_s: float = 0.001           # a cycle later than this counts as late
     failure_log_s: float = 1.0      # a failing cycle is logged at most once per this many seconds
 
@@ -94,11 +99,6 @@ def set_realtime_hints() -> None:
     every 0.25 ms instead of every 5 ms, so the cycle thread waking from its sleep waits for
     the other threads (drive emulator, publisher, Zenoh) at most that long."""
     sys.setswitchinterval(0.00025)
-
-
-def set_fifo_priority(priority: int) -> None:
-    """SCHED_FIFO for the calling thread (the cycle thread); needs CAP_SYS_NICE or root."""
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 class Sink(Protocol):
@@ -137,12 +137,13 @@ class CycleClock:
         if late > self.period_s:
             self.deadline_misses += 1
 
-    def run(self, stop: threading.Event, cycle, ready=None, wait_max_s: float = 0.0) -> None:
+    def run(self, stop: threading.Event, cycle, ready=None, wait_max_s: float = 0.0, idle=None) -> None:
         """Call cycle(t) once per period until `stop`, t = time.monotonic() of the instant its
         lateness was measured (the cycle's decisions, e.g. the watchdog's, are as of that instant).
         A cycle later than a whole period re-anchors the schedule: no burst of catch-up cycles.
         With `ready`, a due cycle first waits (up to wait_max_s, sleeping: the GIL goes to the
-        threads it waits for) until ready() is true; the wait counts in its lateness."""
+        threads it waits for) until ready() is true; the wait counts in its lateness. With `idle`,
+        idle(slack_s) runs after each cycle, slack_s being the time left before the next one."""
         period = self.period_s
         next_t = time.perf_counter()
         while not stop.is_set():
@@ -158,6 +159,8 @@ class CycleClock:
                 next_t += int(late // period) * period
             cycle(wall)
             next_t += period
+            if idle is not None:
+                idle(next_t - time.perf_counter())
 
     def _wait(self, stop: threading.Event, ready, wait_max_s: float) -> None:
         t = time.perf_counter()
@@ -189,6 +192,31 @@ class CycleClock:
             st.lateness_median_us = float(np.median(lat) * 1e6)
             st.lateness_p99_us = float(np.percentile(lat, 99) * 1e6)
             st.lateness_max_us = float(lat.max() * 1e6)
+
+
+class CycleBreakdown:
+    """Where each cycle's time goes, per phase, over a rolling window (us in the status):
+    feedback (the drives' last TPDOs read and converted), decide (requests, mode, guard),
+    bus (SYNC + RPDOs packed and written), handoff (tracking, outputs queued for the publisher)."""
+
+    PHASES = ("feedback", "decide", "bus", "handoff")
+
+    def __init__(self, window: int):
+        self._t = np.zeros((window, len(self.PHASES)))
+        self._n = 0
+
+    def add(self, marks: tuple[float, ...]) -> None:
+        """marks: perf_counter() at the cycle's start and at the end of each phase."""
+        self._t[self._n % len(self._t)] = np.diff(marks)
+        self._n += 1
+
+    def fill(self, st: tsc.ActuatorStatus) -> None:
+        t = self._t[:min(self._n, len(self._t))]
+        if not len(t):
+            return
+        med, p99, mx = np.median(t, axis=0), np.percentile(t, 99, axis=0), t.max(axis=0)
+        for k, name in enumerate(self.PHASES):
+            st.phases.add(name=name, median_us=med[k] * 1e6, p99_us=p99[k] * 1e6, max_us=mx[k] * 1e6)
 
 
 class DriveWatch:
@@ -246,10 +274,10 @@ class DriveWatch:
             # rest count their silence from now (one lost for good is caught that much later).
             self._stalled = False
             self._tpdo_age = [0] * len(self._tpdo_age)
-        for i, age in enumerate(self._tpdo_age):
-            if age > self.silence_cycles:
-                j = self.cfg.joints[i]
-                return f"drive {j.node_id} ({j.name}) silent: no TPDO for {self.silence_cycles} cycles"
+        silent = [j for j, age in zip(self.cfg.joints, self._tpdo_age) if age > self.silence_cycles]
+        if silent:   # every one named: all of them at once is their bus or their process gone
+            names = ", ".join(f"{j.node_id} ({j.name})" for j in silent)
+            return f"drive{'s' if len(silent) > 1 else ''} {names} silent: no TPDO for {self.silence_cycles} cycles"
         return None
 
     def clear(self) -> None:
@@ -448,6 +476,10 @@ class ActuatorCore:
         self.mirror = MirrorFollower(cfg.cycle_s)
         self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles, self.scfg.shared_fate_silence_cycles)
         self.clock = CycleClock(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
+        self.breakdown = CycleBreakdown(min(self.scfg.lateness_window, 2500))
+        self.gc: realtime.SlackCollector | None = None
+        self.realtime = "normal priority"     # the levers in force (status), set by the cycle thread
+        self.bare: dict = {}                   # the bare loop's latest figures (the service feeds them)
         self.tracking = Tracking(self.n)
         self.actual = np.zeros(self.n)
         self.cycle_failures = 0                # cycles that raised
@@ -586,18 +618,31 @@ class ActuatorCore:
 
     # ---- the loop ------------------------------------------------------------------------
     def _run(self) -> None:
-        if self.scfg.rt_priority > 0:
-            try:
-                set_fifo_priority(self.scfg.rt_priority)
-            except OSError as e:
-                self.sink.say(logging.WARNING, f"actuator: SCHED_FIFO {self.scfg.rt_priority} refused ({e}); "
-                                               "running at normal priority")
-        if self.master.kernel_sync:
-            self.clock.run_on_kernel_sync(self._stop, self.master, self._guarded_cycle, self.sink.say)
-        elif self.in_process is not None:
-            self.clock.run(self._stop, self._guarded_cycle, self._drives_caught_up, self.scfg.owed_wait_max_s)
-        else:
-            self.clock.run(self._stop, self._guarded_cycle)
+        sc = self.scfg
+        refused = realtime.apply(sc.rt_priority, list(sc.cpus))
+        for why in refused:
+            self.sink.say(logging.WARNING, f"actuator: {why}; the cycle goes on without it")
+        levers = []
+        if sc.rt_priority > 0 and not any(r.startswith("SCHED_FIFO") for r in refused):
+            levers.append(f"SCHED_FIFO {sc.rt_priority}")
+        if sc.cpus and not any(r.startswith("CPU") for r in refused):
+            levers.append(f"cpu {','.join(map(str, sc.cpus))}")
+        idle = None
+        if sc.gc_slack_s > 0:
+            self.gc = realtime.SlackCollector(sc.gc_slack_s)
+            idle = self.gc.maybe_collect
+            levers.append("gc in slack")
+        self.realtime = ", ".join(levers) or "normal priority"
+        try:
+            if self.master.kernel_sync:
+                self.clock.run_on_kernel_sync(self._stop, self.master, self._guarded_cycle, self.sink.say)
+            elif self.in_process is not None:
+                self.clock.run(self._stop, self._guarded_cycle, self._drives_caught_up, sc.owed_wait_max_s, idle)
+            else:
+                self.clock.run(self._stop, self._guarded_cycle, idle=idle)
+        finally:
+            if self.gc is not None:
+                self.gc.close()
 
     def _drives_caught_up(self) -> bool:
         """In-process drives (StreamConfig.owed_syncs_max): owing at most that many SYNCs, or not
@@ -650,8 +695,10 @@ class ActuatorCore:
     def _cycle(self, now: float) -> None:
         """One cycle as of `now` (time.monotonic() when the clock woke it)."""
         cfg, g = self.cfg, self.guard
+        t0 = time.perf_counter()
         pos, sw, tpdo_counts = self.master.feedback()
         self.actual = np.array([cfg.to_rad(c) for c in pos])
+        t_feedback = time.perf_counter()
         self._cycle_no = self.master.sync_count if self.master.kernel_sync else self._cycle_no + 1
         if self.drives.observe(sw):
             self._status_now = True    # a drive changed state: say so at once
@@ -669,8 +716,10 @@ class ActuatorCore:
             sp = g.brake()
         else:
             sp = g.step(desired)
+        t_decide = time.perf_counter()
         self.master.send_sync()
         self.master.send_targets([cfg.to_counts(x) for x in sp])
+        t_bus = time.perf_counter()
         stamp = time.time_ns()
         if mode in ("ramp", "plan") and self.player.first_setpoint_sent(stamp):
             self._status_now = True
@@ -682,6 +731,7 @@ class ActuatorCore:
             self._status_now = False
             self._status_due = now + self.scfg.status_period_s
             self._out.put(("status", self.status_msg()))
+        self.breakdown.add((t0, t_feedback, t_decide, t_bus, time.perf_counter()))
 
     def _apply_requests(self, now: float, tpdo_counts: list[int]) -> None:
         """Under the lock: e-stop, faults, new plans, the watchdog; decides the mode for this cycle."""
@@ -788,6 +838,15 @@ class ActuatorCore:
             gate=self.approvals.label if self.approvals is not None else "",
             plans_waiting=self.approvals.waiting if self.approvals else 0)
         self.clock.fill(st)
+        self.breakdown.fill(st)
+        st.realtime = self.realtime
+        if self.gc is not None:
+            st.gc_collections, st.gc_longest_ms = sum(self.gc.collections), self.gc.longest_s * 1000.0
+        b = self.bare
+        if b:
+            st.bare_cycles, st.bare_deadline_misses = b["cycles"], b["misses"]
+            st.bare_lateness_median_us, st.bare_lateness_p99_us = b["p50_us"], b["p99_us"]
+            st.bare_lateness_max_us = b["max_us"]
         for i, j in enumerate(self.cfg.joints):
             sw = d.statuswords[i]
             code = d.error_codes[i] or self.master.last_emcy.get(j.node_id, 0)

@@ -10,11 +10,14 @@ conductor is the process that exits when the run is done, so its clean exit ends
 A process that dies on its own with a non-zero code makes the launcher exit non-zero and say which.
 
 Hardware is a variable away: SHELF_PORT=/dev/ttyUSB0 (else the shelf emulator on a pty),
-CAN=socketcan:can0 (else emulated CiA 402 drives on python-can's virtual bus). FOXGLOVE=1 (or
---foxglove [PORT]) adds the live Foxglove bridge to `up` and `mirror`: ws://localhost:8765.
+CAN=socketcan:can0 (else emulated CiA 402 drives in a process of their own, emulators/drives.py,
+on this run's udp_multicast bus). FOXGLOVE=1 (or --foxglove [PORT]) adds the live Foxglove bridge
+to `up` and `mirror`: ws://localhost:8765.
 
 The drives' 4 ms cycle comes first on a small machine: the learner and the viewer run niced
-(+NICE_BATCH), and the actuator's cycle thread runs SCHED_FIFO where this user may ask for it.
+(+NICE_BATCH); the actuator's cycle thread and the emulated drives run SCHED_FIFO, with memory
+locked, where this user may ask for it; a bare loop at the same priority measures what the machine
+gives any 4 ms loop, for the run's summary to set beside the cycle's figures.
 """
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ import honcho.manager
 import honcho.process
 
 from schemas import topics
-from services import security
+from services import canbus, security
 from services.launch import deploy
 from twin.paths import RECORDINGS_DIR
 
@@ -43,8 +46,9 @@ honcho.manager.KILL_WAIT = 4
 # Batch work (training, drawing) yields to the drives' cycle: nice +10 gives a nice-0 process about
 # 10x its share of a contended core (CFS weights 1024 vs 110). Raising niceness needs no privilege.
 NICE_BATCH = 10
-# SCHED_FIFO priority of the actuator's cycle thread when permitted: above every normal process,
-# below the kernel's own threaded IRQs (50) so the CAN interface's interrupts still get through.
+# SCHED_FIFO priority of the actuator's cycle thread (and of the emulated drives) when permitted:
+# above every normal process, below the kernel's own threaded IRQs (50) so the CAN interface's
+# interrupts still get through.
 RT_PRIORITY = 40
 
 _EOL = re.compile(rb"\r\n|\r|\n")
@@ -180,10 +184,13 @@ class Proc:
     args: list[str]
     nice: int = 0              # added niceness (batch work: NICE_BATCH)
 
+    stands_in_for: str = ""    # stand-in hardware (emulators/): the service whose host it runs on
+
     @property
     def service(self) -> str:
-        """The registry's name for it (a producer/consumer in schemas/topics.py): its package."""
-        return self.module.split(".")[1]
+        """The registry's name for it (a producer/consumer in schemas/topics.py): its package; for
+        stand-in hardware, the service it stands in front of (it runs where that one does)."""
+        return self.stands_in_for or self.module.split(".")[1]
 
     def exists(self) -> bool:
         return importlib.util.find_spec(self.module) is not None
@@ -214,16 +221,6 @@ def fifo_permitted() -> bool:
     return os.waitpid(pid, 0)[1] == 0
 
 
-def emulated_drives(args: argparse.Namespace) -> bool:
-    """True when the actuator runs its own emulated drives (python-can virtual, in its process).
-
-    Those answer from threads of the actuator process at normal priority: a SCHED_FIFO cycle thread
-    would keep its 4 ms while they starve on a loaded machine, and read their late TPDOs as silent
-    drives (a quick stop). So SCHED_FIFO is for real drives only.
-    """
-    return not args.can or args.can.split(":")[0] == "virtual"
-
-
 # The modes the conductor runs: up (one take, one plan, the summary) and lab (the same, then it stays up).
 CONDUCTED = ("up", "lab")
 
@@ -243,19 +240,23 @@ def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
     if not args.shelf_port:
         # The demonstrator stands still for 2.5 s, turns the wheel (twin/demos/steer_left_30.csv), then
         # holds the pose: the conductor's take, begun as soon as the shelf connects, gets all of it.
-        procs.append(Proc("shelf-emu", "services.shelf.emulator", ["--link", shelf_port, "--seed", str(args.seed),
-                                                                   "--lead-in", "2.5", "--at-end", "hold"]))
+        procs.append(Proc("shelf-emu", "emulators.shelf", ["--link", shelf_port, "--seed", str(args.seed),
+                                                            "--lead-in", "2.5", "--at-end", "hold"],
+                          stands_in_for="shelf"))
     procs.append(Proc("shelf", "services.shelf", ["--port", shelf_port, "--demo-dir", str(rec_dir / "demos")]))
     # Mirror: the twin forwards every shelf pose that passes it (200 Hz); its 3D (tf, task) at 50 Hz.
     # Up: nothing follows the twin's joints (the drives play the approved plan), so the view's 8 Hz.
     procs.append(Proc("sim", "services.sim", ["--publish-hz", "50"] if mode == "mirror" else ["--mirror-hz", "8"]))
-    act_args = ["--can", args.can or "virtual"]
+    rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
+    can_spec = args.can or canbus.emulated_spec(args.zenoh_port)
+    if not args.can and mode_has_actuator(mode):
+        # As real drives are: another process, on a bus of this run's own (its port), at the cycle's priority.
+        procs.append(Proc("drives-emu", "emulators.drives", ["--can", can_spec, *rt], stands_in_for="actuator"))
+    act_args = ["--can", can_spec, "--bare-loop", *rt]
     if mode == "mirror":
         act_args += ["--mode", "mirror"]
     if args.no_twin:
         act_args += ["--no-twin"]
-    if args.rt_priority > 0 and not emulated_drives(args):
-        act_args += ["--rt-priority", str(args.rt_priority)]
     if mode in CONDUCTED:
         # Not --once: a service that exits ends the whole set; the conductor decides when we're done.
         learner_args = ["--plan-dir", str(rec_dir / "plans"), "--run-dir", str(rec_dir / "runs" / f"up-{stamp}"),
@@ -329,10 +330,7 @@ def main(args: argparse.Namespace) -> int:
         except deploy.DeploymentError as e:
             print(f"launch: {e}", file=sys.stderr, flush=True)
             return 2
-    if args.rt_priority > 0 and mode_has_actuator(args.mode) and emulated_drives(args):
-        print("launch: emulated drives: the actuator's cycle runs at normal priority (SCHED_FIFO is for real "
-              f"drives, CAN=...); learner and viewer niced +{args.nice}", flush=True)
-    elif args.rt_priority > 0 and mode_has_actuator(args.mode) and not fifo_permitted():
+    if args.rt_priority > 0 and mode_has_actuator(args.mode) and not fifo_permitted():
         print(f"launch: SCHED_FIFO not permitted for this user (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO "
               f">= {args.rt_priority}); the actuator's cycle runs at normal priority, learner and viewer niced "
               f"+{args.nice}", flush=True)
@@ -422,7 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--shelf-port", default=os.environ.get("SHELF_PORT", ""),
                     help="serial port of a real shelf (env SHELF_PORT); empty: start the emulator")
     ap.add_argument("--can", default=os.environ.get("CAN", ""),
-                    help="CAN interface, e.g. socketcan:can0 (env CAN); empty: emulated drives on virtual")
+                    help="the drives' CAN bus, e.g. socketcan:can0 (env CAN; services/canbus.py); empty: emulated "
+                         "drives (python -m emulators.drives) on this run's own udp_multicast bus")
     ap.add_argument("--budget", type=int, default=_env_int("BUDGET"),
                     help="learner training budget in env steps per agent (env BUDGET); unset: the learner's "
                          "default (python -m services.learner --help)")
@@ -448,8 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="niceness added to the learner and viewer, so the drives' cycle comes first "
                          "(default %(default)s; 0: none)")
     ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="N",
-                    help="SCHED_FIFO priority of the actuator's cycle thread where permitted (root or "
-                         "CAP_SYS_NICE; else normal priority, said at start), default %(default)s; 0: never")
+                    help="SCHED_FIFO priority of the actuator's cycle thread and the emulated drives where permitted "
+                         "(root or CAP_SYS_NICE; else normal priority, said at start), default %(default)s; 0: never")
     ap.add_argument("--out-dir", default=str(RECORDINGS_DIR), help="where the MCAP and .rrd go")
     ap.add_argument("--zenoh-port", type=int, default=int(os.environ.get("TSC_ZENOH_PORT", 7447)),
                     help="loopback port the services meet on (env TSC_ZENOH_PORT)")

@@ -271,10 +271,7 @@ def main(args: argparse.Namespace) -> int:
                     f"{math.degrees(seen.watch.max_divergence_rad):.3f} over {seen.watch.samples} samples "
                     f"(tolerance {math.degrees(seen.watch.tolerance_rad):.1f})")
             summary["drive_tracking_error_max_deg"] = f"{math.degrees(done.tracking_error_max_rad):.3f}"
-            summary["drive_deadline_misses"] = f"{done.deadline_misses} of {done.cycles} cycles"
-            if done.drive_waits or done.host_stalls:   # emulated drives that this host starved
-                summary["drive_waits"] = (f"{done.drive_waits} cycles waited for the emulated drives (longest "
-                                          f"{done.drive_wait_max_ms:.0f} ms); {done.host_stalls} host stalls")
+            summary.update(cycle_figures(done))
             # The actuator measures candidate arrival -> the plan's first set-point on CAN (the
             # twin's verification included); the conductor saw the candidate arrive too.
             summary["plan_to_first_setpoint_ms"] = f"{done.plan_to_first_setpoint_ms:.0f}"
@@ -294,6 +291,28 @@ def main(args: argparse.Namespace) -> int:
         time.sleep(1.2)  # one more recorder status, so the frame count includes the end of the run
         publish_summary(bus, seen, summary, args, t_start, stop)
     return 0
+
+
+def cycle_figures(st) -> dict[str, str]:
+    """The drive cycle's figures for the summary (an ActuatorStatus), beside the bare loop's from
+    the same run: the machine's own share of the lateness, so the cycle's is told apart from it."""
+    pct = lambda n, of: f"{100.0 * n / of:.2f} %" if of else "n/a"
+    out = {"drive_deadline_misses": f"{st.deadline_misses} of {st.cycles} cycles ({pct(st.deadline_misses, st.cycles)})",
+           "drive_lateness_us": f"median {st.lateness_median_us:.0f}, p99 {st.lateness_p99_us:.0f}, "
+                                f"max {st.lateness_max_us:.0f}",
+           "drive_realtime": st.realtime or "(actuator did not say)"}
+    if st.bare_cycles:
+        out["bare_loop_deadline_misses"] = (f"{st.bare_deadline_misses} of {st.bare_cycles} cycles "
+                                            f"({pct(st.bare_deadline_misses, st.bare_cycles)})")
+        out["bare_loop_lateness_us"] = (f"median {st.bare_lateness_median_us:.0f}, p99 {st.bare_lateness_p99_us:.0f}, "
+                                        f"max {st.bare_lateness_max_us:.0f}")
+    if st.phases:
+        out["drive_cycle_phases_us"] = ", ".join(f"{p.name} {p.median_us:.0f}/{p.p99_us:.0f}" for p in st.phases) \
+            + " (median/p99)"
+    if st.drive_waits or st.host_stalls:   # in-process emulated drives that this host starved
+        out["drive_waits"] = (f"{st.drive_waits} cycles waited for the emulated drives (longest "
+                              f"{st.drive_wait_max_ms:.0f} ms); {st.host_stalls} host stalls")
+    return out
 
 
 @dataclass

@@ -6,28 +6,40 @@ SDO (read back when NMT starts it), the CiA 402 state machine driven by the cont
 (time constant 0x2000) moves toward it, the sync TPDOs are sent. Faults (EMCY sent, statusword
 FAULT): following error beyond 0x6065 for longer than 0x6066, a target outside 0x607D, or a
 fault drill (an EMCY code written to 0x2001). Quick stop decelerates at 0x6085. Two more drills
-for the twin's watch: `block()` (the joint jams: the motor stops moving, its following error grows
-until the drive faults) and `silence()` (the drive stops answering: no TPDO any more).
+for the twin's watch, written by SDO as the fault drill is: 0x2002 = 1 blocks the joint (the
+motor stops moving, its following error grows until the drive faults), 0x2003 = 1 silences the
+drive (no TPDO any more).
 
-    python -m services.actuator.emulator --can socketcan:vcan0      # drives for another process
-The actuator service starts these in-process itself on the `virtual` bus (python-can's
-virtual bus only connects buses of one process).
+A process of its own, as real drives are: the actuator meets it on a CAN bus that crosses
+processes (python-can's udp_multicast, services/canbus.py), and it answers every SYNC on its
+own clock (the motor advances one configured period per SYNC). A SYNC it takes in later than one
+cycle after it arrived is counted and reported (stdout, at most every 5 s, and the totals at
+exit): the figure of a drive emulator falling behind, which the actuator cannot tell from a slow
+bus. When the actuator restarts, the drives go back through NMT (pre-operational, PDO mapping by
+SDO, operational) and the CiA 402 state machine, as a drive would.
+
+    python -m emulators.drives                           # the drives of this run's emulated bus
+    python -m emulators.drives --can socketcan:vcan0     # on a virtual SocketCAN interface
+    python -m emulators.drives --rt-priority 60 --cpu 1  # as a real-time process, pinned
 """
 from __future__ import annotations
 
 import argparse
 import logging
 import math
+import signal
 import struct
 import sys
 import threading
+import time
 
 import can
 import canopen
 
+from services import canbus, realtime
 from services.actuator.cia402 import (CSP, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT, STATUSWORD,
                                       SW_FOLLOWING_ERROR, SW_TARGET_FOLLOWED, emcy_text)
-from services.bus import Bus, add_bus_args, config_from_args, setup_logging
+from services.bus import setup_logging
 from twin import robot_config
 from twin.robot_config import RobotConfig
 
@@ -116,6 +128,10 @@ class EmulatedDrive:
                 code = struct.unpack("<H", bytes(data))[0]
                 if code:
                     self.fault(code)
+            elif index == 0x2002 and bytes(data)[0]:
+                self.block()
+            elif index == 0x2003 and bytes(data)[0]:
+                self.silence()
 
     def _controlword(self, cw: int) -> None:
         rising_reset = (cw & 0x80) and not (self._last_cw & 0x80)
@@ -226,17 +242,27 @@ class DriveEmulator:
             self.network.add_node(d.node)
             self.network.subscribe(0, d.on_nmt)   # after the node's own NMT handler
             self.drives[j.node_id] = d
-        self._last_sync: float | None = None
         self.syncs_answered = 0   # SYNCs every drive has answered (an in-process master paces itself by it)
+        self.late_syncs = 0       # SYNCs taken in more than one cycle after they arrived
+        self.lag_max_s = 0.0      # the longest such wait
         self.network.subscribe(0x80, self._on_sync)
         self.network.connect()
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         # The motor model advances one configured period per SYNC, not by wall time: the
-        # emulated drive is a discrete plant, so a late SYNC can't make it jump.
+        # emulated drive is a discrete plant, so a late SYNC can't make it jump. How late it is
+        # taken in is measured against its arrival (the receiving socket's timestamp).
+        lag = time.time() - timestamp if timestamp else 0.0
+        if lag > self.cfg.cycle_s:
+            self.late_syncs += 1
+            self.lag_max_s = max(self.lag_max_s, lag)
         for d in self.drives.values():
             d.on_sync(self.cfg.cycle_s)
         self.syncs_answered += 1
+
+    def report(self) -> str:
+        return (f"{self.syncs_answered} SYNCs answered, {self.late_syncs} taken in more than one cycle late "
+                f"(longest {self.lag_max_s * 1000:.1f} ms)")
 
     def owed(self, syncs_sent: int, tpdos_received: int) -> float:
         """SYNCs these drives still owe a master in this process that has sent `syncs_sent` and
@@ -254,46 +280,55 @@ class DriveEmulator:
         self.network.disconnect()
 
 
-def parse_can(spec: str) -> tuple[str, str]:
-    """`virtual`, `virtual:chan`, `socketcan:can0`, `<python-can interface>:<channel>`."""
-    interface, _, channel = spec.partition(":")
-    if not interface:
-        raise ValueError(f"--can {spec!r}: expected INTERFACE[:CHANNEL]")
-    return interface, channel or ("tsc" if interface == "virtual" else "")
-
-
 def main(args: argparse.Namespace) -> int:
-    setup_logging("actuator-emulator", args.verbose)
+    setup_logging("drives", args.verbose)
     if not args.verbose:
         logging.getLogger("canopen").setLevel(logging.WARNING)
+    try:
+        spec = canbus.parse_can(args.can or canbus.run_spec())
+    except ValueError as e:
+        print(f"emulators.drives: {e}", file=sys.stderr, flush=True)
+        return 2
+    # Real-time levers first: the threads canopen starts below inherit the policy and the CPU.
+    for refused in realtime.apply(args.rt_priority, args.cpu, whole_process=True):
+        print(f"emulators.drives: {refused}; going on without it", flush=True)
     cfg = robot_config.load(args.robot)
-    interface, channel = parse_can(args.can)
-    bus_kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
-    can_bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
-    with Bus.open("actuator-emulator", config_from_args(args)) as bus:
-        bus.install_signal_handlers()
-        emu = DriveEmulator(cfg, can_bus)
-        print(f"actuator-emulator: {len(emu.drives)} CiA 402 drives (nodes "
-              f"{', '.join(str(i) for i in emu.drives)}) on {interface}:{channel}", flush=True)
-        try:
-            while not bus.wait_for_shutdown(1.0):
-                pass
-        finally:
-            emu.close()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        can_bus = canbus.open_bus(spec, **({"bitrate": args.bitrate} if args.bitrate else {}))
+    except (can.CanError, OSError, ValueError) as e:
+        print(f"emulators.drives: cannot open CAN bus {spec}: {e}", file=sys.stderr, flush=True)
+        return 2
+    emu = DriveEmulator(cfg, can_bus)
+    realtime.freeze_gc()
+    print(f"emulators.drives: {len(emu.drives)} CiA 402 drives (nodes "
+          f"{', '.join(str(i) for i in emu.drives)}) on {spec}", flush=True)
+    reported, said = 0, 0.0
+    try:
+        while not stop.wait(1.0):
+            if emu.late_syncs > reported and time.monotonic() - said >= 5.0:
+                reported, said = emu.late_syncs, time.monotonic()
+                print(f"emulators.drives: falling behind: {emu.report()}", flush=True)
+    finally:
+        emu.close()
+        can_bus.shutdown()
+        print(f"emulators.drives: stopped: {emu.report()}", flush=True)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m services.actuator.emulator", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m emulators.drives", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default=str(robot_config.DEFAULT_ROBOT),
                     help="robot config JSON: node ids, EDS file, limits (default %(default)s)")
-    ap.add_argument("--can", default="virtual:tsc",
-                    help="python-can INTERFACE[:CHANNEL], e.g. socketcan:vcan0 (default %(default)s; "
-                         "note `virtual` only reaches buses inside this same process)")
+    ap.add_argument("--can", default="",
+                    help="the bus, INTERFACE[:CHANNEL][,KEY=VALUE...] (services/canbus.py), e.g. socketcan:vcan0; "
+                         "default: this run's emulated bus, " + canbus.RUN_SPEC_HELP)
     ap.add_argument("--bitrate", type=int, default=0, help="CAN bitrate in bit/s where the interface needs one")
+    realtime.add_args(ap, "the drives' threads")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_args(ap)
     return ap
 
 

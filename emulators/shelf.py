@@ -1,7 +1,7 @@
 """STM32 shelf emulator: a demonstrator on the 20-DOF shelf, behind a pseudo-terminal.
 
-    python -m services.shelf.emulator --link /tmp/tsc-shelf-7447 --seed 0
-    python -m services.shelf.emulator --trajectory twin/demos/exp1_arc.csv --shelf planar
+    python -m emulators.shelf --link /tmp/tsc-shelf-7447 --seed 0
+    python -m emulators.shelf --trajectory twin/demos/exp1_arc.csv --shelf planar
 
 It behaves like the firmware (services/shelf/PROTOCOL.md): idle until the host sends START,
 then SAMPLES frames at the set rate (default 200 Hz, up to 1 kHz). What it plays is a joint
@@ -51,7 +51,7 @@ from twin.trajectory import minimum_jerk as min_jerk
 
 log = logging.getLogger("tsc.shelf.emulator")
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 DEMOS = {"steer-left": ROOT / "twin" / "demos" / "steer_left_30.csv",
          "exp1-arc": ROOT / "twin" / "demos" / "exp1_arc.csv"}
 
@@ -758,7 +758,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(prog="python -m services.shelf.emulator",
+    ap = argparse.ArgumentParser(prog="python -m emulators.shelf",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("link")
     g.add_argument("--link", metavar="PATH",
