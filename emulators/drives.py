@@ -13,7 +13,7 @@ drive (no TPDO any more).
 A process of its own, as real drives are: the actuator meets it on a CAN bus that crosses
 processes (python-can's udp_multicast, services/canbus.py), and it answers every SYNC on its
 own clock (the motor advances one configured period per SYNC). A SYNC it takes in later than one
-cycle after it arrived is counted and reported (stdout, at most every 5 s, and the totals at
+cycle after it arrived is counted and reported (stdout, at most every 30 s, and the totals at
 exit): the figure of a drive emulator falling behind, which the actuator cannot tell from a slow
 bus. When the actuator restarts, the drives go back through NMT (pre-operational, PDO mapping by
 SDO, operational) and the CiA 402 state machine, as a drive would.
@@ -308,7 +308,7 @@ def main(args: argparse.Namespace) -> int:
     reported, said = 0, 0.0
     try:
         while not stop.wait(1.0):
-            if emu.late_syncs > reported and time.monotonic() - said >= 5.0:
+            if emu.late_syncs > reported and time.monotonic() - said >= 30.0:
                 reported, said = emu.late_syncs, time.monotonic()
                 print(f"emulators.drives: falling behind: {emu.report()}", flush=True)
     finally:

@@ -166,8 +166,8 @@ TOPICS: tuple[Topic, ...] = (
 
 # The links that leave the bus, for the picture: (from, link, to).
 OFF_BUS = (
-    ("human on shelf", "serial, services/shelf/PROTOCOL.md", "shelf"),
-    ("actuator", "CAN, CiA 402 at 4 ms", "drives"),
+    ("human on shelf (or emulators/shelf.py on a pty)", "serial, services/shelf/PROTOCOL.md", "shelf"),
+    ("actuator", "CAN, CiA 402 at 4 ms", "drives (or emulators/drives.py, a process of its own)"),
     ("recorder", "MCAP", "recordings/*.mcap"),
     ("recordings/*.mcap", "replay", "the bus, or the viewer offline"),
     ("foxglove", "every key, Foxglove WebSocket :8765", "the Foxglove app (make up FOXGLOVE=1)"),

@@ -135,7 +135,7 @@ def make_config(port: int = DEFAULT_PORT, connect: list[str] | None = None,
 def _service_name() -> str:
     """The identity of `python -m services.<name>[.<module>]`: the service's folder, <name>.
 
-    The conductor (services/launch/conductor.py) is the launcher's, the drive emulator the actuator's,
+    The conductor (services/launch/conductor.py) is the launcher's,
     the take CLI the shelf's. The experiments (`python -m experiments`, experiments/*.py) are the
     learner's: they train as it does, query the lock-step sim and publish tsc/learner/episode.
     """

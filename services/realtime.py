@@ -39,6 +39,13 @@ def add_args(ap: argparse.ArgumentParser, what: str) -> None:
                     help=f"pin {what} to CPU K (repeatable); default: any CPU")
 
 
+def name_thread(name: str) -> None:
+    """The calling thread's name as the kernel shows it (top -H, /proc/PID/task/TID/comm; 15 bytes):
+    Python 3.11's thread names are its own only."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc.prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
+
+
 def set_fifo(priority: int) -> None:
     """SCHED_FIFO for the calling thread (threads it starts later inherit it)."""
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

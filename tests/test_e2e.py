@@ -101,6 +101,8 @@ def up_run(tmp_path_factory):
         facts["learner_nice"] = service_process(run, "services.learner").nice()
         facts["viewer_nice"] = service_process(run, "services.viewer").nice()
         facts["actuator_fifo_threads"] = fifo_threads(service_process(run, "services.actuator"))
+        facts["drives_fifo_threads"] = fifo_threads(service_process(run, "emulators.drives"))
+        facts["bare_loop_fifo_threads"] = fifo_threads(service_process(run, "services.realtime"))
         rc = run.wait(UP_RUN_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         run.kill()
@@ -138,7 +140,9 @@ def test_up_finishes_with_a_summary(up_run):
     fields = summary_fields(log)
     for field in ("demo", "training_time_s", "final_wheel_deg", "palm_dist_m", "drive_tracking_error_max_deg",
                   "drive_deadline_misses", "frames_recorded", "mcap", "plan_verdict", "plan_gate",
-                  "twin_watch_max_divergence_deg", "plan_verify_ms", "plan_to_first_setpoint_ms"):
+                  "twin_watch_max_divergence_deg", "plan_verify_ms", "plan_to_first_setpoint_ms",
+                  "drive_lateness_us", "drive_realtime", "drive_cycle_phases_us", "bare_loop_deadline_misses",
+                  "bare_loop_lateness_us"):
         assert field in fields, f"summary lacks {field}: {fields}"
     # The twin was the gate, and the recording says so.
     assert fields["plan_verdict"].startswith("approved") and fields["plan_gate"] == "twin", fields
@@ -197,19 +201,23 @@ def test_progress_arrives_while_training(up_run):
     lines = up_run["lines"]
     progress = [t for t, line in lines if "learner: progress" in line]
     published = next(t for t, line in lines if "learner: plan published" in line)
-    assert len(progress) >= 2, [line for _, line in lines if "learner" in line][-20:]
-    gaps = [b - a for a, b in zip(progress, progress[1:])]
-    assert min(gaps) > 5.0, f"progress lines arrived bunched: gaps {gaps}"
+    # A training of 20 s or so writes one or two (it runs faster on a quiet machine): the first must
+    # come well before the plan, and any more 10 s apart, not bunched.
+    assert progress, [line for _, line in lines if "learner" in line][-20:]
     assert published - progress[0] > 5.0, (published - progress[0])
+    gaps = [b - a for a, b in zip(progress, progress[1:])]
+    assert not gaps or min(gaps) > 5.0, f"progress lines arrived bunched: gaps {gaps}"
 
 
 def test_drives_come_first(up_run):
-    """Learner and viewer niced by the launcher. The emulated drives run inside the actuator at normal
-    priority, so its cycle thread stays at normal priority too (SCHED_FIFO is for real drives)."""
+    """Learner and viewer niced by the launcher; the actuator's cycle thread SCHED_FIFO (and only it:
+    Zenoh's and the publisher's threads stay normal), the emulated drives' process and the bare loop
+    too, and the summary says which levers held."""
     assert up_run["learner_nice"] >= 10, up_run["learner_nice"]
     assert up_run["viewer_nice"] >= 10, up_run["viewer_nice"]
-    assert "launch: emulated drives: the actuator's cycle runs at normal priority" in up_run["log"]
-    assert not up_run["actuator_fifo_threads"], up_run["actuator_fifo_threads"]
+    assert [t.split()[1] for t in up_run["actuator_fifo_threads"]] == ["actuator-cycle"], up_run["actuator_fifo_threads"]
+    assert up_run["drives_fifo_threads"] and up_run["bare_loop_fifo_threads"]
+    assert summary_fields(up_run["log"])["drive_realtime"] == "SCHED_FIFO 40, gc in slack"
 
 
 def test_take_captured_and_plan_saved(up_run):
