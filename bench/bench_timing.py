@@ -121,7 +121,32 @@ def summary(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def main() -> int:
+def figures(rows: list[dict]) -> dict:
+    """Per tempo and method: mean duration, its ratio to the uniform stretch (mean), the worst
+    velocity/acceleration share of the limits, median retiming ms, plans the gate approved."""
+    out = {}
+    for speed in SPEEDS:
+        rs = [r for r in rows if r["speed"] == speed]
+        out[f"{speed:g}x"] = {m: {"mean_s": float(np.mean([r[m]["s"] for r in rs])),
+                                  "over_uniform_mean": float(np.mean([r[m]["s"] / r["uniform"]["s"] for r in rs])),
+                                  "v_worst": max(r[m]["v"] for r in rs), "a_worst": max(r[m]["a"] for r in rs),
+                                  "ms_median": float(np.median([r[m]["ms"] for r in rs])),
+                                  "approved": sum(r[m]["approved"] for r in rs), "plans": len(rs)}
+                              for m in METHODS}
+    return out
+
+
+def main(quick: bool | str = False) -> dict:
+    """For `python -m bench`: every committed plan (quick: 6, smoke: 1)."""
+    n = {False: None, True: 6, "smoke": 1}[quick]
+    print(HEADER, flush=True)
+    rows = bench_timing(n)
+    print()
+    print(summary(rows))
+    return figures(rows)
+
+
+def cli() -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_timing", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plans", type=int, default=None, help="only the first N committed plans")
@@ -138,4 +163,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(cli())

@@ -116,11 +116,24 @@ class SlackCollector:
         gc.enable()
 
 
+BIN_S = 10e-6        # the bare loop's lateness histogram: 10 us bins ...
+BINS = 10_000        # ... up to 100 ms (later ones in the last bin; the max is kept exactly)
+
+
+def histogram_percentile(counts: np.ndarray, q: float) -> float:
+    """The q-th percentile (seconds, a bin's upper edge) of a lateness histogram."""
+    cum = np.cumsum(counts)
+    return float((np.searchsorted(cum, q / 100.0 * cum[-1]) + 1) * BIN_S)
+
+
 def bare_loop(period_s: float, report_s: float, out=sys.stdout) -> None:
     """Keep absolute deadlines t0 + k*period, doing nothing; every report_s print the lateness
-    figures so far as one JSON line (cycles, misses: later than a whole period, p50/p99/max us)."""
-    late: list[float] = []
-    misses = 0
+    figures of the whole run so far as one JSON line (cycles, misses: later than a whole period,
+    p50/p99/max us). The lateness goes into a histogram, so a report costs the same after an hour
+    as after a second and never makes the loop itself late."""
+    counts = np.zeros(BINS, dtype=np.int64)
+    cycles = misses = 0
+    worst = 0.0
     next_t = time.perf_counter()
     report_at = next_t + report_s
     while True:
@@ -129,16 +142,17 @@ def bare_loop(period_s: float, report_s: float, out=sys.stdout) -> None:
             time.sleep(delay)
         now = time.perf_counter()
         lateness = now - next_t
-        late.append(lateness)
+        counts[min(int(lateness / BIN_S), BINS - 1)] += 1
+        cycles += 1
+        worst = max(worst, lateness)
         if lateness > period_s:
             misses += 1
             next_t += int(lateness // period_s) * period_s   # re-anchor, as the cycle loop does
         next_t += period_s
         if now >= report_at:
             report_at = now + report_s
-            a = np.asarray(late)
-            print(json.dumps({"cycles": len(a), "misses": misses, "p50_us": float(np.median(a) * 1e6),
-                              "p99_us": float(np.percentile(a, 99) * 1e6), "max_us": float(a.max() * 1e6)}),
+            print(json.dumps({"cycles": cycles, "misses": misses, "p50_us": histogram_percentile(counts, 50) * 1e6,
+                              "p99_us": histogram_percentile(counts, 99) * 1e6, "max_us": worst * 1e6}),
                   file=out, flush=True)
 
 

@@ -40,6 +40,8 @@ FIGURES = {
                  "cpu_ratio_vs_bare_subscriber", "readback_ratio"},
     "shelf": {"baseline", "service", "unplug_soak", "ratio_raw_median_vs_baseline", "frames_lost", "target_met"},
     "sim": {"in_process", "lockstep"},
+    "cycle": {"mirror"},   # smoke: 15 s of mirror; make bench: up runs, loaded, and a 10 min soak
+    "timing": {"1x", "4x"},
     "viewer": {"offline_decode_msg_s", "offline_viewer_msg_s", "live_cpu_core_share", "live_received",
                "live_dropped"},
 }

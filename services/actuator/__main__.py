@@ -263,7 +263,6 @@ def main(args: argparse.Namespace) -> int:
             print(f"actuator: bring-up failed: {e}", file=sys.stderr, flush=True)
             master.close()
             return 2
-        realtime.freeze_gc()   # what start-up built lives as long as we do: never collected again
         bare = start_bare_loop(core, args) if args.bare_loop else None
         if args.mode == "mirror":
             # The source's liveliness first: once a publisher of the joints has matched us, the

@@ -507,6 +507,10 @@ class ActuatorCore:
         self.actual = np.array([self.cfg.to_rad(c) for c in actual])
         self.guard = SetpointGuard(self.cfg, self.actual)
         self._cycle_no = 0      # SYNCs sent; TPDO n answers SYNC n
+        if self.scfg.gc_slack_s > 0:
+            # What start-up built lives as long as we do: frozen out of every collection, before the
+            # cycle runs (a full collection here holds the GIL for tens of ms: 49 ms measured).
+            realtime.freeze_gc()
         for target, name in ((self._publish_loop, "actuator-publish"), (self._run, "actuator-cycle")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -618,6 +622,7 @@ class ActuatorCore:
 
     # ---- the loop ------------------------------------------------------------------------
     def _run(self) -> None:
+        realtime.name_thread("actuator-cycle")
         sc = self.scfg
         refused = realtime.apply(sc.rt_priority, list(sc.cpus))
         for why in refused:
