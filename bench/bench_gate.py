@@ -30,6 +30,7 @@ from bench.mirror_latency import mirror_latency
 from bench.processes import spawn, stop, wait_line
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services.actuator.mirror import FOLLOWER_ENV as MIRROR_FOLLOWER_ENV
 from services.bus import Bus, free_port, make_config
 from twin import robot_config
 from twin.bhr import BHRConfig
@@ -133,11 +134,14 @@ def first_setpoint(repeats: int) -> dict:
     return out
 
 
-def mirror(seconds: float) -> dict:
-    """A real `services.launch mirror` run, recorded, then the latency by cross-correlation."""
+def mirror(seconds: float, follower: str | None = None) -> dict:
+    """A real `services.launch mirror` run, recorded, then the latency by cross-correlation.
+    follower: the actuator's mirror follower (TSC_MIRROR_FOLLOWER: ruckig, linear); None: its default."""
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()
         env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        if follower:
+            env[MIRROR_FOLLOWER_ENV] = follower
         p = subprocess.Popen([sys.executable, "-m", "services.launch", "mirror", "--no-viewer", "--out-dir", tmp,
                               "--zenoh-port", str(port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -152,6 +156,37 @@ def mirror(seconds: float) -> dict:
                 os.killpg(p.pid, signal.SIGKILL)
         mcap = next(Path(tmp).glob("*.mcap"))
         return mirror_latency(mcap)
+
+
+def mirror_compare(rounds: int, seconds: float, followers=("linear", "ruckig")) -> dict:
+    """The followers side by side: `rounds` mirror runs of each, taken in turn (so a change in the
+    machine's load falls on both) -> follower -> {figure: [one per run]}."""
+    out: dict[str, dict[str, list]] = {f: {} for f in followers}
+    for k in range(rounds):
+        for f in followers:
+            m = mirror(seconds, f)
+            for key, value in m.items():
+                out[f].setdefault(key, []).append(value)
+            print(f"round {k + 1}/{rounds} {f:6s}: shelf -> command {m.get('shelf_to_command_ms', math.nan):.1f} ms "
+                  f"(windows: median {m.get('shelf_to_command_ms_median', math.nan):.1f}, "
+                  f"p95 {m.get('shelf_to_command_ms_p95', math.nan):.1f})", flush=True)
+    for f in followers:   # every run's windows together
+        for name in ("shelf_to_twin", "twin_to_command", "shelf_to_command"):
+            lags = [x for run in out[f].get(f"{name}_ms_each", []) for x in run]
+            if lags:
+                out[f][f"{name}_ms_median_all"] = float(np.median(lags))
+                out[f][f"{name}_ms_p95_all"] = float(np.percentile(lags, 95))
+    return out
+
+
+def print_mirror_compare(res: dict) -> None:
+    print(f"{'':18s}" + "".join(f"{f:>22s}" for f in res))
+    for name in ("shelf_to_twin", "twin_to_command", "shelf_to_command"):
+        cells = [f"{r.get(f'{name}_ms_median_all', math.nan):6.1f} / {r.get(f'{name}_ms_p95_all', math.nan):5.1f} ms"
+                 for r in res.values()]
+        print(f"{name.replace('_to_', ' -> '):18s}" + "".join(f"{c:>22s}" for c in cells))
+    cells = [f"{np.median(r.get('shelf_to_command_ms', [math.nan])):6.1f} ms" for r in res.values()]
+    print(f"{'(whole runs, med.)':18s}" + "".join(f"{c:>22s}" for c in cells))
 
 
 def main(quick: bool = False) -> dict:
@@ -170,3 +205,14 @@ def main(quick: bool = False) -> dict:
         print(f"mirror ({m['joint']}): shelf -> twin {m.get('shelf_to_twin_ms', math.nan):.1f} ms, -> drive command "
               f"{m.get('shelf_to_command_ms', math.nan):.1f} ms, -> drive actual {m.get('shelf_to_actual_ms', math.nan):.1f} ms")
     return res
+
+
+if __name__ == "__main__":
+    # python -m bench.bench_gate mirror [ROUNDS [SECONDS]]: the mirror followers side by side
+    import json
+
+    if sys.argv[1:2] != ["mirror"]:
+        raise SystemExit("usage: python -m bench.bench_gate mirror [ROUNDS [SECONDS]]  (all of it: python -m bench gate)")
+    r = mirror_compare(int(sys.argv[2]) if len(sys.argv) > 2 else 3, float(sys.argv[3]) if len(sys.argv) > 3 else 12.0)
+    print_mirror_compare(r)
+    print(json.dumps(r))

@@ -362,62 +362,7 @@ class PlanPlayer:
         self.last_rejection = why
 
 
-class MirrorFollower:
-    """Mirror mode: the newest valid sample and when it came, the source's liveliness, and the
-    set-point running linearly from the last point to the newest sample over one (smoothed)
-    sample interval, so a twin publishing at a few Hz moves the drives smoothly, one sample late."""
-
-    def __init__(self, cycle_s: float):
-        self.cycle_s = cycle_s
-        self._target: dict[int, float] = {}
-        self.rx = 0.0                  # monotonic time of the last valid sample
-        self.fresh = False
-        self._seq = 0                  # valid samples so far
-        self._used = 0                 # the sample the interpolation runs toward
-        self._interval = 0.0           # smoothed time between samples
-        self._from = self._to = self._cur = None
-        self._t0 = 0.0
-        self.source_alive = True
-        self.twin_holds = ""           # the twin's reason for holding poses back (tsc/twin/gate), or ""
-        self.samples_rejected = 0
-        self.holds = 0
-        # (decided at, last valid sample at, that cycle's lateness, stream silent?) per hold
-        self.hold_events: list[tuple[float, float, float, bool]] = []
-
-    def accept(self, target: dict[int, float], now: float) -> None:
-        self._target.update(target)
-        gap = now - self.rx
-        if gap < 1.0:
-            self._interval = gap if not self._interval else 0.7 * self._interval + 0.3 * gap
-        self.rx = now
-        self.fresh = True
-        self._seq += 1
-
-    def silent(self, now: float, watchdog_s: float) -> bool:
-        return now - self.rx > watchdog_s
-
-    def hold(self, now: float, last_late: float, silent: bool) -> None:
-        """The watchdog held the drives: record it, forget the interpolation."""
-        self.holds += 1
-        self.hold_events.append((now, self.rx, last_late, silent))
-        self.fresh = False
-        self._cur = self._from = self._to = None
-
-    def desired(self, now: float, pos: np.ndarray) -> np.ndarray:
-        if self._cur is None:
-            self._cur = pos.copy()
-        if self._seq != self._used:
-            self._used = self._seq
-            self._from = self._cur.copy()
-            self._to = self._cur.copy()
-            for i, x in self._target.items():
-                self._to[i] = x
-            self._t0 = self.rx
-        if self._to is not None:
-            span = min(max(self._interval, self.cycle_s), 0.5)
-            s = min(max((now - self._t0) / span, 0.0), 1.0)
-            self._cur = self._from + (self._to - self._from) * s
-        return self._cur.copy()
+from services.actuator.mirror import MirrorFollower  # noqa: E402 (mirror mode's follower: its own module, #31)
 
 
 class Tracking:
