@@ -418,7 +418,7 @@ class ActuatorCore:
         self.guard: SetpointGuard | None = None
         self._lock = threading.Lock()          # guards everything other threads hand in
         self.player = PlanPlayer(cfg)
-        self.mirror = MirrorFollower(cfg.cycle_s)
+        self.mirror = MirrorFollower(cfg.cycle_s, cfg)   # ruckig plans within this config's limits
         self.drives = DriveWatch(cfg, self.scfg.drive_silence_cycles, self.scfg.shared_fate_silence_cycles)
         self.clock = CycleClock(self.scfg.lateness_window, self.scfg.late_s, cfg.cycle_s)
         self.breakdown = CycleBreakdown(min(self.scfg.lateness_window, 2500))
