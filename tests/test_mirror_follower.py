@@ -169,6 +169,21 @@ def test_tracks_a_moving_stream_with_little_lag():
     assert min(lags["linear"]) > max(lags["ruckig"]) + 0.005, lags
 
 
+def test_a_slow_twin_goes_to_the_linear_follower(monkeypatch):
+    """The sim's default 8 Hz: extrapolating from samples 125 ms apart over-reaches (10-13 deg with
+    the ruckig path forced), so such a stream is interpolated as before, a sample late."""
+    monkeypatch.setattr(__import__(__name__), "SAMPLE_S", 0.125)
+    errors = {}
+    for kind, slow_s in (("linear", mirror.SLOW_STREAM_S), ("ruckig", mirror.SLOW_STREAM_S), ("forced", 1.0)):
+        monkeypatch.setattr(mirror, "SLOW_STREAM_S", slow_s)
+        loop = Loop("linear" if kind == "linear" else "ruckig", start=demonstrator(0.0))
+        loop.run(lambda t: dict(enumerate(demonstrator(t))), 6.0)
+        truth = np.array([demonstrator(t) for t in loop.stamps])
+        errors[kind] = float(np.abs(np.array(loop.sent) - truth)[250:].max())
+    assert errors["ruckig"] == pytest.approx(errors["linear"]), errors
+    assert errors["forced"] > 1.5 * errors["linear"], errors
+
+
 def test_hold_then_resume():
     """Moving fast, the watchdog holds: the guard brakes, the follower forgets. Samples come back
     at another pose before the brake is done: ruckig takes over from the braking set-point (the

@@ -59,6 +59,12 @@ MAX_JERK = math.inf
 # extrapolation over-reaches. 64 ms: 12.5 ms median lag in the replays (48-100 ms within 1 ms of it).
 HORIZON_S = 0.064
 
+# Samples further apart than this (on average) go to the linear follower instead. Aiming 64 ms
+# past a sample is good for the shelf's 200 Hz; from a twin at the sim's default 8 Hz (125 ms
+# apart) the velocity of two samples is a guess, and carried on for up to 190 ms it over-reached
+# by up to 13 deg in a test (tests/test_mirror_follower.py), where the linear one stays a sample late.
+SLOW_STREAM_S = 0.02
+
 # The samples' Kalman filter (constant velocity per joint). Its job is the velocity: the position
 # it gives stays close to the sample. The measurement noise is what the shelf's own filter leaves
 # (~0.07 deg, measured on `make mirror` recordings); the process noise is high on purpose, so the
@@ -123,9 +129,9 @@ class MirrorFollower:
     """Mirror mode: the newest valid sample and when it came, the source's liveliness, and the
     desired pose each cycle (ruckig, or the old linear interpolation: the module's docstring).
 
-    ActuatorCore builds it with the cycle only; ruckig then plans inside the limits of the default
-    robot config (twin/robots/bhr.json). An actuator on another --robot config should pass it as
-    `cfg`; whatever ruckig plans, the guard holds the drives to the config they run."""
+    `cfg`: the robot config whose limits ruckig plans within (ActuatorCore passes its own); None:
+    the default one (twin/robots/bhr.json). Whatever ruckig plans, the guard holds the drives to
+    the config they run."""
 
     def __init__(self, cycle_s: float, cfg: RobotConfig | None = None, kind: str | None = None):
         self.cycle_s = cycle_s
@@ -187,8 +193,11 @@ class MirrorFollower:
     def desired(self, now: float, pos: np.ndarray) -> np.ndarray | None:
         """This cycle's desired pose; `pos` is the set-point the guard sent last cycle. None (ruckig,
         on its first cycle after starting or a hold): brake this cycle (ActuatorCore._desired)."""
-        if self._ruckig_on:
+        if self._ruckig_on and self._interval <= SLOW_STREAM_S:
+            self._cur = self._to = None    # the linear follower starts afresh if the stream slows
             return self._ruckig(now, np.asarray(pos, dtype=float))
+        if self._ruckig_on:   # a slow stream: the linear follower, ruckig ready to take over from here
+            self._last_out, self._last_pos = None, np.asarray(pos, dtype=float).copy()
         return self._linear(now, pos)
 
     # ---- the old follower --------------------------------------------------------------------
