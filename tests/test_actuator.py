@@ -21,7 +21,7 @@ from services.actuator.__main__ import BusSink
 from emulators.drives import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
 from services.actuator.safety import MAX_PLAN_DURATION_S, MAX_PLAN_POINTS, PlanRejected
-from services.actuator.streaming import ActuatorCore, StreamConfig
+from services.actuator.streaming import ActuatorCore, DriveWatch, StreamConfig
 from conftest import wait_until
 from twin import robot_config
 
@@ -950,3 +950,17 @@ def test_an_approval_for_another_robot_config_is_refused_naming_both():
         matcher.candidate(traj, time.time_ns())
         [d] = matcher.verdict(verdict(CFG.name))
         assert d.refused == "" and d.digest == plan_digest(traj)
+
+
+def test_every_drive_of_a_process_killed_mid_sweep_is_named():
+    """Drives in another process: killed after it answered the last SYNC for drives 1-3 and before
+    4-6, those three are a cycle fresher when the others cross the silence span. The stop names all
+    six (a loop of the service test saw only the first three named, 2 runs in 20)."""
+    watch = DriveWatch(CFG, silence_cycles=75)
+    watch.observe([0x0237] * 6)
+    assert watch.check([], [1] * 6) is None
+    why, cycles = None, 0
+    while why is None and cycles < 200:
+        why, cycles = watch.check([], [2, 2, 2, 1, 1, 1]), cycles + 1
+    assert why == ("drives 4 (r_shoulder_pitch), 5 (r_shoulder_roll), 6 (r_elbow_pitch) silent: no TPDO for 75 "
+                   "cycles; 1 (l_shoulder_pitch), 2 (l_shoulder_roll), 3 (l_elbow_pitch) silent for 75 cycles too")

@@ -171,7 +171,7 @@ def test_drive_emulator_killed_mid_plan_quick_stops_and_names_the_drives(start_s
     assert all(f"{j.node_id} ({j.name})" in st.reason for j in CFG.joints), st.reason
     # stopped at its silence span (75 cycles), not at the end of the 8 s plan
     assert st.cycles - playing.cycles < 8.0 / CFG.cycle_s / 2, (playing.cycles, st.cycles)
-    assert "fault: drives 1 (" in act.output()
+    assert f"actuator: fault: {st.reason}" in act.output()   # said, not only in the status
     assert act.stop() == 0
 
 

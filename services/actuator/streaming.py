@@ -274,10 +274,19 @@ class DriveWatch:
             # rest count their silence from now (one lost for good is caught that much later).
             self._stalled = False
             self._tpdo_age = [0] * len(self._tpdo_age)
-        silent = [j for j, age in zip(self.cfg.joints, self._tpdo_age) if age > self.silence_cycles]
-        if silent:   # every one named: all of them at once is their bus or their process gone
-            names = ", ".join(f"{j.node_id} ({j.name})" for j in silent)
-            return f"drive{'s' if len(silent) > 1 else ''} {names} silent: no TPDO for {self.silence_cycles} cycles"
+        ages = list(zip(self.cfg.joints, self._tpdo_age))
+        lost = [j for j, age in ages if age > self.silence_cycles]
+        if lost:
+            # Every one named: all of them at once is their bus or their process gone. A process
+            # killed mid-sweep answered the last SYNC for some drives and not the rest: those are a
+            # cycle or so fresher now, and named too once silent for more than half the span.
+            names = lambda js: ", ".join(f"{j.node_id} ({j.name})" for j in js)
+            why = f"drive{'s' if len(lost) > 1 else ''} {names(lost)} silent: no TPDO for {self.silence_cycles} cycles"
+            going = [(j, age) for j, age in ages if self.silence_cycles // 2 < age <= self.silence_cycles]
+            if going:
+                lo, hi = min(a for _, a in going), max(a for _, a in going)
+                why += f"; {names(j for j, _ in going)} silent for {lo if lo == hi else f'{lo}-{hi}'} cycles too"
+            return why
         return None
 
     def clear(self) -> None:
