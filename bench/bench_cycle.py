@@ -134,7 +134,15 @@ def up_run(tree: Path, busy: bool, timeout_s: float = 400.0) -> dict:
                 os.killpg(p.pid, signal.SIGKILL)
             watch.close()
         text = "".join(log)
-        return figures(watch, bare, rc == 0 and "result" in text and "FAILED" not in text, time.monotonic() - t0)
+        ok = rc == 0 and "result" in text and "FAILED" not in text
+        out = figures(watch, bare, ok, time.monotonic() - t0)
+        if not ok:   # kept, to read why (the temporary folder goes)
+            fd, path = tempfile.mkstemp(prefix="bench-cycle-failed-", suffix=".log")
+            os.write(fd, text.encode())
+            os.close(fd)
+            out["failed_log"] = path
+            print(f"run failed (rc {rc}); its log: {path}", flush=True)
+        return out
 
 
 def soak(tree: Path, seconds: float, train: bool = True) -> dict:

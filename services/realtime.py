@@ -25,6 +25,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -46,9 +47,22 @@ def name_thread(name: str) -> None:
     libc.prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
 
 
-def set_fifo(priority: int) -> None:
-    """SCHED_FIFO for the calling thread (threads it starts later inherit it)."""
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+def set_fifo(priority: int, inherit: bool = True) -> None:
+    """SCHED_FIFO for the calling thread; inherit=False: threads it starts later do not inherit it
+    (SCHED_RESET_ON_FORK: a library's pool spawned lazily from a real-time thread stays normal)."""
+    os.sched_setscheduler(0, os.SCHED_FIFO | (0 if inherit else os.SCHED_RESET_ON_FORK), os.sched_param(priority))
+
+
+def set_thread_fifo(thread, priority: int, name: str = "") -> None:
+    """SCHED_FIFO for another thread of this process (threading.Thread, by its kernel id), and its
+    kernel name (as name_thread) where given."""
+    # Not passed on: Zenoh starts its runtime's threads lazily, from whichever thread first puts.
+    os.sched_setscheduler(thread.native_id, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    if name:
+        try:
+            Path(f"/proc/self/task/{thread.native_id}/comm").write_text(name[:15])
+        except OSError:
+            pass   # a name is for top -H only
 
 
 def lock_memory() -> None:
@@ -59,9 +73,9 @@ def lock_memory() -> None:
 
 
 def apply(rt_priority: int, cpus: list[int] | None, whole_process: bool = False) -> list[str]:
-    """Take each lever asked for on the calling thread (its future threads inherit them); the
-    sentences of those refused. whole_process: also lock the process's memory (the actuator's
-    cycle thread asks for that separately, from its main thread)."""
+    """Take each lever asked for on the calling thread; the sentences of those refused.
+    whole_process: the threads it starts later inherit the policy, and the process's memory is
+    locked (the actuator's cycle thread keeps its policy to itself, and its main thread locks)."""
     refused = []
     if cpus:
         try:
@@ -70,7 +84,7 @@ def apply(rt_priority: int, cpus: list[int] | None, whole_process: bool = False)
             refused.append(f"CPU affinity {cpus} refused ({e})")
     if rt_priority > 0:
         try:
-            set_fifo(rt_priority)
+            set_fifo(rt_priority, inherit=whole_process)
         except OSError as e:
             refused.append(f"SCHED_FIFO {rt_priority} refused ({e})")
         if whole_process:

@@ -80,7 +80,7 @@ def fifo_threads(proc: psutil.Process) -> list[str]:
     out = []
     for t in proc.threads():
         try:
-            if os.sched_getscheduler(t.id) == os.SCHED_FIFO:
+            if os.sched_getscheduler(t.id) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO:   # the flag: not passed on
                 name = Path(f"/proc/{proc.pid}/task/{t.id}/comm").read_text().strip()
                 out.append(f"{t.id} {name}")
         except OSError:
@@ -210,14 +210,16 @@ def test_progress_arrives_while_training(up_run):
 
 
 def test_drives_come_first(up_run):
-    """Learner and viewer niced by the launcher; the actuator's cycle thread SCHED_FIFO (and only it:
-    Zenoh's and the publisher's threads stay normal), the emulated drives' process and the bare loop
-    too, and the summary says which levers held."""
+    """Learner and viewer niced by the launcher; the actuator's cycle thread SCHED_FIFO, its receive
+    and publish threads one below (Zenoh's stay normal), the emulated drives' process and the bare
+    loop too, and the summary says which levers held."""
     assert up_run["learner_nice"] >= 10, up_run["learner_nice"]
     assert up_run["viewer_nice"] >= 10, up_run["viewer_nice"]
-    assert [t.split()[1] for t in up_run["actuator_fifo_threads"]] == ["actuator-cycle"], up_run["actuator_fifo_threads"]
+    fifo = sorted(t.split()[1] for t in up_run["actuator_fifo_threads"])
+    assert fifo == ["actuator-cycle", "actuator-pub", "can-receive"], up_run["actuator_fifo_threads"]
     assert up_run["drives_fifo_threads"] and up_run["bare_loop_fifo_threads"]
-    assert summary_fields(up_run["log"])["drive_realtime"] == "SCHED_FIFO 40, gc in slack"
+    assert summary_fields(up_run["log"])["drive_realtime"] == \
+        "SCHED_FIFO 40, gc in slack, receive and publish threads SCHED_FIFO 39"
 
 
 def test_take_captured_and_plan_saved(up_run):

@@ -284,6 +284,12 @@ class DriveMaster:
         """TPDOs received so far, all drives together."""
         return sum(f[0] for f in self._fb)
 
+    def receive_threads(self) -> list:
+        """The threads that take the drives' frames in (python-can's Notifier readers): the cycle's
+        other half, which the actuator raises with it."""
+        notifier = self.network.notifier
+        return [t for t in getattr(notifier, "_readers", []) if hasattr(t, "native_id")]
+
     def states(self) -> list[str]:
         return [n.state for n in self.nodes]
 

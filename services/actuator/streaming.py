@@ -433,6 +433,7 @@ class ActuatorCore:
         self.breakdown = CycleBreakdown(min(self.scfg.lateness_window, 2500))
         self.gc: realtime.SlackCollector | None = None
         self.realtime = "normal priority"     # the levers in force (status), set by the cycle thread
+        self._companions = ""                  # ... and the receive/publish threads' (_raise_companions)
         self.bare: dict = {}                   # the bare loop's latest figures (the service feeds them)
         self.tracking = Tracking(self.n)
         self.actual = np.zeros(self.n)
@@ -469,6 +470,7 @@ class ActuatorCore:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
+        self._raise_companions()
         self.master.enable(enable_timeout)
         with self._lock:
             if self.mode == "enabling":
@@ -478,6 +480,25 @@ class ActuatorCore:
                 self.master.quick_stop_all()
         self.enabled.set()
         self.sink.say(logging.INFO, "actuator: drives operation enabled")
+
+    def _raise_companions(self) -> None:
+        """The threads the cycle waits on for the GIL, SCHED_FIFO one below it: the frames' receive
+        thread and the publisher. At normal priority, a busy loop or the learner preempts them while
+        they hold the GIL, and the cycle thread, due, waits behind them (with an extra busy loop on
+        one core: 49 misses in 16,150 cycles at a p99 of 103 us, the bare loop beside it 80 us)."""
+        prio = self.scfg.rt_priority - 1
+        if prio < 1:
+            return
+        threads = [(t, "actuator-pub") for t in self._threads if t.name == "actuator-publish"]
+        threads += [(t, "can-receive") for t in self.master.receive_threads()]
+        try:
+            for t, name in threads:
+                realtime.set_thread_fifo(t, prio, name)
+            self._companions = f"receive and publish threads SCHED_FIFO {prio}"
+        except OSError as e:
+            self._companions = ""
+            self.sink.say(logging.WARNING, f"actuator: SCHED_FIFO {prio} for the receive and publish threads "
+                                           f"refused ({e}); they run at normal priority")
 
     def halt(self) -> None:
         """Stop the cycle loop, then let the publisher flush what the loop handed it."""
@@ -798,7 +819,7 @@ class ActuatorCore:
             plans_waiting=self.approvals.waiting if self.approvals else 0)
         self.clock.fill(st)
         self.breakdown.fill(st)
-        st.realtime = self.realtime
+        st.realtime = self.realtime + (f", {self._companions}" if self._companions else "")
         if self.gc is not None:
             st.gc_collections, st.gc_longest_ms = sum(self.gc.collections), self.gc.longest_s * 1000.0
         b = self.bare
