@@ -46,7 +46,7 @@ from scipy.interpolate import make_interp_spline
 from services.bus import setup_logging
 from services.shelf import protocol
 from twin.demo import load_csv
-from twin.robot import BHR_JOINTS, PLANAR_JOINTS
+from twin.robot import PLANAR_JOINTS
 from twin.trajectory import minimum_jerk as min_jerk
 
 log = logging.getLogger("tsc.shelf.emulator")
@@ -205,18 +205,6 @@ def read_trajectory(path: Path | str) -> tuple[list[str], np.ndarray, np.ndarray
     """A demo CSV (twin.demo's one reader) -> (joint names, t from 0 (T,), robot degrees (T, n))."""
     demo = load_csv(path)
     return list(demo.joint_names), demo.t_s - demo.t_s[0], np.degrees(demo.positions_rad)
-
-
-def placeholder_steer_left(n: int = 61, duration_s: float = 3.0) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Smooth stand-in for twin/demos/steer_left_30.csv until the twin ships it (robot degrees).
-
-    Turning the wheel left: the left hand goes down and out, the right hand up and in.
-    """
-    t = np.linspace(0.0, duration_s, n)
-    s = t / duration_s
-    mj = min_jerk(s)
-    end = np.array([12.0, 6.0, 20.0, -12.0, 2.0, 35.0])
-    return list(BHR_JOINTS), t, mj[:, None] * end[None, :]
 
 
 class Demonstrator:
@@ -639,13 +627,10 @@ def main(args: argparse.Namespace) -> int:
     board = BoardModel(args.shelf)
     if args.trajectory:
         joints, t, robot_deg = read_trajectory(args.trajectory)
-    elif DEMOS.get(args.demo) and DEMOS[args.demo].exists():
+    elif DEMOS[args.demo].exists():
         joints, t, robot_deg = read_trajectory(DEMOS[args.demo])
-    elif args.demo == "steer-left":
-        log.warning("%s not there yet; playing the built-in placeholder steering turn", DEMOS["steer-left"])
-        joints, t, robot_deg = placeholder_steer_left()
-    else:
-        raise SystemExit(f"--demo {args.demo}: {DEMOS.get(args.demo)} does not exist")
+    else:   # a stand-in motion here would be taught as if the demonstrator had made it
+        raise SystemExit(f"--demo {args.demo}: {DEMOS[args.demo]} does not exist")
     if not set(joints) <= set(board.joint_names) and args.shelf == "default":
         # e.g. the exp1 arc (theta_o, theta_a, theta_b): the shelf built for those joints
         for shelf_id in sorted(BOARDS):
@@ -779,8 +764,7 @@ if __name__ == "__main__":
                    help="which built board to emulate (the emulator's own model of it, not the service's "
                         "config; default %(default)s)")
     g.add_argument("--demo", default="steer-left", choices=sorted(DEMOS),
-                   help="built-in demonstration to play (default %(default)s: twin/demos/steer_left_30.csv, "
-                        "or a placeholder while that file does not exist)")
+                   help="built-in demonstration to play (default %(default)s: twin/demos/steer_left_30.csv)")
     g.add_argument("--trajectory", metavar="CSV",
                    help="play this trajectory instead: header t_s,<robot joint names>, degrees, robot convention")
     g.add_argument("--hold-zero", type=float, default=0.0, metavar="S",
