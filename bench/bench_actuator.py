@@ -25,7 +25,8 @@ from schemas.gen import tsc_pb2 as tsc
 from services.actuator.__main__ import BusSink
 from emulators.drives import DriveEmulator
 from services.actuator.master import DriveMaster, FrameTap
-from services.actuator.streaming import ActuatorCore, set_fifo_priority, set_realtime_hints
+from services import realtime
+from services.actuator.streaming import ActuatorCore, set_realtime_hints
 from services.bus import Bus, make_config, free_port
 from twin import robot_config
 
@@ -84,7 +85,7 @@ def _bare_in_thread(seconds: float, period: float, rt_priority: int) -> list:
 
     def run():
         if rt_priority:
-            set_fifo_priority(rt_priority)
+            realtime.set_fifo(rt_priority)
         out.extend(bare_loop(seconds, period))
 
     th = threading.Thread(target=run)

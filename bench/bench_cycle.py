@@ -168,6 +168,9 @@ def soak(tree: Path, seconds: float, train: bool = True) -> dict:
         t0 = time.monotonic()
         try:
             while time.monotonic() - t0 < 180 and not any("drives operation enabled" in x for x in log):
+                if p.poll() is not None:
+                    raise RuntimeError("services.launch mirror ended before the drives were enabled:\n"
+                                       + "".join(log[-40:]))
                 time.sleep(0.5)
             bare_proc, bare = bare_loop(rt_priority_of("".join(log)))
             time.sleep(seconds)
