@@ -383,7 +383,11 @@ def test_offline_reads_a_crashed_recording_up_to_the_tear(start_service, model_p
     # Small chunks so a tear leaves most of the file readable, as a recorder's periodic flushes do.
     n = write_mcap(torn, Run(seconds=2.0).messages(), chunk_size=16_384)
     data = torn.read_bytes()
-    torn.write_bytes(data[: int(len(data) * 0.6)])  # no summary, no footer, half a chunk at the end
+    # Torn 60 % into the data section (the footer's summary_start: the last 8 bytes are the magic,
+    # before them the footer's summary_start, summary_offset_start and crc): no summary, no footer,
+    # part of a chunk at the end. Not 60 % of the file: the summary's share of it grows with the schemas.
+    summary_start = int.from_bytes(data[-8 - 20:-8 - 12], "little")
+    torn.write_bytes(data[: int(summary_start * 0.6)])
     readable = scan(torn)
     assert not readable.complete and 0.3 * n < readable.messages < n
     out = tmp_path / "crashed.rrd"
