@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import can
 from can.interfaces.udp_multicast import UdpMulticastBus
-from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+from can.interfaces.udp_multicast.utils import pack_message
 
 EMULATED_GROUP = UdpMulticastBus.DEFAULT_GROUP_IPv4   # 239.74.163.2: administratively scoped, one hop
 
@@ -116,6 +116,20 @@ class SelfFilteringUdpBus(UdpMulticastBus):
         self._order: collections.deque = collections.deque()
         self._echo_lock = threading.Lock()
         self.own_dropped = 0
+        # The parent's receive path unpacks what its socket wrapper returns: an echo of ours is
+        # answered as "nothing yet" there, and everything else goes through unchanged.
+        raw_recv = self._multicast.recv
+        self._multicast.recv = lambda timeout: None if (r := raw_recv(timeout)) and self._own(r[0]) else r
+
+    def _own(self, data: bytes) -> bool:
+        with self._echo_lock:
+            if not self._sent.get(data):
+                return False
+            self._sent[data] -= 1
+            if not self._sent[data]:
+                del self._sent[data]
+            self.own_dropped += 1
+            return True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.timestamp == 0.0:
@@ -132,21 +146,3 @@ class SelfFilteringUdpBus(UdpMulticastBus):
                 else:
                     self._sent.pop(old, None)
         self._multicast.send(data, timeout)
-
-    def _recv_internal(self, timeout: float | None):
-        result = self._multicast.recv(timeout)
-        if not result:
-            return None, False
-        data = result[0]
-        with self._echo_lock:
-            if self._sent.get(data):
-                self._sent[data] -= 1
-                if not self._sent[data]:
-                    del self._sent[data]
-                self.own_dropped += 1
-                return None, False
-        data, _, timestamp = result
-        try:
-            return unpack_message(data, replace={"timestamp": timestamp}, check=True), False
-        except Exception as e:
-            raise can.CanOperationError("could not unpack received message") from e

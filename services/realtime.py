@@ -40,11 +40,14 @@ def add_args(ap: argparse.ArgumentParser, what: str) -> None:
                     help=f"pin {what} to CPU K (repeatable); default: any CPU")
 
 
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+
+
 def name_thread(name: str) -> None:
     """The calling thread's name as the kernel shows it (top -H, /proc/PID/task/TID/comm; 15 bytes):
     Python 3.11's thread names are its own only."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    libc.prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
+    _libc().prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
 
 
 def set_fifo(priority: int, inherit: bool = True) -> None:
@@ -66,8 +69,7 @@ def set_thread_fifo(thread, priority: int, name: str = "") -> None:
 
 
 def lock_memory() -> None:
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
+    if _libc().mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err))
 
