@@ -182,6 +182,12 @@ PEOPLE = ("operator",)
 TOOLS = ("replay",)
 REPLAY_ROOT = "replay"
 
+# Forwarders: a zenoh router (services/router) passes on what others put, so a node behind it sees
+# the router's certificate on every message. The router checks its clients' puts against the rules;
+# the nodes behind it let the router through, and believe an approval only by the twin's signature
+# (services/signing.py), never by the link it came on.
+FORWARDERS = ("router",)
+
 # Services that take every stream (`tsc/**`) and so are no one topic's listed consumer.
 TAKES_EVERYTHING = ("recorder", "viewer")
 

@@ -30,8 +30,9 @@ EVERYONE = "any"        # the registry's producer for keys anyone may put (e-sto
 
 def identities() -> list[str]:
     """Every identity the registry knows: its services (the optional ones too), the people at consoles,
-    and the tools a person runs (the replay)."""
-    return topics.services_named() + list(topics.OPTIONAL) + list(topics.PEOPLE) + list(topics.TOOLS)
+    the tools a person runs (the replay), and the routers that forward between them."""
+    return (topics.services_named() + list(topics.OPTIONAL) + list(topics.PEOPLE) + list(topics.TOOLS)
+            + list(topics.FORWARDERS))
 
 
 # ---- certificates ------------------------------------------------------------------------
@@ -188,6 +189,12 @@ def access_control() -> dict:
     # so is the replay's root, whose streams anyone may watch as they may watch the live ones.
     allow("observe", ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"],
           [topics.ALL, f"{topics.REPLAY_ROOT}/**", f"{topics.ALIVE}/**"], everyone)
+    # A router forwards everyone's messages and queries, both ways: it checked each sender on its own
+    # ingress. What it passes on is believed as far as the link goes; a plan's approval, only signed.
+    allow("forward", ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
+                      "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+          ["**", f"{topics.ALIVE}/**"], list(topics.FORWARDERS))
+    allow("forward out", ["query"], ["**"], list(topics.FORWARDERS), flow="egress")
     rules.append({"id": "egress", "messages": ["put", "delete", "declare_subscriber", "reply",
                                                "declare_queryable", "liveliness_token", "liveliness_query",
                                                "declare_liveliness_subscriber"],

@@ -462,7 +462,7 @@ class PlanCheck(_message.Message):
     def __init__(self, check: _Optional[str] = ..., passed: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class PlanVerdict(_message.Message):
-    __slots__ = ("plan_name", "plan_sha256", "approved", "reasons", "checks", "issued_unix_ns", "valid_for_s", "verify_s", "plan_duration_s", "task", "robot", "final_wheel_rad", "wheel_target_rad", "max_palm_dist_m", "final_palm_dist_left_m", "final_palm_dist_right_m", "verified", "skill")
+    __slots__ = ("plan_name", "plan_sha256", "approved", "reasons", "checks", "issued_unix_ns", "valid_for_s", "verify_s", "plan_duration_s", "task", "robot", "final_wheel_rad", "wheel_target_rad", "max_palm_dist_m", "final_palm_dist_left_m", "final_palm_dist_right_m", "verified", "skill", "signature")
     PLAN_NAME_FIELD_NUMBER: _ClassVar[int]
     PLAN_SHA256_FIELD_NUMBER: _ClassVar[int]
     APPROVED_FIELD_NUMBER: _ClassVar[int]
@@ -481,6 +481,7 @@ class PlanVerdict(_message.Message):
     FINAL_PALM_DIST_RIGHT_M_FIELD_NUMBER: _ClassVar[int]
     VERIFIED_FIELD_NUMBER: _ClassVar[int]
     SKILL_FIELD_NUMBER: _ClassVar[int]
+    SIGNATURE_FIELD_NUMBER: _ClassVar[int]
     plan_name: str
     plan_sha256: str
     approved: bool
@@ -499,7 +500,20 @@ class PlanVerdict(_message.Message):
     final_palm_dist_right_m: float
     verified: Trajectory
     skill: SkillRef
-    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., approved: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ..., checks: _Optional[_Iterable[_Union[PlanCheck, _Mapping]]] = ..., issued_unix_ns: _Optional[int] = ..., valid_for_s: _Optional[float] = ..., verify_s: _Optional[float] = ..., plan_duration_s: _Optional[float] = ..., task: _Optional[str] = ..., robot: _Optional[str] = ..., final_wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., max_palm_dist_m: _Optional[float] = ..., final_palm_dist_left_m: _Optional[float] = ..., final_palm_dist_right_m: _Optional[float] = ..., verified: _Optional[_Union[Trajectory, _Mapping]] = ..., skill: _Optional[_Union[SkillRef, _Mapping]] = ...) -> None: ...
+    signature: VerdictSignature
+    def __init__(self, plan_name: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., approved: _Optional[bool] = ..., reasons: _Optional[_Iterable[str]] = ..., checks: _Optional[_Iterable[_Union[PlanCheck, _Mapping]]] = ..., issued_unix_ns: _Optional[int] = ..., valid_for_s: _Optional[float] = ..., verify_s: _Optional[float] = ..., plan_duration_s: _Optional[float] = ..., task: _Optional[str] = ..., robot: _Optional[str] = ..., final_wheel_rad: _Optional[float] = ..., wheel_target_rad: _Optional[float] = ..., max_palm_dist_m: _Optional[float] = ..., final_palm_dist_left_m: _Optional[float] = ..., final_palm_dist_right_m: _Optional[float] = ..., verified: _Optional[_Union[Trajectory, _Mapping]] = ..., skill: _Optional[_Union[SkillRef, _Mapping]] = ..., signature: _Optional[_Union[VerdictSignature, _Mapping]] = ...) -> None: ...
+
+class VerdictSignature(_message.Message):
+    __slots__ = ("signer", "certificate_der", "signature", "algorithm")
+    SIGNER_FIELD_NUMBER: _ClassVar[int]
+    CERTIFICATE_DER_FIELD_NUMBER: _ClassVar[int]
+    SIGNATURE_FIELD_NUMBER: _ClassVar[int]
+    ALGORITHM_FIELD_NUMBER: _ClassVar[int]
+    signer: str
+    certificate_der: bytes
+    signature: bytes
+    algorithm: str
+    def __init__(self, signer: _Optional[str] = ..., certificate_der: _Optional[bytes] = ..., signature: _Optional[bytes] = ..., algorithm: _Optional[str] = ...) -> None: ...
 
 class TwinWatch(_message.Message):
     __slots__ = ("plan_name", "plan_sha256", "state", "feedback_unix_ns", "predicted_rad", "actual_rad", "divergence_rad", "tolerance_rad", "max_divergence_rad", "reason", "samples")
@@ -562,7 +576,7 @@ class DriveStatus(_message.Message):
     def __init__(self, node_id: _Optional[int] = ..., joint: _Optional[str] = ..., state: _Optional[str] = ..., statusword: _Optional[int] = ..., fault: _Optional[bool] = ..., error_code: _Optional[int] = ..., position_rad: _Optional[float] = ..., following_error_rad: _Optional[float] = ..., error_text: _Optional[str] = ..., following_error_max_rad: _Optional[float] = ...) -> None: ...
 
 class ActuatorStatus(_message.Message):
-    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms", "skill", "phases", "bare_cycles", "bare_deadline_misses", "bare_lateness_median_us", "bare_lateness_p99_us", "bare_lateness_max_us", "realtime", "gc_collections", "gc_longest_ms")
+    __slots__ = ("interface", "mode", "drives", "cycles", "late_cycles", "deadline_misses", "lateness_median_us", "lateness_p99_us", "reason", "plans_rejected", "last_rejection", "setpoints_clamped", "tracking_error_max_rad", "plan", "plan_to_first_setpoint_ms", "watchdog_holds", "samples_rejected", "frames_sent", "frames_received", "lateness_max_us", "estop", "sync_period_s", "plans_done", "gate", "plan_sha256", "plans_waiting", "host_stalls", "host_stall_max_ms", "drive_waits", "drive_wait_max_ms", "skill", "phases", "bare_cycles", "bare_deadline_misses", "bare_lateness_median_us", "bare_lateness_p99_us", "bare_lateness_max_us", "realtime", "gc_collections", "gc_longest_ms", "verdicts_refused")
     INTERFACE_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DRIVES_FIELD_NUMBER: _ClassVar[int]
@@ -603,6 +617,7 @@ class ActuatorStatus(_message.Message):
     REALTIME_FIELD_NUMBER: _ClassVar[int]
     GC_COLLECTIONS_FIELD_NUMBER: _ClassVar[int]
     GC_LONGEST_MS_FIELD_NUMBER: _ClassVar[int]
+    VERDICTS_REFUSED_FIELD_NUMBER: _ClassVar[int]
     interface: str
     mode: str
     drives: _containers.RepeatedCompositeFieldContainer[DriveStatus]
@@ -643,7 +658,8 @@ class ActuatorStatus(_message.Message):
     realtime: str
     gc_collections: int
     gc_longest_ms: float
-    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ..., skill: _Optional[str] = ..., phases: _Optional[_Iterable[_Union[CyclePhase, _Mapping]]] = ..., bare_cycles: _Optional[int] = ..., bare_deadline_misses: _Optional[int] = ..., bare_lateness_median_us: _Optional[float] = ..., bare_lateness_p99_us: _Optional[float] = ..., bare_lateness_max_us: _Optional[float] = ..., realtime: _Optional[str] = ..., gc_collections: _Optional[int] = ..., gc_longest_ms: _Optional[float] = ...) -> None: ...
+    verdicts_refused: int
+    def __init__(self, interface: _Optional[str] = ..., mode: _Optional[str] = ..., drives: _Optional[_Iterable[_Union[DriveStatus, _Mapping]]] = ..., cycles: _Optional[int] = ..., late_cycles: _Optional[int] = ..., deadline_misses: _Optional[int] = ..., lateness_median_us: _Optional[float] = ..., lateness_p99_us: _Optional[float] = ..., reason: _Optional[str] = ..., plans_rejected: _Optional[int] = ..., last_rejection: _Optional[str] = ..., setpoints_clamped: _Optional[int] = ..., tracking_error_max_rad: _Optional[float] = ..., plan: _Optional[str] = ..., plan_to_first_setpoint_ms: _Optional[float] = ..., watchdog_holds: _Optional[int] = ..., samples_rejected: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_received: _Optional[int] = ..., lateness_max_us: _Optional[float] = ..., estop: _Optional[bool] = ..., sync_period_s: _Optional[float] = ..., plans_done: _Optional[int] = ..., gate: _Optional[str] = ..., plan_sha256: _Optional[str] = ..., plans_waiting: _Optional[int] = ..., host_stalls: _Optional[int] = ..., host_stall_max_ms: _Optional[float] = ..., drive_waits: _Optional[int] = ..., drive_wait_max_ms: _Optional[float] = ..., skill: _Optional[str] = ..., phases: _Optional[_Iterable[_Union[CyclePhase, _Mapping]]] = ..., bare_cycles: _Optional[int] = ..., bare_deadline_misses: _Optional[int] = ..., bare_lateness_median_us: _Optional[float] = ..., bare_lateness_p99_us: _Optional[float] = ..., bare_lateness_max_us: _Optional[float] = ..., realtime: _Optional[str] = ..., gc_collections: _Optional[int] = ..., gc_longest_ms: _Optional[float] = ..., verdicts_refused: _Optional[int] = ...) -> None: ...
 
 class CyclePhase(_message.Message):
     __slots__ = ("name", "median_us", "p99_us", "max_us")

@@ -9,8 +9,10 @@ don't increase or unknown joints are rejected before anything moves.
 The twin is the gate (approval.py): a candidate on tsc/plan/candidate plays only once the sim's
 verdict on tsc/plan/verdict approves its content digest for this --robot config; a rejection is
 refused with the twin's reasons, one on another robot config with the names of both configs,
-and a candidate without a verdict within --approval-wait s is refused too. --no-twin plays every
-valid candidate, and says so in the status. While a plan plays, the twin watches the drives'
+and a candidate without a verdict within --approval-wait s is refused too. Where the deployment
+has a CA (--tls DIR, or --approval-ca FILE on a bus without TLS), a verdict counts only with the
+twin's signature (services/signing.py): unsigned, forged or altered ones are refused as they arrive
+and counted (verdicts_refused). --no-twin plays every valid candidate, and says so in the status. While a plan plays, the twin watches the drives'
 feedback and sends tsc/actuator/estop when they diverge from its prediction.
 
   in:  tsc/plan/candidate + tsc/plan/verdict (plan mode), tsc/twin/joints + tsc/twin/gate
@@ -30,10 +32,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -48,6 +52,7 @@ from services.actuator.approval import ApprovalMatcher
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
+from services.signing import SignatureError, VerdictVerifier
 from services.bus import FOXGLOVE_LEVEL, Bus, add_bus_args, config_from_args, setup_logging
 from twin import robot_config
 
@@ -160,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds a candidate waits for the twin's verdict before it is refused (default %(default)s)")
     ap.add_argument("--approval-max-age", type=float, default=60.0, metavar="S",
                     help="an approval older than this is refused whatever its own validity (default %(default)s)")
+    ap.add_argument("--approval-ca", metavar="FILE", type=Path, default=os.environ.get("TSC_APPROVAL_CA") or None,
+                    help="only verdicts signed by a twin certificate of this CA count (env TSC_APPROVAL_CA; "
+                         "default with --tls DIR: DIR/ca.pem; without either, the access control, if any, is the "
+                         "only check)")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_bus_args(ap)
     return ap
@@ -206,14 +215,23 @@ def main(args: argparse.Namespace) -> int:
                         gc_slack_s=0.0 if args.no_gc_in_slack else StreamConfig.gc_slack_s,
                         drive_silence_cycles=cycles(args.drive_silence_ms))
 
+    ca = args.approval_ca or (Path(args.tls) / "ca.pem" if args.tls else None)
+    try:
+        verifier = VerdictVerifier.from_file(ca) if ca is not None and not args.no_twin else None
+    except SignatureError as e:
+        print(f"actuator: {e}", file=sys.stderr, flush=True)
+        return 2
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
         approvals = ApprovalMatcher(cfg.name, required=not args.no_twin, wait_s=args.approval_wait,
-                                    max_age_s=args.approval_max_age)
+                                    max_age_s=args.approval_max_age, verifier=verifier)
         core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals)
 
         def decide(decisions):
             for d in decisions:
+                if d.verdict_only:
+                    core.refuse_verdict(d.refused)
+                    continue
                 if d.refused:
                     core.refuse(d.refused)
                     continue
@@ -257,6 +275,9 @@ def main(args: argparse.Namespace) -> int:
             bus.subscribe(topics.PLAN_CANDIDATE, on_plan)
             if args.no_twin:
                 core.sink.say(logging.WARNING, "actuator: --no-twin: plans play without the twin's approval")
+            elif verifier is not None:
+                core.sink.say(logging.INFO, f"actuator: plan gate: only verdicts signed by "
+                                            f"{', '.join(verifier.signers)} under {ca} count")
         try:
             core.start()
         except BringUpError as e:

@@ -15,6 +15,12 @@ this robot's, so neither its approval nor its reasons say anything about these d
 from two publishers with no order between them, so a verdict may arrive first: both are kept by
 digest until they meet or expire. `required=False` (`--no-twin`) plays every valid candidate at
 once, and the actuator's status, the run summary and the recording say so.
+
+Where the deployment has a CA, a verdict counts only with the twin's signature (services/signing.py):
+one unsigned, signed by another identity or altered after signing is refused as it arrives, before it
+is kept, so a forgery can neither approve a plan nor displace the twin's own verdict on it. The access
+control alone trusts whoever sent a verdict on the last link; the signature holds through routers,
+bridges and buses without access control.
 """
 from __future__ import annotations
 
@@ -24,6 +30,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 from schemas.gen import tsc_pb2 as tsc
+from services.signing import SignatureError, VerdictVerifier
 from twin.plan_check import plan_digest
 
 KEEP = 64             # verdicts and candidates remembered (oldest forgotten first)
@@ -37,22 +44,28 @@ class Decision:
     digest: str
     arrival_ns: int
     refused: str = ""     # empty: play it
+    verdict_only: bool = False   # a verdict refused at the door: no candidate is decided by it
 
 
 class ApprovalMatcher:
     """Candidates and verdicts kept by digest until they meet: each meeting (or a wait that ran out) is a Decision."""
 
     def __init__(self, robot: str, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0,
-                 clock=time.time_ns):
-        """robot: the name of the robot config these drives run (RobotConfig.name), which a verdict must name."""
+                 clock=time.time_ns, verifier: VerdictVerifier | None = None):
+        """robot: the name of the robot config these drives run (RobotConfig.name), which a verdict must name.
+        verifier: the deployment's CA; with it, only verdicts the twin signed count."""
         self.robot, self.required, self.wait_s, self.max_age_s, self.clock = robot, required, wait_s, max_age_s, clock
+        self.verifier = verifier
+        self.verdicts_refused = 0
         self._lock = threading.Lock()
         self._waiting: OrderedDict[str, tuple[tsc.Trajectory, int]] = OrderedDict()
         self._verdicts: OrderedDict[str, tsc.PlanVerdict] = OrderedDict()
 
     @property
     def label(self) -> str:
-        return "twin" if self.required else "off (--no-twin)"
+        if not self.required:
+            return "off (--no-twin)"
+        return "twin, signed" if self.verifier is not None else "twin"
 
     @property
     def waiting(self) -> int:
@@ -73,6 +86,15 @@ class ApprovalMatcher:
                     for d, (t, a) in self._overflow(self._waiting)]
 
     def verdict(self, v: tsc.PlanVerdict) -> list[Decision]:
+        if self.required and self.verifier is not None:
+            try:
+                self.verifier.check(v)
+            except SignatureError as e:   # said and counted; a candidate waiting for the twin waits on
+                self.verdicts_refused += 1
+                said = "approving" if v.approved else "rejecting"
+                return [Decision(tsc.Trajectory(name=v.plan_name), v.plan_sha256, self.clock(),
+                                 f"a verdict {said} plan {v.plan_name!r} ({v.plan_sha256[:12]}): {e}",
+                                 verdict_only=True)]
         with self._lock:
             self._verdicts[v.plan_sha256] = v
             self._verdicts.move_to_end(v.plan_sha256)

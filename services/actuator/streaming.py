@@ -523,6 +523,13 @@ class ActuatorCore:
         self.master.close()
 
     # ---- inputs (any thread) -------------------------------------------------------------
+    def refuse_verdict(self, why: str) -> None:
+        """A verdict refused at the door (its signature): said, and last_rejection; no plan is decided."""
+        with self._lock:
+            self.player.last_rejection = why
+            self._status_now = True
+        self.sink.say(logging.WARNING, f"actuator: refused {why}")
+
     def refuse(self, why: str) -> None:
         """A plan that must not play for a reason outside the core (the ApprovalMatcher's): counted, reported."""
         with self._lock:
@@ -816,7 +823,8 @@ class ActuatorCore:
             host_stalls=d.host_stalls, host_stall_max_ms=d.host_stall_max_cycles * self.cfg.cycle_s * 1000.0,
             sync_period_s=self.cfg.cycle_s, plans_done=p.done, plan_sha256=p.digest, skill=p.skill,
             gate=self.approvals.label if self.approvals is not None else "",
-            plans_waiting=self.approvals.waiting if self.approvals else 0)
+            plans_waiting=self.approvals.waiting if self.approvals else 0,
+            verdicts_refused=self.approvals.verdicts_refused if self.approvals else 0)
         self.clock.fill(st)
         self.breakdown.fill(st)
         st.realtime = self.realtime + (f", {self._companions}" if self._companions else "")

@@ -9,7 +9,9 @@ SimResetReply) and tsc/sim/step (SimStepRequest -> SimStepReply), one env per cl
 twin/remote.py's RemoteEnv is the Gymnasium side. Mirror: the twin follows tsc/shelf/joints.
 Gate: every tsc/plan/candidate is verified flat out (twin/plan_verifier.py: limits of the robot
 config, drive velocity and acceleration, contacts, the task's success criteria) and answered on
-tsc/plan/verdict; the actuator plays only what is approved. Watch: while the drives play, the
+tsc/plan/verdict; the actuator plays only what is approved. With --tls DIR (or --signing-dir
+DIR on a bus without TLS) every verdict is signed with the sim identity's key (services/signing.py),
+so an actuator holding the deployment's CA believes it through any router or bridge. Watch: while the drives play, the
 twin predicts their positions from the set-points and e-stops them on a divergence. All publish
 tsc/twin/tf, tsc/twin/task and tsc/twin/scene (re-sent every --scene-period s); the mirror also
 publishes tsc/twin/joints (lock-step only with --lockstep-joints). Counters go out on
@@ -19,12 +21,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import security
+from services.signing import VerdictSigner
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.sim.server import ExecutionWatch, LockStep, Mirror, TwinPublisher, VerdictService
 from twin import bhr as bhr_world
@@ -43,6 +49,14 @@ def main(args: argparse.Namespace) -> int:
     robot = robot_config.load(args.robot)
     world_config = _config(bhr_world.BHRConfig, task.world_config)
     counters: Counter = Counter()
+    signer = None
+    key_dir = args.signing_dir or args.tls
+    if key_dir and not args.no_plan:
+        try:
+            signer = VerdictSigner.from_dir(Path(key_dir), args.identity or "sim")
+        except security.IdentityError as e:
+            print(f"sim: cannot sign verdicts: {e}", file=sys.stderr, flush=True)
+            return 2
     with Bus.open("sim", config_from_args(args)) as bus:
         bus.install_signal_handlers()
         out = TwinPublisher(bus, args.publish_hz)
@@ -56,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
         plans = watch = None
         if not args.no_plan:
             verifier = PlanVerifier(robot, task, world_config, valid_for_s=args.approval_valid_s)
-            plans = VerdictService(bus, out, verifier, counters)
+            plans = VerdictService(bus, out, verifier, counters, signer)
             watch = ExecutionWatch(bus, out, BHRWorld(world_config), task, robot, plans.approved, counters,
                                    math.radians(args.watch_tolerance_deg))
             bus.subscribe(topics.ACTUATOR_STATUS, watch.on_status)
@@ -67,7 +81,7 @@ def main(args: argparse.Namespace) -> int:
         if mirror is not None:
             mirror.publish_if_dirty()   # the zero pose at once, so a viewer has a twin to draw
         print(f"sim: ready (lock-step tsc/sim/{{reset,step}}, mirror {'off' if mirror is None else 'on'}, "
-              f"plan check {'off' if plans is None else 'on'}, task {task.name}, zenoh port {args.zenoh_port})",
+              f"plan check {'off' if plans is None else 'on, signed' if signer else 'on'}, task {task.name}, zenoh port {args.zenoh_port})",
               flush=True)
         next_scene = next_status = time.monotonic()
         tick = 1.0 / args.publish_hz
@@ -109,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--approval-valid-s", type=float, default=60.0, metavar="S",
                     help="how long an approval holds: a plan not started by then must be verified again "
                          "(default %(default)s)")
+    ap.add_argument("--signing-dir", metavar="DIR", type=Path, default=os.environ.get("TSC_SIGNING_DIR") or None,
+                    help="sign every verdict with the identity's key and certificate from DIR (env TSC_SIGNING_DIR; "
+                         "default with --tls DIR: DIR; without either, verdicts go unsigned)")
     ap.add_argument("--watch-tolerance-deg", type=float, default=3.0, metavar="DEG",
                     help="while the drives play: the largest distance between a drive's feedback and the twin's "
                          "prediction before the twin e-stops them (default %(default)s; the drives' own "

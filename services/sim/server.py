@@ -23,6 +23,7 @@ import numpy as np
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus
+from services.signing import VerdictSigner
 from twin import bhr as bhr_world
 from twin import foxglove as fx
 from twin import rewards
@@ -317,8 +318,9 @@ class VerdictService:
     """Verifies each tsc/plan/candidate flat out (twin.plan_verifier) and publishes the verdict on
     tsc/plan/verdict; the twin's final state of the plan goes out on tsc/twin/task ("verified")."""
 
-    def __init__(self, bus: Bus, out: TwinPublisher, verifier: PlanVerifier, counters: Counter):
-        self.bus, self.out, self.verifier, self.counters = bus, out, verifier, counters
+    def __init__(self, bus: Bus, out: TwinPublisher, verifier: PlanVerifier, counters: Counter,
+                 signer: VerdictSigner | None = None):
+        self.bus, self.out, self.verifier, self.counters, self.signer = bus, out, verifier, counters, signer
         self.verdicts = bus.publisher(topics.PLAN_VERDICT)
         self.approved: OrderedDict[str, Verified] = OrderedDict()   # digest -> what the twin saw
         self._queue: list[tsc.Trajectory] = []
@@ -362,6 +364,8 @@ class VerdictService:
                 self.approved.popitem(last=False)
         else:
             self.counters["plans_rejected"] += 1
+        if self.signer is not None:   # last: the signature covers every field above
+            self.signer.sign(v)
         self.verdicts.put(v)
         w = self.verifier.world   # left at the plan's end by the verification
         try:
