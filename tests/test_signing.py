@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
-from conftest import wait_until
+from conftest import ROOT, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services import security, signing
@@ -25,6 +29,7 @@ from services.actuator.approval import ApprovalMatcher
 from services.bus import Bus, free_port, make_config
 from test_plan_verifier import CFG, STARTUP_S, CanTargets, Inbox, demo_plan
 from twin.plan_check import plan_digest
+from twin.recording import McapFile, ReadStats, read_messages
 
 
 @pytest.fixture(scope="module")
@@ -159,13 +164,17 @@ def publisher(session: Bus, key: str):
     return pub
 
 
-def test_on_a_tls_bus_a_fresh_forged_approval_moves_nothing_and_is_audited(pki, start_service, zenoh_port):
+def test_on_a_tls_bus_a_fresh_forged_approval_moves_nothing_and_is_audited(pki, start_service, zenoh_port, tmp_path):
     """The viewer (authenticated, not the twin) approves the learner's real candidate with a fresh
     verdict while the drives are enabled and not stopped: the access control drops it, the audit names
-    it, and nothing moves. Then the twin's signed approval plays the same candidate."""
+    it, and nothing moves. Then the twin's signed approval plays the same candidate. The recording of
+    it all proves that (`tsc verify`), and a hand-edited copy of it does not."""
     site = pki / "site"
     audit = start_service("services.audit", "--tls", str(site))
     audit.wait_for_output("audit: watching", timeout=60)
+    mcap = tmp_path / "run.mcap"
+    recorder = start_service("services.recorder", "--out", str(mcap), "--tls", str(site))
+    recorder.wait_for_output("recording to", timeout=60)
     with Bus.open("learner", make_config(port=zenoh_port, tls_dir=site, identity="learner")) as learner:
         robot = Robot(learner, start_service, "--tls", str(site), "--approval-wait", "60")
         robot.act.wait_for_output("actuator: plan gate: only verdicts signed by sim under")
@@ -186,6 +195,58 @@ def test_on_a_tls_bus_a_fresh_forged_approval_moves_nothing_and_is_audited(pki, 
             publisher(sim, topics.PLAN_VERDICT).put(sim_signed(pki, verdict_for(plan)))
             robot.plays(plan)
         assert robot.statuses.items[-1][0].gate == "twin, signed"
+    assert recorder.stop() == 0, recorder.output()[-3000:]
+    check_recording(mcap, site, plan)
+
+
+def tsc_verify(path: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "TSC_TLS_DIR"}
+    return subprocess.run([sys.executable, "-m", "services.tsc", "verify", str(path), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, env=dict(env, PYTHONPATH=str(ROOT)))
+
+
+def rewrite(src: Path, dst: Path, edit) -> Path:
+    """A hand-edited copy of a recording: every message through edit(key, data) -> data, metadata kept."""
+    stats = ReadStats(str(src))
+    out = McapFile(dst)
+    for m in read_messages(src, stats):
+        out.write(m.key, topics.topic(m.key), edit(m.key, m.data), m.log_time, m.publish_time, m.sequence)
+    for name, values in stats.metadata.items():
+        out.metadata(name, values)
+    out.close()
+    return dst
+
+
+def check_recording(mcap: Path, site: Path, plan: tsc.Trajectory) -> None:
+    ok = tsc_verify(mcap, "--ca", str(site / "ca.pem"))
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert f"plan 'real' ({plan_digest(plan)[:12]}): ok" in ok.stdout and "approved by 'sim' (signature valid)" in ok.stdout
+    assert "every played plan was approved (1), and played as approved" in ok.stdout, ok.stdout
+    own = tsc_verify(mcap)   # no --ca: the CA the recorder wrote into the file, said as such
+    assert own.returncode == 0 and "the CA recorded in the file" in own.stdout, own.stdout + own.stderr
+
+    def longer_validity(key: str, data: bytes) -> bytes:
+        if key != topics.PLAN_VERDICT:
+            return data
+        v = tsc.PlanVerdict.FromString(data)
+        v.valid_for_s = 3600.0
+        return v.SerializeToString()
+    edited = tsc_verify(rewrite(mcap, mcap.with_name("edited.mcap"), longer_validity), "--ca", str(site / "ca.pem"))
+    assert edited.returncode == 1, edited.stdout + edited.stderr
+    assert f"1 of 1 played plans NOT proven approved: 'real' ({plan_digest(plan)[:12]})" in edited.stdout
+    assert "does not match the verdict (altered after it was signed)" in edited.stdout, edited.stdout
+
+    def nudge_one_setpoint(key: str, data: bytes, seen=[0]) -> bytes:
+        if key != topics.ACTUATOR_COMMAND:
+            return data
+        js = JointStates.FromString(data)
+        seen[0] += 1
+        if abs(js.joints[0].position) > 0.05 and seen[0] % 7 == 0:   # mid-plan, now and then
+            js.joints[0].position += 0.01
+        return js.SerializeToString()
+    nudged = tsc_verify(rewrite(mcap, mcap.with_name("nudged.mcap"), nudge_one_setpoint), "--ca", str(site / "ca.pem"))
+    assert nudged.returncode == 1 and "the set-points left the approved plan by up to 0.573 deg" in nudged.stdout, \
+        nudged.stdout + nudged.stderr
 
 
 def test_without_access_control_only_the_twins_signature_counts(pki, start_service, zenoh_port):

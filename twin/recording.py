@@ -49,6 +49,7 @@ def stamped_path(stem_prefix: str = "", suffix: str = ".mcap", under: Path | Non
 # ---- layout names --------------------------------------------------------------------------
 
 META_RECORDING = "tsc.recording"   # written first: what produced the file
+META_CA = "ca_pem"                 # in META_RECORDING: the deployment's CA certificate (with --tls)
 META_GAPS = "tsc.gaps"             # key -> missing sequence numbers (at close)
 META_COUNTS = "tsc.counts"         # messages_in_file, messages_total, rejected:<key>, unregistered:<key>
 ENCODING = "protobuf"

@@ -37,7 +37,7 @@ import zenoh
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, setup_logging, unpack_attachment
-from twin.recording import META_COUNTS, META_GAPS, META_RECORDING, McapFile, stamped_path
+from twin.recording import META_CA, META_COUNTS, META_GAPS, META_RECORDING, McapFile, stamped_path
 
 log = logging.getLogger("tsc.recorder")
 ROOT = Path(__file__).resolve().parents[2]
@@ -164,6 +164,10 @@ def main(args: argparse.Namespace) -> int:
     run_info = {"config": json.dumps(asdict(cfg)), "git_revision": git_revision(), "host": socket.gethostname(),
                 "started_unix_ns": str(time.time_ns()), "argv": " ".join(sys.argv)}
     run_info.update(args.meta)   # the launcher's facts about the run (e.g. plan_gate)
+    if args.tls and (Path(args.tls) / "ca.pem").is_file():
+        # The deployment's CA (public) travels with the recording: `tsc verify` checks the twin's
+        # signatures against it where no --ca is given (and says that it did).
+        run_info[META_CA] = (Path(args.tls) / "ca.pem").read_text()
     sink = McapSink(cfg, run_info)   # the file exists (header + run metadata) before the session does
     try:
         record(sink, cfg, zconf)

@@ -6,6 +6,7 @@
     tsc nodes [--timeout S]                  # liveliness tokens (tsc/@alive/*) and the peers behind them
     tsc pub KEY JSON [--rate HZ] [--count N] [--wait S]
     tsc info FILE.mcap                       # duration, channels, counts, rates, gaps, metadata, truncation
+    tsc verify FILE.mcap [--ca FILE]         # every played plan approved by the twin's signature, as played
     tsc skills [NAME] [--dir DIR] [--json]   # the skill library, read from its folder (no bus needed)
     tsc teach NAME --duration S              # a take at the shelf; the learner teaches a skill from it
     tsc perform NAME [NAME ...] [--wait S]   # the twin verifies the skill (several: one composed motion)
@@ -43,6 +44,7 @@ from google.protobuf.message import DecodeError
 
 from schemas import topics
 from services import security
+from services.tsc import verify
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, unpack_attachment
 from twin.skills import FILES, SKILL_DIR, SkillError, SkillLibrary
@@ -675,6 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("info", cmd_info, "what a recording holds (like ros2 bag info)")
     p.add_argument("file", metavar="FILE.mcap")
+
+    verify.add_parser(sub, [bus_flags])
 
     p = command("skills", cmd_skills, "the skill library, read from its folder: list, or show one (no bus needed)")
     p.add_argument("name", nargs="?", metavar="NAME", help="show this skill in full")
