@@ -6,10 +6,14 @@ fast a mirrored pose reaches them.
 1. Verification of `make up`'s plan (the demonstration stretched to 25 s, 201 points at 0.125 s)
    against its duration (target: under 0.5 s, at least 50x faster than real time), and against
    the bare servoed playback of the same plan in the same process (what the checks cost on top).
-2. Candidate on the bus -> its first set-point on CAN (the actuator's plan_to_first_setpoint_ms),
-   with the gate (sim + actuator) and without it (actuator --no-twin), the same 25 s plan, same
-   run. (Take end -> first set-point adds the training before it: `make up`'s summary.)
-3. Mirror latency: `services.launch mirror` (emulated shelf playing the demonstration, sim,
+2. Signed approvals (services/signing.py): the twin's signature on that plan's verdict and the
+   actuator's check of it, per plan, against the verification in the same process (the gate's
+   whole budget is 0.5 s).
+3. Candidate on the bus -> its first set-point on CAN (the actuator's plan_to_first_setpoint_ms),
+   with the gate (sim + actuator), with the gate and signed verdicts (sim --signing-dir, actuator
+   --approval-ca), and without it (actuator --no-twin), the same 25 s plan, same run. (Take end ->
+   first set-point adds the training before it: `make up`'s summary.)
+4. Mirror latency: `services.launch mirror` (emulated shelf playing the demonstration, sim,
    actuator, recorder) recorded, then bench.mirror_latency: shelf -> twin, -> drive command,
    -> drive actual by cross-correlation of the joint that moves most (target: command <= 15 ms).
 """
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -79,57 +84,97 @@ def verification(repeats: int) -> dict:
             "verify_over_bare": med / bare_med}
 
 
+def signing(repeats: int, verify_s: float) -> dict:
+    """Sign make up's verdict and check it, as the sim and the actuator do, per plan: the first check
+    by a fresh verifier (its certificate checked against the CA too) and the cached ones after."""
+    from services import security
+    from services.signing import VerdictSigner, VerdictVerifier
+
+    verdict = PlanVerifier(robot_config.load(), load_task("steer_left_30"), BHRConfig()).verify(up_plan()).verdict
+    with tempfile.TemporaryDirectory() as tmp:
+        security.make_certs(Path(tmp), ["sim"])
+        signer = VerdictSigner.from_dir(Path(tmp))
+        ca = Path(tmp) / "ca.pem"
+        sign_s, cold_s, warm_s = [], [], []
+        warm = VerdictVerifier.from_file(ca)
+        for _ in range(max(repeats, 20)):
+            t0 = time.perf_counter()
+            signer.sign(verdict)
+            t1 = time.perf_counter()
+            VerdictVerifier.from_file(ca).check(verdict)
+            t2 = time.perf_counter()
+            warm.check(verdict)
+            t3 = time.perf_counter()
+            sign_s.append(t1 - t0)
+            cold_s.append(t2 - t1)
+            warm_s.append(t3 - t2)
+    med = {k: float(np.median(v)) * 1000 for k, v in (("sign", sign_s), ("cold", cold_s), ("warm", warm_s))}
+    return {"verdict_bytes": verdict.ByteSize(), "sign_ms_median": med["sign"], "check_first_ms_median": med["cold"],
+            "check_ms_median": med["warm"], "share_of_verification": (med["sign"] + med["cold"]) / (verify_s * 1000),
+            "gate_total_ms": verify_s * 1000 + med["sign"] + med["cold"]}
+
+
 RESEND_S = 5.0     # a candidate not started by then is sent again (see first_setpoint)
 
 
 def first_setpoint(repeats: int) -> dict:
-    """plan_to_first_setpoint_ms with and without the twin, the same short plan, alternated."""
+    """plan_to_first_setpoint_ms with the twin, with the twin's verdicts signed, and without the twin."""
+    from services import security
+
     out = {}
     resends = 0
-    for label, with_twin in (("gate", True), ("no_twin", False)):
-        port = free_port()
-        procs = [spawn(["-m", "services.actuator", *([] if with_twin else ["--no-twin"])], port),
-                 spawn(["-m", "emulators.drives"], port)]   # the drives, a process of their own
-        if with_twin:
-            procs.append(spawn(["-m", "services.sim", "--no-mirror"], port))
-        try:
-            wait_line(procs[0], "actuator: drives operation enabled")
+    certs = Path(tempfile.mkdtemp(prefix="bench-gate-certs-"))
+    security.make_certs(certs, ["sim"])
+    try:
+        for label, with_twin, signed in (("gate", True, False), ("gate_signed", True, True), ("no_twin", False, False)):
+            port = free_port()
+            act_args = ["--no-twin"] if not with_twin else ["--approval-ca", str(certs / "ca.pem")] if signed else []
+            procs = [spawn(["-m", "services.actuator", *act_args], port),
+                     spawn(["-m", "emulators.drives"], port)]   # the drives, a process of their own
             if with_twin:
-                wait_line(procs[2], "sim: ready")
-            with Bus.open("bench-gate", make_config(port=port)) as bus:
-                statuses: list = []
-                bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))
-                pub = bus.publisher(topics.PLAN_CANDIDATE)
-                pub.wait_matched(20)
-                ms = []
-                for k in range(repeats):
-                    plan = up_plan()   # make up's 25 s plan; each pre-empts the last once it has started
-                    plan.name = f"bench{k}"
-                    # wait_matched says one subscriber met us; with the twin there are two (the sim
-                    # verifies, the actuator plays), and the other may not have yet. A candidate only
-                    # one of them got starts nothing, so it is sent again until the plan starts (the
-                    # actuator times its first set-point from the candidate it plays).
-                    pub.put(plan)
-                    deadline, resend_at = time.monotonic() + 30, time.monotonic() + RESEND_S
-                    while time.monotonic() < deadline:
-                        st = next((s for s in reversed(statuses) if s.plan == plan.name
-                                   and s.mode in ("ramp", "plan") and s.plan_to_first_setpoint_ms > 0), None)
-                        if st is not None:
-                            ms.append(st.plan_to_first_setpoint_ms)
-                            break
-                        if time.monotonic() > resend_at:
-                            pub.put(plan)
-                            resends += 1
-                            resend_at = time.monotonic() + RESEND_S
-                        time.sleep(0.01)
-                    else:
-                        raise RuntimeError(f"plan {plan.name} did not start ({label})")
-                    time.sleep(0.3)
-            out[f"{label}_first_setpoint_ms_median"] = float(np.median(ms))
-            out[f"{label}_first_setpoint_ms_max"] = float(np.max(ms))
-        finally:
-            stop(*procs, sig=signal.SIGINT)
+                procs.append(spawn(["-m", "services.sim", "--no-mirror", *(["--signing-dir", str(certs)] if signed else [])],
+                                   port))
+            try:
+                wait_line(procs[0], "actuator: drives operation enabled")
+                if with_twin:
+                    wait_line(procs[2], "sim: ready")
+                with Bus.open("bench-gate", make_config(port=port)) as bus:
+                    statuses: list = []
+                    bus.subscribe(topics.ACTUATOR_STATUS, lambda m, _: statuses.append(m))
+                    pub = bus.publisher(topics.PLAN_CANDIDATE)
+                    pub.wait_matched(20)
+                    ms = []
+                    for k in range(repeats):
+                        plan = up_plan()   # make up's 25 s plan; each pre-empts the last once it has started
+                        plan.name = f"bench{k}"
+                        # wait_matched says one subscriber met us; with the twin there are two (the sim
+                        # verifies, the actuator plays), and the other may not have yet. A candidate only
+                        # one of them got starts nothing, so it is sent again until the plan starts (the
+                        # actuator times its first set-point from the candidate it plays).
+                        pub.put(plan)
+                        deadline, resend_at = time.monotonic() + 30, time.monotonic() + RESEND_S
+                        while time.monotonic() < deadline:
+                            st = next((s for s in reversed(statuses) if s.plan == plan.name
+                                       and s.mode in ("ramp", "plan") and s.plan_to_first_setpoint_ms > 0), None)
+                            if st is not None:
+                                ms.append(st.plan_to_first_setpoint_ms)
+                                break
+                            if time.monotonic() > resend_at:
+                                pub.put(plan)
+                                resends += 1
+                                resend_at = time.monotonic() + RESEND_S
+                            time.sleep(0.01)
+                        else:
+                            raise RuntimeError(f"plan {plan.name} did not start ({label})")
+                        time.sleep(0.3)
+                out[f"{label}_first_setpoint_ms_median"] = float(np.median(ms))
+                out[f"{label}_first_setpoint_ms_max"] = float(np.max(ms))
+            finally:
+                stop(*procs, sig=signal.SIGINT)
+    finally:
+        shutil.rmtree(certs, ignore_errors=True)
     out["gate_adds_ms"] = out["gate_first_setpoint_ms_median"] - out["no_twin_first_setpoint_ms_median"]
+    out["signing_adds_ms"] = out["gate_signed_first_setpoint_ms_median"] - out["gate_first_setpoint_ms_median"]
     out["candidates_sent_again"] = resends
     return out
 
@@ -196,10 +241,16 @@ def main(quick: bool = False) -> dict:
     print(f"verification of a {v['plan_duration_s']:.0f} s plan: median {v['verify_s_median'] * 1000:.0f} ms "
           f"(max {v['verify_s_max'] * 1000:.0f} ms), {v['x_real_time']:.0f}x real time; "
           f"{v['verify_over_bare']:.2f}x the bare servoed playback ({v['bare_playback_s_median'] * 1000:.0f} ms)")
+    res["signing"] = g = signing(repeats, v["verify_s_median"])
+    print(f"signed approvals: sign {g['sign_ms_median']:.3f} ms, first check {g['check_first_ms_median']:.3f} ms, "
+          f"cached check {g['check_ms_median']:.3f} ms per plan ({g['verdict_bytes']} B verdict): "
+          f"{g['share_of_verification'] * 100:.2f} % of the verification; the gate in all {g['gate_total_ms']:.0f} ms")
     res["first_setpoint"] = first_setpoint(2 if quick == "smoke" else 5)
     f = res["first_setpoint"]
     print(f"candidate -> first CAN set-point: {f['gate_first_setpoint_ms_median']:.0f} ms with the gate, "
-          f"{f['no_twin_first_setpoint_ms_median']:.0f} ms without (the gate adds {f['gate_adds_ms']:.0f} ms)")
+          f"{f['gate_signed_first_setpoint_ms_median']:.0f} ms with it signed, "
+          f"{f['no_twin_first_setpoint_ms_median']:.0f} ms without (the gate adds {f['gate_adds_ms']:.0f} ms, "
+          f"signing {f['signing_adds_ms']:.0f} ms)")
     if quick != "smoke":
         res["mirror"] = m = mirror(8.0 if quick else 12.0)
         print(f"mirror ({m['joint']}): shelf -> twin {m.get('shelf_to_twin_ms', math.nan):.1f} ms, -> drive command "

@@ -7,12 +7,12 @@ command, one per cycle). For each plan the status says was played:
 1. approved: a verdict on its digest that approves it, signed by the twin's certificate from the
    deployment's CA (services/signing.py), issued before the plan started and still valid then;
 2. what was played: the recorded candidate with that digest (its digest recomputed from its content),
-   resampled to the drives' cycle as the actuator resamples it (twin.trajectory.resample), matches
-   the set-points sent, cycle by cycle, on the plan's joints (a ramp-in before it is the actuator's).
+   made into set-points as the actuator makes them (resampled to its cycle, through its SetpointGuard),
+   is what was sent, cycle by cycle, to the last bit (a ramp-in before it is the actuator's).
 
 It says, plan by plan, who approved what and what was played, and exits 1 if any played plan lacks a
 valid approval or left the approved path; 2 if the file or the CA cannot be read. The CA is --ca, else
-$TSC_TLS_DIR/ca.pem, else the one the recorder wrote into the file; only the first two prove
+--tls DIR's ca.pem (env TSC_TLS_DIR), else the one the recorder wrote into the file; only the first two prove
 anything against a forger who can rewrite the whole file, so the last is said as such.
 Mirror-mode motion follows the twin's live poses, not plans: it is reported, not judged.
 """
@@ -33,7 +33,10 @@ from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.signing import SignatureError, VerdictVerifier
 from twin.plan_check import PlanRejected, plan_digest, validate_plan
+from twin import robot_config
 from twin.recording import META_CA, META_RECORDING, ReadStats, read_messages
+from twin.robot_config import RobotConfig
+from twin.setpoint_guard import SetpointGuard
 from twin.trajectory import resample
 
 TOLERANCE_RAD = 1e-6            # set-points are the resampled plan's own doubles: any real edit is far above
@@ -141,56 +144,85 @@ def judge_approval(play: Play, verdicts: list[tsc.PlanVerdict], verifier: Verdic
 
 
 def judge_played(play: Play, rec: Recording, stamps: np.ndarray, seqs: np.ndarray, rows: np.ndarray,
-                 dt: float) -> tuple[bool, str, int]:
-    """Whether the set-points around this play follow the recorded candidate; also the start stamp.
-    The actuator publishes one command per cycle, so the bus's sequence number counts cycles: a
+                 cfg: RobotConfig) -> tuple[bool, str, int]:
+    """Whether the set-points sent for this play are the recorded candidate's, as the actuator makes
+    them; also the play's start stamp.
+
+    The actuator resamples the plan to its cycle (twin.trajectory.resample) and sends each row through
+    its SetpointGuard (twin/setpoint_guard.py), which keeps the drives' velocity and acceleration
+    limits (at a plan's start from rest it may lag the plan by a fraction of a degree). The same code
+    from the two set-points before the start gives the set-points the approved plan must have produced,
+    to the last bit. One command goes out per cycle, so the bus's sequence number counts cycles: a
     late cycle or a command the recorder lost shifts nothing."""
     traj = rec.candidates.get(play.digest)
     if traj is None:
         return False, "no recorded candidate has this digest: what was played cannot be compared", play.first_status_ns
-    if not len(rows):
-        return False, "no set-points recorded", play.first_status_ns
+    if len(rows) < 3 or rec.names != list(cfg.joint_names):
+        return False, (f"the recorded set-points are not for robot {cfg.name!r}'s joints (pass --robot)"
+                       if len(rows) >= 3 else "too few set-points recorded"), play.first_status_ns
     try:
         valid = validate_plan(traj, rec.names)
     except PlanRejected as e:
         return False, f"the candidate does not fit the drives: {e}", play.first_status_ns
-    want = resample(valid, np.zeros(len(rec.names)), dt)[:, valid.joint_index]
-    got = rows[:, valid.joint_index]
+    plan_rows = resample(valid, rows[0], cfg.cycle_s)[:, valid.joint_index]
+    first = plan_rows[0]
     # The plan's first row is looked for from a little before the play's first status to well after it
-    # (the ramp-in comes first); the latest such row that the rest follows, cycle by cycle, is the start.
+    # (a ramp-in comes first). Where the drives held that pose for a while, the start is the row that
+    # puts the plan's first move where the set-points first moved (the guard moves in the same cycle).
     window = np.nonzero((stamps >= play.first_status_ns - 5e9) & (stamps <= play.first_status_ns + 60e9))[0]
-    starts = [int(i) for i in window if np.max(np.abs(got[i] - want[0])) <= TOLERANCE_RAD]
-    best: tuple[int, float, int, int] | None = None   # (start index, worst deviation, compared, missing)
-    for i in reversed(starts):
-        end = int(np.searchsorted(seqs, seqs[i] + len(want)))
+    at_first = [int(i) for i in window if i >= 2 and np.max(np.abs(rows[i, valid.joint_index] - first)) <= TOLERANCE_RAD]
+    moving = np.nonzero(np.max(np.abs(plan_rows - first), axis=1) > TOLERANCE_RAD)[0]
+    m = int(moving[0]) if len(moving) else 0
+    starts: list[int] = []
+    for run in np.split(np.asarray(at_first), np.nonzero(np.diff(at_first) != 1)[0] + 1) if at_first else []:
+        a, b = int(run[0]), int(run[-1])
+        s = min(max(b + 1 - m, a), b)
+        starts += [i for i in (s - 1, s + 1, s) if a <= i <= b]   # tried from the last: s first
+    def played_from(i: int, n: int) -> tuple[float, float, int, int, int]:
+        """(worst deviation from the guarded plan, worst guard lag behind the plan itself, compared,
+        missing, guard-limited cycles) over the first n rows of a play starting at row i."""
+        desired = resample(valid, rows[i - 1], cfg.cycle_s)[:n]
+        guard = SetpointGuard(cfg, rows[i - 1])
+        guard.tracking(rows[i - 2], rows[i - 1])
+        sent = np.array([guard.step(d) for d in desired])
+        end = int(np.searchsorted(seqs, seqs[i] + len(desired)))
         k = seqs[i:end] - seqs[i]
-        dev = float(np.max(np.abs(got[i:end] - want[k])))
-        cand = (i, dev, end - i, len(want) - len(np.unique(k)))
-        if best is None or (cand[1], cand[3]) < (best[1], best[3]):
-            best = cand
-        if dev <= TOLERANCE_RAD:
+        dev = float(np.max(np.abs(rows[i:end] - sent[k])))
+        lag = float(np.max(np.abs(sent - desired)[:, valid.joint_index]))
+        return dev, lag, end - i, len(desired) - len(np.unique(k)), guard.limited
+
+    best: tuple[int, tuple] | None = None
+    for i in reversed(starts[-30:]):
+        if played_from(i, 50)[0] > TOLERANCE_RAD:   # a cheap look at the first 0.2 s
+            continue
+        tried = (i, played_from(i, 10**9))
+        if best is None or tried[1][0] < best[1][0]:
+            best = tried
+        if best[1][0] <= TOLERANCE_RAD:
             break
     if best is None:
-        return False, "the set-points never reached the approved plan's first point", play.first_status_ns
-    i, dev, compared, missing = best
+        return False, "the set-points never followed the approved plan from its first point", play.first_status_ns
+    i, (dev, lag, compared, missing, limited) = best
+    n = compared + missing
     gaps = f", {missing} not recorded" if missing else ""
     if dev > TOLERANCE_RAD:
         return False, (f"the set-points left the approved plan by up to {np.degrees(dev):.3f} deg "
-                       f"({compared} of {len(want)} compared{gaps})"), int(stamps[i])
-    return True, f"{compared} of {len(want)} set-points on the approved path{gaps}", int(stamps[i])
+                       f"({compared} of {n} compared{gaps})"), int(stamps[i])
+    guard = (f"; the guard kept the drives' limits in {limited} cycles, at most {np.degrees(lag):.3f} deg behind the "
+             "plan" if limited else "")
+    return True, f"{compared} of {n} set-points as the approved plan makes them{gaps}{guard}", int(stamps[i])
 
 
 def stamp(ns: int) -> str:
     return datetime.datetime.fromtimestamp(ns / 1e9, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
 
-def choose_ca(arg: str | None, rec: Recording) -> tuple[VerdictVerifier | None, str]:
+def choose_ca(arg: str | None, tls_dir: str | None, rec: Recording) -> tuple[VerdictVerifier | None, str]:
     """The CA to check against and where it came from (SignatureError: unreadable)."""
     if arg:
         return VerdictVerifier.from_file(Path(arg)), arg
-    env = os.environ.get("TSC_TLS_DIR")
-    if env and (Path(env) / "ca.pem").is_file():
-        return VerdictVerifier.from_file(Path(env) / "ca.pem"), f"{env}/ca.pem (TSC_TLS_DIR)"
+    if tls_dir and (Path(tls_dir) / "ca.pem").is_file():
+        return VerdictVerifier.from_file(Path(tls_dir) / "ca.pem"), f"{tls_dir}/ca.pem (--tls / TSC_TLS_DIR)"
     pem = rec.metadata.get(META_RECORDING, {}).get(META_CA)
     if pem:
         with tempfile.NamedTemporaryFile("w", suffix=".pem", delete=False) as f:
@@ -203,19 +235,19 @@ def choose_ca(arg: str | None, rec: Recording) -> tuple[VerdictVerifier | None, 
     return None, "none (pass --ca: without it no signature can be checked)"
 
 
-def verify(path: Path, ca: str | None = None) -> dict:
+def verify(path: Path, ca: str | None = None, robot: str | None = None, tls_dir: str | None = None) -> dict:
+    cfg = robot_config.load(robot) if robot else robot_config.load()
     rec, stats = read(path)
     if stats.bytes_read == 0 and stats.error:
         raise OSError(f"{path}: not a readable MCAP file ({stats.error})")
-    verifier, ca_from = choose_ca(ca, rec)
+    verifier, ca_from = choose_ca(ca, tls_dir, rec)
     stamps, rows = np.asarray(rec.stamps, dtype=np.int64), np.asarray(rec.rows, dtype=float)
     seqs = np.asarray(rec.seqs, dtype=np.int64)
     order = np.argsort(seqs, kind="stable")
     stamps, seqs, rows = stamps[order], seqs[order], rows[order] if len(rows) else rows
-    dt = next((st.sync_period_s for _, st in rec.statuses if st.sync_period_s > 0), 0.004)
     played = plays(rec.statuses)
     for p in played:
-        same, p.played, started = judge_played(p, rec, stamps, seqs, rows, dt)
+        same, p.played, started = judge_played(p, rec, stamps, seqs, rows, cfg)
         approved, p.verdict = judge_approval(p, rec.verdicts, verifier, started)
         p.ok = same and approved
     signed_ok = 0
@@ -240,7 +272,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         print(f"tsc verify: {path} is not a file", flush=True)
         return 2
     try:
-        report = verify(path, args.ca)
+        report = verify(path, args.ca, args.robot, args.tls)
     except (OSError, SignatureError) as e:
         print(f"tsc verify: {e}", flush=True)
         return 2
@@ -274,7 +306,8 @@ def add_parser(sub, parents) -> None:
     p = sub.add_parser("verify", parents=parents, help="prove from a recording that every played plan was approved",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--ca", metavar="FILE", help="the deployment's CA certificate (default $TSC_TLS_DIR/ca.pem, else the "
+    p.add_argument("--ca", metavar="FILE", help="the deployment's CA certificate (default --tls DIR's ca.pem, else the "
                                                 "one recorded in the file)")
+    p.add_argument("--robot", help="the robot config the actuator ran (its --robot; default the default config)")
     p.add_argument("--json", action="store_true", help="the report as one JSON object")
     p.set_defaults(func=cmd_verify)
