@@ -198,7 +198,7 @@ def test_the_reference_lives_in_docs():
     from the README."""
     readme = (ROOT / "README.md").read_text()
     for name in ("recorder", "replay", "shelf", "sim", "learner", "actuator", "operator", "audit", "tsc",
-                 "viewer", "foxglove", "launch"):
+                 "viewer", "foxglove", "launch", "router"):
         page = ROOT / "docs" / "services" / f"{name}.md"
         assert f"<!-- SECTION:{name} -->" in page.read_text(), f"{page} lost its SECTION:{name}"
         assert f"(docs/services/{name}.md" in readme, f"README.md does not link docs/services/{name}.md"

@@ -21,7 +21,7 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
-from conftest import ROOT, wait_until
+from conftest import ROOT, LaunchRun, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services import security, signing
@@ -289,6 +289,7 @@ def client_config(path: Path, router: str) -> Path:
     return path
 
 
+@pytest.mark.soak   # ~20 s, and routers are a deployment's choice: make soak (CI runs it after make test)
 def test_through_a_router_plans_still_need_the_twins_signature(pki, start_service, zenoh_port, tmp_path):
     """Trainer and robot each a zenoh client of one router (a real process): the router may put
     anything (it forwards), so the rules alone would pass its forgery. A forged approval injected at the
@@ -326,3 +327,45 @@ def test_through_a_router_plans_still_need_the_twins_signature(pki, start_servic
         v = verdicts.wait(lambda v: v.plan_sha256 == plan_digest(plan), "the twin's verdict", 60)
         assert v.approved and v.signature.signer == "sim", v.reasons
         robot.plays(plan)
+
+
+@pytest.mark.soak   # a whole `make up TLS=1` (1-3 min): make soak
+@pytest.mark.timeout(900)
+def test_a_make_up_tls_recording_proves_its_plan(tmp_path):
+    """`make up TLS=1`'s own recording: tsc verify says its plan was approved by the twin's signature and
+    played as approved; a copy whose verdict was edited (a better wheel angle) fails, naming the plan."""
+    certs, out = tmp_path / "certs", tmp_path / "up"
+    run = LaunchRun("up", ["--tls", str(certs), "--out-dir", str(out), "--no-viewer"], free_port(), env={"BUDGET": ""})
+    try:
+        rc = run.wait(720)
+    finally:
+        run.kill()
+    assert rc == 0 and "plan_gate                        twin, signed" in run.log, run.log[-4000:]
+    (mcap,) = out.glob("*.mcap")
+    ok = tsc_verify(mcap, "--ca", str(certs / "ca.pem"))
+    assert ok.returncode == 0 and "every played plan was approved (1), and played as approved" in ok.stdout, \
+        ok.stdout + ok.stderr
+    (name,) = {tsc.PlanVerdict.FromString(m.data).plan_name for m in read_messages(mcap) if m.key == topics.PLAN_VERDICT}
+
+    def better_wheel(key: str, data: bytes) -> bytes:
+        if key != topics.PLAN_VERDICT:
+            return data
+        v = tsc.PlanVerdict.FromString(data)
+        v.final_wheel_rad = v.wheel_target_rad
+        return v.SerializeToString()
+    edited = tsc_verify(rewrite(mcap, tmp_path / "edited.mcap", better_wheel), "--ca", str(certs / "ca.pem"))
+    assert edited.returncode == 1 and f"1 of 1 played plans NOT proven approved: {name!r}" in edited.stdout, \
+        edited.stdout + edited.stderr
+
+
+def test_the_router_says_what_it_is_and_why_it_cannot_route(tmp_path):
+    """--help names its job; an identity it has no certificate for: exit 2, the reason, no Traceback."""
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    out = subprocess.run([sys.executable, "-m", "services.router", "--help"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60, env=env)
+    assert out.returncode == 0 and "a zenoh router for one site" in out.stdout.lower(), out.stdout + out.stderr
+    security.make_certs(tmp_path / "lonely", ["sim"])
+    out = subprocess.run([sys.executable, "-m", "services.router", "--zenoh-port", str(free_port()), "--tls",
+                          str(tmp_path / "lonely")], cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stdout + out.stderr
+    assert f"router: cannot route: identity 'router': no certificate at {tmp_path / 'lonely'}/router.pem" in out.stderr
