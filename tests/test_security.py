@@ -5,13 +5,19 @@ what arrives, so a rule that let too much (or too little) through fails here.
 """
 from __future__ import annotations
 
+import datetime
+import json
 import os
+import re
 import stat
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from conftest import ROOT, wait_until
 from schemas import topics
@@ -31,6 +37,100 @@ def pki(tmp_path_factory):
 
 def open_as(pki_dir: Path, name: str, port: int) -> Bus:
     return Bus.open(name, make_config(port=port, tls_dir=pki_dir, identity=name))
+
+
+def raw_session(connect: list[str], tls: dict | None = None, listen: list[str] | None = None) -> zenoh.Session:
+    """A session of the test's own, as an intruder opens one (bench/intruder.py): none of services/bus.py's
+    config and none of the access control, only the endpoints and the TLS section given."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("listen/endpoints", json.dumps(listen or []))   # an intruder opens no door of its own
+    if tls is not None:
+        c.insert_json5("transport/link/tls", json.dumps(tls))
+    return zenoh.open(c)
+
+
+def peers_within(s: zenoh.Session, seconds: float) -> list:
+    """The peers `s` has met once it meets one, or when `seconds` have passed (an empty list). zenoh
+    retries a refused connect about once a second, so a few seconds are several tries at the door."""
+    deadline = time.monotonic() + seconds
+    while not (peers := list(s.info.peers_zid())) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return peers
+
+
+def tls_refusals(log: str) -> list[str]:
+    """zenoh's lines for the TLS handshakes a service refused (services/bus.py ZENOH_LOG turns them on)."""
+    return [line for line in log.splitlines() if " WARN " in line and "zenoh_link_tls::unicast: " in line]
+
+
+def expired_identity(site: Path, out: Path, *names: str) -> tuple[datetime.datetime, datetime.datetime]:
+    """`out` with the site's CA certificate and, per name, a key and a certificate the site's CA signed
+    as security.make_certs does, but valid only from 30 days ago to yesterday. Returns those two dates."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out.mkdir()
+    (out / "ca.pem").write_bytes((site / "ca.pem").read_bytes())
+    ca = x509.load_pem_x509_certificate((site / "ca.pem").read_bytes())
+    ca_key = serialization.load_pem_private_key((site / "ca.key").read_bytes(), None)
+    now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
+    before, after = now - datetime.timedelta(days=30), now - datetime.timedelta(days=1)
+    for name in names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder()
+                .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(before).not_valid_after(after)
+                .add_extension(x509.SubjectAlternativeName([x509.DNSName(name), x509.DNSName("localhost")]),
+                               critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        (out / f"{name}.key").write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                                            serialization.PrivateFormat.PKCS8,
+                                                            serialization.NoEncryption()))
+        (out / f"{name}.key").chmod(0o600)
+        (out / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return before, after
+
+
+def recorder_refused(pki: Path, tmp_path: Path, tls_dir: Path, *extra: str) -> str:
+    """The recorder as a real process with `--tls tls_dir`, which must end with exit 2 and no traceback
+    before it opens a session: a site session holding its meeting port meets no peer while it runs
+    (and meets a legitimate one afterwards, so the watch could see one), and it records nothing.
+    Returns its stderr."""
+    port, out = free_port(), tmp_path / "refused.mcap"
+    with open_as(pki / "site", "learner", port) as watcher:
+        seen: list = []
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.is_set():
+                seen.extend(watcher.session.info.peers_zid())
+                time.sleep(0.02)
+        t = threading.Thread(target=watch, daemon=True)
+        t.start()
+        try:
+            # A recorder that did join would record until stopped: the timeout is that failure.
+            r = subprocess.run([sys.executable, "-m", "services.recorder", "--out", str(out), "--zenoh-port", str(port),
+                                "--tls", str(tls_dir), *extra], cwd=ROOT, capture_output=True, text=True, timeout=30,
+                               env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+        finally:
+            done.set()
+            t.join()
+        assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+        assert "Traceback" not in r.stderr, r.stderr[-3000:]
+        assert seen == [], "the refused recorder met the bus"
+        with open_as(pki / "site", "viewer", port):
+            wait_until(lambda: list(watcher.session.info.peers_zid()), 10, "the watcher meeting a legitimate peer")
+    assert not out.exists()
+    return r.stderr
 
 
 def test_certs_are_signed_private_and_named(pki):
@@ -126,7 +226,10 @@ def test_lock_step_only_between_learner_and_sim(pki):
             for _ in range(3):
                 learner.call(topics.SIM_RESET, tsc.SimResetRequest(), timeout=5.0)
         with open_as(site, "recorder", port) as other:      # nor may anyone else step the twin
-            with pytest.raises(Exception):
+            # Bus.call's own "nobody answered": the rules keep the query from every queryable. Not
+            # zenoh's "Timeout" error reply, nor a handler's error: either means the query got through.
+            no_reply = f"{topics.SIM_RESET}: no reply within 1.0 s (is the sim service running?)"
+            with pytest.raises(TimeoutError, match=f"^{re.escape(no_reply)}$"):
                 other.call(topics.SIM_RESET, tsc.SimResetRequest(), timeout=1.0)
         assert calls == {"sim": 3, "impostor": 0}
 
@@ -295,3 +398,102 @@ def test_the_replay_plays_under_its_root_on_a_tls_bus_and_nowhere_else(pki, tmp_
     r = subprocess.run(replay, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert "replay: on a TLS bus the identity 'replay' may put only under replay/ (no --prefix)" in r.stderr
+
+
+# ---- the doors: what a person sees when a certificate, or none, is turned away -------------------
+
+def test_a_certificate_naming_another_identity_stops_the_service(pki, tmp_path):
+    """`sim.pem` that names 'viewer' (the viewer's certificate and key, renamed): the recorder started
+    as the sim exits 2 before it joins, saying whom the certificate names."""
+    site, misnamed = pki / "site", tmp_path / "misnamed"
+    misnamed.mkdir()
+    (misnamed / "ca.pem").write_bytes((site / "ca.pem").read_bytes())
+    for ext in ("pem", "key"):
+        (misnamed / f"sim.{ext}").write_bytes((site / f"viewer.{ext}").read_bytes())
+    (misnamed / "sim.key").chmod(0o600)
+    err = recorder_refused(pki, tmp_path, misnamed, "--identity", "sim")
+    assert f"recorder: cannot join the bus: identity 'sim': {misnamed}/sim.pem names 'viewer'" in err, err
+
+
+def test_an_expired_certificate_stops_the_service(pki, tmp_path):
+    """A certificate our CA signed that expired yesterday: the recorder exits 2 before it joins,
+    saying the dates it is valid for."""
+    expired = tmp_path / "expired"
+    before, after = expired_identity(pki / "site", expired, "recorder")
+    err = recorder_refused(pki, tmp_path, expired)
+    assert (f"recorder: cannot join the bus: identity 'recorder': {expired}/recorder.pem is valid only "
+            f"{before:%Y-%m-%d} to {after:%Y-%m-%d}") in err, err
+
+
+def test_an_expired_certificate_meets_no_peer_and_the_service_says_so(pki, tmp_path, start_service, zenoh_port):
+    """A session of its own (no check_identity to stop it) presenting an expired certificate our CA
+    signed: the TLS service refuses the handshake, says so in its output, and the session meets no
+    peer; a session with a valid certificate meets the same service."""
+    site, expired = pki / "site", tmp_path / "expired"
+    expired_identity(site, expired, "viewer")
+    rec = start_service("services.recorder", "--out", str(tmp_path / "r.mcap"), "--tls", str(site))
+    rec.wait_for_output("recorder: recording", timeout=60)
+    door = [f"tls/127.0.0.1:{zenoh_port}"]
+    with raw_session(door, security.tls_config(expired, "viewer")) as intruder:
+        assert peers_within(intruder, 3.0) == []
+        wait_until(lambda: any("certificate expired" in line for line in tls_refusals(rec.output())), 10,
+                   "the recorder's line for the expired certificate")
+    with raw_session(door, security.tls_config(site, "viewer")) as viewer:
+        assert peers_within(viewer, 20.0), "a valid certificate met no peer either"
+
+
+def test_a_session_without_a_certificate_meets_no_peer_and_the_service_says_so(pki, tmp_path, start_service,
+                                                                               zenoh_port):
+    """TLS that checks the server with our CA but shows no certificate of its own (bench/intruder.py
+    --nocert): the service refuses the handshake with zenoh's "peer sent no certificates" line in its
+    output, and the session meets no peer; a session with a valid certificate meets the same service."""
+    site = pki / "site"
+    rec = start_service("services.recorder", "--out", str(tmp_path / "r.mcap"), "--tls", str(site))
+    rec.wait_for_output("recorder: recording", timeout=60)
+    door = [f"tls/127.0.0.1:{zenoh_port}"]
+    nocert = {"root_ca_certificate": str((site / "ca.pem").resolve()), "verify_name_on_connect": False}
+    with raw_session(door, nocert) as intruder:
+        assert peers_within(intruder, 3.0) == []
+        wait_until(lambda: any("zenoh_link_tls::unicast: peer sent no certificates" in line
+                               for line in tls_refusals(rec.output())), 10, "the recorder's refused handshake")
+    with raw_session(door, security.tls_config(site, "viewer")) as viewer:
+        assert peers_within(viewer, 20.0), "a valid certificate met no peer either"
+
+
+def test_a_plain_tcp_peer_on_a_tls_bus_meets_no_peer_and_its_puts_go_nowhere(pki):
+    """Plain TCP to a TLS service's meeting port: no peer, and its e-stops (which anyone with a
+    certificate may put) never arrive; a viewer's e-stop after them does."""
+    port, site = free_port(), pki / "site"
+    with open_as(site, "actuator", port) as actuator:
+        stops: list[str] = []
+        actuator.subscribe(topics.ESTOP, lambda m, meta: stops.append(m.reason))
+        with raw_session([f"tcp/127.0.0.1:{port}"]) as intruder:
+            assert peers_within(intruder, 3.0) == []
+            for _ in range(5):
+                intruder.put(topics.ESTOP, tsc.EStop(engage=True, reason="plain tcp").SerializeToString())
+        with open_as(site, "viewer", port) as viewer:
+            pub = viewer.publisher(topics.ESTOP)
+            assert pub.wait_matched(10)
+            pub.put(tsc.EStop(engage=True, reason="viewer"))
+            wait_until(lambda: stops, 10, "the viewer's e-stop")
+        assert stops == ["viewer"]
+
+
+def test_a_gossiped_plain_tcp_address_does_not_lure_a_tls_session_into_a_plain_link(pki):
+    """A peer with a valid certificate that also listens on plain TCP (a misconfigured host, say) gossips
+    the address of a plain-TCP peer it met: a TLS session (transport/link/protocols: tls only) never
+    links to that peer, though both meet the go-between."""
+    port, side, site = free_port(), free_port(), pki / "site"
+    with open_as(site, "actuator", port) as actuator, \
+            raw_session([f"tls/127.0.0.1:{port}"], security.tls_config(site, "viewer"),
+                        listen=[f"tcp/127.0.0.1:{side}"]) as between:
+        wait_until(lambda: between.info.zid() in list(actuator.session.info.peers_zid()), 20,
+                   "the actuator meeting the go-between")
+        # the plain peer listens too: its address is what the go-between gossips
+        with raw_session([f"tcp/127.0.0.1:{side}"], listen=["tcp/127.0.0.1:0"]) as plain:
+            wait_until(lambda: between.info.zid() in list(plain.info.peers_zid()), 20, "the plain peer meeting "
+                       "the go-between")
+            deadline = time.monotonic() + 3.0     # a lured link came within 0.1 s here
+            while time.monotonic() < deadline:
+                assert plain.info.zid() not in list(actuator.session.info.peers_zid()), "lured into plain TCP"
+                time.sleep(0.05)
