@@ -35,6 +35,8 @@ from services import security
 ALGORITHM = "ecdsa-p256-sha256"
 DOMAIN = b"tsc-twin/plan-verdict/v1\x00"   # so a signature made for anything else is never a verdict's
 SIGNERS = (topics.topic(topics.PLAN_VERDICT).producer,)   # who may sign a verdict: the registry's "sim"
+CLOCK_SKEW_S = 5.0    # a verdict issued this far ahead of a checker's clock is still believed (hosts' clocks differ)
+MAX_AGE_S = 60.0      # an approval holds at most this long (the actuator's --approval-max-age default)
 
 
 class SignatureError(ValueError):

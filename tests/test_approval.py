@@ -97,7 +97,16 @@ def test_an_approval_from_the_future_plays_within_the_clock_skew_and_not_beyond(
     clock is believed; one from further ahead is refused (no clock of ours issued it)."""
     within, beyond = int(CLOCK_SKEW_S * 0.9 * S), (int(CLOCK_SKEW_S) + 1) * S   # 4.5 s and 6 s ahead
     assert meet(matcher(Clock()), plan(), verdict(plan(), issued_ns=T0 + within)) == ""
-    assert meet(matcher(Clock()), plan(), verdict(plan(), issued_ns=T0 + beyond)) == stale(-beyond // S, 30)
+    assert meet(matcher(Clock()), plan(), verdict(plan(), issued_ns=T0 + beyond)) == (
+        f"plan wave: the twin's approval was issued {beyond // S} s ahead of this actuator's clock (at most "
+        f"{CLOCK_SKEW_S:g} s believed); check the hosts' clocks")
+
+
+def test_an_approval_with_a_nan_validity_is_refused():
+    """NaN compares false with everything: a validity of NaN must not switch the age check off."""
+    old = verdict(plan(), issued_ns=T0 - 3600 * S)
+    old.valid_for_s = float("nan")
+    assert meet(matcher(Clock()), plan(), old) == "plan wave: the twin's approval has no valid validity (nan s)"
 
 
 def test_a_candidate_without_a_verdict_is_refused_after_wait_s_and_not_before():

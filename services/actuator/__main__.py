@@ -52,7 +52,7 @@ from services.actuator.approval import ApprovalMatcher
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
-from services.signing import SignatureError, VerdictVerifier
+from services.signing import MAX_AGE_S, SignatureError, VerdictVerifier
 from services.bus import FOXGLOVE_LEVEL, Bus, add_bus_args, config_from_args, setup_logging
 from twin import robot_config
 
@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "the run summary and the recording); for bench work on drives only")
     ap.add_argument("--approval-wait", type=float, default=10.0, metavar="S",
                     help="seconds a candidate waits for the twin's verdict before it is refused (default %(default)s)")
-    ap.add_argument("--approval-max-age", type=float, default=60.0, metavar="S",
+    ap.add_argument("--approval-max-age", type=float, default=MAX_AGE_S, metavar="S",
                     help="an approval older than this is refused whatever its own validity (default %(default)s)")
     ap.add_argument("--approval-ca", metavar="FILE", type=Path, default=os.environ.get("TSC_APPROVAL_CA") or None,
                     help="only verdicts signed by a twin certificate of this CA count (env TSC_APPROVAL_CA; "

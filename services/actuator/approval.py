@@ -24,17 +24,17 @@ bridges and buses without access control.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
 from schemas.gen import tsc_pb2 as tsc
-from services.signing import SignatureError, VerdictVerifier
+from services.signing import CLOCK_SKEW_S, MAX_AGE_S, SignatureError, VerdictVerifier
 from twin.plan_check import plan_digest
 
 KEEP = 64             # verdicts and candidates remembered (oldest forgotten first)
-CLOCK_SKEW_S = 5.0    # a verdict issued this far in the future is still believed (hosts' clocks differ)
 
 
 @dataclass
@@ -50,7 +50,7 @@ class Decision:
 class ApprovalMatcher:
     """Candidates and verdicts kept by digest until they meet: each meeting (or a wait that ran out) is a Decision."""
 
-    def __init__(self, robot: str, required: bool = True, wait_s: float = 10.0, max_age_s: float = 60.0,
+    def __init__(self, robot: str, required: bool = True, wait_s: float = 10.0, max_age_s: float = MAX_AGE_S,
                  clock=time.time_ns, verifier: VerdictVerifier | None = None):
         """robot: the name of the robot config these drives run (RobotConfig.name), which a verdict must name.
         verifier: the deployment's CA; with it, only verdicts the twin signed count."""
@@ -124,8 +124,15 @@ class ApprovalMatcher:
             why = "; ".join(v.reasons) or "no reason given"
             return Decision(traj, digest, arrival_ns, f"plan {traj.name}: rejected by the twin: {why}")
         age = (self.clock() - v.issued_unix_ns) / 1e9
+        if not math.isfinite(v.valid_for_s) or v.valid_for_s < 0:   # NaN would pass every comparison below
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval has no valid "
+                                                      f"validity ({v.valid_for_s!r} s)")
         limit = min(v.valid_for_s or self.max_age_s, self.max_age_s)
-        if age > limit or age < -CLOCK_SKEW_S:
+        if age < -CLOCK_SKEW_S:
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval was issued {-age:.0f} s "
+                                                      f"ahead of this actuator's clock (at most {CLOCK_SKEW_S:g} s "
+                                                      "believed); check the hosts' clocks")
+        if age > limit:
             return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval is {age:.0f} s old, "
                                                       f"valid for {limit:g} s; send the plan again to have it verified")
         return Decision(traj, digest, arrival_ns)

@@ -31,7 +31,7 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services.signing import SignatureError, VerdictVerifier
+from services.signing import CLOCK_SKEW_S, MAX_AGE_S, SignatureError, VerdictVerifier
 from twin.plan_check import PlanRejected, plan_digest, validate_plan
 from twin import robot_config
 from twin.recording import META_CA, META_RECORDING, ReadStats, read_messages
@@ -40,7 +40,6 @@ from twin.setpoint_guard import SetpointGuard
 from twin.trajectory import resample
 
 TOLERANCE_RAD = 1e-6            # set-points are the resampled plan's own doubles: any real edit is far above
-CLOCK_SKEW_S = 5.0              # as the actuator's gate (services/actuator/approval.py)
 
 
 @dataclass
@@ -134,8 +133,9 @@ def judge_approval(play: Play, verdicts: list[tsc.PlanVerdict], verifier: Verdic
             why.append(str(e))
             continue
         age = (started_ns - v.issued_unix_ns) / 1e9
-        if age < -CLOCK_SKEW_S or age > v.valid_for_s:
-            why.append(f"approved by {signer!r}, but played {age:.1f} s after it was issued (valid {v.valid_for_s:g} s)")
+        limit = v.valid_for_s or MAX_AGE_S
+        if not (-CLOCK_SKEW_S <= age <= limit):   # (a NaN validity fails this too)
+            why.append(f"approved by {signer!r}, but played {age:.1f} s after it was issued (valid {limit:g} s)")
             continue
         play.approved_by = signer
         return True, (f"approved by {signer!r} (signature valid) for robot {v.robot!r}, issued "
