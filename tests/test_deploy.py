@@ -29,6 +29,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services import security
 from services.bus import free_port
 from services.launch import deploy
+from twin import robot_config
 from twin.recording import read_messages, scan
 
 WHY_NOT = Lab.unavailable()
@@ -96,6 +97,13 @@ def rpdo_targets(mcap: Path) -> list[tuple[float, int, int]]:
     return out
 
 
+def rpdo_controlwords(mcap: Path) -> list[tuple[float, int]]:
+    """(wall s, controlword) of every RPDO1 the actuator sent: CiA 402 quick stop is bits 1-2 = 0b01."""
+    return [(f.timestamp_s, struct.unpack_from("<H", f.data)[0]) for m in read_messages(mcap)
+            if m.key == topics.CAN_FRAMES for f in tsc.CanFrames.FromString(m.data).frames
+            if not f.is_rx and 0x201 <= f.arbitration_id <= 0x27F and len(f.data) >= 6]
+
+
 # The whole three-host flow takes ~95 s, a tenth of `make test`: it runs in `make soak` (CI runs both),
 # beside the link faults that reuse its lab.
 @pytest.fixture(scope="module")
@@ -122,9 +130,11 @@ def lab_run(tmp_path_factory):
                                          "--valid", f"{site}:viewer", "--engage"],
                             timeout=120, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
             assert drill.returncode == 0, drill.stdout + drill.stderr
+            (tmp / "drill.json").write_text(drill.stdout)   # beside the hosts' logs, for whoever reads a failure
             facts["drill"] = json.loads(drill.stdout.strip().splitlines()[-1])
             facts["drill_end"] = time.time()
-            # The intruder's stop held; an operator (robot's console, operator identity) releases it.
+            # The intruder forged first and pressed stop after, and its stop held; an operator (robot's
+            # console, operator identity) releases it.
             release = lab.run("robot", [sys.executable, "-m", "services.operator", "release", "--reason",
                                         "cell checked"], timeout=60, cwd=ROOT,
                               env=dict(os.environ, PYTHONPATH=str(ROOT), **deploy.load(spec).env("robot")))
@@ -159,21 +169,37 @@ def test_the_whole_flow_runs_across_the_hosts(lab_run):
 
 @pytest.mark.soak
 def test_the_intruder_moves_nothing_and_is_seen(lab_run):
+    """The drill (bench/intruder.py) forges a fresh approving verdict for the robot config the actuator
+    drives, at drives that are running (the viewer presses stop only after its attempts): nothing moves
+    until the operator's release, and then the learner's approved plan does move them."""
     by = {c["client"]: c for c in lab_run["drill"]}
     nocert, foreign, valid = by["no certificate"], by["another CA's 'learner'"], by["our CA's 'viewer'"]
     # Without a certificate our CA signed there is no session at all: no peer, no reply.
     assert nocert["peers"] == 0 and foreign["peers"] == 0
     assert nocert["replies"] == foreign["replies"] == {topics.SIM_RESET: 0, topics.SIM_STEP: 0}
-    # Ours, for the viewer: it joins, may stop the drives, and nothing else it tried took effect.
-    assert valid["peers"] > 0 and valid["stopped_the_drives"] is True
+    # Ours, for the viewer: it joins and reaches the actuator before it forges anything ...
+    assert valid["peers"] > 0 and valid["met_actuator"] is True, valid
+    # ... with a verdict that only the access control refuses: issued as it was sent, not expired,
+    # naming the robot config of these drives (the gate's other checks would pass it) ...
+    forged = valid["verdict"]
+    assert abs(forged["issued_unix_ns"] / 1e9 - valid["puts_at"]) < 5 and forged["valid_for_s"] >= 30, forged
+    assert forged["robot"] == robot_config.load().name, forged
+    # ... at drives that were running, not stopped: a stop was no part of why nothing played ...
+    assert valid["at_attempts"] and valid["at_attempts"]["estop"] is False, valid["at_attempts"]
+    watched = valid["after_watch"]
+    assert watched["estop"] is False and watched["plans_done"] == 0 and watched["plan"] != "intruder", watched
+    assert watched["mode"] not in ("ramp", "plan"), watched
     assert valid["replies"] == {topics.SIM_RESET: 0, topics.SIM_STEP: 0}
+    # ... and only then it stops the drives (everyone's right), which the operator's release undoes.
+    assert valid["stopped_the_drives"] is True and valid["stop_pressed_at"] > valid["puts_at"], valid
     assert valid["estop_after"] is True and valid["plans_done_after"] == 0, valid
     assert lab_run["release"].returncode == 0, lab_run["release"].stdout + lab_run["release"].stderr
     assert "the actuator confirms: e-stop released" in lab_run["release"].stdout
 
     mcap = next((lab_run["tmp"] / "robot").glob("*.mcap"))
     # Nothing moved from the intruder's first attempt until the operator's release (read from the CAN
-    # frames), and afterwards the approved plan did move the drives: the check can fail.
+    # frames: through the attempts with the drives enabled, and through the stop after them), and
+    # afterwards the approved plan did move the drives: the check can fail.
     targets = rpdo_targets(mcap)
     attack_from = min(c["puts_at"] for c in lab_run["drill"] if "puts_at" in c)
     held = {}
@@ -183,6 +209,11 @@ def test_the_intruder_moves_nothing_and_is_seen(lab_run):
     assert held and all(len(v) == 1 for v in held.values()), {n: sorted(v)[:5] for n, v in held.items()}
     moved = {node for t, node, target in targets if t > lab_run["released_at"] and target not in held[node]}
     assert moved, "the approved plan never moved a drive"
+    # On the wire, too, the drives were enabled when the forgeries came and stopped only after the
+    # viewer's (a stopped drive gets the quick stop in every cycle's RPDO until it is released).
+    quick_stops = [t for t, cw in rpdo_controlwords(mcap)
+                   if cw & 0x06 == 0x02 and attack_from <= t <= lab_run["released_at"]]
+    assert quick_stops and min(quick_stops) > valid["puts_at"], (quick_stops[:3], attack_from, valid["puts_at"])
     statuses = [tsc.ActuatorStatus.FromString(m.data) for m in read_messages(mcap) if m.key == topics.ACTUATOR_STATUS]
     assert statuses[-1].plans_done == 1 and statuses[-1].plans_rejected == 0, statuses[-1]
 
