@@ -8,7 +8,8 @@ fast a mirrored pose reaches them.
    the bare servoed playback of the same plan in the same process (what the checks cost on top).
 2. Signed approvals (services/signing.py): the twin's signature on that plan's verdict and the
    actuator's check of it, per plan, against the verification in the same process (the gate's
-   whole budget is 0.5 s).
+   whole budget is 0.5 s). And the audit's CPU while it watches the 200 Hz mirror stream for
+   forgeries, against its idle CPU.
 3. Candidate on the bus -> its first set-point on CAN (the actuator's plan_to_first_setpoint_ms),
    with the gate (sim + actuator), with the gate and signed verdicts (sim --signing-dir, actuator
    --approval-ca), and without it (actuator --no-twin), the same 25 s plan, same run. (Take end ->
@@ -112,6 +113,47 @@ def signing(repeats: int, verify_s: float) -> dict:
     return {"verdict_bytes": verdict.ByteSize(), "sign_ms_median": med["sign"], "check_first_ms_median": med["cold"],
             "check_ms_median": med["warm"], "share_of_verification": (med["sign"] + med["cold"]) / (verify_s * 1000),
             "gate_total_ms": verify_s * 1000 + med["sign"] + med["cold"]}
+
+
+def audit_watch(seconds: float) -> dict:
+    """The audit's CPU (a real process, TLS and the rules) idle, and while the sim's 200 Hz mirror stream
+    (tsc/twin/joints, which it watches for forgeries) passes, alternated twice in one run."""
+    import psutil
+    from foxglove_schemas_protobuf.JointState_pb2 import JointState
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+
+    from services import security
+
+    with tempfile.TemporaryDirectory() as tmp:
+        certs, port = Path(tmp), free_port()
+        security.make_certs(certs, ["audit", "sim", "actuator"])
+        audit = spawn(["-m", "services.audit", "--tls", str(certs)], port)
+        shares: dict[str, list[float]] = {"idle": [], "mirror_200hz": []}
+        try:
+            wait_line(audit, "audit: watching")
+            proc = psutil.Process(audit.pid)
+
+            def joined(name: str) -> Bus:
+                return Bus.open(name, make_config(port=port, tls_dir=certs, identity=name))
+            with joined("actuator") as act, joined("sim") as sim:
+                act.subscribe(topics.TWIN_JOINTS, lambda m, meta: None)
+                pub = sim.publisher(topics.TWIN_JOINTS)
+                pub.wait_matched(20)
+                pose = JointStates(joints=[JointState(name=n, position=0.1) for n in BHR_JOINTS])
+                for label in ("idle", "mirror_200hz") * 2:
+                    c0, t0 = proc.cpu_times(), time.monotonic()
+                    while time.monotonic() - t0 < seconds:
+                        if label == "idle":
+                            time.sleep(0.05)
+                        else:
+                            pub.put(pose)
+                            time.sleep(0.005)
+                    c1 = proc.cpu_times()
+                    shares[label].append((c1.user + c1.system - c0.user - c0.system) / (time.monotonic() - t0))
+        finally:
+            stop(audit, sig=signal.SIGINT)
+    return {"idle_core_share": float(np.median(shares["idle"])),
+            "mirror_200hz_core_share": float(np.median(shares["mirror_200hz"]))}
 
 
 RESEND_S = 5.0     # a candidate not started by then is sent again (see first_setpoint)
@@ -245,6 +287,9 @@ def main(quick: bool = False) -> dict:
     print(f"signed approvals: sign {g['sign_ms_median']:.3f} ms, first check {g['check_first_ms_median']:.3f} ms, "
           f"cached check {g['check_ms_median']:.3f} ms per plan ({g['verdict_bytes']} B verdict): "
           f"{g['share_of_verification'] * 100:.2f} % of the verification; the gate in all {g['gate_total_ms']:.0f} ms")
+    res["audit"] = au = audit_watch(2.0 if quick == "smoke" else 5.0 if quick else 10.0)
+    print(f"audit CPU: {au['mirror_200hz_core_share'] * 100:.1f} % of a core while the 200 Hz mirror stream passes, "
+          f"{au['idle_core_share'] * 100:.1f} % idle")
     res["first_setpoint"] = first_setpoint(2 if quick == "smoke" else 5)
     f = res["first_setpoint"]
     print(f"candidate -> first CAN set-point: {f['gate_first_setpoint_ms_median']:.0f} ms with the gate, "

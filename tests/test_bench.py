@@ -30,7 +30,7 @@ FIGURES = {
     "foxglove": {"rates", "max_forwarded_msgs_per_s_under_one_core", "cpu_ratio_vs_bare_subscriber"},
     "skills": {"perform_to_first_setpoint_ms_median", "direct_to_first_setpoint_ms_median", "verify_ms_median",
                "perform_over_direct"},
-    "gate": {"verify", "signing", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
+    "gate": {"verify", "signing", "audit", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
     "cluster": {"best_s", "groups", "ray_overhead_s", "speedup_2_nodes_over_1", "speedup_2_nodes_over_local"},
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",
             "rtt_ratio_typed_over_raw", "throughput_ratio_typed_over_raw"},

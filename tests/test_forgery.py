@@ -196,9 +196,6 @@ def test_a_forged_mirror_stream_moves_nothing(site, start_service, start_drives,
     assert act.stop() == 0
 
 
-# strict: the day the audit names these refusals this test passes, fails as XPASS, and its marker goes.
-@pytest.mark.xfail(strict=True, reason="services/audit watches only keys of at most AUDITED_MAX_HZ (2 Hz): "
-                                       "tsc/twin/joints (200 Hz) never reaches it, so its refusals go unseen")
 def test_the_audit_names_a_forged_mirror_stream(site, start_service, zenoh_port):
     """Where a person looks, the audit's status, names the viewer's refused puts on tsc/twin/joints
     (its refusals on the slow keys it does name: test_security.py, test_deploy.py's intruder)."""

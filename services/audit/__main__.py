@@ -4,7 +4,7 @@
 
 Zenoh checks every message against the rules (services/security.py) where it arrives, and says so
 only in its own trace log. This service subscribes to the protected, low-rate keys (plans,
-verdicts, e-stop and its release, statuses, logs) and declares the lock-step and take queryables,
+verdicts, e-stop and its release, statuses, logs; and the mirror stream a drive follows) and declares the lock-step and take queryables,
 so whatever anyone sends there also reaches it, and its zenoh refuses what the rules refuse. It
 reads its own zenoh log (stdout, at trace level for the access-control module only), counts each
 refusal by identity, action, key and interface, and publishes them on tsc/audit/status once a
@@ -38,6 +38,9 @@ _REFUSED = re.compile(r"Using cached result: ([0-9a-f]{16,32}) is unauthorized t
 _HANDSHAKE = re.compile(r"zenoh_link_tls::unicast: (.+?)(?:\. Hint:.*)?$")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 AUDITED_MAX_HZ = 2.0   # keys at most this fast are watched: the trace costs a line per message
+# ... and whatever its rate, the key a drive follows: a forged mirror stream must be seen where a person
+# looks. At mirror mode's 200 Hz the trace costs the audit 4-6 % of a core (0.5 % idle; BENCHMARKS.md).
+DRIVE_KEYS = (topics.TWIN_JOINTS,)
 
 
 @dataclass
@@ -104,7 +107,7 @@ def capture_stdout(on_line) -> None:
 
 
 def watched_keys() -> list[str]:
-    return [t.key for t in topics.TOPICS if t.rate_hz is None or t.rate_hz <= AUDITED_MAX_HZ]
+    return [t.key for t in topics.TOPICS if t.rate_hz is None or t.rate_hz <= AUDITED_MAX_HZ or t.key in DRIVE_KEYS]
 
 
 def main(args: argparse.Namespace) -> int:
