@@ -27,6 +27,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services import security, signing
 from services.actuator.approval import ApprovalMatcher
 from services.bus import Bus, free_port, make_config
+from test_security import open_as
 from test_plan_verifier import CFG, STARTUP_S, CanTargets, Inbox, demo_plan
 from twin.plan_check import plan_digest
 from twin.recording import McapFile, ReadStats, read_messages
@@ -175,14 +176,14 @@ def test_on_a_tls_bus_a_fresh_forged_approval_moves_nothing_and_is_audited(pki, 
     mcap = tmp_path / "run.mcap"
     recorder = start_service("services.recorder", "--out", str(mcap), "--tls", str(site))
     recorder.wait_for_output("recording to", timeout=60)
-    with Bus.open("learner", make_config(port=zenoh_port, tls_dir=site, identity="learner")) as learner:
+    with open_as(site, "learner", zenoh_port) as learner:
         robot = Robot(learner, start_service, "--tls", str(site), "--approval-wait", "60")
         robot.act.wait_for_output("actuator: plan gate: only verdicts signed by sim under")
         start = robot.can.targets()
         plan = demo_plan("real")
         publisher(learner, topics.PLAN_CANDIDATE).put(plan)
         robot.statuses.wait(lambda s: s.plans_waiting == 1, "the candidate waiting for the twin")
-        with Bus.open("viewer", make_config(port=zenoh_port, tls_dir=site, identity="viewer")) as viewer:
+        with open_as(site, "viewer", zenoh_port) as viewer:
             forged = publisher(viewer, topics.PLAN_VERDICT)
             forged.put(verdict_for(plan))                                        # fresh, unsigned
             forged.put(signing.VerdictSigner.from_dir(site, "viewer").sign(verdict_for(plan)))   # signed, not the twin
@@ -191,7 +192,7 @@ def test_on_a_tls_bus_a_fresh_forged_approval_moves_nothing_and_is_audited(pki, 
         st = robot.statuses.items[-1][0]
         assert st.mode == "idle" and not st.estop and st.plans_done == 0 and st.plans_waiting == 1, st
 
-        with Bus.open("sim", make_config(port=zenoh_port, tls_dir=site, identity="sim")) as sim:
+        with open_as(site, "sim", zenoh_port) as sim:
             publisher(sim, topics.PLAN_VERDICT).put(sim_signed(pki, verdict_for(plan)))
             robot.plays(plan)
         assert robot.statuses.items[-1][0].gate == "twin, signed"
