@@ -45,6 +45,7 @@ from google.protobuf.message import DecodeError
 from schemas import topics
 from services import security
 from services.tsc import verify
+from services.tsc import doctor
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, unpack_attachment
 from twin.skills import FILES, SKILL_DIR, SkillError, SkillLibrary
@@ -679,6 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", metavar="FILE.mcap")
 
     verify.add_parser(sub, [bus_flags])
+    doctor.add_parser(sub, [bus_flags])
 
     p = command("skills", cmd_skills, "the skill library, read from its folder: list, or show one (no bus needed)")
     p.add_argument("name", nargs="?", metavar="NAME", help="show this skill in full")
