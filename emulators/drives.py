@@ -21,10 +21,13 @@ SDO, operational) and the CiA 402 state machine, as a drive would.
     python -m emulators.drives                           # the drives of this run's emulated bus
     python -m emulators.drives --can socketcan:vcan0     # on a virtual SocketCAN interface
     python -m emulators.drives --rt-priority 60 --cpu 1  # as a real-time process, pinned
+    python -m emulators.drives --nodes 1,2,3,4,5         # drive 6 never boots (the actuator names it)
+    python -m emulators.drives --device-type 0x191       # not CiA 402 drives (the actuator refuses them)
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import signal
@@ -293,15 +296,27 @@ def main(args: argparse.Namespace) -> int:
     for refused in realtime.apply(args.rt_priority, args.cpu, whole_process=True):
         print(f"emulators.drives: {refused}; going on without it", flush=True)
     cfg = robot_config.load(args.robot)
+    if args.nodes:
+        unknown = sorted(set(args.nodes) - {j.node_id for j in cfg.joints})
+        if unknown:
+            print(f"emulators.drives: --nodes {', '.join(map(str, unknown))}: not a node id of {args.robot}",
+                  file=sys.stderr, flush=True)
+            return 2
+        cfg = dataclasses.replace(cfg, joints=tuple(j for j in cfg.joints if j.node_id in args.nodes))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         can_bus = canbus.open_bus(spec, **({"bitrate": args.bitrate} if args.bitrate else {}))
-    except (can.CanError, OSError, ValueError) as e:
-        print(f"emulators.drives: cannot open CAN bus {spec}: {e}", file=sys.stderr, flush=True)
+    except canbus.BusOpenError as e:   # one line: the cause and its fix
+        print(f"emulators.drives: {e}", file=sys.stderr, flush=True)
         return 2
     emu = DriveEmulator(cfg, can_bus)
+    for d in emu.drives.values():   # another device at these node ids, for the actuator's bring-up checks
+        if args.device_type is not None:
+            d._store(0x1000, 0, "<I", args.device_type)
+        if args.product_code is not None:
+            d._store(0x1018, 2, "<I", args.product_code)
     realtime.freeze_gc()
     print(f"emulators.drives: {len(emu.drives)} CiA 402 drives (nodes "
           f"{', '.join(str(i) for i in emu.drives)}) on {spec}", flush=True)
@@ -318,6 +333,13 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def node_ids(text: str) -> set[int]:
+    try:
+        return {int(t) for t in text.split(",") if t.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--nodes {text!r}: expected node ids, e.g. 1,2,3") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m emulators.drives", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -327,6 +349,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the bus, INTERFACE[:CHANNEL][,KEY=VALUE...] (services/canbus.py), e.g. socketcan:vcan0; "
                          "default: this run's emulated bus, " + canbus.RUN_SPEC_HELP)
     ap.add_argument("--bitrate", type=int, default=0, help="CAN bitrate in bit/s where the interface needs one")
+    ap.add_argument("--nodes", type=node_ids, metavar="ID,ID...",
+                    help="emulate only these node ids of the robot config (default: all): a drive that never boots")
+    ap.add_argument("--device-type", type=lambda t: int(t, 0), metavar="N",
+                    help="answer 0x1000 (device type) with N instead of the EDS's 0x00020192 (CiA 402 servo): e.g. "
+                         "0x00000191, a CiA 401 I/O module at the drives' node ids")
+    ap.add_argument("--product-code", type=lambda t: int(t, 0), metavar="N",
+                    help="answer 0x1018:2 (product code) with N instead of the EDS's 0x402: another drive model")
     realtime.add_args(ap, "the drives' threads")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return ap

@@ -18,9 +18,13 @@ group back to every socket of the host, ours included) and cannot yet leave them
 from __future__ import annotations
 
 import collections
+import difflib
+import errno
+import logging
 import os
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import can
@@ -87,19 +91,145 @@ def run_spec() -> str:
     return emulated_spec(int(os.environ.get("TSC_ZENOH_PORT") or 7447))
 
 
+class BusOpenError(Exception):
+    """A bus that cannot be opened; its text is one line: what stops it, then (in brackets) the fix."""
+
+
 def open_bus(spec: CanSpec, **extra) -> can.BusABC:
-    """The bus `spec` names (extra: e.g. bitrate from a flag); udp_multicast without its own echo."""
+    """The bus `spec` names (extra: e.g. bitrate from a flag); udp_multicast without its own echo.
+
+    Raises BusOpenError, one line naming the cause and the fix, for whatever python-can raises at this
+    door (an interface not installed or misspelt, a vendor library missing, no SocketCAN, no such
+    channel, no permission); python-can's warnings while opening are shown only if it opens."""
     kwargs = {**spec.kwargs, **extra}
-    if spec.interface == "udp_multicast":
+    with _held_warnings() as held:
         try:
-            return SelfFilteringUdpBus(channel=spec.channel, fd=False, **kwargs)
-        except can.CanInitializationError as e:
-            # python-can says "could not create or configure socket"; the usual cause is a host
-            # (or network namespace) with no route for multicast at all
-            raise can.CanInitializationError(
-                f"{e} ({e.__cause__ or 'no detail'}): does this host route multicast? Without a network, "
-                "keep it on loopback: `ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo`") from e
-    return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
+            if spec.interface == "udp_multicast":
+                bus = SelfFilteringUdpBus(channel=spec.channel, fd=False, **kwargs)
+            else:
+                bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as e:
+            raise BusOpenError(f"cannot open CAN bus {spec}: {why_not_open(spec, e)}") from e
+        except (NameError, TypeError) as e:
+            if not _from_the_interface(spec, e):
+                raise   # ours or python-can's own bug, not the door
+            raise BusOpenError(f"cannot open CAN bus {spec}: {why_not_open(spec, e)}") from e
+    for record in held:
+        logging.getLogger(record.name).handle(record)
+    return bus
+
+
+@contextmanager
+def _held_warnings():
+    """python-can's log records while a bus opens, kept from the console: an interface logs why it
+    cannot work at import ("Kvaser canlib is unavailable.") and unrelated asides ("uptime library
+    not available"); a failed open says it in one line instead, an open that worked lets them through."""
+    logger, held = logging.getLogger("can"), []
+
+    class Hold(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            held.append(record)
+
+    handler, propagate = Hold(), logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield held
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+
+
+def _from_the_interface(spec: CanSpec, e: Exception) -> bool:
+    """A NameError or TypeError at the door that is the interface's, not a bug of ours: raised in the
+    interface's own module (kvaser without its library: its functions were never defined), or a call
+    of its constructor with arguments it does not take (socketcand:can0 without host and port)."""
+    if isinstance(e, TypeError):
+        return "__init__()" in str(e)
+    tb = e.__traceback__
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return f"{os.sep}can{os.sep}interfaces{os.sep}" in tb.tb_frame.f_code.co_filename
+
+
+# python-can interfaces whose vendor library is a separate install: what it is, and where it comes from
+VENDOR_LIBRARY = {
+    "pcan": ("the PEAK PCAN-Basic library (libpcanbasic) is not installed",
+             "install PEAK's PCAN-Basic API for Linux from peak-system.com"),
+    "kvaser": ("the Kvaser CANlib library (libcanlib.so) is not installed",
+               "install Kvaser's Linux drivers and SDK from kvaser.com"),
+    "iscan": ("the IS-CAN driver (iscandrv) is not installed", "install it from the adapter's maker"),
+    "neousys": ("the Neousys WDT_DIO driver is not installed", "install it from Neousys"),
+}
+# the pip package of a module (or of an interface) python-can imports only when it is asked for
+PIP_PACKAGE = {"usb": "pyusb", "gs_usb": "gs_usb", "ics": "python-ics", "neovi": "python-ics",
+               "canalystii": "canalystii", "cantact": "cantact", "serial": "pyserial"}
+OTHER = "or pick another --can"
+
+
+def why_not_open(spec: CanSpec, e: BaseException) -> str:
+    """One line for what python-can raised at the door: the cause, then (in brackets) the fix."""
+    iface, text = spec.interface, " ".join(str(e).split())
+    code = getattr(e, "errno", None) or getattr(e, "error_code", None) or getattr(e.__cause__, "errno", None)
+    if isinstance(e, can.CanInterfaceNotImplementedError) and text.startswith("Unknown interface type"):
+        near = difflib.get_close_matches(iface, can.VALID_INTERFACES, n=3, cutoff=0.6)
+        known = f"did you mean {' or '.join(near)}?" if near else f"it has {', '.join(sorted(can.VALID_INTERFACES))}"
+        return f"python-can has no interface {iface!r} ({known} INTERFACE is what comes before the colon)"
+    if isinstance(e, ImportError) or any(t in text for t in ("No module named", "module is not installed",
+                                                              "Please install")):
+        module = getattr(e, "name", None) or _module_named(text) or iface
+        return (f"python-can's {iface} interface needs a Python package that is not installed ({text}) "
+                f"(`.venv/bin/pip install {PIP_PACKAGE.get(module, module)}`, {OTHER})")
+    if iface in VENDOR_LIBRARY and (isinstance(e, (NameError, can.CanInterfaceNotImplementedError))
+                                    or "not found" in text or "could not be loaded" in text):
+        what, where = VENDOR_LIBRARY[iface]
+        return f"{what} ({where}, {OTHER})"
+    if isinstance(e, can.CanInterfaceNotImplementedError):
+        return f"python-can's {iface} interface cannot work on this host ({text}) ({OTHER})"
+    if iface == "socketcan" and code == errno.EAFNOSUPPORT:
+        return ("this host's kernel offers no SocketCAN (AF_CAN: address family not supported) (on the "
+                "robot's host `modprobe can_raw`; without CAN hardware leave --can out: the emulated drives)")
+    if iface == "socketcan" and code in (errno.ENODEV, errno.ENXIO):
+        return (f"this host has no CAN interface {spec.channel!r} (`ip -details link show type can` lists "
+                f"those it has: adapter plugged in, driver loaded? a test bus: `ip link add dev "
+                f"{spec.channel} type vcan && ip link set {spec.channel} up`)")
+    if iface == "socketcan" and code == errno.ENETDOWN:
+        return f"CAN interface {spec.channel!r} is down (`ip link set {spec.channel} up type can bitrate BITRATE`)"
+    if code in (errno.EACCES, errno.EPERM):
+        return (f"no permission ({text}) (the device needs read and write for this user: a udev rule or a "
+                f"group, e.g. `usermod -aG dialout $USER` for a serial adapter, then log in again)")
+    if code == errno.EBUSY:
+        return f"the adapter is busy ({text}) (another process holds it: `fuser -v DEVICE` names it; stop it)"
+    if code == errno.ENOENT:
+        return f"no such device ({text}) (is the adapter plugged in? `ls /dev/serial/by-id/`)"
+    if iface == "udp_multicast" and isinstance(e, can.CanInitializationError):
+        # python-can says "could not create or configure socket"; the usual cause is a host (or
+        # network namespace) with no route for multicast at all
+        return (f"{text} ({e.__cause__ or 'no detail'}): does this host route multicast? Without a network, "
+                "keep it on loopback: `ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo`")
+    if isinstance(e, TypeError):
+        return (f"python-can's {iface} interface does not take these arguments ({text}) (give its arguments "
+                f"as ,KEY=VALUE after the channel: `python -m can.logger --help` and python-can's page of it)")
+    return f"{type(e).__name__}: {text} ({OTHER})"
+
+
+def why_not_sent(e: can.CanError) -> str:
+    """One line for a frame the bus refused (at bring-up: before any drive could answer)."""
+    code = getattr(e, "error_code", None) or getattr(e.__cause__, "errno", None)
+    if code == errno.ENETDOWN:
+        return (f"the CAN interface is down ({e}) (bus-off, or never brought up: `ip -details link show CHANNEL`; "
+                f"`ip link set CHANNEL up type can bitrate BITRATE restart-ms 100` brings it up and back from bus-off)")
+    return (f"the CAN bus refuses frames ({e}): bus-off, or no node acknowledges them (check the wiring, the "
+            f"120 ohm termination at both ends, the bitrate, the drives' power; SocketCAN: `ip -details "
+            f"-statistics link show CHANNEL` shows BUS-OFF, `restart-ms 100` lets it recover)")
+
+
+def _module_named(text: str) -> str | None:
+    for quote in ("'", '"'):
+        _, sep, rest = text.partition(f"No module named {quote}")
+        if sep:
+            return rest.partition(quote)[0].split(".")[0]
+    return None
 
 
 class SelfFilteringUdpBus(UdpMulticastBus):

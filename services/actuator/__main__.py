@@ -39,7 +39,6 @@ import threading
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 from foxglove_schemas_protobuf.JointState_pb2 import JointState
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
@@ -179,6 +178,9 @@ def main(args: argparse.Namespace) -> int:
     if not args.verbose:   # canopen and python-can log every SDO and NMT step at INFO
         logging.getLogger("canopen").setLevel(logging.WARNING)
         logging.getLogger("can").setLevel(logging.WARNING)
+        # an SDO that times out is logged by canopen as an ERROR ("Transfer aborted by client"), once per
+        # try of a booting drive: the master names each failed SDO itself, with the drive and the fix
+        logging.getLogger("canopen.sdo.client").setLevel(logging.CRITICAL)
     logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)  # we set 0x6060 by SDO on purpose
     set_realtime_hints()
     cfg = robot_config.load(args.robot)
@@ -198,8 +200,8 @@ def main(args: argparse.Namespace) -> int:
     iface_name = str(spec)
     try:
         can_bus = canbus.open_bus(spec, **({"bitrate": args.bitrate} if args.bitrate else {}))
-    except (can.CanError, OSError, ValueError) as e:
-        print(f"actuator: cannot open CAN bus {spec}: {e}", file=sys.stderr, flush=True)
+    except canbus.BusOpenError as e:   # one line: the cause and its fix
+        print(f"actuator: {e}", file=sys.stderr, flush=True)
         return 2
     if args.rt_priority > 0:   # the cycle thread takes its own levers; memory is the process's
         try:

@@ -24,6 +24,7 @@ import canopen
 from canopen.profiles.p402 import BaseNode402, State402
 
 from services.actuator.cia402 import CSP, emcy_text
+from services.canbus import why_not_sent
 from twin.robot_config import RobotConfig
 
 log = logging.getLogger("tsc.actuator.master")
@@ -146,7 +147,16 @@ class DriveMaster:
 
     # ---- bring-up ------------------------------------------------------------------------
     def configure(self) -> list[int]:
-        """SDO/NMT part of bring-up; returns the drives' actual positions (counts)."""
+        """SDO/NMT part of bring-up; returns the drives' actual positions (counts).
+
+        BringUpError names the drive and the fix: one that never answers, one that is not the drive the
+        robot config's EDS describes (device type 0x1000, identity 0x1018), a bus that refuses frames."""
+        try:
+            return self._configure()
+        except can.CanError as e:   # a send refused (SDO retries included): the bus, not one drive
+            raise BringUpError(why_not_sent(e)) from e
+
+    def _configure(self) -> list[int]:
         self.network.nmt.state = "PRE-OPERATIONAL"
         actual = []
         # Drives powered up with us (or their emulator started beside us) may still be booting:
@@ -155,12 +165,20 @@ class DriveMaster:
         for j, node in zip(self.cfg.joints, self.nodes):
             while True:
                 try:
-                    node.sdo[0x1000].raw
+                    device_type = node.sdo[0x1000].raw
                     break
-                except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
-                    if time.monotonic() >= deadline or isinstance(e, canopen.SdoAbortedError):
-                        raise BringUpError(f"drive {j.node_id} ({j.name}) does not answer SDO: {e}") from e
+                except canopen.SdoAbortedError as e:
+                    raise BringUpError(f"drive {j.node_id} ({j.name}) refuses to read its device type 0x1000 "
+                                       f"({e}) (not a CANopen drive: is node id {j.node_id} right?)") from e
+                except canopen.SdoCommunicationError as e:
+                    if time.monotonic() >= deadline:
+                        raise BringUpError(
+                            f"drive {j.node_id} ({j.name}) never booted: no answer to SDO within {self.boot_wait_s:g} s "
+                            f"({e}) (is it powered and on this bus, at node id {j.node_id} and the bus's bitrate? "
+                            f"a booting drive sends 0x{0x700 + j.node_id:03X} once: candump shows it; slow boot: "
+                            f"--boot-wait)") from e
                     self.network.nmt.state = "PRE-OPERATIONAL"   # a drive that booted meanwhile missed it
+            self._check_identity(j, node, device_type)
             rpdo, tpdo = node.rpdo[1], node.tpdo[1]
             for m in (rpdo, node.rpdo[2], tpdo, node.tpdo[2]):
                 m.clear()
@@ -199,6 +217,33 @@ class DriveMaster:
             # SocketCAN broadcast manager: the kernel times the SYNC, not this process.
             self.network.sync.start(self.cfg.cycle_s)
         return actual
+
+    def _check_identity(self, j, node: BaseNode402, device_type: int) -> None:
+        """The drive at this node id is the one the EDS describes: a CiA 402 device of its device
+        type, and its vendor-ID and product code where the EDS gives them (0 there: any)."""
+        eds = self.cfg.eds.name
+        want = node.sdo[0x1000].od.default
+        if device_type & 0xFFFF != 402 or (want is not None and device_type != want):
+            profile = device_type & 0xFFFF
+            what = (f"not a CiA 402 drive: its device type 0x1000 is 0x{device_type:08X} (profile CiA {profile})"
+                    if profile != 402 else f"another drive: its device type 0x1000 is 0x{device_type:08X}")
+            raise BringUpError(f"drive {j.node_id} ({j.name}) is {what}, the robot config's {eds} says "
+                               f"0x{want:08X} (is node id {j.node_id} this joint's drive? else fix node_id in "
+                               f"the robot config, or give this drive its own EDS)")
+        for sub, name in ((1, "vendor-ID"), (2, "product code")):
+            want = node.sdo[0x1018][sub].od.default
+            if not want:
+                continue
+            try:
+                got = node.sdo[0x1018][sub].raw
+            except canopen.SdoAbortedError as e:
+                got = f"unreadable ({e})"
+            if got != want:
+                got = f"0x{got:08X}" if isinstance(got, int) else got
+                raise BringUpError(f"drive {j.node_id} ({j.name}) is another device: its {name} 0x1018:{sub} is "
+                                   f"{got}, the robot config's {eds} says 0x{want:08X} (is node id {j.node_id} "
+                                   f"this joint's drive? else fix node_id in the robot config, or give this "
+                                   f"drive its own EDS)")
 
     def enable(self, timeout: float = 15.0) -> None:
         """Walk every drive to OPERATION ENABLED (needs the cycle loop running). 15 s: the 5 s
@@ -312,7 +357,9 @@ class DriveMaster:
             if self.kernel_sync:
                 self.network.sync.stop()
             for node in self.nodes:
-                if node.state == "OPERATION ENABLED":
+                # a drive that never sent us its statusword (bring-up stopped before it) is not
+                # asked by SDO: one that never booted would hold closing up 2 s, and warn
+                if 0x6041 in node.tpdo_values and node.state == "OPERATION ENABLED":
                     node.sdo[0x6040].raw = CW_QUICK_STOP
         except Exception as e:  # the bus may already be gone; closing must still finish
             log.warning("closing: could not quick-stop the drives: %s", e)
