@@ -195,7 +195,8 @@ def test_socketcan_link_state_is_read_from_ip_json():
 
 def test_bad_usage_exits_2(tmp_path):
     from services.tsc.__main__ import build_parser
+    (tmp_path / "garbage.eds").write_text("not an EDS\n")
     for argv in (["--can", ",bitrate=1"], ["--seconds", "0"], ["--robot", str(tmp_path / "none.json")],
-                 ["--shelf", "no-such-shelf"]):
+                 ["--shelf", "no-such-shelf"], ["--robot", str(robot_copy(tmp_path, tmp_path / "garbage.eds"))]):
         args = build_parser().parse_args(["doctor", *argv])
         assert args.func(args) == 2, argv

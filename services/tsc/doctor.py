@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import configparser
 import json
 import logging
 import os
@@ -377,7 +378,8 @@ def check_can(spec, bitrate: int | None):
     try:
         bus = bounded(lambda: canbus.open_bus(spec), OPEN_TIMEOUT_S, f"opening {spec}")
     except Exception as e:   # noqa: BLE001  (an interface raises what it likes at its door: each is a finding)
-        s.problems.append(f"CAN bus {spec} does not open: {one_line(e)}")
+        why = one_line(e)   # canbus may already say which bus, and the fix
+        s.problems.append(why if why.startswith("cannot open CAN bus") else f"CAN bus {spec} does not open: {why}")
         s.data["opened"] = False
         return s, None
     s.data["opened"] = True
@@ -639,13 +641,17 @@ def wait_until(pred, timeout: float) -> bool:
     return True
 
 
-def doctor(args: argparse.Namespace, robot, robot_path: str, shelf, spec) -> list[Section]:
+def doctor(args: argparse.Namespace, robot, robot_path: str, expected: Expected, shelf, spec) -> list[Section]:
     sections = [check_serial(None if args.no_shelf else args.shelf_port)]
     if args.no_shelf:
         sections.append(Section("shelf", skipped="left out (--no-shelf)"))
     else:
         say(f"shelf: greeting {args.shelf_port} and listening {args.seconds:g} s")
-        sections.append(check_shelf(args.shelf_port, shelf, robot, args.rate, args.seconds, args.baud))
+        # Each step has its own timeout; this bound is for a driver that blocks in a call pyserial
+        # cannot time out (an open, a close).
+        limit = args.seconds + 3 * ACK_TIMEOUT_S + 10.0
+        sections.append(guarded("shelf", limit, lambda: check_shelf(args.shelf_port, shelf, robot, args.rate,
+                                                                      args.seconds, args.baud)))
     if args.no_can:
         sections += [Section("CAN", skipped="left out (--no-can)"), Section("drives", skipped="left out (--no-can)")]
         return sections
@@ -654,21 +660,35 @@ def doctor(args: argparse.Namespace, robot, robot_path: str, shelf, spec) -> lis
     sections.append(can_section)
     if bus is None:
         d = Section("drives")
-        d.problems.append(f"drives not checked: the CAN bus {spec} is not usable (above)")
+        d.problems.append("drives not checked: no usable CAN bus (the CAN line before this)")
         sections.append(d)
         return sections
     say(f"drives: scanning node ids 1-127, SDO timeout {args.sdo_timeout:g} s")
-    try:
-        sections.append(check_drives(bus, robot, robot_path, expected_from(robot), args.sdo_timeout, args.read_only))
-    except Exception as e:   # noqa: BLE001  (the bus failed under us: said as the section's failure)
-        d = Section("drives")
-        d.problems.append(f"drives not checked: {type(e).__name__}: {one_line(e)}")
-        sections.append(d)
+    # SDO waits are bounded by --sdo-timeout; a send is not (python-can blocks while a controller's
+    # queue is full, as on a bus where no node acknowledges): the whole section is.
+    limit = 4 * args.sdo_timeout + SCAN_WAIT_S + 3 * HEARTBEAT_PROBE_MS / 1000 + 10.0
+    d = guarded("drives", limit, lambda: check_drives(bus, robot, robot_path, expected, args.sdo_timeout,
+                                                       args.read_only))
+    if d.problems and not d.lines:   # it failed under us: the bus may still be open
         try:
             bus.shutdown()
-        except Exception:   # noqa: BLE001
+        except Exception:   # noqa: BLE001  (shutting down what already failed: nothing more to say)
             pass
+    sections.append(d)
     return sections
+
+
+def guarded(title: str, limit: float, check) -> Section:
+    """check() as a Section, or a Section saying why it did not finish."""
+    try:
+        return bounded(check, limit, title)
+    except TimeoutError as e:
+        why = f"{title} not checked: {e} (a driver call blocked)"
+    except Exception as e:   # noqa: BLE001  (the hardware failed under us: the section's failure, said)
+        why = f"{title} not checked: {type(e).__name__}: {one_line(e)}"
+    s = Section(title)
+    s.problems.append(why)
+    return s
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
@@ -686,10 +706,11 @@ def cmd_doctor(args: argparse.Namespace) -> int:
         shelf = ShelfConfig.load(args.shelf)
         # the actuator's default bus: this run's emulated one, on the port the run is known by
         spec = canbus.parse_can(args.can or canbus.emulated_spec(args.zenoh_port))
-    except (OSError, ValueError, KeyError) as e:
+        expected = expected_from(robot)
+    except (OSError, ValueError, KeyError, configparser.Error) as e:
         say(one_line(e))
         return 2
-    sections = doctor(args, robot, robot_path, shelf, spec)
+    sections = doctor(args, robot, robot_path, expected, shelf, spec)
     problems = [(s.title, p) for s in sections for p in s.problems]
     if args.json:
         print(json.dumps({"ok": not problems, "problems": [p for _, p in problems],
@@ -697,7 +718,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
         return 1 if problems else 0
     for s in sections:
         print(s.title)
-        for line in [s.skipped] if s.skipped else s.lines:
+        for line in [s.skipped] if s.skipped else s.lines or ["could not run: see the verdict"]:
             print("\n".join("  " + x for x in line.splitlines()))
         print()
     print("verdict")
