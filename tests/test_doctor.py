@@ -126,36 +126,54 @@ def test_nothing_there_fails_within_its_timeouts(tmp_path, zenoh_port):
     assert p.returncode == 0 and "left out (--no-can)" in p.stdout, p.stdout + p.stderr
 
 
-def pty_board(chunks: list[bytes], seconds: float) -> tuple[str, threading.Event]:
-    """A pty whose far end writes `chunks` over and over for `seconds` s: a device that is not (quite) a shelf."""
+def pty_board(next_chunk, seconds: float) -> str:
+    """A pty whose far end writes next_chunk() every 20 ms for `seconds` s, never reading what it is
+    sent: a device that is not (quite) a shelf."""
     master, slave = os.openpty()
-    path = os.ttyname(slave)
-    done = threading.Event()
 
     def write() -> None:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
-            for c in chunks:
-                os.write(master, c)
+            os.write(master, next_chunk())
             time.sleep(0.02)
-        done.set()
 
     threading.Thread(target=write, daemon=True).start()
-    return path, done
+    return os.ttyname(slave)
 
 
-@pytest.mark.parametrize("chunks, words", [
-    ([b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n"], "text '$GPGGA,123519"),
+@pytest.mark.parametrize("chunk, words", [
+    (b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n", "text '$GPGGA,123519"),
     # a board of another protocol version: its frames have the sync, and the parser refuses each
-    ([b"\xaa\x55\x02" + protocol.samples(0, 0, [2048] * 20)[3:]],
+    (b"\xaa\x55\x02" + protocol.samples(0, 0, [2048] * 20)[3:],
      "version byte(s) 0x02: a board of another protocol version? (this host speaks 1)"),
 ], ids=["text", "another-protocol-version"])
-def test_a_port_that_is_not_a_shelf_is_named_by_what_it_sent(chunks, words):
-    path, _ = pty_board(chunks, 2.0)
+def test_a_port_that_is_not_a_shelf_is_named_by_what_it_sent(chunk, words):
+    path = pty_board(lambda: chunk, 2.0)
     s = doctor.check_shelf(path, ShelfConfig.load("default"), robot_config.load(), 200, 0.5)
     assert len(s.problems) == 1, s.problems
     assert re.search(rf"^shelf port {path}: \d+ bytes, no valid frame: not a shelf\?", s.problems[0]), s.problems
     assert words in s.problems[0], s.problems
+
+
+def test_a_board_that_streams_unasked_and_reboots():
+    """Valid frames from the first moment (no ACK to anything), 4 per 20 ms by a 200 Hz clock, the
+    board's clock and sequence starting again from 0 every 120: both said, and no frame counted lost."""
+    sent = [0]
+
+    def frames() -> bytes:
+        out = b""
+        for _ in range(4):
+            i = sent[0] % 120   # from frame 120 on, seq and clock from 0 again: a reboot
+            out += protocol.samples(i, 5000 * i, [2048] * 20)
+            sent[0] += 1
+        return out
+
+    path = pty_board(frames, 3.0)
+    s = doctor.check_shelf(path, ShelfConfig.load("default"), robot_config.load(), 200, 1.5)
+    assert s.data["gaps"] == 0 and s.data["reboots"] >= 1 and abs(s.data["rate_board_hz"] - 200) < 1, s.data
+    assert len(s.problems) == 2, s.problems
+    assert re.match(r"the board's clock restarted \d+ time\(s\) while doctor listened: it rebooted", s.problems[0])
+    assert s.problems[1].startswith("the board streams but did not acknowledge SET_RATE and START"), s.problems
 
 
 def can_link(state: str = "ERROR-ACTIVE", up: bool = True, kind: str = "can", bitrate: int = 1000000) -> dict:

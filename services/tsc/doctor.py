@@ -260,15 +260,21 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
     if set(widths) != {shelf.n_channels}:
         s.problems.append(f"the board sends {'/'.join(str(n) for n in sorted(widths))} channels, shelf config "
                           f"{shelf.shelf_id!r} has {shelf.n_channels} (the service drops every such frame)")
-    gaps, span_us = 0, 0
+    gaps, span_us, reboots = 0, 0, 0
     for (_, a), (_, b) in zip(frames, frames[1:]):
+        step = (b.time_us - a.time_us) % (1 << 32)
+        if step >= 1 << 31:
+            # the clock went back: the board rebooted (as the service tells it); a new sequence
+            reboots += 1
+            continue
         gaps += (b.seq - a.seq - 1) % 65536
-        span_us += (b.time_us - a.time_us) % (1 << 32)
+        span_us += step
     host_span = frames[-1][0] - frames[0][0]
-    board_hz = (len(frames) - 1) / (span_us / 1e6) if span_us else None
+    board_hz = (len(frames) - 1 - reboots) / (span_us / 1e6) if span_us else None
     host_hz = (len(frames) - 1) / host_span if host_span > 0 else None
     s.data.update(rate_board_hz=board_hz, rate_host_hz=host_hz, rate_asked_hz=rate_hz, bad_crc=p.bad_crc,
-                  malformed=p.malformed, gaps=gaps, false_syncs=p.false_syncs, bytes_skipped=p.bytes_skipped)
+                  malformed=p.malformed, gaps=gaps, false_syncs=p.false_syncs, bytes_skipped=p.bytes_skipped,
+                  reboots=reboots)
     fmt = lambda hz: f"{hz:.1f} Hz" if hz else "-"   # noqa: E731
     s.lines.append(f"rate: {fmt(board_hz)} by the board's clock, {fmt(host_hz)} here ({len(frames)} frames in "
                    f"{listened:.1f} s; asked {rate_hz} Hz)")
@@ -277,6 +283,12 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
                           f"SET_RATE {rate_hz} Hz")
     s.lines.append(f"errors: {p.bad_crc} bad CRC, {p.malformed} malformed, {gaps} lost (seq gaps); "
                    f"{p.false_syncs} false syncs, {p.bytes_skipped} bytes skipped")
+    if reboots:
+        s.problems.append(f"the board's clock restarted {reboots} time(s) while doctor listened: it rebooted")
+    if protocol.SET_RATE not in acks or protocol.START not in acks:
+        s.problems.append("the board streams but did not acknowledge " +
+                          " and ".join(protocol.TYPES[t] for t in (protocol.SET_RATE, protocol.START) if t not in acks) +
+                          " (firmware that sends no ACK? another reader on the port, the shelf service?)")
     if p.bad_crc or p.malformed or gaps:
         s.problems.append(f"shelf link errors in {listened:.1f} s: {p.bad_crc} bad CRC, {p.malformed} malformed, "
                           f"{gaps} frames lost")
@@ -362,7 +374,7 @@ def check_can(spec, bitrate: int | None):
         link = ip_link(spec.channel)
         if isinstance(link, str):
             s.problems.append(f"CAN interface {spec.channel}: {link}")
-            usable = False
+            usable = not link.startswith("no interface")   # without `ip`, the bus may still carry the drives
         else:
             lines, problems, data, usable = socketcan_findings(link, spec.channel, bitrate)
             s.lines += lines
