@@ -10,6 +10,7 @@ import ctypes.util
 import errno
 import fcntl
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -22,6 +23,7 @@ import can
 import pytest
 
 from services import canbus
+from twin import recording
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -136,3 +138,49 @@ def test_the_drive_emulator_help_names_the_drives_it_can_play():
     out = subprocess.run([sys.executable, "-m", "emulators.drives", "--help"], cwd=ROOT, capture_output=True,
                          text=True, env={"PYTHONPATH": str(ROOT)}, timeout=30).stdout
     assert all(flag in out for flag in ("--nodes", "--device-type", "--product-code")), out
+
+
+# ---- a file that is not an MCAP -------------------------------------------------------------------
+
+def random_bytes(path: Path) -> Path:
+    data = random.Random(33).randbytes(100)
+    assert not recording.MAGIC.startswith(data[:1])   # not by chance the start of a recording
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("who,module,args", [
+    ("tsc info", "services.tsc", ["info"]),
+    ("tsc verify", "services.tsc", ["verify"]),
+    ("replay", "services.replay", []),
+    ("replay", "services.replay", ["--info"]),
+    ("viewer", "services.viewer", ["--model", "none", "--save", "{out}", "--mcap"]),
+], ids=["tsc-info", "tsc-verify", "replay", "replay-info", "viewer"])
+def test_a_file_that_is_not_an_mcap_is_said_so(start_service, tmp_path, who, module, args):
+    bad, out = random_bytes(tmp_path / "noise.mcap"), tmp_path / "out.rrd"
+    args = [a.format(out=out) for a in args]
+    p = start_service(module, *(args[:1] + [str(bad)] + args[1:] if who != "viewer" else args + [str(bad)]))
+    assert p.proc.wait(60) == 2, p.output()
+    line = only_line(p)
+    assert line.startswith(f"{who}: {bad}: not an MCAP file (it begins with "), line
+    assert line.endswith("an MCAP file begins with 89 4d 43 41 50 30 0d 0a)"), line
+    assert not out.exists()   # the viewer opened no output for it
+
+
+def test_a_recording_cut_short_is_still_a_recording_and_a_pipe_of_noise_is_not(tmp_path):
+    """Not an MCAP is told by the first bytes only: a recording cut inside its magic (or empty: killed
+    before its first flush) still reads as cut off, with nothing in it; a pipe is checked as it is read."""
+    for cut in (b"", recording.MAGIC[:5]):
+        (tmp_path / "cut.mcap").write_bytes(cut)
+        recording.check_mcap(tmp_path / "cut.mcap")
+        stats = recording.scan(tmp_path / "cut.mcap")
+        assert not stats.complete and stats.messages == 0 and "inside MCAP's magic" in stats.error
+    fifo = tmp_path / "noise.fifo"
+    os.mkfifo(fifo)
+    recording.check_mcap(fifo)   # a pipe is not peeked at: its bytes are read once
+    writer = subprocess.Popen([sys.executable, "-c", f"open({str(fifo)!r}, 'wb').write(b'PK\\x03\\x04' + bytes(96))"])
+    try:
+        with pytest.raises(recording.NotMcapError, match=r"noise.fifo: not an MCAP file \(a zip archive; "):
+            recording.scan(fifo)
+    finally:
+        writer.wait(10)

@@ -22,7 +22,9 @@ Layout of a bus recording (`services.recorder`, like `ros2 bag record -a`):
 Reading: `read_messages` streams records in file order instead of trusting the summary section,
 so a file whose recorder was killed (no summary, no footer, a half-written last chunk) still
 yields every message of every complete chunk; `ReadStats` says how much was read and why it
-stopped.
+stopped. A file that is not an MCAP at all (its first bytes are not MCAP's magic) is not a
+truncated recording: `NotMcapError` (`check_mcap` asks before anything is opened). An empty file,
+or one cut inside the magic, is a recording killed before its first flush: truncated, not foreign.
 """
 from __future__ import annotations
 
@@ -140,6 +142,41 @@ class ReadStats:
                 f"{self.bytes_read}/{self.file_bytes} bytes, {state}")
 
 
+MAGIC = b"\x89MCAP0\r\n"   # every MCAP file begins (and ends) with these 8 bytes
+# what a file given for a recording often is instead: its first bytes, and the kind
+OTHER_KINDS = ((b"RRF", "a Rerun recording (.rrd): `rerun FILE` opens it"), (b"#ROSBAG", "a ROS 1 bag"),
+               (b"LOGG", "a BLF CAN log"), (b"PK\x03\x04", "a zip archive"), (b"\x89PNG", "a PNG image"),
+               (b"SQLite format 3", "an SQLite database (a ROS 2 .db3 bag?)"))
+
+
+class NotMcapError(ValueError):
+    """A file that is not an MCAP at all: its text is one line, `FILE: not an MCAP file (...)`."""
+
+
+def foreign(head: bytes) -> str:
+    """Why a file beginning with `head` is no MCAP, or "" when it may be one (MCAP's magic, or a
+    recording cut inside it: empty, or a prefix of the magic)."""
+    if MAGIC.startswith(head[:len(MAGIC)]):
+        return ""
+    kind = next((what for start, what in OTHER_KINDS if head.startswith(start)), None)
+    if kind is None:
+        text = head[:16].decode("ascii", "replace")
+        kind = (f"it begins with text, {text!r}" if text.isprintable() and len(text) >= 4
+                else f"it begins with {head[:8].hex(' ')}")
+    return f"{kind}; an MCAP file begins with {MAGIC.hex(' ')}"
+
+
+def check_mcap(path: str | Path) -> None:
+    """Raise NotMcapError when the regular file at `path` is not an MCAP (a pipe is not peeked at: it is
+    read once, by read_messages, which checks the same)."""
+    path = Path(path)
+    if path.is_file():
+        with open(path, "rb") as f:
+            why = foreign(f.read(16))
+        if why:
+            raise NotMcapError(f"{path}: not an MCAP file ({why})")
+
+
 class _Counted:
     """A file read front to back, counting bytes: tell() does not work on a pipe (a FIFO)."""
 
@@ -156,7 +193,7 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
     """Yield every readable protobuf message in file order; fill `stats` as it goes.
 
     A truncated or corrupt tail ends the iteration (CRCs are checked), it does not raise:
-    `stats.error` says where and why.
+    `stats.error` says where and why. A file that is not an MCAP at all raises NotMcapError.
     """
     path = Path(path)
     stats = stats if stats is not None else ReadStats(str(path))
@@ -169,7 +206,13 @@ def read_messages(path: str | Path, stats: ReadStats | None = None) -> Iterator[
         # so a regular file is read directly).
         f = raw if raw.seekable() else _Counted(raw)
         position = raw.tell if raw.seekable() else (lambda: f.count)
-        records = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records
+        head = f.read(len(MAGIC))
+        if why := foreign(head):
+            raise NotMcapError(f"{path}: not an MCAP file ({why})")
+        if head != MAGIC:   # cut inside the magic: what the reader would have said about it
+            stats.error, stats.bytes_read = f"the file ends at byte {len(head)}, inside MCAP's magic", len(head)
+            return stats
+        records = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=1 << 30).records
         while True:
             try:
                 rec = next(records)

@@ -24,7 +24,7 @@ import zenoh
 
 from schemas import topics
 from services.bus import Bus, TypedPublisher, add_bus_args, config_from_args, setup_logging
-from twin.recording import ReadStats, read_messages, recorded_keys, scan
+from twin.recording import NotMcapError, ReadStats, check_mcap, read_messages, recorded_keys, scan
 
 log = logging.getLogger("tsc.replay")
 
@@ -148,6 +148,11 @@ def main(args: argparse.Namespace) -> int:
     for p in paths:
         if not p.exists():
             print(f"replay: {p} does not exist", file=sys.stderr)
+            return 2
+        try:
+            check_mcap(p)   # not a recording at all, rather than one cut off: said before anything plays
+        except NotMcapError as e:
+            print(f"replay: {e}", file=sys.stderr)
             return 2
     if args.info:
         print_info(paths)

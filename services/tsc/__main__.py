@@ -566,11 +566,16 @@ def cmd_teach(args: argparse.Namespace) -> int:
 # ---- info --------------------------------------------------------------------------------
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from twin.recording import ReadStats, read_messages
+    from twin.recording import NotMcapError, ReadStats, check_mcap, read_messages
 
     path = Path(args.file)
     if not path.is_file():
         say(f"info: {path} is not a file")
+        return 2
+    try:
+        check_mcap(path)   # a file that is not a recording at all is not a truncated one
+    except NotMcapError as e:
+        say(f"info: {e}")
         return 2
     stats = ReadStats(str(path))
     chans: dict[str, list] = {}   # key -> [schema, count, first, last, gaps, last seq]

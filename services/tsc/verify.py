@@ -34,7 +34,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services.signing import CLOCK_SKEW_S, MAX_AGE_S, SignatureError, VerdictVerifier
 from twin.plan_check import PlanRejected, plan_digest, validate_plan
 from twin import robot_config
-from twin.recording import META_CA, META_RECORDING, ReadStats, read_messages
+from twin.recording import META_CA, META_RECORDING, NotMcapError, ReadStats, read_messages
 from twin.robot_config import RobotConfig
 from twin.setpoint_guard import SetpointGuard
 from twin.trajectory import resample
@@ -273,7 +273,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         return 2
     try:
         report = verify(path, args.ca, args.robot, args.tls)
-    except (OSError, SignatureError) as e:
+    except (OSError, SignatureError, NotMcapError) as e:
         print(f"tsc verify: {e}", flush=True)
         return 2
     if args.json:

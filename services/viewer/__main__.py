@@ -34,7 +34,7 @@ from services.bus import Bus, Meta, add_bus_args, config_from_args, setup_loggin
 from services.viewer.blueprint import make_blueprint
 from services.viewer.geometry import Kinematics, load_models
 from services.viewer.recording import TwinRecording
-from twin.recording import ReadStats, read_messages, stamped_path
+from twin.recording import NotMcapError, ReadStats, check_mcap, read_messages, stamped_path
 
 log = logging.getLogger("tsc.viewer")
 
@@ -155,6 +155,15 @@ def main(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     cfg = ViewerConfig.from_args(args)
     setup_logging("viewer", cfg.verbose)
+    if cfg.mcap:   # before any output is opened: no .rrd of a file that is not a recording
+        if not Path(cfg.mcap).exists():
+            print(f"viewer: {cfg.mcap} does not exist", file=sys.stderr, flush=True)
+            return 2
+        try:
+            check_mcap(cfg.mcap)
+        except NotMcapError as e:
+            print(f"viewer: {e}", file=sys.stderr, flush=True)
+            return 2
     where = open_output(cfg)
     if cfg.flush_s is None:
         cfg.flush_s = 0.25 if (cfg.serve or where == "native viewer") else 2.0
