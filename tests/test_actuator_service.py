@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
 import threading
@@ -280,3 +281,19 @@ def test_fault_drill_stops_every_drive(start_service, start_drives, bus):
     st = statuses.wait(lambda s: s.plans_rejected == 1)
     assert "drives stopped" in st.last_rejection
     assert act.stop() == 0
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stop_during_bring_up_ends_the_actuator_at_once(start_service, sig):
+    """No drive answers (their process not started, or stopped in the same Ctrl-C): bring-up would wait
+    out --boot-wait (20 s). A stop then ends it within a second, exit 0, saying so (make up's Ctrl-C
+    at a random moment once found it still waiting after the launcher's 4 s)."""
+    act = start_service("services.actuator")
+    act.wait_for_output("actuator: bringing up 6 drives on udp_multicast", timeout=60)
+    time.sleep(0.5)   # into its first SDO's wait
+    t0 = time.monotonic()
+    rc = act.stop(getattr(signal, sig), timeout=10.0)
+    took = time.monotonic() - t0
+    out = act.output()
+    assert rc == 0 and took < 2.0, (rc, took, out[-3000:])
+    assert f"actuator: {sig} during bring-up: stopped before the drives were enabled" in out and "Traceback" not in out

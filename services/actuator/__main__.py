@@ -33,6 +33,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -280,12 +281,27 @@ def main(args: argparse.Namespace) -> int:
             elif verifier is not None:
                 core.sink.say(logging.INFO, f"actuator: plan gate: only verdicts signed by "
                                             f"{', '.join(verifier.signers)} under {ca} count")
+        def stop_bring_up(signum, _frame):
+            # A stop during bring-up must not wait out its SDO timeouts (up to --boot-wait, 20 s, or the
+            # enable's 15 s: the drives' process is often stopped in the same moment, so nothing answers).
+            shutdown.set()
+            if not core.enabled.is_set():
+                raise BringUpAborted(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, stop_bring_up)
+        signal.signal(signal.SIGTERM, stop_bring_up)
+        print(f"actuator: bringing up {len(cfg.joints)} drives on {iface_name} (each may take {args.boot_wait:g} s "
+              "to boot)", flush=True)
         try:
             core.start()
         except BringUpError as e:
             print(f"actuator: bring-up failed: {e}", file=sys.stderr, flush=True)
             master.close()
             return 2
+        except BringUpAborted as e:
+            print(f"actuator: {e} during bring-up: stopped before the drives were enabled", flush=True)
+            core.stop()
+            return 0
         bare = start_bare_loop(core, args) if args.bare_loop else None
         if args.mode == "mirror":
             # The source's liveliness first: once a publisher of the joints has matched us, the
@@ -314,6 +330,10 @@ def main(args: argparse.Namespace) -> int:
             if bare is not None:
                 bare.terminate()
     return 0
+
+
+class BringUpAborted(Exception):
+    """SIGINT/SIGTERM while the drives were being brought up."""
 
 
 DRILL_OBJECT = {"block": 0x2002, "silence": 0x2003}   # the emulated drive's drill objects (its EDS)
