@@ -34,6 +34,7 @@ PARALLEL_MODULES = {
     "test_multitask",            # --smoke: its takes' shelf emulator and service each on a free_port of their own
     "test_skills",               # a lab's services on a fresh port; waits on facts (plays, lines), never times
     "test_evaluation", "test_rlpd", "test_sensitivity", "test_results",   # in-process MuJoCo and files only
+    "test_approval",             # the plan gate on protobufs with a test clock: no process, no wall time
 }
 
 
