@@ -343,6 +343,10 @@ def test_a_make_up_tls_recording_proves_its_plan(tmp_path):
         run.kill()
     assert rc == 0 and "plan_gate                        twin, signed" in run.log, run.log[-4000:]
     (mcap,) = out.glob("*.mcap")
+    stats = ReadStats(str(mcap))
+    for _ in read_messages(mcap, stats):
+        pass
+    assert stats.metadata["tsc.recording"]["plan_gate"] == "twin, signed", stats.metadata["tsc.recording"]
     ok = tsc_verify(mcap, "--ca", str(certs / "ca.pem"))
     assert ok.returncode == 0 and "every played plan was approved (1), and played as approved" in ok.stdout, \
         ok.stdout + ok.stderr

@@ -225,12 +225,14 @@ def fifo_permitted() -> bool:
 CONDUCTED = ("up", "lab")
 
 
-def service_set(mode: str, args: argparse.Namespace, stamp: str) -> list[Proc]:
+def service_set(mode: str, args: argparse.Namespace, stamp: str, signed: bool = False) -> list[Proc]:
+    """signed: the deployment has a CA, so the twin signs its verdicts and the actuator checks them."""
     rec_dir = Path(args.out_dir)
     mcap = rec_dir / f"{stamp}.mcap"
     rec_args = ["--out", str(mcap)]
-    if mode in CONDUCTED:
-        rec_args += ["--meta", f"plan_gate={'off (--no-twin)' if args.no_twin else 'twin'}"]
+    if mode in CONDUCTED:   # the gate as the actuator's status names it (services/actuator/approval.py label)
+        gate = "off (--no-twin)" if args.no_twin else "twin, signed" if signed else "twin"
+        rec_args += ["--meta", f"plan_gate={gate}"]
     procs = [Proc("recorder", "services.recorder", rec_args)]
     if mode == "record":
         return procs
@@ -344,7 +346,7 @@ def main(args: argparse.Namespace) -> int:
         elif args.foxglove and not any("foxglove" in h.services for h in deployment.hosts.values()):
             print(f"launch: FOXGLOVE is set, but no host of {deployment.path} runs foxglove: name it in one "
                   f"host's services", flush=True)
-    procs = service_set(args.mode, args, stamp)
+    procs = service_set(args.mode, args, stamp, signed=bool(deployment.tls if deployment else args.tls))
     if deployment:
         procs = host_share(procs, args, deployment)
         for p in procs:
