@@ -23,7 +23,7 @@ TLS ?=
 CERTS_DIR ?= recordings/certs
 TLS_DIR = $(if $(filter 1 yes on true,$(TLS)),$(CERTS_DIR),$(TLS))
 
-.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare sensitivity multitask clean
+.PHONY: venv ray up lab mirror test soak certs bench schemas replay view screenshots vulkan exp1 exp2 sweep compare sensitivity multitask firmware firmware-qemu clean
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
@@ -99,6 +99,23 @@ screenshots: venv vulkan
 vulkan:
 	@ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 || DEBIAN_FRONTEND=noninteractive apt-get install -y -q \
 	  mesa-vulkan-drivers >/dev/null 2>&1 || echo "make: no Vulkan driver (apt-get install mesa-vulkan-drivers): screenshots skip"
+
+# The shelf's STM32 firmware (firmware/shelf/, docs/shelf-firmware.md): make firmware builds the NUCLEO-F446ZE's
+# firmware/shelf/build/nucleo-f446ze/shelf.{elf,bin}, installing the Arm toolchain first where it is missing;
+# FIRMWARE_CHANNELS=3 for the planar shelf. make firmware-qemu runs the firmware itself in QEMU's netduino2.
+FIRMWARE_CHANNELS ?= 20
+# apt-get where the tool is missing (sudo unless root), the package lists refreshed once if they are stale.
+APT_NEED = need() { command -v $$1 >/dev/null && return; shift; s=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+  $$s env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "$$@" || \
+  { $$s apt-get update -q && $$s env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "$$@"; }; }
+firmware:
+	@$(APT_NEED); need arm-none-eabi-gcc gcc-arm-none-eabi binutils-arm-none-eabi
+	$(MAKE) -C firmware/shelf nucleo CHANNELS=$(FIRMWARE_CHANNELS)
+
+firmware-qemu: venv
+	@$(APT_NEED); need arm-none-eabi-gcc gcc-arm-none-eabi binutils-arm-none-eabi && need qemu-system-arm qemu-system-arm
+	$(MAKE) -C firmware/shelf qemu
+	$(PY) -m pytest -q -rs tests/test_firmware.py -k qemu
 
 exp1: venv $(RAY_IF_ASKED)
 	$(PY) -m experiments exp1 $(ARGS)

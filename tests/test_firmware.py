@@ -317,13 +317,18 @@ def test_qemu_firmware_speaks_the_protocol(board):
         assert len(s) > 500, f"{len(s)} frames in ~2 s at 1 kHz"
         assert all(len(f.values) == CHANNELS and max(f.values) <= 4095 for f in s)
         assert [f.seq for f in s] == list(range(len(s))), "seq from 0 at power-up, +1 per frame, no gaps"
-        # Stamped when the scan starts, which the loop may notice a few us late: each step is 1 ms
-        # give or take that, and the schedule keeps the mean exact.
+        # A frame is stamped when its scan starts. On the board that is within microseconds of the
+        # schedule; in QEMU the spinning vCPU is stalled by the host now and then for milliseconds (the
+        # firmware then stamps the late start truthfully, and restarts its schedule after a stall
+        # longer than a period), so only the typical step is exact here.
         dt = [(b.time_us - a.time_us) % (1 << 32) for a, b in zip(s, s[1:])]
-        assert abs(statistics.median(dt) - 1000) <= 5 and abs(statistics.mean(dt) - 1000) < 2, dt[:20]
-        # QEMU's A/D answers each conversion with the last value + 7: a frame read channel by channel
-        # in sequence order steps by 7 from one value to the next.
-        assert all((b - a) % 4096 == 7 for f in s for a, b in zip(f.values, f.values[1:]))
+        assert abs(statistics.median(dt) - 1000) <= 5 and all(0 < d < 100_000 for d in dt), dt[:50]
+        # QEMU's A/D answers each conversion with its previous result + 7 (mod 4096). Channels 0-14 are
+        # ADC1's, 15-19 ADC3's: each A/D's values, frame after frame, must step by exactly 7, i.e.
+        # every conversion landed once, in sequence order, in its channel's place.
+        for chans in (slice(0, 15), slice(15, 20)):
+            seen = [v for f in s for v in f.values[chans]]
+            assert seen[0] == 7 and all((b - a) % 4096 == 7 for a, b in zip(seen, seen[1:]))
     finally:
         port.ser.close()
 
@@ -355,6 +360,5 @@ def test_qemu_firmware_feeds_the_shelf_service(board, tmp_path, start_service, b
     assert st.frames_good >= 1000, f"last status {st}\n{svc.output()[-2000:]}"
     assert (st.frames_bad_crc, st.frames_malformed, st.bytes_skipped, st.gaps) == (0, 0, 0, 0), st
     assert st.connected and st.shelf_id == "default"
-    span = frames[-1].device_time_us - frames[0].device_time_us
-    assert abs(span / (frames[-1].device_seq - frames[0].device_seq) - 2000) < 20, \
-        "the service's SET_RATE 500 reached the board: one frame per 2 ms of device time"
+    dt = [b.device_time_us - a.device_time_us for a, b in zip(frames, frames[1:])]
+    assert abs(statistics.median(dt) - 2000) <= 10, "the service's SET_RATE 500 reached the board"

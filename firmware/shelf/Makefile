@@ -1,5 +1,5 @@
 # Shelf firmware. `make` builds build/nucleo-f446ze/shelf.{elf,bin}; `make qemu` the netduino2 build
-# (QEMU); `make host` the host test driver. CHANNELS=3 for the planar shelf (default 20).
+# (QEMU); `make host` the host test driver. CHANNELS=3 for the planar shelf (default 20): build/*-3ch/.
 CROSS ?= arm-none-eabi-
 CC := $(CROSS)gcc
 OBJCOPY := $(CROSS)objcopy
@@ -18,16 +18,20 @@ HDR := $(wildcard *.h) shelf.ld
 
 .PHONY: all nucleo qemu host clean
 all: nucleo
-nucleo: $(BUILD)/nucleo-f446ze/shelf.bin
-qemu: $(BUILD)/netduino2-qemu/shelf.elf
+# A channel count other than 20 gets a folder of its own, so switching never reuses a stale build.
+SUFFIX := $(if $(filter-out 20,$(CHANNELS)),-$(CHANNELS)ch)
+NUCLEO := $(BUILD)/nucleo-f446ze$(SUFFIX)
+QEMU := $(BUILD)/netduino2-qemu$(SUFFIX)
+nucleo: $(NUCLEO)/shelf.bin
+qemu: $(QEMU)/shelf.elf
 host: $(BUILD)/host/shelf_host
 
-$(BUILD)/nucleo-f446ze/shelf.elf: $(SRC) $(HDR) Makefile
+$(NUCLEO)/shelf.elf: $(SRC) $(HDR) Makefile
 	@mkdir -p $(@D)
 	$(CC) $(CFLAGS) $(LDFLAGS) $(SRC) -lgcc -o $@
 	$(SIZE) $@
 
-$(BUILD)/netduino2-qemu/shelf.elf: $(SRC) $(HDR) Makefile
+$(QEMU)/shelf.elf: $(SRC) $(HDR) Makefile
 	@mkdir -p $(@D)
 	$(CC) $(CFLAGS) -DSHELF_QEMU $(LDFLAGS) $(SRC) -lgcc -o $@
 	$(SIZE) $@

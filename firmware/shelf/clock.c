@@ -30,8 +30,9 @@ static void pll_96mhz(void)
     FLASH_ACR = 3u | FLASH_ACR_PRFTEN | FLASH_ACR_ICEN | FLASH_ACR_DCEN;
     while ((FLASH_ACR & 7u) != 3u)
         ;
-    /* AHB /1, APB1 /4 = 24 MHz (max 30 on the F2), APB2 /2 = 48 MHz; then switch to the PLL. */
-    RCC->CFGR = (RCC->CFGR & ~0xFCF3u) | (5u << 10) | (4u << 13) | RCC_CFGR_SW_PLL;
+    /* AHB /1, APB1 /4 = 24 MHz (max 30 on the F2), APB2 /2 = 48 MHz: the buses first, then the switch. */
+    RCC->CFGR = (RCC->CFGR & ~0xFCF0u) | (5u << 10) | (4u << 13);
+    RCC->CFGR |= RCC_CFGR_SW_PLL;
     while ((RCC->CFGR & RCC_CFGR_SWS_MASK) != RCC_CFGR_SWS_PLL)
         ;
 }

@@ -34,7 +34,7 @@ SECTIONS
         *(COMMON)
         . = ALIGN(4);
         _ebss = .;
-    } > RAM
+    } > RAM AT > RAM    /* its own segment: a loader must not zero-fill .bss at flash addresses */
 
     /DISCARD/ : { *(.ARM.exidx*) *(.comment) }
 }
