@@ -22,6 +22,7 @@ from pathlib import Path
 import can
 import pytest
 
+from conftest import wait_until
 from services import canbus
 from twin import recording
 
@@ -129,7 +130,10 @@ def test_a_drive_that_is_not_the_configs_stops_bring_up(start_drives, start_serv
     start_drives(*drives)
     act = start_service("services.actuator", "--boot-wait", "1")
     assert act.proc.wait(90) == 2, act.output()
-    line = only_line(act)
+    out = act.output()
+    assert "Traceback" not in out, out
+    *before, line = out.strip().splitlines()
+    assert all(ln.startswith("actuator: bringing up 6 drives on ") for ln in before), out   # its start-up line
     assert line.startswith(f"actuator: bring-up failed: {says}"), line
     assert line.endswith(("or give this drive its own EDS)", "slow boot: --boot-wait)")), line
 
@@ -184,3 +188,179 @@ def test_a_recording_cut_short_is_still_a_recording_and_a_pipe_of_noise_is_not(t
             recording.scan(fifo)
     finally:
         writer.wait(10)
+
+
+# ---- the shelf's serial port ----------------------------------------------------------------------
+
+class Pty:
+    """A pseudo-terminal the test holds: its slave is the service's --port (through a symlink, as the
+    emulator's --link is), its master what the 'device' sends."""
+
+    def __init__(self, link: Path):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path, self.link = os.ttyname(self.slave), link
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(self.path)
+
+    def send(self, data: bytes) -> None:
+        try:
+            os.read(self.master, 4096)   # the service's SET_RATE and START: drained, not read
+        except BlockingIOError:
+            pass
+        os.write(self.master, data)
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            if fd >= 0:
+                os.close(fd)
+        self.master = self.slave = -1
+
+
+@pytest.fixture
+def pty_port(tmp_path):
+    made = []
+
+    def make() -> Pty:
+        made.append(Pty(tmp_path / "shelf-port"))
+        return made[-1]
+    yield make
+    for p in made:
+        p.close()
+
+
+def shelf_args(tmp_path: Path) -> list[str]:
+    return ["--port", str(tmp_path / "shelf-port"), "--calibration-dir", str(tmp_path / "cal"),
+            "--demo-dir", str(tmp_path / "demos")]
+
+
+def shelf_door_line(p) -> str:
+    """The shelf's door: its start-up lines (the shelf config; the port opened, for a device that then
+    is no shelf), then exactly one line, and exit 2."""
+    assert p.proc.wait(60) == 2, p.output()
+    out = p.output()
+    assert "Traceback" not in out, out
+    *before, line = out.strip().splitlines()
+    assert all(ln.startswith(("shelf: shelf default (", "shelf: connected to ")) for ln in before), out
+    return line
+
+
+def as_root_without(caps: str, module: str, args: list[str], zenoh_port: int, tmp_path: Path):
+    """A service run as root without some capabilities: root's CAP_DAC_OVERRIDE ignores a device's
+    mode, CAP_SYS_ADMIN a tty's TIOCEXCL; without them root meets the doors a user meets."""
+    from conftest import ServiceProcess
+    prefix = ("setpriv", f"--bounding-set={caps}", "--inh-caps=-all")
+    return ServiceProcess(module, args, zenoh_port, tmp_path / f"{module}-{caps}.log", prefix=prefix)
+
+
+def test_a_shelf_port_another_process_holds_is_said_busy(start_service, pty_port, tmp_path):
+    port = pty_port()
+    fcntl.flock(port.slave, fcntl.LOCK_EX | fcntl.LOCK_NB)   # what pyserial's exclusive open takes
+    t0 = time.monotonic()
+    line = shelf_door_line(start_service("services.shelf", *shelf_args(tmp_path)))
+    assert line.startswith(f"shelf: {tmp_path / 'shelf-port'} is busy: another process holds it ("), line
+    assert line.endswith(f"(`fuser -v {tmp_path / 'shelf-port'}` names it: another shelf service, "
+                         f"`services.shelf calibrate`, a terminal program or ModemManager; stop it)"), line
+    assert time.monotonic() - t0 < 45
+
+
+def test_a_shelf_port_opened_exclusively_is_said_busy(pty_port, tmp_path, zenoh_port):
+    port = pty_port()
+    fcntl.ioctl(port.slave, termios.TIOCEXCL)   # a terminal program's exclusive mode: EBUSY for others
+    p = as_root_without("-sys_admin", "services.shelf", shelf_args(tmp_path), zenoh_port, tmp_path)
+    try:
+        line = shelf_door_line(p)
+    finally:
+        p.stop()
+    assert line.startswith(f"shelf: {tmp_path / 'shelf-port'} is busy: another process holds it ("), line
+    assert "Device or resource busy" in line, line
+
+
+def test_a_shelf_port_without_permission_names_dialout(pty_port, tmp_path, zenoh_port):
+    port = pty_port()
+    os.chmod(port.path, 0)
+    p = as_root_without("-dac_override,-dac_read_search", "services.shelf", shelf_args(tmp_path), zenoh_port, tmp_path)
+    try:
+        line = shelf_door_line(p)
+    finally:
+        p.stop()
+    assert line.startswith(f"shelf: no permission to open {tmp_path / 'shelf-port'} ("), line
+    assert "Permission denied" in line and "`sudo usermod -aG dialout $USER`, then log in again" in line, line
+
+
+NMEA = b"$GPGGA,092750.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,*76\r\n"
+
+
+def feed(port: Pty, data: bytes, until, every_s: float = 0.05) -> None:
+    while not until():
+        port.send(data)
+        time.sleep(every_s)
+
+
+def test_a_device_that_is_not_a_shelf_is_named_at_start_up(start_service, pty_port, tmp_path):
+    port = pty_port()
+    p = start_service("services.shelf", *shelf_args(tmp_path))
+    give_up = time.monotonic() + 60
+    feed(port, NMEA, lambda: p.proc.poll() is not None or time.monotonic() > give_up)
+    line = shelf_door_line(p)
+    assert line.startswith(f"shelf: the device on {tmp_path / 'shelf-port'} does not speak the shelf protocol ("), line
+    assert "not one intact frame" in line and "it sends text like '$GPGGA,092750.000" in line, line
+    assert line.endswith("a UART bridge needs the firmware's --baud, 921600 now)"), line
+
+
+def test_noise_after_a_shelf_is_said_and_the_service_reads_on(start_service, pty_port, tmp_path, bus):
+    """Run time: a shelf was there, then only noise (another device at the path, a broken cable):
+    said once, in the log and the status, counted; the service keeps reading, and takes the shelf
+    back when its frames return."""
+    from schemas import topics
+    from services.shelf import protocol
+    from twin.shelf_model import ShelfConfig
+    statuses = []
+    bus.subscribe(topics.SHELF_STATUS, lambda m, _: statuses.append(m))
+    n = ShelfConfig.load("default").n_channels
+    seq = iter(range(1 << 30))
+
+    def frames():
+        k = next(seq)
+        return protocol.encode(protocol.SAMPLES, k, k * 5000, [2048] * n)
+
+    port = pty_port()
+    p = start_service("services.shelf", *shelf_args(tmp_path))
+    t_end = time.monotonic() + 90
+    feed(port, b"", lambda: "connected to" in p.output() or time.monotonic() > t_end)
+    feed(port, b"", lambda: bool(statuses) and statuses[-1].frames_good > 20 or time.monotonic() > t_end or
+         port.send(frames()))
+    noise = random.Random(7).randbytes(40)
+    feed(port, noise, lambda: "does not speak the shelf protocol" in p.output() or time.monotonic() > t_end
+         or p.proc.poll() is not None)
+    assert p.proc.poll() is None, p.output()   # a run-time problem: said, not fatal
+    said = [ln for ln in p.output().splitlines() if "does not speak the shelf protocol" in ln]
+    assert len(said) == 1 and "not one intact frame" in said[0] and "it sends bytes like" in said[0], p.output()
+    feed(port, b"", lambda: any("does not speak" in s.last_error for s in statuses) or time.monotonic() > t_end)
+    good = statuses[-1].frames_good
+    feed(port, b"", lambda: statuses[-1].frames_good > good + 20 or time.monotonic() > t_end or port.send(frames()))
+    assert statuses[-1].frames_good > good + 20 and statuses[-1].frames_bad_crc + statuses[-1].bytes_skipped > 0
+    assert "Traceback" not in p.output()
+    assert p.stop() == 0
+
+
+def test_a_port_busy_after_the_shelf_was_there_is_said_and_retried(start_service, pty_port, tmp_path):
+    """Reconnecting is kept: once the shelf has connected, a port that comes back busy is said once and
+    retried, as a vanished one is; freed, it connects again."""
+    first = pty_port()
+    p = start_service("services.shelf", *shelf_args(tmp_path))
+    p.wait_for_output("shelf: connected to", timeout=90)
+    first.close()                    # unplugged ...
+    pty_port_made = pty_port()       # ... and back, held by another process
+    fcntl.flock(pty_port_made.slave, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    p.wait_for_output(f"shelf: {tmp_path / 'shelf-port'} is busy: another process holds it", timeout=60)
+    time.sleep(2 * 2.0 + 1)          # past the start-up grace and two backoffs: still up, said once
+    assert p.proc.poll() is None, p.output()
+    assert p.output().count("is busy: another process holds it") == 1, p.output()
+    assert p.output().rstrip().endswith("stop it); retrying"), p.output()
+    fcntl.flock(pty_port_made.slave, fcntl.LOCK_UN)
+    wait_until(lambda: p.output().count("shelf: connected to") == 2, 60, "the shelf connected again")
+    assert "Traceback" not in p.output()
+    assert p.stop() == 0

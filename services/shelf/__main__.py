@@ -30,7 +30,7 @@ from schemas import topics
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from services.shelf import calibrate, protocol, take
 from services.shelf.kalman import FilterConfig
-from services.shelf.service import Acquisition, ShelfService, ShelfServiceConfig
+from services.shelf.service import Acquisition, ShelfDoorError, ShelfService, ShelfServiceConfig
 from twin.demo import DEMO_DIR
 from twin.shelf_model import CALIBRATION_DIR
 
@@ -63,7 +63,12 @@ def serve(args: argparse.Namespace) -> int:
         if args.take:
             threading.Thread(target=unattended_take, args=(svc, shutdown, args), name="shelf-take",
                              daemon=True).start()
-        Acquisition(svc, shutdown).run()
+        try:
+            Acquisition(svc, shutdown).run()
+        except ShelfDoorError as e:   # busy, forbidden or not a shelf at start-up: one line, exit 2
+            svc.publish_status()
+            print(f"shelf: {e}", file=sys.stderr, flush=True)
+            return 2
         # Shutting down, the take endpoint still answers: a STOP for this take arriving now gets
         # the same "saved" reply (stop_take is idempotent for the take just saved).
         if svc.take is not None:

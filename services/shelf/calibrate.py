@@ -13,7 +13,7 @@ import numpy as np
 import serial
 
 from services.bus import setup_logging
-from services.shelf.link import capture
+from services.shelf.link import capture, why_port_refused
 from twin.shelf_model import Calibration, NotStill, ShelfConfig, capture_zero
 
 
@@ -36,7 +36,7 @@ def main(args: argparse.Namespace) -> int:
                 counts.append(f.values)
                 t.append(f.time_us / 1e6)
     except (serial.SerialException, OSError) as e:
-        print(f"calibrate: cannot read {args.port}: {e}", file=sys.stderr)
+        print(f"calibrate: {why_port_refused(args.port, e) or f'cannot read {args.port}: {e}'}", file=sys.stderr)
         return 2
     if not counts:
         print(f"calibrate: no frames from {args.port} in {args.duration} s", file=sys.stderr)

@@ -23,7 +23,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus
 from services.shelf import protocol
 from services.shelf.kalman import FilterConfig, JointFilter
-from services.shelf.link import Backoff, SerialLink
+from services.shelf.link import Backoff, SerialLink, why_not_a_shelf, why_port_refused
 from twin.demo import DEMO_DIR, SUFFIX, Demo
 from twin.shelf_model import CALIBRATION_DIR, Calibration, Converter, ShelfConfig
 
@@ -49,6 +49,12 @@ class ShelfServiceConfig:
     demo_dir: str = str(DEMO_DIR)      # where takes are saved
     status_period_s: float = 1.0       # tsc/shelf/status period (also sent on every change)
     max_take_s: float = 600.0          # a take this long is stopped and saved by itself
+    refused_grace_s: float = 2.0       # before the first connection, a port busy or forbidden this long: exit 2
+    not_shelf_after_s: float = 3.0     # bytes but not one intact frame this long: not a shelf (see Acquisition)
+
+
+class ShelfDoorError(Exception):
+    """The port cannot give us a shelf at start-up (busy, forbidden, another device): one line, exit 2."""
 
 
 class ShelfService:
@@ -296,17 +302,32 @@ class ShelfService:
 
 
 class Acquisition:
-    """The reader loop: owns the port, reconnects with backoff, feeds frames to the service."""
+    """The reader loop: owns the port, reconnects with backoff, feeds frames to the service.
+
+    Doors: a port that is not there is waited for (it may be plugged in later, or vanish and come
+    back). One that is there but busy (another process holds it) or forbidden (no rw for this user)
+    stops the service with ShelfDoorError if it stays so for `refused_grace_s` before the first
+    connection (udev sets a new device's group a moment after it appears); after one, it is said once
+    and retried, as a vanished port is. A device that sends bytes but not one intact frame for
+    `not_shelf_after_s` is not a shelf: ShelfDoorError if no intact frame ever came (a wrong --port
+    or --baud); later (a shelf that was there) it is said once, in the log and the status's
+    last_error, and the service reads on, counting what it rejects.
+    """
+
+    NOT_SHELF_BYTES = 2 * protocol.MAX_FRAME_LEN   # fewer, without a frame, is a glitch, not a device
 
     def __init__(self, svc: ShelfService, shutdown: threading.Event):
         self.svc, self.cfg, self.shutdown = svc, svc.cfg, shutdown
         self.backoff = Backoff(self.cfg.backoff_first_s, self.cfg.backoff_max_s)
         self.base = {"crc": 0, "malformed": 0, "skipped": 0}  # counters of the connections before this one
         self.link = SerialLink(self.cfg.port, self.cfg.baud)
-        self._waiting_logged = False
+        self._said: str | None = None           # what the last failed open printed (said once)
+        self._refused_since: float | None = None
+        self.spoken = False                     # an intact frame has come since the service started
 
     def run(self) -> None:
-        """Until shutdown: connect, stream, and on any port failure wait and connect again."""
+        """Until shutdown: connect, stream, and on any port failure wait and connect again.
+        Raises ShelfDoorError for a port that cannot give us a shelf at start-up (see the class)."""
         while not self.shutdown.is_set():
             if self._open():
                 self._stream()
@@ -317,12 +338,24 @@ class Acquisition:
         try:
             self.link.open()
         except (serial.SerialException, OSError) as e:
-            if not self._waiting_logged:
-                print(f"shelf: waiting for {self.cfg.port} ({e})", flush=True)
-                self._waiting_logged = True
-            self.svc.on_disconnect(f"open: {e}")
+            refused = why_port_refused(self.cfg.port, e)
+            self.svc.on_disconnect(f"open: {refused or e}")
+            if refused is None:
+                self._refused_since = None
+                if self._said != "waiting":
+                    print(f"shelf: waiting for {self.cfg.port} ({e})", flush=True)
+                    self._said = "waiting"
+                return False
+            now = time.monotonic()
+            self._refused_since = self._refused_since or now
+            if not self.svc.connected_once.is_set():
+                if now - self._refused_since >= self.cfg.refused_grace_s:
+                    raise ShelfDoorError(refused) from e
+            elif self._said != refused:
+                print(f"shelf: {refused}; retrying", flush=True)
+                self._said = refused
             return False
-        self._waiting_logged = False
+        self._said, self._refused_since = None, None
         return True
 
     def _start_board(self) -> None:
@@ -338,6 +371,8 @@ class Acquisition:
             print(f"shelf: connected to {self.cfg.port}", flush=True)
             last_data = time.monotonic()
             restarts = 0  # START re-sent in the current silence; logged once per silence
+            # the last intact frame (or the connection) and the bytes read by then: noise since is counted
+            intact_at, intact_bytes, said_noise = last_data, 0, False
             while not self.shutdown.is_set():
                 frames = link.read_frames()
                 for f in frames:
@@ -348,13 +383,27 @@ class Acquisition:
                         svc.frame_error(e)
                 svc.sync_parser_counters(link.parser, self.base)
                 if frames:
-                    last_data = time.monotonic()
+                    last_data = intact_at = time.monotonic()
+                    intact_bytes, said_noise, self.spoken = link.bytes_in, False, True
                     self.backoff.reset()
                     restarts = 0
-                elif time.monotonic() - last_data > self.cfg.restart_after_s:
+                    continue
+                now = time.monotonic()
+                if (not said_noise and now - intact_at >= self.cfg.not_shelf_after_s
+                        and link.bytes_in - intact_bytes >= self.NOT_SHELF_BYTES):
+                    why = why_not_a_shelf(link, now - intact_at, link.bytes_in - intact_bytes)
+                    if not self.spoken:
+                        svc.on_disconnect(why)
+                        raise ShelfDoorError(why)
+                    said_noise = True   # a shelf was here: said, counted, read on
+                    with svc.lock:
+                        svc.st.last_error = why
+                    svc.bus.log(logging.WARNING, why)
+                    svc.publish_status()
+                if now - last_data > self.cfg.restart_after_s:
                     self._start_board()  # the board rebooted or lost our START
                     restarts += 1
-                    if restarts == 1:
+                    if restarts == 1 and link.bytes_in == intact_bytes:   # silence (noise is said above)
                         svc.bus.log(logging.WARNING, f"no frames for {self.cfg.restart_after_s:g} s on a "
                                                      f"connected port; sent SET_RATE and START again")
                     last_data = time.monotonic()
