@@ -4,7 +4,8 @@
     python -m emulators.shelf --trajectory twin/demos/exp1_arc.csv --shelf planar
 
 It behaves like the firmware (services/shelf/PROTOCOL.md): idle until the host sends START,
-then SAMPLES frames at the set rate (default 200 Hz, up to 1 kHz). What it plays is a joint
+then SAMPLES frames at the set rate (default 200 Hz, up to 1 kHz); GET_VERSION is answered with
+"tsc-twin shelf emulator <version>", the board's channel count and 1000 Hz. What it plays is a joint
 trajectory in robot convention (CSV `t_s,<joint>...` in degrees; default: the steering-wheel
 turn, 30 deg left), optionally preceded by the shelf's zero pose (arms drooping, still) so a
 calibration can be captured. On top it adds what the paper blames for measurement error
@@ -52,6 +53,9 @@ from twin.trajectory import minimum_jerk as min_jerk
 log = logging.getLogger("tsc.shelf.emulator")
 
 ROOT = Path(__file__).resolve().parents[1]
+# What it answers to GET_VERSION: "<name> <version>" (PROTOCOL.md); the firmware's is SHELF_FW_VERSION.
+FIRMWARE_NAME = "tsc-twin shelf emulator"
+FIRMWARE_VERSION = "1.1.0"
 DEMOS = {"steer-left": ROOT / "twin" / "demos" / "steer_left_30.csv",
          "exp1-arc": ROOT / "twin" / "demos" / "exp1_arc.csv"}
 
@@ -478,6 +482,12 @@ class Board:
             name = protocol.TYPES.get(f.type, hex(f.type))
             self.m.commands[name] = self.m.commands.get(name, 0) + 1
             result = 0
+            if f.type == protocol.GET_VERSION:
+                # The answer is the VERSION frame itself (no ACK); seq and clock as they stand.
+                self.link.write(protocol.version_info(self.seq, self.clock_us, f"{FIRMWARE_NAME} {FIRMWARE_VERSION}",
+                                                      self.demo.board.n_channels, protocol.MAX_RATE_HZ), block=True)
+                log.info("command GET_VERSION -> %s %s", FIRMWARE_NAME, FIRMWARE_VERSION)
+                continue
             if f.type == protocol.START:
                 self.streaming = True
             elif f.type == protocol.STOP:

@@ -54,6 +54,8 @@ def test_everything_matches(tmp_path, zenoh_port, start_drives, start_service):
         assert re.search(rf"^  {j['node_id']}\s+{j['name']}\s+0x00020192\s+0x00000000\s+0x00000402\s+0x00010000\s",
                          out, re.M), out
     assert "handshake: SET_RATE ok (200 Hz), START ok, STOP ok" in out
+    # the emulator's answer to GET_VERSION (emulators/shelf.py FIRMWARE_NAME / FIRMWARE_VERSION)
+    assert "firmware: tsc-twin shelf emulator 1.1.0, protocol 1, 20 channels, up to 1000 Hz" in out, out
     assert "protocol version 1" in out and "channels: 20 (" in out
     hz = float(re.search(r"rate: ([\d.]+) Hz by the board's clock", out).group(1))
     assert abs(hz - 200) < 2, out
@@ -171,9 +173,27 @@ def test_a_board_that_streams_unasked_and_reboots():
     path = pty_board(frames, 3.0)
     s = doctor.check_shelf(path, ShelfConfig.load("default"), robot_config.load(), 200, 1.5)
     assert s.data["gaps"] == 0 and s.data["reboots"] >= 1 and abs(s.data["rate_board_hz"] - 200) < 1, s.data
-    assert len(s.problems) == 2, s.problems
+    assert len(s.problems) == 2, s.problems   # no answer to GET_VERSION is said, and is no fault by itself
+    assert s.data["firmware"] is None
+    assert any(x.startswith("firmware: the device does not answer GET_VERSION (firmware before tsc-twin shelf "
+                            "firmware 1.1.0") for x in s.lines), s.lines
     assert re.match(r"the board's clock restarted \d+ time\(s\) while doctor listened: it rebooted", s.problems[0])
     assert s.problems[1].startswith("the board streams but did not acknowledge SET_RATE and START"), s.problems
+
+
+def test_firmware_channels_other_than_the_shelf_configs_are_a_mismatch(tmp_path, start_service):
+    """The planar board (3 channels) answers GET_VERSION with 3; against shelf config default (20) that is
+    named, beside the frames' own width."""
+    link = tmp_path / "shelf-link"
+    start_service("emulators.shelf", "--link", str(link), "--shelf", "planar", "--demo", "exp1-arc") \
+        .wait_for_output("serving on")
+    s = doctor.check_shelf(str(link), ShelfConfig.load("default"), robot_config.load(), 200, 0.5)
+    assert s.data["firmware"] == {"name": "tsc-twin shelf emulator", "version": "1.1.0", "protocol": 1,
+                                  "channels": 3, "max_rate_hz": 1000}, s.data
+    assert ("the board's firmware (tsc-twin shelf emulator 1.1.0) says 3 channels, shelf config 'default' has 20"
+            in s.problems), s.problems
+    s = doctor.check_shelf(str(link), ShelfConfig.load("planar"), robot_config.load(), 200, 0.5)
+    assert not any("firmware" in x for x in s.problems), s.problems
 
 
 def can_link(state: str = "ERROR-ACTIVE", up: bool = True, kind: str = "can", bitrate: int = 1000000) -> dict:

@@ -176,10 +176,58 @@ def test_damaged_or_foreign_frames_get_no_answer(driver):
         bad[pos] ^= 0x10
         out = driver.run(rx(bytes(bad)), "state")
         assert not any(ln.startswith("tx ") for ln in out) and state(out)[0][0] == 0, f"byte {pos} damaged"
-    out = driver.run(rx(protocol.encode(0x84, 0, 0, ())),              # no such command
+    out = driver.run(rx(protocol.encode(0x85, 0, 0, ())),              # no such command
                      rx(protocol.samples(0, 0, [1, 2, 3])),            # a board's frame echoed back
-                     rx(protocol.encode(protocol.ACK, 0, 0, (0x81, 0))), "state")
+                     rx(protocol.encode(protocol.ACK, 0, 0, (0x81, 0))),
+                     rx(protocol.version_info(0, 0, "a host's echo 1", 20, 1000)), "state")
     assert not any(ln.startswith("tx ") for ln in out) and state(out)[0][0] == 0
+
+
+def version_answers(frames: list[bytes]) -> list[tuple[protocol.Frame, protocol.VersionInfo]]:
+    got, p = parse_all(b"".join(frames))
+    assert (p.bad_crc, p.malformed, p.bytes_skipped) == (0, 0, 0), "protocol.py must not count VERSION as malformed"
+    return [(f, protocol.decode_version(f.values)) for f in got if f.type == protocol.VERSION_INFO]
+
+
+def fw_define(name: str) -> str:
+    m = re.search(rf'^#define {name} "([^"]*)"', (FW / "shelf.h").read_text(), re.M)
+    assert m, f"firmware/shelf/shelf.h defines no {name}"
+    return m.group(1)
+
+
+def test_get_version_is_answered_with_the_firmwares_version(driver):
+    """A Python-encoded GET_VERSION into the C board: one VERSION frame (no ACK), which protocol.py decodes
+    to SHELF_FW_NAME SHELF_FW_VERSION, protocol 1, 20 channels, 1000 Hz; idle or streaming, nothing changes."""
+    get = protocol.command(protocol.GET_VERSION)
+    out = driver.run(rx(get, 1234), "state", rx(protocol.command(protocol.START), 2000), "sample 2000 1 2 3",
+                     rx(get, 3000), "state")
+    frames = [bytes.fromhex(ln.split()[1]) for ln in out if ln.startswith("tx ")]
+    answers = version_answers(frames)
+    assert [(f.seq, f.time_us) for f, _ in answers] == [(0, 1234), (1, 3000)]  # seq of the next SAMPLES, clock now
+    expected = f"{fw_define('SHELF_FW_NAME')} {fw_define('SHELF_FW_VERSION')}"
+    assert protocol.VERSION_QUERY_SINCE.rpartition(" ")[0] == fw_define("SHELF_FW_NAME")  # doctor's words for older
+    for f, v in answers:
+        assert (v.firmware, v.protocol, v.channels, v.max_rate_hz) == (expected, protocol.VERSION, CHANNELS,
+                                                                        protocol.MAX_RATE_HZ), v
+        assert f.values[:3] == (1, CHANNELS, 1000)
+    assert [frames[0], frames[-1]] == [protocol.version_info(0, 1234, expected, CHANNELS, 1000),
+                                       protocol.version_info(1, 3000, expected, CHANNELS, 1000)]  # byte for byte
+    assert [s[:2] for s in state(out)] == [(0, 200), (1, 200)], "GET_VERSION must change nothing"
+    got, _ = parse_all(b"".join(frames))
+    assert [f.type for f in got] == [protocol.VERSION_INFO, protocol.ACK, protocol.SAMPLES, protocol.VERSION_INFO]
+
+
+def test_get_version_says_the_builds_channel_count(tmp_path):
+    """CHANNELS=3 (the planar shelf's build): its VERSION says 3 channels."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("no gcc on this machine")
+    exe = tmp_path / "shelf_host_3ch"
+    subprocess.run([gcc, "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-DSHELF_CHANNELS=3", f"-I{FW}",
+                    str(FW / "host" / "shelf_host.c"), str(FW / "shelf.c"), str(FW / "protocol.c"),
+                    "-o", str(exe)], check=True, capture_output=True, text=True)
+    ((_, v),) = version_answers(Driver(exe).frames(rx(protocol.command(protocol.GET_VERSION))))
+    assert v.channels == 3 and v.max_rate_hz == 1000
 
 
 def test_commands_found_after_garbage_and_across_reads(driver):
@@ -292,6 +340,16 @@ class Port:
             self.read_for(0.05)
         raise AssertionError(f"no ACK of {command:#x} in {timeout} s; got {self.frames[-5:]}")
 
+    def wait_version(self, timeout: float = 10.0) -> protocol.VersionInfo:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for item in self.frames:
+                if item[1].type == protocol.VERSION_INFO:
+                    self.frames.remove(item)
+                    return protocol.decode_version(item[1].values)
+            self.read_for(0.05)
+        raise AssertionError(f"no VERSION in {timeout} s; got {self.frames[-5:]}")
+
     def samples(self) -> list[protocol.Frame]:
         return [f for _, f in self.frames if f.type == protocol.SAMPLES]
 
@@ -305,6 +363,10 @@ def test_qemu_firmware_speaks_the_protocol(board):
     try:
         port.read_for(0.5)
         assert port.frames == [], "the board must be idle after power-up"
+        port.send(protocol.GET_VERSION)   # the running image's own answer
+        v = port.wait_version()
+        assert (v.name, v.protocol, v.channels, v.max_rate_hz) == ("tsc-twin shelf firmware", 1, CHANNELS, 1000), v
+        assert v.version == fw_define("SHELF_FW_VERSION")
         port.send(protocol.SET_RATE, 1001)
         assert port.wait_ack(protocol.SET_RATE) == (0x83, 1)   # out of range: refused
         port.send(protocol.SET_RATE, 1000)

@@ -68,6 +68,54 @@ def test_counts_above_12_bits_are_malformed():
     assert p.malformed == 1
 
 
+def test_get_version_and_version_round_trip():
+    raw = protocol.command(protocol.GET_VERSION)
+    assert raw[3] == 0x84 and len(raw) == protocol.frame_len(0)
+    p = protocol.FrameParser()
+    (f,) = p.feed(raw)
+    assert (f.type, f.seq, f.time_us, f.values) == (protocol.GET_VERSION, 0, 0, ())
+    for text in ("tsc-twin shelf emulator 1.1.0", "odd 1", "x" * protocol.VERSION_TEXT_MAX, "tsc café 2.0"):
+        raw = protocol.version_info(0xAA55, 0x89ABCDEF, text, 3, 1000)
+        assert raw[2] == protocol.VERSION and raw[3] == 0x03  # protocol v1's frame, a new type
+        p = protocol.FrameParser()
+        (f,) = p.feed(b"\x00\x13" + raw + protocol.samples(5, 6, [7] * 3))[:1]
+        assert (f.type, f.seq, f.time_us) == (protocol.VERSION_INFO, 0xAA55, 0x89ABCDEF)
+        v = protocol.decode_version(f.values)
+        assert (v.firmware, v.protocol, v.channels, v.max_rate_hz) == (text, 1, 3, 1000), v
+        assert (p.good, p.bad_crc, p.malformed, p.bytes_skipped) == (2, 0, 0, 2)  # VERSION is not malformed
+    v = protocol.decode_version(protocol.FrameParser().feed(protocol.version_info(0, 0, "tsc-twin shelf emulator 1.1.0",
+                                                                                   20, 1000))[0].values)
+    assert (v.name, v.version) == ("tsc-twin shelf emulator", "1.1.0")
+    raw = protocol.version_info(0, 0, "a b 1", 20, 1000)   # 5 bytes: "a " "b " "1\0" on the wire, in order
+    assert raw[protocol.HEADER_LEN + 6:-2] == b"a b 1\x00" and raw[10] == 6
+    for bad in ("", "x" * (protocol.VERSION_TEXT_MAX + 1), "nul\0inside"):
+        with pytest.raises(ValueError):
+            protocol.version_info(0, 0, bad, 20, 1000)
+    with pytest.raises(ValueError):
+        protocol.version_info(0, 0, "ok 1", 21, 1000)
+
+
+def test_a_corrupted_or_impossible_version_is_rejected():
+    good = protocol.version_info(1, 2, "tsc-twin shelf firmware 1.1.0", 20, 1000)
+    after = protocol.samples(9, 9, [1] * 20)
+    for pos in range(2, len(good)):
+        for flip in (0x01, 0x80, 0xFF):
+            bad = bytearray(good)
+            bad[pos] ^= flip
+            p = protocol.FrameParser()
+            got = p.feed(bytes(bad) + after)
+            assert [f.type for f in got] == [protocol.SAMPLES], (pos, flip, got)
+            assert p.bad_crc + p.malformed == 1, (pos, flip)
+    # intact CRC, impossible content: malformed (a firmware bug), never handed on
+    for values in ((1, 20, 1000), (1, 0, 1000, 0x6261), (1, 21, 1000, 0x6261), (1, 20, 0, 0x6261),
+                   (1, 20, 1000, 0x0000), (1, 20, 1000, 0x6200, 0x6363), (1, 20, 1000, 0xFFFE)):
+        p = protocol.FrameParser()
+        assert p.feed(protocol.encode(protocol.VERSION_INFO, 0, 0, values)) == [], values
+        assert p.malformed == 1, values
+        with pytest.raises(ValueError):
+            protocol.decode_version(values)
+
+
 def test_shelf_config_maps_to_table3_conventions():
     shelf = ShelfConfig.load("default")
     assert shelf.n_channels == 20

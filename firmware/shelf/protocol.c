@@ -62,7 +62,8 @@ static void drop(struct shelf_rx *rx, uint8_t count)
 
 static int known_type(uint8_t t)
 {
-    return t == SHELF_SAMPLES || t == SHELF_ACK || t == SHELF_START || t == SHELF_STOP || t == SHELF_SET_RATE;
+    return t == SHELF_SAMPLES || t == SHELF_ACK || t == SHELF_VERSION_INFO || t == SHELF_START || t == SHELF_STOP ||
+           t == SHELF_SET_RATE || t == SHELF_GET_VERSION;
 }
 
 void shelf_rx_push(struct shelf_rx *rx, uint8_t byte)

@@ -22,10 +22,16 @@
 enum shelf_type {
     SHELF_SAMPLES = 0x01,        /* board -> host: one A/D count per channel */
     SHELF_ACK = 0x02,            /* board -> host: [command type, 0 ok / 1 refused] */
+    SHELF_VERSION_INFO = 0x03,   /* board -> host, PROTOCOL.md's VERSION: [protocol, channels, max Hz, text..] */
     SHELF_START = 0x81,          /* host -> board */
     SHELF_STOP = 0x82,
     SHELF_SET_RATE = 0x83,       /* values[0] = Hz, 1..1000 */
+    SHELF_GET_VERSION = 0x84,    /* no values; answered by VERSION (no ACK) */
 };
+
+/* VERSION's values: 3 numbers, then the text "<name> <version>" two bytes a value, first byte low. */
+#define SHELF_VERSION_FIXED 3u
+#define SHELF_VERSION_TEXT_MAX (2u * (SHELF_MAX_VALUES - SHELF_VERSION_FIXED)) /* 34 bytes */
 
 struct shelf_frame {
     uint8_t type;

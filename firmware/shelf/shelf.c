@@ -26,6 +26,20 @@ static void ack(struct shelf *s, uint8_t command, uint8_t result, uint32_t now_u
     s->send(frame, shelf_encode(frame, SHELF_ACK, s->seq, now_us, v, 2));
 }
 
+static void version(struct shelf *s, uint32_t now_us)
+{
+    static const char text[] = SHELF_FW_NAME " " SHELF_FW_VERSION;
+    _Static_assert(sizeof text - 1 <= SHELF_VERSION_TEXT_MAX, "SHELF_FW_NAME SHELF_FW_VERSION: 34 bytes at most");
+    _Static_assert(SHELF_CHANNELS >= 1 && SHELF_CHANNELS <= SHELF_MAX_VALUES, "SHELF_CHANNELS must be 1..20");
+    uint16_t v[SHELF_MAX_VALUES] = {SHELF_VERSION, SHELF_CHANNELS, SHELF_MAX_RATE_HZ};
+    uint8_t n = SHELF_VERSION_FIXED;
+    for (size_t i = 0; i < sizeof text - 1; i += 2)   /* an odd length's last value has a 0 high byte */
+        v[n++] = (uint16_t)((uint8_t)text[i] | ((uint8_t)text[i + 1] << 8));
+    uint8_t frame[SHELF_MAX_FRAME];
+    /* seq and clock as they stand, as in an ACK. */
+    s->send(frame, shelf_encode(frame, SHELF_VERSION_INFO, s->seq, now_us, v, n));
+}
+
 static void command(struct shelf *s, const struct shelf_frame *f, uint32_t now_us)
 {
     uint8_t result = 0;
@@ -38,6 +52,9 @@ static void command(struct shelf *s, const struct shelf_frame *f, uint32_t now_u
     case SHELF_STOP:
         s->streaming = false;
         break;
+    case SHELF_GET_VERSION:
+        version(s, now_us);
+        return;                         /* VERSION is the answer: no ACK */
     case SHELF_SET_RATE: {
         uint16_t hz = f->n ? f->values[0] : 0;
         if (hz >= 1 && hz <= SHELF_MAX_RATE_HZ) {

@@ -1,5 +1,5 @@
 /* The board's behaviour on the wire, with no hardware in it (so the host test drives it too):
- * idle after power-up, START/STOP/SET_RATE answered with an ACK, the sample schedule, the
+ * idle after power-up, START/STOP/SET_RATE answered with an ACK, GET_VERSION with VERSION, the sample schedule, the
  * sequence numbers. The emulator's `Board` (emulators/shelf.py) is the model it copies.
  */
 #ifndef SHELF_SHELF_H
@@ -10,6 +10,13 @@
 
 #define SHELF_DEFAULT_RATE_HZ 200u
 #define SHELF_MAX_RATE_HZ 1000u
+
+/* What GET_VERSION is answered with: "<name> <version>", at most SHELF_VERSION_TEXT_MAX bytes. */
+#define SHELF_FW_NAME "tsc-twin shelf firmware"
+#define SHELF_FW_VERSION "1.1.0"    /* the first with GET_VERSION; bump on every change a host could see */
+#ifndef SHELF_CHANNELS
+#define SHELF_CHANNELS 20           /* as board.h; the Makefile's CHANNELS=N sets both */
+#endif
 
 /* Hands a finished frame to the link; false if it had no room (the frame is then lost, and the
  * host sees the gap in the sequence numbers). */

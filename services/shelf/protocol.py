@@ -5,8 +5,9 @@ One frame layout both ways, little-endian:
     AA 55 | ver u8 | type u8 | seq u16 | time_us u32 | n u8 | n x u16 values | crc16 (big-endian)
 
 CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF; the standard library's `binascii.crc_hqx`) over
-ver..values. Device -> host: SAMPLES (values = 12-bit A/D counts, one per channel) and ACK.
-Host -> device: START, STOP, SET_RATE (values[0] = Hz).
+ver..values. Device -> host: SAMPLES (values = 12-bit A/D counts, one per channel), ACK and
+VERSION_INFO (the answer to GET_VERSION: protocol version, channels, highest rate, firmware text).
+Host -> device: START, STOP, SET_RATE (values[0] = Hz), GET_VERSION.
 
 `FrameParser` is the receiver: it finds frames in an arbitrary byte stream, rejects bad CRCs and
 malformed headers, and resynchronises after garbage within one frame length (53 bytes at most)
@@ -33,10 +34,19 @@ MAX_FRAME_LEN = HEADER_LEN + 2 * MAX_CHANNELS + CRC_LEN  # 53
 # frame types
 SAMPLES = 0x01
 ACK = 0x02
+VERSION_INFO = 0x03   # "VERSION" on the wire page; VERSION above is the header's protocol version
 START = 0x81
 STOP = 0x82
 SET_RATE = 0x83
-TYPES = {SAMPLES: "SAMPLES", ACK: "ACK", START: "START", STOP: "STOP", SET_RATE: "SET_RATE"}
+GET_VERSION = 0x84
+TYPES = {SAMPLES: "SAMPLES", ACK: "ACK", VERSION_INFO: "VERSION", START: "START", STOP: "STOP",
+         SET_RATE: "SET_RATE", GET_VERSION: "GET_VERSION"}
+
+# VERSION's values: [protocol version, channels, highest rate in Hz, text...], the text (UTF-8,
+# "<firmware name> <version>") packed two bytes per value, first byte low, a 0 byte padding an odd length.
+VERSION_FIXED = 3
+VERSION_QUERY_SINCE = "tsc-twin shelf firmware 1.1.0"  # the first to answer GET_VERSION (older: no answer)
+VERSION_TEXT_MAX = 2 * (MAX_CHANNELS - VERSION_FIXED)  # 34 bytes
 
 DEFAULT_RATE_HZ = 200
 MAX_RATE_HZ = 1000
@@ -73,6 +83,52 @@ class Frame:
     seq: int
     time_us: int
     values: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class VersionInfo:
+    """What a VERSION frame says of the device."""
+    firmware: str       # "<name> <version>", e.g. "tsc-twin shelf emulator 1.1.0"
+    protocol: int
+    channels: int
+    max_rate_hz: int
+
+    @property
+    def name(self) -> str:
+        return self.firmware.rpartition(" ")[0] or self.firmware
+
+    @property
+    def version(self) -> str:
+        return self.firmware.rpartition(" ")[2] if " " in self.firmware else ""
+
+
+def version_info(seq: int, time_us: int, firmware: str, channels: int, max_rate_hz: int,
+                 protocol_version: int = VERSION) -> bytes:
+    """The VERSION frame a device sends in answer to GET_VERSION (seq and clock as they stand, as in an ACK)."""
+    text = firmware.encode("utf-8")
+    if not text or len(text) > VERSION_TEXT_MAX or 0 in text:
+        raise ValueError(f"firmware text {firmware!r}: 1..{VERSION_TEXT_MAX} UTF-8 bytes, no NUL")
+    if not 1 <= channels <= MAX_CHANNELS or not 1 <= max_rate_hz <= 0xFFFF:
+        raise ValueError(f"channels {channels} (1..{MAX_CHANNELS}), max rate {max_rate_hz} Hz (1..65535)")
+    if len(text) % 2:
+        text += b"\0"
+    words = struct.unpack(f"<{len(text) // 2}H", text)
+    return encode(VERSION_INFO, seq, time_us, (protocol_version, channels, max_rate_hz, *words))
+
+
+def decode_version(values: tuple[int, ...] | list[int]) -> VersionInfo:
+    """A VERSION frame's values -> VersionInfo; ValueError for values no device should send."""
+    if len(values) <= VERSION_FIXED:
+        raise ValueError(f"VERSION with {len(values)} values: at least {VERSION_FIXED + 1} (the text is not empty)")
+    proto, channels, max_rate = values[:VERSION_FIXED]
+    if not 1 <= channels <= MAX_CHANNELS or max_rate == 0:
+        raise ValueError(f"VERSION says {channels} channels (1..{MAX_CHANNELS}), max rate {max_rate} Hz")
+    text = struct.pack(f"<{len(values) - VERSION_FIXED}H", *values[VERSION_FIXED:])
+    if text.endswith(b"\0"):
+        text = text[:-1]     # an odd length's padding
+    if not text or 0 in text:
+        raise ValueError("VERSION text is empty or has a NUL inside")
+    return VersionInfo(text.decode("utf-8"), proto, channels, max_rate)  # UnicodeDecodeError is a ValueError
 
 
 class FrameParser:
@@ -152,7 +208,18 @@ class FrameParser:
                 # Intact but impossible: a firmware bug, not line noise.
                 self._reject(flen, "malformed")
                 continue
+            if ftype == VERSION_INFO and not _version_ok(values):
+                self._reject(flen, "malformed")
+                continue
             self.good += 1
             self._consume(flen)
             self._bad_until = self._offset  # whatever was damaged before ends here
             out.append(Frame(ftype, seq, time_us, values))
+
+
+def _version_ok(values: tuple[int, ...]) -> bool:
+    try:
+        decode_version(values)
+    except ValueError:
+        return False
+    return True

@@ -5,12 +5,13 @@
 
 serial  the serial ports pyserial finds (device, description, VID:PID), and what the shelf port is.
 shelf   --shelf-port (default /tmp/tsc-shelf-<zenoh port>, where the launcher's emulator serves) is
-        opened and greeted as the shelf service greets it (services/shelf/PROTOCOL.md): SET_RATE, START,
-        --seconds s of frames through the service's own parser (services/shelf/protocol.py), STOP.
-        Said: the ACKs, the protocol version in the frames' headers (protocol v1 has no firmware-
-        version query: that byte is all a board says of itself), the channel count, the rate by the
-        board's clock and by ours, and the receiver's counters (bad CRC, malformed, seq gaps). A port
-        that sends bytes but no valid frame is named by what it sent.
+        opened, asked GET_VERSION, and greeted as the shelf service greets it (services/shelf/PROTOCOL.md):
+        SET_RATE, START, --seconds s of frames through the service's own parser (services/shelf/protocol.py),
+        STOP. Said: the firmware's VERSION answer (name, version, protocol, channels, highest rate; firmware
+        older than the query does not answer it, which is said but is no fault), the ACKs, the protocol
+        version in the frames' headers, the channel count, the rate by the board's clock and by ours, and
+        the receiver's counters (bad CRC, malformed, seq gaps). A port that sends bytes but no valid frame is
+        named by what it sent.
 CAN     --can SPEC, the actuator's (services/canbus.py; default this run's emulated bus). SocketCAN:
         link up, bitrate, controller state and error counters (`ip -details -statistics -json link
         show DEV`); another python-can interface: what it reports (bus state, channel); the
@@ -193,12 +194,15 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
     link.parser = counting_parser()
     acks: dict[int, int] = {}
     frames: list[tuple[float, object]] = []   # (host monotonic s, SAMPLES frame)
+    versions: list = []                       # VERSION answers (protocol.VersionInfo)
 
     def pump(until: float, done=None) -> bool:
         while time.monotonic() < until:
             for f in link.read_frames():
                 if f.type == protocol.ACK and len(f.values) >= 2:
                     acks[f.values[0]] = f.values[1]
+                elif f.type == protocol.VERSION_INFO:
+                    versions.append(protocol.decode_version(f.values))   # the parser let only sound ones by
                 elif f.type == protocol.SAMPLES:
                     frames.append((time.monotonic(), f))
             if done is not None and done():
@@ -213,6 +217,9 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
         return s
     listened = 0.0
     try:
+        # First, while the board is idle; a late answer is still taken while doctor listens on.
+        link.send(protocol.GET_VERSION)
+        pump(time.monotonic() + ACK_TIMEOUT_S, lambda: bool(versions))
         link.send(protocol.SET_RATE, rate_hz)
         pump(time.monotonic() + ACK_TIMEOUT_S, lambda: protocol.SET_RATE in acks)
         link.send(protocol.START)
@@ -235,6 +242,20 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
         name = protocol.TYPES[t]
         return f"{name} no ACK" if t not in acks else f"{name} {'ok' if acks[t] == 0 else 'REFUSED'}"
 
+    if versions:
+        v = versions[0]
+        s.data["firmware"] = {"name": v.name, "version": v.version, "protocol": v.protocol,
+                              "channels": v.channels, "max_rate_hz": v.max_rate_hz}
+        s.lines.append(f"firmware: {v.name} {v.version or '(no version)'}, protocol {v.protocol}, {v.channels} "
+                       f"channels, up to {v.max_rate_hz} Hz (its VERSION answer to GET_VERSION)")
+        if v.channels != shelf.n_channels:
+            s.problems.append(f"the board's firmware ({v.firmware}) says {v.channels} channels, shelf config "
+                              f"{shelf.shelf_id!r} has {shelf.n_channels}")
+    elif p.good:   # a shelf (it sends valid frames) that keeps its version to itself: said, no fault
+        s.data["firmware"] = None
+        s.lines.append(f"firmware: the device does not answer GET_VERSION (firmware before "
+                       f"{protocol.VERSION_QUERY_SINCE}, which added it; the protocol byte of its frames is all "
+                       f"it says of itself)")
     s.lines.append(f"handshake: {ack_text(protocol.SET_RATE)} ({rate_hz} Hz), {ack_text(protocol.START)}, "
                    f"{ack_text(protocol.STOP)}")
     if acks.get(protocol.SET_RATE, 0) != 0:
@@ -247,8 +268,7 @@ def check_shelf(port: str, shelf, robot, rate_hz: int, seconds: float, baud: int
         else:
             s.problems.append(f"shelf port {port}: {what_came(bytes(p.head), p.bytes_in)}")
         return s
-    s.lines.append(f"protocol version {protocol.VERSION}: the header of each of its {p.good} valid frames (protocol v1 "
-                   f"has no firmware-version query)")
+    s.lines.append(f"protocol version {protocol.VERSION}: the header of each of its {p.good} valid frames")
     s.data["protocol_version"] = protocol.VERSION
     if not frames:
         s.problems.append(f"shelf port {port}: the board answers commands but sent no SAMPLES frame in {listened:.1f} s")
