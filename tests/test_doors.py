@@ -120,7 +120,7 @@ def test_a_bus_that_refuses_frames_at_bring_up_is_named():
 # ---- the drives at bring-up ------------------------------------------------------------------------
 
 @pytest.mark.parametrize("drives,says", [
-    (["--nodes", "2,3,4,5,6"], "drive 1 (l_shoulder_pitch) never booted: no answer to SDO within 1 s"),
+    (["--nodes", "2,3,4,5,6"], "drive 1 (l_shoulder_pitch) does not answer SDO: it never booted within 1 s"),
     (["--device-type", "0x191"], "drive 1 (l_shoulder_pitch) is not a CiA 402 drive: its device type 0x1000 is "
                                  "0x00000191 (profile CiA 401), the robot config's tsc_csp_drive.eds says 0x00020192"),
     (["--product-code", "0x403"], "drive 1 (l_shoulder_pitch) is another device: its product code 0x1018:2 is "

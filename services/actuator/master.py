@@ -173,7 +173,7 @@ class DriveMaster:
                 except canopen.SdoCommunicationError as e:
                     if time.monotonic() >= deadline:
                         raise BringUpError(
-                            f"drive {j.node_id} ({j.name}) never booted: no answer to SDO within {self.boot_wait_s:g} s "
+                            f"drive {j.node_id} ({j.name}) does not answer SDO: it never booted within {self.boot_wait_s:g} s "
                             f"({e}) (is it powered and on this bus, at node id {j.node_id} and the bus's bitrate? "
                             f"a booting drive sends 0x{0x700 + j.node_id:03X} once: candump shows it; slow boot: "
                             f"--boot-wait)") from e
