@@ -26,6 +26,7 @@ own certificate against the access control (services/security.py), with no broke
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import itertools
 import json
 import logging
@@ -554,3 +555,6 @@ FOXGLOVE_LEVEL = {logging.DEBUG: Log.DEBUG, logging.INFO: Log.INFO, logging.WARN
 def setup_logging(service: str, verbose: bool = False) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    # `kill -USR2 PID` prints every thread's stack: a service that does not stop says where it hangs
+    # (the tests send it before they kill one, tests/conftest.py).
+    faulthandler.register(signal.SIGUSR2, all_threads=True)

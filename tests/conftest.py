@@ -142,6 +142,8 @@ class ServiceProcess:
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
+                self.proc.send_signal(signal.SIGUSR2)   # every thread's stack into its log (services/bus.py)
+                time.sleep(1.0)
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()
