@@ -35,6 +35,7 @@ PARALLEL_MODULES = {
     "test_skills",               # a lab's services on a fresh port; waits on facts (plays, lines), never times
     "test_evaluation", "test_rlpd", "test_sensitivity", "test_results",   # in-process MuJoCo and files only
     "test_approval",             # the plan gate on protobufs with a test clock: no process, no wall time
+    "test_firmware",             # host gcc and the parser; QEMU's timing judged by its usual step, passed loaded
 }
 
 
