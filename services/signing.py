@@ -100,10 +100,18 @@ class VerdictVerifier:
     @classmethod
     def from_file(cls, ca_pem: Path, signers: tuple[str, ...] = SIGNERS) -> "VerdictVerifier":
         try:
-            ca = x509.load_pem_x509_certificate(Path(ca_pem).read_bytes())
-        except (OSError, ValueError) as e:
+            pem = Path(ca_pem).read_bytes()
+        except OSError as e:
             raise SignatureError(f"cannot read the CA certificate {ca_pem}: {e}") from None
-        return cls(ca, signers, str(ca_pem))
+        return cls.from_pem(pem, signers, str(ca_pem))
+
+    @classmethod
+    def from_pem(cls, pem: bytes, signers: tuple[str, ...] = SIGNERS, source: str = "the CA") -> "VerdictVerifier":
+        try:
+            ca = x509.load_pem_x509_certificate(pem)
+        except ValueError as e:
+            raise SignatureError(f"cannot read the CA certificate {source}: {e}") from None
+        return cls(ca, signers, source)
 
     def check(self, v: tsc.PlanVerdict) -> str:
         """The signer's name if `v` is signed by a certificate of this CA for a signer, valid when it

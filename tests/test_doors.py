@@ -266,14 +266,19 @@ def test_a_shelf_port_another_process_holds_is_said_busy(start_service, pty_port
     assert time.monotonic() - t0 < 45
 
 
+def shelf_door_line_without(caps: str, tmp_path, zenoh_port) -> str:
+    """The shelf service's one door line, run as root without the capabilities `caps`."""
+    p = as_root_without(caps, "services.shelf", shelf_args(tmp_path), zenoh_port, tmp_path)
+    try:
+        return shelf_door_line(p)
+    finally:
+        p.stop()
+
+
 def test_a_shelf_port_opened_exclusively_is_said_busy(pty_port, tmp_path, zenoh_port):
     port = pty_port()
     fcntl.ioctl(port.slave, termios.TIOCEXCL)   # a terminal program's exclusive mode: EBUSY for others
-    p = as_root_without("-sys_admin", "services.shelf", shelf_args(tmp_path), zenoh_port, tmp_path)
-    try:
-        line = shelf_door_line(p)
-    finally:
-        p.stop()
+    line = shelf_door_line_without("-sys_admin", tmp_path, zenoh_port)
     assert line.startswith(f"shelf: {tmp_path / 'shelf-port'} is busy: another process holds it ("), line
     assert "Device or resource busy" in line, line
 
@@ -281,11 +286,7 @@ def test_a_shelf_port_opened_exclusively_is_said_busy(pty_port, tmp_path, zenoh_
 def test_a_shelf_port_without_permission_names_dialout(pty_port, tmp_path, zenoh_port):
     port = pty_port()
     os.chmod(port.path, 0)
-    p = as_root_without("-dac_override,-dac_read_search", "services.shelf", shelf_args(tmp_path), zenoh_port, tmp_path)
-    try:
-        line = shelf_door_line(p)
-    finally:
-        p.stop()
+    line = shelf_door_line_without("-dac_override,-dac_read_search", tmp_path, zenoh_port)
     assert line.startswith(f"shelf: no permission to open {tmp_path / 'shelf-port'} ("), line
     assert "Permission denied" in line and "`sudo usermod -aG dialout $USER`, then log in again" in line, line
 

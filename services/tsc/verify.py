@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -225,13 +223,8 @@ def choose_ca(arg: str | None, tls_dir: str | None, rec: Recording) -> tuple[Ver
         return VerdictVerifier.from_file(Path(tls_dir) / "ca.pem"), f"{tls_dir}/ca.pem (--tls / TSC_TLS_DIR)"
     pem = rec.metadata.get(META_RECORDING, {}).get(META_CA)
     if pem:
-        with tempfile.NamedTemporaryFile("w", suffix=".pem", delete=False) as f:
-            f.write(pem)
-        try:
-            return VerdictVerifier.from_file(Path(f.name)), ("the CA recorded in the file (proves the file is "
-                                                             "consistent; pass --ca to check it against yours)")
-        finally:
-            os.unlink(f.name)
+        return (VerdictVerifier.from_pem(pem.encode(), source="the CA recorded in the file"),
+                "the CA recorded in the file (proves the file is consistent; pass --ca to check it against yours)")
     return None, "none (pass --ca: without it no signature can be checked)"
 
 
