@@ -99,6 +99,16 @@ def zenoh_port() -> int:
     return free_port()
 
 
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    """A deployment's CA with every identity (site/), and another CA's learner and sim (foreign/)."""
+    from services import security
+    base = tmp_path_factory.mktemp("pki")
+    security.make_certs(base / "site")
+    security.make_certs(base / "foreign", ["learner", "sim"], ca_name="another CA")
+    return base
+
+
 @pytest.fixture
 def bus(zenoh_port):
     b = Bus.open("test", make_config(port=zenoh_port))

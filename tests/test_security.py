@@ -27,14 +27,6 @@ from services.bus import Bus, free_port, make_config
 from twin.recording import read_messages
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    base = tmp_path_factory.mktemp("pki")
-    security.make_certs(base / "site")
-    security.make_certs(base / "foreign", ["learner"], ca_name="another CA")
-    return base
-
-
 def open_as(pki_dir: Path, name: str, port: int) -> Bus:
     return Bus.open(name, make_config(port=port, tls_dir=pki_dir, identity=name))
 

@@ -33,14 +33,6 @@ from twin.plan_check import plan_digest
 from twin.recording import McapFile, ReadStats, read_messages
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    base = tmp_path_factory.mktemp("pki")
-    security.make_certs(base / "site")
-    security.make_certs(base / "foreign", ["sim"], ca_name="another CA")
-    return base
-
-
 def verdict_for(plan: tsc.Trajectory, approved: bool = True, **fields) -> tsc.PlanVerdict:
     """A fresh verdict on `plan` for the actuator's robot config, as the twin would issue it."""
     return tsc.PlanVerdict(plan_name=plan.name, plan_sha256=plan_digest(plan), approved=approved, robot=CFG.name,
