@@ -51,6 +51,7 @@ ESTOP = "tsc/actuator/estop"          # engage only: anyone authenticated may st
 ESTOP_RELEASE = "tsc/actuator/release"  # re-enable after an e-stop: operators only
 CAN_FRAMES = "tsc/can/frames"
 LOG = "tsc/log/*"                    # family: one key per service, see log_key()
+CLOCK = "tsc/clock/offset/*"         # family: one key per service, see clock_key()
 RECORDER_STATUS = "tsc/recorder/status"
 VIEWER_STATUS = "tsc/viewer/status"
 RUN_SUMMARY = "tsc/run/summary"
@@ -61,6 +62,7 @@ SIM_RESET = "tsc/sim/reset"
 SIM_STEP = "tsc/sim/step"
 SHELF_TAKE = "tsc/shelf/take"
 SKILL_REQUEST = "tsc/skill/request"
+CLOCK_SYNC = "tsc/clock/sync"
 
 
 def demo_key(take: str) -> str:
@@ -69,6 +71,10 @@ def demo_key(take: str) -> str:
 
 def log_key(service: str) -> str:
     return LOG.replace("*", service)
+
+
+def clock_key(service: str) -> str:
+    return CLOCK.replace("*", service)
 
 
 @dataclass(frozen=True)
@@ -151,6 +157,9 @@ TOPICS: tuple[Topic, ...] = (
           consumers=("launch",)),
     # everyone
     Topic(LOG, Log, None, True, "any", "service log lines (foxglove.Log)"),
+    Topic(CLOCK, tsc.ClockOffset, 0.2, True, "any",
+          "across hosts: each process's clock offset to the conducting host's, and its uncertainty",
+          consumers=("actuator", "launch")),
     Topic(RECORDER_STATUS, tsc.ServiceStatus, 1.0, True, "recorder", "messages written, gaps, rejects, file",
           consumers=("launch",)),
     Topic(VIEWER_STATUS, tsc.ServiceStatus, 1.0, True, "viewer",
@@ -206,6 +215,8 @@ SERVICES: tuple[Service, ...] = (
     Service(SKILL_REQUEST, tsc.SkillRequest, tsc.SkillReply, "learner",
             "the skill library of a lab session: list, show, perform (one skill or a composed motion, "
             "verified again by the twin), delete", clients=("operator",)),
+    Service(CLOCK_SYNC, tsc.ClockSyncRequest, tsc.ClockSyncReply, "launch",
+            "across hosts: the reference clock's four-timestamp exchange (services/clock.py)", clients=("any",)),
 )
 
 

@@ -7,8 +7,9 @@
         bus.wait_for_shutdown()                        # SIGINT/SIGTERM
 
 Every publication carries a 16-byte attachment: sequence number (u64, per publisher, from 0)
-and stamp (i64 ns, wall clock unless the caller gives one). Subscribers get both in `Meta`
-and can count gaps. A payload that does not decode as its registered type is logged, counted
+and stamp (i64 ns, bus time unless the caller gives one). Subscribers get both in `Meta`
+and can count gaps. Bus time (services/clock.py) is the wall clock corrected by the process's
+measured offset to the reference host's: on one host, the wall clock itself. A payload that does not decode as its registered type is logged, counted
 in `bus.rejected[key]`, and dropped; the subscriber keeps running.
 
 Default session: peer mode, TCP on 127.0.0.1, multicast scouting off. Every process listens on
@@ -46,7 +47,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf.message import DecodeError, Message
 
 from schemas import topics
-from services import security
+from services import clock, security
 
 log = logging.getLogger("tsc.bus")
 
@@ -166,6 +167,16 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
         raise SystemExit(2) from None
 
 
+def _endpoints(config: zenoh.Config) -> list[str]:
+    """Every listen and connect endpoint of a session config (a JSON5 file may give them per mode)."""
+    out: list[str] = []
+    for key in ("listen/endpoints", "connect/endpoints"):
+        value = json.loads(config.get_json(key) or "[]")
+        for v in (value.values() if isinstance(value, dict) else [value]):
+            out.extend(v if isinstance(v, list) else [v])
+    return out
+
+
 def free_port() -> int:
     """A free loopback TCP port: a private meeting point for a test's or benchmark's sessions."""
     with socket.socket() as s:
@@ -179,7 +190,7 @@ class Meta(NamedTuple):  # a tuple, not a dataclass: built for every message rec
     key: str
     seq: int          # publisher's sequence number, -1 when the sender used no attachment
     stamp_ns: int     # publisher's stamp, 0 when unknown
-    recv_ns: int      # local receive time (wall clock)
+    recv_ns: int      # local receive time (bus time: services/clock.py)
 
 
 def pack_attachment(seq: int, stamp_ns: int) -> bytes:
@@ -196,6 +207,7 @@ def unpack_attachment(att: zenoh.ZBytes | bytes | None) -> tuple[int, int]:
 
 
 _pack, _unpack = _ATTACHMENT.pack, _ATTACHMENT.unpack
+_now_ns = clock.now_ns   # bus time: every stamp and receive time on the bus
 
 
 class GapCounter:
@@ -235,7 +247,7 @@ class TypedPublisher:
         if type(msg) is not self._type:
             raise TypeError(f"{self.key} carries {self.topic.schema_name}, not {type(msg).__name__}")
         seq = next(self._seq)
-        self._pub.put(msg.SerializeToString(), attachment=_pack(seq, stamp_ns or time.time_ns()))
+        self._pub.put(msg.SerializeToString(), attachment=_pack(seq, stamp_ns or _now_ns()))
         return seq
 
     def put_bytes(self, payload: bytes, stamp_ns: int | None = None, seq: int | None = None) -> int:
@@ -244,7 +256,7 @@ class TypedPublisher:
             seq = next(self._seq)
         else:
             self._seq = itertools.count(seq + 1)
-        self._pub.put(payload, attachment=_pack(seq, stamp_ns or time.time_ns()))
+        self._pub.put(payload, attachment=_pack(seq, stamp_ns or _now_ns()))
         return seq
 
     def matched(self) -> bool:
@@ -287,7 +299,7 @@ class RawDrain:
                 if sample is None:
                     break
                 got += 1
-                handle(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment, time.time_ns())
+                handle(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment, _now_ns())
         return got
 
     def undeclare(self) -> None:
@@ -298,9 +310,10 @@ class RawDrain:
 class Bus:
     """One Zenoh session of one service, typed through schemas.topics."""
 
-    def __init__(self, service: str, session: zenoh.Session):
+    def __init__(self, service: str, session: zenoh.Session, across_hosts: bool = False):
         self.service = service
         self.session = session
+        self.across_hosts = across_hosts   # endpoints beyond loopback: the clock is measured (services/clock.py)
         self.rejected: Counter[str] = Counter()   # payloads that failed to decode, per key
         self.shutdown = threading.Event()
         self._publishers: dict[str, TypedPublisher] = {}
@@ -310,12 +323,14 @@ class Bus:
         self._token = session.liveliness().declare_token(f"{topics.ALIVE}/{service}")
         self._log_pub: TypedPublisher | None = None
         self._reject_log_at: dict[str, float] = {}
+        self.clock_sync = clock.attach(self) if across_hosts else None
 
     @classmethod
     def open(cls, service: str, config: zenoh.Config | None = None) -> "Bus":
         os.environ.setdefault("NO_COLOR", "1")   # zenoh's log lines into files and pipes, without ANSI codes
         zenoh.init_log_from_env_or(ZENOH_LOG)
-        return cls(service, zenoh.open(config or make_config()))
+        config = config or make_config()
+        return cls(service, zenoh.open(config), clock.sync_wanted(_endpoints(config)))
 
     def __enter__(self) -> "Bus":
         return self
@@ -330,6 +345,7 @@ class Bus:
             self._token.undeclare()
         except Exception:  # session may already be tearing down
             pass
+        clock.detach(self.clock_sync)
         # The typed subscriptions first: undeclaring one ends its drain thread's recv(), and the
         # thread is joined while the session is still open. Closed first, a handler still running
         # published into a closed session ("session closed" tracebacks on every Ctrl-C), and a
@@ -385,7 +401,7 @@ class Bus:
         return sub
 
     def _drain(self, keyexpr: str, handler, callback: Callable[[Message, Meta], None]) -> None:
-        lookup, recv, now_ns, make_meta = topics.topic, handler.recv, time.time_ns, tuple.__new__
+        lookup, recv, now_ns, make_meta = topics.topic, handler.recv, _now_ns, tuple.__new__
         # A concrete key (the common case) has one type and one key: skip the per-sample key
         # expression object and registry lookup (0.45 us of a ~3 us message).
         fixed = None
@@ -507,7 +523,7 @@ class Bus:
         if self._log_pub is None:
             self._log_pub = self.publisher(topics.log_key(self.service))
         msg = Log(level=FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name=self.service)
-        msg.timestamp.FromNanoseconds(time.time_ns())
+        msg.timestamp.FromNanoseconds(_now_ns())
         self._log_pub.put(msg)
 
     # shutdown

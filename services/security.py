@@ -26,6 +26,7 @@ from schemas import topics
 
 OPERATOR = topics.PEOPLE[0]   # a person's console (python -m services.operator): releases e-stops
 EVERYONE = "any"        # the registry's producer for keys anyone may put (e-stop, logs)
+PER_IDENTITY = (topics.LOG, topics.CLOCK)   # families with one key per identity: `tsc/log/<name>`, ...
 
 
 def identities() -> list[str]:
@@ -169,9 +170,10 @@ def access_control() -> dict:
         policies.append({"rules": [rule_id], "subjects": [subject(names)]})
 
     for t in topics.TOPICS:
-        if t.key == topics.LOG:  # each identity writes only its own log key
+        if t.key in PER_IDENTITY:  # each identity writes only its own key of the family (its log, its clock)
             for name in everyone:
-                allow(f"put {topics.log_key(name)}", ["put"], [topics.log_key(name)], [name])
+                key = t.key.replace("*", name)
+                allow(f"put {key}", ["put"], [key], [name])
             continue
         writers = everyone if t.producer == EVERYONE else [t.producer]
         allow(f"put {t.key}", ["put", "delete"], [t.key], writers)
@@ -180,7 +182,7 @@ def access_control() -> dict:
     allow(f"put {topics.REPLAY_ROOT}/**", ["put", "delete"], [f"{topics.REPLAY_ROOT}/**"], ["replay"])
     for s in topics.SERVICES:
         allow(f"serve {s.key}", ["declare_queryable", "reply"], [s.key], [s.server])
-        allow(f"query {s.key}", ["query"], [s.key], list(s.clients))
+        allow(f"query {s.key}", ["query"], [s.key], everyone if EVERYONE in s.clients else list(s.clients))
         # A request goes only to the server: an impostor's queryable never even sees it.
         allow(f"ask {s.key}", ["query"], [s.key], [s.server], flow="egress")
     for name in everyone:  # a liveliness token says "I am <name>": only <name> may hold it

@@ -739,6 +739,52 @@ class CanFrames(_message.Message):
     frames: _containers.RepeatedCompositeFieldContainer[CanFrame]
     def __init__(self, channel: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[CanFrame, _Mapping]]] = ...) -> None: ...
 
+class ClockOffset(_message.Message):
+    __slots__ = ("service", "host", "reference", "state", "offset_ns", "uncertainty_ns", "rtt_ns", "exchanges", "bursts", "unanswered", "measured_ns", "tolerance_ns")
+    SERVICE_FIELD_NUMBER: _ClassVar[int]
+    HOST_FIELD_NUMBER: _ClassVar[int]
+    REFERENCE_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    OFFSET_NS_FIELD_NUMBER: _ClassVar[int]
+    UNCERTAINTY_NS_FIELD_NUMBER: _ClassVar[int]
+    RTT_NS_FIELD_NUMBER: _ClassVar[int]
+    EXCHANGES_FIELD_NUMBER: _ClassVar[int]
+    BURSTS_FIELD_NUMBER: _ClassVar[int]
+    UNANSWERED_FIELD_NUMBER: _ClassVar[int]
+    MEASURED_NS_FIELD_NUMBER: _ClassVar[int]
+    TOLERANCE_NS_FIELD_NUMBER: _ClassVar[int]
+    service: str
+    host: str
+    reference: str
+    state: str
+    offset_ns: int
+    uncertainty_ns: int
+    rtt_ns: int
+    exchanges: int
+    bursts: int
+    unanswered: int
+    measured_ns: int
+    tolerance_ns: int
+    def __init__(self, service: _Optional[str] = ..., host: _Optional[str] = ..., reference: _Optional[str] = ..., state: _Optional[str] = ..., offset_ns: _Optional[int] = ..., uncertainty_ns: _Optional[int] = ..., rtt_ns: _Optional[int] = ..., exchanges: _Optional[int] = ..., bursts: _Optional[int] = ..., unanswered: _Optional[int] = ..., measured_ns: _Optional[int] = ..., tolerance_ns: _Optional[int] = ...) -> None: ...
+
+class ClockSyncRequest(_message.Message):
+    __slots__ = ("t1_ns",)
+    T1_NS_FIELD_NUMBER: _ClassVar[int]
+    t1_ns: int
+    def __init__(self, t1_ns: _Optional[int] = ...) -> None: ...
+
+class ClockSyncReply(_message.Message):
+    __slots__ = ("t1_ns", "t2_ns", "t3_ns", "host")
+    T1_NS_FIELD_NUMBER: _ClassVar[int]
+    T2_NS_FIELD_NUMBER: _ClassVar[int]
+    T3_NS_FIELD_NUMBER: _ClassVar[int]
+    HOST_FIELD_NUMBER: _ClassVar[int]
+    t1_ns: int
+    t2_ns: int
+    t3_ns: int
+    host: str
+    def __init__(self, t1_ns: _Optional[int] = ..., t2_ns: _Optional[int] = ..., t3_ns: _Optional[int] = ..., host: _Optional[str] = ...) -> None: ...
+
 class ServiceStatus(_message.Message):
     __slots__ = ("service", "state", "counters", "message")
     class CountersEntry(_message.Message):
