@@ -1,7 +1,7 @@
 """Time across hosts: this process's clock offset to the reference clock, measured over the bus.
 
-    python -m services.clock measure              # this host against the reference, like `chronyc tracking`
-    python -m services.clock serve                # a reference for a bench run without the conductor
+    python -m services.launch.clock measure     # this host against the reference, like `chronyc tracking`
+    python -m services.launch.clock serve       # a reference for services run by hand, without the conductor
 
 Several checks compare a stamp made on one host with a clock read on another (the mirror watchdog,
 an approval's age, the recorder's times). So every stamp on the bus is **bus time**: the process's
@@ -31,11 +31,9 @@ module exists to avoid. A watchdog needs elapsed time, so an offset it is.
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -255,37 +253,34 @@ def detach(sync: ClockSync | None) -> None:
             CLOCK._sync = None
 
 
-def serve_reference(bus) -> None:
-    """Answer tsc/clock/sync for every host: this process's wall clock is the reference (the
-    conductor's). Its own measurement, if any, stops: the reference does not measure itself."""
-    host = host_name()
+def answer(request: tsc.ClockSyncRequest) -> tsc.ClockSyncReply:
+    """The reference's side of one exchange (`bus.serve(topics.CLOCK_SYNC, clock.answer)`): t2 as the
+    request reaches us, t3 as the reply leaves, both this wall clock, which is the reference."""
+    t2 = _time_ns()
+    reply = tsc.ClockSyncReply(t1_ns=request.t1_ns, t2_ns=t2, host=host_name())
+    reply.t3_ns = _time_ns()
+    return reply
 
-    def on_query(query) -> None:
-        t2 = _time_ns()
-        try:
-            req = tsc.ClockSyncRequest.FromString(query.payload.to_bytes() if query.payload is not None else b"")
-        except Exception as e:   # counted and said like any undecodable payload; the asker times out
-            bus.reject(topics.CLOCK_SYNC, e)
-            return
-        reply = tsc.ClockSyncReply(t1_ns=req.t1_ns, t2_ns=t2, host=host)
-        reply.t3_ns = _time_ns()
-        query.reply(query.key_expr, reply.SerializeToString())
 
+def become_reference(bus) -> None:
+    """This process's wall clock is the reference (the conductor's): its own measurement, if any, stops,
+    and across hosts it announces itself on tsc/clock/offset/<service>, the figure the others are against.
+    The caller serves tsc/clock/sync with `answer`."""
     detach(CLOCK._sync)
     with CLOCK._lock:
-        CLOCK.state, CLOCK.offset_ns, CLOCK._serving = "reference", 0, CLOCK._serving + 1
-    bus._entities.append(bus.session.declare_queryable(topics.CLOCK_SYNC, on_query, complete=True))
-    if bus.across_hosts:
-        pub = bus.publisher(topics.clock_key(bus.service))
+        CLOCK.state, CLOCK.offset_ns = "reference", 0
+    if not bus.across_hosts:
+        return
+    pub = bus.publisher(topics.clock_key(bus.service))
 
-        def announce() -> None:   # the reference's own status: other hosts' figures are against it
-            while not bus.shutdown.wait(PERIOD_S) and not bus.session.is_closed():
-                try:
-                    pub.put(CLOCK.status(bus.service))
-                except Exception:   # the session closing
-                    return
+    def announce() -> None:
+        while not bus.shutdown.wait(PERIOD_S) and not bus.session.is_closed():
+            try:
+                pub.put(CLOCK.status(bus.service))
+            except Exception:   # the session closing
+                return
 
-        threading.Thread(target=announce, name=f"{bus.service} clock reference", daemon=True).start()
+    threading.Thread(target=announce, name=f"{bus.service} clock reference", daemon=True).start()
 
 
 class ClockBook:
@@ -327,45 +322,3 @@ class ClockBook:
             return (f"the clocks of this host and {service}'s ({other.host}) agree only within +- {total / 1e6:.1f} ms, "
                     f"more than the {tolerance_ns / 1e6:g} ms this check tolerates: synchronise them (chrony/PTP)")
         return ""
-
-
-# ---- command line ------------------------------------------------------------------------
-
-def main(args: argparse.Namespace) -> int:
-    from services.bus import Bus, config_from_args, setup_logging
-    setup_logging("clock", args.verbose)
-    if args.command == "measure":
-        os.environ[ENV_SYNC] = "on"   # even on loopback: that is what was asked
-    # serve answers as the conductor would (its identity may serve tsc/clock/sync); measure asks as a person would
-    name = "launch" if args.command == "serve" else (args.identity or "operator")
-    with Bus.open(name, config_from_args(args)) as bus:
-        if args.command == "serve":
-            serve_reference(bus)
-            print(f"clock: the reference clock of {host_name()}, answering {topics.CLOCK_SYNC}", flush=True)
-            bus.install_signal_handlers()
-            bus.wait_for_shutdown()
-            return 0
-        for k in range(args.count):
-            deadline = time.monotonic() + PERIOD_S + BURST * EXCHANGE_TIMEOUT_S
-            while CLOCK.bursts + CLOCK.unanswered // BURST <= k and time.monotonic() < deadline:
-                time.sleep(0.05)
-            print(f"clock: {CLOCK.describe()}", flush=True)
-        return 0 if CLOCK.estimate is not None else 1
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from services.bus import add_bus_args
-    p = argparse.ArgumentParser(prog="python -m services.clock", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("measure", help="measure this host's offset to the reference a few times and print it")
-    sub.add_parser("serve", help="answer as the reference clock (what the conductor does), until Ctrl-C")
-    for c in sub.choices.values():
-        add_bus_args(c)
-        c.add_argument("-v", "--verbose", action="store_true")
-    sub.choices["measure"].add_argument("--count", type=int, default=3, help="bursts (default %(default)s)")
-    return p
-
-
-if __name__ == "__main__":
-    from services import clock as this   # the module the bus stamps with, not this __main__ copy of it
-    sys.exit(this.main(this.build_parser().parse_args()))

@@ -60,7 +60,8 @@ def test_a_deployment_file_is_checked_against_the_registry(tmp_path):
     d = deploy.load(good)
     assert d.where("actuator") == "robot" and d.tls == (Path.cwd() / "certs").resolve()
     assert d.env("shelf-pc") == {"TSC_ADDRESS": "10.0.0.1", "TSC_ZENOH_PORT": "7447",
-                                 "TSC_CONNECT": "tls/10.0.0.1:7447,tls/10.0.0.2:7447", "TSC_TLS_DIR": str(d.tls)}
+                                 "TSC_CONNECT": "tls/10.0.0.1:7447,tls/10.0.0.2:7447", "TSC_HOST": "shelf-pc",
+                                 "TSC_TLS_DIR": str(d.tls)}
     data = json5.loads(good.read_text())
 
     def bad(mutate, match):

@@ -110,7 +110,7 @@ BUS_CALLS = {
 BUS_CLASSES = {"TypedPublisher": "produces", "Querier": "queries", "RawDrain": "consumes"}
 KEY_KEYWORDS = ("key", "keyexpr", "keyexprs", "key_expr")
 # The registry's own key builders: a take's or a service's key in a family.
-KEY_BUILDERS = {"demo_key": "DEMO", "log_key": "LOG"}
+KEY_BUILDERS = {"demo_key": "DEMO", "log_key": "LOG", "clock_key": "CLOCK"}
 # Receivers that are a bus or a zenoh session, by the names the code gives them: only on these does
 # a call whose key is not a registry name count (as a key chosen at run time), and only on these
 # does `get` count at all (dict.get(topics.X) is a lookup, not a query).
@@ -405,11 +405,11 @@ def registry_drift(uses: dict[str, list[Use]], registry) -> list[str]:
         for role, listed, what in (("serves", (s.server,), "server"), ("queries", s.clients, "clients")):
             code = who(role, s.key)
             for name, where in code.items():
-                if name not in listed:
+                if name not in listed and "any" not in listed:
                     problems.append(f"{name}: {role} {s.key} ({where}), but the registry's {what} of it: "
                                     f"{', '.join(listed) or 'none'}")
             for name in listed:
-                if name not in code:
+                if name not in code and name != "any":
                     problems.append(f"{name}: the registry names it {'the server' if role == 'serves' else 'a client'}"
                                     f" of {s.key}, but its code never {role} it")
     everything = {name: next(u.where for u in us if u.role == "consumes" and u.key == registry.ALL)

@@ -47,12 +47,12 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services import canbus, realtime
+from services import canbus, clock, realtime
 from services.actuator.approval import ApprovalMatcher
 from services.actuator.master import BringUpError, DriveMaster, FrameTap
 from services.actuator.safety import PlanRejected
 from services.actuator.streaming import ActuatorCore, StreamConfig, set_realtime_hints
-from services.signing import MAX_AGE_S, SignatureError, VerdictVerifier
+from services.signing import CLOCK_SKEW_S, MAX_AGE_S, SignatureError, VerdictVerifier
 from services.bus import FOXGLOVE_LEVEL, Bus, add_bus_args, config_from_args, setup_logging
 from twin import robot_config
 
@@ -93,7 +93,7 @@ class BusSink:
         # not bus.log(), which would print it a second time through logging.
         print(text, flush=True)
         msg = Log(level=FOXGLOVE_LEVEL.get(level, Log.INFO), message=text, name="actuator")
-        msg.timestamp.FromNanoseconds(time.time_ns())
+        msg.timestamp.FromNanoseconds(clock.now_ns())
         self.log.put(msg)
 
 
@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="plan: play each tsc/plan/candidate; mirror: follow tsc/twin/joints live (default %(default)s)")
     ap.add_argument("--watchdog-ms", type=float, default=50.0,
                     help="mirror mode: hold the drives when no valid sample came for this long (default %(default)s)")
+    ap.add_argument("--clock-tolerance-ms", type=float, default=None, metavar="MS",
+                    help="across hosts, mirror mode: the most this clock and the source's may disagree, measured "
+                         "(services/clock.py), before samples are refused (default: a quarter of --watchdog-ms)")
     ap.add_argument("--mirror-source", default="sim",
                     help=f"mirror mode: service whose liveliness token {topics.ALIVE}/<name> must stay (default %(default)s)")
     ap.add_argument("--status-hz", type=float, default=2.0, help=f"{topics.ACTUATOR_STATUS} rate (default %(default)s)")
@@ -226,8 +229,17 @@ def main(args: argparse.Namespace) -> int:
         return 2
     with Bus.open("actuator", config_from_args(args)) as bus:
         shutdown = bus.install_signal_handlers()
+        # Across hosts the twin's stamps are believed only as far as both clocks are measured (services/clock.py).
+        clocks = clock.ClockBook()
+        bus.subscribe(topics.CLOCK, clocks.see)
+        twin = topics.topic(topics.PLAN_VERDICT).producer
         approvals = ApprovalMatcher(cfg.name, required=not args.no_twin, wait_s=args.approval_wait,
-                                    max_age_s=args.approval_max_age, verifier=verifier)
+                                    max_age_s=args.approval_max_age, verifier=verifier, clock=clock.now_ns,
+                                    clock_why=lambda: clocks.why_not(twin, int(CLOCK_SKEW_S * 1e9)))
+        mirror_tolerance_ns = int((args.clock_tolerance_ms if args.clock_tolerance_ms is not None
+                                   else args.watchdog_ms / 4) * 1e6)
+        if bus.clock_sync is not None:   # published with our own figures: what our checks tolerate
+            bus.clock_sync.tolerance_ns = lambda: mirror_tolerance_ns if args.mode == "mirror" else int(CLOCK_SKEW_S * 1e9)
         core = ActuatorCore(cfg, master, BusSink(bus, cfg.joint_names, iface_name), scfg, iface_name, approvals)
 
         def decide(decisions):
@@ -255,7 +267,7 @@ def main(args: argparse.Namespace) -> int:
 
         def on_joints(msg, meta):
             try:
-                core.mirror_sample(msg, meta.stamp_ns)
+                core.mirror_sample(msg, meta.stamp_ns, clocks.why_not(args.mirror_source, mirror_tolerance_ns))
             except PlanRejected as e:
                 bus.reject(topics.TWIN_JOINTS, e)
 

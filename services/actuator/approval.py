@@ -51,10 +51,13 @@ class ApprovalMatcher:
     """Candidates and verdicts kept by digest until they meet: each meeting (or a wait that ran out) is a Decision."""
 
     def __init__(self, robot: str, required: bool = True, wait_s: float = 10.0, max_age_s: float = MAX_AGE_S,
-                 clock=time.time_ns, verifier: VerdictVerifier | None = None):
+                 clock=time.time_ns, verifier: VerdictVerifier | None = None, clock_why=lambda: ""):
         """robot: the name of the robot config these drives run (RobotConfig.name), which a verdict must name.
-        verifier: the deployment's CA; with it, only verdicts the twin signed count."""
+        verifier: the deployment's CA; with it, only verdicts the twin signed count.
+        clock: bus time (services/clock.py), the timebase of the twin's issue time.
+        clock_why: '' while the twin's clock and this one are measured within CLOCK_SKEW_S; else why not."""
         self.robot, self.required, self.wait_s, self.max_age_s, self.clock = robot, required, wait_s, max_age_s, clock
+        self.clock_why = clock_why
         self.verifier = verifier
         self.verdicts_refused = 0
         self._lock = threading.Lock()
@@ -128,6 +131,9 @@ class ApprovalMatcher:
             return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval has no valid "
                                                       f"validity ({v.valid_for_s!r} s)")
         limit = min(v.valid_for_s or self.max_age_s, self.max_age_s)
+        why = self.clock_why()
+        if why:   # across hosts: an issue time from an unmeasured clock says nothing about the approval's age
+            return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval cannot be aged: {why}")
         if age < -CLOCK_SKEW_S:
             return Decision(traj, digest, arrival_ns, f"plan {traj.name}: the twin's approval was issued {-age:.0f} s "
                                                       f"ahead of this actuator's clock (at most {CLOCK_SKEW_S:g} s "

@@ -43,7 +43,7 @@ import numpy as np
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
-from services import realtime
+from services import clock, realtime
 from services.actuator import plan as plan_mod
 from services.actuator.cia402 import emcy_text, state_name
 from services.actuator.master import DriveFault, DriveMaster
@@ -516,7 +516,7 @@ class ActuatorCore:
         time.sleep(self.cfg.cycle_s)         # ... and the tap's copy of the last of them
         late = self.master.tap.drain()
         if late and self.guard is not None:
-            self.sink.cycle(time.time_ns(), self.guard.pos.copy(), self.actual, late)
+            self.sink.cycle(clock.now_ns(), self.guard.pos.copy(), self.actual, late)
 
     def stop(self) -> None:
         self.halt()
@@ -554,7 +554,7 @@ class ActuatorCore:
     def submit_plan(self, traj: tsc.Trajectory, arrival_ns: int | None = None, digest: str = "") -> None:
         """Validate and queue a plan; raises PlanRejected (counted, reported) if it must not play.
         Whoever calls this has decided the plan may play (the ApprovalMatcher, in the service)."""
-        arrival_ns = arrival_ns or time.time_ns()
+        arrival_ns = arrival_ns or clock.now_ns()
         try:
             valid = self._valid(traj)
             with self._lock:
@@ -574,14 +574,21 @@ class ActuatorCore:
             self.sink.say(logging.WARNING, f"actuator: plan {valid.name}: {valid.out_of_range_points} points "
                                            "outside the joint limits, clamped")
 
-    def mirror_sample(self, msg, stamp_ns: int = 0) -> None:
-        """A tsc/twin/joints sample; raises PlanRejected for NaN, unknown joints or stale stamps."""
+    def mirror_sample(self, msg, stamp_ns: int = 0, clock_why: str = "") -> None:
+        """A tsc/twin/joints sample; raises PlanRejected for NaN, unknown joints or stale stamps.
+
+        Its age is bus time against bus time (services/clock.py): the sim's stamp and this clock, each
+        corrected by its host's measured offset. `clock_why` says why the two clocks cannot be compared
+        within the watchdog (unmeasured, or too uncertain): then no sample is believed fresh."""
         try:
             if self.scfg.mode != "mirror":
                 raise PlanRejected(f"joint sample ignored: actuator runs in {self.scfg.mode} mode")
             target = validate_sample(msg, self.cfg)
-            if stamp_ns and time.time_ns() - stamp_ns > self.scfg.watchdog_s * 1e9:
-                raise PlanRejected(f"stale joint sample, {(time.time_ns() - stamp_ns) / 1e6:.0f} ms old")
+            if clock_why:
+                raise PlanRejected(f"joint sample refused, its age cannot be told: {clock_why}")
+            age_ns = clock.now_ns() - stamp_ns
+            if stamp_ns and age_ns > self.scfg.watchdog_s * 1e9:
+                raise PlanRejected(f"stale joint sample, {age_ns / 1e6:.0f} ms old (bus time)")
         except PlanRejected:
             with self._lock:
                 self.mirror.samples_rejected += 1
@@ -707,7 +714,7 @@ class ActuatorCore:
         self.master.send_sync()
         self.master.send_targets([cfg.to_counts(x) for x in sp])
         t_bus = time.perf_counter()
-        stamp = time.time_ns()
+        stamp = clock.now_ns()
         if mode in ("ramp", "plan") and self.player.first_setpoint_sent(stamp):
             self._status_now = True
         if mode == "plan":

@@ -21,12 +21,12 @@ import os
 import re
 import sys
 import threading
-import time
 from dataclasses import dataclass, field
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services import bus as busmod
+from services import clock
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 
 log = logging.getLogger("tsc.audit")
@@ -71,7 +71,7 @@ class Audit:
                 if new:
                     d = self.denials[k] = tsc.Denial(identity=identity, action=m.group(2), key=m.group(3), via=via)
                 d.count += 1
-                d.last_ns = time.time_ns()
+                d.last_ns = clock.now_ns()
             return f"audit: refused {identity!r} {m.group(2)} on {m.group(3)} (via {via})" if new else None
         if " WARN " in text and (m := _HANDSHAKE.search(text)):
             with self.lock:

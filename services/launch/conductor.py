@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import clock
 from services.bus import Bus, add_bus_args, config_from_args, setup_logging
 from twin.plan_check import plan_digest
 
@@ -53,6 +54,7 @@ class Seen:
     recorder: tsc.ServiceStatus | None = None
     viewer: tsc.ServiceStatus | None = None
     can_frames: int = 0
+    clocks: clock.ClockBook = field(default_factory=clock.ClockBook)   # every process's offset to ours
 
     def update(self, **kw) -> None:
         with self.cond:
@@ -109,6 +111,7 @@ def subscribe_all(bus: Bus, seen: Seen) -> None:
         seen.can_frames += len(m.frames)
 
     bus.subscribe(topics.CAN_FRAMES, on_frames)
+    bus.subscribe(topics.CLOCK, seen.clocks.see)
 
 
 def wait_alive(bus: Bus, services: list[str], timeout: float, stop: threading.Event) -> None:
@@ -135,6 +138,28 @@ def needed_services() -> list[str]:
     return sorted(used - {"any", *NOT_WAITED_FOR})
 
 
+def clock_summary(book: clock.ClockBook) -> dict[str, str]:
+    """Across hosts: each host's measured offset to the conductor's clock (the largest of its processes'),
+    and the worst, with a loud word where it is more than the hosts should ever be apart."""
+    hosts: dict[str, tsc.ClockOffset] = {}
+    for m in book.all().values():
+        if m.state == "reference":
+            continue
+        if m.host not in hosts or abs(m.offset_ns) > abs(hosts[m.host].offset_ns):
+            hosts[m.host] = m
+    if not hosts:
+        return {}
+    worst = max(hosts.values(), key=lambda m: abs(m.offset_ns))
+    out = {"clock_offsets_ms": "; ".join(
+        f"{h} {m.offset_ns / 1e6:+.3f} +- {m.uncertainty_ns / 1e6:.3f}" if m.state == "measured" else f"{h} unmeasured"
+        for h, m in sorted(hosts.items()))}
+    out["clock_offset_max_ms"] = f"{abs(worst.offset_ns) / 1e6:.3f} ({worst.host})"
+    if abs(worst.offset_ns) > clock.WARN_OFFSET_S * 1e9:
+        out["clock_warning"] = (f"{worst.host}'s clock is {abs(worst.offset_ns) / 1e9:.1f} s off the conductor's: corrected "
+                                "on the bus, but synchronise the hosts (chrony or PTP, docs/deploy.md#time-across-hosts)")
+    return out
+
+
 def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argparse.Namespace, t_start: float,
                     stop: threading.Event) -> None:
     if seen.recorder is not None:
@@ -144,6 +169,9 @@ def publish_summary(bus: Bus, seen: Seen, summary: dict[str, str], args: argpars
     if args.rrd:
         summary["rrd"] = args.rrd
     summary["wall_time_s"] = f"{time.monotonic() - t_start:.1f}"
+    clocks = clock_summary(seen.clocks)
+    if clocks:
+        summary.update(clocks)
     bus.publish(topics.RUN_SUMMARY, tsc.RunSummary(fields=summary))
     print("\n================ tsc-twin run summary ================", flush=True)
     for k, v in summary.items():
@@ -190,6 +218,8 @@ def main(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     with Bus.open(NAME, zconf) as bus:
         stop = bus.install_signal_handlers()
+        clock.become_reference(bus)   # the conducting host's clock is every host's reference (services/clock.py)
+        bus.serve(topics.CLOCK_SYNC, clock.answer)
         subscribe_all(bus, seen)
 
         def stage(text: str) -> None:

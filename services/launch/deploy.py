@@ -71,7 +71,7 @@ class Deployment:
     def env(self, host: str) -> dict[str, str]:
         """The bus settings every service on `host` gets (services/bus.py reads them)."""
         env = {"TSC_ADDRESS": self.host(host).address, "TSC_ZENOH_PORT": str(self.port),
-               "TSC_CONNECT": ",".join(self.endpoints())}
+               "TSC_CONNECT": ",".join(self.endpoints()), "TSC_HOST": host}
         if self.tls:
             env["TSC_TLS_DIR"] = str(self.tls)
         return env

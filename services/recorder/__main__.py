@@ -36,6 +36,7 @@ import zenoh
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import clock
 from services.bus import Bus, GapCounter, add_bus_args, config_from_args, setup_logging, unpack_attachment
 from twin.recording import META_CA, META_COUNTS, META_GAPS, META_RECORDING, McapFile, stamped_path
 
@@ -162,7 +163,7 @@ def main(args: argparse.Namespace) -> int:
     setup_logging("recorder", args.verbose)
     cfg, zconf = config_from(args), config_from_args(args)
     run_info = {"config": json.dumps(asdict(cfg)), "git_revision": git_revision(), "host": socket.gethostname(),
-                "started_unix_ns": str(time.time_ns()), "argv": " ".join(sys.argv)}
+                "started_unix_ns": str(clock.now_ns()), "argv": " ".join(sys.argv)}
     run_info.update(args.meta)   # the launcher's facts about the run (e.g. plan_gate)
     if args.tls and (Path(args.tls) / "ca.pem").is_file():
         # The deployment's CA (public) travels with the recording: `tsc verify` checks the twin's

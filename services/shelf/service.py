@@ -20,6 +20,7 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import clock
 from services.bus import Bus
 from services.shelf import protocol
 from services.shelf.kalman import FilterConfig, JointFilter
@@ -378,7 +379,7 @@ class Acquisition:
                 for f in frames:
                     # Per frame, not per read: the stamp is also what joins raw and joints.
                     try:
-                        svc.on_frame(f, time.time_ns())
+                        svc.on_frame(f, clock.now_ns())
                     except Exception as e:  # a bug on one frame must not end the acquisition
                         svc.frame_error(e)
                 svc.sync_parser_counters(link.parser, self.base)

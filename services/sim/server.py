@@ -22,6 +22,7 @@ import numpy as np
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import clock
 from services.bus import Bus
 from services.signing import VerdictSigner
 from twin import bhr as bhr_world
@@ -78,7 +79,7 @@ class TwinPublisher:
                     self._scene_sig = sig
                     self._scene_msg = fx.scene_update(model)
                     self.scene.put(self._scene_msg)
-            now = time.time_ns()
+            now = clock.now_ns()
             if joints:
                 self.joints.put(fx.joint_states(joint_names, joints_rad, now), now)
             self.tf.put(fx.frame_transforms(model, data, now, self._bodies), now)
@@ -88,7 +89,7 @@ class TwinPublisher:
         """For late joiners (and recorders started after us)."""
         with self._lock:
             if self._scene_msg is not None:
-                stamp = time.time_ns()
+                stamp = clock.now_ns()
                 for e in self._scene_msg.entities:
                     e.timestamp.FromNanoseconds(stamp)
                 self.scene.put(self._scene_msg, stamp)
@@ -276,7 +277,7 @@ class Mirror:
             if why:
                 self.counters["mirror_gated"] += 1
             else:
-                stamp = time.time_ns()
+                stamp = clock.now_ns()
                 self.out.joints.put(fx.joint_states(BHR_JOINTS, self.q, stamp), stamp)
             self._set_gate(what, why)
 
@@ -364,6 +365,8 @@ class VerdictService:
                 self.approved.popitem(last=False)
         else:
             self.counters["plans_rejected"] += 1
+        # Bus time (services/clock.py): the actuator on another host ages the approval against its own
+        v.issued_unix_ns = clock.now_ns()
         if self.signer is not None:   # last: the signature covers every field above
             self.signer.sign(v)
         self.verdicts.put(v)

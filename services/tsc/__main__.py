@@ -43,7 +43,7 @@ from google.protobuf import json_format, text_format
 from google.protobuf.message import DecodeError
 
 from schemas import topics
-from services import security
+from services import clock, security
 from services.tsc import verify
 from services.tsc import doctor
 from schemas.gen import tsc_pb2 as tsc
@@ -141,7 +141,7 @@ def measure(args: argparse.Namespace) -> dict[str, list[int]]:
     seen: dict[str, list[int]] = {}
 
     def on_sample(s: zenoh.Sample) -> None:
-        now, key = time.time_ns(), str(s.key_expr)
+        now, key = clock.now_ns(), str(s.key_expr)
         entry = seen.get(key)
         if entry is None:
             seen[key] = [1, now, now]

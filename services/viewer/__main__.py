@@ -30,6 +30,7 @@ import rerun as rr
 
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
+from services import clock
 from services.bus import Bus, Meta, add_bus_args, config_from_args, setup_logging, unpack_attachment
 from services.viewer.blueprint import make_blueprint
 from services.viewer.geometry import Kinematics, load_models
@@ -127,7 +128,7 @@ def run_offline(cfg: ViewerConfig, rec: TwinRecording) -> ReadStats:
         extra["file"] = f"truncated, read up to the tear ({why})"
         log.warning("viewer: %s ends in a torn record (%s); drew the %d complete messages before it",
                     cfg.mcap, why, stats.messages)
-    rec.draw_status(rec.last_wall_ns or time.time_ns(), extra)
+    rec.draw_status(rec.last_wall_ns or clock.now_ns(), extra)
     rec.flush()
     return stats
 
@@ -194,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
     def on_sample(sample) -> None:
         # Zenoh's thread only copies bytes; decoding and drawing happen in the main loop.
         seq, stamp = unpack_attachment(sample.attachment)
-        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), seq, stamp, time.time_ns()))
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), seq, stamp, clock.now_ns()))
 
     if cfg.nice:
         # On 2 cores the drives' 4 ms loop and the learner matter more than how fresh the picture is.
@@ -242,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
                     key, payload, seq, stamp, recv = inbox.get(timeout=wait)
                 except queue.Empty:
                     break
-                late_ns = time.time_ns() - recv
+                late_ns = clock.now_ns() - recv
                 if max_lag_ns and late_ns > max_lag_ns and not draw_late(key, payload, recv):
                     # Starved (niced on a busy host): a live view seconds old misleads, and drawing
                     # every stale sample keeps it so for good. Shedding costs no drawing, so the
@@ -278,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
             if now >= next_status:
                 next_status = now + 1.0
                 extra = {"listening on": keyexpr, "output": where, "backlog": backlog, "lag ms": f"{lag_ms:.1f}"}
-                rec.draw_status(time.time_ns(), extra)
+                rec.draw_status(clock.now_ns(), extra)
                 counters = {k: int(v) for k, v in rec.counters().items()} | {
                     "backlog": backlog, "run_summaries": rec.received[topics.RUN_SUMMARY]}
                 status_pub.put(tsc.ServiceStatus(service="viewer", state="live", counters=counters,
@@ -297,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
             except queue.Empty:
                 break
             rec.ingest(key, payload, Meta(key, seq, stamp, recv))
-        rec.draw_status(time.time_ns(), {"listening on": keyexpr, "output": where})
+        rec.draw_status(clock.now_ns(), {"listening on": keyexpr, "output": where})
         rec.flush()
     c = rec.counters()
     print(f"viewer: drew {c['received']} messages ({c['rejected']} rejected, {c['undrawable']} undrawable, "
