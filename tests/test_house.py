@@ -132,7 +132,7 @@ RUNTIME_KEYS = {
 # Services that take every stream (tsc/**) besides topics.TAKES_EVERYTHING, which the picture names.
 ALSO_TAKE_EVERYTHING = {
     "foxglove": "the optional bridge (topics.OPTIONAL) forwards every stream: the picture draws it off the bus",
-    "tsc": "the console: `tsc topics --live` measures every stream's rate",
+    "tsc": "the console: `tsc topics --live` measures every stream's rate, `tsc nodes` keeps tsc/clock/offset/*",
 }
 # Liveliness (tsc/@alive/<service>) has no producers or consumers in the registry: each identity holds
 # its own token (services/bus.py) and anyone may watch (the actuator its --mirror-source, the conductor

@@ -204,6 +204,50 @@ def test_nodes_lists_tokens_and_where_they_come_from(zenoh_port):
     assert re.search(rf"^  {zid} peer at tcp/127\.0\.0\.1:\d+ via lo", r.stdout, re.M), r.stdout
 
 
+def faketime_env(shift: str) -> dict[str, str]:
+    """The environment of a process whose wall clock runs `shift` ("+0.2": 200 ms ahead) off this one's:
+    libfaketime (the pinned wheel's bundled library) preloaded, the monotonic clock left alone."""
+    import libfaketime
+    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
+    if not lib.exists():
+        pytest.skip(f"no libfaketime library at {lib}")
+    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+
+
+def test_nodes_shows_each_nodes_measured_clock(zenoh_port):
+    """A reference clock (`python -m services.launch.clock serve`, as the conductor answers) and a process
+    under a clock 200 ms ahead measuring itself against it: the console's CLOCK column shows the shift,
+    from that process's own tsc/clock/offset/shifted, the reference as such, and its own (measured too)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TSC_CLOCK_SYNC="on")
+    port = ["--zenoh-port", str(zenoh_port)]
+    ref = subprocess.Popen([sys.executable, "-m", "services.launch.clock", "serve", *port], cwd=ROOT, env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    shifted = None
+    try:
+        assert "the reference clock" in ref.stdout.readline()
+        shifted = subprocess.Popen([sys.executable, "-m", "services.launch.clock", "measure", "--count", "30",
+                                    "--identity", "shifted", *port], cwd=ROOT, env=dict(env, **faketime_env("+0.2")),
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        first = shifted.stdout.readline()   # its first burst: measured, and its status follows at once
+        assert "ahead of launch@" in first, first
+        r = subprocess.run(tsc_cmd("nodes", *port), cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+    finally:
+        for p in (shifted, ref):
+            if p is not None:
+                p.terminate()
+                p.wait(10)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = {line.split()[0]: line for line in r.stdout.splitlines() if line.startswith("  ")}
+    assert r.stdout.splitlines()[1].split()[-1] == "CLOCK", r.stdout
+    offset = re.search(r"([-+]\d+\.\d+) \+- (\d+\.\d+) ms", rows["shifted"])
+    assert offset, r.stdout
+    # 200 ms ahead: bus time is its wall clock minus 200 ms, known within the uncertainty (a loopback
+    # round trip: well under a millisecond; the slack is the shift faketime applies, read at startup)
+    assert abs(float(offset[1]) + 200.0) < 5.0 and float(offset[2]) < 5.0, r.stdout
+    assert "reference" in rows["launch"], r.stdout
+    own = re.search(r"([-+]\d+\.\d+) \+- \d+\.\d+ ms", rows["tsc"])
+    assert own and abs(float(own[1])) < 5.0, r.stdout
+
 def write_recording(path: Path, flushed_after: int | None = None) -> bytes:
     """100 joint states at 100 Hz (seq 50 missing: one gap) and 3 shelf statuses at 1 Hz. Returns the
     file as a `kill -9` after the `flushed_after`-th joint state would leave it (b"" without one)."""

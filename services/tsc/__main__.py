@@ -3,7 +3,7 @@
     tsc topics [--live S]                    # the registry: key, type, rate, QoS, producer (+ measured rate)
     tsc echo KEY [-n N | --once] [--json] [--meta] [--duration S]
     tsc hz KEY [--window N] [-n N] [--duration S] [--recv-time]
-    tsc nodes [--timeout S]                  # liveliness tokens (tsc/@alive/*) and the peers behind them
+    tsc nodes [--timeout S]                  # liveliness tokens (tsc/@alive/*), the peers behind them, their clocks
     tsc pub KEY JSON [--rate HZ] [--count N] [--wait S]
     tsc info FILE.mcap                       # duration, channels, counts, rates, gaps, metadata, truncation
     tsc verify FILE.mcap [--ca FILE]         # every played plan approved by the twin's signature, as played
@@ -329,6 +329,48 @@ def settle(session: zenoh.Session, longest: float) -> None:
         time.sleep(0.05)
 
 
+class ClockStatuses:
+    """Each node's clock as it publishes it (tsc/clock/offset/<name>, every clock.PERIOD_S), gathered
+    while nodes settles. The console takes every stream here (topics.ALL, as `tsc topics --live`) and
+    keeps the clocks' keys only: it is no listed consumer of them, so no launcher waits for it."""
+
+    def __init__(self, bus: Bus):
+        self.got: dict[str, tsc.ClockOffset] = {}
+        self.undecodable = 0
+        self.since = time.monotonic()
+        prefix = topics.clock_key("")
+
+        def on_sample(s: zenoh.Sample) -> None:
+            key = str(s.key_expr)
+            if not key.startswith(prefix):
+                return
+            try:
+                self.got[key[len(prefix):]] = tsc.ClockOffset.FromString(s.payload.to_bytes())
+            except DecodeError:
+                self.undecodable += 1
+
+        bus.subscribe_raw(topics.ALL, on_sample)
+
+    def wait(self, names: set[str], across_hosts: bool) -> None:
+        """Until every one of `names` has said, at most one period (and a burst's slack) from the start;
+        only across hosts or once any clock has been heard: on one host nobody measures, and nodes stays quick."""
+        deadline = self.since + clock.PERIOD_S + 0.5
+        while (across_hosts or self.got) and not names <= set(self.got) and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+
+def clock_text(status: tsc.ClockOffset | None) -> str:
+    """A node's clock for the CLOCK column: its offset to the reference +- the uncertainty, in ms."""
+    if status is None:
+        return "-"
+    if status.state in ("reference", "unmeasured"):
+        return status.state + (f" ({status.host})" if status.host else "")
+    text = f"{status.offset_ns / 1e6:+.3f} +- {status.uncertainty_ns / 1e6:.3f} ms"
+    if abs(status.offset_ns) > clock.WARN_OFFSET_S * 1e9:
+        text += f" (over {clock.WARN_OFFSET_S:g} s: sync the hosts)"
+    return f"{text} ({status.host})" if status.host else text
+
+
 def local_processes() -> dict[tuple[str, int], int]:
     """(ip, port) -> pid of this host's TCP sockets that we may see (psutil)."""
     import psutil
@@ -368,8 +410,12 @@ def process_of(pid: int) -> tuple[str, str]:
 
 def cmd_nodes(args: argparse.Namespace) -> int:
     with open_bus(args) as bus:
+        clocks = ClockStatuses(bus)
         settle(bus.session, args.timeout)
         names = sorted(bus.alive("*", timeout=args.timeout))
+        clocks.wait(set(names) - {bus.service}, bus.across_hosts)
+        if clock.CLOCK.across_hosts:   # this console's own clock, as it would publish it
+            clocks.got[bus.service] = clock.CLOCK.status(bus.service)
         me = str(bus.session.info.zid())
         links = list(bus.session.info.links())
         kinds = {str(t.zid): str(t.whatami).rsplit(".", 1)[-1].lower() for t in bus.session.info.transports()}
@@ -387,7 +433,7 @@ def cmd_nodes(args: argparse.Namespace) -> int:
         peers.append((zid, " ".join(dst for dst, _, _ in found), ",".join(ifs), ident, pid, pname, cmd))
     # A token carries only its name. A peer is tied to a name by its TLS certificate, or on this host
     # by its process's command line; a name that neither places is listed without a place.
-    rows = [["NODE", "WHERE", "KNOWN BY"]]
+    rows = [["NODE", "WHERE", "KNOWN BY", "CLOCK"]]
     for name in names:
         where, how = "", ""
         if name == bus.service:
@@ -396,9 +442,19 @@ def cmd_nodes(args: argparse.Namespace) -> int:
             if name in (ident, pname) and not how:
                 where = f"{dst.split()[0]} zid {zid[:8]}" + (f" pid {pid}" if pid else "")
                 how = "TLS certificate" if ident == name else "its command line"
-        rows.append([name, where or "?", how])
+        rows.append([name, where or "?", how, clock_text(clocks.got.get(name))])
     print(f"nodes: {len(names)} alive (liveliness tokens {topics.ALIVE}/*)")
     print(table(rows, "  "))
+    heard = any(name in clocks.got for name in names)
+    print(f"CLOCK: the offset a node adds to its wall clock for bus time (the reference's clock minus its own) "
+          f"+- how far it may be off, from {topics.CLOCK}" + (
+              "" if heard else f"; none heard: on one host nothing is measured ({clock.ENV_SYNC}=on forces it)") + (
+              f"; {clocks.undecodable} undecodable" if clocks.undecodable else ""))
+    late = [n for n in names if n in clocks.got and (clocks.got[n].state == "unmeasured"
+                                                     or abs(clocks.got[n].offset_ns) > clock.WARN_OFFSET_S * 1e9)]
+    if late:
+        print(f"clock unmeasured or more than {clock.WARN_OFFSET_S:g} s off: {', '.join(late)} (the actuator refuses an "
+              "unmeasured clock's stamps; synchronise the hosts: docs/deploy.md#time-across-hosts)")
     print(f"\npeers linked to this console (zid {me}): {len(peers)}")
     for zid, dst, ifs, ident, pid, _pname, cmd in peers:
         print(f"  {zid} {kinds.get(zid, 'peer')} at {dst}" + (f" via {ifs}" if ifs else "") +
@@ -669,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recv-time", action="store_true",
                    help="time arrivals here instead of the publishers' stamps (a replay keeps recorded stamps)")
 
-    p = command("nodes", cmd_nodes, "who is up (liveliness tokens) and where, as far as this console can tell")
+    p = command("nodes", cmd_nodes, "who is up (liveliness tokens), where as far as this console can tell, their clocks")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S",
                    help="wait at most S s for the peers to mesh and the tokens to answer (default 1)")
 
