@@ -303,6 +303,8 @@ def test_link_faults_plan_plays_mirror_holds_sessions_rejoin(tmp_path):
 
         try:
             mcap = tmp_path / "robot.mcap"
+            # No conductor here: the robot's reference clock by hand, which every host measures itself against
+            start("robot", "services.launch.clock", "serve").wait_for_output("clock: the reference clock", 60)
             rec = start("robot", "services.recorder", "--out", str(mcap))
             viewer = start("robot", "services.viewer", "--save", str(tmp_path / "robot.rrd"))
             start("robot", "services.sim")

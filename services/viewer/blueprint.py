@@ -5,7 +5,8 @@ each) above the status panels, the first of which is the colour key. Right: tabs
 the shared `wall_time` timeline (the twin's plots also carry `sim_time`), every one of which has
 data on it: per joint shelf / twin / command / actual with the joint's limits, the task (wheel
 angle per twin source vs target, palm distances l_l and l_r), every reward term and episode returns
-(named by variant and seed), device figures, and the plan and demonstrations as they happened.
+(named by variant and seed), device figures (across hosts, each process's clock offset too), and the
+plan and demonstrations as they happened.
 Phases (demonstration, training, verification, playback) are marked on `/logs/phases`, so the
 time panel shows them as events on every timeline.
 
@@ -90,6 +91,13 @@ PLAN_CANDIDATE = "/plots/plan/candidate"   # /<joint>, on plan_time (and on wall
 PLAN_VERIFIED = "/plots/plan/verified"     # the twin's joints at each plan point (its verdict)
 PLAN_EXECUTED = "/plots/plan/executed"     # the drives' feedback while the plan plays
 WATCH_DIVERGENCE = "/plots/watch/divergence_deg"   # [largest, tolerance]
+CLOCK_OFFSET = "/plots/clocks/offset_ms"            # /<service>: its offset to the reference (tsc/clock/offset/*)
+CLOCK_UNCERTAINTY = "/plots/clocks/uncertainty_ms"  # /<service>: how far that offset may be off
+
+
+def clock_series(quantity: str, service: str) -> str:
+    """quantity: CLOCK_OFFSET or CLOCK_UNCERTAINTY; one entity per process that measures its clock."""
+    return f"{quantity}/{part(service)}"
 
 
 def status(panel: str) -> str:
@@ -125,8 +133,10 @@ PLOT_TABS = ("joints: shelf raw / shelf / twin / command / actual", "task", "rew
 
 def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS, fingertip: bool = False,
                    active: tuple[str | None, str | None, str | None] = (None, None, None),
-                   side_panels: bool = True) -> rrb.Blueprint:
+                   side_panels: bool = True, clocks: bool = False) -> rrb.Blueprint:
     """fingertip: show exp1's fingertip plot (only a run whose twin reports a fingertip has one).
+    clocks: show each process's clock offset and its uncertainty among the devices (only a run across
+    hosts measures clocks, services/clock.py; on one host there is one clock and nothing to plot).
     active: the tab shown first in the 3D, status and plot tab groups (by name; None: the first),
     which is how `services.viewer.screenshots` walks every tab. side_panels: False collapses the
     blueprint and selection panels (a picture of the views, not of the viewer's chrome)."""
@@ -174,6 +184,9 @@ def make_blueprint(joints: list[str] | tuple[str, ...] = BHR_JOINTS, fingertip: 
             series_view(origin=ACTUATOR_MISSES, name="deadline misses"),
             series_view(origin=TRACKING_ERROR, name="tracking error (deg)"),
             series_view(origin=CAN_FRAMES, name="CAN frames per cycle"),
+            *([series_view(origin=CLOCK_OFFSET, name="clock offset to the reference, per process (ms)"),
+               series_view(origin=CLOCK_UNCERTAINTY, name="clock offset's uncertainty, per process (ms)")]
+              if clocks else []),
             name=PLOT_TABS[3]),
         rrb.Vertical(
             series_view(origin="/plots/plan", name="plan: candidate / verified by the twin / executed "

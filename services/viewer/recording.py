@@ -105,6 +105,7 @@ class TwinRecording:
             topics.CAN_FRAMES: (self.drives.can_frames,),
             topics.LOG: (self.status.log,), topics.RUN_SUMMARY: (self.status.run_summary,),
             topics.AUDIT_STATUS: (self.status.audit,),
+            topics.CLOCK: (self.status.clock,),
             topics.VIEWER_STATUS: (),  # our own heartbeat: drawn locally already
         }
 

@@ -102,8 +102,10 @@ def main(args: argparse.Namespace) -> int:
                       if v.origin.startswith("/plots/joint/")] or list(bp.BHR_JOINTS)
             joints.sort(key=lambda j: (list(bp.BHR_JOINTS) + [j]).index(j))
             fingertip = any(v.origin == bp.FINGERTIP for v in state.views)
+            clocks = any(v.origin == bp.CLOCK_OFFSET for v in state.views)
             for stem, active in ((k, SHOTS[k]) for k in (args.only or SHOTS)):
-                stream.send_blueprint(bp.make_blueprint(joints, fingertip=fingertip, active=active, side_panels=False),
+                stream.send_blueprint(bp.make_blueprint(joints, fingertip=fingertip, active=active, side_panels=False,
+                                                        clocks=clocks),
                                       make_active=True)
                 time.sleep(0.5)
                 viewer.set_time("wall_time", timestamp=np.datetime64(wall.end, "ns"), play_state="paused")

@@ -8,7 +8,8 @@
     PlanView     the candidate, the twin's verdict and the path it verified, the watch's divergence,
                  and the executed path while the drives play it
     DrivesView   the actuator's panel and figures, e-stops, CAN frames
-    StatusView   every service's status panel, the run summary, access control's refusals, logs
+    StatusView   every service's status panel, the run summary, access control's refusals, logs,
+                 and across hosts each process's clock offset to the reference and its uncertainty
 
 They draw through one `Canvas`: the series buffer (sent as columns at each flush), the timelines,
 status panels, events, phases and the blueprint, which more than one view changes (new joints,
@@ -148,6 +149,7 @@ class Canvas:
         self._phase: tuple[str, str] | None = None   # (phase, about what) last marked
         self.blueprint_joints: tuple[str, ...] = BHR_JOINTS  # what open_output's blueprint shows
         self.fingertip = False                 # exp1's fingertip plot shown (a twin reported one)
+        self.clocks = False                    # the clock plots shown (a process published its clock)
 
     def at(self, wall_ns: int, sim: bool = False) -> None:
         rr.reset_time()
@@ -172,7 +174,7 @@ class Canvas:
         rr.log(bp.PHASES, rr.TextLog(f"{phase}: {text}", level="INFO"))
 
     def send_blueprint(self) -> None:
-        rr.send_blueprint(bp.make_blueprint(self.blueprint_joints, fingertip=self.fingertip),
+        rr.send_blueprint(bp.make_blueprint(self.blueprint_joints, fingertip=self.fingertip, clocks=self.clocks),
                           make_active=True, make_default=True)
 
 
@@ -657,10 +659,10 @@ class DrivesView:
 
 
 class StatusView:
-    """Every service's status panel, the run summary, access control's refusals, and the logs."""
+    """Every service's status panel, the run summary, access control's refusals, the logs, and the clocks."""
 
     def __init__(self, canvas: Canvas) -> None:
-        self.canvas = canvas
+        self.canvas, self.series = canvas, canvas.series
         self._denials_seen: set[tuple[str, str, str, str]] = set()   # audit refusals already drawn
         self._handshakes_seen = 0
 
@@ -692,3 +694,15 @@ class StatusView:
             self._handshakes_seen = msg.handshakes_refused
             self.canvas.event(meta.stamp_ns, f"TLS handshake refused ({msg.handshakes_refused} so far): "
                                              f"{msg.last_handshake_error}", "WARN")
+
+    def clock(self, msg, meta: Meta) -> None:
+        """One process's clock (tsc/clock/offset/<service>): its offset to the reference and the offset's
+        uncertainty, a series each per process, on its stamp (bus time). Unmeasured: the offset it still
+        applies, and a break in the uncertainty's line (there is none to draw); the reference: 0 and 0."""
+        if not self.canvas.clocks:
+            self.canvas.clocks = True
+            self.canvas.send_blueprint()
+        service = msg.service or meta.key.rsplit("/", 1)[-1]
+        self.series.add(bp.clock_series(bp.CLOCK_OFFSET, service), (service,), meta.stamp_ns, [msg.offset_ns / 1e6])
+        self.series.add(bp.clock_series(bp.CLOCK_UNCERTAINTY, service), (service,), meta.stamp_ns,
+                        [math.nan if msg.state == "unmeasured" else msg.uncertainty_ns / 1e6])
