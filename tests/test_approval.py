@@ -102,6 +102,17 @@ def test_an_approval_from_the_future_plays_within_the_clock_skew_and_not_beyond(
         f"{CLOCK_SKEW_S:g} s believed); check the hosts' clocks")
 
 
+def test_an_approval_whose_clocks_cannot_be_compared_is_refused_with_the_reason():
+    """Across hosts the twin's issue time is believed only as far as both clocks are measured
+    (services/clock.py): while they are not, a fresh approval is refused saying why, and plays once
+    they are."""
+    why = ["sim's clock on trainer is unmeasured (no answer from the reference)"]
+    assert meet(matcher(Clock(), clock_why=lambda: why[0]), plan(), verdict(plan())) == (
+        f"plan wave: the twin's approval cannot be aged: {why[0]}")
+    why[0] = ""
+    assert meet(matcher(Clock(), clock_why=lambda: why[0]), plan(), verdict(plan())) == ""
+
+
 def test_an_approval_with_a_nan_validity_is_refused():
     """NaN compares false with everything: a validity of NaN must not switch the age check off."""
     old = verdict(plan(), issued_ns=T0 - 3600 * S)
