@@ -315,6 +315,12 @@ def main(args: argparse.Namespace) -> int:
             core.stop()
             return 0
         bare = start_bare_loop(core, args) if args.bare_loop else None
+        if bus.clock_sync is not None:   # across hosts: say which stamps are believed, and how closely
+            within = (f"within {mirror_tolerance_ns / 1e6:g} ms of this clock" if args.mode == "mirror"
+                      else f"within {CLOCK_SKEW_S:g} s")
+            print(f"actuator: clock: across hosts, {args.mirror_source if args.mode == 'mirror' else twin}'s stamps "
+                  f"count only while both clocks are measured {within} (services/clock.py); this clock: "
+                  f"{clock.CLOCK.describe()}", flush=True)
         if args.mode == "mirror":
             # The source's liveliness first: once a publisher of the joints has matched us, the
             # watch is in place too, so the source's going away is never missed.
