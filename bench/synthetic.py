@@ -280,6 +280,13 @@ class Run:
         at(0.03, topics.ESTOP_RELEASE, tsc.EStopRelease(reason="synthetic run: drives released"))
         refused = tsc.Denial(identity="viewer", action="Put", key=topics.ESTOP_RELEASE, via="eth0", count=1,
                              last_ns=self.start_ns)
+        for t in every(2.0):   # across hosts: the conductor is the reference, the sim's clock runs 200 ms ahead
+            at(t, topics.clock_key("launch"), tsc.ClockOffset(service="launch", host="robot", state="reference",
+                                                              reference="launch@robot"))
+            at(t, topics.clock_key("sim"), tsc.ClockOffset(
+                service="sim", host="trainer", reference="launch@robot", state="measured",
+                offset_ns=-200_000_000 + int(t * 10_000), uncertainty_ns=150_000 + int(t * 1_000), rtt_ns=300_000,
+                exchanges=8, bursts=1 + int(t / 2)))
         for t in every(1.0):   # a TLS run's audit: one refused release
             at(t, topics.AUDIT_STATUS, tsc.SecurityAudit(access_control=True, denied=1, denials=[refused]))
         for t in every(250.0):

@@ -315,6 +315,30 @@ def test_offline_draws_the_recorded_values(offline_rrd, recording, model_path):
                 assert abs(abs(np.dot(quats[stamp][0], [x, y, z, w])) - 1) < 1e-6, f"{layer}/{body} at {stamp}"
 
 
+def test_offline_plots_each_processs_clock(offline_rrd, recording):
+    """tsc/clock/offset/<service> (across hosts): one offset series and one uncertainty series per process,
+    in ms at each status's stamp, the reference at 0; the devices tab gets the two plots only then."""
+    from services.viewer import blueprint as bp
+    out, (mcap, _) = offline_rrd, recording
+    for service in ("sim", "launch"):
+        statuses = recorded(mcap, topics.clock_key(service))
+        assert len(statuses) >= 3, service
+        for entity, field in ((bp.clock_series(bp.CLOCK_OFFSET, service), "offset_ns"),
+                              (bp.clock_series(bp.CLOCK_UNCERTAINTY, service), "uncertainty_ns")):
+            drawn = rrd.rows(out, entity, "Scalars:scalars")
+            assert [t for t, _ in drawn] == [t for t, _ in statuses], entity
+            np.testing.assert_allclose([v for _, [v] in drawn], [getattr(m, field) / 1e6 for _, m in statuses],
+                                       rtol=0, atol=1e-9, err_msg=entity)
+            assert rrd.static(out, entity, "SeriesLines:names") == [[service]], entity
+    sim = rrd.rows(out, bp.clock_series(bp.CLOCK_OFFSET, "sim"), "Scalars:scalars")
+    assert all(-201 < v < -199 for _, [v] in sim), sim   # the synthetic sim runs 200 ms ahead
+
+    def origins(container) -> list[str]:   # the layout's views, by origin
+        inner = [o for c in getattr(container, "contents", None) or [] for o in origins(c)]
+        return inner + ([container.origin] if hasattr(container, "origin") else [])
+    assert {bp.CLOCK_OFFSET, bp.CLOCK_UNCERTAINTY} <= set(origins(bp.make_blueprint(clocks=True).root_container))
+    assert bp.CLOCK_OFFSET not in origins(bp.make_blueprint().root_container)
+
 def test_offline_reads_like_a_key(offline_rrd, recording):
     """What makes the view read at a glance, checked in what was drawn: one colour per role on every
     plot and in the key, each joint's limits beside its series, returns named by variant and seed,
