@@ -39,7 +39,7 @@ def test_a_shifted_publisher_is_recorded_and_echoed_in_bus_time(start_service, t
     wait_until(lambda: any(st.state == "measured" for st in statuses), 30, "the shifted publisher measuring its clock")
     echo = subprocess.run([sys.executable, "-m", "services.tsc", "echo", topics.LEARNER_STEP, "--meta", "-n", "20",
                            "--zenoh-port", str(zenoh_port)], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), **MEASURED})
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})   # unshifted: its wall clock is the reference's
     assert echo.returncode == 0, echo.stdout + echo.stderr
     latencies = [float(line.split("latency ")[1].split()[0]) for line in echo.stdout.splitlines() if "latency " in line]
     assert len(latencies) >= 10, echo.stdout
