@@ -36,6 +36,7 @@ PARALLEL_MODULES = {
     "test_evaluation", "test_rlpd", "test_sensitivity", "test_results",   # in-process MuJoCo and files only
     "test_approval",             # the plan gate on protobufs with a test clock: no process, no wall time
     "test_firmware",             # host gcc and the parser; QEMU's timing judged by its usual step, passed loaded
+    "test_clock",                # loopback sessions on a fresh port, its margins 10x what it measured: 11 of 11 at load 8-9
 }
 
 
