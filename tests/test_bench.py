@@ -32,6 +32,7 @@ FIGURES = {
                "perform_over_direct"},
     "gate": {"verify", "signing", "audit", "first_setpoint"},   # its mirror latency needs a whole `make mirror` run: not in --smoke
     "cluster": {"best_s", "groups", "ray_overhead_s", "speedup_2_nodes_over_1", "speedup_2_nodes_over_local"},
+    "clock": {"accuracy", "bus_cost", "cpu"},   # per shift: measured - injected offset; bytes/s and CPU of measuring
     "bus": {"rtt_raw_us", "rtt_typed_us", "throughput_raw_msgs_s", "throughput_typed_msgs_s",
             "rtt_ratio_typed_over_raw", "throughput_ratio_typed_over_raw"},
     "learner": {"update", "agent_steps_per_s", "batched_speedup", "vec_agent_steps_per_s", "vec_speedup",
