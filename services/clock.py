@@ -25,9 +25,11 @@ wall clock, and no check asks for a measurement. TSC_CLOCK_SYNC=on|off overrides
 
 Why not zenoh's own timestamps: its hybrid logical clock (uhlc) orders events (each stamp unique,
 never behind one seen before) but measures no offset; its physical part follows the fastest clock
-it has seen, so elapsed-time checks against it would inherit that host's error, and a peer whose
-clock is ahead by more than its 500 ms `delta` has its samples dropped, which is the failure this
-module exists to avoid. A watchdog needs elapsed time, so an offset it is.
+it has seen within its 500 ms `delta`, so elapsed-time checks against it would inherit that host's
+error. A sample stamped more than `delta` ahead is rejected: zenoh 1.10 logs an ERROR for every such
+sample and re-stamps it with the receiver's clock (`timestamping/drop_future_timestamp: true` drops
+it instead), so the sender's time is lost either way; a receiver without timestamping keeps the
+sender's stamp, however far ahead. A watchdog needs elapsed time, so an offset it is.
 """
 from __future__ import annotations
 
