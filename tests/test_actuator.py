@@ -430,6 +430,28 @@ def test_drive_limit_and_following_error_faults_come_as_emcy(rig):
     assert [d.node_id for d in st.drives if d.fault] == [6] and st.drives[5].error_code == 0x8611
 
 
+def test_a_mirror_sample_is_aged_in_bus_time_both_ways_and_not_at_all_without_a_measured_clock():
+    """The watchdog's age is bus time against bus time (services/clock.py): a sample stamped more than
+    the watchdog ahead of this clock is no fresher for it (a clock ahead would pass stale samples), and
+    while the two clocks cannot be compared (clock_why) no sample counts, however it is stamped."""
+    m = Rig(mode="mirror")
+    try:
+        msg = JointStates()
+        for name in CFG.joint_names:
+            msg.joints.append(JointState(name=name, position=0.0))
+        now = time.time_ns()
+        m.core.mirror_sample(msg, now)                         # fresh: followed
+        with pytest.raises(PlanRejected, match="stale joint sample"):
+            m.core.mirror_sample(msg, now - int(0.2e9))
+        with pytest.raises(PlanRejected, match="ms ahead of this clock"):
+            m.core.mirror_sample(msg, now + int(0.2e9))
+        with pytest.raises(PlanRejected, match="its age cannot be told: sim's clock is unmeasured"):
+            m.core.mirror_sample(msg, time.time_ns(), clock_why="sim's clock is unmeasured")
+        assert m.core.mirror.samples_rejected == 3
+    finally:
+        m.close()
+
+
 def test_mirror_of_an_8_hz_twin_moves_smoothly():
     """The twin publishes at 8 Hz: between samples the set-point keeps moving (interpolated),
     it doesn't dash to each sample and stop. Watchdog widened to suit the 125 ms spacing."""

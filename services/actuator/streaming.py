@@ -589,6 +589,9 @@ class ActuatorCore:
             age_ns = clock.now_ns() - stamp_ns
             if stamp_ns and age_ns > self.scfg.watchdog_s * 1e9:
                 raise PlanRejected(f"stale joint sample, {age_ns / 1e6:.0f} ms old (bus time)")
+            if stamp_ns and age_ns < -self.scfg.watchdog_s * 1e9:   # a clock ahead would pass stale samples as fresh
+                raise PlanRejected(f"joint sample stamped {-age_ns / 1e6:.0f} ms ahead of this clock (bus time): "
+                                   "its age cannot be told")
         except PlanRejected:
             with self._lock:
                 self.mirror.samples_rejected += 1
