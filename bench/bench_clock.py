@@ -28,6 +28,7 @@ import threading
 import time
 from pathlib import Path
 
+from bench.lab import faketime_env
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services import clock
@@ -45,12 +46,6 @@ with Bus.open("viewer", make_config(port=int(sys.argv[1]))) as bus:
     print("up", bus.clock_sync is not None, flush=True)
     sys.stdin.read()   # until the bench closes our stdin
 """
-
-
-def faketime_env(shift: str) -> dict[str, str]:
-    import libfaketime
-    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
 
 
 def _env(**extra: str) -> dict[str, str]:

@@ -189,3 +189,14 @@ if __name__ == "__main__":
         why = Lab.unavailable()
         print(f"lab: {why}" if why else "lab: network namespaces can be made here")
         sys.exit(1 if why else 0)
+
+
+def faketime_env(shift: str) -> dict[str, str]:
+    """The environment of a process whose wall clock runs `shift` off ("+0.2": 200 ms ahead, "-10"): the
+    pinned libfaketime wheel's bundled library, preloaded; the monotonic clock left alone, as a real host's
+    offset would leave it. Python's clock and zenoh's (Rust, through libc) are both shifted."""
+    import libfaketime
+    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
+    if not lib.exists():
+        raise FileNotFoundError(f"no libfaketime library at {lib} (pip install libfaketime, the dev extra)")
+    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}

@@ -61,14 +61,12 @@ def straight_and_loaded(cfg, trainer, checkpoint):
 
 
 def faketime_env(shift: str) -> dict[str, str]:
-    """The environment that runs a process under a wall clock shifted by `shift` ("+0.2", "-10": seconds),
-    with libfaketime (the pinned wheel's bundled library, preloaded). The monotonic clock is left alone,
-    as a real host's offset would leave it: only the time of day is wrong."""
-    import libfaketime
-    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    if not lib.exists():
-        pytest.skip(f"no libfaketime library at {lib}")
-    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+    """bench.lab.faketime_env, or the test skipped where the library is missing."""
+    from bench.lab import faketime_env as env
+    try:
+        return env(shift)
+    except FileNotFoundError as e:
+        pytest.skip(str(e))
 
 
 def wait_until(predicate, timeout: float = 20.0, what: str = "condition", interval: float = 0.02):

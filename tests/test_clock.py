@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, wait_until
+from conftest import ROOT, faketime_env, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services import clock, security
@@ -30,15 +30,6 @@ from services.bus import Bus, free_port, make_config
 pytestmark = pytest.mark.parallel
 
 MS = 1_000_000
-
-
-def faketime_env(shift: str) -> dict[str, str]:
-    """The environment of a process whose wall clock runs `shift` ("+0.2": 200 ms ahead) off this one's."""
-    import libfaketime
-    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    if not lib.exists():
-        pytest.skip(f"no libfaketime library at {lib}")
-    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
 
 
 def clock_cmd(*args: str) -> list[str]:

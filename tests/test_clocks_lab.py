@@ -34,11 +34,10 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from bench.lab import Lab
+from bench.lab import Lab, faketime_env
 from conftest import ROOT, ServiceProcess
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
@@ -54,13 +53,6 @@ pytestmark = [pytest.mark.skipif(WHY_NOT is not None, reason=f"no network namesp
 SHARES = {"robot": ["actuator", "recorder", "audit", "launch", "learner", "viewer"], "twin": ["sim", "shelf"]}
 WATCHDOG_MS = 50.0           # the actuator's default mirror watchdog
 WINDOW_S = 5.0               # how long the mirror is watched following
-
-
-def faketime_env(shift_s: float) -> dict[str, str]:
-    """A process whose wall clock (Python's and zenoh's) runs `shift_s` off; monotonic time is left alone."""
-    import libfaketime
-    so = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    return {"LD_PRELOAD": str(so), "FAKETIME": f"{shift_s:+g}", "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
 
 
 # The twin host's planner (a learner's part): once its own clock is measured, it proposes a fresh plan
@@ -149,7 +141,7 @@ def test_a_shifted_host_is_measured_and_corrected(shift_s, tmp_path):
         checks[name] = "" if ok else why
 
     port = free_port()
-    fake = faketime_env(shift_s)
+    fake = faketime_env(f"{shift_s:+g}")
     with Lab(["robot", "twin"]) as lab:
         path = tmp_path / "lab.json5"
         path.write_text(json.dumps({"port": port, "hosts": {h: {"address": lab.address(h), "services": s}

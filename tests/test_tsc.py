@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
-from conftest import wait_until
+from conftest import faketime_env, wait_until
 from schemas import topics
 from schemas.gen import tsc_pb2 as tsc
 from services.bus import Bus, make_config, pack_attachment
@@ -202,16 +202,6 @@ def test_nodes_lists_tokens_and_where_they_come_from(zenoh_port):
     # the probe lives in pytest's process: no name to tie it to, but its session is one of the peers
     assert rows["nodeprobe"].split()[1] == "?", r.stdout
     assert re.search(rf"^  {zid} peer at tcp/127\.0\.0\.1:\d+ via lo", r.stdout, re.M), r.stdout
-
-
-def faketime_env(shift: str) -> dict[str, str]:
-    """The environment of a process whose wall clock runs `shift` ("+0.2": 200 ms ahead) off this one's:
-    libfaketime (the pinned wheel's bundled library) preloaded, the monotonic clock left alone."""
-    import libfaketime
-    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    if not lib.exists():
-        pytest.skip(f"no libfaketime library at {lib}")
-    return {"LD_PRELOAD": str(lib), "FAKETIME": shift, "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
 
 
 def test_nodes_shows_each_nodes_measured_clock(zenoh_port):
