@@ -448,6 +448,14 @@ class Bus:
         spec = topics.service(key)
 
         def on_query(query: zenoh.Query) -> None:
+            try:
+                answer(query)
+            finally:
+                # Answered: end the query now. A logged exception's traceback holds this frame, and with
+                # it the query, which zenoh would otherwise close only when the asker's timeout ends it.
+                query.drop()
+
+        def answer(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 request = spec.request.FromString(payload)

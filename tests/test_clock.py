@@ -212,9 +212,11 @@ def test_a_malformed_request_gets_an_error_and_the_reference_keeps_answering(zen
         first = asker.call_until(topics.CLOCK_SYNC, good, timeout=20)
         assert first.t1_ns == good.t1_ns and first.t2_ns <= first.t3_ns
         for bad in (b"\xff\xff\xff", b"\x0a\xff", b"\x08"):
-            # The first reply, not all: pytest's log capture keeps the rejection's exception, whose frame
-            # holds the query open until zenoh's own "Timeout" reply ends it.
-            reply = next(iter(asker.session.get(topics.CLOCK_SYNC, payload=bad, timeout=5.0)))
+            # One reply, and the query ends with it (Bus.serve drops it): not held open by the logged
+            # rejection's traceback until zenoh's own "Timeout" reply, 5 s on.
+            t = time.monotonic()
+            [reply] = list(asker.session.get(topics.CLOCK_SYNC, payload=bad, timeout=5.0))
+            assert time.monotonic() - t < 2.0
             assert reply.ok is None, reply
             why = reply.err.payload.to_bytes().decode()
             assert why.startswith("request does not decode as tsc.ClockSyncRequest"), why
