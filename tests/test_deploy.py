@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -166,6 +167,12 @@ def test_the_whole_flow_runs_across_the_hosts(lab_run):
     for h in ("shelf-pc", "trainer"):   # every host's share ended with the run, on its own
         assert "conductor: the run ended: ok" in runs[h].log
     assert "mutual TLS" in robot and "learner: waiting for demonstrations" in runs["trainer"].log
+    # the summary names every host's clock against the conductor's (one kernel's clock here: ~0, measured)
+    offsets = re.search(r"clock_offsets_ms +(.+)", robot)
+    assert offsets, robot[-4000:]
+    measured = dict(re.findall(r"([\w-]+) ([+-]\d+\.\d+) \+- \d+\.\d+", offsets.group(1)))
+    assert set(measured) == {"shelf-pc", "trainer", "robot"}, offsets.group(1)
+    assert all(abs(float(v)) < 5.0 for v in measured.values()), offsets.group(1)
 
 
 @pytest.mark.soak
