@@ -327,3 +327,22 @@ def test_help():
     r = subprocess.run(clock_cmd("measure", "--help"), cwd=ROOT, capture_output=True, text=True, timeout=60,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0 and "--count" in r.stdout and "--zenoh-port" in r.stdout, r.stdout + r.stderr
+
+
+def test_the_run_summary_names_each_hosts_clock_and_warns_beyond_a_second():
+    """The conductor's summary: per host the largest offset of its processes, the worst of all, and a
+    loud word where a host is more than WARN_OFFSET_S off (corrected, but to be synchronised)."""
+    from services.launch.conductor import clock_summary
+    book = clock.ClockBook()
+    book.see(tsc.ClockOffset(service="launch", host="robot", state="reference"))
+    book.see(tsc.ClockOffset(service="sim", host="twin", state="measured", offset_ns=-200 * MS, uncertainty_ns=MS // 4))
+    book.see(tsc.ClockOffset(service="shelf", host="twin", state="measured", offset_ns=-199 * MS, uncertainty_ns=MS // 4))
+    book.see(tsc.ClockOffset(service="learner", host="trainer", state="unmeasured"))
+    fields = clock_summary(book)
+    assert fields == {"clock_offsets_ms": "trainer unmeasured; twin -200.000 +- 0.250",
+                      "clock_offset_max_ms": "200.000 (twin)"}, fields
+    book.see(tsc.ClockOffset(service="sim", host="twin", state="measured", offset_ns=10_000 * MS, uncertainty_ns=MS))
+    fields = clock_summary(book)
+    assert fields["clock_offset_max_ms"] == "10000.000 (twin)"
+    assert "twin's clock is 10.0 s off the conductor's" in fields["clock_warning"], fields
+    assert clock_summary(clock.ClockBook()) == {}   # one host: nothing measured, nothing said
