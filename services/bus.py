@@ -168,12 +168,16 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
 
 
 def _endpoints(config: zenoh.Config) -> list[str]:
-    """Every listen and connect endpoint of a session config (a JSON5 file may give them per mode)."""
+    """The endpoints a session config reaches other processes by: its connect endpoints, and in peer
+    or router mode its listen endpoints too (a client listens on none, whatever zenoh's defaults say).
+    A JSON5 file may give them per mode ({router: [...], peer: [...]})."""
+    mode = json.loads(config.get_json("mode") or "null") or "peer"
     out: list[str] = []
-    for key in ("listen/endpoints", "connect/endpoints"):
+    for key in ("connect/endpoints",) if mode == "client" else ("listen/endpoints", "connect/endpoints"):
         value = json.loads(config.get_json(key) or "[]")
-        for v in (value.values() if isinstance(value, dict) else [value]):
-            out.extend(v if isinstance(v, list) else [v])
+        if isinstance(value, dict):
+            value = value.get(mode, [])
+        out.extend(value if isinstance(value, list) else [value])
     return out
 
 

@@ -313,7 +313,7 @@ class ClockBook:
             return ""
         own = CLOCK.uncertainty_ns()
         if own is None:
-            return f"this host's clock is unmeasured ({CLOCK.describe()})"
+            return f"this host's clock is {CLOCK.describe()}"
         other = self.of(service)
         if other is None:
             return f"{service}'s clock is unmeasured (no tsc/clock/offset/{service} for {STALE_S:g} s)"

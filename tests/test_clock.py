@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from conftest import ROOT, faketime_env, wait_until
 from schemas import topics
@@ -83,6 +84,18 @@ def test_sync_is_wanted_off_loopback_or_when_asked(monkeypatch):
     assert clock.sync_wanted(["tcp/127.0.0.1:7447"])
     monkeypatch.setenv(clock.ENV_SYNC, "off")
     assert not clock.sync_wanted(["tls/10.0.0.2:7447"])
+
+
+def test_a_sessions_endpoints_are_those_it_reaches_others_by():
+    """A client (of a router, say) listens on nothing, whatever zenoh's per-mode defaults list: only
+    its connect endpoints say whether it leaves this host. A peer's listen endpoints count too."""
+    from services.bus import _endpoints, make_config
+    assert _endpoints(make_config(7447)) == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:0", "tcp/127.0.0.1:7447"]
+    client = zenoh.Config()
+    client.insert_json5("mode", '"client"')
+    client.insert_json5("connect/endpoints", '["tls/127.0.0.1:7448"]')
+    assert _endpoints(client) == ["tls/127.0.0.1:7448"]
+    assert _endpoints(zenoh.Config()) == ["tcp/[::]:0"]   # a default peer listens on every interface
 
 
 # ---- a shifted process measures its shift ------------------------------------------------
@@ -240,7 +253,7 @@ def test_the_clock_book_says_whom_a_check_may_believe(monkeypatch):
     book = clock.ClockBook()
     assert book.why_not("sim", 5 * MS) == ""       # one host: nothing to measure, every stamp comparable
     own.state = "unmeasured"
-    assert book.why_not("sim", 5 * MS).startswith("this host's clock is unmeasured (unmeasured (no answer from")
+    assert book.why_not("sim", 5 * MS).startswith("this host's clock is unmeasured (no answer from")
     own.update(clock.Estimate(offset_ns=3 * MS, rtt_ns=2 * MS, at_mono=time.monotonic(), reference="launch@h"), 8)
     assert own.state == "measured" and own.offset_ns == 3 * MS
     assert book.why_not("sim", 5 * MS) == "sim's clock is unmeasured (no tsc/clock/offset/sim for 10 s)"
@@ -256,7 +269,7 @@ def test_the_clock_book_says_whom_a_check_may_believe(monkeypatch):
     monkeypatch.setattr(clock, "STALE_S", 0.2)
     time.sleep(0.3)
     assert own.uncertainty_ns() is None                      # our own, as old, first
-    assert book.why_not("sim", 5 * MS).startswith("this host's clock is unmeasured (unmeasured (no answer from "
+    assert book.why_not("sim", 5 * MS).startswith("this host's clock is unmeasured (no answer from "
                                                   "the reference for 0 s")
     own.update(clock.Estimate(offset_ns=3 * MS, rtt_ns=2 * MS, at_mono=time.monotonic(), reference="launch@h"), 8)
     assert book.why_not("sim", 5 * MS) == "sim's clock is unmeasured (no tsc/clock/offset/sim for 0.2 s)"
