@@ -74,7 +74,7 @@ test: venv vulkan
 # The long soaks (pytest marker `soak`, which make test leaves out): e.g. 1,000 shelf unplugs, a Ray
 # cluster losing a node mid-experiment (tests/test_cluster.py, hence the [ray] extra).
 soak: venv ray
-	$(PY) -m pytest -q -m soak tests
+	$(PY) -m pytest -q --durations=10 -m soak tests
 
 # A CA and a key + certificate per service identity for mutual TLS (keys 0600): make certs CERTS_DIR=...
 certs: venv
