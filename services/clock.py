@@ -51,6 +51,7 @@ EXCHANGE_TIMEOUT_S = 1.0   # an exchange not answered within this is counted and
 DRIFT_PPM = 100.0          # how fast two quartz clocks may drift apart (a cheap crystal: +-50 ppm each)
 STALE_S = 10.0             # an estimate older than this is no longer believed: unmeasured
 WARN_OFFSET_S = 1.0        # a host this far off is corrected, and told loudly to run chrony/PTP
+WARN_EVERY_S = 60.0        # ... at its first measurement, and again this often while it stays off
 ENV_SYNC = "TSC_CLOCK_SYNC"   # on | off; unset: measure when any endpoint leaves loopback
 ENV_HOST = "TSC_HOST"         # the deployment's name for this host (services/launch/deploy.py sets it)
 
@@ -85,7 +86,7 @@ class Clock:
         self.exchanges = 0
         self._lock = threading.Lock()
         self._sync: ClockSync | None = None
-        self._serving = 0
+        self._warned_at = -WARN_EVERY_S
 
     def now_ns(self) -> int:
         return _time_ns() + self.offset_ns
@@ -106,15 +107,27 @@ class Clock:
         return e.uncertainty_ns(time.monotonic())
 
     def update(self, e: Estimate, exchanges: int) -> None:
+        """A burst's best exchange. It replaces the estimate unless the one held, aged by its drift, is
+        still the tighter and agrees with it: a burst through a congested link (every exchange queued)
+        must not widen the uncertainty that the mirror watchdog's tolerance is judged against. Two
+        estimates that disagree beyond both uncertainties mean the clock itself was stepped: the new one."""
+        now = time.monotonic()
         with self._lock:
-            first = self.estimate is None
-            self.estimate, self.exchanges = e, exchanges
+            old = self.estimate
+            first = old is None
             self.bursts += 1
+            self.exchanges = exchanges
+            if old is not None and old.uncertainty_ns(now) < e.uncertainty_ns(now) and \
+                    abs(old.offset_ns - e.offset_ns) <= old.uncertainty_ns(now) + e.uncertainty_ns(now):
+                return
+            self.estimate = e
             if self.state != "reference":
                 self.offset_ns, self.state = e.offset_ns, "measured"
-        if first or abs(e.offset_ns) > WARN_OFFSET_S * 1e9:
-            level = logging.WARNING if abs(e.offset_ns) > WARN_OFFSET_S * 1e9 else logging.INFO
-            log.log(level, "clock: %s", self.describe())
+        far = abs(e.offset_ns) > WARN_OFFSET_S * 1e9
+        if first or (far and now - self._warned_at >= WARN_EVERY_S):
+            if far:
+                self._warned_at = now
+            log.log(logging.WARNING if far else logging.INFO, "clock: %s", self.describe())
 
     def describe(self) -> str:
         """One line: the offset, its uncertainty, and what to do when it is large."""

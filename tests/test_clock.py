@@ -212,7 +212,8 @@ def test_one_host_measures_nothing_and_bus_time_is_the_wall_clock(zenoh_port, tm
     assert answered == [] and offsets == []
     # 3 s of a service: a burst would have come at once, and one every PERIOD_S. Its stamps are its own
     # clock, 200 ms ahead of ours, uncorrected: on one host no check compares them with another's.
-    assert all(190 * MS < stamp - arrived < 250 * MS for stamp, arrived in stamps), \
+    # (its way here, late on a loaded machine, shortens the difference: 100 ms still tells 200 from 0)
+    assert all(100 * MS < stamp - arrived < 300 * MS for stamp, arrived in stamps), \
         [(s - a) / MS for s, a in stamps]
     # and in this process too: nothing measured, bus time is the wall clock
     assert clock.CLOCK.state == "one host" and clock.CLOCK.offset_ns == 0
@@ -359,3 +360,18 @@ def test_the_run_summary_names_each_hosts_clock_and_warns_beyond_a_second():
     assert fields["clock_offset_max_ms"] == "10000.000 (twin)"
     assert "twin's clock is 10.0 s off the conductor's" in fields["clock_warning"], fields
     assert clock_summary(clock.ClockBook()) == {}   # one host: nothing measured, nothing said
+
+
+def test_a_burst_through_a_congested_link_does_not_widen_the_estimate_but_a_stepped_clock_replaces_it():
+    """The estimate held, aged by its drift, stays while a looser burst agrees with it (every exchange
+    queued: the mirror's tolerance must not fail on it); one that disagrees beyond both uncertainties
+    means the clock was stepped, and replaces it."""
+    c = clock.Clock()
+    now = time.monotonic()
+    c.update(clock.Estimate(-200 * MS, MS // 2, now, "launch@robot"), 8)          # +- 0.25 ms
+    c.update(clock.Estimate(-203 * MS, 30 * MS, now, "launch@robot"), 8)          # +- 15 ms, agrees
+    assert c.offset_ns == -200 * MS and c.uncertainty_ns() < MS and c.bursts == 2
+    c.update(clock.Estimate(800 * MS, 30 * MS, now, "launch@robot"), 8)           # 1 s away: stepped
+    assert c.offset_ns == 800 * MS and c.uncertainty_ns() >= 15 * MS
+    c.update(clock.Estimate(801 * MS, MS // 2, now, "launch@robot"), 8)           # tighter: taken
+    assert c.offset_ns == 801 * MS and c.uncertainty_ns() < MS
