@@ -37,6 +37,9 @@ PARALLEL_MODULES = {
     "test_approval",             # the plan gate on protobufs with a test clock: no process, no wall time
     "test_firmware",             # host gcc and the parser; QEMU's timing judged by its usual step, passed loaded
     "test_clock",                # loopback sessions on a fresh port, its margins 10x what it measured: 11 of 11 at load 8-9
+    # Doors, rules and signatures wait on facts (a refusal said, a counter, frames that did not move),
+    # never on a time: 4 of 4 two at a time beside a busy loop and an experiment sweep (load 5-7).
+    "test_security", "test_signing", "test_forgery", "test_doors",
 }
 
 
