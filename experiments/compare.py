@@ -30,6 +30,9 @@ Demonstrations (`--demos`): `oracle` (the shipped IK solution, twin/demos/steer_
 into <out>/takes/seed-K/ by emulator seeds 0..N-1 (`--takes-per-variant`, 5) or read from --takes DIR;
 seed s trains on take s % N. `shelf:oracle` is the control: the oracle's own motion through the shelf,
 so the shelf path's effect is seen apart from the demonstrator's. A method without a demo runs once.
+A variant may carry its parameter, for sweeps: `shelf:offset=4` (a 4 deg calibration offset on every
+joint), `shelf:pace=0.5` (the turn at 0.5x the oracle's pace), taken through the same shelf path and
+named so in every result (twin.demo_variants.parse says what is accepted).
 
 The protocol (experiments/evaluation.py): success is the measure. Every `--eval-every` episodes' worth
 of env steps, each agent's actor is rolled noise-free from 5 start poses; it succeeds when every start
@@ -146,10 +149,33 @@ def take_dirs(takes_dir: Path, n_takes: int) -> list[Path]:
     return [takes_dir] if n_takes == 1 else [takes_dir / f"seed-{k}" for k in range(n_takes)]
 
 
-def demo_files(demos: list[str], takes_dir: Path, n_takes: int = 1) -> dict[str, list[Path]]:
-    """demo name -> its takes (the oracle: the task's own CSV, once); shelf takes are made once, then reused."""
+def demo_names(demos: list[str]) -> list[str]:
+    """The demos as results name them: `oracle`, `shelf:<variant>` for a named twin.demo_variants motion,
+    or `shelf:<kind>=<value>` for a parameterised one (shelf:offset=4, a 4 deg calibration offset;
+    shelf:pace=0.5, the turn at half the oracle's pace), its value written canonically (shelf:offset=4.0
+    is shelf:offset=4). Anything else ends the command in one line saying what is wanted."""
     from twin import demo_variants
+    out = []
+    for d in demos:
+        if d == "oracle":
+            out.append(d)
+            continue
+        source, colon, variant = d.partition(":")
+        if source != "shelf" or not colon:
+            raise SystemExit(f"compare: unknown demo {d!r}: want oracle, shelf:<{'|'.join(demo_variants.NAMED)}>, "
+                             f"or shelf:offset=DEG, shelf:pace=X")
+        try:
+            out.append(f"shelf:{demo_variants.canonical(variant)}")
+        except ValueError as e:
+            raise SystemExit(f"compare: demo {d!r}: {e}") from None
+    return list(dict.fromkeys(out))
+
+
+def demo_files(demos: list[str], takes_dir: Path, n_takes: int = 1) -> dict[str, list[Path]]:
+    """demo name (demo_names') -> its takes (the oracle: the task's own CSV, once); shelf takes, of a
+    named or a parameterised variant alike, are made once through the shelf path, then reused."""
     from twin.task import load_task
+    demos = demo_names(demos)
     out: dict[str, list[Path]] = {}
     wanted = [d.split(":", 1)[1] for d in demos if d.startswith("shelf:")]
     for k, folder in enumerate(take_dirs(takes_dir, n_takes)):
@@ -164,10 +190,8 @@ def demo_files(demos: list[str], takes_dir: Path, n_takes: int = 1) -> dict[str,
     for d in demos:
         if d == "oracle":
             out[d] = [load_task("steer_left_30").demo_path("csv")]
-        elif d.startswith("shelf:") and d.split(":", 1)[1] in demo_variants.variants():
-            out[d] = [f / f"{d.split(':', 1)[1]}.demo.pb" for f in take_dirs(takes_dir, n_takes)]
         else:
-            raise SystemExit(f"compare: unknown demo {d!r} (oracle, or shelf:<{'|'.join(demo_variants.variants())}>)")
+            out[d] = [f / f"{d.split(':', 1)[1]}.demo.pb" for f in take_dirs(takes_dir, n_takes)]
     return out
 
 
@@ -680,7 +704,7 @@ def main(args: argparse.Namespace) -> int:
     given = {k: v for k, v in (QUICK if args.quick else FULL).items() if getattr(args, k, None) is None}
     cfg = config_from_args(args, **given)
     methods = args.methods or [*BASELINES, *(QUICK_METHODS if args.quick else METHODS)]
-    demos = args.demos or list(QUICK_DEMOS if args.quick else DEMOS)
+    demos = demo_names(args.demos or list(QUICK_DEMOS if args.quick else DEMOS))
     unknown = sorted(set(methods) - set(METHODS) - set(BASELINES))
     if unknown:
         print(f"compare: no method {', '.join(unknown)} (there are {', '.join([*BASELINES, *METHODS])})",
@@ -784,7 +808,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny budget (about a minute): the machinery, not the science")
     ap.add_argument("--methods", nargs="+", metavar="METHOD", help=f"default: all ({', '.join(METHODS)})")
-    ap.add_argument("--demos", nargs="+", metavar="DEMO", help=f"default: {' '.join(DEMOS)}")
+    ap.add_argument("--demos", nargs="+", metavar="DEMO",
+                    help=f"oracle, shelf:VARIANT or shelf:offset=DEG / shelf:pace=X (default: {' '.join(DEMOS)})")
     ap.add_argument("--takes", help="folder of shelf takes (experiments/shelf_takes.py) to reuse; default <out>/takes")
     ap.add_argument("--set", action="append", metavar="METHOD:FIELD=VALUE",
                     help="one method's learner config field, e.g. rlpd:episodes=30 (repeatable; after --tune's cell)")

@@ -2,6 +2,7 @@
 
     python -m experiments.shelf_takes --out recordings/demos/variants            # every variant
     python -m experiments.shelf_takes --out DIR --only oracle offset --seed 3
+    python -m experiments.shelf_takes --out DIR --only offset=6 pace=0.5           # parameterised variants
 
 Each variant's motion (a CSV of joint angles) is played by the shelf emulator (`--trajectory`: the
 board's own model turns it into 12-bit A/D counts, with its sensor noise, vibration and zero
@@ -92,18 +93,19 @@ def capture(motion_csv: Path, name: str, demo_dir: Path, work: Path, seed: int =
 def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    variants = demo_variants.variants()
-    oracle = variants["oracle"]
-    names = args.only or list(variants)
-    unknown = sorted(set(names) - set(variants))
-    if unknown:
-        print(f"shelf_takes: no variant {', '.join(unknown)} (there are {', '.join(variants)})", file=sys.stderr)
+    oracle = demo_variants.oracle()
+    try:   # a named variant, or a parameterised one (offset=4, pace=0.5), by its canonical name
+        names = [demo_variants.canonical(n) for n in args.only or demo_variants.NAMED]
+    except ValueError as e:
+        print(f"shelf_takes: {e}", file=sys.stderr)
         return 2
+    variants = {n: demo_variants.variant(n) for n in dict.fromkeys(names)}
     report = {}
     with tempfile.TemporaryDirectory(prefix="tsc-takes-") as tmp:
-        for name in names:
+        for name in variants:
             motion = save_csv(variants[name], out / f"{name}.csv")
-            taken = capture(motion, name, Path(tmp) / "demos", Path(tmp), args.seed)
+            # the shelf service names takes [A-Za-z0-9_.-]: offset=4 is taken as offset_4, and filed as offset=4
+            taken = capture(motion, name.replace("=", "_"), Path(tmp) / "demos", Path(tmp), args.seed)
             take = demo_format.load(taken)
             path = take.save(out / f"{name}{demo_format.SUFFIX}")
             report[name] = {"motion_error_deg": demo_variants.demo_error_deg(variants[name], oracle),
@@ -113,7 +115,9 @@ def main(args: argparse.Namespace) -> int:
             r = report[name]
             print(f"shelf_takes: {name}: {r['samples']} samples over {r['take_s']:.1f} s, {r['take_error_deg']:.2f} deg "
                   f"from the oracle (the motion alone {r['motion_error_deg']:.2f}) -> {path}", flush=True)
-    (out / "takes.json").write_text(json.dumps(report, indent=1))
+    # takes.json keeps the variants taken into this folder before (compare takes only the missing ones)
+    earlier = json.loads((out / "takes.json").read_text()) if (out / "takes.json").exists() else {}
+    (out / "takes.json").write_text(json.dumps({**earlier, **report}, indent=1))
     return 0
 
 
@@ -122,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "recordings" / "demos" / "variants"),
                     help="folder for the motions, takes and takes.json (default %(default)s)")
-    ap.add_argument("--only", nargs="+", metavar="VARIANT", help="these variants only (default: all)")
+    ap.add_argument("--only", nargs="+", metavar="VARIANT",
+                    help="these variants only, named or parameterised (offset=D, pace=S; default: every named one)")
     ap.add_argument("--seed", type=int, default=0, help="the emulator's seed: its noise and offsets (default 0)")
     return ap
 

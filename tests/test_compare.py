@@ -263,3 +263,43 @@ def test_set_types_a_method_field_as_its_flag_does_and_refuses_what_it_cannot():
                       ("td3:episodes=3", "METHOD one of"), ("sac:episodes=x", "invalid literal")):
         with pytest.raises(SystemExit, match=says):
             compare.method_settings([bad], ["sac"])
+
+
+def test_demo_names_take_parameterised_variants_canonically_and_refuse_malformed_ones(tmp_path, capsys):
+    """--demos shelf:offset=4 / shelf:pace=0.5: a parameterised shelf variant, named canonically (one
+    motion, one name and one take), next to the named ones; a malformed one ends compare before it
+    makes its run folder or any take."""
+    assert compare.demo_names(["oracle", "shelf:offset=4.0", "shelf:pace=0.50", "shelf:fast", "shelf:offset=4"]) == \
+        ["oracle", "shelf:offset=4", "shelf:pace=0.5", "shelf:fast"]
+    for bad, says in (("shelf:offset=abc", "'abc' is not a number"), ("shelf:pace=0", "from 0.1 to 10"),
+                      ("shelf:speed=2", "no parameterised variant 'speed'"), ("shelf:offest", "no demo variant"),
+                      ("offset=4", "want oracle, shelf:"), ("csv:offset=4", "want oracle, shelf:")):
+        with pytest.raises(SystemExit, match=says):
+            compare.demo_names([bad])
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit, match="shelf:offset=x"):
+        compare.main(compare.build_parser().parse_args(["--demos", "oracle", "shelf:offset=x", "--out", str(out)]))
+    assert not out.exists()
+
+
+def test_a_parameterised_variant_is_taken_through_the_shelf_path_under_its_name(tmp_path):
+    """shelf:pace=2 (a turn of 2 s, not the oracle's 4) is played by the shelf emulator and taken by the
+    shelf service over a real bus, filed as pace=2.demo.pb: the take carries the pace (its turn half as
+    long as the oracle motion's) and the shelf's own error (the motion alone is the oracle, resampled)."""
+    from twin import demo as demo_format
+    from twin import demo_variants as dv
+    files = compare.demo_files(["shelf:pace=2.0"], tmp_path, 1)
+    (take_path,) = files["shelf:pace=2"]
+    assert take_path == tmp_path / "pace=2.demo.pb" and (tmp_path / "pace=2.csv").exists()
+    take = demo_format.load(take_path)
+    assert take.source.startswith("shelf:")
+    info = json.loads((tmp_path / "takes.json").read_text())["pace=2"]
+    assert info["motion_error_deg"] == pytest.approx(dv.demo_error_deg(dv.variant("pace=2"), dv.oracle()))
+    assert 0.2 < info["take_error_deg"] < 3.0 and "2x" in info["imperfection"]
+
+    def turn_s(d):   # how long the main joint takes from 10 % to 90 % of its way
+        q = d.positions_rad[:, int(np.argmax(np.ptp(d.positions_rad, axis=0)))]
+        way = (q - q[0]) / (q[-1] - q[0])
+        return float(d.t_s[np.argmax(way > 0.9)] - d.t_s[np.argmax(way > 0.1)])
+    assert turn_s(take) == pytest.approx(turn_s(dv.variant("pace=2")), abs=0.3)
+    assert turn_s(take) < 0.7 * turn_s(dv.oracle())

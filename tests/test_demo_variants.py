@@ -82,3 +82,51 @@ def test_takes_through_the_shelf_path_carry_the_shelfs_own_errors(tmp_path):
         assert r["take_s"] > dv.oracle().duration_s            # the whole motion, with stillness around it
     assert o["motion_error_deg"] == 0.0 and 0.2 < o["take_error_deg"] < 3.0
     assert 2.0 < off["take_error_deg"] - o["take_error_deg"] < 4.0
+
+
+def test_a_parameterised_variant_is_parsed_canonically_and_a_malformed_one_refused():
+    """offset=D and pace=S carry their value in the name (written canonically, so one motion has one
+    name); what is no variant, or no finite value within range, is a ValueError saying what is wanted."""
+    assert dv.parse("fast") == ("fast", None) and dv.parse("offset=4") == ("offset", 4.0)
+    assert dv.parse("pace=0.5") == ("pace", 0.5) and dv.parse("offset=-2.5") == ("offset", -2.5)
+    assert [dv.canonical(n) for n in ("offset=4.0", "offset=+4", "pace=0.50", "pace=2", "oracle")] == \
+        ["offset=4", "offset=4", "pace=0.5", "pace=2", "oracle"]
+    for bad, says in (("offset=", "not a number"), ("offset=abc", "not a number"), ("offset=4=5", "not a number"),
+                      ("offset=nan", "from -30 to 30"), ("offset=31", "from -30 to 30"), ("pace=0", "from 0.1 to 10"),
+                      ("pace=-1", "from 0.1 to 10"), ("pace=inf", "from 0.1 to 10"), ("speed=2", "no parameterised"),
+                      ("fast=2", "no parameterised"), ("offest", "no demo variant")):
+        with pytest.raises(ValueError, match=says):
+            dv.parse(bad)
+    assert tuple(dv.variants()) == dv.NAMED
+
+
+def test_a_parameterised_variant_is_its_imperfection_at_that_value(variants):
+    """offset=D is the oracle with D deg on every joint (offset=3 the named offset, offset=0 the oracle);
+    pace=S is the oracle's turn in 4/S s, still 0.5 s either side (pace=1 the oracle), the same end pose."""
+    o = variants["oracle"]
+    for d in (-2.0, 0.0, 3.0, 8.0):
+        v = dv.variant(f"offset={d:g}")
+        assert v.name == f"offset={d:g}" and v.source == f"variant:offset={d:g}"
+        np.testing.assert_allclose(np.degrees(v.positions_rad - o.positions_rad), d, atol=1e-9)
+        np.testing.assert_allclose(v.t_s, o.t_s)
+    np.testing.assert_allclose(dv.variant("offset=3").positions_rad, variants["offset"].positions_rad)
+    np.testing.assert_allclose(dv.variant("pace=1").positions_rad, o.positions_rad)
+    moving = lambda d: d.t_s[np.flatnonzero(np.any(np.abs(np.diff(d.positions_rad, axis=0)) > 1e-9, axis=1))]  # noqa: E731
+    for s in (0.5, 0.75, 1.5, 2.0):
+        v = dv.variant(f"pace={s:g}")
+        assert v.name == f"pace={s:g}" and f"{s:g}x" in v.metadata["imperfection"]
+        assert v.duration_s == pytest.approx(0.5 + 4.0 / s + 0.5, abs=0.03)
+        m = moving(v)
+        assert m[0] == pytest.approx(0.5, abs=0.03) and m[-1] - m[0] == pytest.approx(4.0 / s, abs=0.05)
+        np.testing.assert_allclose(v.positions_rad[-1], o.positions_rad[-1], atol=1e-6)
+    # resampled to the episode's steps as TSC compares them, a pace differs only by the stills' share of
+    # the take: a little (the shelf's lead-in and tail, fixed in seconds, add to it)
+    for s in (0.5, 2.0):
+        assert 0.02 < dv.demo_error_deg(dv.variant(f"pace={s:g}"), o) < 0.5
+
+
+def test_shelf_takes_refuses_a_malformed_variant_before_taking_anything(tmp_path, capsys):
+    from experiments import shelf_takes
+    args = shelf_takes.build_parser().parse_args(["--out", str(tmp_path), "--only", "pace=2", "offset=x"])
+    assert shelf_takes.main(args) == 2
+    assert "'x' is not a number" in capsys.readouterr().err and not list(tmp_path.iterdir())

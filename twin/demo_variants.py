@@ -18,6 +18,13 @@ one imperfection the TSC comparison measures its benefit against:
                that grip the wheel for them miss the robot's grips
   angle25      the demonstration of another task: 25 deg shown for the 30 deg task
 
+Two of them also come with their parameter in the name (`variant(name)`, `PARAMETERISED`), for sweeps:
+
+  offset=D     the calibration offset at D deg (offset=3 is `offset`; offset=0 is the oracle)
+  pace=S       the turn at S x the oracle's pace, still HOLD_S (0.5 s) before and after it (pace=1 is the
+               oracle). TSC resamples a whole take to the episode's steps, so a pace moves the turn's share
+               of the take (and of the episode), not its speed alone
+
 `demo_error_deg` is the one figure of how wrong a demonstration is: the mean absolute joint error
 (deg) against the oracle, both resampled to the env's steps as TSC compares them (twin/tsc.py).
 """
@@ -104,6 +111,54 @@ def variants() -> dict[str, Demo]:
     return {"oracle": o, "offset": offset(o), "slow": paced(0.6, "slow", before_s=2.0),
             "fast": paced(1.6, "fast", after_s=3.0),
             "hesitant": hesitant(o), "kinematics": kinematics(), "angle25": other_angle()}
+
+
+NAMED = ("oracle", "offset", "slow", "fast", "hesitant", "kinematics", "angle25")   # variants()' keys
+
+
+# Parameterised variants: kind -> (what the value is, its (lowest, highest), the motion at that value)
+PARAMETERISED = {
+    "offset": ("deg on every joint", (-30.0, 30.0), lambda v, name: offset(oracle(), v, name)),
+    "pace": ("x the oracle's pace", (0.1, 10.0), lambda v, name: paced(v, name)),
+}
+
+
+def parse(name: str) -> tuple[str, float | None]:
+    """A variant's name as (kind, value): ("fast", None) for a named one of variants(), ("offset", 4.0)
+    for "offset=4". ValueError, saying what is wanted, for anything else (an unknown kind, a value that
+    is no finite number or outside its range)."""
+    forms = f"one of {', '.join(NAMED)}, or " + ", ".join(
+        f"{k}=VALUE ({what}, {lo:g} to {hi:g})" for k, (what, (lo, hi), _) in PARAMETERISED.items())
+    kind, eq, text = name.partition("=")
+    if not eq:
+        if name in NAMED:
+            return name, None
+        raise ValueError(f"no demo variant {name!r}: want {forms}")
+    if kind not in PARAMETERISED:
+        raise ValueError(f"no parameterised variant {kind!r} in {name!r}: want {forms}")
+    what, (lo, hi), _ = PARAMETERISED[kind]
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"variant {name!r}: {text!r} is not a number (want {kind}=VALUE, {what})") from None
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise ValueError(f"variant {name!r}: {kind} must be a number from {lo:g} to {hi:g} ({what})")
+    return kind, value
+
+
+def canonical(name: str) -> str:
+    """The variant's name as results carry it: "offset=4.0" and "offset=+4" are "offset=4"."""
+    kind, value = parse(name)
+    return kind if value is None else f"{kind}={value:g}"
+
+
+def variant(name: str) -> Demo:
+    """The motion of one variant by name: a named one (variants()) or a parameterised one ("offset=4",
+    "pace=0.5"), named canonically. ValueError for a name parse() refuses."""
+    kind, value = parse(name)
+    if value is None:
+        return variants()[kind]
+    return PARAMETERISED[kind][2](value, canonical(name))
 
 
 def demo_error_deg(demo: Demo, reference: Demo, n: int = N_STEPS) -> float:
