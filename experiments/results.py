@@ -1,7 +1,8 @@
 """The README's results section, written from the committed reference summaries only.
 
     python -m experiments.results            # print the block
-    python -m experiments.results --write    # put it into README.md between its markers
+    python -m experiments.results --write    # put it into README.md between its markers (and the
+                                             # demo sweep's table into docs/paper.md between its own)
 
 Every figure the README quotes under "Results" comes from here, so a test (tests/test_results.py) can
 regenerate the block from recordings/reference/*/summary.json and find it in the README unchanged.
@@ -18,6 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "recordings" / "reference"
 COMPARE = "compare-success"           # the comparison's reference run (make compare, issue 30's protocol)
 BEGIN, END = "<!-- RESULTS:begin (python -m experiments.results --write) -->", "<!-- RESULTS:end -->"
+# Issue 30's sweep of the demonstrator's imperfections (shelf:offset=D, shelf:pace=S): its table in docs/paper.md
+SWEEP = "demo-sweep"
+SWEEP_PAGE = ROOT / "docs" / "paper.md"
+SWEEP_BEGIN = "<!-- SECTION:demo-sweep (generated: python -m experiments.results --write) -->"
+SWEEP_END = "<!-- /SECTION:demo-sweep -->"
 
 
 def _pct(v: list[float]) -> str:
@@ -98,22 +104,73 @@ def block(root: Path = REFERENCE) -> str:
     return "\n".join(lines) + "\n"
 
 
-def replace_block(text: str, new: str) -> str:
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"README.md has no {BEGIN} ... {END} markers")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
+def _setting(demo: str) -> tuple[int, float, str]:
+    """(row order, value, label) of a sweep's demo: the shelf:oracle control (offset 0, pace 1), then
+    shelf:offset=D by D, then shelf:pace=S by S, then any other."""
+    kind, _, value = demo.removeprefix("shelf:").partition("=")
+    if demo == "shelf:oracle":
+        return 0, 0.0, "offset 0 deg = pace 1x (`shelf:oracle`)"
+    if kind == "offset" and value:
+        return 1, float(value), f"offset {value} deg"
+    if kind == "pace" and value:
+        return 2, float(value), f"pace {value}x"
+    return 3, 0.0, f"`{demo}`"
+
+
+def sweep_block(summary: dict) -> list[str]:
+    """The sweep's table: a row per demo setting (its mean error against the oracle over its takes),
+    a column per method that uses the demo; the demo-free methods once, below."""
+    cells = {(c["method"], c["demo"]): c for c in summary["table"]}
+    methods = list(dict.fromkeys(c["method"] for c in summary["table"]))
+    with_demo = [m for m in methods if any((m, d) in cells for d in summary["demos"])]
+    demos = sorted(summary["demos"], key=lambda d: _setting(d)[:2])
+    lines = ["| setting | demo error, deg | " + " | ".join(f"*{m}*" if cells.get((m, demos[0]), {}).get("baseline")
+                                                          else m for m in with_demo) + " |",
+             "|---|---|" + "---|" * len(with_demo)]
+    for d in demos:
+        row = [_setting(d)[2], f"{summary['demo_error_deg'][d]:.2f}"]
+        row += [success_cell(cells[(m, d)]) if (m, d) in cells else "" for m in with_demo]
+        lines.append("| " + " | ".join(row) + " |")
+    free = [f"{m} {success_cell(cells[(m, '-')])}" for m in methods if (m, "-") in cells]
+    p = summary["protocol"]
+    lines += ["", (f"Without a demo (every row alike): {'; '.join(free)}. " if free else "")
+              + f"{len(summary['seeds'])} seeds per cell (seed s on take s % {summary['takes_per_variant']}), "
+              f"up to {summary['episodes']} episodes, stopping at {p['stop_on']} success; paper-like success "
+              f"({p['criteria']['paper']['wheel_deg']:g} deg / {1000 * p['criteria']['paper']['palms_m']:g} mm), "
+              f"its median episodes, and strict where any; 95 % intervals (n/r: not reached). {_minutes(summary)} "
+              f"on 2 cores ([report](../recordings/reference/{SWEEP}/report.md))."]
+    return lines
+
+
+def sweep(root: Path = REFERENCE) -> str | None:
+    """The sweep's generated section of docs/paper.md (None: no sweep reference committed)."""
+    path = root / SWEEP / "summary.json"
+    if not path.exists():
+        return None
+    lines = [SWEEP_BEGIN, *wrapped(sweep_block(json.loads(path.read_text()))), SWEEP_END]
+    return "\n".join(lines) + "\n"
+
+
+def replace_block(text: str, new: str, begin: str = BEGIN, end: str = END, page: str = "README.md") -> str:
+    if begin not in text or end not in text:
+        raise SystemExit(f"{page} has no {begin} ... {end} markers")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
     return head + new.rstrip("\n") + tail
 
 
 def main(args: argparse.Namespace) -> int:
-    new = block()
+    new, swept = block(), sweep()
     if not args.write:
-        sys.stdout.write(new)
+        sys.stdout.write(new + (swept or ""))
         return 0
     readme = ROOT / "README.md"
     readme.write_text(replace_block(readme.read_text(), new))
     print(f"results: wrote the block into {readme}")
+    if swept:
+        SWEEP_PAGE.write_text(replace_block(SWEEP_PAGE.read_text(), swept, SWEEP_BEGIN, SWEEP_END,
+                                            str(SWEEP_PAGE.relative_to(ROOT))))
+        print(f"results: wrote the sweep's table into {SWEEP_PAGE}")
     return 0
 
 
