@@ -56,6 +56,7 @@ ENV_SYNC = "TSC_CLOCK_SYNC"   # on | off; unset: measure when any endpoint leave
 ENV_HOST = "TSC_HOST"         # the deployment's name for this host (services/launch/deploy.py sets it)
 
 _time_ns = time.time_ns
+REFERENCE = topics.service(topics.CLOCK_SYNC).server   # who answers tsc/clock/sync: the conductor
 
 
 def host_name() -> str:
@@ -220,7 +221,7 @@ class ClockSync:
             answered += 1
             offset, rtt = exchange(t1, reply, t4)
             if best is None or rtt < best.rtt_ns:
-                best = Estimate(offset, rtt, time.monotonic(), f"launch@{reply.host}")
+                best = Estimate(offset, rtt, time.monotonic(), f"{REFERENCE}@{reply.host}")
         if best is not None:
             self.clock.update(best, answered)
         return best
