@@ -52,7 +52,6 @@ def timed_sweep(args: list[str], out: Path, ray: str | None = None) -> tuple[flo
 
 
 def main(quick: bool | str = False) -> dict:
-    from services.bus import free_port
     level = LEVELS[quick]
     work = Path(tempfile.mkdtemp(prefix="bench-cluster-"))
     tmp = RayNode.temp_dir()
@@ -60,7 +59,7 @@ def main(quick: bool | str = False) -> dict:
     runs: dict[str, list[float]] = {"local": [], "1_node": [], "2_nodes": []}
     groups: dict[str, int] = {}
     try:
-        port = free_port()
+        port = RayNode.port()
         address = f"127.0.0.1:{port}"
         t = time.perf_counter()
         nodes.append(RayNode.head(tmp, port))

@@ -57,22 +57,35 @@ class RayNode:
     its descendants, so kill() ends this node, and only this node (never `ray stop`, which would end
     every Ray process on the machine). Its temp dir must be short: Ray's socket paths fit 107 bytes."""
 
-    def __init__(self, name: str, tmp: Path, *args: str):
+    # Every port this process has handed to a Ray node: free_port() may give back a port it gave a
+    # moment ago (released, not yet bound), and Ray refuses two components on one port (CI saw
+    # the gcs and the dashboard agent both on 36303).
+    _taken: set = set()
+
+    @classmethod
+    def port(cls) -> int:
         from services.bus import free_port
+        while (p := free_port()) in cls._taken:
+            pass
+        cls._taken.add(p)
+        return p
+
+    def __init__(self, name: str, tmp: Path, *args: str):
         self.name, self.log_path = name, Path(tmp) / f"{name}.log"
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
         self.proc = subprocess.Popen(
             [str(RAY), "start", *args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
              "--object-store-memory", str(100 * 1024 * 1024), "--temp-dir", str(Path(tmp) / name),
-             "--dashboard-agent-listen-port", str(free_port()), "--disable-usage-stats", "--block"],
+             "--dashboard-agent-listen-port", str(self.port()), "--disable-usage-stats", "--block"],
             cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
 
     @classmethod
     def head(cls, tmp: Path, port: int) -> "RayNode":
-        from services.bus import free_port
+        """The head on `port` (take it from RayNode.port(), so no other component of ours gets it)."""
+        cls._taken.add(port)
         return cls("head", tmp, "--head", "--port", str(port), "--include-dashboard=false",
-                   "--dashboard-port", str(free_port()), "--ray-client-server-port", str(free_port()))
+                   "--dashboard-port", str(cls.port()), "--ray-client-server-port", str(cls.port()))
 
     @classmethod
     def worker(cls, name: str, tmp: Path, port: int) -> "RayNode":

@@ -229,9 +229,8 @@ ray_missing = importlib.util.find_spec("ray") is None
 def ray_cluster():
     """A head and a second node on this machine, 1 CPU each, fresh ports, temp dirs of their own
     (short: Ray's socket paths must fit 107 bytes); everything they started is killed afterwards."""
-    from services.bus import free_port
     tmp = RayNode.temp_dir()
-    port = free_port()
+    port = RayNode.port()
     nodes = {}
     seen: list = []
     try:
