@@ -201,7 +201,9 @@ def test_actuator_restart_brings_the_drives_back(start_service, start_drives, bu
     second = start_service("services.actuator", "--no-twin", "--status-hz", "10")
     second.wait_for_output("actuator: drives operation enabled", timeout=90)
     st = statuses.wait(lambda s: s.mode == "idle" and all(d.state == "OPERATION ENABLED" for d in s.drives))
-    assert [round(d.position_rad, 3) for d in st.drives] == [round(d.position_rad, 3) for d in left.drives]
+    # The pose the first left them in, within 2 mrad: "done" may be read while a drive still settles
+    # the last millirad (rounding both to 3 decimals failed on 0.000 vs -0.001 under load).
+    assert [d.position_rad for d in st.drives] == pytest.approx([d.position_rad for d in left.drives], abs=2e-3)
     wait_matched(plans)
     plans.put(plan("again", seconds=1.0))
     second.wait_for_output("actuator: plan again finished")

@@ -30,6 +30,7 @@ from schemas.gen import tsc_pb2 as tsc
 from services import security
 from services.bus import free_port
 from services.launch import deploy
+from services.launch.__main__ import RT_PRIORITY
 from twin import robot_config
 from twin.recording import read_messages, scan
 
@@ -315,8 +316,12 @@ def test_link_faults_plan_plays_mirror_holds_sessions_rejoin(tmp_path):
             rec = start("robot", "services.recorder", "--out", str(mcap))
             viewer = start("robot", "services.viewer", "--save", str(tmp_path / "robot.rrd"))
             start("robot", "services.sim")
-            start("robot", "emulators.drives")   # the robot's drives, on its own CAN bus (kept through the restart below)
-            act = start("robot", "services.actuator")
+            # The robot's drives, on its own CAN bus (kept through the restart below), and the actuator at the
+            # cycle's real-time priority, as the launcher starts them: at normal priority, beside three hosts'
+            # services on 2 cores, the drives' process once went unscheduled for 75 cycles (a drive fault).
+            rt = ("--rt-priority", str(RT_PRIORITY))
+            start("robot", "emulators.drives", *rt)
+            act = start("robot", "services.actuator", *rt)
             link = f"/tmp/tsc-shelf-drill-{port}"
             start("shelf-pc", "emulators.shelf", "--link", link, "--lead-in", "1", "--at-end", "loop")
             start("shelf-pc", "services.shelf", "--port", link)
@@ -344,7 +349,7 @@ def test_link_faults_plan_plays_mirror_holds_sessions_rejoin(tmp_path):
 
             # 2. mirror mode: the shelf-pc cut off holds the drives by watchdog; they follow again after
             act.stop()
-            act = start("robot", "services.actuator", "--mode", "mirror")
+            act = start("robot", "services.actuator", "--mode", "mirror", *rt)
             act.wait_for_output("actuator: mirror:", 120)
             cut = lab.cut("shelf-pc")
             held = act.wait_for_output("actuator: hold:", 10)
