@@ -105,15 +105,24 @@ def _renamed(demo: Demo, name: str, t_s=None, positions=None, why: str = "") -> 
                 metadata={**demo.metadata, "imperfection": why})
 
 
+# Every named variant of the module doc, oracle first: each made from the oracle's motion (some
+# solve their own), so one variant costs its own IK solve and not every variant's.
+_MAKERS = {
+    "oracle": lambda o: o,
+    "offset": offset,
+    "slow": lambda o: paced(0.6, "slow", before_s=2.0),
+    "fast": lambda o: paced(1.6, "fast", after_s=3.0),
+    "hesitant": hesitant,
+    "kinematics": lambda o: kinematics(),
+    "angle25": lambda o: other_angle(),
+}
+NAMED = tuple(_MAKERS)
+
+
 def variants() -> dict[str, Demo]:
     """Every variant of the module doc, by name, oracle first."""
     o = oracle()
-    return {"oracle": o, "offset": offset(o), "slow": paced(0.6, "slow", before_s=2.0),
-            "fast": paced(1.6, "fast", after_s=3.0),
-            "hesitant": hesitant(o), "kinematics": kinematics(), "angle25": other_angle()}
-
-
-NAMED = ("oracle", "offset", "slow", "fast", "hesitant", "kinematics", "angle25")   # variants()' keys
+    return {name: make(o) for name, make in _MAKERS.items()}
 
 
 # Parameterised variants: kind -> (what the value is, its (lowest, highest), the motion at that value)
@@ -157,7 +166,7 @@ def variant(name: str) -> Demo:
     "pace=0.5"), named canonically. ValueError for a name parse() refuses."""
     kind, value = parse(name)
     if value is None:
-        return variants()[kind]
+        return _MAKERS[kind](oracle())
     return PARAMETERISED[kind][2](value, canonical(name))
 
 
